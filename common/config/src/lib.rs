@@ -1,0 +1,171 @@
+//! Configuration of AlignDrive-RT: one TOML file (`config/*.toml`) with a section per concern.
+//!
+//! Parsing is two-stage (ripgrep's habit): serde reads the raw TOML with `deny_unknown_fields`
+//! and defaults, then [`Config::validate`] checks every cross-field rule. Both stages report the
+//! offending key *and its line*, so a user can fix the file without reading code.
+#![deny(missing_docs)]
+
+mod error;
+mod locate;
+pub mod model;
+pub mod planning;
+pub mod runtime;
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+pub use error::ConfigError;
+pub use model::{ModelConfig, WeightsConfig};
+pub use planning::PlanningConfig;
+pub use runtime::RuntimeConfig;
+
+/// The whole configuration file.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Perception graph and shared model sizes (`[model]`).
+    pub model: ModelConfig,
+    /// Where the weights come from (`[weights]`).
+    #[serde(default)]
+    pub weights: WeightsConfig,
+    /// Drive path, longitudinal planning, selection and control (`[planning]`).
+    #[serde(default)]
+    pub planning: PlanningConfig,
+    /// Processes, topics, deadlines and safe stop (`[runtime]`).
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+    /// Directory the file was read from; relative paths inside the file resolve against it.
+    #[serde(skip)]
+    pub base_dir: PathBuf,
+}
+
+/// The paper's configuration, embedded so that a fresh clone runs without any file.
+pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
+/// AlignDrive-Small (L=4, K=3), embedded.
+pub const SMALL_TOML: &str = include_str!("../../../config/small.toml");
+/// The test configuration, embedded.
+pub const TINY_TOML: &str = include_str!("../../../config/tiny.toml");
+
+impl Config {
+    /// Parses and validates a configuration from TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let mut cfg: Config =
+            toml::from_str(text).map_err(|e| ConfigError::parse(origin, text, &e))?;
+        cfg.validate()
+            .map_err(|problems| ConfigError::invalid(origin, text, problems))?;
+        cfg.base_dir = PathBuf::from(".");
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a configuration file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut cfg = Self::from_toml_str(&text, &path.display().to_string())?;
+        cfg.base_dir = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        Ok(cfg)
+    }
+
+    /// The embedded paper configuration (`config/default.toml`).
+    pub fn embedded_default() -> Self {
+        // The embedded file is validated by a unit test, so this cannot fail in a build that
+        // passed its tests; still, never panic: fall back to the error's message in the log.
+        Self::from_toml_str(DEFAULT_TOML, "config/default.toml (embedded)")
+            .unwrap_or_else(|e| panic!("embedded default config is invalid: {e}"))
+    }
+
+    /// Loads `path` if given, else the embedded default.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        match path {
+            Some(p) => Self::from_file(p),
+            None => Ok(Self::embedded_default()),
+        }
+    }
+
+    /// Checks every cross-field rule; returns all problems as `(section.key, message)`.
+    pub fn validate(&self) -> Result<(), Vec<(String, String)>> {
+        let mut problems = Vec::new();
+        self.model.validate(&mut problems);
+        self.weights.validate(&mut problems);
+        self.planning.validate(&self.model, &mut problems);
+        self.runtime.validate(&mut problems);
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(problems)
+        }
+    }
+
+    /// Resolves a path from the file against the file's directory.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base_dir.join(p)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_configs_are_valid() {
+        for (name, text) in [
+            ("default", DEFAULT_TOML),
+            ("small", SMALL_TOML),
+            ("tiny", TINY_TOML),
+        ] {
+            if let Err(e) = Config::from_toml_str(text, name) {
+                panic!("{name}: {e}");
+            }
+        }
+        let d = Config::embedded_default();
+        assert_eq!(d.model.decoder_layers, 6);
+        assert_eq!(d.planning.long_blocks, 6);
+        let s = Config::from_toml_str(SMALL_TOML, "small").unwrap();
+        assert_eq!((s.model.decoder_layers, s.planning.long_blocks), (4, 3));
+    }
+
+    #[test]
+    fn unknown_key_names_key_and_line() {
+        let text = TINY_TOML.replacen("[model]\n", "[model]\nembed_dimz = 3\n", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("embed_dimz"), "{e}");
+        assert!(e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn negative_size_is_refused_with_line() {
+        let text = TINY_TOML.replacen("cameras = 2", "cameras = -2", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cameras") || e.contains("line 1"), "{e}");
+        assert!(e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn invalid_value_names_key_and_line() {
+        let text = TINY_TOML.replacen("num_heads = 8", "num_heads = 7", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.num_heads"), "{e}");
+        let line = TINY_TOML
+            .lines()
+            .position(|l| l.starts_with("num_heads"))
+            .unwrap()
+            + 1;
+        assert!(e.contains(&format!("line {line}")), "{e}");
+    }
+}
