@@ -1,0 +1,157 @@
+//! Elementwise activations, row softmax, and selection helpers (top-k, argmax).
+
+/// `x = max(x, 0)` in place (torch ReLU; NaN stays NaN).
+pub fn relu_inplace(x: &mut [f32]) {
+    for v in x {
+        if *v < 0.0 {
+            *v = 0.0;
+        }
+    }
+}
+
+/// Logistic sigmoid `1/(1+e^-x)`, computed without overflow for large |x|.
+pub fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// [`sigmoid`] in place.
+pub fn sigmoid_inplace(x: &mut [f32]) {
+    for v in x {
+        *v = sigmoid(*v);
+    }
+}
+
+/// Numerically stable softmax over each row of `x` (rows of `cols` values), in place.
+///
+/// Rows that are entirely `-inf` become all zeros (torch would give NaN).
+///
+/// # Panics
+/// If `cols == 0` while `x` is non-empty.
+pub fn softmax_rows_inplace(x: &mut [f32], cols: usize) {
+    if x.is_empty() {
+        return;
+    }
+    assert!(cols > 0, "softmax: cols must be > 0");
+    for row in x.chunks_mut(cols) {
+        softmax_inplace(row);
+    }
+}
+
+/// Numerically stable softmax of one slice, in place (all `-inf` → zeros).
+pub fn softmax_inplace(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        row.fill(0.0);
+        return;
+    }
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// Orders (value desc, index asc); NaN counts as the lowest value.
+fn desc_then_index(values: &[f32], a: usize, b: usize) -> std::cmp::Ordering {
+    let key = |i: usize| {
+        if values[i].is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            values[i]
+        }
+    };
+    key(b).total_cmp(&key(a)).then(a.cmp(&b))
+}
+
+/// Indices of the `k` largest values, sorted by value descending. Ties go to the lower index first
+/// (like a stable descending sort); NaN ranks lowest. `k` is clamped to `values.len()`.
+pub fn topk_indices(values: &[f32], k: usize) -> Vec<usize> {
+    let mut out = Vec::with_capacity(values.len());
+    topk_indices_into(values, k, &mut out);
+    out
+}
+
+/// [`topk_indices`] writing into `out` (cleared first). `out` is used as scratch for all
+/// `values.len()` indices, so once its capacity reaches that, calls allocate nothing.
+pub fn topk_indices_into(values: &[f32], k: usize, out: &mut Vec<usize>) {
+    out.clear();
+    out.extend(0..values.len());
+    let k = k.min(values.len());
+    if k == 0 {
+        out.clear();
+        return;
+    }
+    if k < values.len() {
+        out.select_nth_unstable_by(k - 1, |&a, &b| desc_then_index(values, a, b));
+        out.truncate(k);
+    }
+    // The order is total (index breaks ties), so an unstable sort is deterministic.
+    out.sort_unstable_by(|&a, &b| desc_then_index(values, a, b));
+}
+
+/// Index of the largest value (first one on ties); NaN is ignored. `None` if empty or all NaN.
+pub fn argmax(values: &[f32]) -> Option<usize> {
+    let mut best: Option<usize> = None;
+    for (i, &v) in values.iter().enumerate() {
+        if v.is_nan() {
+            continue;
+        }
+        if best.is_none_or(|b| v > values[b]) {
+            best = Some(i);
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::randn;
+
+    #[test]
+    fn softmax_hand_checked() {
+        let mut x = [0.0, 2f32.ln()];
+        softmax_rows_inplace(&mut x, 2);
+        assert!((x[0] - 1.0 / 3.0).abs() < 1e-6 && (x[1] - 2.0 / 3.0).abs() < 1e-6);
+        let mut big = [1000.0, 1000.0, f32::NEG_INFINITY, f32::NEG_INFINITY];
+        softmax_rows_inplace(&mut big, 2);
+        assert_eq!(big, [0.5, 0.5, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn sigmoid_relu() {
+        assert_eq!(sigmoid(0.0), 0.5);
+        assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) <= 1.0);
+        let mut x = [-1.0, 0.0, 2.0];
+        relu_inplace(&mut x);
+        assert_eq!(x, [0.0, 0.0, 2.0]);
+    }
+
+    #[test]
+    fn topk_matches_stable_sort() {
+        let mut v = randn(500, 5);
+        v[10] = v[20]; // a tie
+        v[30] = f32::NAN;
+        let mut reference: Vec<usize> = (0..v.len()).collect();
+        reference.sort_by(|&a, &b| desc_then_index(&v, a, b));
+        for k in [0, 1, 7, 300, 500, 900] {
+            assert_eq!(topk_indices(&v, k), reference[..k.min(500)].to_vec());
+        }
+        assert_eq!(topk_indices(&[1.0, 3.0, 3.0, 2.0], 3), vec![1, 2, 3]);
+    }
+
+    #[test]
+    fn argmax_first_on_ties() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0, f32::NAN]), Some(1));
+        assert_eq!(argmax(&[]), None);
+    }
+}

@@ -1,0 +1,388 @@
+//! `Conv2d` (groups = 1) as im2col + faer matmul, with BatchNorm folding at load time.
+//!
+//! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
+//! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
+
+use rayon::prelude::*;
+
+use crate::matmul::matmul_nn;
+use crate::norm::NORM_EPS;
+use crate::seq::ensure;
+use crate::weights::{Init, Tensor, Vb};
+
+/// A 2-D convolution with square stride/padding, optional bias (BN folded in when loaded with
+/// [`Conv2d::load_with_bn`]).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    /// `[out, in·kh·kw]` row-major.
+    weight: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    in_ch: usize,
+    out_ch: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    padding: usize,
+}
+
+/// Reusable im2col buffer for [`Conv2d::forward`] (grown on demand, never shrunk).
+#[derive(Clone, Debug, Default)]
+pub struct ConvScratch {
+    col: Vec<f32>,
+}
+
+/// Parameters of an mmdet BatchNorm2d (eval mode).
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    /// Gain γ `[C]`.
+    pub weight: Tensor,
+    /// Shift β `[C]`.
+    pub bias: Tensor,
+    /// Running mean `[C]`.
+    pub running_mean: Tensor,
+    /// Running variance `[C]`.
+    pub running_var: Tensor,
+    /// Epsilon (1e-5 in mmdet).
+    pub eps: f32,
+}
+
+impl BatchNorm {
+    /// Loads `weight, bias, running_mean, running_var` `[c]` relative to `vb` (eps 1e-5) and
+    /// marks `num_batches_tracked` as consumed if present. Generator: γ N(1,0.1), β N(0,0.1),
+    /// mean N(0,0.1), var U(0.5,1.5).
+    pub fn load(vb: &Vb, c: usize) -> Self {
+        let bn = Self {
+            weight: vb.get(
+                &[c],
+                "weight",
+                Init::Normal {
+                    mean: 1.0,
+                    std: 0.1,
+                },
+            ),
+            bias: vb.get(
+                &[c],
+                "bias",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 0.1,
+                },
+            ),
+            running_mean: vb.get(
+                &[c],
+                "running_mean",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 0.1,
+                },
+            ),
+            running_var: vb.get(
+                &[c],
+                "running_var",
+                Init::UniformRange {
+                    low: 0.5,
+                    high: 1.5,
+                },
+            ),
+            eps: NORM_EPS,
+        };
+        vb.ignore("num_batches_tracked");
+        bn
+    }
+}
+
+impl Conv2d {
+    /// From tensors in hand: `weight [out, in, kh, kw]`, optional `bias [out]`.
+    ///
+    /// # Panics
+    /// If the shapes are inconsistent or `stride == 0`.
+    pub fn new(weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Self {
+        assert_eq!(
+            weight.shape.len(),
+            4,
+            "Conv2d weight must be [out,in,kh,kw]"
+        );
+        assert!(stride > 0, "Conv2d stride must be > 0");
+        let (o, i, kh, kw) = (
+            weight.shape[0],
+            weight.shape[1],
+            weight.shape[2],
+            weight.shape[3],
+        );
+        if let Some(b) = bias {
+            assert_eq!(b.shape, [o], "Conv2d bias must be [{o}]");
+        }
+        Self {
+            weight: weight.data.to_vec(),
+            bias: bias.map(|b| b.data.to_vec()),
+            in_ch: i,
+            out_ch: o,
+            kh,
+            kw,
+            stride,
+            padding,
+        }
+    }
+
+    /// Loads `weight [out, in, k, k]` (+ `bias [out]` if `bias`) relative to `vb`.
+    /// Generator: Kaiming normal weights, `U(±1/sqrt(fan_in))` bias.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load(
+        vb: &Vb,
+        in_ch: usize,
+        out_ch: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        bias: bool,
+    ) -> Self {
+        let fan_in = in_ch * k * k;
+        let w = vb.get(
+            &[out_ch, in_ch, k, k],
+            "weight",
+            Init::KaimingNormal { fan_in },
+        );
+        let b = bias.then(|| vb.get(&[out_ch], "bias", Init::linear(fan_in)));
+        Self::new(&w, b.as_ref(), stride, padding)
+    }
+
+    /// Loads a conv (at `vb_conv`) followed by a BatchNorm (at `vb_bn`) and folds the BN:
+    /// `w' = w·γ/√(var+eps)`, `b' = β + (b − mean)·γ/√(var+eps)` (b = 0 without conv bias).
+    #[allow(clippy::too_many_arguments)]
+    pub fn load_with_bn(
+        vb_conv: &Vb,
+        vb_bn: &Vb,
+        in_ch: usize,
+        out_ch: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        conv_bias: bool,
+    ) -> Self {
+        let conv = Self::load(vb_conv, in_ch, out_ch, k, stride, padding, conv_bias);
+        let bn = BatchNorm::load(vb_bn, out_ch);
+        conv.fold_bn(&bn)
+    }
+
+    /// Folds an eval-mode BatchNorm into this conv (see [`Conv2d::load_with_bn`]).
+    ///
+    /// # Panics
+    /// If the BN width differs from `out_ch`.
+    pub fn fold_bn(mut self, bn: &BatchNorm) -> Self {
+        assert_eq!(
+            bn.weight.numel(),
+            self.out_ch,
+            "BN width != conv out channels"
+        );
+        let k = self.in_ch * self.kh * self.kw;
+        let mut bias = vec![0.0; self.out_ch];
+        for (o, b) in bias.iter_mut().enumerate() {
+            let f = bn.weight.data[o] / (bn.running_var.data[o] + bn.eps).sqrt();
+            self.weight[o * k..(o + 1) * k]
+                .iter_mut()
+                .for_each(|w| *w *= f);
+            let cb = self.bias.as_ref().map_or(0.0, |v| v[o]);
+            *b = bn.bias.data[o] + (cb - bn.running_mean.data[o]) * f;
+        }
+        self.bias = Some(bias);
+        self
+    }
+
+    /// Input channels.
+    pub fn in_channels(&self) -> usize {
+        self.in_ch
+    }
+
+    /// Output channels.
+    pub fn out_channels(&self) -> usize {
+        self.out_ch
+    }
+
+    /// Output spatial size for an `h × w` input.
+    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        let o = |n: usize, k: usize| (n + 2 * self.padding).saturating_sub(k) / self.stride + 1;
+        (o(h, self.kh), o(w, self.kw))
+    }
+
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.padding == 0
+    }
+
+    /// `out[C_out, H_out, W_out] = conv(x[C_in, h, w])`; returns `(H_out, W_out)`.
+    /// A 1×1 stride-1 conv is a plain matmul; others go through im2col in `scratch`.
+    /// Allocates only while `scratch` grows (first call per size); steady state allocates nothing.
+    ///
+    /// # Panics
+    /// If `x` or `out` is too short, or the kernel exceeds the padded input.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+    ) -> (usize, usize) {
+        assert!(
+            x.len() >= self.in_ch * h * w,
+            "Conv2d: input shorter than {}x{h}x{w}",
+            self.in_ch
+        );
+        assert!(
+            h + 2 * self.padding >= self.kh && w + 2 * self.padding >= self.kw,
+            "Conv2d: kernel larger than input"
+        );
+        let (oh, ow) = self.out_hw(h, w);
+        let p = oh * ow;
+        let k = self.in_ch * self.kh * self.kw;
+        assert!(
+            out.len() >= self.out_ch * p,
+            "Conv2d: output shorter than {}x{oh}x{ow}",
+            self.out_ch
+        );
+        let out = &mut out[..self.out_ch * p];
+        match &self.bias {
+            Some(b) => {
+                for (row, &bv) in out.chunks_exact_mut(p).zip(b) {
+                    row.fill(bv);
+                }
+            }
+            None => out.fill(0.0),
+        }
+        if self.is_pointwise() {
+            matmul_nn(out, &self.weight, &x[..k * p], self.out_ch, k, p, true);
+            return (oh, ow);
+        }
+        let col = ensure(&mut scratch.col, k * p);
+        self.im2col(x, h, w, oh, ow, col);
+        matmul_nn(out, &self.weight, col, self.out_ch, k, p, true);
+        (oh, ow)
+    }
+
+    /// `col[(ci·kh + i)·kw + j, oy·ow + ox] = x[ci, oy·s − p + i, ox·s − p + j]` (0 outside).
+    fn im2col(&self, x: &[f32], h: usize, w: usize, oh: usize, ow: usize, col: &mut [f32]) {
+        let (kh, kw, s, pad) = (self.kh, self.kw, self.stride, self.padding);
+        let fill = |(r, row): (usize, &mut [f32])| {
+            let ci = r / (kh * kw);
+            let i = (r / kw) % kh;
+            let j = r % kw;
+            let img = &x[ci * h * w..(ci + 1) * h * w];
+            for oy in 0..oh {
+                let dst = &mut row[oy * ow..(oy + 1) * ow];
+                let iy = (oy * s + i) as isize - pad as isize;
+                if iy < 0 || iy >= h as isize {
+                    dst.fill(0.0);
+                    continue;
+                }
+                let src = &img[iy as usize * w..(iy as usize + 1) * w];
+                for (ox, d) in dst.iter_mut().enumerate() {
+                    let ix = (ox * s + j) as isize - pad as isize;
+                    *d = if ix >= 0 && ix < w as isize {
+                        src[ix as usize]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        };
+        let p = oh * ow;
+        if col.len() >= 1 << 16 {
+            col.par_chunks_mut(p).enumerate().for_each(fill);
+        } else {
+            col.chunks_mut(p).enumerate().for_each(fill);
+        }
+    }
+
+    /// Direct (7-loop) reference twin of [`Conv2d::forward`].
+    pub fn forward_reference(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+    ) -> (usize, usize) {
+        let (oh, ow) = self.out_hw(h, w);
+        let (kh, kw, s, pad) = (
+            self.kh,
+            self.kw,
+            self.stride as isize,
+            self.padding as isize,
+        );
+        for o in 0..self.out_ch {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = self.bias.as_ref().map_or(0.0, |b| f64::from(b[o]));
+                    for ci in 0..self.in_ch {
+                        for i in 0..kh {
+                            for j in 0..kw {
+                                let iy = oy as isize * s + i as isize - pad;
+                                let ix = ox as isize * s + j as isize - pad;
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                    continue;
+                                }
+                                let wv = self.weight[((o * self.in_ch + ci) * kh + i) * kw + j];
+                                let xv = x[(ci * h + iy as usize) * w + ix as usize];
+                                acc += f64::from(wv) * f64::from(xv);
+                            }
+                        }
+                    }
+                    out[(o * oh + oy) * ow + ox] = acc as f32;
+                }
+            }
+        }
+        (oh, ow)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{assert_close, randn};
+    use crate::weights::WeightSource;
+
+    #[test]
+    fn matches_reference_for_all_used_shapes() {
+        let src = WeightSource::generator(11);
+        // (in, out, k, stride, pad, h, w)
+        let cases = [
+            (3, 8, 7, 2, 3, 23, 30),
+            (5, 6, 3, 1, 1, 9, 12),
+            (5, 6, 3, 2, 1, 9, 12),
+            (7, 4, 1, 1, 0, 6, 5),
+            (7, 4, 1, 2, 0, 7, 5),
+        ];
+        for (n, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+            let conv = Conv2d::load(&src.root().pp(n), ci, co, k, s, p, n % 2 == 0);
+            let x = randn(ci * h * w, n as u64);
+            let (oh, ow) = conv.out_hw(h, w);
+            let mut a = vec![0.0; co * oh * ow];
+            let mut b = vec![0.0; co * oh * ow];
+            let mut sc = ConvScratch::default();
+            assert_eq!(conv.forward(&x, h, w, &mut a, &mut sc), (oh, ow));
+            conv.forward_reference(&x, h, w, &mut b);
+            assert_close(&a, &b, 1e-4);
+        }
+    }
+
+    #[test]
+    fn hand_checked_kernel_and_bn_fold() {
+        // 3x3 all-ones kernel, pad 1, on a 3x3 image of ones: corner 4, edge 6, centre 9.
+        let w = Tensor::new(&[1, 1, 3, 3], vec![1.0; 9]).unwrap();
+        let conv = Conv2d::new(&w, None, 1, 1);
+        let mut out = [0.0; 9];
+        conv.forward(&[1.0; 9], 3, 3, &mut out, &mut ConvScratch::default());
+        assert_eq!(out, [4., 6., 4., 6., 9., 6., 4., 6., 4.]);
+
+        let t = |v: f32| Tensor::new(&[1], vec![v]).unwrap();
+        let bn = BatchNorm {
+            weight: t(2.0),
+            bias: t(0.5),
+            running_mean: t(1.0),
+            running_var: t(3.0),
+            eps: 1.0,
+        };
+        let folded = Conv2d::new(&w, Some(&t(0.25)), 1, 1).fold_bn(&bn);
+        folded.forward(&[1.0; 9], 3, 3, &mut out, &mut ConvScratch::default());
+        // centre: ((9 + 0.25) - 1) * 2 / 2 + 0.5 = 8.75
+        assert!((out[4] - 8.75).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,143 @@
+//! mmcv `AsymmetricFFN`: `x = LN(x); y = L2(ReLU(L1 x)) + identity_fc(x)`.
+//!
+//! Keys: `pre_norm.{weight,bias} [in]`, `layers.0.0.{weight,bias}` (in→ff),
+//! `layers.1.{weight,bias}` (ff→out), `identity_fc.{weight,bias}` (in→out; absent when
+//! `in == out`, where mmcv uses `nn.Identity`). The identity path takes the *normed* x.
+
+use crate::activation::relu_inplace;
+use crate::linear::Linear;
+use crate::norm::LayerNorm;
+use crate::seq::ensure;
+use crate::weights::Vb;
+
+/// The asymmetric FFN used after deformable aggregation (512→1024→256 in the spec).
+#[derive(Clone, Debug)]
+pub struct AsymmetricFfn {
+    pre_norm: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    identity_fc: Option<Linear>,
+}
+
+/// Reusable buffers for [`AsymmetricFfn::forward`] (grown on demand, never shrunk).
+#[derive(Clone, Debug, Default)]
+pub struct FfnScratch {
+    normed: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
+impl AsymmetricFfn {
+    /// From modules in hand; `identity_fc` must be `Some` iff in ≠ out.
+    ///
+    /// # Panics
+    /// If widths are inconsistent.
+    pub fn new(pre_norm: LayerNorm, fc1: Linear, fc2: Linear, identity_fc: Option<Linear>) -> Self {
+        assert_eq!(
+            pre_norm.dim(),
+            fc1.in_dim(),
+            "FFN: pre_norm width != fc1 input"
+        );
+        assert_eq!(fc1.out_dim(), fc2.in_dim(), "FFN: fc1 output != fc2 input");
+        match &identity_fc {
+            Some(id) => assert!(
+                id.in_dim() == fc1.in_dim() && id.out_dim() == fc2.out_dim(),
+                "FFN: identity_fc shape"
+            ),
+            None => assert_eq!(
+                fc1.in_dim(),
+                fc2.out_dim(),
+                "FFN: identity_fc required when in != out"
+            ),
+        }
+        Self {
+            pre_norm,
+            fc1,
+            fc2,
+            identity_fc,
+        }
+    }
+
+    /// Loads the keys listed in the module docs relative to `vb`.
+    pub fn load(vb: &Vb, in_dim: usize, ff_dim: usize, out_dim: usize) -> Self {
+        let pre_norm = LayerNorm::load(&vb.pp("pre_norm"), in_dim);
+        let fc1 = Linear::load(&vb.pp("layers").pp(0).pp(0), in_dim, ff_dim, true);
+        let fc2 = Linear::load(&vb.pp("layers").pp(1), ff_dim, out_dim, true);
+        let identity_fc =
+            (in_dim != out_dim).then(|| Linear::load(&vb.pp("identity_fc"), in_dim, out_dim, true));
+        Self::new(pre_norm, fc1, fc2, identity_fc)
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.fc1.in_dim()
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.fc2.out_dim()
+    }
+
+    /// `out[n, out] = FFN(x[n, in])`. Allocates only while `scratch` grows.
+    ///
+    /// # Panics
+    /// If buffers are shorter than `n` rows.
+    pub fn forward(&self, x: &[f32], n: usize, out: &mut [f32], scratch: &mut FfnScratch) {
+        let (i, f, o) = (self.in_dim(), self.fc1.out_dim(), self.out_dim());
+        assert!(
+            x.len() >= n * i && out.len() >= n * o,
+            "FFN: buffers shorter than {n} rows"
+        );
+        let normed = ensure(&mut scratch.normed, n * i);
+        self.pre_norm.forward(x, n, normed);
+        let hidden = ensure(&mut scratch.hidden, n * f);
+        self.fc1.forward(normed, n, hidden);
+        relu_inplace(hidden);
+        self.fc2.forward(hidden, n, out);
+        match &self.identity_fc {
+            Some(id) => id.forward_add(normed, n, out),
+            None => out[..n * o]
+                .iter_mut()
+                .zip(normed.iter())
+                .for_each(|(y, v)| *y += v),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{assert_close, randn};
+    use crate::weights::WeightSource;
+
+    #[test]
+    fn matches_composed_reference_and_keys() {
+        let src = WeightSource::generator(4);
+        let ffn = AsymmetricFfn::load(&src.root().pp("layers.7"), 24, 40, 16);
+        let names: Vec<String> = src.resolved_tensors().into_iter().map(|t| t.0).collect();
+        for k in [
+            "pre_norm.weight",
+            "layers.0.0.weight",
+            "layers.1.bias",
+            "identity_fc.weight",
+        ] {
+            assert!(names.contains(&format!("layers.7.{k}")), "missing {k}");
+        }
+        let x = randn(3 * 24, 1);
+        let mut out = vec![0.0; 3 * 16];
+        ffn.forward(&x, 3, &mut out, &mut FfnScratch::default());
+        let mut nx = vec![0.0; 72];
+        ffn.pre_norm.forward_reference(&x, 3, &mut nx);
+        let mut h = vec![0.0; 120];
+        ffn.fc1.forward_reference(&nx, 3, &mut h);
+        h.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mut y = vec![0.0; 48];
+        ffn.fc2.forward_reference(&h, 3, &mut y);
+        let mut id = vec![0.0; 48];
+        ffn.identity_fc
+            .as_ref()
+            .unwrap()
+            .forward_reference(&nx, 3, &mut id);
+        let want: Vec<f32> = y.iter().zip(&id).map(|(a, b)| a + b).collect();
+        assert_close(&out, &want, 1e-4);
+    }
+}
