@@ -1,0 +1,343 @@
+//! Hand-written SVG figures in the style of the paper's augmentation figure: the original
+//! trajectory as red points, the relabelled one as a blue line, the inserted agent as dashed
+//! boxes over time, the other agents as grey boxes, and the drive path.
+
+use std::fmt::Write as _;
+
+use crate::augment::{AugmentedFrame, Outcome};
+use crate::frame::GtFrame;
+use crate::geometry::{AgentBox, Vec2};
+use crate::insertion::Role;
+
+/// Pixels per metre.
+const SCALE: f32 = 9.0;
+/// Space around the content (m).
+const MARGIN_M: f32 = 4.0;
+/// Height reserved for the title and the legend (px).
+const TITLE_PX: f32 = 44.0;
+const LEGEND_PX: f32 = 26.0;
+/// Inserted-agent boxes are drawn every this many steps.
+const AGENT_EVERY: usize = 3;
+/// Smallest view (m), so that panels of a grid mostly share one size.
+const MIN_WIDTH_M: f32 = 46.0;
+const MIN_HEIGHT_M: f32 = 60.0;
+/// Ego box size (m).
+const EGO_WIDTH: f32 = 1.85;
+const EGO_LENGTH: f32 = 4.08;
+
+struct View {
+    min: Vec2,
+    max: Vec2,
+}
+
+impl View {
+    fn px(&self, p: Vec2) -> (f32, f32) {
+        (
+            (p.x - self.min.x) * SCALE,
+            TITLE_PX + (self.max.y - p.y) * SCALE,
+        )
+    }
+
+    fn contains(&self, p: Vec2) -> bool {
+        (self.min.x..=self.max.x).contains(&p.x) && (self.min.y..=self.max.y).contains(&p.y)
+    }
+
+    fn points(&self, pts: &[Vec2]) -> String {
+        let mut s = String::new();
+        for p in pts {
+            let (x, y) = self.px(*p);
+            let _ = write!(s, "{x:.1},{y:.1} ");
+        }
+        s.trim_end().to_string()
+    }
+
+    fn polygon(&self, b: &AgentBox, attrs: &str) -> String {
+        format!(
+            "<polygon points=\"{}\" {attrs}/>\n",
+            self.points(&b.corners())
+        )
+    }
+}
+
+fn bounds(original: &GtFrame, augmented: &AugmentedFrame) -> View {
+    let mut pts: Vec<Vec2> = original.ego_traj.clone();
+    pts.extend(&augmented.frame.ego_traj);
+    if let Some(i) = augmented.outcome.insertion() {
+        pts.extend(&i.agent.motion);
+    }
+    let (mut min, mut max) = (Vec2::new(-10.0, -6.0), Vec2::new(10.0, 14.0));
+    for p in pts.iter().filter(|p| p.is_finite()) {
+        min = Vec2::new(min.x.min(p.x), min.y.min(p.y));
+        max = Vec2::new(max.x.max(p.x), max.y.max(p.y));
+    }
+    let (mut min, mut max) = (
+        min - Vec2::new(MARGIN_M, MARGIN_M),
+        max + Vec2::new(MARGIN_M, MARGIN_M),
+    );
+    let grow = |lo: &mut f32, hi: &mut f32, at_least: f32| {
+        let extra = (at_least - (*hi - *lo)).max(0.0);
+        *lo -= 0.5 * extra;
+        *hi += 0.5 * extra;
+    };
+    grow(&mut min.x, &mut max.x, MIN_WIDTH_M);
+    grow(&mut min.y, &mut max.y, MIN_HEIGHT_M);
+    View { min, max }
+}
+
+/// A standalone SVG of one frame: `original` is the ground truth before augmentation.
+pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
+    let v = bounds(original, augmented);
+    let w = (v.max.x - v.min.x) * SCALE;
+    let h = TITLE_PX + (v.max.y - v.min.y) * SCALE + LEGEND_PX;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w:.0}\" height=\"{h:.0}\" \
+         viewBox=\"0 0 {w:.1} {h:.1}\" font-family=\"sans-serif\" font-size=\"12\">"
+    );
+    s.push_str("<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n");
+    // 5 m grid.
+    let mut g = String::new();
+    let mut x = (v.min.x / 5.0).ceil() * 5.0;
+    while x <= v.max.x {
+        let (px, y0) = v.px(Vec2::new(x, v.max.y));
+        let (_, y1) = v.px(Vec2::new(x, v.min.y));
+        let _ = writeln!(
+            g,
+            "<line x1=\"{px:.1}\" y1=\"{y0:.1}\" x2=\"{px:.1}\" y2=\"{y1:.1}\"/>"
+        );
+        x += 5.0;
+    }
+    let mut y = (v.min.y / 5.0).ceil() * 5.0;
+    while y <= v.max.y {
+        let (x0, py) = v.px(Vec2::new(v.min.x, y));
+        let (x1, _) = v.px(Vec2::new(v.max.x, y));
+        let _ = writeln!(
+            g,
+            "<line x1=\"{x0:.1}\" y1=\"{py:.1}\" x2=\"{x1:.1}\" y2=\"{py:.1}\"/>"
+        );
+        y += 5.0;
+    }
+    let _ = writeln!(s, "<g stroke=\"#eeeeee\" stroke-width=\"1\">\n{g}</g>");
+
+    // Drive path, clipped to the view.
+    let path: Vec<Vec2> = original
+        .path()
+        .into_iter()
+        .filter(|p| v.contains(*p))
+        .collect();
+    let _ = writeln!(
+        s,
+        "<polyline class=\"drive-path\" points=\"{}\" fill=\"none\" stroke=\"#9e9e9e\" \
+         stroke-width=\"{:.1}\" stroke-opacity=\"0.35\" stroke-linecap=\"round\"/>",
+        v.points(&path),
+        1.8 * SCALE
+    );
+
+    // Other agents (the augmented set, minus the inserted one).
+    let inserted = augmented.outcome.insertion();
+    for (j, a) in augmented.frame.agents.iter().enumerate() {
+        if !a.valid || inserted.is_some_and(|i| i.slot == j) || !v.contains(a.bbox.center) {
+            continue;
+        }
+        s.push_str(&v.polygon(
+            &a.bbox,
+            "class=\"agent\" fill=\"#cfd8dc\" stroke=\"#607d8b\" stroke-width=\"1\"",
+        ));
+    }
+    if let Some(r) = inserted
+        .and_then(|i| i.replaced)
+        .filter(|r| v.contains(r.bbox.center))
+    {
+        s.push_str(&v.polygon(
+            &r.bbox,
+            "class=\"replaced\" fill=\"none\" stroke=\"#b0bec5\" stroke-width=\"1\" stroke-dasharray=\"1,3\"",
+        ));
+    }
+
+    // Inserted agent: dashed boxes over time, fading in, and its centre line.
+    if let Some(i) = inserted {
+        let color = match i.agent.plan.role {
+            Role::Threatening => "#e65100",
+            Role::NonThreatening => "#2e7d32",
+        };
+        let _ = writeln!(
+            s,
+            "<polyline points=\"{}\" fill=\"none\" stroke=\"{color}\" stroke-width=\"1\" \
+             stroke-dasharray=\"2,3\"/>",
+            v.points(&i.agent.motion)
+        );
+        let last = i.agent.motion.len().saturating_sub(1);
+        let mut steps: Vec<usize> = (0..=last).step_by(AGENT_EVERY).collect();
+        if steps.last() != Some(&last) {
+            steps.push(last);
+        }
+        for &t in &steps {
+            let opacity = 0.25 + 0.75 * (1.0 - t as f32 / last.max(1) as f32);
+            s.push_str(&v.polygon(
+                &i.agent.box_at(t),
+                &format!(
+                    "class=\"inserted\" fill=\"{color}\" fill-opacity=\"0.08\" stroke=\"{color}\" \
+                     stroke-opacity=\"{opacity:.2}\" stroke-width=\"1.5\" stroke-dasharray=\"5,3\""
+                ),
+            ));
+        }
+        let (x, y) = v.px(i.agent.motion[0]);
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"{color}\">t=0</text>",
+            x + 6.0,
+            y - 6.0
+        );
+        let (x, y) = v.px(i.agent.plan.waypoint);
+        let _ = writeln!(
+            s,
+            "<circle class=\"waypoint\" cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"4\" fill=\"none\" stroke=\"{color}\"/>"
+        );
+    }
+
+    // Ego at t = 0.
+    let ego = AgentBox {
+        center: original.ego_traj.first().copied().unwrap_or(Vec2::ZERO),
+        width: EGO_WIDTH,
+        length: EGO_LENGTH,
+        yaw: std::f32::consts::FRAC_PI_2,
+    };
+    s.push_str(&v.polygon(&ego, "class=\"ego\" fill=\"#263238\" fill-opacity=\"0.85\""));
+
+    // Relabelled trajectory (blue line) under the original points (red).
+    let _ = writeln!(
+        s,
+        "<polyline class=\"relabelled\" points=\"{}\" fill=\"none\" stroke=\"#1565c0\" \
+         stroke-width=\"2.5\" stroke-linejoin=\"round\"/>",
+        v.points(&augmented.frame.ego_traj)
+    );
+    for p in &augmented.frame.ego_traj {
+        let (x, y) = v.px(*p);
+        let _ = writeln!(
+            s,
+            "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"1.8\" fill=\"#1565c0\"/>"
+        );
+    }
+    for p in &original.ego_traj {
+        let (x, y) = v.px(*p);
+        let _ = writeln!(
+            s,
+            "<circle class=\"original\" cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3\" fill=\"#d32f2f\" fill-opacity=\"0.8\"/>"
+        );
+    }
+
+    // Title and legend.
+    let (head, detail) = match &augmented.outcome {
+        Outcome::Inserted(i) => (
+            match i.agent.plan.role {
+                Role::Threatening => "threatening agent",
+                Role::NonThreatening => "non-threatening agent",
+            },
+            format!(
+                "{} · β={:.2} (paper {:.2}) · agent {:.1} m/s",
+                augmented.outcome.name(),
+                i.beta,
+                i.beta_paper,
+                i.agent.speed()
+            ),
+        ),
+        other => ("no insertion", other.name().to_string()),
+    };
+    let _ = writeln!(
+        s,
+        "<text x=\"8\" y=\"18\" font-size=\"13\">frame {} · {head}</text>\n\
+         <text x=\"8\" y=\"35\" font-size=\"11\" fill=\"#455a64\">{}</text>",
+        original.frame_id,
+        xml_escape(&detail)
+    );
+    let ly = h - 9.0;
+    let _ = writeln!(
+        s,
+        "<g font-size=\"11\"><circle cx=\"12\" cy=\"{c:.1}\" r=\"3\" fill=\"#d32f2f\"/>\
+         <text x=\"20\" y=\"{ly:.1}\">original</text>\
+         <line x1=\"80\" y1=\"{c:.1}\" x2=\"98\" y2=\"{c:.1}\" stroke=\"#1565c0\" stroke-width=\"2.5\"/>\
+         <text x=\"102\" y=\"{ly:.1}\">relabelled</text>\
+         <rect x=\"172\" y=\"{r:.1}\" width=\"16\" height=\"9\" fill=\"none\" stroke=\"#e65100\" stroke-dasharray=\"4,2\"/>\
+         <text x=\"192\" y=\"{ly:.1}\">inserted (every {AGENT_EVERY} steps)</text></g>",
+        c = ly - 4.0,
+        r = ly - 9.0,
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
+/// Lays standalone SVGs out on a grid with `cols` columns (row-major), like the paper's
+/// figure (top row non-threatening, bottom row threatening).
+pub fn compose_grid(panels: &[String], cols: usize) -> String {
+    let cols = cols.max(1);
+    let size = |svg: &str, attr: &str| -> f32 {
+        let key = format!(" {attr}=\"");
+        svg.find(&key)
+            .and_then(|i| {
+                let rest = &svg[i + key.len()..];
+                rest[..rest.find('"')?].parse().ok()
+            })
+            .unwrap_or(0.0)
+    };
+    let cell_w = panels.iter().map(|p| size(p, "width")).fold(0.0, f32::max);
+    let cell_h = panels.iter().map(|p| size(p, "height")).fold(0.0, f32::max);
+    let rows = panels.len().div_ceil(cols);
+    let (w, h) = (cell_w * cols as f32, cell_h * rows as f32);
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w:.0}\" height=\"{h:.0}\" viewBox=\"0 0 {w:.0} {h:.0}\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    for (k, p) in panels.iter().enumerate() {
+        let (x, y) = ((k % cols) as f32 * cell_w, (k / cols) as f32 * cell_h);
+        // A nested <svg> placed with x/y keeps each panel's own coordinates.
+        let inner = p.replacen("<svg ", &format!("<svg x=\"{x:.0}\" y=\"{y:.0}\" "), 1);
+        s.push_str(&inner);
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::augment::augment_frame;
+    use crate::config::AugmentConfig;
+    use crate::synth::{SynthConfig, synth_frame};
+
+    #[test]
+    fn figure_shows_every_element() {
+        let cfg = AugmentConfig {
+            insert_probability: 1.0,
+            threat_probability: 1.0,
+            ..AugmentConfig::default()
+        };
+        let synth = SynthConfig {
+            stationary_fraction: 0.0,
+            ..SynthConfig::default()
+        };
+        let (orig, aug) = (0..100)
+            .map(|i| synth_frame(&synth, i))
+            .find_map(|f| {
+                let a = augment_frame(&f, &cfg).unwrap();
+                a.outcome.insertion().is_some().then_some((f, a))
+            })
+            .expect("some frame takes an insertion");
+        let svg = render_svg(&orig, &aug);
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+        assert_eq!(svg.matches("class=\"original\"").count(), 16);
+        assert_eq!(svg.matches("class=\"relabelled\"").count(), 1);
+        assert_eq!(svg.matches("class=\"inserted\"").count(), 6); // t = 0, 3, ..., 15
+        assert!(svg.contains("stroke-dasharray=\"5,3\""));
+        assert!(svg.contains("class=\"drive-path\""));
+        assert!(!svg.contains("NaN"));
+        let grid = compose_grid(&[svg.clone(), svg], 2);
+        assert_eq!(grid.matches("<svg").count(), 3);
+    }
+}
