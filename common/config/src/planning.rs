@@ -113,6 +113,8 @@ pub struct PidConfig {
     pub aim_time: f32,
     /// Displacement steps averaged for the desired speed.
     pub speed_steps: usize,
+    /// Seconds between the displacement steps the controller receives (HiP-AD `waypoint_time`).
+    pub waypoint_dt: f32,
 }
 
 impl Default for PidConfig {
@@ -132,6 +134,7 @@ impl Default for PidConfig {
             max_throttle: 0.75,
             aim_time: 1.0,
             speed_steps: 6,
+            waypoint_dt: 0.2,
         }
     }
 }
@@ -192,6 +195,12 @@ impl PlanningConfig {
             p.push((
                 "planning.pid.turn_n".into(),
                 "windows (turn_n, speed_n) must hold at least 2 errors".into(),
+            ));
+        }
+        if !(pid.waypoint_dt.is_finite() && pid.waypoint_dt > 0.0) {
+            p.push((
+                "planning.pid.waypoint_dt".into(),
+                format!("must be a positive number of seconds, got {}", pid.waypoint_dt),
             ));
         }
         if pid.speed_steps == 0 || pid.speed_steps > self.horizon {

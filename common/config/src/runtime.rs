@@ -1,12 +1,534 @@
 //! `[runtime]`: processes, topics, deadlines and the safe stop (owned by the runtime issue).
+//!
+//! Every key has a default, so a file with only `[model]` still parses. Times are in
+//! milliseconds, rates in hertz, accelerations in m/s².
+
+use std::path::PathBuf;
 
 use serde::Deserialize;
 
 /// Runtime settings.
-#[derive(Debug, Clone, Deserialize, PartialEq, Default)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
-pub struct RuntimeConfig {}
+pub struct RuntimeConfig {
+    /// Prefix of every service name (`<prefix>/perception/features`); tests use a unique one.
+    pub service_prefix: String,
+    /// iceoryx2 configuration file, loaded explicitly (relative paths resolve against the
+    /// directory of this configuration file).
+    pub iceoryx2_config: PathBuf,
+    /// Overrides iceoryx2's `[global] prefix` (file-name prefix in /dev/shm and the root path),
+    /// so that parallel runs never see each other's resources. Default: iceoryx2's file value.
+    pub iceoryx2_prefix: Option<String>,
+    /// Camera frame rate of the sensor.
+    pub frame_hz: f32,
+    /// Rate of the control loop when no plan arrives (a plan arrival also triggers a step).
+    pub control_hz: f32,
+    /// Integration rate of the simulated vehicle.
+    pub vehicle_hz: f32,
+    /// Rate of each process's health report.
+    pub health_hz: f32,
+    /// How long the launcher waits for every process to report ready.
+    pub ready_timeout_ms: u64,
+    /// Grace period between SIGTERM and SIGKILL when stopping a child.
+    pub stop_grace_ms: u64,
+    /// Extra time the launcher lets the pipeline drain after the sensor's last frame.
+    pub drain_ms: u64,
+    /// Queue sizes shared by every topic.
+    pub qos: QosConfig,
+    /// Per-stage deadlines and budgets.
+    pub stages: StagesConfig,
+    /// Restart policy per process.
+    pub processes: ProcessesConfig,
+    /// Control's hold and minimal-risk manoeuvre.
+    pub safe_stop: SafeStopConfig,
+    /// The simulated vehicle (kinematic bicycle).
+    pub vehicle: VehicleConfig,
+    /// The frame source.
+    pub sensor: SensorConfig,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            service_prefix: "aligndrive".into(),
+            iceoryx2_config: PathBuf::from("iceoryx2.toml"),
+            iceoryx2_prefix: None,
+            frame_hz: 10.0,
+            control_hz: 20.0,
+            vehicle_hz: 50.0,
+            health_hz: 5.0,
+            ready_timeout_ms: 60_000,
+            stop_grace_ms: 2_000,
+            drain_ms: 1_000,
+            qos: QosConfig::default(),
+            stages: StagesConfig::default(),
+            processes: ProcessesConfig::default(),
+            safe_stop: SafeStopConfig::default(),
+            vehicle: VehicleConfig::default(),
+            sensor: SensorConfig::default(),
+        }
+    }
+}
+
+/// Queue sizes of every topic (segment size = chunk × (subscribers × (buffer + borrowed) +
+/// history + loaned)).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct QosConfig {
+    /// Samples a subscriber queues (safe overflow keeps the newest).
+    pub subscriber_buffer: usize,
+    /// Samples a subscriber may hold at once.
+    pub subscriber_borrowed: usize,
+    /// Samples a late subscriber receives on connect.
+    pub history: usize,
+    /// Samples a publisher may loan at once.
+    pub max_loaned: usize,
+    /// Publishers per topic (2: a restarted process may overlap a dead one until cleanup).
+    pub max_publishers: usize,
+    /// Subscriber slots beyond the known consumers (restart overlap, tools, tests).
+    pub spare_subscribers: usize,
+}
+
+impl Default for QosConfig {
+    fn default() -> Self {
+        Self {
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            history: 0,
+            max_loaned: 1,
+            max_publishers: 2,
+            spare_subscribers: 2,
+        }
+    }
+}
+
+/// Deadlines of one stage's output topic.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageBudget {
+    /// Processing budget of the stage (start to end stamp); exceeding it marks the output late.
+    pub budget_ms: u64,
+    /// Arrival deadline: the longest gap between two outputs before consumers call it late.
+    pub deadline_ms: u64,
+    /// Data age: consumers reject the output when now − sensor time exceeds this.
+    pub max_age_ms: u64,
+}
+
+impl StageBudget {
+    const fn new(budget_ms: u64, deadline_ms: u64, max_age_ms: u64) -> Self {
+        Self {
+            budget_ms,
+            deadline_ms,
+            max_age_ms,
+        }
+    }
+}
+
+/// Per-stage budgets, indexed by the stage that produces the topic.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StagesConfig {
+    /// Camera frames.
+    pub sensor: StageBudget,
+    /// Perception features.
+    pub perception: StageBudget,
+    /// Drive paths.
+    pub drive_path: StageBudget,
+    /// Longitudinal plan (the trajectory control follows).
+    pub longitudinal: StageBudget,
+    /// Control commands.
+    pub control: StageBudget,
+    /// Vehicle state.
+    pub vehicle: StageBudget,
+}
+
+impl Default for StagesConfig {
+    fn default() -> Self {
+        Self {
+            sensor: StageBudget::new(20, 250, 100),
+            perception: StageBudget::new(80, 300, 200),
+            drive_path: StageBudget::new(20, 300, 250),
+            longitudinal: StageBudget::new(30, 300, 300),
+            control: StageBudget::new(5, 150, 150),
+            vehicle: StageBudget::new(5, 100, 100),
+        }
+    }
+}
+
+/// When the launcher restarts a process that exited.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RestartPolicy {
+    /// Report the exit and leave the process dead.
+    Never,
+    /// Restart after a non-zero exit or a signal, up to `max_restarts` times.
+    OnFailure,
+}
+
+/// Restart policy of one process.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessPolicy {
+    /// Whether to restart.
+    pub restart: RestartPolicy,
+    /// Most restarts over the run.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    /// Wait before a restart.
+    #[serde(default = "default_backoff_ms")]
+    pub backoff_ms: u64,
+    /// Start the process at all (a replay bench may leave the vehicle out).
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+}
+
+fn default_max_restarts() -> u32 {
+    3
+}
+fn default_backoff_ms() -> u64 {
+    500
+}
+fn default_true() -> bool {
+    true
+}
+
+impl ProcessPolicy {
+    const fn never() -> Self {
+        Self {
+            restart: RestartPolicy::Never,
+            max_restarts: 0,
+            backoff_ms: 500,
+            enabled: true,
+        }
+    }
+    const fn on_failure() -> Self {
+        Self {
+            restart: RestartPolicy::OnFailure,
+            max_restarts: 3,
+            backoff_ms: 500,
+            enabled: true,
+        }
+    }
+}
+
+/// Restart policy per process. The safety path (control, vehicle) is never restarted by
+/// default: a crash there is a finding, not something to paper over.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProcessesConfig {
+    /// Frame source.
+    pub sensor: ProcessPolicy,
+    /// Perception graph.
+    pub perception: ProcessPolicy,
+    /// Drive-path predictor.
+    pub drive_path: ProcessPolicy,
+    /// Longitudinal planning and selection.
+    pub longitudinal: ProcessPolicy,
+    /// Control (safe stop, PID).
+    pub control: ProcessPolicy,
+    /// Simulated vehicle.
+    pub vehicle: ProcessPolicy,
+}
+
+impl Default for ProcessesConfig {
+    fn default() -> Self {
+        Self {
+            sensor: ProcessPolicy::never(),
+            perception: ProcessPolicy::on_failure(),
+            drive_path: ProcessPolicy::on_failure(),
+            longitudinal: ProcessPolicy::on_failure(),
+            control: ProcessPolicy::never(),
+            vehicle: ProcessPolicy::never(),
+        }
+    }
+}
+
+/// Control's degraded modes.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafeStopConfig {
+    /// How long the last valid trajectory is followed after the plan went bad.
+    pub hold_ms: u64,
+    /// Comfortable deceleration of the minimal-risk manoeuvre (negative).
+    pub comfort_decel: f32,
+    /// Emergency deceleration (negative): used when the plan's producer is dead or no valid
+    /// plan exists to steer along.
+    pub emergency_decel: f32,
+    /// Consecutive valid plans needed to return to nominal.
+    pub recover_valid_plans: u32,
+    /// Below this speed the vehicle counts as standing (m/s).
+    pub standstill_speed: f32,
+}
+
+impl Default for SafeStopConfig {
+    fn default() -> Self {
+        Self {
+            hold_ms: 300,
+            comfort_decel: -1.0,
+            emergency_decel: -2.5,
+            recover_valid_plans: 5,
+            standstill_speed: 0.05,
+        }
+    }
+}
+
+/// The kinematic bicycle and the command limits control clamps to.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleConfig {
+    /// Wheelbase (m).
+    pub wheelbase: f32,
+    /// Steering angle at steer = ±1 (rad).
+    pub max_steer_angle: f32,
+    /// Acceleration at throttle = 1 (m/s²).
+    pub max_accel: f32,
+    /// Deceleration at brake = 1 (m/s², positive).
+    pub max_brake: f32,
+    /// Top speed (m/s).
+    pub max_speed: f32,
+    /// Speed at the start (m/s).
+    pub initial_speed: f32,
+    /// The vehicle brakes at `max_brake` when no command arrived for this long (ms).
+    pub command_timeout_ms: u64,
+}
+
+impl Default for VehicleConfig {
+    fn default() -> Self {
+        Self {
+            wheelbase: 2.9,
+            max_steer_angle: 0.6,
+            max_accel: 3.0,
+            max_brake: 8.0,
+            max_speed: 30.0,
+            initial_speed: 0.0,
+            command_timeout_ms: 500,
+        }
+    }
+}
+
+/// Where frames come from.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameSource {
+    /// The embedded synthetic scene generator.
+    #[default]
+    Synthetic,
+    /// A recorded sequence file (`replay_file`).
+    Replay,
+}
+
+/// The sensor process.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// Synthetic scene or replay.
+    pub source: FrameSource,
+    /// Recorded sequence for `source = "replay"`.
+    pub replay_file: Option<PathBuf>,
+    /// Seed of the synthetic scene.
+    pub seed: u64,
+    /// Navigation command (0..6, the 6-way one-hot; 3 = lane follow).
+    pub command: u32,
+    /// Distance of the target point ahead (m).
+    pub target_distance: f32,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self {
+            source: FrameSource::Synthetic,
+            replay_file: None,
+            seed: 1,
+            command: 3,
+            target_distance: 20.0,
+        }
+    }
+}
 
 impl RuntimeConfig {
-    pub(crate) fn validate(&self, _p: &mut Vec<(String, String)>) {}
+    /// The budget of every stage, in pipeline order (sensor .. vehicle).
+    pub fn stage_budgets(&self) -> [StageBudget; 6] {
+        let s = &self.stages;
+        [
+            s.sensor,
+            s.perception,
+            s.drive_path,
+            s.longitudinal,
+            s.control,
+            s.vehicle,
+        ]
+    }
+
+    /// The policy of every process, in pipeline order (sensor .. vehicle).
+    pub fn process_policies(&self) -> [ProcessPolicy; 6] {
+        let p = &self.processes;
+        [
+            p.sensor,
+            p.perception,
+            p.drive_path,
+            p.longitudinal,
+            p.control,
+            p.vehicle,
+        ]
+    }
+
+    pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
+        let mut bad = |k: &str, m: String| p.push((format!("runtime.{k}"), m));
+        if self.service_prefix.is_empty()
+            || !self
+                .service_prefix
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_-/.".contains(c))
+        {
+            bad(
+                "service_prefix",
+                format!(
+                    "must be non-empty ASCII letters, digits, `_-/.`, got {:?}",
+                    self.service_prefix
+                ),
+            );
+        }
+        if let Some(px) = self.iceoryx2_prefix.as_ref().filter(|px| {
+            px.is_empty() || !px.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+        }) {
+            bad(
+                "iceoryx2_prefix",
+                format!("must be ASCII letters, digits or `_`, got {px:?}"),
+            );
+        }
+        for (k, v) in [
+            ("frame_hz", self.frame_hz),
+            ("control_hz", self.control_hz),
+            ("vehicle_hz", self.vehicle_hz),
+            ("health_hz", self.health_hz),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 1000.0) {
+                bad(k, format!("must be a rate in (0, 1000] Hz, got {v}"));
+            }
+        }
+        let q = &self.qos;
+        if q.subscriber_buffer == 0 || q.subscriber_borrowed == 0 || q.max_loaned == 0 {
+            bad(
+                "qos",
+                "subscriber_buffer, subscriber_borrowed and max_loaned must be positive".into(),
+            );
+        }
+        if q.max_publishers == 0 {
+            bad("qos.max_publishers", "must be positive".into());
+        }
+        let names = [
+            "sensor",
+            "perception",
+            "drive_path",
+            "longitudinal",
+            "control",
+            "vehicle",
+        ];
+        for (name, b) in names.iter().zip(self.stage_budgets()) {
+            if b.deadline_ms == 0 || b.max_age_ms == 0 || b.budget_ms == 0 {
+                bad(
+                    &format!("stages.{name}"),
+                    "budget_ms, deadline_ms and max_age_ms must be positive".into(),
+                );
+            }
+        }
+        let s = &self.safe_stop;
+        for (k, v) in [
+            ("comfort_decel", s.comfort_decel),
+            ("emergency_decel", s.emergency_decel),
+        ] {
+            if !(v.is_finite() && v < 0.0 && v >= -self.vehicle.max_brake) {
+                bad(
+                    &format!("safe_stop.{k}"),
+                    format!(
+                        "must be negative and no harder than vehicle.max_brake ({}), got {v}",
+                        self.vehicle.max_brake
+                    ),
+                );
+            }
+        }
+        if s.recover_valid_plans == 0 {
+            bad("safe_stop.recover_valid_plans", "must be at least 1".into());
+        }
+        let v = &self.vehicle;
+        for (k, x) in [
+            ("wheelbase", v.wheelbase),
+            ("max_steer_angle", v.max_steer_angle),
+            ("max_accel", v.max_accel),
+            ("max_brake", v.max_brake),
+            ("max_speed", v.max_speed),
+        ] {
+            if !(x.is_finite() && x > 0.0) {
+                bad(
+                    &format!("vehicle.{k}"),
+                    format!("must be positive, got {x}"),
+                );
+            }
+        }
+        if !(v.initial_speed.is_finite() && (0.0..=v.max_speed).contains(&v.initial_speed)) {
+            bad(
+                "vehicle.initial_speed",
+                format!("must lie in [0, max_speed], got {}", v.initial_speed),
+            );
+        }
+        if self.sensor.command >= 6 {
+            bad(
+                "sensor.command",
+                format!("must be 0..6, got {}", self.sensor.command),
+            );
+        }
+        if self.sensor.source == FrameSource::Replay && self.sensor.replay_file.is_none() {
+            bad(
+                "sensor.replay_file",
+                "is required when sensor.source = \"replay\"".into(),
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_section_takes_defaults() {
+        let r: RuntimeConfig = toml::from_str("").unwrap();
+        assert_eq!(r, RuntimeConfig::default());
+        let mut p = Vec::new();
+        r.validate(&mut p);
+        assert!(p.is_empty(), "{p:?}");
+        assert_eq!(r.safe_stop.comfort_decel, -1.0);
+        assert_eq!(r.safe_stop.emergency_decel, -2.5);
+        assert_eq!(r.processes.control.restart, RestartPolicy::Never);
+        assert_eq!(r.processes.perception.restart, RestartPolicy::OnFailure);
+    }
+
+    #[test]
+    fn partial_tables_parse() {
+        let r: RuntimeConfig = toml::from_str(
+            "service_prefix = \"t1\"\n[processes.longitudinal]\nrestart = \"never\"\n\
+             [stages.longitudinal]\nbudget_ms = 5\ndeadline_ms = 100\nmax_age_ms = 200\n",
+        )
+        .unwrap();
+        assert_eq!(r.processes.longitudinal.restart, RestartPolicy::Never);
+        assert_eq!(r.processes.longitudinal.max_restarts, 3);
+        assert_eq!(r.stages.longitudinal.deadline_ms, 100);
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        let mut r = RuntimeConfig::default();
+        r.safe_stop.comfort_decel = 1.0;
+        r.frame_hz = 0.0;
+        r.service_prefix = "a b".into();
+        let mut p = Vec::new();
+        r.validate(&mut p);
+        let keys: Vec<_> = p.iter().map(|(k, _)| k.as_str()).collect();
+        assert!(
+            keys.contains(&"runtime.safe_stop.comfort_decel"),
+            "{keys:?}"
+        );
+        assert!(keys.contains(&"runtime.frame_hz"), "{keys:?}");
+        assert!(keys.contains(&"runtime.service_prefix"), "{keys:?}");
+    }
 }

@@ -1,1 +1,25 @@
-//! placeholder
+//! The contracts between AlignDrive-RT processes: every topic, its payload and header types,
+//! its QoS and its deadlines are defined here and nowhere else.
+//!
+//! * [`Stage`] names the pipeline stages (and indexes the per-stage stamps of a header).
+//! * [`Validity`] is the validity flag with its reason bits; it propagates downstream.
+//! * [`FrameHeader`] is the `#[repr(C)]` user header of every topic.
+//! * [`TensorLayout`] gives each named tensor's offset and shape inside an `[f32]` payload; it
+//!   is derived from the model configuration by producer and consumer alike.
+//! * [`Topic`] is the one topic table; [`TopicQos`] derives queue sizes, slice lengths and
+//!   deadlines from the configuration, so every process opens every service identically.
+//! * [`messages`] holds the fixed-size payloads (control command, vehicle state, health).
+#![deny(missing_docs)]
+
+mod header;
+pub mod layout;
+pub mod messages;
+mod stage;
+mod topic;
+mod validity;
+
+pub use header::{FrameHeader, MAX_TENSORS, SCHEMA_VERSION, TensorDesc};
+pub use layout::{LayoutError, TensorLayout, TensorSpec};
+pub use stage::{STAGES, Stage};
+pub use topic::{PayloadKind, Topic, TopicQos};
+pub use validity::Validity;

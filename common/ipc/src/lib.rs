@@ -1,1 +1,35 @@
-//! placeholder
+//! The only code that calls iceoryx2 builders: a node per process, typed publishers and
+//! subscribers per [`Topic`], an event loop with arrival deadlines, dead-node detection and
+//! the start-up checks (shared-memory space, explicit iceoryx2 configuration, stale resources).
+//!
+//! Every service is opened with the [`TopicQos`] the contracts derive from the configuration,
+//! so all processes agree on queue sizes, slice lengths and deadlines.
+#![deny(missing_docs)]
+
+mod error;
+mod node;
+mod ports;
+pub mod startup;
+mod wait;
+
+pub use error::{LoanError, OpenError, PortError, ReceiveError, SendError, WaitError};
+pub use node::{Ipc, Liveness};
+pub use ports::{
+    FixedPublisher, FixedSample, FixedSubscriber, Input, SendReport, TensorPublisher, TensorSample,
+    TensorSampleMut, TensorSubscriber,
+};
+pub use wait::{EventLoop, Wake};
+
+pub use aligndrive_contracts::{Topic, TopicQos};
+
+/// Event ids on every topic's event service.
+pub mod event_ids {
+    /// A new sample was sent.
+    pub const DATA: usize = 1;
+    /// A notifier (the producer) appeared.
+    pub const CREATED: usize = 10;
+    /// A notifier was dropped (clean exit).
+    pub const DROPPED: usize = 11;
+    /// A notifier's process died (reported by whoever cleaned it up).
+    pub const DEAD: usize = 12;
+}

@@ -1,0 +1,134 @@
+//! The user header of every topic.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{STAGES, Stage, Validity};
+
+/// Version of the header and payload schema; bump on any layout change.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Most named tensors one payload may declare.
+pub const MAX_TENSORS: usize = 16;
+
+/// Offset and shape of one named tensor inside an `[f32]` payload, as declared by the producer.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("aligndrive::TensorDesc::v1")]
+pub struct TensorDesc {
+    /// Offset of the first element, in floats.
+    pub offset: u64,
+    /// Number of floats.
+    pub len: u64,
+    /// Dimensions; the first `rank` are used.
+    pub shape: [u32; 4],
+    /// Number of used dimensions.
+    pub rank: u32,
+    /// Index of the tensor in the layout (its name lives in the layout, not in shared memory).
+    pub index: u32,
+}
+
+/// Header of every message: frame id, sensor time, per-stage stamps, validity, producer and
+/// the declared tensor layout.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("aligndrive::FrameHeader::v1")]
+pub struct FrameHeader {
+    /// [`SCHEMA_VERSION`] of the producer.
+    pub schema_version: u32,
+    /// [`Stage`] index of the producer.
+    pub producer: u32,
+    /// Camera frame this message derives from.
+    pub frame_id: u64,
+    /// CLOCK_MONOTONIC time (ns) the frame was captured; data age = now − this.
+    pub sensor_time_ns: u64,
+    /// CLOCK_MONOTONIC time (ns) of `send()`.
+    pub publish_time_ns: u64,
+    /// Start of each stage's work on this frame (0: not run), indexed by [`Stage`].
+    pub stage_start_ns: [u64; STAGES],
+    /// End of each stage's work on this frame (0: not run), indexed by [`Stage`].
+    pub stage_end_ns: [u64; STAGES],
+    /// [`Validity`] reason bits (0 = valid).
+    pub validity: u32,
+    /// Number of entries of `tensors` in use.
+    pub n_tensors: u32,
+    /// Hash of the layout's names and shapes ([`crate::TensorLayout::id`]).
+    pub layout_id: u64,
+    /// Ego pose at sensor time: x (m), y (m), yaw (rad), speed (m/s), world frame.
+    pub ego: [f32; 4],
+    /// The declared layout.
+    pub tensors: [TensorDesc; MAX_TENSORS],
+}
+
+impl FrameHeader {
+    /// A fresh header for a message of `producer` about `frame_id`.
+    pub fn new(producer: Stage, frame_id: u64, sensor_time_ns: u64) -> Self {
+        Self {
+            schema_version: SCHEMA_VERSION,
+            producer: producer as u32,
+            frame_id,
+            sensor_time_ns,
+            ..Self::default()
+        }
+    }
+
+    /// The validity flag.
+    pub fn validity(&self) -> Validity {
+        Validity(self.validity)
+    }
+
+    /// The producing stage, if the index is known.
+    pub fn producer(&self) -> Option<Stage> {
+        Stage::from_index(self.producer as usize)
+    }
+
+    /// Copies the stamps, frame id, sensor time and ego pose of an upstream header (the trace
+    /// of a frame travels with it), and inherits its validity.
+    pub fn inherit(&mut self, upstream: &FrameHeader) {
+        self.frame_id = upstream.frame_id;
+        self.sensor_time_ns = upstream.sensor_time_ns;
+        self.ego = upstream.ego;
+        for i in 0..STAGES {
+            if upstream.stage_end_ns[i] != 0 {
+                self.stage_start_ns[i] = upstream.stage_start_ns[i];
+                self.stage_end_ns[i] = upstream.stage_end_ns[i];
+            }
+        }
+        self.validity |= upstream.validity().inherited().0;
+    }
+
+    /// Processing time of `stage` (ns), if it ran.
+    pub fn stage_duration_ns(&self, stage: Stage) -> Option<u64> {
+        let (s, e) = (
+            self.stage_start_ns[stage.index()],
+            self.stage_end_ns[stage.index()],
+        );
+        (s != 0 && e >= s).then(|| e - s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inherit_carries_trace_and_validity() {
+        let mut up = FrameHeader::new(Stage::Sensor, 7, 100);
+        up.stage_start_ns[0] = 90;
+        up.stage_end_ns[0] = 100;
+        up.validity = Validity::STALE;
+        let mut h = FrameHeader::new(Stage::Perception, 0, 0);
+        h.inherit(&up);
+        assert_eq!((h.frame_id, h.sensor_time_ns), (7, 100));
+        assert_eq!(h.stage_duration_ns(Stage::Sensor), Some(10));
+        assert_eq!(h.stage_duration_ns(Stage::Perception), None);
+        assert!(h.validity().has(Validity::STALE | Validity::INVALID_INPUT));
+        assert_eq!(h.producer(), Some(Stage::Perception));
+    }
+
+    #[test]
+    fn header_is_plain_old_data_of_stable_size() {
+        // The header lives in shared memory; a size change is a schema change.
+        assert_eq!(std::mem::size_of::<TensorDesc>(), 40);
+        assert_eq!(std::mem::align_of::<FrameHeader>(), 8);
+    }
+}

@@ -1,0 +1,504 @@
+//! Named tensors inside one `[f32]` payload.
+//!
+//! Producer and consumer both build the layout from the configuration; the producer declares
+//! it in the header ([`TensorLayout::declare`]) and the consumer checks the declaration against
+//! its own ([`TensorLayout::check`]) before reading a single float.
+
+use aligndrive_config::Config;
+use aligndrive_config::model::FPN_LEVELS;
+
+use crate::header::{FrameHeader, MAX_TENSORS, TensorDesc};
+
+/// Why a layout could not be built, or a payload does not match it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LayoutError {
+    /// More than [`MAX_TENSORS`] tensors.
+    #[error("layout has {0} tensors, at most {MAX_TENSORS} fit in a header")]
+    TooManyTensors(usize),
+    /// A tensor has rank 0 or above 4, or a zero dimension.
+    #[error("tensor `{name}` has an unsupported shape {shape:?} (rank 1..=4, no zero dimension)")]
+    BadShape {
+        /// The tensor.
+        name: &'static str,
+        /// Its shape.
+        shape: Vec<usize>,
+    },
+    /// No tensor of that name.
+    #[error("no tensor named `{0}` in the layout")]
+    UnknownTensor(String),
+    /// The header declares another layout than the configuration gives.
+    #[error(
+        "declared tensor #{index} (`{name}`) is offset {got_offset} shape {got_shape:?}, the configuration says offset {want_offset} shape {want_shape:?}"
+    )]
+    Mismatch {
+        /// Position in the layout.
+        index: usize,
+        /// Its name.
+        name: &'static str,
+        /// Declared offset.
+        got_offset: u64,
+        /// Declared shape.
+        got_shape: Vec<u32>,
+        /// Expected offset.
+        want_offset: usize,
+        /// Expected shape.
+        want_shape: Vec<usize>,
+    },
+    /// The header declares another number of tensors or another layout id.
+    #[error(
+        "declared layout has {got} tensors (id {got_id:#x}), the configuration gives {want} (id {want_id:#x})"
+    )]
+    WrongLayout {
+        /// Declared count.
+        got: u32,
+        /// Declared id.
+        got_id: u64,
+        /// Expected count.
+        want: usize,
+        /// Expected id.
+        want_id: u64,
+    },
+    /// The payload slice is shorter or longer than the layout.
+    #[error("payload holds {got} floats, the layout needs {want}")]
+    WrongLength {
+        /// Floats in the payload.
+        got: usize,
+        /// Floats the layout needs.
+        want: usize,
+    },
+}
+
+/// One named tensor: its place in the payload.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TensorSpec {
+    /// Name (stable; part of the layout id).
+    pub name: &'static str,
+    /// Dimensions; the first `rank` are used.
+    pub shape: [usize; 4],
+    /// Number of dimensions.
+    pub rank: usize,
+    /// Offset of the first float.
+    pub offset: usize,
+    /// Number of floats.
+    pub len: usize,
+}
+
+impl TensorSpec {
+    /// The used dimensions.
+    pub fn dims(&self) -> &[usize] {
+        &self.shape[..self.rank]
+    }
+}
+
+/// The tensors of one payload, contiguous and in order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TensorLayout {
+    specs: Vec<TensorSpec>,
+    total: usize,
+    id: u64,
+}
+
+/// Tensor names of the sensor frame.
+pub mod frame {
+    /// Normalised images `[cameras, 3, H, W]`.
+    pub const IMAGES: &str = "images";
+    /// Projection matrices (lidar to image) `[cameras, 4, 4]`.
+    pub const PROJECTION: &str = "projection";
+    /// Ego status `[x, y, yaw, speed, accel, steer, yaw_rate, 0]` (world frame).
+    pub const EGO_STATUS: &str = "ego_status";
+    /// Navigation command, 6-way one-hot `[6]`.
+    pub const COMMAND: &str = "command";
+    /// Target point in the ego (lidar) frame `[2]`.
+    pub const TARGET_POINT: &str = "target_point";
+}
+
+/// Tensor names of the perception output.
+pub mod features {
+    /// FPN level names (`fpn_l0` is stride 4), each `[cameras, C, h, w]`.
+    pub const FPN: [&str; 4] = ["fpn_l0", "fpn_l1", "fpn_l2", "fpn_l3"];
+    /// Agent queries after every decoder layer `[L, N_a, C]`.
+    pub const DET_QUERIES: &str = "det_queries";
+    /// Agent anchors (box state) `[N_a, 11]`.
+    pub const DET_ANCHORS: &str = "det_anchors";
+    /// Agent class scores `[N_a, classes]`.
+    pub const DET_SCORES: &str = "det_scores";
+    /// Agent motion `[N_a, modes, steps, 2]`.
+    pub const DET_MOTION: &str = "det_motion";
+    /// Agent motion mode scores `[N_a, modes]`.
+    pub const DET_MOTION_SCORES: &str = "det_motion_scores";
+    /// Map queries after every decoder layer `[L, N_m, C]`.
+    pub const MAP_QUERIES: &str = "map_queries";
+    /// Map polylines `[N_m, points, 2]`.
+    pub const MAP_POINTS: &str = "map_points";
+    /// Map class scores `[N_m, map_classes]`.
+    pub const MAP_SCORES: &str = "map_scores";
+    /// Ego query `[1, C]`.
+    pub const EGO_QUERY: &str = "ego_query";
+}
+
+/// Tensor names of the drive-path output.
+pub mod paths {
+    /// Drive-path queries after the last layer `[N_d, C]`.
+    pub const PATH_QUERIES: &str = "path_queries";
+    /// Drive paths, ego (lidar) frame `[N_d, waypoints, 2]`.
+    pub const PATHS: &str = "paths";
+    /// Path confidence logits `[N_d]`.
+    pub const PATH_SCORES: &str = "path_scores";
+}
+
+/// Tensor names of the longitudinal plan.
+pub mod plan {
+    /// Displacement profiles along each path `[N_d, M, T+1]`.
+    pub const PROFILES: &str = "profiles";
+    /// Profile scores `[N_d, M]`.
+    pub const PROFILE_SCORES: &str = "profile_scores";
+    /// The selected trajectory, ego (lidar) frame, x right, y forward, step_dt apart `[T+1, 2]`.
+    pub const TRAJECTORY: &str = "trajectory";
+    /// The selected drive path `[waypoints, 2]` (control steers along it in a safe stop).
+    pub const SELECTED_PATH: &str = "selected_path";
+    /// The selected displacement profile `[T+1]` (m along the selected path).
+    pub const SELECTED_PROFILE: &str = "selected_profile";
+    /// Selected (path, profile) indices as floats `[2]`.
+    pub const SELECTION: &str = "selection";
+}
+
+impl TensorLayout {
+    /// Builds a contiguous layout from `(name, shape)` pairs.
+    pub fn new(tensors: &[(&'static str, &[usize])]) -> Result<Self, LayoutError> {
+        if tensors.len() > MAX_TENSORS {
+            return Err(LayoutError::TooManyTensors(tensors.len()));
+        }
+        let mut specs = Vec::with_capacity(tensors.len());
+        let mut offset = 0usize;
+        // FNV-1a over names and shapes: cheap, stable across processes and builds.
+        let mut id: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut mix = |bytes: &[u8]| {
+            for b in bytes {
+                id ^= u64::from(*b);
+                id = id.wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        for (name, dims) in tensors {
+            if dims.is_empty() || dims.len() > 4 || dims.contains(&0) {
+                return Err(LayoutError::BadShape {
+                    name,
+                    shape: dims.to_vec(),
+                });
+            }
+            let mut shape = [1usize; 4];
+            shape[..dims.len()].copy_from_slice(dims);
+            let len = dims.iter().product();
+            mix(name.as_bytes());
+            for d in *dims {
+                mix(&(*d as u64).to_le_bytes());
+            }
+            specs.push(TensorSpec {
+                name,
+                shape,
+                rank: dims.len(),
+                offset,
+                len,
+            });
+            offset += len;
+        }
+        Ok(Self {
+            specs,
+            total: offset,
+            id,
+        })
+    }
+
+    /// The sensor frame.
+    pub fn frame(cfg: &Config) -> Result<Self, LayoutError> {
+        let m = &cfg.model;
+        Self::new(&[
+            (
+                frame::IMAGES,
+                &[m.cameras, 3, m.image_height, m.image_width],
+            ),
+            (frame::PROJECTION, &[m.cameras, 4, 4]),
+            (frame::EGO_STATUS, &[8]),
+            (frame::COMMAND, &[6]),
+            (frame::TARGET_POINT, &[2]),
+        ])
+    }
+
+    /// The perception output: FPN features, per-layer queries, boxes, motion, map.
+    pub fn features(cfg: &Config) -> Result<Self, LayoutError> {
+        let m = &cfg.model;
+        let c = m.embed_dims;
+        let mut fpn = [[0usize; 4]; FPN_LEVELS];
+        for (l, f) in fpn.iter_mut().enumerate() {
+            let (h, w) = m.level_hw(l);
+            *f = [m.cameras, c, h, w];
+        }
+        Self::new(&[
+            (features::FPN[0], &fpn[0]),
+            (features::FPN[1], &fpn[1]),
+            (features::FPN[2], &fpn[2]),
+            (features::FPN[3], &fpn[3]),
+            (features::DET_QUERIES, &[m.decoder_layers, m.det_queries, c]),
+            (features::DET_ANCHORS, &[m.det_queries, 11]),
+            (features::DET_SCORES, &[m.det_queries, m.det_classes]),
+            (
+                features::DET_MOTION,
+                &[m.det_queries, m.motion_modes, m.motion_steps, 2],
+            ),
+            (
+                features::DET_MOTION_SCORES,
+                &[m.det_queries, m.motion_modes],
+            ),
+            (features::MAP_QUERIES, &[m.decoder_layers, m.map_queries, c]),
+            (features::MAP_POINTS, &[m.map_queries, m.map_points, 2]),
+            (features::MAP_SCORES, &[m.map_queries, m.map_classes]),
+            (features::EGO_QUERY, &[1, c]),
+        ])
+    }
+
+    /// The drive-path output.
+    pub fn paths(cfg: &Config) -> Result<Self, LayoutError> {
+        let (m, p) = (&cfg.model, &cfg.planning);
+        Self::new(&[
+            (paths::PATH_QUERIES, &[p.path_queries, m.embed_dims]),
+            (paths::PATHS, &[p.path_queries, p.path_waypoints, 2]),
+            (paths::PATH_SCORES, &[p.path_queries]),
+        ])
+    }
+
+    /// The longitudinal plan with the selected trajectory.
+    pub fn plan(cfg: &Config) -> Result<Self, LayoutError> {
+        let p = &cfg.planning;
+        Self::new(&[
+            (plan::PROFILES, &[p.path_queries, p.long_anchors, p.steps()]),
+            (plan::PROFILE_SCORES, &[p.path_queries, p.long_anchors]),
+            (plan::TRAJECTORY, &[p.steps(), 2]),
+            (plan::SELECTED_PATH, &[p.path_waypoints, 2]),
+            (plan::SELECTED_PROFILE, &[p.steps()]),
+            (plan::SELECTION, &[2]),
+        ])
+    }
+
+    /// Total floats.
+    pub fn len(&self) -> usize {
+        self.total
+    }
+
+    /// True when the layout has no tensor.
+    pub fn is_empty(&self) -> bool {
+        self.specs.is_empty()
+    }
+
+    /// Hash of names and shapes.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    /// The tensors in order.
+    pub fn specs(&self) -> &[TensorSpec] {
+        &self.specs
+    }
+
+    /// The tensor called `name`.
+    pub fn get(&self, name: &str) -> Result<&TensorSpec, LayoutError> {
+        self.specs
+            .iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| LayoutError::UnknownTensor(name.to_string()))
+    }
+
+    /// The floats of tensor `name` inside `data` (a payload of this layout).
+    pub fn tensor<'a>(&self, data: &'a [f32], name: &str) -> Result<&'a [f32], LayoutError> {
+        self.check_len(data.len())?;
+        let s = self.get(name)?;
+        Ok(&data[s.offset..s.offset + s.len])
+    }
+
+    /// The floats of tensor `name` inside `data`, mutable.
+    pub fn tensor_mut<'a>(
+        &self,
+        data: &'a mut [f32],
+        name: &str,
+    ) -> Result<&'a mut [f32], LayoutError> {
+        self.check_len(data.len())?;
+        let s = self.get(name)?;
+        Ok(&mut data[s.offset..s.offset + s.len])
+    }
+
+    /// Splits a payload into one disjoint mutable slice per tensor, in layout order, without
+    /// allocating (`N` must equal the number of tensors).
+    pub fn split_mut<'a, const N: usize>(
+        &self,
+        data: &'a mut [f32],
+    ) -> Result<[&'a mut [f32]; N], LayoutError> {
+        self.check_len(data.len())?;
+        if N != self.specs.len() {
+            return Err(LayoutError::WrongLayout {
+                got: N as u32,
+                got_id: 0,
+                want: self.specs.len(),
+                want_id: self.id,
+            });
+        }
+        let mut rest = data;
+        Ok(std::array::from_fn(|i| {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(self.specs[i].len);
+            rest = tail;
+            head
+        }))
+    }
+
+    /// Splits a payload into one slice per tensor, in layout order, without allocating.
+    pub fn split<'a, const N: usize>(
+        &self,
+        data: &'a [f32],
+    ) -> Result<[&'a [f32]; N], LayoutError> {
+        self.check_len(data.len())?;
+        if N != self.specs.len() {
+            return Err(LayoutError::WrongLayout {
+                got: N as u32,
+                got_id: 0,
+                want: self.specs.len(),
+                want_id: self.id,
+            });
+        }
+        Ok(std::array::from_fn(|i| {
+            let s = &self.specs[i];
+            &data[s.offset..s.offset + s.len]
+        }))
+    }
+
+    /// Writes the layout into a header.
+    pub fn declare(&self, header: &mut FrameHeader) {
+        header.n_tensors = self.specs.len() as u32;
+        header.layout_id = self.id;
+        for (i, (d, s)) in header.tensors.iter_mut().zip(&self.specs).enumerate() {
+            let mut shape = [1u32; 4];
+            for (o, v) in shape.iter_mut().zip(s.dims()) {
+                *o = *v as u32;
+            }
+            *d = TensorDesc {
+                offset: s.offset as u64,
+                len: s.len as u64,
+                shape,
+                rank: s.rank as u32,
+                index: i as u32,
+            };
+        }
+    }
+
+    /// Checks a received header's declaration and the payload length against this layout.
+    pub fn check(&self, header: &FrameHeader, payload_len: usize) -> Result<(), LayoutError> {
+        if header.n_tensors as usize != self.specs.len() || header.layout_id != self.id {
+            return Err(LayoutError::WrongLayout {
+                got: header.n_tensors,
+                got_id: header.layout_id,
+                want: self.specs.len(),
+                want_id: self.id,
+            });
+        }
+        for (i, (d, s)) in header.tensors.iter().zip(&self.specs).enumerate() {
+            let shape_ok = d.rank as usize == s.rank
+                && d.shape[..s.rank]
+                    .iter()
+                    .zip(s.dims())
+                    .all(|(a, b)| *a as usize == *b);
+            if d.offset as usize != s.offset || d.len as usize != s.len || !shape_ok {
+                return Err(LayoutError::Mismatch {
+                    index: i,
+                    name: s.name,
+                    got_offset: d.offset,
+                    got_shape: d.shape[..(d.rank as usize).min(4)].to_vec(),
+                    want_offset: s.offset,
+                    want_shape: s.dims().to_vec(),
+                });
+            }
+        }
+        self.check_len(payload_len)
+    }
+
+    fn check_len(&self, got: usize) -> Result<(), LayoutError> {
+        if got != self.total {
+            return Err(LayoutError::WrongLength {
+                got,
+                want: self.total,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Stage;
+
+    fn tiny() -> Config {
+        Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").unwrap()
+    }
+
+    #[test]
+    fn paper_feature_size_matches_the_issue() {
+        let cfg = Config::embedded_default();
+        let l = TensorLayout::features(&cfg).unwrap();
+        let fpn: usize = features::FPN.iter().map(|n| l.get(n).unwrap().len).sum();
+        assert_eq!(fpn, 6 * 256 * (88 * 160 + 44 * 80 + 22 * 40 + 11 * 20));
+        assert_eq!(fpn, cfg.model.feature_len());
+        assert!(l.len() * 4 > 115_000_000);
+    }
+
+    #[test]
+    fn declare_then_check_round_trips_and_detects_mismatch() {
+        let cfg = tiny();
+        let l = TensorLayout::plan(&cfg).unwrap();
+        let mut h = FrameHeader::new(Stage::Longitudinal, 1, 1);
+        l.declare(&mut h);
+        l.check(&h, l.len()).unwrap();
+        assert!(matches!(
+            l.check(&h, l.len() - 1),
+            Err(LayoutError::WrongLength { .. })
+        ));
+        let mut bad = h;
+        bad.tensors[2].shape[0] += 1;
+        assert!(matches!(
+            l.check(&bad, l.len()),
+            Err(LayoutError::Mismatch { index: 2, .. })
+        ));
+        let other = TensorLayout::paths(&cfg).unwrap();
+        assert!(matches!(
+            other.check(&h, other.len()),
+            Err(LayoutError::WrongLayout { .. })
+        ));
+    }
+
+    #[test]
+    fn split_mut_gives_disjoint_slices_at_offsets() {
+        let cfg = tiny();
+        let l = TensorLayout::paths(&cfg).unwrap();
+        let mut data = vec![0.0f32; l.len()];
+        let base = data.as_ptr() as usize;
+        let [q, p, s] = l.split_mut::<3>(&mut data).unwrap();
+        q.fill(1.0);
+        p.fill(2.0);
+        s.fill(3.0);
+        assert_eq!(
+            p.as_ptr() as usize - base,
+            l.get(paths::PATHS).unwrap().offset * 4
+        );
+        assert_eq!(l.tensor(&data, paths::PATH_SCORES).unwrap(), &[3.0; 6]);
+        assert!(l.split_mut::<2>(&mut data).is_err());
+    }
+
+    #[test]
+    fn bad_shapes_are_refused() {
+        assert!(matches!(
+            TensorLayout::new(&[("x", &[2, 0])]),
+            Err(LayoutError::BadShape { .. })
+        ));
+        let many: Vec<(&'static str, &[usize])> = (0..17).map(|_| ("x", &[1usize][..])).collect();
+        assert!(matches!(
+            TensorLayout::new(&many),
+            Err(LayoutError::TooManyTensors(17))
+        ));
+    }
+}

@@ -1,0 +1,240 @@
+//! The one topic table.
+
+use std::time::Duration;
+
+use aligndrive_config::Config;
+
+use crate::layout::{LayoutError, TensorLayout};
+use crate::messages::{ControlCommand, ProcessTable, StageHealth, VehicleState};
+use crate::{FrameHeader, Stage};
+
+/// Every topic of the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topic {
+    /// Sensor frame (`[f32]`: images, rig, ego status, command, target point).
+    Frame,
+    /// Perception output (`[f32]`: FPN features, queries, boxes, map).
+    Features,
+    /// Drive paths (`[f32]`).
+    Paths,
+    /// Longitudinal plan and the selected trajectory (`[f32]`).
+    Plan,
+    /// Control command ([`ControlCommand`]).
+    Command,
+    /// Vehicle state ([`VehicleState`]).
+    VehicleState,
+    /// Health report of one stage ([`StageHealth`]).
+    Health(Stage),
+    /// The launcher's process table ([`ProcessTable`]).
+    Processes,
+}
+
+/// What a topic's payload is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PayloadKind {
+    /// A `[f32]` slice described by a [`TensorLayout`].
+    Tensors,
+    /// A fixed `#[repr(C)]` struct of this many bytes.
+    Fixed(usize),
+}
+
+impl Topic {
+    /// The data topics, in pipeline order.
+    pub const DATA: [Topic; 6] = [
+        Topic::Frame,
+        Topic::Features,
+        Topic::Paths,
+        Topic::Plan,
+        Topic::Command,
+        Topic::VehicleState,
+    ];
+
+    /// The service name without prefix (`perception/features`).
+    pub fn key(self) -> &'static str {
+        match self {
+            Topic::Frame => "sensor/frame",
+            Topic::Features => "perception/features",
+            Topic::Paths => "drive_path/paths",
+            Topic::Plan => "longitudinal/plan",
+            Topic::Command => "control/command",
+            Topic::VehicleState => "vehicle/state",
+            Topic::Health(s) => match s {
+                Stage::Sensor => "health/sensor",
+                Stage::Perception => "health/perception",
+                Stage::DrivePath => "health/drive_path",
+                Stage::Longitudinal => "health/longitudinal",
+                Stage::Control => "health/control",
+                Stage::Vehicle => "health/vehicle",
+            },
+            Topic::Processes => "health/processes",
+        }
+    }
+
+    /// The full service name: `<prefix>/<key>`.
+    pub fn service_name(self, prefix: &str) -> String {
+        format!("{prefix}/{}", self.key())
+    }
+
+    /// The stage that publishes the topic (`None`: the launcher).
+    pub fn producer(self) -> Option<Stage> {
+        Some(match self {
+            Topic::Frame => Stage::Sensor,
+            Topic::Features => Stage::Perception,
+            Topic::Paths => Stage::DrivePath,
+            Topic::Plan => Stage::Longitudinal,
+            Topic::Command => Stage::Control,
+            Topic::VehicleState => Stage::Vehicle,
+            Topic::Health(s) => s,
+            Topic::Processes => return None,
+        })
+    }
+
+    /// Number of processes of the pipeline that subscribe.
+    pub fn consumers(self) -> usize {
+        match self {
+            Topic::Frame => 1,        // perception
+            Topic::Features => 2,     // drive_path, longitudinal
+            Topic::Paths => 1,        // longitudinal
+            Topic::Plan => 1,         // control
+            Topic::Command => 1,      // vehicle
+            Topic::VehicleState => 2, // sensor, control
+            Topic::Health(_) => 1,    // launcher
+            Topic::Processes => 0,    // tools and tests
+        }
+    }
+
+    /// The payload kind.
+    pub fn payload(self) -> PayloadKind {
+        match self {
+            Topic::Frame | Topic::Features | Topic::Paths | Topic::Plan => PayloadKind::Tensors,
+            Topic::Command => PayloadKind::Fixed(size_of::<ControlCommand>()),
+            Topic::VehicleState => PayloadKind::Fixed(size_of::<VehicleState>()),
+            Topic::Health(_) => PayloadKind::Fixed(size_of::<StageHealth>()),
+            Topic::Processes => PayloadKind::Fixed(size_of::<ProcessTable>()),
+        }
+    }
+
+    /// The tensor layout of a tensor topic (`None` for fixed payloads).
+    pub fn layout(self, cfg: &Config) -> Option<Result<TensorLayout, LayoutError>> {
+        Some(match self {
+            Topic::Frame => TensorLayout::frame(cfg),
+            Topic::Features => TensorLayout::features(cfg),
+            Topic::Paths => TensorLayout::paths(cfg),
+            Topic::Plan => TensorLayout::plan(cfg),
+            _ => return None,
+        })
+    }
+
+    /// Every topic, health and process table included.
+    pub fn all() -> impl Iterator<Item = Topic> {
+        Self::DATA
+            .into_iter()
+            .chain(Stage::ALL.into_iter().map(Topic::Health))
+            .chain(std::iter::once(Topic::Processes))
+    }
+}
+
+/// Queue sizes, slice length and deadline of one topic, derived from the configuration. Every
+/// process opens a service with exactly these values (iceoryx2 refuses other deadlines or types
+/// and treats the sizes as minimums).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicQos {
+    /// Publishers allowed.
+    pub max_publishers: usize,
+    /// Subscribers allowed.
+    pub max_subscribers: usize,
+    /// Subscriber queue length.
+    pub buffer: usize,
+    /// Samples a subscriber may hold.
+    pub borrowed: usize,
+    /// History for late subscribers.
+    pub history: usize,
+    /// Samples a publisher may loan.
+    pub max_loaned: usize,
+    /// Floats per sample (tensor topics) or 1 (fixed payloads).
+    pub slice_len: usize,
+    /// Bytes of one chunk (payload plus header).
+    pub chunk_bytes: usize,
+    /// Arrival deadline of the topic's event service (`None`: no deadline).
+    pub deadline: Option<Duration>,
+    /// Maximum data age at the consumer (`None`: not checked).
+    pub max_age: Option<Duration>,
+}
+
+impl TopicQos {
+    /// Derives the QoS of `topic` from the configuration.
+    pub fn new(topic: Topic, cfg: &Config) -> Result<Self, LayoutError> {
+        let r = &cfg.runtime;
+        let q = &r.qos;
+        let header = size_of::<FrameHeader>();
+        let (slice_len, payload_bytes) = match topic.payload() {
+            PayloadKind::Tensors => {
+                let n = topic
+                    .layout(cfg)
+                    .map(|l| l.map(|l| l.len()))
+                    .transpose()?
+                    .unwrap_or(1);
+                (n, n * size_of::<f32>())
+            }
+            PayloadKind::Fixed(b) => (1, b),
+        };
+        let (deadline, max_age) = match topic {
+            Topic::Health(_) | Topic::Processes => (None, None),
+            t => {
+                let b = r.stage_budgets()[t.producer().map_or(0, Stage::index)];
+                (
+                    Some(Duration::from_millis(b.deadline_ms)),
+                    Some(Duration::from_millis(b.max_age_ms)),
+                )
+            }
+        };
+        Ok(Self {
+            max_publishers: q.max_publishers,
+            max_subscribers: topic.consumers() + q.spare_subscribers,
+            buffer: q.subscriber_buffer,
+            borrowed: q.subscriber_borrowed,
+            history: q.history,
+            max_loaned: q.max_loaned,
+            slice_len,
+            chunk_bytes: payload_bytes + header,
+            deadline,
+            max_age,
+        })
+    }
+
+    /// Chunks of the publisher's data segment: subscribers × (buffer + borrowed) + history +
+    /// loaned.
+    pub fn chunks(&self) -> usize {
+        self.max_subscribers * (self.buffer + self.borrowed) + self.history + self.max_loaned
+    }
+
+    /// Bytes of one publisher's data segment.
+    pub fn segment_bytes(&self) -> u64 {
+        self.chunks() as u64 * self.chunk_bytes as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_prefixed_and_unique() {
+        let names: std::collections::HashSet<_> =
+            Topic::all().map(|t| t.service_name("t42")).collect();
+        assert_eq!(names.len(), Topic::all().count());
+        assert!(names.contains("t42/perception/features"));
+    }
+
+    #[test]
+    fn segment_size_follows_the_formula() {
+        let cfg = Config::embedded_default();
+        let q = TopicQos::new(Topic::Features, &cfg).unwrap();
+        // 2 consumers + 2 spare, buffer 2 + borrowed 2, history 0, 1 loaned.
+        assert_eq!(q.chunks(), 4 * 4 + 1);
+        assert_eq!(q.segment_bytes(), 17 * q.chunk_bytes as u64);
+        assert_eq!(q.deadline, Some(Duration::from_millis(300)));
+        let c = TopicQos::new(Topic::Command, &cfg).unwrap();
+        assert_eq!(c.slice_len, 1);
+    }
+}

@@ -1,0 +1,274 @@
+//! ResNet-18/34/50 (mmdet "pytorch" style: the stride sits in conv2 of the Bottleneck), eval-mode
+//! BatchNorm folded into every conv at load time. Keys under `img_backbone.`: `conv1`, `bn1`,
+//! `layer{1..4}.{b}.conv{1,2,3}`, `.bn{1,2,3}`, `.downsample.{0,1}`.
+//!
+//! Generator init: Kaiming-normal convs; BN γ N(1, 0.1) except the **last BN of every residual
+//! block**, γ N(0.2, 0.04) (a "zero-init residual"-like damping: with γ≈1 the activations of a
+//! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
+
+use aligndrive_nn::conv::BatchNorm;
+use aligndrive_nn::{Conv2d, ConvScratch, Init, NORM_EPS, Vb, max_pool2d, relu_inplace};
+
+/// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
+#[derive(Debug)]
+struct ResBlock {
+    convs: Vec<Conv2d>,
+    downsample: Option<Conv2d>,
+}
+
+/// The ResNet trunk returning C2..C5.
+#[derive(Debug)]
+pub(crate) struct Backbone {
+    stem: Conv2d,
+    stages: Vec<Vec<ResBlock>>,
+    out_ch: [usize; 4],
+}
+
+/// Work buffers of the backbone; after [`Backbone::forward`], `c[l]` holds stage `l`'s output
+/// `[out_ch[l], hw[l].0, hw[l].1]`.
+#[derive(Debug)]
+pub(crate) struct BackboneScratch {
+    cur: Vec<f32>,
+    nxt: Vec<f32>,
+    t1: Vec<f32>,
+    t2: Vec<f32>,
+    ds: Vec<f32>,
+    conv: ConvScratch,
+    pub c: [Vec<f32>; 4],
+    pub hw: [(usize, usize); 4],
+    pub ch: [usize; 4],
+}
+
+/// A BN whose γ is damped for the generator (the last BN of a residual block).
+fn damped_bn(vb: &Vb, c: usize) -> BatchNorm {
+    let bn = BatchNorm {
+        weight: vb.get(
+            &[c],
+            "weight",
+            Init::Normal {
+                mean: 0.2,
+                std: 0.04,
+            },
+        ),
+        bias: vb.get(
+            &[c],
+            "bias",
+            Init::Normal {
+                mean: 0.0,
+                std: 0.1,
+            },
+        ),
+        running_mean: vb.get(
+            &[c],
+            "running_mean",
+            Init::Normal {
+                mean: 0.0,
+                std: 0.1,
+            },
+        ),
+        running_var: vb.get(
+            &[c],
+            "running_var",
+            Init::UniformRange {
+                low: 0.5,
+                high: 1.5,
+            },
+        ),
+        eps: NORM_EPS,
+    };
+    vb.ignore("num_batches_tracked");
+    bn
+}
+
+fn conv_bn(
+    vb: &Vb,
+    i: usize,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    last: bool,
+) -> Conv2d {
+    let conv = Conv2d::load(
+        &vb.pp(format!("conv{i}")),
+        cin,
+        cout,
+        k,
+        stride,
+        k / 2,
+        false,
+    );
+    let bnvb = vb.pp(format!("bn{i}"));
+    let bn = if last {
+        damped_bn(&bnvb, cout)
+    } else {
+        BatchNorm::load(&bnvb, cout)
+    };
+    conv.fold_bn(&bn)
+}
+
+impl Backbone {
+    /// Loads ResNet-`depth` (18, 34 or 50; other values are rejected by config validation and
+    /// fall back to 50 here).
+    pub(crate) fn load(vb: &Vb, depth: usize) -> Self {
+        let (bottleneck, blocks) = match depth {
+            18 => (false, [2, 2, 2, 2]),
+            34 => (false, [3, 4, 6, 3]),
+            _ => (true, [3, 4, 6, 3]),
+        };
+        let stem = Conv2d::load_with_bn(&vb.pp("conv1"), &vb.pp("bn1"), 3, 64, 7, 2, 3, false);
+        let expansion = if bottleneck { 4 } else { 1 };
+        let mut inplanes = 64;
+        let mut stages = Vec::new();
+        let mut out_ch = [0; 4];
+        for (s, &nb) in blocks.iter().enumerate() {
+            let planes = 64 << s;
+            let mut stage = Vec::new();
+            for b in 0..nb {
+                let bvb = vb.pp(format!("layer{}", s + 1)).pp(b);
+                let stride = if b == 0 && s > 0 { 2 } else { 1 };
+                let convs = if bottleneck {
+                    vec![
+                        conv_bn(&bvb, 1, inplanes, planes, 1, 1, false),
+                        conv_bn(&bvb, 2, planes, planes, 3, stride, false),
+                        conv_bn(&bvb, 3, planes, planes * 4, 1, 1, true),
+                    ]
+                } else {
+                    vec![
+                        conv_bn(&bvb, 1, inplanes, planes, 3, stride, false),
+                        conv_bn(&bvb, 2, planes, planes, 3, 1, true),
+                    ]
+                };
+                let downsample = (stride != 1 || inplanes != planes * expansion).then(|| {
+                    let dvb = bvb.pp("downsample");
+                    let conv = Conv2d::load(
+                        &dvb.pp(0),
+                        inplanes,
+                        planes * expansion,
+                        1,
+                        stride,
+                        0,
+                        false,
+                    );
+                    conv.fold_bn(&BatchNorm::load(&dvb.pp(1), planes * expansion))
+                });
+                stage.push(ResBlock { convs, downsample });
+                inplanes = planes * expansion;
+            }
+            out_ch[s] = inplanes;
+            stages.push(stage);
+        }
+        Self {
+            stem,
+            stages,
+            out_ch,
+        }
+    }
+
+    /// Channels of C2..C5.
+    pub(crate) fn out_channels(&self) -> [usize; 4] {
+        self.out_ch
+    }
+
+    /// One image `[3, h, w]` → `scratch.c[0..4]`. Allocates nothing after the first call.
+    pub(crate) fn forward(&self, img: &[f32], h: usize, w: usize, s: &mut BackboneScratch) {
+        let (sh, sw) = self.stem.forward(img, h, w, &mut s.t1, &mut s.conv);
+        let n = 64 * sh * sw;
+        relu_inplace(&mut s.t1[..n]);
+        let (mut ch, (mut ph, mut pw)) = (64, max_pool2d(&s.t1, 64, sh, sw, 3, 2, 1, &mut s.cur));
+        for (si, stage) in self.stages.iter().enumerate() {
+            for blk in stage {
+                let (oh, ow, oc) = blk.forward(
+                    &s.cur,
+                    ph,
+                    pw,
+                    &mut s.nxt,
+                    &mut s.t1,
+                    &mut s.t2,
+                    &mut s.ds,
+                    &mut s.conv,
+                );
+                std::mem::swap(&mut s.cur, &mut s.nxt);
+                (ch, ph, pw) = (oc, oh, ow);
+            }
+            let n = ch * ph * pw;
+            s.c[si][..n].copy_from_slice(&s.cur[..n]);
+            s.hw[si] = (ph, pw);
+            s.ch[si] = ch;
+        }
+    }
+}
+
+impl ResBlock {
+    /// `out = relu(branch(x) + identity(x))`; returns `(h, w, channels)` of the output.
+    #[allow(clippy::too_many_arguments)]
+    fn forward(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        t1: &mut [f32],
+        t2: &mut [f32],
+        ds: &mut [f32],
+        cs: &mut ConvScratch,
+    ) -> (usize, usize, usize) {
+        let last = self.convs.len() - 1;
+        // conv1 → t1 (relu) → [conv2 → t2 (relu)] → last conv → out.
+        let (oh, ow) = self.convs[0].forward(x, h, w, t1, cs);
+        relu_inplace(&mut t1[..self.convs[0].out_channels() * oh * ow]);
+        let (ch, cw) = if last == 2 {
+            let (h2, w2) = self.convs[1].forward(t1, oh, ow, t2, cs);
+            relu_inplace(&mut t2[..self.convs[1].out_channels() * h2 * w2]);
+            self.convs[2].forward(t2, h2, w2, out, cs)
+        } else {
+            self.convs[1].forward(t1, oh, ow, out, cs)
+        };
+        let oc = self.convs[last].out_channels();
+        let n = oc * ch * cw;
+        match &self.downsample {
+            Some(d) => {
+                d.forward(x, h, w, ds, cs);
+                out[..n].iter_mut().zip(&ds[..n]).for_each(|(o, i)| *o += i);
+            }
+            None => out[..n].iter_mut().zip(&x[..n]).for_each(|(o, i)| *o += i),
+        }
+        relu_inplace(&mut out[..n]);
+        (ch, cw, oc)
+    }
+}
+
+impl BackboneScratch {
+    /// Buffers sized for `h × w` images (the largest activation of any block).
+    pub(crate) fn new(bb: &Backbone, h: usize, w: usize) -> Self {
+        let (sh, sw) = bb.stem.out_hw(h, w);
+        let mut big = 64 * sh * sw;
+        let (mut ph, mut pw) = (sh.div_ceil(2), sw.div_ceil(2));
+        let mut c = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+        let mut hw = [(0, 0); 4];
+        for (si, stage) in bb.stages.iter().enumerate() {
+            for blk in stage {
+                for conv in &blk.convs {
+                    let (oh, ow) = conv.out_hw(ph, pw);
+                    big = big
+                        .max(conv.out_channels() * oh * ow)
+                        .max(conv.in_channels() * ph * pw);
+                    (ph, pw) = (oh, ow);
+                }
+            }
+            hw[si] = (ph, pw);
+            c[si] = vec![0.0; bb.out_ch[si] * ph * pw];
+        }
+        Self {
+            cur: vec![0.0; big],
+            nxt: vec![0.0; big],
+            t1: vec![0.0; big],
+            t2: vec![0.0; big],
+            ds: vec![0.0; big],
+            conv: ConvScratch::default(),
+            c,
+            hw,
+            ch: bb.out_ch,
+        }
+    }
+}

@@ -1,0 +1,137 @@
+//! The control law's seam and its output guard.
+//!
+//! The PID itself is the planning engineers' (`aligndrive_model::planning::control`); the
+//! runtime only needs a [`PathFollower`] to close the loop and to steer during a safe stop,
+//! and the guard that keeps every command finite and in range.
+
+use aligndrive_config::runtime::VehicleConfig;
+use aligndrive_contracts::messages::ControlCommand;
+
+/// Output of one controller step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PidOutput {
+    /// Throttle in [0, 1].
+    pub throttle: f32,
+    /// Brake in [0, 1].
+    pub brake: f32,
+    /// Steering in [-1, 1], positive right.
+    pub steer: f32,
+    /// The desired speed the step derived (m/s).
+    pub desired_speed: f32,
+}
+
+/// A controller following a displacement profile along a path (ego frame at the call).
+pub trait PathFollower {
+    /// One step: `profile` is `s_0..s_T` (m along the path), `path` the waypoints
+    /// `[x0, y0, ...]` (lidar frame), `speed` the ego speed.
+    fn step(&mut self, profile: &[f32], path: &[f32], speed: f32) -> PidOutput;
+    /// Clears the controller's memory.
+    fn reset(&mut self);
+}
+
+/// The command for a controller output: throttle and brake become the acceleration request.
+pub fn command_from(out: PidOutput, veh: &VehicleConfig) -> ControlCommand {
+    ControlCommand {
+        steer: out.steer,
+        throttle: out.throttle,
+        brake: out.brake,
+        accel: out.throttle * veh.max_accel - out.brake * veh.max_brake,
+        target_speed: out.desired_speed,
+        ..ControlCommand::default()
+    }
+}
+
+/// A safe-stop command: decelerate at `accel` (negative) with the given steering.
+pub fn decelerate(accel: f32, steer: f32, veh: &VehicleConfig) -> ControlCommand {
+    ControlCommand {
+        steer,
+        throttle: 0.0,
+        brake: (-accel / veh.max_brake).clamp(0.0, 1.0),
+        accel,
+        target_speed: 0.0,
+        ..ControlCommand::default()
+    }
+}
+
+/// The output guard: any non-finite field turns the command into a full stop request; every
+/// field is clamped to the vehicle's range. Returns true when something had to be fixed.
+pub fn sanitize(cmd: &mut ControlCommand, veh: &VehicleConfig, fallback_decel: f32) -> bool {
+    let finite = [
+        cmd.steer,
+        cmd.throttle,
+        cmd.brake,
+        cmd.accel,
+        cmd.target_speed,
+    ]
+    .iter()
+    .all(|x| x.is_finite());
+    let mut fixed = false;
+    if !finite {
+        *cmd = ControlCommand {
+            steer: 0.0,
+            throttle: 0.0,
+            brake: (-fallback_decel / veh.max_brake).clamp(0.0, 1.0),
+            accel: fallback_decel,
+            target_speed: 0.0,
+            mode: cmd.mode,
+            reason: cmd.reason,
+            plan_frame_id: cmd.plan_frame_id,
+        };
+        fixed = true;
+    }
+    let clamp = |x: &mut f32, lo: f32, hi: f32, fixed: &mut bool| {
+        let c = x.clamp(lo, hi);
+        if c != *x {
+            *x = c;
+            *fixed = true;
+        }
+    };
+    clamp(&mut cmd.steer, -1.0, 1.0, &mut fixed);
+    clamp(&mut cmd.throttle, 0.0, 1.0, &mut fixed);
+    clamp(&mut cmd.brake, 0.0, 1.0, &mut fixed);
+    clamp(&mut cmd.accel, -veh.max_brake, veh.max_accel, &mut fixed);
+    clamp(&mut cmd.target_speed, 0.0, veh.max_speed, &mut fixed);
+    fixed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn commands_map_throttle_and_brake_to_acceleration() {
+        let veh = VehicleConfig::default();
+        let c = command_from(
+            PidOutput {
+                throttle: 0.5,
+                brake: 0.0,
+                steer: 0.1,
+                desired_speed: 3.0,
+            },
+            &veh,
+        );
+        assert_eq!((c.accel, c.steer, c.target_speed), (1.5, 0.1, 3.0));
+        let d = decelerate(-1.0, 0.2, &veh);
+        assert_eq!((d.accel, d.throttle, d.brake), (-1.0, 0.0, 1.0 / 8.0));
+    }
+
+    #[test]
+    fn guard_removes_nan_and_clamps() {
+        let veh = VehicleConfig::default();
+        let mut cmd = ControlCommand {
+            steer: f32::NAN,
+            ..ControlCommand::default()
+        };
+        assert!(sanitize(&mut cmd, &veh, -2.5));
+        assert_eq!((cmd.steer, cmd.accel), (0.0, -2.5));
+        let mut cmd = ControlCommand {
+            steer: 3.0,
+            accel: -100.0,
+            ..ControlCommand::default()
+        };
+        assert!(sanitize(&mut cmd, &veh, -2.5));
+        assert_eq!((cmd.steer, cmd.accel), (1.0, -veh.max_brake));
+        let mut ok = ControlCommand::default();
+        assert!(!sanitize(&mut ok, &veh, -2.5));
+    }
+}

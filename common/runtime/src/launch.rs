@@ -1,0 +1,464 @@
+//! The launcher's supervisor: one declarative process table, ordered start with readiness,
+//! restart policy, clean stop (SIGTERM, grace, SIGKILL), the process-table topic and the
+//! latency summary.
+
+use std::collections::HashMap;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use aligndrive_config::Config;
+use aligndrive_config::runtime::{ProcessPolicy, RestartPolicy};
+use aligndrive_contracts::messages::{ProcState, ProcessRow, ProcessTable, StageHealth};
+use aligndrive_contracts::{FrameHeader, STAGES, Stage, Topic};
+use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc};
+
+use crate::clock::monotonic_ns;
+use crate::process::{ProcessError, startup_checks, stop_flag};
+
+/// One entry of the process table.
+#[derive(Debug, Clone, Copy)]
+pub struct ProcessEntry {
+    /// The stage.
+    pub stage: Stage,
+    /// Started only after every earlier entry reported ready.
+    pub starts_last: bool,
+}
+
+/// The process table, in start order: consumers first, the frame source last (openpilot's
+/// `process_config.py` habit: the table is data, the policy lives in the supervisor).
+pub const PROCESS_TABLE: [ProcessEntry; STAGES] = [
+    ProcessEntry {
+        stage: Stage::Vehicle,
+        starts_last: false,
+    },
+    ProcessEntry {
+        stage: Stage::Control,
+        starts_last: false,
+    },
+    ProcessEntry {
+        stage: Stage::Longitudinal,
+        starts_last: false,
+    },
+    ProcessEntry {
+        stage: Stage::DrivePath,
+        starts_last: false,
+    },
+    ProcessEntry {
+        stage: Stage::Perception,
+        starts_last: false,
+    },
+    ProcessEntry {
+        stage: Stage::Sensor,
+        starts_last: true,
+    },
+];
+
+/// Why the run failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LaunchError {
+    /// Start-up or IPC failure.
+    #[error(transparent)]
+    Process(#[from] ProcessError),
+    /// A binary could not be started.
+    #[error("cannot start {binary}: {source}")]
+    Spawn {
+        /// The binary.
+        binary: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Processes did not report ready in time.
+    #[error("{0} did not report ready within runtime.ready_timeout_ms")]
+    NotReady(String),
+    /// A safety-path process died and is not restarted.
+    #[error("{stage} exited ({status}) and is on the safety path: run stopped")]
+    SafetyPathDied {
+        /// The stage.
+        stage: Stage,
+        /// How it ended.
+        status: String,
+    },
+}
+
+/// Options of `aligndrive run`.
+#[derive(Debug, Clone)]
+pub struct LaunchOptions {
+    /// The configuration file passed to every child (`None`: embedded default).
+    pub config_path: Option<PathBuf>,
+    /// Frames the sensor emits (`None`: until stopped).
+    pub frames: Option<u64>,
+    /// Directory of the stage binaries.
+    pub bin_dir: PathBuf,
+}
+
+/// How one process ended up.
+#[derive(Debug, Clone, Default)]
+pub struct ProcessReport {
+    /// Restarts.
+    pub restarts: u32,
+    /// Exits seen, as text.
+    pub exits: Vec<String>,
+    /// The last health report.
+    pub health: Option<StageHealth>,
+}
+
+/// What `aligndrive run` prints at the end.
+#[derive(Debug, Clone, Default)]
+pub struct Summary {
+    /// Per stage.
+    pub processes: HashMap<Stage, ProcessReport>,
+    /// Why the run stopped.
+    pub reason: String,
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "run stopped: {}", self.reason)?;
+        writeln!(
+            f,
+            "{:<13} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
+            "stage",
+            "sent",
+            "invalid",
+            "proc p50",
+            "proc p99",
+            "proc max",
+            "e2e p50",
+            "e2e p99",
+            "restarts"
+        )?;
+        for e in PROCESS_TABLE.iter().rev() {
+            let Some(r) = self.processes.get(&e.stage) else {
+                continue;
+            };
+            let h = r.health.unwrap_or_default();
+            let ms = |us: f32| format!("{:.2}ms", us / 1000.0);
+            writeln!(
+                f,
+                "{:<13} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
+                e.stage.name(),
+                h.published,
+                h.published_invalid,
+                ms(h.process.p50_us),
+                ms(h.process.p99_us),
+                ms(h.process.max_us),
+                ms(h.end_to_end.p50_us),
+                ms(h.end_to_end.p99_us),
+                r.restarts
+            )?;
+            for x in &r.exits {
+                writeln!(f, "    {} {x}", e.stage.name())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+struct Slot {
+    stage: Stage,
+    policy: ProcessPolicy,
+    child: Option<Child>,
+    restart_at: Option<Instant>,
+    row: ProcessRow,
+    report: ProcessReport,
+    ready: bool,
+}
+
+fn describe(s: &ExitStatus) -> String {
+    match (s.code(), s.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (_, Some(sig)) => format!("killed by signal {sig}"),
+        _ => "unknown exit".into(),
+    }
+}
+
+fn spawn(opts: &LaunchOptions, stage: Stage) -> Result<Child, LaunchError> {
+    let bin = opts.bin_dir.join(stage.binary());
+    let mut cmd = Command::new(&bin);
+    if let Some(c) = &opts.config_path {
+        cmd.arg("--config").arg(c);
+    }
+    if let (Stage::Sensor, Some(n)) = (stage, opts.frames) {
+        cmd.arg("--frames").arg(n.to_string());
+    }
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
+    // the launcher dies, so no child outlives a killed launcher.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    cmd.spawn().map_err(|source| LaunchError::Spawn {
+        binary: bin,
+        source,
+    })
+}
+
+fn terminate(slots: &mut [Slot], grace: Duration) {
+    // The frame source first, then downstream: nothing is left waiting on a dead producer.
+    for s in slots.iter_mut().rev() {
+        if let Some(c) = &s.child {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+    }
+    let deadline = Instant::now() + grace;
+    loop {
+        let mut alive = false;
+        for s in slots.iter_mut() {
+            if let Some(c) = &mut s.child {
+                match c.try_wait() {
+                    Ok(Some(st)) => {
+                        s.report.exits.push(format!("stopped: {}", describe(&st)));
+                        s.child = None;
+                        s.row.pid = 0;
+                        s.row.state = ProcState::Exited as u32;
+                    }
+                    _ => alive = true,
+                }
+            }
+        }
+        if !alive {
+            return;
+        }
+        if Instant::now() >= deadline {
+            for s in slots.iter_mut() {
+                if let Some(mut c) = s.child.take() {
+                    tracing::warn!(stage = %s.stage, "did not stop in time: SIGKILL");
+                    let _ = c.kill();
+                    let _ = c.wait();
+                    s.report.exits.push("killed after the grace period".into());
+                }
+            }
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Runs the pipeline until the sensor finished its frames (plus `drain_ms`), a signal, or a
+/// safety-path death.
+pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
+    let stop = stop_flag()?;
+    let iox = startup_checks(cfg)?;
+    let ipc = Ipc::open("launcher", cfg, &iox).map_err(ProcessError::from)?;
+    let health: Vec<FixedSubscriber<StageHealth>> = Stage::ALL
+        .iter()
+        .map(|s| FixedSubscriber::new(&ipc, Topic::Health(*s)))
+        .collect::<Result<_, _>>()
+        .map_err(ProcessError::from)?;
+    let table_pub: FixedPublisher<ProcessTable> =
+        FixedPublisher::new(&ipc, Topic::Processes).map_err(ProcessError::from)?;
+    let policies = cfg.runtime.process_policies();
+    let mut slots: Vec<Slot> = PROCESS_TABLE
+        .iter()
+        .filter(|e| policies[e.stage.index()].enabled)
+        .map(|e| Slot {
+            stage: e.stage,
+            policy: policies[e.stage.index()],
+            child: None,
+            restart_at: None,
+            row: ProcessRow {
+                stage: e.stage as u32,
+                exit_code: -1,
+                ..ProcessRow::default()
+            },
+            report: ProcessReport::default(),
+            ready: false,
+        })
+        .collect();
+    let grace = Duration::from_millis(cfg.runtime.stop_grace_ms);
+    let ready_timeout = Duration::from_millis(cfg.runtime.ready_timeout_ms);
+    let mut summary = Summary::default();
+    let mut last_table = Instant::now() - Duration::from_secs(1);
+    let mut sensor_done: Option<Instant> = None;
+    let mut outcome: Result<(), LaunchError> = Ok(());
+
+    let publish_table = |slots: &[Slot]| {
+        let mut t = ProcessTable {
+            n: STAGES as u32,
+            all_ready: u32::from(slots.iter().all(|s| s.ready)),
+            ..ProcessTable::default()
+        };
+        for s in slots {
+            t.rows[s.stage.index()] = s.row;
+        }
+        let now = monotonic_ns();
+        let mut h = FrameHeader::new(Stage::Sensor, 0, now);
+        h.publish_time_ns = now;
+        if let Err(e) = table_pub.publish(&h, t) {
+            tracing::warn!(error = %e, "cannot publish the process table");
+        }
+    };
+    let poll_health = |slots: &mut [Slot]| {
+        for s in slots.iter_mut() {
+            if let Ok(Some((_, h))) = health[s.stage.index()].latest() {
+                if s.child.as_ref().is_some_and(|c| c.id() == h.pid) {
+                    let st = ProcState::from_code(h.state);
+                    s.ready |= st == ProcState::Ready;
+                    s.row.state = h.state;
+                    s.row.last_deadline_miss_ns = h.last_deadline_miss_ns;
+                }
+                s.report.health = Some(h);
+            }
+        }
+    };
+
+    // Start in table order; the frame source waits for everyone else to be ready.
+    let t0 = Instant::now();
+    for phase in [false, true] {
+        for s in slots.iter_mut().filter(|s| {
+            PROCESS_TABLE
+                .iter()
+                .any(|e| e.stage == s.stage && e.starts_last == phase)
+        }) {
+            let c = spawn(opts, s.stage)?;
+            tracing::info!(stage = %s.stage, pid = c.id(), "started");
+            s.row.pid = c.id();
+            s.row.state = ProcState::Starting as u32;
+            s.child = Some(c);
+        }
+        loop {
+            poll_health(&mut slots);
+            let waiting: Vec<_> = slots
+                .iter()
+                .filter(|s| !s.ready && s.child.is_some())
+                .filter(|s| {
+                    PROCESS_TABLE
+                        .iter()
+                        .any(|e| e.stage == s.stage && (e.starts_last == phase || !phase))
+                })
+                .map(|s| s.stage.name())
+                .collect();
+            if waiting.is_empty() {
+                break;
+            }
+            let mut died = None;
+            for s in slots.iter_mut() {
+                if let Some(c) = &mut s.child
+                    && let Ok(Some(st)) = c.try_wait()
+                {
+                    died = Some(format!("{} (it exited: {})", s.stage, describe(&st)));
+                    s.child = None;
+                }
+            }
+            if let Some(d) = died {
+                terminate(&mut slots, grace);
+                return Err(LaunchError::NotReady(d));
+            }
+            if stop.load(Ordering::Relaxed) || t0.elapsed() > ready_timeout {
+                let w = waiting.join(", ");
+                terminate(&mut slots, grace);
+                if stop.load(Ordering::Relaxed) {
+                    summary.reason = "signal during start-up".into();
+                    return Ok(summary);
+                }
+                return Err(LaunchError::NotReady(w));
+            }
+            if last_table.elapsed() > Duration::from_millis(100) {
+                publish_table(&slots);
+                last_table = Instant::now();
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+    publish_table(&slots);
+    tracing::info!(ms = t0.elapsed().as_millis() as u64, "all processes ready");
+
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            summary.reason = "signal".into();
+            break;
+        }
+        if sensor_done.is_some_and(|t| t.elapsed() >= Duration::from_millis(cfg.runtime.drain_ms)) {
+            summary.reason = "the sensor finished its frames".into();
+            break;
+        }
+        poll_health(&mut slots);
+        let mut fatal = None;
+        for s in slots.iter_mut() {
+            if let Some(c) = &mut s.child {
+                let Ok(Some(st)) = c.try_wait() else { continue };
+                let d = describe(&st);
+                s.child = None;
+                s.ready = false;
+                s.row.pid = 0;
+                s.row.exit_code = st.code().unwrap_or(-1);
+                s.row.exit_signal = st.signal().unwrap_or(0);
+                s.row.state = ProcState::Exited as u32;
+                s.report.exits.push(d.clone());
+                if s.stage == Stage::Sensor && st.success() {
+                    tracing::info!("sensor finished");
+                    sensor_done = Some(Instant::now());
+                    continue;
+                }
+                tracing::error!(stage = %s.stage, status = %d, "process exited");
+                let may_restart = s.policy.restart == RestartPolicy::OnFailure
+                    && s.report.restarts < s.policy.max_restarts;
+                if may_restart {
+                    if s.stage.is_safety_path() {
+                        tracing::warn!(stage = %s.stage, "restarting a safety-path process (configured)");
+                    }
+                    s.restart_at =
+                        Some(Instant::now() + Duration::from_millis(s.policy.backoff_ms));
+                    s.row.state = ProcState::Restarting as u32;
+                } else if s.stage.is_safety_path() || s.stage == Stage::Sensor {
+                    fatal = Some(LaunchError::SafetyPathDied {
+                        stage: s.stage,
+                        status: d,
+                    });
+                } else {
+                    tracing::error!(stage = %s.stage, "not restarted: control keeps the vehicle safe");
+                }
+            } else if s.restart_at.is_some_and(|t| Instant::now() >= t) {
+                s.restart_at = None;
+                match spawn(opts, s.stage) {
+                    Ok(c) => {
+                        s.report.restarts += 1;
+                        s.row.restarts = s.report.restarts;
+                        s.row.pid = c.id();
+                        s.row.state = ProcState::Starting as u32;
+                        tracing::warn!(stage = %s.stage, pid = c.id(), restarts = s.report.restarts, "restarted");
+                        s.child = Some(c);
+                    }
+                    Err(e) => tracing::error!(stage = %s.stage, error = %e, "restart failed"),
+                }
+            }
+        }
+        if let Some(e) = fatal {
+            summary.reason = e.to_string();
+            outcome = Err(e);
+            break;
+        }
+        if last_table.elapsed() > Duration::from_millis(100) {
+            publish_table(&slots);
+            last_table = Instant::now();
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    poll_health(&mut slots);
+    terminate(&mut slots, grace);
+    publish_table(&slots);
+    Ipc::cleanup_dead_nodes(&iox);
+    for s in slots {
+        summary.processes.insert(s.stage, s.report);
+    }
+    if let Err(e) = outcome {
+        tracing::error!("{summary}");
+        return Err(e);
+    }
+    Ok(summary)
+}
+
+/// The directory of the running executable (where the stage binaries are installed).
+pub fn bin_dir() -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}

@@ -1,0 +1,237 @@
+//! Per-input monitoring (openpilot SubMaster style, plus a data-age deadline): alive, rate,
+//! valid, stale, producer dead; and validity propagation.
+
+use aligndrive_contracts::messages::InputHealth;
+use aligndrive_contracts::{FrameHeader, Stage, TopicQos, Validity};
+
+/// Monitors one input of a stage.
+#[derive(Debug, Clone)]
+pub struct InputMonitor {
+    producer: Stage,
+    expected_hz: f32,
+    deadline_ns: u64,
+    max_age_ns: u64,
+    last_arrival_ns: Option<u64>,
+    last_sensor_ns: u64,
+    last_validity: Validity,
+    last_age_ns: u64,
+    rate_hz: f32,
+    received: u64,
+    deadline_misses: u64,
+    last_miss_ns: u64,
+    missed: bool,
+    producer_dead: bool,
+}
+
+impl InputMonitor {
+    /// A monitor for an input produced by `producer` at `expected_hz` with the topic's QoS.
+    pub fn new(producer: Stage, expected_hz: f32, qos: &TopicQos) -> Self {
+        Self {
+            producer,
+            expected_hz,
+            deadline_ns: qos.deadline.map_or(u64::MAX, |d| d.as_nanos() as u64),
+            max_age_ns: qos.max_age.map_or(u64::MAX, |d| d.as_nanos() as u64),
+            last_arrival_ns: None,
+            last_sensor_ns: 0,
+            last_validity: Validity(Validity::MISSING_INPUT),
+            last_age_ns: 0,
+            rate_hz: 0.0,
+            received: 0,
+            deadline_misses: 0,
+            last_miss_ns: 0,
+            missed: false,
+            producer_dead: false,
+        }
+    }
+
+    /// Records an arrival; returns the validity this input contributes to an output computed
+    /// from it now (the producer's flag inherited, plus `STALE` when too old).
+    pub fn on_arrival(&mut self, now_ns: u64, header: &FrameHeader) -> Validity {
+        if let Some(last) = self.last_arrival_ns {
+            let dt = now_ns.saturating_sub(last).max(1) as f32 * 1e-9;
+            let inst = 1.0 / dt;
+            // EMA over ~8 messages: enough to judge 0.8..1.2 x the expected rate.
+            self.rate_hz = if self.rate_hz == 0.0 {
+                inst
+            } else {
+                0.875 * self.rate_hz + 0.125 * inst
+            };
+        }
+        self.last_arrival_ns = Some(now_ns);
+        self.last_sensor_ns = header.sensor_time_ns;
+        self.received += 1;
+        self.missed = false;
+        self.producer_dead = false;
+        let mut v = header.validity().inherited();
+        if header.schema_version != aligndrive_contracts::SCHEMA_VERSION {
+            v.set(Validity::SCHEMA_MISMATCH);
+        }
+        self.last_age_ns = now_ns.saturating_sub(header.sensor_time_ns);
+        if self.last_age_ns > self.max_age_ns {
+            v.set(Validity::STALE);
+        }
+        self.last_validity = v;
+        v
+    }
+
+    /// Adds reasons found while checking the payload (bad shape, non-finite).
+    pub fn flag_last(&mut self, bits: u32) {
+        self.last_validity.set(bits);
+    }
+
+    /// Records a missed arrival deadline.
+    pub fn on_deadline_miss(&mut self, now_ns: u64) {
+        self.missed = true;
+        self.deadline_misses += 1;
+        self.last_miss_ns = now_ns;
+    }
+
+    /// Records that the producer died.
+    pub fn on_producer_dead(&mut self) {
+        self.producer_dead = true;
+    }
+
+    /// Records that a producer (re)appeared.
+    pub fn on_producer_created(&mut self) {
+        self.producer_dead = false;
+    }
+
+    /// Whether the last message came within the deadline.
+    pub fn alive(&self, now_ns: u64) -> bool {
+        !self.producer_dead
+            && !self.missed
+            && self
+                .last_arrival_ns
+                .is_some_and(|t| now_ns.saturating_sub(t) <= self.deadline_ns)
+    }
+
+    /// Validity of the newest message as of `now` (what a consumer that uses it now gets):
+    /// missing, late (no message within the deadline), stale (too old by now), dead, plus the
+    /// reasons of its arrival.
+    pub fn status(&self, now_ns: u64) -> Validity {
+        let Some(t) = self.last_arrival_ns else {
+            return Validity(Validity::MISSING_INPUT);
+        };
+        let mut v = self.last_validity;
+        if self.missed || now_ns.saturating_sub(t) > self.deadline_ns {
+            v.set(Validity::LATE);
+        }
+        if now_ns.saturating_sub(self.last_sensor_ns) > self.max_age_ns {
+            v.set(Validity::STALE);
+        }
+        if self.producer_dead {
+            v.set(Validity::PRODUCER_DEAD);
+        }
+        v
+    }
+
+    /// Deadline misses so far.
+    pub fn deadline_misses(&self) -> u64 {
+        self.deadline_misses
+    }
+
+    /// Time of the last deadline miss (ns, 0 = never).
+    pub fn last_miss_ns(&self) -> u64 {
+        self.last_miss_ns
+    }
+
+    /// The producing stage.
+    pub fn producer(&self) -> Stage {
+        self.producer
+    }
+
+    /// The shared-memory health row.
+    pub fn health(&self, now_ns: u64) -> InputHealth {
+        let r = self.rate_hz / self.expected_hz.max(1e-6);
+        InputHealth {
+            producer: self.producer as u32,
+            alive: u32::from(self.alive(now_ns)),
+            valid: u32::from(self.status(now_ns).is_valid()),
+            freq_ok: u32::from((0.8..=1.2).contains(&r)),
+            rate_hz: self.rate_hz,
+            age_ms: self.last_age_ns as f32 * 1e-6,
+            received: self.received,
+            deadline_misses: self.deadline_misses,
+        }
+    }
+}
+
+/// The validity of an output computed from these inputs: the union of their reasons.
+pub fn propagate(inputs: &[Validity]) -> Validity {
+    Validity(inputs.iter().fold(0, |a, v| a | v.0))
+}
+
+/// Whether every float is finite.
+pub fn all_finite(xs: &[f32]) -> bool {
+    xs.iter().all(|x| x.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn qos() -> TopicQos {
+        TopicQos {
+            max_publishers: 1,
+            max_subscribers: 1,
+            buffer: 1,
+            borrowed: 1,
+            history: 0,
+            max_loaned: 1,
+            slice_len: 1,
+            chunk_bytes: 1,
+            deadline: Some(Duration::from_millis(100)),
+            max_age: Some(Duration::from_millis(200)),
+        }
+    }
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn missing_then_alive_then_late_then_stale_then_dead() {
+        let mut m = InputMonitor::new(Stage::Longitudinal, 10.0, &qos());
+        assert!(m.status(0).has(Validity::MISSING_INPUT));
+        let h = FrameHeader::new(Stage::Longitudinal, 1, 1000 * MS);
+        assert!(m.on_arrival(1050 * MS, &h).is_valid());
+        assert!(m.alive(1060 * MS));
+        assert!(m.status(1100 * MS).is_valid());
+        assert!(m.status(1160 * MS).has(Validity::LATE));
+        assert!(m.status(1210 * MS).has(Validity::STALE));
+        m.on_deadline_miss(1150 * MS);
+        assert!(!m.alive(1150 * MS) && m.deadline_misses() == 1);
+        m.on_producer_dead();
+        assert!(m.status(1150 * MS).has(Validity::PRODUCER_DEAD));
+        // A fresh message clears late and dead.
+        let h2 = FrameHeader::new(Stage::Longitudinal, 2, 1300 * MS);
+        assert!(m.on_arrival(1310 * MS, &h2).is_valid());
+        assert!(m.status(1320 * MS).is_valid());
+    }
+
+    #[test]
+    fn old_or_invalid_arrivals_are_flagged() {
+        let mut m = InputMonitor::new(Stage::Perception, 10.0, &qos());
+        let old = FrameHeader::new(Stage::Perception, 1, 0);
+        assert!(m.on_arrival(500 * MS, &old).has(Validity::STALE));
+        let mut bad = FrameHeader::new(Stage::Perception, 2, 500 * MS);
+        bad.validity = Validity::NON_FINITE;
+        let v = m.on_arrival(510 * MS, &bad);
+        assert!(v.has(Validity::NON_FINITE | Validity::INVALID_INPUT));
+        assert_eq!(
+            propagate(&[Validity::VALID, v, Validity(Validity::LATE)]).0,
+            v.0 | Validity::LATE
+        );
+        assert!(all_finite(&[1.0, 2.0]) && !all_finite(&[1.0, f32::NAN]));
+    }
+
+    #[test]
+    fn rate_is_estimated() {
+        let mut m = InputMonitor::new(Stage::Sensor, 10.0, &qos());
+        for i in 0..20u64 {
+            let h = FrameHeader::new(Stage::Sensor, i, i * 100 * MS);
+            m.on_arrival(i * 100 * MS, &h);
+        }
+        let h = m.health(1900 * MS);
+        assert!((h.rate_hz - 10.0).abs() < 0.1, "{}", h.rate_hz);
+        assert_eq!((h.alive, h.valid, h.freq_ok), (1, 1, 1));
+    }
+}

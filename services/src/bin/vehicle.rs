@@ -1,0 +1,11 @@
+//! `aligndrive-vehicle`: the kinematic bicycle closing the loop.
+use clap::Parser;
+
+fn main() -> anyhow::Result<()> {
+    aligndrive_services::init_tracing();
+    let args = aligndrive_services::StageArgs::parse();
+    let cfg = aligndrive_services::load_config(args.config.as_deref())?;
+    let mut p = aligndrive_runtime::Process::start(aligndrive_contracts::Stage::Vehicle, cfg)?;
+    aligndrive_runtime::nodes::run_vehicle(&mut p)?;
+    Ok(())
+}
