@@ -556,3 +556,38 @@ impl Perception {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_is_contiguous_and_split_matches() {
+        let cfg = aligndrive_config::Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny")
+            .expect("tiny");
+        let layout = OutputLayout::new(&cfg.model, &PerceptionOptions::default());
+        let mut off = 0;
+        for e in layout.entries() {
+            assert_eq!(e.offset, off, "{}", e.name);
+            assert_eq!(e.len, e.shape.iter().product::<usize>());
+            off += e.len;
+        }
+        assert_eq!(off, layout.total_len());
+        assert_eq!(
+            layout.entry("features").map(|e| e.len),
+            Some(cfg.model.feature_len())
+        );
+        let mut buf = vec![0.0; layout.total_len()];
+        let out = layout.split(&mut buf).expect("split");
+        out.check(&layout).expect("lengths");
+        assert_eq!(
+            out.get("motion.traj_5hz").map(<[f32]>::len),
+            Some(32 * 16 * 2)
+        );
+        let mut short = vec![0.0; 3];
+        assert!(matches!(
+            layout.split(&mut short),
+            Err(PerceptionError::BufferSize { .. })
+        ));
+    }
+}
