@@ -14,12 +14,11 @@ pub(crate) fn line_of_key(text: &str, dotted: &str) -> Option<usize> {
                 .to_string();
             continue;
         }
-        if current == section {
-            if let Some((k, _)) = line.split_once('=') {
-                if k.trim() == key {
-                    return Some(i + 1);
-                }
-            }
+        if current == section
+            && let Some((k, _)) = line.split_once('=')
+            && k.trim() == key
+        {
+            return Some(i + 1);
         }
     }
     None

@@ -129,13 +129,13 @@ impl ModelConfig {
                 bad(k, format!("must be a positive multiple of 32, got {v}"));
             }
         }
-        if self.embed_dims == 0 || self.embed_dims % 8 != 0 {
+        if self.embed_dims == 0 || !self.embed_dims.is_multiple_of(8) {
             bad(
                 "embed_dims",
                 format!("must be a positive multiple of 8, got {}", self.embed_dims),
             );
         }
-        if self.num_heads == 0 || self.embed_dims % self.num_heads != 0 {
+        if self.num_heads == 0 || !self.embed_dims.is_multiple_of(self.num_heads) {
             bad(
                 "num_heads",
                 format!(
@@ -144,7 +144,7 @@ impl ModelConfig {
                 ),
             );
         }
-        if self.num_groups == 0 || self.embed_dims % self.num_groups != 0 {
+        if self.num_groups == 0 || !self.embed_dims.is_multiple_of(self.num_groups) {
             bad(
                 "num_groups",
                 format!(
@@ -242,13 +242,13 @@ impl Default for WeightsConfig {
 
 impl WeightsConfig {
     pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
-        if let Some(path) = &self.path {
-            if path.as_os_str().is_empty() {
-                p.push((
-                    "weights.path".into(),
-                    "is empty: remove the key to use generated weights".into(),
-                ));
-            }
+        if let Some(path) = &self.path
+            && path.as_os_str().is_empty()
+        {
+            p.push((
+                "weights.path".into(),
+                "is empty: remove the key to use generated weights".into(),
+            ));
         }
     }
 }
