@@ -6,19 +6,23 @@
 #![deny(missing_docs)]
 
 mod error;
+pub mod faults;
 mod locate;
 pub mod model;
 pub mod planning;
 pub mod runtime;
+pub mod telemetry;
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
 pub use error::ConfigError;
+pub use faults::FaultSpec;
 pub use model::{ModelConfig, WeightsConfig};
 pub use planning::PlanningConfig;
 pub use runtime::RuntimeConfig;
+pub use telemetry::TelemetryConfig;
 
 /// The whole configuration file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -35,6 +39,12 @@ pub struct Config {
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
+    /// Logging, span recording and statistics (`[telemetry]`).
+    #[serde(default)]
+    pub telemetry: TelemetryConfig,
+    /// Fault plans per process (`[[faults]]`), for fault-injection runs.
+    #[serde(default)]
+    pub faults: Vec<FaultSpec>,
     /// Directory the file was read from; relative paths inside the file resolve against it.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -95,6 +105,7 @@ impl Config {
         self.weights.validate(&mut problems);
         self.planning.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
+        self.telemetry.validate(&mut problems);
         if problems.is_empty() {
             Ok(())
         } else {

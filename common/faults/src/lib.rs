@@ -38,4 +38,5 @@ pub use plan::{Corruption, DEFAULT_OUT_OF_RANGE, FaultKind, FaultParams, FaultPl
 pub use report::{CellResult, ExitObservation, Observations, judge, render_matrix, to_json};
 pub use sources::{
     ENV_VAR, FaultSection, FaultSources, FaultSpec, env_value, parse_env, parse_flags, parse_specs,
+    plan_to_spec, spec_to_plan,
 };

@@ -12,7 +12,7 @@
 //! `--fault` over `ALIGNDRIVE_FAULT` over `[[faults]]`.
 
 use aligndrive_contracts::Stage;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use crate::grammar::PlanError;
 use crate::plan::FaultPlan;
@@ -20,29 +20,18 @@ use crate::plan::FaultPlan;
 /// Name of the environment variable; its value holds plans separated by `;`.
 pub const ENV_VAR: &str = "ALIGNDRIVE_FAULT";
 
-/// One `[[faults]]` entry of a configuration file.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FaultSpec {
-    /// The process (`perception`).
-    pub process: String,
-    /// `KIND[@key=value,...]` (`delay@ms=300,p=0.5`).
-    pub plan: String,
+pub use aligndrive_config::FaultSpec;
+
+/// The validated plan of one `[[faults]]` entry.
+pub fn spec_to_plan(spec: &FaultSpec) -> Result<FaultPlan, PlanError> {
+    FaultPlan::parse_label(&spec.process, &spec.plan)
 }
 
-impl FaultSpec {
-    /// The validated plan.
-    pub fn to_plan(&self) -> Result<FaultPlan, PlanError> {
-        FaultPlan::parse_label(&self.process, &self.plan)
-    }
-}
-
-impl From<&FaultPlan> for FaultSpec {
-    fn from(p: &FaultPlan) -> Self {
-        Self {
-            process: p.process.name().to_string(),
-            plan: p.label(),
-        }
+/// The `[[faults]]` entry that reproduces `plan`.
+pub fn plan_to_spec(p: &FaultPlan) -> FaultSpec {
+    FaultSpec {
+        process: p.process.name().to_string(),
+        plan: p.label(),
     }
 }
 
@@ -112,7 +101,7 @@ pub fn parse_env(value: &str) -> Result<Vec<FaultPlan>, PlanError> {
 pub fn parse_specs(specs: &[FaultSpec]) -> Result<Vec<FaultPlan>, PlanError> {
     let plans = specs
         .iter()
-        .map(FaultSpec::to_plan)
+        .map(spec_to_plan)
         .collect::<Result<Vec<_>, _>>()?;
     unique(plans, "[[faults]]")
 }
@@ -180,7 +169,7 @@ mod tests {
         assert_eq!(s.faults.len(), 2);
         let plans = parse_specs(&s.faults).unwrap();
         assert_eq!(plans[0].to_string(), "longitudinal=crash@frame=40");
-        assert_eq!(FaultSpec::from(&plans[1]), s.faults[1]);
+        assert_eq!(plan_to_spec(&plans[1]), s.faults[1]);
         assert_eq!(FaultSection::from_toml_str("").unwrap().faults, vec![]);
         let e = FaultSection::from_toml_str(
             "[[faults]]\nprocess = \"x\"\nplan = \"crash\"\nwhen = 3\n",

@@ -608,7 +608,7 @@ pub fn init_subscriber(
     cfg: &TelemetryConfig,
     process: &str,
 ) -> Result<TelemetryGuard, TelemetryError> {
-    cfg.validate()?;
+    crate::config::validate(cfg)?;
     let log_filter = match std::env::var("RUST_LOG") {
         Ok(s) if !s.trim().is_empty() => parse_filter("RUST_LOG", &s)?,
         _ => parse_filter("log", &cfg.log_filter)?,
