@@ -5,7 +5,9 @@
 Writes DIR/inputs.safetensors (per frame: images, projection, lidar2global, timestamp) and
 DIR/expected.safetensors (every perception output per frame, `f{k}.{name}`). `--debug` adds the
 per-block intermediates (`f{k}.dbg.*`). The weights come from the Rust generator
-(`cargo run --release -p aligndrive-model --example gen_weights -- --config CFG --out W`).
+(`cargo run --release -p aligndrive-model --example gen_weights -- --config CFG --out W`): one
+checkpoint holding perception and planning; the perception subset is loaded strictly, the
+planning tensors are allowed (and checked to be planning's).
 
 Modular on purpose: `perception_outputs(cfg, weights, inputs, frames)` returns the dict of
 tensors, so other stages (planning) can extend the export.
@@ -23,12 +25,22 @@ from safetensors.torch import save_file
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from aligndrive_ref import Perception, load_config, make_inputs, run_perception  # noqa: E402
+from aligndrive_ref.planning import Planning, load_plan_config  # noqa: E402
 
 
-def perception_outputs(cfg, weights: str, inputs, frames: int, allow_unexpected: bool = False):
-    """Loads the weights into the reference graph and runs `frames` frames: (outputs, debug)."""
+def planning_keys(config_path: str) -> list[str]:
+    """State-dict names of the planning stage at this config (built on the meta device)."""
+    with torch.device("meta"):
+        return list(Planning(load_plan_config(config_path)).state_dict())
+
+
+def perception_outputs(cfg, weights: str, inputs, frames: int, allow_unexpected: bool = False,
+                       other=None):
+    """Loads the weights into the reference graph and runs `frames` frames: (outputs, debug).
+
+    `other`: key names of the other stage that the checkpoint may hold (see `planning_keys`)."""
     model = Perception(cfg).eval()
-    model.load_weights(weights, allow_unexpected=allow_unexpected)
+    model.load_weights(weights, allow_unexpected=allow_unexpected, other=other)
     return run_perception(model, inputs, frames)
 
 
@@ -48,7 +60,8 @@ def main() -> int:
     torch.manual_seed(0)
     cfg = load_config(args.config)
     inputs = make_inputs(cfg, args.frames, args.seed)
-    out, dbg = perception_outputs(cfg, args.weights, inputs, args.frames, args.allow_unexpected)
+    out, dbg = perception_outputs(cfg, args.weights, inputs, args.frames, args.allow_unexpected,
+                                  other=planning_keys(args.config))
     if args.debug:
         out.update(dbg)
     os.makedirs(args.out, exist_ok=True)

@@ -1,14 +1,16 @@
 """Writes the planning parity fixtures: inputs and expected outputs for 2 consecutive frames.
 
-    python export_planning.py --config config/tiny.toml \
-        --weights tests/fixtures/tiny/planning_weights.safetensors \
-        [--perception tests/fixtures/tiny] --out tests/fixtures/tiny
+    python export_planning.py --config config/tiny.toml --weights W.safetensors \
+        --perception DIR --out DIR
 
-`--weights` is a (perception +) planning checkpoint; only the planning subset is loaded, strictly.
-With `--perception DIR`, the perception reference outputs `DIR/expected.safetensors` (keys
-`f{k}.det.layer_feat`, ...) and inputs `DIR/inputs.safetensors` (`f{k}.projection`) are used;
-without it (or when those files are absent) random-but-plausible perception outputs with the
-same names and shapes are generated (seeded, so the fixtures are reproducible).
+`--weights` is the one generated checkpoint (`examples/gen_weights`: perception + planning);
+the planning subset is loaded strictly, the perception tensors are allowed.
+`--perception DIR` takes the perception reference's outputs of the same frames
+(`DIR/expected.safetensors`, keys `f{k}.det.layer_feat`, ..., written by `export.py`) and their
+inputs (`DIR/inputs.safetensors`, `f{k}.projection`), so perception -> planning is one
+consistent scene; it is an error if those files are missing. Without `--perception`,
+random-but-plausible perception outputs with the same names and shapes are generated (seeded;
+used by `bench_planning.py`).
 
 Outputs: `OUT/planning_inputs.safetensors`, `OUT/planning_expected.safetensors`.
 """
@@ -26,6 +28,7 @@ from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from aligndrive_ref import Perception, load_config  # noqa: E402
 from aligndrive_ref.config import FPN_LEVELS  # noqa: E402
 from aligndrive_ref.inputs import RIG, camera_projection  # noqa: E402
 from aligndrive_ref.planning import NUM_COMMANDS, Planning, PidController, load_plan_config  # noqa: E402
@@ -96,7 +99,7 @@ def load_perception(cfg, path: str | None, seed: int) -> tuple[dict[str, torch.T
                     out[f"f{k}.{name}"] = e[f"f{k}.{name}"].float()
                 out[f"f{k}.projection"] = i[f"f{k}.projection"].float()
             return out, "perception reference"
-        print(f"note: {exp} or {inp} missing; using synthetic perception outputs", file=sys.stderr)
+        raise SystemExit(f"error: {exp} or {inp} missing (run export.py into {path} first)")
     return synthetic_perception(cfg, seed), "synthetic"
 
 
@@ -123,7 +126,9 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_plan_config(args.config)
     model = Planning(cfg)
-    model.load_weights(args.weights)
+    with torch.device("meta"):
+        perception_keys = list(Perception(load_config(args.config)).state_dict())
+    model.load_weights(args.weights, other=perception_keys)
     model.eval()
     head = model.head.onedecoder_head
     per, source = load_perception(cfg, args.perception, cfg.seed)

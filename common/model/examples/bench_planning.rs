@@ -1,19 +1,44 @@
-//! Planning latency: drive path (per block), agent re-encode, longitudinal (per block),
-//! selection and PID, on generated weights and synthetic perception outputs; then the torch
-//! reference's timing of the same graph when `tests/reference/.venv/bin/python` exists.
+//! Planning latency per block — drive path (each block), agent re-encode, longitudinal (each
+//! block), selection, PID — in Rust and, in the same run, in the PyTorch reference on the same
+//! inputs and weights.
 //!
-//! `cargo run --release -p aligndrive-model --example bench_planning -- --config config/default.toml
-//! [--config config/small.toml] [--iters 20]` (default: both default.toml and small.toml).
+//! `cargo run --release -p aligndrive-model --example bench_planning -- [--configs
+//! config/default.toml,config/small.toml] [--iters 20] [--warmup 2] [--threads 2] [--no-torch]`
+//! (default: default.toml and small.toml).
+//!
+//! Per config: the planner is built from the seeded generator; when
+//! `tests/reference/.venv/bin/python` exists the planning checkpoint is written to a scratch
+//! directory and `tests/reference/bench_planning.py` is spawned (torch, `--threads` threads),
+//! which writes its seeded synthetic perception outputs (frame 0) for Rust, times the same
+//! blocks and reports JSON; without torch Rust uses its own synthetic inputs. Both time the same
+//! frame `iters` times after `warmup` calls (temporal memory carried) and report medians.
+//!
+//! Rust blocks: `DrivePath::block_times` / `Longitudinal::block_times` (block 0 includes the
+//! query construction / init); stages from the graph's spans (`drive_path`, `agent_encode`,
+//! `longitudinal`, `selection`); `total` = `Planner::forward` (it also scatters the features
+//! into the channels-last sampling store, which torch does not need).
 
+mod bench;
+mod common;
+
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, ExitCode};
+use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use aligndrive_config::Config;
-use aligndrive_model::planning::{
-    HEAD_PREFIX, PidController, Planner, PlanningBuffers, PlanningInputs,
-};
+use aligndrive_model::planning::{HEAD_PREFIX, PidController, Planner, PlanningBuffers};
 use aligndrive_nn::WeightSource;
+use bench::{Column, Samples, SpanTimer};
+use common::FixtureTensor;
+use common::planning::PlanningFixtures;
+
+const SPANS: &[(&str, &str)] = &[
+    ("drive_path", "drive_path"),
+    ("agent_encode", "agents"),
+    ("longitudinal", "longitudinal"),
+    ("selection", "selection"),
+];
 
 /// Deterministic uniform values in `[lo, hi)` (SplitMix64).
 struct Rng(u64);
@@ -36,18 +61,17 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+struct Opts {
+    configs: Vec<PathBuf>,
+    iters: usize,
+    warmup: usize,
+    threads: usize,
+    torch: bool,
 }
 
-fn bench(path: &Path, iters: usize) -> Result<(), String> {
-    let cfg = Config::from_file(path).map_err(|e| e.to_string())?;
+/// Rust-only synthetic inputs (frame 0, the keys of `planning_inputs.safetensors`).
+fn synthetic_inputs(cfg: &Config, planner: &Planner) -> PlanningFixtures {
     let (m, p) = (&cfg.model, &cfg.planning);
-    let src = WeightSource::generator(cfg.weights.seed);
-    let mut planner =
-        Planner::from_config(&cfg, &src.root().pp(HEAD_PREFIX)).map_err(|e| e.to_string())?;
-    let report = src.finish(false).map_err(|e| e.to_string())?;
     let d = *planner.dims();
     let (l, c, s) = (d.blocks, d.c, d.steps);
     let mut r = Rng(7);
@@ -112,154 +136,238 @@ fn bench(path: &Path, iters: usize) -> Result<(), String> {
         r.vec(d.map * c, -1.0, 1.0),
         r.vec(d.map, 0.0, 1.0),
     );
-    let mut command = [0.0f32; 6];
+    let mut command = vec![0.0f32; 6];
     command[3] = 1.0;
-    let x = PlanningInputs {
-        features: &features,
-        projection: &projection,
-        det_layer_feat: &dlf,
-        det_layer_embed: &dle,
-        map_layer_feat: &mlf,
-        map_layer_embed: &mle,
-        det_boxes: &boxes,
-        det_cls: &cls,
-        det_score: &score,
-        motion_traj_5hz: &traj,
-        map_final_feat: &mf,
-        map_final_embed: &me,
-        map_score: &msc,
-        command: &command,
-        target_point: [1.0, 20.0],
+    let mut inputs = HashMap::new();
+    for (k, v) in [
+        ("features", features),
+        ("projection", projection),
+        ("det.layer_feat", dlf),
+        ("det.layer_embed", dle),
+        ("map.layer_feat", mlf),
+        ("map.layer_embed", mle),
+        ("det.boxes", boxes),
+        ("det.cls", cls),
+        ("det.score", score),
+        ("motion.traj_5hz", traj),
+        ("map.final_feat", mf),
+        ("map.final_embed", me),
+        ("map.score", msc),
+        ("command", command),
+        ("target_point", vec![1.0, 20.0]),
+        ("speed", vec![4.0]),
+    ] {
+        let t = FixtureTensor {
+            shape: vec![v.len()],
+            f64: Vec::new(),
+            f32: v,
+        };
+        inputs.insert(format!("f0.{k}"), t);
+    }
+    PlanningFixtures {
+        inputs,
+        expected: HashMap::new(),
+    }
+}
+
+fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Result<Column, String> {
+    let cfg = Config::from_file(path).map_err(|e| e.to_string())?;
+    let p = &cfg.planning;
+    let src = WeightSource::generator(cfg.weights.seed);
+    let mut planner =
+        Planner::from_config(&cfg, &src.root().pp(HEAD_PREFIX)).map_err(|e| e.to_string())?;
+    let report = src.finish(false).map_err(|e| e.to_string())?;
+    let d = *planner.dims();
+    let name = path
+        .file_stem()
+        .map_or("config".into(), |s| s.to_string_lossy().into_owned());
+    eprintln!(
+        "== {} (C={}, L={}, K={}, N_d={}, M={}, agents {} / top {}): {} tensors, {:.1} M params",
+        path.display(),
+        d.c,
+        d.blocks,
+        p.long_blocks,
+        d.paths,
+        d.anchors,
+        d.agents,
+        p.agents_top_k,
+        report.tensors,
+        report.parameters as f64 / 1e6
+    );
+    let py = bench::torch_python().filter(|_| o.torch);
+    let (torch, fx) = match py {
+        Some(py) => {
+            let dir = bench::scratch_dir(&format!("plan-{name}"))?;
+            let run = || -> Result<_, String> {
+                let w = dir.join("weights.safetensors");
+                let inputs = dir.join("inputs.safetensors");
+                src.save_safetensors(&w).map_err(|e| e.to_string())?;
+                let args: Vec<String> = vec![
+                    "--config".into(),
+                    path.display().to_string(),
+                    "--weights".into(),
+                    w.display().to_string(),
+                    "--iters".into(),
+                    o.iters.to_string(),
+                    "--warmup".into(),
+                    o.warmup.to_string(),
+                    "--threads".into(),
+                    o.threads.to_string(),
+                    "--inputs-out".into(),
+                    inputs.display().to_string(),
+                ];
+                let (med, _) =
+                    bench::run_torch(&py, "bench_planning.py", &args, &dir.join("torch.json"))?;
+                let fx = PlanningFixtures {
+                    inputs: common::read_safetensors(&inputs)?,
+                    expected: HashMap::new(),
+                };
+                Ok((med, fx))
+            };
+            let r = run();
+            let _ = std::fs::remove_dir_all(&dir);
+            match r {
+                Ok((med, fx)) => (Some(med), fx),
+                Err(e) => {
+                    eprintln!("torch: skipped ({e})");
+                    (None, synthetic_inputs(&cfg, &planner))
+                }
+            }
+        }
+        None => {
+            eprintln!("torch: skipped (no tests/reference/.venv/bin/python or --no-torch)");
+            (None, synthetic_inputs(&cfg, &planner))
+        }
     };
+    let (x, speed) = fx.frame(0)?;
     let mut buf = PlanningBuffers::new(&d);
     let mut pid = PidController::new(&p.pid);
-    let nb = p.long_blocks;
-    let (mut dp, mut lp) = (vec![Vec::new(); l], vec![Vec::new(); nb]);
-    let (mut total, mut agents_sel, mut pid_t) = (Vec::new(), Vec::new(), Vec::new());
-    for it in 0..iters + 2 {
+    let mut samples = Samples::default();
+    for it in 0..o.warmup + o.iters {
+        bench::take();
         let t0 = Instant::now();
         planner
             .forward(&x, &mut buf.view())
             .map_err(|e| e.to_string())?;
         let t1 = Instant::now();
-        pid.step(&buf.displacement, &buf.path, 4.0);
+        pid.step(&buf.displacement, &buf.path, speed);
         let t2 = Instant::now();
-        if it < 2 {
-            continue; // warm-up (scratch buffers grow on the first call)
+        let spans = bench::take();
+        if it < o.warmup {
+            continue; // scratch buffers grow on the first call
         }
-        let dpb: Vec<f64> = planner
-            .drive_path()
-            .block_times()
-            .iter()
-            .map(|&t| ms(t))
-            .collect();
-        let lpb: Vec<f64> = planner
-            .longitudinal()
-            .block_times()
-            .iter()
-            .map(|&t| ms(t))
-            .collect();
-        let tot = ms(t1 - t0);
-        agents_sel.push(tot - dpb.iter().sum::<f64>() - lpb.iter().sum::<f64>());
-        dpb.iter().enumerate().for_each(|(b, &v)| dp[b].push(v));
-        lpb.iter().enumerate().for_each(|(b, &v)| lp[b].push(v));
-        total.push(tot);
-        pid_t.push(ms(t2 - t1));
+        for (b, t) in planner.drive_path().block_times().iter().enumerate() {
+            samples.push(&format!("drive_path.b{b}"), ms(*t));
+        }
+        for (k, t) in planner.longitudinal().block_times().iter().enumerate() {
+            samples.push(&format!("longitudinal.b{k}"), ms(*t));
+        }
+        for (k, v) in &spans {
+            samples.push(k, *v);
+        }
+        samples.push("pid", ms(t2 - t1));
+        samples.push("total", ms(t1 - t0));
     }
-    println!(
-        "== {} (C={c}, L={l}, K={nb}, N_d={}, M={}, agents {} / top {}, {} threads) — {} tensors, {:.1} M params",
-        path.display(),
-        d.paths,
-        d.anchors,
-        d.agents,
-        p.agents_top_k,
-        rayon::current_num_threads(),
-        report.tensors,
-        report.parameters as f64 / 1e6
-    );
-    for (b, v) in dp.iter_mut().enumerate() {
-        println!("  rust drive_path block {b}:       {:8.3} ms", median(v));
+    let mut add = |key: String, label: String| {
+        if !keys.iter().any(|(k, _)| *k == key) {
+            keys.push((key, label));
+        }
+    };
+    for b in 0..d.blocks {
+        add(format!("drive_path.b{b}"), format!("drive path block {b}"));
     }
-    for (b, v) in lp.iter_mut().enumerate() {
-        println!("  rust longitudinal block {b}:     {:8.3} ms", median(v));
+    add("drive_path".into(), "**drive path (stage)**".into());
+    add("agents".into(), "agent decode + re-encode".into());
+    for k in 0..p.long_blocks {
+        add(
+            format!("longitudinal.b{k}"),
+            format!("longitudinal block {k}"),
+        );
     }
-    println!(
-        "  rust features + agents + selection: {:8.3} ms",
-        median(&mut agents_sel)
-    );
-    println!(
-        "  rust pid:                       {:8.4} ms",
-        median(&mut pid_t)
-    );
-    println!(
-        "  rust planning total (median of {iters}): {:8.3} ms",
-        median(&mut total)
-    );
-    Ok(())
+    add("longitudinal".into(), "**longitudinal (stage)**".into());
+    Ok(Column {
+        name,
+        rust: samples.medians(),
+        torch,
+    })
 }
 
-fn torch_bench(config: &Path, iters: usize) {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let py = root.join("tests/reference/.venv/bin/python");
-    let script = root.join("tests/reference/bench_planning.py");
-    if !py.exists() || !script.exists() {
-        println!("  torch: skipped ({} not found)", py.display());
-        return;
+fn parse() -> Result<Opts, String> {
+    let mut o = Opts {
+        configs: Vec::new(),
+        iters: 20,
+        warmup: 2,
+        threads: 2,
+        torch: true,
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut val = || args.next().ok_or_else(|| format!("{a} needs a value"));
+        let num = |v: String| v.parse::<usize>().map_err(|e| format!("{a}: {e}"));
+        match a.as_str() {
+            "--configs" | "--config" => o.configs.extend(
+                val()?
+                    .split(',')
+                    .filter(|s| !s.is_empty())
+                    .map(PathBuf::from),
+            ),
+            "--iters" => o.iters = num(val()?)?.max(1),
+            "--warmup" => o.warmup = num(val()?)?,
+            "--threads" => o.threads = num(val()?)?.max(1),
+            "--no-torch" => o.torch = false,
+            other => return Err(format!("unknown argument `{other}`")),
+        }
     }
-    let out = Command::new(&py)
-        .arg(&script)
-        .arg("--config")
-        .arg(config)
-        .arg("--iters")
-        .arg(iters.to_string())
-        .arg("--threads")
-        .arg(rayon::current_num_threads().to_string())
-        .output();
-    match out {
-        Ok(o) if o.status.success() => print!("{}", String::from_utf8_lossy(&o.stdout)),
-        Ok(o) => println!(
-            "  torch: failed: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Err(e) => println!("  torch: cannot run {}: {e}", py.display()),
+    if o.configs.is_empty() {
+        o.configs = vec!["config/default.toml".into(), "config/small.toml".into()];
     }
+    Ok(o)
 }
 
 fn main() -> ExitCode {
-    let mut configs = Vec::new();
-    let mut iters = 20usize;
-    let mut args = std::env::args().skip(1);
-    while let Some(a) = args.next() {
-        match (a.as_str(), args.next()) {
-            ("--config", Some(v)) => configs.push(PathBuf::from(v)),
-            ("--iters", Some(v)) => match v.parse() {
-                Ok(n) if n > 0 => iters = n,
-                _ => {
-                    eprintln!("error: --iters needs a positive integer");
-                    return ExitCode::FAILURE;
-                }
-            },
-            (other, _) => {
-                eprintln!("error: unexpected argument `{other}` (use --config FILE [--iters N])");
+    let o = match parse() {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!(
+                "error: {e}\nusage: bench_planning [--configs A.toml,B.toml] [--iters N] [--warmup N] [--threads N] [--no-torch]"
+            );
+            return ExitCode::from(2);
+        }
+    };
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(o.threads)
+        .build_global()
+    {
+        eprintln!("warning: rayon pool: {e}");
+    }
+    bench::install(SpanTimer {
+        spans: SPANS,
+        index_field: "",
+    });
+    let mut keys = Vec::new();
+    let mut cols = Vec::new();
+    for c in &o.configs {
+        match bench_config(c, &o, &mut keys) {
+            Ok(col) => cols.push(col),
+            Err(e) => {
+                eprintln!("error: {}: {e}", c.display());
                 return ExitCode::FAILURE;
             }
         }
     }
-    if configs.is_empty() {
-        configs = vec![
-            PathBuf::from("config/default.toml"),
-            PathBuf::from("config/small.toml"),
-        ];
-    }
-    for cfg in &configs {
-        if let Err(e) = bench(cfg, iters) {
-            eprintln!("error: {}: {e}", cfg.display());
-            return ExitCode::FAILURE;
-        }
-        torch_bench(cfg, iters);
-    }
+    keys.push(("selection".into(), "selection (rescore)".into()));
+    keys.push(("pid".into(), "PID".into()));
+    keys.push(("total".into(), "**planning total** (PID excluded)".into()));
+    bench::print_table(
+        &format!(
+            "Planning latency, median of {} calls after {} warm-up ({} threads Rust (rayon) / torch, {} logical CPUs):",
+            o.iters,
+            o.warmup,
+            o.threads,
+            std::thread::available_parallelism().map_or(0, |n| n.get())
+        ),
+        &keys,
+        &cols,
+    );
     ExitCode::SUCCESS
 }

@@ -1,15 +1,22 @@
-//! Writes the deterministic generated weights of the perception graph to a safetensors file.
+//! Writes the deterministic generated checkpoint of the whole graph — perception **and**
+//! planning — to one safetensors file.
 //!
 //! `cargo run --release -p aligndrive-model --example gen_weights -- --config config/tiny.toml
 //! --out /tmp/w.safetensors` (seed from `[weights].seed`; stands in for `aligndrive
 //! gen-weights` until the launcher has it).
+//!
+//! Both stages are built against one `WeightSource::generator(seed)`: the generator is
+//! deterministic by name, so a tensor both stages request (the shared `layers.i` norm/FFN, the
+//! shared `fc_before`/`fc_after`) is generated once and stored once. The torch reference loads
+//! its subsets from this one file (`export.py`, `export_planning.py`: strict within each
+//! module's own key set, the other stage's tensors allowed).
+
+mod common;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use aligndrive_config::Config;
-use aligndrive_model::perception::{Perception, PerceptionOptions};
-use aligndrive_nn::WeightSource;
 
 fn main() -> ExitCode {
     let mut args = std::env::args().skip(1);
@@ -30,16 +37,13 @@ fn main() -> ExitCode {
     };
     let run = || -> Result<(), String> {
         let cfg = Config::from_file(&config).map_err(|e| e.to_string())?;
-        let src = WeightSource::generator(cfg.weights.seed);
-        let opts = PerceptionOptions::from_planning(&cfg.planning);
-        let _model = Perception::load_with(&cfg.model, &opts, &src.root());
-        let report = src.finish(false).map_err(|e| e.to_string())?;
-        src.save_safetensors(&out).map_err(|e| e.to_string())?;
+        let g = common::load_graph(&cfg, None)?;
+        g.source.save_safetensors(&out).map_err(|e| e.to_string())?;
         println!(
-            "{}: {} tensors, {} parameters (seed {})",
+            "{}: {} tensors, {} parameters (perception + planning, seed {})",
             out.display(),
-            report.tensors,
-            report.parameters,
+            g.report.tensors,
+            g.report.parameters,
             cfg.weights.seed
         );
         Ok(())

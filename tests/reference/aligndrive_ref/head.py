@@ -6,6 +6,7 @@ See docs/perception-graph.md for the op order and every [U] choice.
 from __future__ import annotations
 
 import math
+import time
 
 import torch
 import torch.nn as nn
@@ -263,11 +264,16 @@ class OneDecoderPerception(nn.Module):
         dbg = {}
         block = -1
         det_cls = map_cls = det_q = None
+        # wall time per decoder block (concat .. refine, motion excluded) and of the motion head,
+        # for bench_perception.py (the Rust spans `decoder_layer{block}` and `motion`)
+        self.block_times, self.motion_time = [], 0.0
+        t_block = 0.0
         for i, op in enumerate(self.ops):
             m = self.layers[i]
             if op == "concat":
                 if i == 0 or self.ops[i - 1] == "refine":
                     block += 1
+                    t_block = time.perf_counter()
             elif op == "temp_gnn":
                 if tdet_f is not None:
                     det_f = self.decoupled(m.attns[0], det_f, det_e, tdet_f, tdet_e)
@@ -310,8 +316,11 @@ class OneDecoderPerception(nn.Module):
                     tmap_e = map_e[: cfg.map_temporal]
                 dbg[f"b{block}.det.anchor"] = det_a
                 dbg[f"b{block}.map.anchor"] = map_a
+                t_end = time.perf_counter()
                 if block == L - 1:
                     out.update(self.motion(det_f, det_a, det_e, det_cls))
+                    self.motion_time = time.perf_counter() - t_end
+                self.block_times.append(t_end - t_block)
         for k, v in snaps.items():
             out[k] = torch.stack(v)
         out["det.anchor"] = det_a

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
-from safetensors.torch import load_file
 
 from .backbone import Backbone, Fpn, stage_channels
+from .checkpoint import load_subset
 from .config import ModelCfg
 from .head import OneDecoderPerception
 
@@ -27,21 +27,14 @@ class Perception(nn.Module):
         self.img_neck = Fpn(stage_channels(cfg.backbone_depth), cfg.embed_dims)
         self.head = Head(cfg)
 
-    def load_weights(self, path: str, allow_unexpected: bool = False) -> None:
-        """Loads a safetensors checkpoint with `load_state_dict(strict=True)`.
+    def load_weights(self, path: str, allow_unexpected: bool = False, other=None) -> dict[str, int]:
+        """Strict load of the perception subset of the one (perception + planning) checkpoint.
 
-        BN's `num_batches_tracked` buffers (unused in eval) are filled in when absent, since the
-        Rust generator does not write them. With `allow_unexpected`, tensors this graph does not
-        own (e.g. the drive path's) are dropped first.
+        `other`: the planning stage's key names (allowed in the file); see
+        `checkpoint.load_subset`. With `allow_unexpected`, any tensor this graph does not own is
+        dropped.
         """
-        sd = load_file(path)
-        own = self.state_dict()
-        for k, v in own.items():
-            if k.endswith("num_batches_tracked") and k not in sd:
-                sd[k] = v
-        if allow_unexpected:
-            sd = {k: v for k, v in sd.items() if k in own}
-        self.load_state_dict(sd, strict=True)
+        return load_subset(self, path, other=other, allow_unexpected=allow_unexpected)
 
     @torch.no_grad()
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:

@@ -9,6 +9,7 @@ those of the Rust loader (`head.onedecoder_head.` + the names below).
 from __future__ import annotations
 
 import math
+import time
 import tomllib
 from collections import deque
 from dataclasses import dataclass, field
@@ -340,6 +341,10 @@ class PlanningHead(nn.Module):
         """Returns paths [L,N,2W], scores [L,N], final feature [N,C] and embedding [N,C]."""
         cfg = self.cfg
         n = cfg.path_queries
+        # wall time per block for bench_planning.py, split like Rust's `DrivePath::block_times`
+        # (block 0 includes the query construction, block b > 0 the previous re-encode)
+        self.path_block_times = []
+        clock = time.perf_counter()
         cond = self.condition(p["command"], p["target_point"])
         f = self.ego_feature(p["features"][FPN_LEVELS - 1][0])[None].expand(n, -1).clone()
         anchor = self.plan_instance_bank.anchor.detach().clone()
@@ -369,6 +374,9 @@ class PlanningHead(nn.Module):
             emb = self.plan_anchor_encoder(anchor) + cond
             paths.append(anchor)
             scores.append(score)
+            now = time.perf_counter()
+            self.path_block_times.append(now - clock)
+            clock = now
         k = cfg.path_temporal
         if k > 0:
             idx = torch.tensor(sorted(range(n), key=lambda i: (-float(scores[-1][i]), i))[:k])
@@ -401,6 +409,9 @@ class PlanningHead(nn.Module):
         """Returns displacements [K,N,M,S] and scores [K,N,M]."""
         cfg = self.cfg
         n, m, s, c = cfg.path_queries, cfg.long_anchors, cfg.steps, cfg.embed_dims
+        # per block, split like Rust's `Longitudinal::block_times` (block 0 includes the init)
+        self.long_block_times = []
+        clock = time.perf_counter()
         verts = path_vertices(paths.reshape(n, cfg.path_waypoints, 2))
         a = self.long_instance_bank.anchor[None].expand(n, m, s).clone()
         q = (self.long_instance_bank.instance_feature[None] + path_feat[:, None, None]
@@ -436,6 +447,9 @@ class PlanningHead(nn.Module):
             score = ref.cls_branch(q.mean(dim=2))[..., 0]
             disps.append(a)
             scores.append(score)
+            now = time.perf_counter()
+            self.long_block_times.append(now - clock)
+            clock = now
         return torch.stack(disps), torch.stack(scores)
 
     # ------------------------------------------------------------------ selection
@@ -561,13 +575,11 @@ class Planning(nn.Module):
         self.cfg = cfg
         self.head = Head(cfg)
 
-    def load_weights(self, path: str) -> None:
-        """Strict load of the planning subset of a (perception + planning) checkpoint."""
-        from safetensors.torch import load_file
-        sd = load_file(path)
-        own = self.state_dict()
-        for k, v in own.items():
-            if k.endswith("num_batches_tracked") and k not in sd:
-                sd[k] = v
-        sub = {k: v for k, v in sd.items() if k in own}
-        self.load_state_dict(sub, strict=True)
+    def load_weights(self, path: str, other=None) -> dict[str, int]:
+        """Strict load of the planning subset of the one (perception + planning) checkpoint.
+
+        `other`: the perception stage's key names (allowed in the file; `None` ignores every
+        tensor planning does not own); see `checkpoint.load_subset`.
+        """
+        from .checkpoint import load_subset
+        return load_subset(self, path, other=other)

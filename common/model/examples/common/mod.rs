@@ -1,14 +1,19 @@
-//! Shared by the `parity` example and `tests/perception_parity.rs`: read the fixtures written
-//! by `tests/reference/export.py`, run the Rust perception graph frame by frame, compare.
+//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity tests:
+//! build the whole graph from one weight source, read the fixtures written by
+//! `tests/reference/export.py` / `export_planning.py`, run the Rust graph frame by frame,
+//! compare.
 
 #![allow(dead_code)]
+
+pub mod planning;
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use aligndrive_config::Config;
 use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionOptions};
-use aligndrive_nn::WeightSource;
+use aligndrive_model::planning::{HEAD_PREFIX, Planner};
+use aligndrive_nn::{LoadReport, WeightSource};
 use safetensors::SafeTensors;
 use safetensors::tensor::Dtype;
 
@@ -41,6 +46,16 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, S
                     .collect();
                 (v.iter().map(|&x| x as f32).collect(), v)
             }
+            Dtype::I64 => {
+                let v: Vec<i64> = data
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
+                    .collect();
+                (
+                    v.iter().map(|&x| x as f32).collect(),
+                    v.iter().map(|&x| x as f64).collect(),
+                )
+            }
             other => return Err(format!("{name}: unsupported dtype {other:?}")),
         };
         out.insert(
@@ -55,6 +70,38 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, S
     Ok(out)
 }
 
+/// The whole graph (perception and planning) built against one weight source.
+pub struct Graph {
+    pub perception: Perception,
+    pub planner: Planner,
+    /// The source both stages were built from (for `gen_weights`: the generated checkpoint).
+    pub source: WeightSource,
+    pub report: LoadReport,
+}
+
+/// Builds Perception and the Planner from `weights` (one checkpoint holding both stages) or,
+/// when `None`, from `WeightSource::generator([weights].seed)`; validated strictly (every
+/// tensor of the file must be used by one of the two stages, unless `allow_unexpected`).
+pub fn load_graph(cfg: &Config, weights: Option<&Path>) -> Result<Graph, String> {
+    let source = match weights {
+        Some(p) => WeightSource::from_file(p).map_err(|e| e.to_string())?,
+        None => WeightSource::generator(cfg.weights.seed),
+    };
+    let opts = PerceptionOptions::from_planning(&cfg.planning);
+    let perception = Perception::load_with(&cfg.model, &opts, &source.root());
+    let planner =
+        Planner::from_config(cfg, &source.root().pp(HEAD_PREFIX)).map_err(|e| e.to_string())?;
+    let report = source
+        .finish(cfg.weights.allow_unexpected)
+        .map_err(|e| e.to_string())?;
+    Ok(Graph {
+        perception,
+        planner,
+        source,
+        report,
+    })
+}
+
 /// One compared tensor.
 pub struct Row {
     pub name: String,
@@ -63,6 +110,8 @@ pub struct Row {
     /// Queries (rows) the instance bank ordered differently (a top-k near-tie), compared after
     /// aligning the rows; empty when compared as is.
     pub permuted: Vec<usize>,
+    /// Indices / flags: must match exactly (`max_abs` is the largest difference).
+    pub exact: bool,
 }
 
 /// The query group of a tensor and whether it is a per-layer snapshot `[L, N, ..]` (whose
@@ -118,38 +167,44 @@ fn max_errs(want: &[f32], got: &[f32]) -> (f32, f32) {
 impl Row {
     /// `max_abs / max(|expected|)` (0 for an all-zero reference matched exactly).
     pub fn rel(&self) -> f32 {
-        if self.max_ref > 0.0 {
+        if self.exact {
+            self.max_abs
+        } else if self.max_ref > 0.0 {
             self.max_abs / self.max_ref
         } else {
             self.max_abs
         }
     }
+
+    /// Above tolerance (`tol` relative; exact rows: any difference; NaN always fails).
+    pub fn fails(&self, tol: f32) -> bool {
+        if self.exact {
+            self.max_abs != 0.0
+        } else {
+            let r = self.rel();
+            r.is_nan() || r > tol
+        }
+    }
 }
 
-/// Runs every frame of `dir/inputs.safetensors` through the graph (weights from `weights`, or
-/// generated from the config's seed) and compares with `dir/expected.safetensors`.
+/// Runs every frame of `dir/inputs.safetensors` through the perception graph (weights from
+/// `weights`, or generated from the config's seed) and compares with `dir/expected.safetensors`.
 pub fn run_parity(cfg: &Config, weights: Option<&Path>, dir: &Path) -> Result<Vec<Row>, String> {
-    run_parity_dump(cfg, weights, dir, None)
+    let mut g = load_graph(cfg, weights)?;
+    run_parity_dump(cfg, &mut g.perception, dir, None)
 }
 
-/// [`run_parity`], optionally writing every Rust output (`f{k}.{name}`) to `dump`.
+/// [`run_parity`] on an already loaded graph, optionally writing every Rust output
+/// (`f{k}.{name}`) to `dump`.
 pub fn run_parity_dump(
     cfg: &Config,
-    weights: Option<&Path>,
+    model: &mut Perception,
     dir: &Path,
     dump: Option<&Path>,
 ) -> Result<Vec<Row>, String> {
     let mut dumped: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     let inputs = read_safetensors(&dir.join("inputs.safetensors"))?;
     let expected = read_safetensors(&dir.join("expected.safetensors"))?;
-    let src = match weights {
-        Some(p) => WeightSource::from_file(p).map_err(|e| e.to_string())?,
-        None => WeightSource::generator(cfg.weights.seed),
-    };
-    let opts = PerceptionOptions::from_planning(&cfg.planning);
-    let mut model = Perception::load_with(&cfg.model, &opts, &src.root());
-    src.finish(cfg.weights.allow_unexpected)
-        .map_err(|e| e.to_string())?;
     let layout = model.layout().clone();
     let mut buf = vec![0.0f32; layout.total_len()];
     let mut rows = Vec::new();
@@ -245,6 +300,7 @@ pub fn run_parity_dump(
                 max_abs,
                 max_ref,
                 permuted,
+                exact: false,
             });
         }
         frame += 1;
@@ -274,7 +330,7 @@ pub fn print_rows(rows: &[Row], tol: f32) -> usize {
     );
     let mut bad = 0;
     for r in rows {
-        let flag = if r.rel() > tol {
+        let flag = if r.fails(tol) {
             bad += 1;
             "  FAIL"
         } else {

@@ -1,0 +1,335 @@
+//! Perception latency per module — backbone, FPN, each decoder layer, the motion head, the
+//! deformable aggregation total — in Rust and, in the same run, in the PyTorch reference on the
+//! same inputs and weights.
+//!
+//! `cargo run --release -p aligndrive-model --example bench_perception -- --configs
+//! config/default.toml,config/small.toml [--frames 3] [--warmup 1] [--threads 2] [--no-torch]`
+//!
+//! Per config: the graph is built from the seeded generator; when
+//! `tests/reference/.venv/bin/python` exists the perception checkpoint is written to a scratch
+//! directory and `tests/reference/bench_perception.py` is spawned (torch with `--threads`
+//! threads), which generates `warmup + frames` consecutive synthetic frames (`make_inputs`),
+//! writes them for Rust, times the same modules and reports JSON. Rust then runs the same frames
+//! (rayon pool of `--threads` threads). Both report the median over `frames` frames after
+//! `warmup` frames; the table puts them side by side.
+//!
+//! Rust times come from the graph's own tracing spans (`backbone`, `fpn` per camera, summed;
+//! `decoder_layer{block}`; `motion`; `deformable_aggregation`, the sampling kernel, summed over
+//! det and map and all blocks — it is part of the decoder rows). `other` = total − backbone −
+//! FPN − decoder blocks − motion per frame (instance-bank get/cache, anchor encoders, outputs).
+
+mod bench;
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use aligndrive_config::Config;
+use aligndrive_model::perception::{Perception, PerceptionInput, PerceptionOptions};
+use aligndrive_nn::WeightSource;
+use bench::{Column, Samples, SpanTimer};
+
+const SPANS: &[(&str, &str)] = &[
+    ("backbone", "backbone"),
+    ("fpn", "fpn"),
+    ("decoder_layer", "decoder"),
+    ("motion", "motion"),
+    ("deformable_aggregation", "deformable"),
+];
+
+struct Opts {
+    configs: Vec<PathBuf>,
+    frames: usize,
+    warmup: usize,
+    threads: usize,
+    torch: bool,
+}
+
+/// One frame's inputs.
+struct Frame {
+    images: Vec<f32>,
+    projection: Vec<f32>,
+    lidar2global: Vec<f32>,
+    timestamp: f64,
+}
+
+/// Fallback inputs when torch is absent: seeded noise images, a 6-camera ring, a pose moving
+/// 2 m per frame (timing only; the torch run supplies `make_inputs`' frames instead).
+fn synthetic_frames(cfg: &Config, n: usize) -> Vec<Frame> {
+    let m = &cfg.model;
+    let (w, h) = (m.image_width as f32, m.image_height as f32);
+    let mut s = 0x5eed_u64;
+    let mut next = move || {
+        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = s;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
+    };
+    let yaws = [0.0f32, 55.0, -55.0, 180.0, 110.0, -110.0];
+    let mut projection = Vec::new();
+    for &yaw in yaws.iter().take(m.cameras) {
+        // lidar (x right, y forward, z up) → camera (x right, y down, z forward), then K
+        let f = (w / 2.0) / 35f32.to_radians().tan();
+        let (c, sn) = (yaw.to_radians().cos(), yaw.to_radians().sin());
+        // camera forward = (−sin, cos, 0), right = (cos, sin, 0), down = (0, 0, −1)
+        let r = [[c, sn, 0.0], [0.0, 0.0, -1.0], [-sn, c, 0.0]];
+        let t = [0.0, -0.24, 0.0];
+        for row in 0..3 {
+            let k = match row {
+                0 => [f, 0.0, w / 2.0],
+                1 => [0.0, f, h / 2.0],
+                _ => [0.0, 0.0, 1.0],
+            };
+            projection.extend((0..3).map(|col| (0..3).map(|i| k[i] * r[i][col]).sum::<f32>()));
+            projection.push((0..3).map(|i| k[i] * t[i]).sum());
+        }
+        projection.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+    }
+    (0..n)
+        .map(|k| {
+            let images = (0..m.cameras * 3 * m.image_height * m.image_width)
+                .map(|_| next())
+                .collect();
+            let mut l2g = vec![0.0f32; 16];
+            for i in 0..4 {
+                l2g[i * 5] = 1.0;
+            }
+            l2g[7] = 2.0 * k as f32;
+            Frame {
+                images,
+                projection: projection.clone(),
+                lidar2global: l2g,
+                timestamp: 0.5 * k as f64,
+            }
+        })
+        .collect()
+}
+
+fn read_frames(path: &Path, n: usize) -> Result<Vec<Frame>, String> {
+    let t = common::read_safetensors(path)?;
+    let get = |k: String| {
+        t.get(&k)
+            .ok_or_else(|| format!("{}: no `{k}`", path.display()))
+    };
+    (0..n)
+        .map(|k| {
+            Ok(Frame {
+                images: get(format!("f{k}.images"))?.f32.clone(),
+                projection: get(format!("f{k}.projection"))?.f32.clone(),
+                lidar2global: get(format!("f{k}.lidar2global"))?.f32.clone(),
+                timestamp: get(format!("f{k}.timestamp"))?.f64[0],
+            })
+        })
+        .collect()
+}
+
+/// backbone + FPN + decoder blocks + motion of one frame (`other` = total − this).
+fn other_parts(spans: &std::collections::BTreeMap<String, f64>) -> f64 {
+    spans
+        .iter()
+        .filter(|(k, _)| {
+            matches!(k.as_str(), "backbone" | "fpn" | "motion") || k.starts_with("decoder.b")
+        })
+        .map(|(_, v)| v)
+        .sum()
+}
+
+fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Result<Column, String> {
+    let cfg = Config::from_file(path).map_err(|e| e.to_string())?;
+    let m = &cfg.model;
+    let src = WeightSource::generator(cfg.weights.seed);
+    let mut model = Perception::load_with(
+        m,
+        &PerceptionOptions::from_planning(&cfg.planning),
+        &src.root(),
+    );
+    let report = src.finish(false).map_err(|e| e.to_string())?;
+    let n = o.warmup + o.frames;
+    let name = path
+        .file_stem()
+        .map_or("config".into(), |s| s.to_string_lossy().into_owned());
+    eprintln!(
+        "== {} (R{}, {} cams {}x{}, C={}, L={}, {} agents / {} map queries): {:.1} M params",
+        path.display(),
+        m.backbone_depth,
+        m.cameras,
+        m.image_width,
+        m.image_height,
+        m.embed_dims,
+        m.decoder_layers,
+        m.det_queries,
+        m.map_queries,
+        report.parameters as f64 / 1e6
+    );
+    let py = bench::torch_python().filter(|_| o.torch);
+    let (torch, frames) = match py {
+        Some(py) => {
+            let dir = bench::scratch_dir(&name)?;
+            let run = || -> Result<_, String> {
+                let w = dir.join("weights.safetensors");
+                let inputs = dir.join("inputs.safetensors");
+                src.save_safetensors(&w).map_err(|e| e.to_string())?;
+                let args: Vec<String> = vec![
+                    "--config".into(),
+                    path.display().to_string(),
+                    "--weights".into(),
+                    w.display().to_string(),
+                    "--frames".into(),
+                    o.frames.to_string(),
+                    "--warmup".into(),
+                    o.warmup.to_string(),
+                    "--threads".into(),
+                    o.threads.to_string(),
+                    "--inputs-out".into(),
+                    inputs.display().to_string(),
+                ];
+                let (med, json) =
+                    bench::run_torch(&py, "bench_perception.py", &args, &dir.join("torch.json"))?;
+                eprintln!(
+                    "torch {} ({} threads) done",
+                    json["torch"].as_str().unwrap_or("?"),
+                    json["threads"]
+                );
+                Ok((med, read_frames(&inputs, n)?))
+            };
+            let r = run();
+            let _ = std::fs::remove_dir_all(&dir);
+            match r {
+                Ok((med, frames)) => (Some(med), frames),
+                Err(e) => {
+                    eprintln!("torch: skipped ({e})");
+                    (None, synthetic_frames(&cfg, n))
+                }
+            }
+        }
+        None => {
+            eprintln!("torch: skipped (no tests/reference/.venv/bin/python or --no-torch)");
+            (None, synthetic_frames(&cfg, n))
+        }
+    };
+    let layout = model.layout().clone();
+    let mut buf = vec![0.0f32; layout.total_len()];
+    let mut samples = Samples::default();
+    for (k, f) in frames.iter().enumerate() {
+        let input = PerceptionInput {
+            images: &f.images,
+            projection: &f.projection,
+            lidar2global: &f.lidar2global,
+            timestamp: f.timestamp,
+        };
+        let mut out = layout.split(&mut buf).map_err(|e| e.to_string())?;
+        bench::take();
+        let t0 = Instant::now();
+        model.forward(&input, &mut out).map_err(|e| e.to_string())?;
+        let total = t0.elapsed().as_secs_f64() * 1e3;
+        let spans = bench::take();
+        eprintln!("rust frame {k}: {total:.1} ms");
+        if k < o.warmup {
+            continue;
+        }
+        for (key, v) in &spans {
+            samples.push(key, *v);
+        }
+        samples.push("total", total);
+        samples.push("other", total - other_parts(&spans));
+    }
+    let rust = samples.medians();
+    for b in 0..m.decoder_layers {
+        let key = format!("decoder.b{b}");
+        if !keys.iter().any(|(k, _)| *k == key) {
+            keys.push((key, format!("decoder layer {b}")));
+        }
+    }
+    Ok(Column { name, rust, torch })
+}
+
+fn parse() -> Result<Opts, String> {
+    let mut o = Opts {
+        configs: Vec::new(),
+        frames: 3,
+        warmup: 1,
+        threads: 2,
+        torch: true,
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut val = || args.next().ok_or_else(|| format!("{a} needs a value"));
+        let num = |v: String| v.parse::<usize>().map_err(|e| format!("{a}: {e}"));
+        match a.as_str() {
+            "--configs" | "--config" => o.configs.extend(
+                val()?
+                    .split(',')
+                    .filter(|s| !s.is_empty())
+                    .map(PathBuf::from),
+            ),
+            "--frames" => o.frames = num(val()?)?.max(1),
+            "--warmup" => o.warmup = num(val()?)?,
+            "--threads" => o.threads = num(val()?)?.max(1),
+            "--no-torch" => o.torch = false,
+            other => return Err(format!("unknown argument `{other}`")),
+        }
+    }
+    if o.configs.is_empty() {
+        o.configs = vec!["config/default.toml".into(), "config/small.toml".into()];
+    }
+    Ok(o)
+}
+
+fn main() -> ExitCode {
+    let o = match parse() {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!(
+                "error: {e}\nusage: bench_perception [--configs A.toml,B.toml] [--frames N] [--warmup N] [--threads N] [--no-torch]"
+            );
+            return ExitCode::from(2);
+        }
+    };
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(o.threads)
+        .build_global()
+    {
+        eprintln!("warning: rayon pool: {e}");
+    }
+    bench::install(SpanTimer {
+        spans: SPANS,
+        index_field: "block",
+    });
+    let mut keys: Vec<(String, String)> = vec![
+        ("backbone".into(), "backbone (all cameras)".into()),
+        ("fpn".into(), "FPN".into()),
+    ];
+    let mut cols = Vec::new();
+    for c in &o.configs {
+        match bench_config(c, &o, &mut keys) {
+            Ok(col) => cols.push(col),
+            Err(e) => {
+                eprintln!("error: {}: {e}", c.display());
+                return ExitCode::FAILURE;
+            }
+        }
+    }
+    keys.push(("motion".into(), "motion head".into()));
+    keys.push(("other".into(), "other (banks, encoders, outputs)".into()));
+    keys.push(("total".into(), "**total**".into()));
+    keys.push((
+        "deformable".into(),
+        "deformable aggregation total (within the layers)".into(),
+    ));
+    let machine = format!(
+        "{} threads Rust (rayon) / torch, {} logical CPUs",
+        o.threads,
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
+    bench::print_table(
+        &format!(
+            "Perception latency, median of {} frames after {} warm-up ({machine}):",
+            o.frames, o.warmup
+        ),
+        &keys,
+        &cols,
+    );
+    ExitCode::SUCCESS
+}
