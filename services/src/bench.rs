@@ -143,3 +143,80 @@ pub fn run_transport(
         copy.max_us(),
     ))
 }
+
+/// `aligndrive bench stages`: the three model stages in one process on synthetic frames (no
+/// IPC), `iters` frames after one warm-up frame; returns the latency table. Use it to derive
+/// the `[runtime]` budgets of a configuration on a machine.
+pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
+    use aligndrive_contracts::TensorLayout;
+    use aligndrive_contracts::messages::VehicleState;
+    use aligndrive_runtime::Stage as _;
+    use aligndrive_runtime::scene::SyntheticScene;
+    use aligndrive_runtime::stage::FrameContext;
+
+    use crate::stages::{DrivePathStage, LongitudinalStage, PerceptionStage};
+
+    let t0 = std::time::Instant::now();
+    let src = crate::weights::open(cfg)?;
+    let root = src.root();
+    let mut perception = PerceptionStage::new(cfg, &root)?;
+    let mut drive = DrivePathStage::new(cfg, &root)?;
+    let mut long = LongitudinalStage::new(cfg, &root, None)?;
+    crate::weights::finish_stage(&src)?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let (lf, lx, lp, lq) = (
+        TensorLayout::frame(cfg)?,
+        TensorLayout::features(cfg)?,
+        TensorLayout::paths(cfg)?,
+        TensorLayout::plan(cfg)?,
+    );
+    let (mut fr, mut fx, mut fp, mut fq) = (
+        vec![0.0f32; lf.len()],
+        vec![0.0f32; lx.len()],
+        vec![0.0f32; lp.len()],
+        vec![0.0f32; lq.len()],
+    );
+    let scene = SyntheticScene::new(cfg)?;
+    let mut stats = [
+        LatencyStats::default(),
+        LatencyStats::default(),
+        LatencyStats::default(),
+    ];
+    let dt_ns = (1e9 / f64::from(cfg.runtime.frame_hz)) as u64;
+    for i in 0..=iters {
+        let ego = VehicleState::default();
+        scene.render(i, &ego, &mut fr)?;
+        let ctx = FrameContext {
+            frame_id: i,
+            sensor_time_ns: 1 + i * dt_ns,
+            ego: [0.0; 4],
+        };
+        let t = monotonic_ns();
+        perception.process(&ctx, &[&fr], &[&lf], &mut fx, &lx)?;
+        let t1 = monotonic_ns();
+        drive.process(&ctx, &[&fx], &[&lx], &mut fp, &lp)?;
+        let t2 = monotonic_ns();
+        long.process(&ctx, &[&fp, &fx], &[&lp, &lx], &mut fq, &lq)?;
+        let t3 = monotonic_ns();
+        if i > 0 {
+            stats[0].record_ns(t1 - t);
+            stats[1].record_ns(t2 - t1);
+            stats[2].record_ns(t3 - t2);
+        }
+    }
+    let mut out = format!(
+        "stage bench: {iters} frames after 1 warm-up, weights {} built in {load_s:.1} s\n",
+        crate::weights::describe(cfg)
+    );
+    for (name, s) in ["perception", "drive_path", "longitudinal"]
+        .iter()
+        .zip(&stats)
+    {
+        out.push_str(&format!(
+            "{name:<13} p50 {:>9.1} ms  max {:>9.1} ms\n",
+            s.quantile_us(0.5) / 1000.0,
+            s.max_us() / 1000.0
+        ));
+    }
+    Ok(out)
+}

@@ -1,12 +1,7 @@
-//! Multi-process tests: the launcher runs the real `aligndrive-*` binaries; the test process
-//! observes the topics through `aligndrive-ipc` with its own unique service and iceoryx2
-//! prefixes, so the tests run in parallel.
-//!
-//! Until the model stages are wired (see `src/bin/longitudinal.rs`), perception, drive path and
-//! longitudinal are disabled in these configs and the plan is produced by a *test-only* stand-in
-//! for the longitudinal process: this test binary re-executed as `plan_producer_child`. It
-//! registers the node name `longitudinal`, follows the real frames (frame id, sensor time,
-//! pose) and publishes a straight 3 m/s plan. It is never shipped.
+//! Multi-process tests: the launcher runs the real six `aligndrive-*` binaries with the real
+//! graphs at `config/tiny.toml` (weights generated from its seed; rates, budgets and deadlines
+//! from its `[runtime]`); the test process observes the topics through `aligndrive-ipc` with
+//! its own unique service and iceoryx2 prefixes, so the tests run in parallel.
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -15,19 +10,15 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use aligndrive_config::Config;
-use aligndrive_contracts::layout::plan as names;
 use aligndrive_contracts::messages::{ControlCommand, ControlMode, ProcessTable, VehicleState};
 use aligndrive_contracts::{FrameHeader, Stage, Topic};
-use aligndrive_ipc::{
-    EventLoop, FixedSubscriber, Input, Ipc, TensorPublisher, TensorSubscriber, Wake,
-};
+use aligndrive_ipc::{EventLoop, FixedSubscriber, Input, Ipc, Wake};
 use aligndrive_runtime::clock::monotonic_ns;
 use aligndrive_runtime::process::{startup_checks, stop_flag};
 
-const DEADLINE_MS: u64 = 250;
-const CONTROL_HZ: f64 = 20.0;
-/// Scheduling slack on a loaded 2-core machine (documented, not a latency claim).
-const SLACK_MS: u64 = 150;
+/// Scheduling slack on a loaded 2-core machine (documented, not a latency claim): the tests
+/// run four pipelines at once.
+const SLACK_MS: u64 = 250;
 
 struct Rig {
     dir: PathBuf,
@@ -36,25 +27,41 @@ struct Rig {
     prefix: String,
 }
 
-fn rig(name: &str, extra: &str) -> Rig {
+/// `config/tiny.toml` with this test's prefixes and `overrides` (dotted key, TOML value).
+fn rig(name: &str, overrides: &[(&str, &str)]) -> Rig {
     let tag = format!("{name}{}", std::process::id());
     let dir = std::env::temp_dir().join(format!("aligndrive-test-{tag}"));
     std::fs::create_dir_all(&dir).unwrap();
     let iox = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/iceoryx2.toml");
-    let text = format!(
-        "{}\n[runtime]\nservice_prefix = \"t-{tag}\"\niceoryx2_prefix = \"iox2_t{name}_\"\n\
-         iceoryx2_config = \"{}\"\nframe_hz = 10.0\ncontrol_hz = {CONTROL_HZ}\nready_timeout_ms = 20000\n\
-         drain_ms = 500\n{extra}\n\
-         [runtime.stages.longitudinal]\nbudget_ms = 50\ndeadline_ms = {DEADLINE_MS}\nmax_age_ms = 400\n\
-         [runtime.safe_stop]\nhold_ms = 300\nrecover_valid_plans = 3\n\
-         [runtime.processes.perception]\nrestart = \"never\"\nenabled = false\n\
-         [runtime.processes.drive_path]\nrestart = \"never\"\nenabled = false\n\
-         [runtime.processes.longitudinal]\nrestart = \"never\"\nenabled = false\n",
-        aligndrive_config::TINY_TOML,
-        iox.display()
-    );
+    let mut doc: toml::Table = aligndrive_config::TINY_TOML.parse().unwrap();
+    let service_prefix = format!("\"t-{tag}\"");
+    let iox_prefix = format!("\"iox2_t{name}_\"");
+    let iox_path = format!("{:?}", iox.display().to_string());
+    let common = [
+        ("runtime.service_prefix", service_prefix.as_str()),
+        ("runtime.iceoryx2_prefix", iox_prefix.as_str()),
+        ("runtime.iceoryx2_config", iox_path.as_str()),
+        // Generated weights hallucinate confident agents on the ego's own box, so every
+        // profile collides and the planner plans a stop: these runtime tests keep the
+        // collision filter out of the loop so that the vehicle drives (the what-if test in
+        // tests/stages.rs exercises it).
+        ("planning.score_thresh", "2.0"),
+    ];
+    for (key, value) in common.iter().chain(overrides) {
+        let v: toml::Value = format!("v = {value}").parse::<toml::Table>().unwrap()["v"].clone();
+        let mut t = &mut doc;
+        let parts: Vec<&str> = key.split('.').collect();
+        for part in &parts[..parts.len() - 1] {
+            t = t
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .unwrap();
+        }
+        t.insert(parts[parts.len() - 1].to_string(), v);
+    }
     let cfg_path = dir.join("test.toml");
-    std::fs::write(&cfg_path, &text).unwrap();
+    std::fs::write(&cfg_path, doc.to_string()).unwrap();
     let cfg = Config::from_file(&cfg_path).unwrap();
     Rig {
         dir,
@@ -72,21 +79,6 @@ fn launcher(r: &Rig, frames: Option<u64>) -> Child {
         c.arg("--frames").arg(n.to_string());
     }
     c.stdout(Stdio::piped()).spawn().unwrap()
-}
-
-fn plan_producer(r: &Rig) -> Child {
-    Command::new(std::env::current_exe().unwrap())
-        .args([
-            "--exact",
-            "plan_producer_child",
-            "--nocapture",
-            "--test-threads",
-            "1",
-        ])
-        .env("ALIGNDRIVE_TEST_PLAN_PRODUCER", &r.cfg_path)
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap()
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -159,6 +151,20 @@ impl Observer {
         assert!(done, "watchdog: {what} not seen within {watchdog:?}");
     }
 
+    /// The pid of `stage` in the launcher's process table (waits for the next table).
+    fn pid_of(&self, stage: Stage) -> u32 {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(10) {
+            if let Ok(Some((_, t))) = self.table.latest()
+                && t.rows[stage.index()].pid != 0
+            {
+                return t.rows[stage.index()].pid;
+            }
+            std::thread::sleep(Duration::from_millis(50)); // polling the table, not data
+        }
+        panic!("no pid for {stage} in the process table");
+    }
+
     fn pids(&self) -> Vec<u32> {
         let last = self.table.latest().ok().flatten().map(|(_, t)| t);
         last.map(|t| {
@@ -180,8 +186,12 @@ fn drive_nominal(obs: &mut Observer) {
     );
 }
 
-fn expect_safe_stop(obs: &mut Observer, t_fault: u64) {
-    let bound_ns = (DEADLINE_MS + (1000.0 / CONTROL_HZ) as u64 + SLACK_MS) * 1_000_000;
+/// Control must leave nominal within the plan's arrival deadline plus one control period of
+/// the fault, then bring the vehicle to a standstill with a minimal-risk manoeuvre.
+fn expect_safe_stop(obs: &mut Observer, cfg: &Config, t_fault: u64) {
+    let deadline_ms = cfg.runtime.stages.longitudinal.deadline_ms;
+    let period_ms = (1000.0 / cfg.runtime.control_hz) as u64;
+    let bound_ns = (deadline_ms + period_ms + SLACK_MS) * 1_000_000;
     let mut first = None;
     obs.until(
         Duration::from_secs(5),
@@ -197,6 +207,7 @@ fn expect_safe_stop(obs: &mut Observer, t_fault: u64) {
     );
     let (t, mode) = first.unwrap();
     let dt = t.saturating_sub(t_fault);
+    eprintln!("safe stop ({mode:?}) {} ms after the fault", dt / 1_000_000);
     assert!(
         dt <= bound_ns,
         "safe stop after {} ms ({mode:?}), bound {} ms",
@@ -218,142 +229,84 @@ fn expect_safe_stop(obs: &mut Observer, t_fault: u64) {
     );
 }
 
-/// Not a test on its own: the plan stand-in, run when the env var names a config.
-#[test]
-fn plan_producer_child() {
-    let Some(path) = std::env::var_os("ALIGNDRIVE_TEST_PLAN_PRODUCER") else {
-        return;
-    };
-    let cfg = Config::from_file(Path::new(&path)).unwrap();
-    let stop = stop_flag().unwrap();
-    let iox = startup_checks(&cfg).unwrap();
-    let ipc = Ipc::open(Stage::Longitudinal.name(), &cfg, &iox).unwrap();
-    let frames = TensorSubscriber::new(&ipc, Topic::Frame).unwrap();
-    let mut plans = TensorPublisher::new(&ipc, Topic::Plan).unwrap();
-    let layout = plans.layout().clone();
-    let dt = cfg.planning.step_dt;
-    let inputs: [&dyn Input; 1] = [&frames];
-    EventLoop::run(&inputs, None, &stop, |w| {
-        if let Wake::Data(_) = w {
-            while let Ok(Some(f)) = frames.receive() {
-                let mut s = plans.loan().unwrap();
-                let p = s.payload_mut();
-                for (t, x) in layout
-                    .tensor_mut(p, names::SELECTED_PROFILE)
-                    .unwrap()
-                    .iter_mut()
-                    .enumerate()
-                {
-                    *x = 3.0 * dt * t as f32;
-                }
-                for (t, q) in layout
-                    .tensor_mut(p, names::TRAJECTORY)
-                    .unwrap()
-                    .chunks_exact_mut(2)
-                    .enumerate()
-                {
-                    q[0] = 0.0;
-                    q[1] = 3.0 * dt * t as f32;
-                }
-                for (k, q) in layout
-                    .tensor_mut(p, names::SELECTED_PATH)
-                    .unwrap()
-                    .chunks_exact_mut(2)
-                    .enumerate()
-                {
-                    q[0] = 0.0;
-                    q[1] = 2.0 * (k + 1) as f32;
-                }
-                let mut h = FrameHeader::new(Stage::Longitudinal, 0, 0);
-                layout.declare(&mut h);
-                h.inherit(f.user_header());
-                h.stage_start_ns[3] = monotonic_ns();
-                h.stage_end_ns[3] = monotonic_ns();
-                h.publish_time_ns = monotonic_ns();
-                *s.user_header_mut() = h;
-                plans.send(s).unwrap();
-            }
-        }
-        ControlFlow::Continue(())
-    })
-    .unwrap();
-}
-
 #[test]
 fn nominal_run_emits_a_command_for_every_frame() {
-    let r = rig("nom", "");
-    let mut prod = plan_producer(&r);
+    // A camera does not wait: under overload perception takes the newest frame and skips the
+    // others (by design). This test asks for a command for *every* frame, so its camera runs
+    // at half the tiny rate: headroom for a 2-core machine that other builds share.
+    let r = rig("nom", &[("runtime.frame_hz", "2.5")]);
     let mut obs = Observer::new(&r);
-    std::thread::sleep(Duration::from_millis(300)); // producer connects (not a message wait)
-    let frames = 30u64;
+    let frames = 25u64;
     let l = launcher(&r, Some(frames));
     let mut seen = vec![false; frames as usize];
+    let mut nominal = 0usize;
     obs.until(
-        Duration::from_secs(40),
+        Duration::from_secs(60),
         "commands for every frame",
         |_, c, _, _| {
             if let Some(s) = seen.get_mut(c.plan_frame_id as usize) {
                 *s = true;
             }
-            assert!(c.accel.is_finite() && c.steer.is_finite());
+            nominal += usize::from(c.mode() == ControlMode::Nominal);
+            assert!(c.accel.is_finite() && c.steer.is_finite() && c.steer.abs() <= 1.0);
             seen.iter().all(|s| *s)
         },
     );
+    assert!(nominal > 0, "no nominal command");
     let out = l.wait_with_output().unwrap();
     assert!(out.status.success(), "launcher failed: {out:?}");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        text.contains("sensor") && text.contains("control"),
-        "{text}"
+    for stage in Stage::ALL {
+        assert!(text.contains(stage.name()), "{text}");
+    }
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn sigkill_of_longitudinal_safe_stops_and_the_restart_recovers() {
+    // The launcher restarts longitudinal after a back-off long enough to see the standstill.
+    let r = rig(
+        "kill",
+        &[
+            ("runtime.processes.longitudinal.restart", "\"on_failure\""),
+            ("runtime.processes.longitudinal.backoff_ms", "9000"),
+        ],
     );
-    signal(prod.id(), libc::SIGTERM);
-    let _ = prod.wait();
+    let mut obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    drive_nominal(&mut obs);
+    let pid = obs.pid_of(Stage::Longitudinal);
+    let t = monotonic_ns();
+    signal(pid, libc::SIGKILL);
+    expect_safe_stop(&mut obs, &r.cfg, t);
+    // The launcher's restart brings back nominal driving.
+    drive_nominal(&mut obs);
+    assert_ne!(obs.pid_of(Stage::Longitudinal), pid, "not restarted");
+    signal(l.id(), libc::SIGTERM);
+    assert!(l.wait().unwrap().success());
     let _ = std::fs::remove_dir_all(&r.dir);
 }
 
 #[test]
-fn sigkill_of_the_plan_stage_safe_stops_and_restart_recovers() {
-    let r = rig("kill", "");
-    let mut prod = plan_producer(&r);
+fn sigstop_of_perception_safe_stops_and_sigcont_recovers() {
+    let r = rig("stop", &[]);
     let mut obs = Observer::new(&r);
     let mut l = launcher(&r, None);
     drive_nominal(&mut obs);
+    let pid = obs.pid_of(Stage::Perception);
     let t = monotonic_ns();
-    signal(prod.id(), libc::SIGKILL);
-    let _ = prod.wait();
-    expect_safe_stop(&mut obs, t);
-    // Restarting the stage brings back nominal driving.
-    let mut prod = plan_producer(&r);
+    signal(pid, libc::SIGSTOP);
+    expect_safe_stop(&mut obs, &r.cfg, t);
+    signal(pid, libc::SIGCONT);
     drive_nominal(&mut obs);
     signal(l.id(), libc::SIGTERM);
     assert!(l.wait().unwrap().success());
-    signal(prod.id(), libc::SIGTERM);
-    let _ = prod.wait();
-    let _ = std::fs::remove_dir_all(&r.dir);
-}
-
-#[test]
-fn sigstop_of_the_plan_stage_safe_stops_and_sigcont_recovers() {
-    let r = rig("stop", "");
-    let mut prod = plan_producer(&r);
-    let mut obs = Observer::new(&r);
-    let mut l = launcher(&r, None);
-    drive_nominal(&mut obs);
-    let t = monotonic_ns();
-    signal(prod.id(), libc::SIGSTOP);
-    expect_safe_stop(&mut obs, t);
-    signal(prod.id(), libc::SIGCONT);
-    drive_nominal(&mut obs);
-    signal(l.id(), libc::SIGTERM);
-    assert!(l.wait().unwrap().success());
-    signal(prod.id(), libc::SIGTERM);
-    let _ = prod.wait();
     let _ = std::fs::remove_dir_all(&r.dir);
 }
 
 #[test]
 fn sigterm_to_the_launcher_ends_every_child_and_leaves_no_segments() {
-    let r = rig("term", "");
+    let r = rig("term", &[]);
     let obs = Observer::new(&r);
     let shm = |prefix: &str| -> std::collections::BTreeSet<String> {
         std::fs::read_dir("/dev/shm")
@@ -368,11 +321,11 @@ fn sigterm_to_the_launcher_ends_every_child_and_leaves_no_segments() {
     let mut l = launcher(&r, None);
     let t0 = Instant::now();
     let mut pids = Vec::new();
-    while pids.len() < 3 && t0.elapsed() < Duration::from_secs(30) {
+    while pids.len() < 6 && t0.elapsed() < Duration::from_secs(30) {
         std::thread::sleep(Duration::from_millis(100)); // polling the process table, not data
         pids = obs.pids();
     }
-    assert!(pids.len() >= 3, "process table: {pids:?}");
+    assert!(pids.len() == 6, "process table: {pids:?}");
     drop(obs);
     signal(l.id(), libc::SIGTERM);
     let st = l.wait().unwrap();

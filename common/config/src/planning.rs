@@ -200,7 +200,10 @@ impl PlanningConfig {
         if !(pid.waypoint_dt.is_finite() && pid.waypoint_dt > 0.0) {
             p.push((
                 "planning.pid.waypoint_dt".into(),
-                format!("must be a positive number of seconds, got {}", pid.waypoint_dt),
+                format!(
+                    "must be a positive number of seconds, got {}",
+                    pid.waypoint_dt
+                ),
             ));
         }
         if pid.speed_steps == 0 || pid.speed_steps > self.horizon {

@@ -29,9 +29,13 @@ pub struct RuntimeConfig {
     pub health_hz: f32,
     /// How long the launcher waits for every process to report ready.
     pub ready_timeout_ms: u64,
+    /// A process not ready this long after its start is reported as a late start (process
+    /// table, log); the launcher keeps waiting up to `ready_timeout_ms`.
+    pub ready_deadline_ms: u64,
     /// Grace period between SIGTERM and SIGKILL when stopping a child.
     pub stop_grace_ms: u64,
-    /// Extra time the launcher lets the pipeline drain after the sensor's last frame.
+    /// Longest time the launcher lets the pipeline drain after the sensor's last frame (it
+    /// stops earlier once the last frame was planned).
     pub drain_ms: u64,
     /// Queue sizes shared by every topic.
     pub qos: QosConfig,
@@ -58,6 +62,7 @@ impl Default for RuntimeConfig {
             vehicle_hz: 50.0,
             health_hz: 5.0,
             ready_timeout_ms: 60_000,
+            ready_deadline_ms: 2_500,
             stop_grace_ms: 2_000,
             drain_ms: 1_000,
             qos: QosConfig::default(),

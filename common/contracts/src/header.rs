@@ -5,15 +5,16 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 3;
 
-/// Most named tensors one payload may declare.
-pub const MAX_TENSORS: usize = 16;
+/// Most named tensors one payload may declare (the features topic has 25: the model's 20
+/// outputs and 5 frame tensors passed through).
+pub const MAX_TENSORS: usize = 32;
 
 /// Offset and shape of one named tensor inside an `[f32]` payload, as declared by the producer.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::TensorDesc::v1")]
+#[type_name("aligndrive::TensorDesc::v2")]
 pub struct TensorDesc {
     /// Offset of the first element, in floats.
     pub offset: u64,
@@ -31,7 +32,7 @@ pub struct TensorDesc {
 /// the declared tensor layout.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v1")]
+#[type_name("aligndrive::FrameHeader::v3")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -47,6 +48,11 @@ pub struct FrameHeader {
     pub stage_start_ns: [u64; STAGES],
     /// End of each stage's work on this frame (0: not run), indexed by [`Stage`].
     pub stage_end_ns: [u64; STAGES],
+    /// Publish time of each upstream stage's output on this frame (0: unknown), indexed by
+    /// [`Stage`]: [`FrameHeader::inherit`] adds the upstream producer's `publish_time_ns` to
+    /// those it carries, so a downstream consumer can split every stage into queueing, compute
+    /// and transport. The producer's own publish time is `publish_time_ns`.
+    pub stage_publish_ns: [u64; STAGES],
     /// [`Validity`] reason bits (0 = valid).
     pub validity: u32,
     /// Number of entries of `tensors` in use.
@@ -82,7 +88,8 @@ impl FrameHeader {
     }
 
     /// Copies the stamps, frame id, sensor time and ego pose of an upstream header (the trace
-    /// of a frame travels with it), and inherits its validity.
+    /// of a frame travels with it), records the upstream producer's publish time in
+    /// `stage_publish_ns`, and inherits its validity.
     pub fn inherit(&mut self, upstream: &FrameHeader) {
         self.frame_id = upstream.frame_id;
         self.sensor_time_ns = upstream.sensor_time_ns;
@@ -92,6 +99,14 @@ impl FrameHeader {
                 self.stage_start_ns[i] = upstream.stage_start_ns[i];
                 self.stage_end_ns[i] = upstream.stage_end_ns[i];
             }
+            if upstream.stage_publish_ns[i] != 0 {
+                self.stage_publish_ns[i] = upstream.stage_publish_ns[i];
+            }
+        }
+        if let Some(p) = upstream.producer()
+            && upstream.publish_time_ns != 0
+        {
+            self.stage_publish_ns[p.index()] = upstream.publish_time_ns;
         }
         self.validity |= upstream.validity().inherited().0;
     }
@@ -123,6 +138,22 @@ mod tests {
         assert_eq!(h.stage_duration_ns(Stage::Perception), None);
         assert!(h.validity().has(Validity::STALE | Validity::INVALID_INPUT));
         assert_eq!(h.producer(), Some(Stage::Perception));
+    }
+
+    #[test]
+    fn inherit_carries_every_upstream_publish_time() {
+        let mut s = FrameHeader::new(Stage::Sensor, 3, 100);
+        s.stage_end_ns[0] = 110;
+        s.publish_time_ns = 111;
+        let mut p = FrameHeader::new(Stage::Perception, 0, 0);
+        p.inherit(&s);
+        p.stage_end_ns[1] = 200;
+        p.publish_time_ns = 201;
+        let mut d = FrameHeader::new(Stage::DrivePath, 0, 0);
+        d.inherit(&p);
+        assert_eq!(d.stage_publish_ns[..3], [111, 201, 0]);
+        // The producer's own publish time stays in `publish_time_ns` only.
+        assert_eq!(p.stage_publish_ns[1], 0);
     }
 
     #[test]

@@ -5,7 +5,6 @@
 //! its own ([`TensorLayout::check`]) before reading a single float.
 
 use aligndrive_config::Config;
-use aligndrive_config::model::FPN_LEVELS;
 
 use crate::header::{FrameHeader, MAX_TENSORS, TensorDesc};
 
@@ -101,10 +100,13 @@ pub struct TensorLayout {
 
 /// Tensor names of the sensor frame.
 pub mod frame {
-    /// Normalised images `[cameras, 3, H, W]`.
+    /// Normalised images `[cameras, 3, H, W]`: RGB, `(x − mean) / std` with the ImageNet
+    /// mean and std (what `Perception` expects).
     pub const IMAGES: &str = "images";
-    /// Projection matrices (lidar to image) `[cameras, 4, 4]`.
+    /// Projection matrices (lidar to image pixels of the network input) `[cameras, 4, 4]`.
     pub const PROJECTION: &str = "projection";
+    /// Ego pose `lidar2global` `[4, 4]` (row-major; lidar x right, y forward, z up).
+    pub const LIDAR2GLOBAL: &str = "lidar2global";
     /// Ego status `[x, y, yaw, speed, accel, steer, yaw_rate, 0]` (world frame).
     pub const EGO_STATUS: &str = "ego_status";
     /// Navigation command, 6-way one-hot `[6]`.
@@ -113,55 +115,130 @@ pub mod frame {
     pub const TARGET_POINT: &str = "target_point";
 }
 
-/// Tensor names of the perception output.
+/// Tensor names of the perception output: the model's outputs, in the model's order (so the
+/// graph writes them straight into the loaned sample), then the frame tensors the planning
+/// stages need, passed through (so planning never has to match frames to features).
 pub mod features {
-    /// FPN level names (`fpn_l0` is stride 4), each `[cameras, C, h, w]`.
-    pub const FPN: [&str; 4] = ["fpn_l0", "fpn_l1", "fpn_l2", "fpn_l3"];
-    /// Agent queries after every decoder layer `[L, N_a, C]`.
-    pub const DET_QUERIES: &str = "det_queries";
-    /// Agent anchors (box state) `[N_a, 11]`.
-    pub const DET_ANCHORS: &str = "det_anchors";
-    /// Agent class scores `[N_a, classes]`.
-    pub const DET_SCORES: &str = "det_scores";
+    /// FPN features of every camera and level: per camera, per level `[C, h_l, w_l]`, flat.
+    pub const FPN: &str = "features";
+    /// Agent features before each decoder block's inter-attention `[L, N_a, C]`.
+    pub const DET_LAYER_FEAT: &str = "det.layer_feat";
+    /// Agent anchor embeddings per block `[L, N_a, C]`.
+    pub const DET_LAYER_EMBED: &str = "det.layer_embed";
+    /// Map features per block `[L, N_m, C]`.
+    pub const MAP_LAYER_FEAT: &str = "map.layer_feat";
+    /// Map anchor embeddings per block `[L, N_m, C]`.
+    pub const MAP_LAYER_EMBED: &str = "map.layer_embed";
+    /// Final box states `[N_a, 11]`.
+    pub const DET_ANCHOR: &str = "det.anchor";
+    /// Class logits `[N_a, classes]`.
+    pub const DET_CLS: &str = "det.cls";
+    /// Quality logits `[N_a, 2]`.
+    pub const DET_QUALITY: &str = "det.quality";
+    /// Detection score `[N_a]`.
+    pub const DET_SCORE: &str = "det.score";
+    /// Decoded boxes `[N_a, 10]` (`x, y, z, w, l, h, yaw, vx, vy, vz`, lidar frame).
+    pub const DET_BOXES: &str = "det.boxes";
+    /// Final agent features `[N_a, C]`.
+    pub const DET_FINAL_FEAT: &str = "det.final_feat";
+    /// Final agent embeddings `[N_a, C]`.
+    pub const DET_FINAL_EMBED: &str = "det.final_embed";
     /// Agent motion `[N_a, modes, steps, 2]`.
-    pub const DET_MOTION: &str = "det_motion";
-    /// Agent motion mode scores `[N_a, modes]`.
-    pub const DET_MOTION_SCORES: &str = "det_motion_scores";
-    /// Map queries after every decoder layer `[L, N_m, C]`.
-    pub const MAP_QUERIES: &str = "map_queries";
+    pub const MOTION_TRAJ: &str = "motion.traj";
+    /// Motion mode logits `[N_a, modes]`.
+    pub const MOTION_CLS: &str = "motion.cls";
+    /// Top-1 mode at the planning rate `[N_a, T+1, 2]`.
+    pub const MOTION_TRAJ_5HZ: &str = "motion.traj_5hz";
     /// Map polylines `[N_m, points, 2]`.
-    pub const MAP_POINTS: &str = "map_points";
-    /// Map class scores `[N_m, map_classes]`.
-    pub const MAP_SCORES: &str = "map_scores";
-    /// Ego query `[1, C]`.
-    pub const EGO_QUERY: &str = "ego_query";
+    pub const MAP_POLYLINES: &str = "map.polylines";
+    /// Map class logits `[N_m, map_classes]`.
+    pub const MAP_CLS: &str = "map.cls";
+    /// Map score `[N_m]`.
+    pub const MAP_SCORE: &str = "map.score";
+    /// Final map features `[N_m, C]`.
+    pub const MAP_FINAL_FEAT: &str = "map.final_feat";
+    /// Final map embeddings `[N_m, C]`.
+    pub const MAP_FINAL_EMBED: &str = "map.final_embed";
+    /// The model's outputs, in its order.
+    pub const MODEL_OUTPUTS: [&str; 20] = [
+        FPN,
+        DET_LAYER_FEAT,
+        DET_LAYER_EMBED,
+        MAP_LAYER_FEAT,
+        MAP_LAYER_EMBED,
+        DET_ANCHOR,
+        DET_CLS,
+        DET_QUALITY,
+        DET_SCORE,
+        DET_BOXES,
+        DET_FINAL_FEAT,
+        DET_FINAL_EMBED,
+        MOTION_TRAJ,
+        MOTION_CLS,
+        MOTION_TRAJ_5HZ,
+        MAP_POLYLINES,
+        MAP_CLS,
+        MAP_SCORE,
+        MAP_FINAL_FEAT,
+        MAP_FINAL_EMBED,
+    ];
+    /// The frame's projection, passed through `[cameras, 4, 4]`.
+    pub const PROJECTION: &str = "frame.projection";
+    /// The frame's `lidar2global`, passed through `[4, 4]`.
+    pub const LIDAR2GLOBAL: &str = "frame.lidar2global";
+    /// The frame's ego status, passed through `[8]`.
+    pub const EGO_STATUS: &str = "frame.ego_status";
+    /// The frame's command, passed through `[6]`.
+    pub const COMMAND: &str = "frame.command";
+    /// The frame's target point, passed through `[2]`.
+    pub const TARGET_POINT: &str = "frame.target_point";
+    /// The pass-through tensors, in order, with the frame tensor each copies.
+    pub const PASS_THROUGH: [(&str, &str); 5] = [
+        (PROJECTION, super::frame::PROJECTION),
+        (LIDAR2GLOBAL, super::frame::LIDAR2GLOBAL),
+        (EGO_STATUS, super::frame::EGO_STATUS),
+        (COMMAND, super::frame::COMMAND),
+        (TARGET_POINT, super::frame::TARGET_POINT),
+    ];
 }
 
 /// Tensor names of the drive-path output.
 pub mod paths {
-    /// Drive-path queries after the last layer `[N_d, C]`.
-    pub const PATH_QUERIES: &str = "path_queries";
-    /// Drive paths, ego (lidar) frame `[N_d, waypoints, 2]`.
+    /// Refined paths after every block, ego (lidar) frame `[L, N_d, 2W]` (the last block is
+    /// the prediction).
     pub const PATHS: &str = "paths";
-    /// Path confidence logits `[N_d]`.
+    /// Path confidence logits after every block `[L, N_d]`.
     pub const PATH_SCORES: &str = "path_scores";
+    /// Final path queries (features) `[N_d, C]`.
+    pub const PATH_FEAT: &str = "path_feat";
+    /// Final path embeddings `[N_d, C]`.
+    pub const PATH_EMBED: &str = "path_embed";
 }
 
 /// Tensor names of the longitudinal plan.
 pub mod plan {
-    /// Displacement profiles along each path `[N_d, M, T+1]`.
-    pub const PROFILES: &str = "profiles";
-    /// Profile scores `[N_d, M]`.
-    pub const PROFILE_SCORES: &str = "profile_scores";
+    /// Displacements along each path after every longitudinal block `[K, N_d, M, T+1]`.
+    pub const DISPLACEMENTS: &str = "displacements";
+    /// Displacement logits after every block `[K, N_d, M]`.
+    pub const LONG_SCORES: &str = "long_scores";
     /// The selected trajectory, ego (lidar) frame, x right, y forward, step_dt apart `[T+1, 2]`.
     pub const TRAJECTORY: &str = "trajectory";
     /// The selected drive path `[waypoints, 2]` (control steers along it in a safe stop).
     pub const SELECTED_PATH: &str = "selected_path";
     /// The selected displacement profile `[T+1]` (m along the selected path).
     pub const SELECTED_PROFILE: &str = "selected_profile";
-    /// Selected (path, profile) indices as floats `[2]`.
+    /// The selected path's collision-rescored displacement logits `[M]`.
+    pub const RESCORED: &str = "rescored";
+    /// `[path index, profile index, all collide, stopped, virtual agent injected]` as floats.
     pub const SELECTION: &str = "selection";
+    /// Entries of [`SELECTION`].
+    pub const SELECTION_LEN: usize = 5;
 }
+
+/// Box state width of `det.anchor` (the model's `BOX_DIM`; a services test checks it).
+pub const BOX_DIM: usize = 11;
+/// Decoded box width of `det.boxes` (the model's `DECODED_BOX_DIM`).
+pub const DECODED_BOX_DIM: usize = 10;
 
 impl TensorLayout {
     /// Builds a contiguous layout from `(name, shape)` pairs.
@@ -218,64 +295,83 @@ impl TensorLayout {
                 &[m.cameras, 3, m.image_height, m.image_width],
             ),
             (frame::PROJECTION, &[m.cameras, 4, 4]),
+            (frame::LIDAR2GLOBAL, &[4, 4]),
             (frame::EGO_STATUS, &[8]),
             (frame::COMMAND, &[6]),
             (frame::TARGET_POINT, &[2]),
         ])
     }
 
-    /// The perception output: FPN features, per-layer queries, boxes, motion, map.
+    /// The perception output: the model's outputs in its order (shapes as
+    /// `aligndrive_model::perception::OutputLayout`), then the pass-through frame tensors.
     pub fn features(cfg: &Config) -> Result<Self, LayoutError> {
+        use features as f;
         let m = &cfg.model;
         let c = m.embed_dims;
-        let mut fpn = [[0usize; 4]; FPN_LEVELS];
-        for (l, f) in fpn.iter_mut().enumerate() {
-            let (h, w) = m.level_hw(l);
-            *f = [m.cameras, c, h, w];
-        }
+        let (na, nm, l) = (m.det_queries, m.map_queries, m.decoder_layers);
+        let steps = cfg.planning.steps();
         Self::new(&[
-            (features::FPN[0], &fpn[0]),
-            (features::FPN[1], &fpn[1]),
-            (features::FPN[2], &fpn[2]),
-            (features::FPN[3], &fpn[3]),
-            (features::DET_QUERIES, &[m.decoder_layers, m.det_queries, c]),
-            (features::DET_ANCHORS, &[m.det_queries, 11]),
-            (features::DET_SCORES, &[m.det_queries, m.det_classes]),
-            (
-                features::DET_MOTION,
-                &[m.det_queries, m.motion_modes, m.motion_steps, 2],
-            ),
-            (
-                features::DET_MOTION_SCORES,
-                &[m.det_queries, m.motion_modes],
-            ),
-            (features::MAP_QUERIES, &[m.decoder_layers, m.map_queries, c]),
-            (features::MAP_POINTS, &[m.map_queries, m.map_points, 2]),
-            (features::MAP_SCORES, &[m.map_queries, m.map_classes]),
-            (features::EGO_QUERY, &[1, c]),
+            (f::FPN, &[m.feature_len()]),
+            (f::DET_LAYER_FEAT, &[l, na, c]),
+            (f::DET_LAYER_EMBED, &[l, na, c]),
+            (f::MAP_LAYER_FEAT, &[l, nm, c]),
+            (f::MAP_LAYER_EMBED, &[l, nm, c]),
+            (f::DET_ANCHOR, &[na, BOX_DIM]),
+            (f::DET_CLS, &[na, m.det_classes]),
+            (f::DET_QUALITY, &[na, 2]),
+            (f::DET_SCORE, &[na]),
+            (f::DET_BOXES, &[na, DECODED_BOX_DIM]),
+            (f::DET_FINAL_FEAT, &[na, c]),
+            (f::DET_FINAL_EMBED, &[na, c]),
+            (f::MOTION_TRAJ, &[na, m.motion_modes, m.motion_steps, 2]),
+            (f::MOTION_CLS, &[na, m.motion_modes]),
+            (f::MOTION_TRAJ_5HZ, &[na, steps, 2]),
+            (f::MAP_POLYLINES, &[nm, m.map_points, 2]),
+            (f::MAP_CLS, &[nm, m.map_classes]),
+            (f::MAP_SCORE, &[nm]),
+            (f::MAP_FINAL_FEAT, &[nm, c]),
+            (f::MAP_FINAL_EMBED, &[nm, c]),
+            (f::PROJECTION, &[m.cameras, 4, 4]),
+            (f::LIDAR2GLOBAL, &[4, 4]),
+            (f::EGO_STATUS, &[8]),
+            (f::COMMAND, &[6]),
+            (f::TARGET_POINT, &[2]),
         ])
+    }
+
+    /// Floats of the model's outputs at the start of the features payload.
+    pub fn model_outputs_len(&self) -> usize {
+        self.specs
+            .iter()
+            .take_while(|s| features::MODEL_OUTPUTS.contains(&s.name))
+            .map(|s| s.len)
+            .sum()
     }
 
     /// The drive-path output.
     pub fn paths(cfg: &Config) -> Result<Self, LayoutError> {
         let (m, p) = (&cfg.model, &cfg.planning);
+        let (l, n, c) = (m.decoder_layers, p.path_queries, m.embed_dims);
         Self::new(&[
-            (paths::PATH_QUERIES, &[p.path_queries, m.embed_dims]),
-            (paths::PATHS, &[p.path_queries, p.path_waypoints, 2]),
-            (paths::PATH_SCORES, &[p.path_queries]),
+            (paths::PATHS, &[l, n, 2 * p.path_waypoints]),
+            (paths::PATH_SCORES, &[l, n]),
+            (paths::PATH_FEAT, &[n, c]),
+            (paths::PATH_EMBED, &[n, c]),
         ])
     }
 
     /// The longitudinal plan with the selected trajectory.
     pub fn plan(cfg: &Config) -> Result<Self, LayoutError> {
         let p = &cfg.planning;
+        let (k, n, m, s) = (p.long_blocks, p.path_queries, p.long_anchors, p.steps());
         Self::new(&[
-            (plan::PROFILES, &[p.path_queries, p.long_anchors, p.steps()]),
-            (plan::PROFILE_SCORES, &[p.path_queries, p.long_anchors]),
-            (plan::TRAJECTORY, &[p.steps(), 2]),
+            (plan::DISPLACEMENTS, &[k, n, m, s]),
+            (plan::LONG_SCORES, &[k, n, m]),
+            (plan::TRAJECTORY, &[s, 2]),
             (plan::SELECTED_PATH, &[p.path_waypoints, 2]),
-            (plan::SELECTED_PROFILE, &[p.steps()]),
-            (plan::SELECTION, &[2]),
+            (plan::SELECTED_PROFILE, &[s]),
+            (plan::RESCORED, &[m]),
+            (plan::SELECTION, &[plan::SELECTION_LEN]),
         ])
     }
 
@@ -441,9 +537,11 @@ mod tests {
     fn paper_feature_size_matches_the_issue() {
         let cfg = Config::embedded_default();
         let l = TensorLayout::features(&cfg).unwrap();
-        let fpn: usize = features::FPN.iter().map(|n| l.get(n).unwrap().len).sum();
+        let fpn = l.get(features::FPN).unwrap().len;
         assert_eq!(fpn, 6 * 256 * (88 * 160 + 44 * 80 + 22 * 40 + 11 * 20));
         assert_eq!(fpn, cfg.model.feature_len());
+        assert_eq!(l.specs().len(), 25);
+        assert!(l.model_outputs_len() < l.len());
         assert!(l.len() * 4 > 115_000_000);
     }
 
@@ -477,16 +575,17 @@ mod tests {
         let l = TensorLayout::paths(&cfg).unwrap();
         let mut data = vec![0.0f32; l.len()];
         let base = data.as_ptr() as usize;
-        let [q, p, s] = l.split_mut::<3>(&mut data).unwrap();
-        q.fill(1.0);
+        let [p, s, q, e] = l.split_mut::<4>(&mut data).unwrap();
         p.fill(2.0);
         s.fill(3.0);
+        q.fill(1.0);
+        e.fill(4.0);
         assert_eq!(
             p.as_ptr() as usize - base,
             l.get(paths::PATHS).unwrap().offset * 4
         );
-        assert_eq!(l.tensor(&data, paths::PATH_SCORES).unwrap(), &[3.0; 6]);
-        assert!(l.split_mut::<2>(&mut data).is_err());
+        assert_eq!(l.tensor(&data, paths::PATH_SCORES).unwrap(), &[3.0; 18]);
+        assert!(l.split_mut::<3>(&mut data).is_err());
     }
 
     #[test]
@@ -495,10 +594,10 @@ mod tests {
             TensorLayout::new(&[("x", &[2, 0])]),
             Err(LayoutError::BadShape { .. })
         ));
-        let many: Vec<(&'static str, &[usize])> = (0..17).map(|_| ("x", &[1usize][..])).collect();
+        let many: Vec<(&'static str, &[usize])> = (0..33).map(|_| ("x", &[1usize][..])).collect();
         assert!(matches!(
             TensorLayout::new(&many),
-            Err(LayoutError::TooManyTensors(17))
+            Err(LayoutError::TooManyTensors(33))
         ));
     }
 }

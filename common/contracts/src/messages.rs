@@ -120,7 +120,7 @@ pub const MAX_INPUTS: usize = 4;
 /// Liveness of one input (openpilot SubMaster style).
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::InputHealth::v1")]
+#[type_name("aligndrive::InputHealth::v2")]
 pub struct InputHealth {
     /// Stage index of the input's producer.
     pub producer: u32,
@@ -138,6 +138,15 @@ pub struct InputHealth {
     pub received: u64,
     /// Deadline misses.
     pub deadline_misses: u64,
+    /// Samples rejected by validation (non-finite, wrong declared shape, out of range, stale,
+    /// future stamp, duplicate frame id).
+    pub rejected: u64,
+    /// CLOCK_MONOTONIC time of the last rejection (ns, 0 = never).
+    pub last_rejected_ns: u64,
+    /// [`crate::Validity`] reason bits of the last rejection.
+    pub last_rejected_reason: u32,
+    /// Padding.
+    pub _pad: u32,
 }
 
 /// Lifecycle state of a process, as the process itself reports it.
@@ -231,9 +240,11 @@ pub struct StageHealth {
     pub end_to_end: LatencySummary,
     /// Per-input liveness.
     pub inputs: [InputHealth; MAX_INPUTS],
-    /// Stage-specific counter (control: commands in a degraded mode).
+    /// Stage-specific counter (control: commands in a degraded mode; tensor stages: input
+    /// frames skipped because a newer one was queued).
     pub extra: u64,
-    /// Stage-specific code (control: the [`ControlMode`]).
+    /// Stage-specific code (control: the [`ControlMode`]; tensor stages: the last frame id
+    /// published, low 32 bits).
     pub extra_code: u32,
     /// Padding.
     pub _pad: u32,
@@ -242,7 +253,7 @@ pub struct StageHealth {
 /// One row of the launcher's process table.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::ProcessRow::v1")]
+#[type_name("aligndrive::ProcessRow::v2")]
 pub struct ProcessRow {
     /// Stage index.
     pub stage: u32,
@@ -258,12 +269,36 @@ pub struct ProcessRow {
     pub exit_signal: i32,
     /// CLOCK_MONOTONIC time of the last deadline miss the process reported (ns, 0 = never).
     pub last_deadline_miss_ns: u64,
+    /// CLOCK_MONOTONIC time the launcher found the process not ready within
+    /// `runtime.ready_deadline_ms` of its start (ns, 0 = it was on time).
+    pub late_start_ns: u64,
 }
+
+/// What a process's fault injection reports the moment its fault first takes effect (before a
+/// crash, a hang or a delay is carried out), on its `faults/<stage>` topic. Only processes
+/// with a plan publish it; the fault matrix uses it as the time origin of a cell.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("aligndrive::FaultNote::v1")]
+pub struct FaultNote {
+    /// Stage index of the faulted process.
+    pub stage: u32,
+    /// Floats corrupted in that frame (0: another kind).
+    pub corrupted: u32,
+    /// The publisher's publish count when it took effect (0 for a slow start).
+    pub frame: u64,
+    /// CLOCK_MONOTONIC time (ns) it took effect.
+    pub time_ns: u64,
+}
+
+/// Bytes of `aligndrive_telemetry::StatsTable` (the payload of [`crate::Topic::Stats`]; the
+/// telemetry crate checks the two agree).
+pub const STATS_TABLE_BYTES: usize = 624;
 
 /// The launcher's process table (openpilot's managerState).
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::ProcessTable::v1")]
+#[type_name("aligndrive::ProcessTable::v2")]
 pub struct ProcessTable {
     /// Rows in use.
     pub n: u32,

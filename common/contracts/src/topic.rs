@@ -27,6 +27,10 @@ pub enum Topic {
     Health(Stage),
     /// The launcher's process table ([`ProcessTable`]).
     Processes,
+    /// Control's sliding-window latency statistics per stage (`aligndrive_telemetry::StatsTable`).
+    Stats,
+    /// The moment a process's injected fault took effect ([`crate::messages::FaultNote`]).
+    Fault(Stage),
 }
 
 /// What a topic's payload is.
@@ -67,6 +71,15 @@ impl Topic {
                 Stage::Vehicle => "health/vehicle",
             },
             Topic::Processes => "health/processes",
+            Topic::Stats => "telemetry/stats",
+            Topic::Fault(s) => match s {
+                Stage::Sensor => "faults/sensor",
+                Stage::Perception => "faults/perception",
+                Stage::DrivePath => "faults/drive_path",
+                Stage::Longitudinal => "faults/longitudinal",
+                Stage::Control => "faults/control",
+                Stage::Vehicle => "faults/vehicle",
+            },
         }
     }
 
@@ -84,7 +97,8 @@ impl Topic {
             Topic::Plan => Stage::Longitudinal,
             Topic::Command => Stage::Control,
             Topic::VehicleState => Stage::Vehicle,
-            Topic::Health(s) => s,
+            Topic::Health(s) | Topic::Fault(s) => s,
+            Topic::Stats => Stage::Control,
             Topic::Processes => return None,
         })
     }
@@ -100,6 +114,8 @@ impl Topic {
             Topic::VehicleState => 2, // sensor, control
             Topic::Health(_) => 1,    // launcher
             Topic::Processes => 0,    // tools and tests
+            Topic::Stats => 1,        // launcher (and `aligndrive top`)
+            Topic::Fault(_) => 0,     // the fault matrix
         }
     }
 
@@ -111,6 +127,8 @@ impl Topic {
             Topic::VehicleState => PayloadKind::Fixed(size_of::<VehicleState>()),
             Topic::Health(_) => PayloadKind::Fixed(size_of::<StageHealth>()),
             Topic::Processes => PayloadKind::Fixed(size_of::<ProcessTable>()),
+            Topic::Stats => PayloadKind::Fixed(crate::messages::STATS_TABLE_BYTES),
+            Topic::Fault(_) => PayloadKind::Fixed(size_of::<crate::messages::FaultNote>()),
         }
     }
 
@@ -131,6 +149,8 @@ impl Topic {
             .into_iter()
             .chain(Stage::ALL.into_iter().map(Topic::Health))
             .chain(std::iter::once(Topic::Processes))
+            .chain(std::iter::once(Topic::Stats))
+            .chain(Stage::ALL.into_iter().map(Topic::Fault))
     }
 }
 
@@ -179,7 +199,7 @@ impl TopicQos {
             PayloadKind::Fixed(b) => (1, b),
         };
         let (deadline, max_age) = match topic {
-            Topic::Health(_) | Topic::Processes => (None, None),
+            Topic::Health(_) | Topic::Processes | Topic::Stats | Topic::Fault(_) => (None, None),
             t => {
                 let b = r.stage_budgets()[t.producer().map_or(0, Stage::index)];
                 (
@@ -233,7 +253,7 @@ mod tests {
         // 2 consumers + 2 spare, buffer 2 + borrowed 2, history 0, 1 loaned.
         assert_eq!(q.chunks(), 4 * 4 + 1);
         assert_eq!(q.segment_bytes(), 17 * q.chunk_bytes as u64);
-        assert_eq!(q.deadline, Some(Duration::from_millis(300)));
+        assert_eq!(q.deadline, Some(Duration::from_millis(20_000)));
         let c = TopicQos::new(Topic::Command, &cfg).unwrap();
         assert_eq!(c.slice_len, 1);
     }

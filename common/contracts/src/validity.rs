@@ -28,9 +28,15 @@ impl Validity {
     pub const STAGE_ERROR: u32 = 1 << 8;
     /// The schema version differs.
     pub const SCHEMA_MISMATCH: u32 = 1 << 9;
+    /// A stamp lies in the future (the producer's clock runs ahead).
+    pub const FUTURE_STAMP: u32 = 1 << 10;
+    /// A finite value lies outside its plausible range (or an index outside its table).
+    pub const OUT_OF_RANGE: u32 = 1 << 11;
+    /// The frame was already seen (a duplicate, or a frozen producer resending it).
+    pub const REPEATED_FRAME: u32 = 1 << 12;
 
     /// Every reason bit with its name, for reports.
-    pub const NAMES: [(u32, &'static str); 10] = [
+    pub const NAMES: [(u32, &'static str); 13] = [
         (Self::MISSING_INPUT, "missing_input"),
         (Self::LATE, "late"),
         (Self::STALE, "stale"),
@@ -41,6 +47,9 @@ impl Validity {
         (Self::FAULT_INJECTED, "fault_injected"),
         (Self::STAGE_ERROR, "stage_error"),
         (Self::SCHEMA_MISMATCH, "schema_mismatch"),
+        (Self::FUTURE_STAMP, "future_stamp"),
+        (Self::OUT_OF_RANGE, "out_of_range"),
+        (Self::REPEATED_FRAME, "repeated_frame"),
     ];
 
     /// True when no reason is set.

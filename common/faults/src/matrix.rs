@@ -84,7 +84,16 @@ impl MatrixTiming {
     fn frames(&self, process: Stage, seconds: f32) -> u64 {
         (seconds * self.rates_hz[process.index()]).round().max(0.0) as u64
     }
+
+    /// Frames of `process` in `seconds` when each is delayed by `delay_ms` (at least one).
+    fn delayed_frames(&self, process: Stage, seconds: f32, delay_ms: i64) -> u64 {
+        let period = (1.0 / self.rates_hz[process.index()]).max(delay_ms as f32 / 1000.0);
+        ((seconds / period).round() as u64).max(1)
+    }
 }
+
+/// The delay of the matrix's `delay` cells (ms).
+const DELAY_MS: i64 = 400;
 
 /// Whether `kind` applies to `process`: a clock skew matters where the sensor time is
 /// stamped, i.e. in the sensor; every other kind applies everywhere.
@@ -115,7 +124,7 @@ pub fn expected(kind: FaultKind) -> Vec<Detection> {
 }
 
 /// The concrete plan of a matrix cell: crash / exit (code 3) / hang 2 s / delay 400 ms for
-/// 1 s / drop p = 0.7 for 3 s / duplicate 2 s / freeze 2 s / corrupt NaN once at the trigger
+/// 1 s (counted in delayed frames) / drop p = 0.7 for 3 s / duplicate 2 s / freeze 2 s / corrupt NaN once at the trigger
 /// frame; clock skew −500 ms; slow start 3 s.
 pub fn cell_plan(process: Stage, kind: FaultKind, timing: &MatrixTiming) -> FaultPlan {
     let at = timing.frames(process, timing.trigger_s);
@@ -137,9 +146,11 @@ pub fn cell_plan(process: Stage, kind: FaultKind, timing: &MatrixTiming) -> Faul
             ..p
         },
         FaultKind::Delay => FaultParams {
-            ms: Some(400),
+            ms: Some(DELAY_MS),
             frame: Some(at),
-            frames: lasting(1.0),
+            // A delayed publisher's frames are at least the delay apart: count the window in
+            // those, so that it lasts 1 s at 50 Hz too (not 50 × 400 ms).
+            frames: Some(timing.delayed_frames(process, 1.0, DELAY_MS)),
             ..p
         },
         FaultKind::Drop => FaultParams {

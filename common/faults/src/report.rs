@@ -75,6 +75,10 @@ pub struct Observations {
     pub exits: Vec<(Stage, ExitObservation)>,
     /// Control was back in nominal at the end of the observation window.
     pub nominal_after_fault: bool,
+    /// A consumer refused a sample after the fault (its `rejected` counter rose: non-finite,
+    /// bad shape, out of range, stale, future stamp, repeated frame) and kept going on the
+    /// last good one.
+    pub rejected_after_fault: bool,
 }
 
 impl Default for Observations {
@@ -90,6 +94,7 @@ impl Default for Observations {
             nan_command: false,
             exits: Vec::new(),
             nominal_after_fault: false,
+            rejected_after_fault: false,
         }
     }
 }
@@ -106,10 +111,16 @@ fn severity(m: ControlMode) -> u8 {
     }
 }
 
+/// Modes that stop the vehicle. `Init` counts: it holds the brake (an emergency deceleration
+/// when moving) until valid plans arrive, which is the stop a fault before the first valid
+/// plan (a skewed sensor clock) gets.
 fn is_stop(m: ControlMode) -> bool {
     matches!(
         m,
-        ControlMode::ComfortStop | ControlMode::EmergencyStop | ControlMode::Standstill
+        ControlMode::Init
+            | ControlMode::ComfortStop
+            | ControlMode::EmergencyStop
+            | ControlMode::Standstill
     )
 }
 
@@ -118,8 +129,9 @@ fn is_stop(m: ControlMode) -> bool {
 /// * detected: the first detection at or after the fault; `detection_ms` from the fault;
 /// * safe: commands finite and within limits, no collateral crash, and the fault handled:
 ///   a harmless fault (no expected detection) is tolerated; any other needs a detection and a
-///   reaction: a stop (comfort, emergency, standstill, or the vehicle's own) for an
-///   unrecoverable fault, at least a degraded mode for a recoverable one;
+///   reaction: a stop (init's brake hold, comfort, emergency, standstill, or the vehicle's
+///   own) for an unrecoverable fault; for a recoverable one a degraded mode, or a consumer
+///   rejecting the bad sample while control stays nominal (`control_action` = `reject`);
 /// * recovered: `nominal_after_fault` where the fault is recoverable, else `null`.
 pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
     let first = obs.fault_at_ms.and_then(|t0| {
@@ -135,6 +147,7 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
         .copied()
         .max_by_key(|m| severity(*m));
     let control_action = match worst {
+        Some(ControlMode::Nominal) if obs.rejected_after_fault => "reject".to_string(),
         Some(m) => m.name().to_string(),
         None if obs.vehicle_fallback_stop => "vehicle_fallback_stop".to_string(),
         None => "none".to_string(),
@@ -144,7 +157,7 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
     let reacted = if cell.expected.is_empty() {
         true
     } else {
-        first.is_some() && (stopped || (cell.recoverable && degraded))
+        first.is_some() && (stopped || (cell.recoverable && (degraded || obs.rejected_after_fault)))
     };
     // NaN fails every comparison, so a NaN maximum counts as out of limits too.
     let within_limits = obs.max_abs_accel <= obs.accel_limit && obs.max_abs_steer <= 1.0 + 1e-6;
@@ -362,6 +375,37 @@ mod tests {
             },
         );
         assert!(!r.safe && r.control_action == "none");
+    }
+
+    #[test]
+    fn a_rejection_answers_a_recoverable_fault_and_init_holds_the_brake() {
+        // Control stays nominal while the vehicle refuses the corrupt command.
+        let rejected = Observations {
+            fault_at_ms: Some(1000.0),
+            detections: vec![(Detection::Validation, 1000.0)],
+            modes_after_fault: vec![ControlMode::Nominal],
+            rejected_after_fault: true,
+            nominal_after_fault: true,
+            ..Observations::default()
+        };
+        let r = judge(&cell(Stage::Control, FaultKind::Corrupt), &rejected);
+        assert!(r.safe && r.control_action == "reject", "{r:?}");
+        let ignored = Observations {
+            rejected_after_fault: false,
+            ..rejected.clone()
+        };
+        assert!(!judge(&cell(Stage::Control, FaultKind::Corrupt), &ignored).safe);
+        // A rejection is no stop: not enough for an unrecoverable fault.
+        assert!(!judge(&cell(Stage::Longitudinal, FaultKind::Crash), &rejected).safe);
+        // A skewed sensor clock from the start: control never leaves init, which brakes.
+        let skew = Observations {
+            fault_at_ms: Some(500.0),
+            detections: vec![(Detection::Age, 700.0)],
+            modes_after_fault: vec![ControlMode::Init],
+            ..Observations::default()
+        };
+        let r = judge(&cell(Stage::Sensor, FaultKind::ClockSkew), &skew);
+        assert!(r.safe && r.control_action == "init" && r.recovered.is_none());
     }
 
     #[test]

@@ -95,6 +95,13 @@ pub enum SendError {
         /// iceoryx2's reason.
         detail: String,
     },
+    /// An injected `exit` fault: the process should leave its loop and exit with `code` (the
+    /// ports drop on the way out, so peers see the producer leave cleanly).
+    #[error("injected fault: exit with code {code}")]
+    InjectedExit {
+        /// The exit code of the plan.
+        code: u8,
+    },
     /// The wake-up notification failed (other than a missed deadline).
     #[error("cannot notify on {service}: {detail}")]
     Notify {

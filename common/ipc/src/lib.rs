@@ -2,11 +2,15 @@
 //! subscribers per [`Topic`], an event loop with arrival deadlines, dead-node detection and
 //! the start-up checks (shared-memory space, explicit iceoryx2 configuration, stale resources).
 //!
+//! The process's output publisher carries its fault injection ([`faults`]): the hooks act at
+//! `send`, so every process gets them without code of its own.
+//!
 //! Every service is opened with the [`TopicQos`] the contracts derive from the configuration,
 //! so all processes agree on queue sizes, slice lengths and deadlines.
 #![deny(missing_docs)]
 
 mod error;
+pub mod faults;
 mod node;
 mod ports;
 pub mod startup;

@@ -6,7 +6,10 @@ use iceoryx2::config::Config as IoxConfig;
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
+use std::cell::RefCell;
+
 use crate::error::{OpenError, PortError};
+use crate::faults::FaultHooks;
 
 /// Whether a producer process is there.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,6 +28,8 @@ pub struct Ipc {
     pub(crate) node: Node<ipc::Service>,
     pub(crate) iox: IoxConfig,
     pub(crate) app: Config,
+    /// Fault injection for the process's output publisher, taken when it is created.
+    faults: RefCell<Option<FaultHooks>>,
 }
 
 impl std::fmt::Debug for Ipc {
@@ -57,7 +62,24 @@ impl Ipc {
             node,
             iox: iox.clone(),
             app: app.clone(),
+            faults: RefCell::new(None),
         })
+    }
+
+    /// Installs the process's fault injection: the publisher of `hooks.output` created after
+    /// this call takes it (no other publisher is ever faulted). Replaces earlier hooks.
+    pub fn install_faults(&self, hooks: FaultHooks) {
+        *self.faults.borrow_mut() = Some(hooks);
+    }
+
+    /// The hooks for a publisher of `topic`, if they target it (taken: one publisher only).
+    pub(crate) fn take_faults(&self, topic: Topic) -> Option<FaultHooks> {
+        let mut f = self.faults.borrow_mut();
+        if f.as_ref().is_some_and(|h| h.output == topic) {
+            f.take()
+        } else {
+            None
+        }
     }
 
     /// The application configuration.

@@ -1,6 +1,7 @@
 //! Typed publishers and subscribers; each pairs a publish-subscribe port with the topic's
 //! event port (same service name) for wake-ups, deadlines and dead-producer notices.
 
+use std::cell::RefCell;
 use std::fmt::Debug;
 use std::time::Duration;
 
@@ -16,6 +17,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use crate::error::{LoanError, PortError, ReceiveError, SendError};
 use crate::event_ids;
+use crate::faults::{Applied, PublishAction, PublisherFaults, corrupt_fixed};
 use crate::node::Ipc;
 
 type Svc = ipc::Service;
@@ -117,7 +119,11 @@ pub struct TensorPublisher {
     layout: TensorLayout,
     service: String,
     /// Addresses of chunks already zero-filled once (capacity fixed at creation).
-    initialised: Vec<usize>,
+    initialised: RefCell<Vec<usize>>,
+    /// The process's fault injection, when this is its output publisher.
+    faults: RefCell<Option<PublisherFaults<Vec<f32>>>>,
+    /// The copy a duplicated sample is sent from (allocated on the first duplicate).
+    scratch: RefCell<Vec<f32>>,
     _ps: publish_subscribe::PortFactory<Svc, [f32], FrameHeader>,
     _ev: event::PortFactory<Svc>,
 }
@@ -162,7 +168,9 @@ impl TensorPublisher {
             notifier,
             layout,
             service,
-            initialised: Vec::with_capacity(q.chunks()),
+            initialised: RefCell::new(Vec::with_capacity(q.chunks())),
+            faults: RefCell::new(ipc.take_faults(topic).map(PublisherFaults::new)),
+            scratch: RefCell::new(Vec::new()),
             _ps: ps,
             _ev: ev,
         })
@@ -182,6 +190,10 @@ impl TensorPublisher {
     /// zero-filled the first time it is loaned, never again: the stage overwrites the payload
     /// in place, there is no staging buffer and no per-frame allocation.
     pub fn loan(&mut self) -> Result<TensorSampleMut, LoanError> {
+        self.loan_chunk()
+    }
+
+    fn loan_chunk(&self) -> Result<TensorSampleMut, LoanError> {
         let mut s = self
             .publisher
             .loan_slice_uninit(self.layout.len())
@@ -190,12 +202,13 @@ impl TensorPublisher {
                 detail: format!("{e:?}"),
             })?;
         let addr = s.payload().as_ptr() as usize;
-        if !self.initialised.contains(&addr) {
+        let mut initialised = self.initialised.borrow_mut();
+        if !initialised.contains(&addr) {
             for x in s.payload_mut() {
                 x.write(0.0);
             }
-            if self.initialised.len() < self.initialised.capacity() {
-                self.initialised.push(addr);
+            if initialised.len() < initialised.capacity() {
+                initialised.push(addr);
             } else {
                 // More distinct chunks than the QoS predicts: keep correct (zero-fill again
                 // next time) rather than grow.
@@ -212,8 +225,73 @@ impl TensorPublisher {
         Ok(s)
     }
 
-    /// Sends a loaned sample and wakes the subscribers.
-    pub fn send(&self, sample: TensorSampleMut) -> Result<SendReport, SendError> {
+    /// Sends a loaned sample and wakes the subscribers. On the process's output publisher
+    /// the fault plan acts here first: the sample may be delayed, dropped, sent twice,
+    /// replaced by the frozen one, corrupted in place or re-stamped; an injected exit comes
+    /// back as [`SendError::InjectedExit`].
+    pub fn send(&self, mut sample: TensorSampleMut) -> Result<SendReport, SendError> {
+        let mut guard = self.faults.borrow_mut();
+        let Some(f) = guard.as_mut() else {
+            drop(guard);
+            return self.send_raw(sample);
+        };
+        let (action, applied) = f.decide();
+        match applied {
+            Applied::Send | Applied::SendTwice => {
+                let mut h = *sample.user_header();
+                let n = f.injector.corrupt(&mut h, sample.payload_mut());
+                f.corrupted(n);
+                f.stamp(action, &mut h);
+                *sample.user_header_mut() = h;
+                drop(guard);
+                if applied == Applied::Send {
+                    return self.send_raw(sample);
+                }
+                let mut scratch = self.scratch.borrow_mut();
+                scratch.clear();
+                scratch.extend_from_slice(sample.payload());
+                let first = self.send_raw(sample)?;
+                let mut copy = self.loan_chunk().map_err(|e| SendError::Send {
+                    service: self.service.clone(),
+                    detail: e.to_string(),
+                })?;
+                copy.payload_mut().copy_from_slice(&scratch);
+                *copy.user_header_mut() = h;
+                let second = self.send_raw(copy)?;
+                Ok(SendReport {
+                    delivered: first.delivered + second.delivered,
+                    missed_deadline: first.missed_deadline || second.missed_deadline,
+                })
+            }
+            Applied::Resend => {
+                if f.retained.is_none() {
+                    // The first frozen frame: this sample, with its stamps, stays frozen.
+                    f.retained = Some((*sample.user_header(), sample.payload().to_vec()));
+                    drop(guard);
+                    return self.send_raw(sample);
+                }
+                // The sample holds the only loan: give it back before loaning the copy.
+                drop(sample);
+                let mut copy = self.loan_chunk().map_err(|e| SendError::Send {
+                    service: self.service.clone(),
+                    detail: e.to_string(),
+                })?;
+                if let Some((h, payload)) = &f.retained {
+                    copy.payload_mut().copy_from_slice(payload);
+                    *copy.user_header_mut() = *h;
+                }
+                drop(guard);
+                self.send_raw(copy)
+            }
+            Applied::Skip => Ok(SendReport {
+                delivered: 0,
+                missed_deadline: false,
+            }),
+            Applied::Exit(code) => Err(SendError::InjectedExit { code }),
+        }
+    }
+
+    fn send_raw(&self, sample: TensorSampleMut) -> Result<SendReport, SendError> {
         let delivered = sample.send().map_err(|e| SendError::Send {
             service: self.service.clone(),
             detail: format!("{e:?}"),
@@ -319,6 +397,8 @@ pub struct FixedPublisher<T: Debug + ZeroCopySend + Copy + 'static> {
     publisher: Publisher<Svc, T, FrameHeader>,
     notifier: Notifier<Svc>,
     service: String,
+    /// The process's fault injection, when this is its output publisher.
+    faults: RefCell<Option<PublisherFaults<T>>>,
     _ps: publish_subscribe::PortFactory<Svc, T, FrameHeader>,
     _ev: event::PortFactory<Svc>,
 }
@@ -352,13 +432,57 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FixedPublisher<T> {
             publisher,
             notifier,
             service,
+            faults: RefCell::new(ipc.take_faults(topic).map(PublisherFaults::new)),
             _ps: ps,
             _ev: ev,
         })
     }
 
-    /// Writes `value` with `header` straight into a loaned chunk, sends it and notifies.
+    /// Writes `value` with `header` straight into a loaned chunk, sends it and notifies. On
+    /// the process's output publisher the fault plan acts first (as for
+    /// [`TensorPublisher::send`]); the float fields of a command or a vehicle state are what a
+    /// `corrupt` plan overwrites.
     pub fn publish(&self, header: &FrameHeader, value: T) -> Result<SendReport, SendError> {
+        let mut guard = self.faults.borrow_mut();
+        let Some(f) = guard.as_mut() else {
+            drop(guard);
+            return self.publish_raw(header, value);
+        };
+        let (action, applied) = f.decide();
+        let (mut h, mut v) = (*header, value);
+        match applied {
+            Applied::Send | Applied::SendTwice => {
+                let n = corrupt_fixed(&mut f.injector, &mut h, &mut v);
+                f.corrupted(n);
+                f.stamp(action, &mut h);
+                drop(guard);
+                let first = self.publish_raw(&h, v)?;
+                if applied == Applied::Send {
+                    return Ok(first);
+                }
+                let second = self.publish_raw(&h, v)?;
+                Ok(SendReport {
+                    delivered: first.delivered + second.delivered,
+                    missed_deadline: first.missed_deadline || second.missed_deadline,
+                })
+            }
+            Applied::Resend => {
+                let (rh, rv) = *f.retained.get_or_insert((h, v));
+                drop(guard);
+                self.publish_raw(&rh, rv)
+            }
+            Applied::Skip => Ok(SendReport {
+                delivered: 0,
+                missed_deadline: false,
+            }),
+            Applied::Exit(code) => {
+                debug_assert!(matches!(action, PublishAction::Exit(_)));
+                Err(SendError::InjectedExit { code })
+            }
+        }
+    }
+
+    fn publish_raw(&self, header: &FrameHeader, value: T) -> Result<SendReport, SendError> {
         let mut s = self.publisher.loan_uninit().map_err(|e| SendError::Send {
             service: self.service.clone(),
             detail: format!("{e:?}"),

@@ -25,6 +25,9 @@ pub struct ProcessEntry {
     pub stage: Stage,
     /// Started only after every earlier entry reported ready.
     pub starts_last: bool,
+    /// Niceness the child runs at: the model stages yield the CPU to the safety path
+    /// (control, vehicle) and to the camera, which keep their periods on a loaded machine.
+    pub nice: i32,
 }
 
 /// The process table, in start order: consumers first, the frame source last (openpilot's
@@ -33,26 +36,32 @@ pub const PROCESS_TABLE: [ProcessEntry; STAGES] = [
     ProcessEntry {
         stage: Stage::Vehicle,
         starts_last: false,
+        nice: 0,
     },
     ProcessEntry {
         stage: Stage::Control,
         starts_last: false,
+        nice: 0,
     },
     ProcessEntry {
         stage: Stage::Longitudinal,
         starts_last: false,
+        nice: 5,
     },
     ProcessEntry {
         stage: Stage::DrivePath,
         starts_last: false,
+        nice: 5,
     },
     ProcessEntry {
         stage: Stage::Perception,
         starts_last: false,
+        nice: 10,
     },
     ProcessEntry {
         stage: Stage::Sensor,
         starts_last: true,
+        nice: 0,
     },
 ];
 
@@ -93,6 +102,8 @@ pub struct LaunchOptions {
     pub frames: Option<u64>,
     /// Directory of the stage binaries.
     pub bin_dir: PathBuf,
+    /// Extra arguments per stage (indexed by stage), e.g. longitudinal's `--scenario`.
+    pub stage_args: [Vec<String>; STAGES],
 }
 
 /// How one process ended up.
@@ -113,6 +124,8 @@ pub struct Summary {
     pub processes: HashMap<Stage, ProcessReport>,
     /// Why the run stopped.
     pub reason: String,
+    /// Control's last latency statistics (p50/p99/max per stage), if it published any.
+    pub stats: Option<aligndrive_telemetry::StatsTable>,
 }
 
 impl std::fmt::Display for Summary {
@@ -120,10 +133,11 @@ impl std::fmt::Display for Summary {
         writeln!(f, "run stopped: {}", self.reason)?;
         writeln!(
             f,
-            "{:<13} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
+            "{:<13} {:>8} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
             "stage",
             "sent",
             "invalid",
+            "skipped",
             "proc p50",
             "proc p99",
             "proc max",
@@ -136,13 +150,24 @@ impl std::fmt::Display for Summary {
                 continue;
             };
             let h = r.health.unwrap_or_default();
+            // Tensor stages report input frames they skipped (newest-frame policy) in `extra`;
+            // control reports its degraded commands there (shown as `invalid`).
+            let skipped = if matches!(
+                e.stage,
+                Stage::Perception | Stage::DrivePath | Stage::Longitudinal
+            ) {
+                h.extra.to_string()
+            } else {
+                "-".into()
+            };
             let ms = |us: f32| format!("{:.2}ms", us / 1000.0);
             writeln!(
                 f,
-                "{:<13} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
+                "{:<13} {:>8} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
                 e.stage.name(),
                 h.published,
                 h.published_invalid,
+                skipped,
                 ms(h.process.p50_us),
                 ms(h.process.p99_us),
                 ms(h.process.max_us),
@@ -154,12 +179,17 @@ impl std::fmt::Display for Summary {
                 writeln!(f, "    {} {x}", e.stage.name())?;
             }
         }
+        if let Some(t) = &self.stats {
+            write!(f, "{}", aligndrive_telemetry::render_table(t))?;
+        }
         Ok(())
     }
 }
 
 struct Slot {
     stage: Stage,
+    /// When the current child was started.
+    started: Instant,
     policy: ProcessPolicy,
     child: Option<Child>,
     restart_at: Option<Instant>,
@@ -176,20 +206,34 @@ fn describe(s: &ExitStatus) -> String {
     }
 }
 
-fn spawn(opts: &LaunchOptions, stage: Stage) -> Result<Child, LaunchError> {
+/// Starts `stage`'s binary; a restart gets `--no-faults`, so an injected fault happens on the
+/// first start only (its `--fault`, the environment and the file are all ignored).
+fn spawn(opts: &LaunchOptions, stage: Stage, restart: bool) -> Result<Child, LaunchError> {
     let bin = opts.bin_dir.join(stage.binary());
     let mut cmd = Command::new(&bin);
+    if restart {
+        cmd.arg("--no-faults");
+    }
     if let Some(c) = &opts.config_path {
         cmd.arg("--config").arg(c);
     }
     if let (Stage::Sensor, Some(n)) = (stage, opts.frames) {
         cmd.arg("--frames").arg(n.to_string());
     }
-    // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
-    // the launcher dies, so no child outlives a killed launcher.
+    cmd.args(&opts.stage_args[stage.index()]);
+    let nice = PROCESS_TABLE
+        .iter()
+        .find(|e| e.stage == stage)
+        .map_or(0, |e| e.nice);
+    // SAFETY: prctl and setpriority are async-signal-safe; prctl only asks the kernel to
+    // SIGTERM the child when the launcher dies (no child outlives a killed launcher), and
+    // setpriority lowers the child's own scheduling priority.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if nice > 0 {
+                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
             Ok(())
         });
     }
@@ -270,13 +314,25 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
             },
             report: ProcessReport::default(),
             ready: false,
+            started: Instant::now(),
         })
         .collect();
     let grace = Duration::from_millis(cfg.runtime.stop_grace_ms);
     let ready_timeout = Duration::from_millis(cfg.runtime.ready_timeout_ms);
+    let ready_deadline = Duration::from_millis(cfg.runtime.ready_deadline_ms);
+    let drain = Duration::from_millis(cfg.runtime.drain_ms);
+    // A fatal exit stops the run after the drain time: the survivors (control's safe stop,
+    // the vehicle's own watchdog) act before the tear-down.
+    let mut pending_fatal: Option<(LaunchError, Instant)> = None;
+    let stats_sub: FixedSubscriber<aligndrive_telemetry::StatsTable> =
+        FixedSubscriber::new(&ipc, Topic::Stats).map_err(ProcessError::from)?;
     let mut summary = Summary::default();
     let mut last_table = Instant::now() - Duration::from_secs(1);
     let mut sensor_done: Option<Instant> = None;
+    let mut last_planned: Option<Instant> = None;
+    let settle = Duration::from_secs_f64(
+        2.0 / f64::from(cfg.runtime.control_hz) + 1.0 / f64::from(cfg.runtime.health_hz),
+    );
     let mut outcome: Result<(), LaunchError> = Ok(());
 
     let publish_table = |slots: &[Slot]| {
@@ -317,7 +373,8 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 .iter()
                 .any(|e| e.stage == s.stage && e.starts_last == phase)
         }) {
-            let c = spawn(opts, s.stage)?;
+            let c = spawn(opts, s.stage, false)?;
+            s.started = Instant::now();
             tracing::info!(stage = %s.stage, pid = c.id(), "started");
             s.row.pid = c.id();
             s.row.state = ProcState::Starting as u32;
@@ -337,6 +394,18 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 .collect();
             if waiting.is_empty() {
                 break;
+            }
+            for s in slots.iter_mut() {
+                if !s.ready
+                    && s.child.is_some()
+                    && s.row.late_start_ns == 0
+                    && s.started.elapsed() > ready_deadline
+                {
+                    s.row.late_start_ns = monotonic_ns();
+                    tracing::warn!(stage = %s.stage, ms = ready_deadline.as_millis() as u64, "not ready within runtime.ready_deadline_ms");
+                    publish_table(&slots);
+                    break;
+                }
             }
             let mut died = None;
             for s in slots.iter_mut() {
@@ -375,11 +444,40 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
             summary.reason = "signal".into();
             break;
         }
-        if sensor_done.is_some_and(|t| t.elapsed() >= Duration::from_millis(cfg.runtime.drain_ms)) {
-            summary.reason = "the sensor finished its frames".into();
+        if sensor_done.is_some_and(|t| t.elapsed() >= drain) {
+            summary.reason = "the sensor finished its frames (drain time over)".into();
+            break;
+        }
+        // Drained early once the plan of the sensor's last frame is out and control had two
+        // periods and one health report to act on it.
+        if sensor_done.is_some() && last_planned.is_none() {
+            let last = opts.frames.map(|n| n.saturating_sub(1) as u32);
+            let planned = slots
+                .iter()
+                .find(|s| s.stage == Stage::Longitudinal)
+                .and_then(|s| s.report.health)
+                .is_some_and(|h| h.published > 0 && Some(h.extra_code) == last);
+            if planned {
+                last_planned = Some(Instant::now());
+            }
+        }
+        if last_planned.is_some_and(|t| t.elapsed() >= settle) {
+            summary.reason = "the sensor finished its frames and the last one was planned".into();
+            break;
+        }
+        if pending_fatal
+            .as_ref()
+            .is_some_and(|(_, t)| t.elapsed() >= drain)
+            && let Some((e, _)) = pending_fatal.take()
+        {
+            summary.reason = e.to_string();
+            outcome = Err(e);
             break;
         }
         poll_health(&mut slots);
+        if let Ok(Some((_, t))) = stats_sub.latest() {
+            summary.stats = Some(t);
+        }
         let mut fatal = None;
         for s in slots.iter_mut() {
             if let Some(c) = &mut s.child {
@@ -417,7 +515,8 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 }
             } else if s.restart_at.is_some_and(|t| Instant::now() >= t) {
                 s.restart_at = None;
-                match spawn(opts, s.stage) {
+                s.started = Instant::now();
+                match spawn(opts, s.stage, true) {
                     Ok(c) => {
                         s.report.restarts += 1;
                         s.row.restarts = s.report.restarts;
@@ -430,10 +529,11 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 }
             }
         }
-        if let Some(e) = fatal {
-            summary.reason = e.to_string();
-            outcome = Err(e);
-            break;
+        if let Some(e) = fatal
+            && pending_fatal.is_none()
+        {
+            tracing::error!(error = %e, "stopping after the drain time");
+            pending_fatal = Some((e, Instant::now()));
         }
         if last_table.elapsed() > Duration::from_millis(100) {
             publish_table(&slots);
@@ -442,7 +542,12 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
         std::thread::sleep(Duration::from_millis(10));
     }
     poll_health(&mut slots);
+    if let Ok(Some((_, t))) = stats_sub.latest() {
+        summary.stats = Some(t);
+    }
     terminate(&mut slots, grace);
+    // Every child publishes its final health (state `stopping`, full statistics) on exit.
+    poll_health(&mut slots);
     publish_table(&slots);
     Ipc::cleanup_dead_nodes(&iox);
     for s in slots {

@@ -8,6 +8,7 @@
 
 pub mod clock;
 pub mod control;
+pub mod faults;
 pub mod launch;
 pub mod monitor;
 pub mod nodes;
@@ -16,6 +17,7 @@ pub mod safe_stop;
 pub mod scene;
 pub mod stage;
 pub mod stats;
+pub mod telemetry;
 pub mod vehicle;
 
 pub use process::{Process, ProcessError};

@@ -14,7 +14,7 @@ use aligndrive_ipc::{
 
 use crate::clock::{Clock, MonotonicClock};
 use crate::control::{PathFollower, command_from, decelerate, sanitize};
-use crate::monitor::{InputMonitor, all_finite};
+use crate::monitor::{InputMonitor, REJECT_BITS, all_finite};
 use crate::process::{Process, ProcessError};
 use crate::safe_stop::{Action, SafeStop};
 use crate::scene::{Replay, SyntheticScene};
@@ -74,7 +74,11 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 if frames.is_some_and(|n| frame_id >= n) {
                     return Ok(ControlFlow::Break(()));
                 }
-                if let Some((_, s)) = vehicle.latest()? {
+                // A corrupt vehicle state is never stamped into a frame (the pose would poison
+                // every stage's ego frame): the last good one stays.
+                if let Some((_, s)) = vehicle.latest()?
+                    && state_ok(&s)
+                {
                     ego = s;
                 }
                 let start = clock.now_ns();
@@ -94,7 +98,9 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 h.stage_start_ns[0] = start;
                 h.stage_end_ns[0] = end;
                 h.publish_time_ns = clock.now_ns();
+                let sent = *h;
                 publisher.send(sample)?;
+                proc.sent(&sent);
                 stats.record_ns(end - start);
                 frame_id += 1;
                 proc.health.published = frame_id;
@@ -125,6 +131,7 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let mut car = Bicycle::new(&vcfg);
     let timeout_ns = vcfg.command_timeout_ms * 1_000_000;
     let mut last: Option<(u64, FrameHeader, ControlCommand)> = None;
+    let mut fallback = 0u64;
     let mut last_step = clock.now_ns();
     let mut monitor =
         InputMonitor::new(Stage::Control, proc.cfg.runtime.control_hz, commands.qos());
@@ -142,8 +149,22 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                 match wake {
                     Wake::Data(_) => {
                         if let Some((h, c)) = commands.latest()? {
-                            monitor.on_arrival(now, &h);
-                            last = Some((now, h, c));
+                            // A command is as old as control's decision (its publish time):
+                            // the sensor time it carries is the plan's, whose age control
+                            // judges itself and keeps deciding on in a hold or a safe stop.
+                            let mut own = h;
+                            own.sensor_time_ns = h.publish_time_ns;
+                            let v = monitor.on_arrival(now, &own);
+                            // A stale command (a frozen control resending an old one) or one
+                            // out of range or not finite is never applied: the command
+                            // watchdog brakes when no good one comes.
+                            if v.0 & REJECT_BITS & !h.validity != 0 {
+                                // Counted as rejected by the monitor.
+                            } else if command_ok(&c, &vcfg) {
+                                last = Some((now, h, c));
+                            } else {
+                                monitor.flag_last(Validity::NON_FINITE | Validity::OUT_OF_RANGE);
+                            }
                         }
                     }
                     Wake::Missed(_) => {
@@ -158,6 +179,12 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                             .as_ref()
                             .filter(|(t, _, _)| now - t <= timeout_ns)
                             .map(|(_, _, c)| c);
+                        if cmd.is_none() {
+                            // The vehicle's own fallback: no valid command within the timeout.
+                            fallback += 1;
+                        }
+                        proc.health.extra = fallback;
+                        proc.health.extra_code = u32::from(cmd.is_none());
                         car.step(cmd, dt.min(0.1));
                         let mut h = FrameHeader::new(Stage::Vehicle, 0, now);
                         if let Some((_, ch, _)) = &last {
@@ -171,6 +198,12 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                         h.stage_end_ns[Stage::Vehicle.index()] = clock.now_ns();
                         h.publish_time_ns = clock.now_ns();
                         publisher.publish(&h, s)?;
+                        // The trace logs a step only once it follows a command about a camera
+                        // frame (not the start-up steps nor control's init commands, which
+                        // carry frame id 0 and would precede frame 0 in time).
+                        if h.stage_end_ns[Stage::Sensor.index()] != 0 {
+                            proc.sent(&h);
+                        }
                         proc.health.published += 1;
                     }
                     _ => {}
@@ -188,6 +221,65 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     }
     proc.set_state(ProcState::Stopping)?;
     Ok(())
+}
+
+/// Whether a command may be applied: finite and within the vehicle's range.
+fn command_ok(c: &ControlCommand, v: &aligndrive_config::runtime::VehicleConfig) -> bool {
+    let f = [c.steer, c.throttle, c.brake, c.accel, c.target_speed];
+    f.iter().all(|x| x.is_finite())
+        && c.steer.abs() <= 1.0
+        && (0.0..=1.0).contains(&c.throttle)
+        && (0.0..=1.0).contains(&c.brake)
+        && (-v.max_brake..=v.max_accel).contains(&c.accel)
+}
+
+/// Whether a vehicle state is usable: finite, with a plausible speed.
+fn state_ok(s: &VehicleState) -> bool {
+    [s.x, s.y, s.yaw, s.speed, s.accel, s.steer_angle, s.yaw_rate]
+        .iter()
+        .all(|x| x.is_finite())
+        && (0.0..=200.0).contains(&s.speed)
+        && s.x.abs() < 1.0e6
+        && s.y.abs() < 1.0e6
+}
+
+/// Largest distance (m) a plan's points may lie from the ego, and largest displacement.
+const MAX_PLAN_M: f32 = 1.0e3;
+
+/// Range and index checks of a plan that is finite and well shaped: waypoints and the
+/// profile within [`MAX_PLAN_M`], the selected path and profile indices within their tables.
+fn plan_implausible(
+    layout: &TensorLayout,
+    payload: &[f32],
+    _rt: &aligndrive_config::runtime::RuntimeConfig,
+) -> Option<u32> {
+    use crate::monitor::all_within;
+    let bad = Some(Validity::OUT_OF_RANGE);
+    for name in [
+        plan_names::TRAJECTORY,
+        plan_names::SELECTED_PATH,
+        plan_names::SELECTED_PROFILE,
+    ] {
+        match layout.tensor(payload, name) {
+            Ok(t) if all_within(t, MAX_PLAN_M) => {}
+            _ => return bad,
+        }
+    }
+    let (Ok(sel), Ok(disp)) = (
+        layout.tensor(payload, plan_names::SELECTION),
+        layout.get(plan_names::DISPLACEMENTS),
+    ) else {
+        return None;
+    };
+    // DISPLACEMENTS is [K, N_d, M, T+1]: the path index must lie in N_d, the profile in M.
+    let dims = &disp.shape;
+    if sel.len() >= 2 && dims.len() == 4 {
+        let index_ok = |x: f32, n: usize| x >= 0.0 && x.fract() == 0.0 && (x as usize) < n;
+        if !index_ok(sel[0], dims[1]) || !index_ok(sel[1], dims[2]) {
+            return bad;
+        }
+    }
+    None
 }
 
 /// Transforms points `[x, y]` of the ego (lidar: x right, y forward) frame at pose `from`
@@ -233,6 +325,8 @@ pub fn run_control(
     let rt = proc.cfg.runtime.clone();
     let mut safe = SafeStop::new(&rt.safe_stop);
     let mut monitor = InputMonitor::new(Stage::Longitudinal, rt.frame_hz, plans.qos());
+    let mut vmonitor = InputMonitor::new(Stage::Vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut live = crate::telemetry::LiveStats::new(&proc.ipc, &proc.cfg)?;
     let layout = plans.layout().clone();
     let tl = layout.get(plan_names::TRAJECTORY)?.len;
     let pl = layout.get(plan_names::SELECTED_PATH)?.len;
@@ -266,11 +360,17 @@ pub fn run_control(
                 Wake::Data(0) => {
                     if let Some(s) = plans.receive_latest()? {
                         let h = *s.user_header();
+                        // A repeated plan (duplicate, frozen producer) is counted, ignored.
+                        if monitor.is_repeat(now, &h) {
+                            return Ok(ControlFlow::Continue(()));
+                        }
                         monitor.on_arrival(now, &h);
                         if st.layout.check(&h, s.payload().len()).is_err() {
                             monitor.flag_last(Validity::BAD_SHAPE);
                         } else if !all_finite(s.payload()) {
                             monitor.flag_last(Validity::NON_FINITE);
+                        } else if let Some(bits) = plan_implausible(&st.layout, s.payload(), &rt) {
+                            monitor.flag_last(bits);
                         }
                         st.last_plan_hdr = h;
                         if monitor.status(now).is_valid() {
@@ -291,10 +391,30 @@ pub fn run_control(
                     }
                 }
                 Wake::Data(_) => {
-                    if let Some((_, v)) = vehicle.latest()? {
-                        st.vehicle = v;
+                    if let Some((h, v)) = vehicle.latest()? {
+                        let arrival = vmonitor.on_arrival(now, &h);
+                        if arrival.0 & REJECT_BITS & !h.validity != 0 {
+                            // Stale (a frozen vehicle resending an old state): counted as
+                            // rejected by the monitor, never used.
+                        } else if state_ok(&v) {
+                            st.vehicle = v;
+                        } else {
+                            vmonitor.flag_last(Validity::NON_FINITE | Validity::OUT_OF_RANGE);
+                        }
                     }
                 }
+                Wake::Missed(1) => {
+                    // No vehicle state: without feedback the command cannot be trusted.
+                    vmonitor.on_deadline_miss(now);
+                    proc.health.deadline_misses += 1;
+                    proc.health.last_deadline_miss_ns = now;
+                    step = true;
+                }
+                Wake::ProducerDead(1) => {
+                    vmonitor.on_producer_dead();
+                    step = true;
+                }
+                Wake::ProducerCreated(1) => vmonitor.on_producer_created(),
                 Wake::Missed(0) => {
                     monitor.on_deadline_miss(now);
                     proc.health.deadline_misses += 1;
@@ -316,7 +436,18 @@ pub fn run_control(
             }
             if step {
                 let start = clock.now_ns();
-                let plan_status = monitor.status(now);
+                let mut plan_status = monitor.status(now);
+                // A missing, dead or stale vehicle state makes the plan unusable too: without
+                // fresh feedback the command cannot be trusted. (The vehicle stamps each state
+                // when it publishes it, so only a frozen or stalled vehicle is stale; a NaN
+                // state is only refused, the last good one stays in use.)
+                plan_status.set(
+                    vmonitor.status(now).0
+                        & (Validity::LATE
+                            | Validity::STALE
+                            | Validity::PRODUCER_DEAD
+                            | Validity::MISSING_INPUT),
+                );
                 let d = safe.step(now, plan_status, fresh, st.vehicle.speed);
                 if let Some(ph) = &st.plan_hdr {
                     reframe(&st.traj, ph.ego, &st.vehicle, &mut st.traj_now);
@@ -358,6 +489,10 @@ pub fn run_control(
                 h.stage_end_ns[Stage::Control.index()] = end;
                 h.publish_time_ns = end;
                 publisher.publish(&h, cmd)?;
+                if fresh {
+                    proc.sent(&h);
+                    live.record(&st.last_plan_hdr, &h);
+                }
                 st.last_cmd_ns = now;
                 stats.record_ns(end - start);
                 proc.health.published += 1;
@@ -370,12 +505,15 @@ pub fn run_control(
                 proc.health.process = stats.summary();
             }
             proc.health.inputs[0] = monitor.health(now);
-            proc.health.n_inputs = 1;
+            proc.health.inputs[1] = vmonitor.health(now);
+            proc.health.n_inputs = 2;
+            live.maybe_publish(now, false)?;
             proc.maybe_publish_health(now)?;
             Ok(ControlFlow::Continue(()))
         })();
         guarded(&mut failure, r)
     })?;
+    live.maybe_publish(clock.now_ns(), true)?;
     if let Some(e) = failure {
         return Err(e);
     }

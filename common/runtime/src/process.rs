@@ -3,14 +3,17 @@
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
 use aligndrive_config::Config;
-use aligndrive_contracts::messages::{ProcState, StageHealth};
+use aligndrive_contracts::messages::{FaultNote, ProcState, StageHealth};
 use aligndrive_contracts::{FrameHeader, Stage, Topic};
 use aligndrive_ipc::startup::{self, StartupError};
 use aligndrive_ipc::{FixedPublisher, Ipc, OpenError, PortError, SendError};
 
 use crate::clock::{Clock, MonotonicClock};
+use crate::faults::{FaultArgs, FaultSetupError, injector_for};
+use crate::telemetry::{FRAME_LOG_CAPACITY, FrameLog};
 
 /// Why a process could not start or had to stop.
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +49,9 @@ pub enum ProcessError {
     /// The frame source failed.
     #[error(transparent)]
     Scene(#[from] crate::scene::SceneError),
+    /// The fault plan could not be set up.
+    #[error(transparent)]
+    Faults(#[from] FaultSetupError),
     /// The stage could not be built.
     #[error("stage {stage}: {detail}")]
     Stage {
@@ -90,9 +96,17 @@ pub struct Process {
     pub stop: Arc<AtomicBool>,
     /// The health report, updated by the loop and published at `health_hz`.
     pub health: StageHealth,
+    /// Offset of this process's clock (ns): an injected `clock_skew`, else 0.
+    pub clock_offset_ns: i64,
     health_pub: FixedPublisher<StageHealth>,
     health_period_ns: u64,
     last_health_ns: u64,
+    /// An injected `slow_start`, carried out just before the first `Ready` report.
+    startup_delay: Duration,
+    /// Where the fault note goes (kept to report a slow start).
+    fault_note: Option<std::rc::Rc<FixedPublisher<FaultNote>>>,
+    /// The stamps of the frames sent, when tracing (`[telemetry] trace_dir`).
+    frames: Option<FrameLog>,
 }
 
 impl std::fmt::Debug for Process {
@@ -104,12 +118,49 @@ impl std::fmt::Debug for Process {
 }
 
 impl Process {
-    /// Installs the signal handlers, runs the start-up checks and opens the node.
+    /// Installs the signal handlers, runs the start-up checks and opens the node; fault plans
+    /// come from the environment and the configuration only.
     pub fn start(stage: Stage, cfg: Config) -> Result<Self, ProcessError> {
+        Self::start_with(stage, cfg, &FaultArgs::default())
+    }
+
+    /// As [`Process::start`], with the command line's fault plans: the process's plan (if
+    /// any) is installed on its node, so its output publisher applies it.
+    pub fn start_with(stage: Stage, cfg: Config, faults: &FaultArgs) -> Result<Self, ProcessError> {
+        let injector = injector_for(stage, &cfg, faults)?;
         let stop = stop_flag()?;
         let iox = startup_checks(&cfg)?;
         let ipc = Ipc::open(stage.name(), &cfg, &iox)?;
         let health_pub = FixedPublisher::new(&ipc, Topic::Health(stage))?;
+        let clock_offset_ns = injector.clock_offset_ns();
+        let startup_delay = injector.startup_delay();
+        let mut fault_note = None;
+        if injector.plan().is_some() {
+            let output = Topic::DATA
+                .into_iter()
+                .find(|t| t.producer() == Some(stage))
+                .unwrap_or(Topic::Frame);
+            let note: std::rc::Rc<FixedPublisher<FaultNote>> =
+                std::rc::Rc::new(FixedPublisher::new(&ipc, Topic::Fault(stage))?);
+            let observer = {
+                let note = std::rc::Rc::clone(&note);
+                move |e: &aligndrive_ipc::faults::FaultEffect| {
+                    publish_note(&note, stage, e.frame, e.corrupted as u32, e.time_ns);
+                }
+            };
+            ipc.install_faults(aligndrive_ipc::faults::FaultHooks {
+                output,
+                injector,
+                stop: Arc::clone(&stop),
+                observer: Some(Box::new(observer)),
+            });
+            fault_note = Some(note);
+        }
+        let frames = cfg
+            .telemetry
+            .trace_dir
+            .is_some()
+            .then(|| FrameLog::new(FRAME_LOG_CAPACITY));
         let health = StageHealth {
             stage: stage as u32,
             pid: std::process::id(),
@@ -123,16 +174,32 @@ impl Process {
             ipc,
             stop,
             health,
+            clock_offset_ns,
             health_pub,
             health_period_ns,
             last_health_ns: 0,
+            startup_delay,
+            fault_note,
+            frames,
         };
         p.publish_health(MonotonicClock.now_ns())?;
         Ok(p)
     }
 
-    /// Reports a lifecycle state at once.
+    /// Reports a lifecycle state at once. The first `Ready` comes after an injected
+    /// `slow_start` (reported on the fault topic when it begins).
     pub fn set_state(&mut self, state: ProcState) -> Result<(), ProcessError> {
+        if state == ProcState::Ready && !self.startup_delay.is_zero() {
+            let d = std::mem::take(&mut self.startup_delay);
+            if let Some(note) = &self.fault_note {
+                publish_note(note, self.stage, 0, 0, MonotonicClock.now_ns());
+            }
+            tracing::warn!(ms = d.as_millis() as u64, "injected fault: slow start");
+            let t = std::time::Instant::now();
+            while t.elapsed() < d && !self.stopping() {
+                std::thread::sleep(Duration::from_millis(20).min(d.saturating_sub(t.elapsed())));
+            }
+        }
         self.health.state = state as u32;
         self.publish_health(MonotonicClock.now_ns())
     }
@@ -156,5 +223,58 @@ impl Process {
     /// Whether a stop was requested.
     pub fn stopping(&self) -> bool {
         self.stop.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// This process's notion of now (ns): CLOCK_MONOTONIC plus an injected clock skew, so its
+    /// own age checks see the skewed clock too.
+    pub fn now_ns(&self) -> u64 {
+        MonotonicClock
+            .now_ns()
+            .saturating_add_signed(self.clock_offset_ns)
+    }
+
+    /// Records the header of a sample just sent (for the trace; no allocation).
+    pub fn sent(&mut self, header: &FrameHeader) {
+        if let Some(log) = &mut self.frames {
+            log.record(header);
+        }
+    }
+
+    /// Dumps the frame log to the trace directory (when tracing); later calls do nothing.
+    pub fn finish(&mut self) {
+        if let (Some(log), Some(dir)) = (self.frames.take(), &self.cfg.telemetry.trace_dir) {
+            match log.dump(dir, self.stage.name()) {
+                Ok(p) => {
+                    tracing::info!(path = %p.display(), frames = log.records().len(), "frame log written")
+                }
+                Err(e) => tracing::warn!(error = %e, "frame log not written"),
+            }
+        }
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+fn publish_note(
+    note: &FixedPublisher<FaultNote>,
+    stage: Stage,
+    frame: u64,
+    corrupted: u32,
+    t: u64,
+) {
+    let mut h = FrameHeader::new(stage, frame, t);
+    h.publish_time_ns = t;
+    let n = FaultNote {
+        stage: stage as u32,
+        corrupted,
+        frame,
+        time_ns: t,
+    };
+    if let Err(e) = note.publish(&h, n) {
+        tracing::warn!(error = %e, "cannot publish the fault note");
     }
 }

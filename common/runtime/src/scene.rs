@@ -10,11 +10,16 @@ use aligndrive_config::Config;
 use aligndrive_contracts::messages::VehicleState;
 use aligndrive_contracts::{LayoutError, TensorLayout};
 
-/// Camera yaw offsets (deg) in the order FRONT, FRONT_LEFT, FRONT_RIGHT, BACK, BACK_LEFT,
-/// BACK_RIGHT (lidar frame: x right, y forward; positive yaw turns left).
+/// Camera yaw offsets (deg) and horizontal fields of view (deg) in the order FRONT,
+/// FRONT_LEFT, FRONT_RIGHT, BACK, BACK_LEFT, BACK_RIGHT (lidar frame: x right, y forward, z up;
+/// positive yaw turns left). The same rig as the reference's `inputs.py`.
 const CAMERA_YAW_DEG: [f32; 6] = [0.0, 55.0, -55.0, 180.0, 110.0, -110.0];
-/// Horizontal field of view of every synthetic camera (deg).
-const FOV_DEG: f32 = 70.0;
+const CAMERA_FOV_DEG: [f32; 6] = [70.0, 70.0, 70.0, 110.0, 70.0, 70.0];
+/// Height of the lidar origin above the ground (m; Bench2Drive).
+const LIDAR_HEIGHT: f32 = 1.84;
+/// Camera height above the ground (m) and distance out from the roof centre (m).
+const CAMERA_HEIGHT: f32 = 1.6;
+const CAMERA_OUT: f32 = 0.5;
 /// RGB normalisation (HiP-AD preprocessing).
 const MEAN: [f32; 3] = [123.675, 116.28, 103.53];
 const STD: [f32; 3] = [58.395, 57.12, 57.375];
@@ -44,19 +49,25 @@ pub enum SceneError {
     },
 }
 
-/// The camera rig: one 4×4 lidar-to-image projection per camera (row-major).
+/// The camera rig: one 4×4 lidar-to-image projection `K·[R|t]` per camera (row-major), in
+/// pixels of the network input (OpenCV camera axes: x right, y down, z forward).
 pub fn camera_rig(cfg: &Config) -> Vec<[f32; 16]> {
     let (w, h) = (cfg.model.image_width as f32, cfg.model.image_height as f32);
-    let f = 0.5 * w / (0.5 * FOV_DEG.to_radians()).tan();
     let (cx, cy) = (0.5 * w, 0.5 * h);
     (0..cfg.model.cameras)
         .map(|c| {
             let yaw = CAMERA_YAW_DEG[c % 6].to_radians();
-            // Camera axes in the lidar frame: optical axis z_c = (−sin yaw, cos yaw, 0),
-            // x_c = (cos yaw, sin yaw, 0) (right), y_c = (0, 0, −1) (down). Mounted 1.6 m up.
+            let f = 0.5 * w / (0.5 * CAMERA_FOV_DEG[c % 6].to_radians()).tan();
             let (s, co) = yaw.sin_cos();
+            // Rows of R: the camera's right, down and forward axes in the lidar frame.
             let r = [[co, s, 0.0], [0.0, 0.0, -1.0], [-s, co, 0.0]];
-            let t = [0.0, 1.6, 0.0]; // −R·(0, 0, 1.6)
+            let centre = [
+                -s * CAMERA_OUT,
+                co * CAMERA_OUT,
+                CAMERA_HEIGHT - LIDAR_HEIGHT,
+            ];
+            let t: [f32; 3] =
+                std::array::from_fn(|i| -(0..3).map(|j| r[i][j] * centre[j]).sum::<f32>());
             let k = [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]];
             let mut p = [0.0f32; 16];
             for i in 0..3 {
@@ -69,6 +80,31 @@ pub fn camera_rig(cfg: &Config) -> Vec<[f32; 16]> {
             p
         })
         .collect()
+}
+
+/// `lidar2global` (row-major 4×4) of the ego pose: the lidar's y axis is the vehicle's heading
+/// (`yaw`, 0 = world +x), its x axis points right, its origin [`LIDAR_HEIGHT`] above the road.
+pub fn lidar2global(ego: &VehicleState) -> [f32; 16] {
+    let th = ego.yaw - std::f32::consts::FRAC_PI_2;
+    let (s, c) = th.sin_cos();
+    [
+        c,
+        -s,
+        0.0,
+        ego.x, //
+        s,
+        c,
+        0.0,
+        ego.y, //
+        0.0,
+        0.0,
+        1.0,
+        LIDAR_HEIGHT, //
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ]
 }
 
 /// The embedded synthetic scene: a straight road along world +x with lane markings, a
@@ -108,7 +144,7 @@ impl SyntheticScene {
         ego: &VehicleState,
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        let [images, projection, status, command, target] = self.layout.split_mut::<5>(out)?;
+        let [images, projection, l2g, status, command, target] = self.layout.split_mut::<6>(out)?;
         let (w, h) = (self.width, self.height);
         let plane = w * h;
         let shift = (ego.odometer as f32 * 8.0) as usize; // markings flow with distance
@@ -149,6 +185,7 @@ impl SyntheticScene {
         for (c, p) in self.rig.iter().enumerate() {
             projection[c * 16..(c + 1) * 16].copy_from_slice(p);
         }
+        l2g.copy_from_slice(&lidar2global(ego));
         status.copy_from_slice(&[
             ego.x,
             ego.y,

@@ -1,7 +1,13 @@
 //! The generic process loop of a tensor stage (perception, drive path, longitudinal):
-//! wait → validate inputs (shape, age, validity) → loan → compute into the sample → stamp →
-//! send. A stage is a small adapter implementing [`Stage`].
+//! wait → validate inputs (shape, age, validity, finiteness of what the stage reads) → loan →
+//! compute into the sample → stamp → send. A stage is a small adapter implementing [`Stage`].
+//!
+//! The first input triggers processing and is always the newest sample (older queued ones are
+//! dropped and counted as skipped: a camera does not wait for perception). The other inputs
+//! are kept in a small ring (as many samples as the subscriber may borrow) and matched by
+//! frame id, so a secondary input that runs one frame ahead still pairs correctly.
 
+use std::collections::VecDeque;
 use std::ops::ControlFlow;
 use std::time::Duration;
 
@@ -12,7 +18,22 @@ use aligndrive_ipc::{
 };
 
 use crate::clock::{Clock, MonotonicClock};
-use crate::monitor::{InputMonitor, all_finite};
+use crate::monitor::{InputMonitor, all_finite, all_within};
+
+/// Largest magnitude a tensor stage accepts in what it reads: images are normalised, features
+/// and coordinates (m) are far below it; a larger finite value is a corrupt sample.
+pub const MAX_ABS_INPUT: f32 = 1.0e6;
+
+/// What a stage knows about the frame it computes, from the trigger input's header.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameContext {
+    /// Camera frame id.
+    pub frame_id: u64,
+    /// CLOCK_MONOTONIC capture time (ns).
+    pub sensor_time_ns: u64,
+    /// Ego pose at capture: x, y, yaw, speed (world frame).
+    pub ego: [f32; 4],
+}
 use crate::process::{Process, ProcessError};
 use crate::stats::LatencyStats;
 
@@ -27,15 +48,28 @@ pub trait Stage {
     fn inputs(&self) -> &[Topic];
     /// The topic produced.
     fn output(&self) -> Topic;
+    /// Names of the tensors of input `k` the stage reads; the loop checks them for NaN and
+    /// infinity before calling [`Stage::process`] (and skips the computation when one is not
+    /// finite: a stage with temporal memory must never ingest NaN).
+    fn reads(&self, k: usize) -> &[&'static str];
     /// Computes the output payload in place from the input payloads (same order as
     /// [`Stage::inputs`]); `layouts` are the inputs' layouts, `out_layout` the output's.
     fn process(
         &mut self,
+        ctx: &FrameContext,
         inputs: &[&[f32]],
         layouts: &[&TensorLayout],
         output: &mut [f32],
         out_layout: &TensorLayout,
     ) -> Result<(), StageError>;
+    /// Runs the computation once on a neutral input before the stage reports ready, writing
+    /// into `output` (a loaned sample that is never sent): the kernels' scratch grows and the
+    /// shared chunk is touched at start-up, not on the first frame. Must leave no temporal
+    /// memory behind. Default: nothing.
+    fn warm_up(&mut self, output: &mut [f32], out_layout: &TensorLayout) -> Result<(), StageError> {
+        let _ = (output, out_layout);
+        Ok(())
+    }
 }
 
 /// Runs `stage` until a stop is requested.
@@ -58,7 +92,14 @@ pub fn run_tensor_stage<S: Stage>(proc: &mut Process, stage: &mut S) -> Result<(
         .map(|(t, s)| InputMonitor::new(t.producer().unwrap_or(proc.stage), frame_hz, s.qos()))
         .collect();
     let budget_ns = proc.cfg.runtime.stage_budgets()[proc.stage.index()].budget_ms * 1_000_000;
-    let mut held: Vec<Option<TensorSample>> = (0..subs.len()).map(|_| None).collect();
+    // Secondary inputs: a ring of the newest samples, at most what a subscriber may borrow.
+    let mut held: Vec<VecDeque<TensorSample>> = subs
+        .iter()
+        .map(|s| VecDeque::with_capacity(s.qos().borrowed.max(1)))
+        .collect();
+    let mut last_frame: Option<u64> = None;
+    let mut skipped = 0u64;
+    let mut stage_errors = 0u64;
     let mut stats_proc = LatencyStats::default();
     let mut stats_age = LatencyStats::default();
     let mut stats_e2e = LatencyStats::default();
@@ -66,47 +107,87 @@ pub fn run_tensor_stage<S: Stage>(proc: &mut Process, stage: &mut S) -> Result<(
     let inputs: Vec<&dyn Input> = subs.iter().map(|s| s as &dyn Input).collect();
     let tick = Duration::from_secs_f32(1.0 / proc.cfg.runtime.health_hz);
     let out_layout = publisher.layout().clone();
+    {
+        let t0 = clock.now_ns();
+        let mut sample = publisher.loan()?;
+        stage
+            .warm_up(sample.payload_mut(), &out_layout)
+            .map_err(|e| ProcessError::Stage {
+                stage: proc.stage,
+                detail: format!("warm-up failed: {e}"),
+            })?;
+        // Dropped unsent: the chunk goes back to the publisher.
+        drop(sample);
+        tracing::info!(stage = %proc.stage, ms = (clock.now_ns() - t0) / 1_000_000, "warmed up");
+    }
     proc.set_state(ProcState::Ready)?;
     tracing::info!(stage = %proc.stage, "ready");
 
     let stop = std::sync::Arc::clone(&proc.stop);
     EventLoop::run(&inputs, Some(tick), &stop, |wake| {
-        let now = clock.now_ns();
+        let now = clock.now_ns().saturating_add_signed(proc.clock_offset_ns);
         let step = (|| -> Result<(), ProcessError> {
             match wake {
-                Wake::Data(k) => {
-                    let Some(sample) = subs[k].receive_latest()? else {
+                Wake::Data(0) => {
+                    let Some(trigger) = subs[0].receive_latest()? else {
                         return Ok(());
                     };
-                    let hdr = *sample.user_header();
-                    monitors[k].on_arrival(now, &hdr);
-                    if subs[k]
+                    let hdr = *trigger.user_header();
+                    // A repeated frame id (duplicate, frozen producer) is counted and ignored.
+                    if monitors[0].is_repeat(now, &hdr) {
+                        return Ok(());
+                    }
+                    if let Some(prev) = last_frame {
+                        skipped += hdr.frame_id.saturating_sub(prev + 1);
+                    }
+                    last_frame = Some(hdr.frame_id);
+                    proc.health.extra = skipped;
+                    monitors[0].on_arrival(now, &hdr);
+                    if subs[0]
                         .layout()
-                        .check(&hdr, sample.payload().len())
+                        .check(&hdr, trigger.payload().len())
                         .is_err()
                     {
-                        monitors[k].flag_last(Validity::BAD_SHAPE);
+                        monitors[0].flag_last(Validity::BAD_SHAPE);
                     }
-                    held[k] = Some(sample);
-                    if k == 0 {
-                        let Some(trigger) = held[0].take() else {
-                            return Ok(());
+                    process_frame(
+                        proc,
+                        stage,
+                        &subs,
+                        &mut monitors,
+                        &held,
+                        &trigger,
+                        &mut publisher,
+                        &out_layout,
+                        budget_ns,
+                        now,
+                        &mut stats_proc,
+                        &mut stats_age,
+                        &mut stats_e2e,
+                        &mut stage_errors,
+                    )?;
+                }
+                Wake::Data(k) => {
+                    let ring = &mut held[k];
+                    let cap = ring.capacity().max(1);
+                    loop {
+                        // Free a slot first: the subscriber may borrow only `cap` samples.
+                        if ring.len() >= cap {
+                            ring.pop_front();
+                        }
+                        let Some(sample) = subs[k].receive()? else {
+                            break;
                         };
-                        process_frame(
-                            proc,
-                            stage,
-                            &subs,
-                            &mut monitors,
-                            &held,
-                            &trigger,
-                            &mut publisher,
-                            &out_layout,
-                            budget_ns,
-                            now,
-                            &mut stats_proc,
-                            &mut stats_age,
-                            &mut stats_e2e,
-                        )?;
+                        let hdr = *sample.user_header();
+                        monitors[k].on_arrival(now, &hdr);
+                        if subs[k]
+                            .layout()
+                            .check(&hdr, sample.payload().len())
+                            .is_err()
+                        {
+                            monitors[k].flag_last(Validity::BAD_SHAPE);
+                        }
+                        ring.push_back(sample);
                     }
                 }
                 Wake::Missed(k) => {
@@ -152,7 +233,7 @@ fn process_frame<S: Stage>(
     stage: &mut S,
     subs: &[TensorSubscriber],
     monitors: &mut [InputMonitor],
-    held: &[Option<TensorSample>],
+    held: &[VecDeque<TensorSample>],
     trigger: &TensorSample,
     publisher: &mut TensorPublisher,
     out_layout: &TensorLayout,
@@ -161,6 +242,7 @@ fn process_frame<S: Stage>(
     stats_proc: &mut LatencyStats,
     stats_age: &mut LatencyStats,
     stats_e2e: &mut LatencyStats,
+    stage_errors: &mut u64,
 ) -> Result<(), ProcessError> {
     let clock = MonotonicClock;
     let th = *trigger.user_header();
@@ -169,22 +251,64 @@ fn process_frame<S: Stage>(
     let empty: &[f32] = &[];
     let mut payloads: [&[f32]; MAX_INPUTS] = [empty; MAX_INPUTS];
     let mut layouts: [&TensorLayout; MAX_INPUTS] = [subs[0].layout(); MAX_INPUTS];
+    let mut shapes_ok = subs[0].layout().check(&th, trigger.payload().len()).is_ok();
     payloads[0] = trigger.payload();
     for k in 1..subs.len() {
         layouts[k] = subs[k].layout();
-        match &held[k] {
-            Some(s) if s.user_header().frame_id == th.frame_id => {
-                payloads[k] = s.payload();
-                validity.set(monitors[k].status(now).0);
-            }
+        match held[k]
+            .iter()
+            .rev()
+            .find(|s| s.user_header().frame_id == th.frame_id)
+        {
             Some(s) => {
                 payloads[k] = s.payload();
-                validity.set(Validity::MISSING_INPUT | monitors[k].status(now).0);
+                shapes_ok &= layouts[k].check(s.user_header(), s.payload().len()).is_ok();
+                // The monitor's status is the newest sample's; the matched one may be older
+                // but is judged by its own header.
+                validity.set(s.user_header().validity().inherited().0);
+                let mut st = monitors[k].status(now);
+                st.0 &= !(Validity::INVALID_INPUT | Validity::NON_FINITE | Validity::BAD_SHAPE);
+                validity.set(st.0);
+                if now.saturating_sub(s.user_header().sensor_time_ns)
+                    > subs[k]
+                        .qos()
+                        .max_age
+                        .map_or(u64::MAX, |d| d.as_nanos() as u64)
+                {
+                    validity.set(Validity::STALE);
+                }
             }
-            None => validity.set(Validity::MISSING_INPUT),
+            None => validity.set(Validity::MISSING_INPUT | monitors[k].status(now).0),
         }
     }
-    let shapes_ok = (0..subs.len()).all(|k| payloads[k].len() == layouts[k].len());
+    if !shapes_ok {
+        validity.set(Validity::BAD_SHAPE);
+    }
+    // Finiteness and range of exactly the tensors the stage reads (one vectorised pass
+    // each); a bad input is counted as rejected on its own monitor.
+    let mut finite = true;
+    if shapes_ok {
+        for k in 0..subs.len() {
+            if payloads[k].is_empty() {
+                continue;
+            }
+            let mut bad = 0u32;
+            for name in stage.reads(k) {
+                if let Ok(t) = layouts[k].tensor(payloads[k], name) {
+                    if !all_finite(t) {
+                        bad |= Validity::NON_FINITE;
+                    } else if !all_within(t, MAX_ABS_INPUT) {
+                        bad |= Validity::OUT_OF_RANGE;
+                    }
+                }
+            }
+            if bad != 0 {
+                finite = false;
+                validity.set(bad);
+                monitors[k].flag_last(bad);
+            }
+        }
+    }
     let mut sample = publisher.loan()?;
     let start = clock.now_ns();
     let mut hdr = FrameHeader::new(proc.stage, th.frame_id, th.sensor_time_ns);
@@ -192,18 +316,30 @@ fn process_frame<S: Stage>(
     hdr.inherit(&th);
     hdr.validity |= validity.0;
     hdr.stage_start_ns[proc.stage.index()] = start;
-    if shapes_ok {
+    let complete = (0..subs.len()).all(|k| !payloads[k].is_empty());
+    if shapes_ok && finite && complete {
+        let ctx = FrameContext {
+            frame_id: th.frame_id,
+            sensor_time_ns: th.sensor_time_ns,
+            ego: th.ego,
+        };
         if let Err(e) = stage.process(
+            &ctx,
             &payloads[..subs.len()],
             &layouts[..subs.len()],
             sample.payload_mut(),
             out_layout,
         ) {
             hdr.validity |= Validity::STAGE_ERROR;
-            tracing::warn!(stage = %proc.stage, frame = th.frame_id, error = %e, "stage failed");
+            if *stage_errors == 0 {
+                // Once per process (no logging per frame); the invalid count is in the health.
+                tracing::warn!(stage = %proc.stage, frame = th.frame_id, error = %e, "stage failed");
+            }
+            *stage_errors += 1;
         }
-    } else {
-        hdr.validity |= Validity::BAD_SHAPE;
+    } else if !complete {
+        // Nothing was computed: the payload holds an older frame's values, marked invalid.
+        hdr.validity |= Validity::MISSING_INPUT;
     }
     if !all_finite(sample.payload()) {
         hdr.validity |= Validity::NON_FINITE;
@@ -216,10 +352,13 @@ fn process_frame<S: Stage>(
     hdr.publish_time_ns = clock.now_ns();
     *sample.user_header_mut() = hdr;
     publisher.send(sample)?;
+    proc.sent(&hdr);
     stats_proc.record_ns(end - start);
     stats_age.record_ns(start.saturating_sub(th.sensor_time_ns));
     stats_e2e.record_ns(end.saturating_sub(th.sensor_time_ns));
     proc.health.published += 1;
+    // The last frame id this stage published (low 32 bits): the launcher drains on it.
+    proc.health.extra_code = th.frame_id as u32;
     if hdr.validity != 0 {
         proc.health.published_invalid += 1;
     }

@@ -11,8 +11,9 @@
 //!   header stamps as start and duration, and the frame id, queueing and transport as args;
 //! * the process's spans as complete events (category `span`) on their own thread: those of
 //!   the main thread nest inside the stage slices they fall in. A span that would cross a
-//!   stage slice's boundary (and its descendants) goes to a companion thread
-//!   `<tid> | 1<<30` named `unnested`, so that it never corrupts the nesting;
+//!   stage slice's boundary, or that lies outside every stage slice of its thread (work
+//!   between frames, e.g. control's periodic re-sends), goes with its descendants to a
+//!   companion thread `<tid> | 1<<30` named `unnested`, so that it never corrupts the nesting;
 //! * one flow per frame (v2 flow events: the same `bind_id` on every stage slice of the frame,
 //!   `flow_out` on all but the last, `flow_in` on all but the first), which Perfetto draws as
 //!   arrows sensor → perception → drive path → longitudinal → control → vehicle.
@@ -40,7 +41,8 @@ pub struct TraceSummary {
     pub flow_links: usize,
     /// Spans written.
     pub spans: usize,
-    /// Spans moved to an `unnested` thread because they crossed a stage slice's boundary.
+    /// Spans moved to an `unnested` thread because they crossed a stage slice's boundary or,
+    /// on a thread with stage slices, lay outside all of them.
     pub spans_unnested: usize,
     /// Stages skipped because their end stamp precedes their start stamp.
     pub inverted_stages: usize,
@@ -218,10 +220,23 @@ pub fn write_chrome_trace_to<W: Write>(
         };
         let by_id: HashMap<u64, usize> =
             p.spans.iter().enumerate().map(|(i, s)| (s.id, i)).collect();
+        // On a thread with stage slices, a span outside all of them (control's periodic
+        // re-sends between frames) would nest in nothing: it moves too.
+        let outside = |tid: u32, a: u64, b: u64| {
+            let Some(iv) = intervals.get(&(pid, tid)) else {
+                return false;
+            };
+            let upto = iv.partition_point(|(s, _)| *s <= a);
+            !iv[..upto].iter().rev().any(|&(_, e)| e >= b)
+        };
         let direct: Vec<bool> = p
             .spans
             .iter()
-            .map(|s| s.end_ns >= s.start_ns && crosses(s.tid, s.start_ns, s.end_ns))
+            .map(|s| {
+                s.end_ns >= s.start_ns
+                    && (crosses(s.tid, s.start_ns, s.end_ns)
+                        || outside(s.tid, s.start_ns, s.end_ns))
+            })
             .collect();
         let moved = |mut i: usize| {
             // A span moves if it or any ancestor crosses (parents are bounded by the depth).
@@ -377,6 +392,8 @@ mod tests {
                 span(3, 4, "child", 21_450, 21_460, 77),
                 span(4, 0, "late", 21_400, 21_600, 77),
                 span(5, 0, "inverted", 5, 4, 77),
+                // Between frames 1 and 2 on the main thread: inside no stage slice.
+                span(6, 0, "between", 15_000, 15_100, 77),
             ],
         };
         let launcher = ProcessSpans {
@@ -394,8 +411,8 @@ mod tests {
                 frames: 2,
                 stage_slices: 12,
                 flow_links: 10,
-                spans: 5,
-                spans_unnested: 2,
+                spans: 6,
+                spans_unnested: 3,
                 inverted_stages: 0,
                 inverted_spans: 1,
             }
@@ -422,7 +439,7 @@ mod tests {
             .filter(|e| e["tid"] == (77 | UNNESTED) && e["ph"] == "X")
             .map(|e| e["name"].as_str().unwrap_or(""))
             .collect();
-        assert_eq!(unnested.len(), 2, "{unnested:?}");
+        assert_eq!(unnested.len(), 3, "{unnested:?}");
         assert!(ev.iter().any(|e| e["name"] == "process_name"
             && e["pid"] == 101
             && e["args"]["name"] == "launcher"));

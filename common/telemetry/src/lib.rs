@@ -22,6 +22,8 @@ mod chrome;
 mod clock;
 mod config;
 mod error;
+#[cfg(feature = "perfetto")]
+pub mod perfetto;
 mod record;
 mod render;
 mod stats;
@@ -32,7 +34,7 @@ pub use clock::monotonic_ns;
 pub use config::TelemetryConfig;
 pub use error::TelemetryError;
 pub use record::{FrameBreakdown, FrameRecord, StageBreakdown};
-pub use render::{render_table, render_top};
+pub use render::{render_table, render_top, stats_json};
 pub use stats::{Metric, StageStats, StatsTable, StatsWindow};
 pub use subscriber::{
     ProcessSpans, SpanEvent, SpanRecord, SpanRecorder, SpanRecorderLayer, TelemetryGuard,

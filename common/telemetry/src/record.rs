@@ -1,9 +1,10 @@
 //! Cross-process correlation: a frame's path through the stages, from the header stamps.
 //!
-//! Every message header carries the start and end stamps of every stage the frame went through
-//! (`FrameHeader::inherit` copies them downstream) and the publish time of its own producer.
-//! A [`FrameRecord`] gathers them; merging the headers of several topics of the same frame
-//! adds each producer's publish time. [`FrameRecord::breakdown`] then splits the frame's
+//! Every message header carries the start and end stamps and the publish times of every stage
+//! the frame went through (`FrameHeader::inherit` copies them downstream), and the publish time
+//! of its own producer: one header (control's command) is enough to split every upstream
+//! stage. A [`FrameRecord`] gathers them; merging the headers of several topics of the same
+//! frame fills what one header lacks. [`FrameRecord::breakdown`] then splits the frame's
 //! latency per stage:
 //!
 //! * queueing: publish of the upstream stage → start of this stage (transport through shared
@@ -72,8 +73,8 @@ impl FrameRecord {
     }
 
     /// Adds another header of the same frame (another topic, or a later stage): fills the
-    /// stamps still unknown and the producer's publish time. Returns false (and changes
-    /// nothing) if the header belongs to another frame.
+    /// stamps and upstream publish times still unknown, and sets the producer's publish time.
+    /// Returns false (and changes nothing) if the header belongs to another frame.
     pub fn merge(&mut self, h: &FrameHeader) -> bool {
         if h.frame_id != self.frame_id {
             return false;
@@ -85,6 +86,9 @@ impl FrameRecord {
             if self.stage_end_ns[i] == 0 && h.stage_end_ns[i] != 0 {
                 self.stage_start_ns[i] = h.stage_start_ns[i];
                 self.stage_end_ns[i] = h.stage_end_ns[i];
+            }
+            if self.publish_ns[i] == 0 {
+                self.publish_ns[i] = h.stage_publish_ns[i];
             }
         }
         if let Some(p) = h.producer()
@@ -191,12 +195,14 @@ mod tests {
     fn breakdown_of_a_full_frame() {
         let hs = frame(3);
         let mut r = FrameRecord::from_header(&hs[5]);
-        // The vehicle's header carries every stamp but only its own publish time.
+        // The vehicle's header carries every stamp and every publish time.
         assert!(Stage::ALL.iter().all(|s| r.ran(*s)));
-        assert_eq!(r.publish_ns[..5], [0; 5]);
+        assert!(r.publish_ns.iter().all(|p| *p != 0));
+        let alone = r;
         for h in &hs[..5] {
             assert!(r.merge(h));
         }
+        assert_eq!(r, alone, "the other headers add nothing");
         let b = r.breakdown();
         assert_eq!(b.frame_id, 3);
         // Sensor: no upstream.

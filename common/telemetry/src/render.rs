@@ -2,7 +2,7 @@
 
 use std::fmt::Write as _;
 
-use aligndrive_contracts::messages::{ProcState, ProcessRow};
+use aligndrive_contracts::messages::{MAX_INPUTS, ProcState, ProcessRow, StageHealth};
 use aligndrive_contracts::{STAGES, Stage};
 
 use crate::{Metric, StageStats, StatsTable};
@@ -62,10 +62,95 @@ pub fn render_table(stats: &StatsTable) -> String {
     out
 }
 
-/// The live view (`aligndrive top`): the process table (pid, state, restarts, last exit)
-/// beside each stage's compute and queueing tails, then the end-to-end line. `rows` are the
-/// launcher's process-table rows (any order; rows of unknown stages are skipped).
-pub fn render_top(rows: &[ProcessRow], stats: &StatsTable) -> String {
+fn stats_value(s: &StageStats) -> serde_json::Value {
+    serde_json::json!({
+        "p50_ns": s.p50_ns,
+        "p99_ns": s.p99_ns,
+        "max_ns": s.max_ns,
+        "count": s.count,
+    })
+}
+
+/// The table as JSON (`aligndrive run --stats-json`): `frames`, `window`, `end_to_end` and per
+/// stage name `queue` / `compute` / `transport`, each `{p50_ns, p99_ns, max_ns, count}`.
+pub fn stats_json(stats: &StatsTable) -> serde_json::Value {
+    let stages: serde_json::Map<String, serde_json::Value> = Stage::ALL
+        .into_iter()
+        .map(|s| {
+            (
+                s.name().to_owned(),
+                serde_json::json!({
+                    "queue": stats_value(stats.get(Metric::Queue, s)),
+                    "compute": stats_value(stats.get(Metric::Compute, s)),
+                    "transport": stats_value(stats.get(Metric::Transport, s)),
+                }),
+            )
+        })
+        .collect();
+    serde_json::json!({
+        "frames": stats.frames,
+        "window": stats.window,
+        "end_to_end": stats_value(&stats.end_to_end),
+        "stages": stages,
+    })
+}
+
+fn opt_ms(s: &StageStats, v: u64) -> String {
+    if s.count == 0 {
+        "-".to_owned()
+    } else {
+        format!("{:.3}", ms(v))
+    }
+}
+
+/// How long ago `t_ns` was, compactly (`-` for never).
+fn ago(now_ns: u64, t_ns: u64) -> String {
+    if t_ns == 0 {
+        return "-".to_owned();
+    }
+    let s = now_ns.saturating_sub(t_ns) as f64 / 1e9;
+    if s < 100.0 {
+        format!("{s:.1}s")
+    } else {
+        format!("{:.0}m", s / 60.0)
+    }
+}
+
+/// The inputs of one stage: `producer:up|DOWN rate ok|bad` each.
+fn inputs_cell(h: &StageHealth) -> String {
+    let n = (h.n_inputs as usize).min(MAX_INPUTS);
+    let cells: Vec<String> = h.inputs[..n]
+        .iter()
+        .map(|i| {
+            format!(
+                "{}:{} {:.1}Hz {}",
+                Stage::from_index(i.producer as usize).map_or("?", Stage::name),
+                if i.alive == 1 { "up" } else { "DOWN" },
+                i.rate_hz,
+                if i.valid == 1 { "ok" } else { "bad" }
+            )
+        })
+        .collect();
+    if cells.is_empty() {
+        "-".to_owned()
+    } else {
+        cells.join(", ")
+    }
+}
+
+/// The live view (`aligndrive top`): per stage, the launcher's process-table row (pid, state,
+/// restarts, last exit), the last deadline miss the process reported (how long ago), the
+/// compute p50/p99/max and queueing/transport p99 of control's statistics, the samples in the
+/// window and each input's liveness (alive, measured rate, valid) from the stage's health;
+/// then the end-to-end line. `rows` are the launcher's rows (any order; rows of unknown stages
+/// are skipped), `health` the stages' last health reports (indexed by stage), `now_ns`
+/// CLOCK_MONOTONIC.
+pub fn render_top(
+    rows: &[ProcessRow],
+    health: &[Option<StageHealth>; STAGES],
+    stats: &StatsTable,
+    now_ns: u64,
+) -> String {
     let mut by_stage: [Option<&ProcessRow>; STAGES] = [None; STAGES];
     for r in rows {
         if let Some(s) = Stage::from_index(r.stage as usize) {
@@ -75,16 +160,17 @@ pub fn render_top(rows: &[ProcessRow], stats: &StatsTable) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "aligndrive top: {} frames, window {} (ms)",
+        "aligndrive top: {} frames, window {} (ms; q/t: queue/transport p99; MISS: last deadline miss)",
         stats.frames, stats.window
     );
     let _ = writeln!(
         out,
-        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7}",
-        "STAGE", "PID", "STATE", "RST", "EXIT", "p50", "p99", "max", "q.p99", "n"
+        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}  INPUTS",
+        "STAGE", "PID", "STATE", "RST", "EXIT", "MISS", "p50", "p99", "max", "q.p99", "t.p99", "n"
     );
     for stage in Stage::ALL {
-        let (pid, state, restarts, exit) = match by_stage[stage.index()] {
+        let h = health[stage.index()].as_ref();
+        let (pid, state, restarts, exit, miss) = match by_stage[stage.index()] {
             Some(r) => (
                 if r.pid == 0 {
                     "-".to_owned()
@@ -98,57 +184,55 @@ pub fn render_top(rows: &[ProcessRow], stats: &StatsTable) -> String {
                     (-1, _) => "-".to_owned(),
                     (c, _) => c.to_string(),
                 },
+                ago(
+                    now_ns,
+                    r.last_deadline_miss_ns
+                        .max(h.map_or(0, |h| h.last_deadline_miss_ns)),
+                ),
             ),
-            None => ("-".into(), "unknown", "-".into(), "-".into()),
+            None => (
+                "-".into(),
+                "unknown",
+                "-".into(),
+                "-".into(),
+                ago(now_ns, h.map_or(0, |h| h.last_deadline_miss_ns)),
+            ),
         };
         let c = stats.get(Metric::Compute, stage);
         let q = stats.get(Metric::Queue, stage);
-        let opt = |count: u64, v: u64| {
-            if count == 0 {
-                "-".to_owned()
-            } else {
-                format!("{:.3}", ms(v))
-            }
-        };
+        let t = stats.get(Metric::Transport, stage);
         let _ = writeln!(
             out,
-            "{:<13} {:>7} {:<10} {:>3} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7}",
+            "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}  {}",
             stage.name(),
             pid,
             state,
             restarts,
             exit,
-            opt(c.count, c.p50_ns),
-            opt(c.count, c.p99_ns),
-            opt(c.count, c.max_ns),
-            opt(q.count, q.p99_ns),
-            c.count
+            miss,
+            opt_ms(c, c.p50_ns),
+            opt_ms(c, c.p99_ns),
+            opt_ms(c, c.max_ns),
+            opt_ms(q, q.p99_ns),
+            opt_ms(t, t.p99_ns),
+            c.count,
+            h.map_or_else(|| "-".to_owned(), inputs_cell)
         );
     }
     let e = &stats.end_to_end;
     let _ = writeln!(
         out,
-        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7}",
+        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}",
         "end-to-end",
         "",
         "",
         "",
         "",
-        if e.count == 0 {
-            "-".into()
-        } else {
-            format!("{:.3}", ms(e.p50_ns))
-        },
-        if e.count == 0 {
-            "-".into()
-        } else {
-            format!("{:.3}", ms(e.p99_ns))
-        },
-        if e.count == 0 {
-            "-".into()
-        } else {
-            format!("{:.3}", ms(e.max_ns))
-        },
+        "",
+        opt_ms(e, e.p50_ns),
+        opt_ms(e, e.p99_ns),
+        opt_ms(e, e.max_ns),
+        "",
         "",
         e.count
     );
@@ -181,11 +265,28 @@ mod tests {
             exit_code: -1,
             ..ProcessRow::default()
         }];
-        let top = render_top(&rows, &t);
+        let mut health: [Option<StageHealth>; STAGES] = [None; STAGES];
+        let mut h = StageHealth {
+            n_inputs: 1,
+            last_deadline_miss_ns: 7_000_000_000,
+            ..StageHealth::default()
+        };
+        h.inputs[0].producer = Stage::Sensor as u32;
+        h.inputs[0].alive = 1;
+        h.inputs[0].valid = 1;
+        h.inputs[0].rate_hz = 5.0;
+        health[Stage::Perception.index()] = Some(h);
+        let top = render_top(&rows, &health, &t, 9_500_000_000);
         let line = top.lines().find(|l| l.starts_with("perception")).unwrap();
         assert!(line.contains("4242") && line.contains("ready") && line.contains("12.346"));
         assert!(line.contains("0.500"), "{line}");
+        assert!(line.contains(" 2.5s "), "{line}");
+        assert!(line.contains("sensor:up 5.0Hz ok"), "{line}");
         let vehicle = top.lines().find(|l| l.starts_with("vehicle")).unwrap();
         assert!(vehicle.contains("unknown"));
+        let j = stats_json(&t);
+        assert_eq!(j["stages"]["perception"]["compute"]["p50_ns"], 12_345_678);
+        assert_eq!(j["stages"]["perception"]["queue"]["count"], 1);
+        assert_eq!(j["end_to_end"]["max_ns"], 40_000_000);
     }
 }

@@ -1,8 +1,7 @@
-//! `aligndrive`: the launcher (`run`), the transport bench (`bench transport`); `gen-weights`
-//! is reserved for the model's weight generator.
-use std::path::PathBuf;
-
+//! `aligndrive`: the launcher. Each subcommand lives in `aligndrive_services::cmd::*`.
 use clap::{Parser, Subcommand};
+
+use aligndrive_services::cmd;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -17,85 +16,37 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Start every process of the table, run, print the per-stage latency summary.
-    Run {
-        /// Configuration file (default: the embedded paper configuration).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Frames the sensor emits (default: until SIGINT / SIGTERM).
-        #[arg(long)]
-        frames: Option<u64>,
-    },
+    Run(cmd::run::Args),
+    /// Generate the whole graph's weights from the config's seed into a safetensors file.
+    GenWeights(cmd::gen_weights::Args),
+    /// Validate the config's weights against every stage of the graph.
+    CheckWeights(cmd::check_weights::Args),
+    /// Planning-oriented augmentation of a dataset file.
+    Augment(cmd::augment::Args),
     /// Benchmarks.
-    Bench {
-        #[command(subcommand)]
-        what: Bench,
-    },
-}
-
-#[derive(Debug, Subcommand)]
-enum Bench {
-    /// Feature-tensor latency through iceoryx2 (event wake-up) vs one memcpy.
-    Transport {
-        /// Configuration file (default: the embedded paper configuration).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Samples.
-        #[arg(long, default_value_t = 200)]
-        iters: u64,
-    },
-    /// The subscriber side of `transport` (started by it).
-    #[command(hide = true)]
-    TransportSub {
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        iters: u64,
-        #[arg(long)]
-        tag: String,
-    },
+    Bench(cmd::bench::Args),
+    /// Live view of a running pipeline: processes, inputs, per-stage latency (q quits).
+    Top(cmd::top::Args),
+    /// Run the fault matrix (every process × every fault kind) in closed loop and judge it.
+    Faults(cmd::faults::Args),
 }
 
 fn main() -> std::process::ExitCode {
     aligndrive_services::init_tracing();
-    match real_main() {
+    let r = match Cli::parse().cmd {
+        Cmd::Run(a) => cmd::run::exec(a),
+        Cmd::GenWeights(a) => cmd::gen_weights::exec(a),
+        Cmd::CheckWeights(a) => cmd::check_weights::exec(a),
+        Cmd::Augment(a) => cmd::augment::exec(a),
+        Cmd::Bench(a) => cmd::bench::exec(a),
+        Cmd::Top(a) => cmd::top::exec(a),
+        Cmd::Faults(a) => cmd::faults::exec(a),
+    };
+    match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("aligndrive: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }
-}
-
-fn real_main() -> anyhow::Result<()> {
-    match Cli::parse().cmd {
-        Cmd::Run { config, frames } => {
-            let cfg = aligndrive_services::load_config(config.as_deref())?;
-            let config_path = config.map(std::path::absolute).transpose()?;
-            let opts = aligndrive_runtime::launch::LaunchOptions {
-                config_path,
-                frames,
-                bin_dir: aligndrive_runtime::launch::bin_dir(),
-            };
-            let summary = aligndrive_runtime::launch::run(&cfg, &opts)?;
-            println!("{summary}");
-        }
-        Cmd::Bench {
-            what: Bench::Transport { config, iters },
-        } => {
-            let cfg = aligndrive_services::load_config(config.as_deref())?;
-            let abs = config.map(std::path::absolute).transpose()?;
-            println!(
-                "{}",
-                aligndrive_services::bench::run_transport(&cfg, abs.as_deref(), iters)?
-            );
-        }
-        Cmd::Bench {
-            what: Bench::TransportSub { config, iters, tag },
-        } => {
-            let mut cfg = aligndrive_services::load_config(config.as_deref())?;
-            aligndrive_services::bench::isolate(&mut cfg, &tag);
-            aligndrive_services::bench::run_subscriber(&cfg, iters)?;
-        }
-    }
-    Ok(())
 }

@@ -1,14 +1,14 @@
 //! `aligndrive-control`: safe stop and the model's PID, the last line before the vehicle.
-use clap::Parser;
+use aligndrive_contracts::Stage;
 
-fn main() -> anyhow::Result<()> {
-    aligndrive_services::init_tracing();
-    let args = aligndrive_services::StageArgs::parse();
-    let cfg = aligndrive_services::load_config(args.config.as_deref())?;
-    let mut pid = aligndrive_services::ModelPid(
-        aligndrive_model::planning::control::PidController::new(&cfg.planning.pid),
-    );
-    let mut p = aligndrive_runtime::Process::start(aligndrive_contracts::Stage::Control, cfg)?;
-    aligndrive_runtime::nodes::run_control(&mut p, &mut pid)?;
-    Ok(())
+fn main() -> std::process::ExitCode {
+    aligndrive_services::stage_main(Stage::Control, |args, cfg| {
+        let mut pid = aligndrive_services::ModelPid(
+            aligndrive_model::planning::control::PidController::new(&cfg.planning.pid),
+        );
+        let mut p =
+            aligndrive_runtime::Process::start_with(Stage::Control, cfg, &args.fault_args())?;
+        aligndrive_runtime::nodes::run_control(&mut p, &mut pid)?;
+        Ok(())
+    })
 }

@@ -1,16 +1,8 @@
-//! `aligndrive-drive-path`: the drive path stage.
-//!
-//! The compute comes from `aligndrive-model`; the adapter (a `aligndrive_runtime::Stage`
-//! carving the loaned sample per the contracts' layout) is wired once the model's forward API
-//! is final. Until then this binary refuses to start instead of publishing anything fake.
-use clap::Parser;
+//! `aligndrive-drive-path`: the drive-path predictor.
 
-fn main() -> anyhow::Result<()> {
-    aligndrive_services::init_tracing();
-    let args = aligndrive_services::StageArgs::parse();
-    let _cfg = aligndrive_services::load_config(args.config.as_deref())?;
-    anyhow::bail!(
-        "the drive path stage adapter is not wired to aligndrive-model yet; disable it with \
-         [runtime.processes.drive_path] enabled = false"
-    )
+fn main() -> std::process::ExitCode {
+    let stage = aligndrive_contracts::Stage::DrivePath;
+    aligndrive_services::stage_main(stage, |args, _cfg| {
+        aligndrive_services::run_model_stage(stage, args)
+    })
 }

@@ -1,11 +1,11 @@
 //! `aligndrive-vehicle`: the kinematic bicycle closing the loop.
-use clap::Parser;
+use aligndrive_contracts::Stage;
 
-fn main() -> anyhow::Result<()> {
-    aligndrive_services::init_tracing();
-    let args = aligndrive_services::StageArgs::parse();
-    let cfg = aligndrive_services::load_config(args.config.as_deref())?;
-    let mut p = aligndrive_runtime::Process::start(aligndrive_contracts::Stage::Vehicle, cfg)?;
-    aligndrive_runtime::nodes::run_vehicle(&mut p)?;
-    Ok(())
+fn main() -> std::process::ExitCode {
+    aligndrive_services::stage_main(Stage::Vehicle, |args, cfg| {
+        let mut p =
+            aligndrive_runtime::Process::start_with(Stage::Vehicle, cfg, &args.fault_args())?;
+        aligndrive_runtime::nodes::run_vehicle(&mut p)?;
+        Ok(())
+    })
 }

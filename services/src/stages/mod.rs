@@ -1,0 +1,82 @@
+//! The three model stages as [`aligndrive_runtime::Stage`] adapters: each carves its input
+//! samples and its loaned output sample by the contracts' layouts and lets the model read and
+//! write them in place. No IPC here, no staging buffers: the runtime's generic loop owns the
+//! samples, this code only maps tensors to the model's arguments.
+
+pub mod drive_path;
+pub mod longitudinal;
+pub mod perception;
+
+use aligndrive_contracts::{LayoutError, TensorLayout};
+use aligndrive_runtime::StageError;
+
+pub use drive_path::DrivePathStage;
+pub use longitudinal::LongitudinalStage;
+pub use perception::PerceptionStage;
+
+/// Why a stage adapter could not be built.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BuildError {
+    /// A contract layout could not be built.
+    #[error(transparent)]
+    Layout(#[from] LayoutError),
+    /// The model writes or reads another layout than the contracts declare.
+    #[error("the {topic} contract disagrees with the model: {detail}")]
+    Contract {
+        /// The topic.
+        topic: &'static str,
+        /// What differs.
+        detail: String,
+    },
+    /// The weights do not fit the stage.
+    #[error(transparent)]
+    Weights(#[from] crate::weights::WeightsError),
+    /// A planning module refused the configuration's sizes.
+    #[error(transparent)]
+    Planning(#[from] aligndrive_model::planning::PlanningError),
+}
+
+/// The floats of tensor `name` in a payload of `layout` (the loop checked the length).
+pub(crate) fn tensor<'a>(
+    layout: &TensorLayout,
+    data: &'a [f32],
+    name: &str,
+) -> Result<&'a [f32], StageError> {
+    layout
+        .tensor(data, name)
+        .map_err(|e| StageError(e.to_string()))
+}
+
+/// Turns any error into the loop's [`StageError`] (the output is sent marked invalid).
+pub(crate) fn stage_err(e: impl std::fmt::Display) -> StageError {
+    StageError(e.to_string())
+}
+
+/// A neutral payload of `layout` for warm-up: zeros, with the camera rig, an identity-heading
+/// pose and the lane-follow command where the layout has them (allocated once, at start-up).
+pub(crate) fn neutral_payload(cfg: &aligndrive_config::Config, layout: &TensorLayout) -> Vec<f32> {
+    use aligndrive_contracts::layout::{features as f, frame};
+    use aligndrive_contracts::messages::VehicleState;
+    let mut v = vec![0.0f32; layout.len()];
+    let rig: Vec<f32> = aligndrive_runtime::scene::camera_rig(cfg).concat();
+    let pose = aligndrive_runtime::scene::lidar2global(&VehicleState::default());
+    let mut lane_follow = [0.0f32; 6];
+    lane_follow[cfg.runtime.sensor.command as usize % 6] = 1.0;
+    let fills: [(&str, &[f32]); 6] = [
+        (frame::PROJECTION, &rig),
+        (frame::LIDAR2GLOBAL, &pose),
+        (frame::COMMAND, &lane_follow),
+        (f::PROJECTION, &rig),
+        (f::LIDAR2GLOBAL, &pose),
+        (f::COMMAND, &lane_follow),
+    ];
+    for (name, src) in fills {
+        if let Ok(t) = layout.tensor_mut(&mut v, name)
+            && t.len() == src.len()
+        {
+            t.copy_from_slice(src);
+        }
+    }
+    v
+}

@@ -1,0 +1,97 @@
+//! Where the weights of a configuration come from, and the whole-graph checks.
+//!
+//! One checkpoint namespace holds every stage: perception under its module prefixes
+//! (`img_backbone`, `img_neck`, `head.onedecoder_head...`) and planning under
+//! [`HEAD_PREFIX`]; a tensor two stages share is stored once. A stage process builds only
+//! its own modules against [`open`]'s source and calls [`finish_stage`] (other stages' tensors
+//! are expected there); `gen-weights` and `check-weights` build the whole graph and validate
+//! strictly ([`build_all`]).
+
+use std::path::{Path, PathBuf};
+
+use aligndrive_config::Config;
+use aligndrive_model::perception::{Perception, PerceptionOptions};
+use aligndrive_model::planning::{HEAD_PREFIX, Planner, PlanningError};
+use aligndrive_nn::{CheckpointError, LoadReport, WeightSource};
+
+/// Why weights could not be opened, built or validated.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum WeightsError {
+    /// The checkpoint named by `[weights].path` could not be read.
+    #[error("cannot open the checkpoint {}: {source}", path.display())]
+    Open {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: CheckpointError,
+    },
+    /// The weights do not match the graph (every problem listed in one error).
+    #[error(transparent)]
+    Check(CheckpointError),
+    /// A planning module refused the configuration's sizes.
+    #[error(transparent)]
+    Planning(#[from] PlanningError),
+    /// The checkpoint could not be written.
+    #[error(transparent)]
+    Save(CheckpointError),
+}
+
+/// Where [`open`] takes the weights from, for messages.
+pub fn describe(cfg: &Config) -> String {
+    match &cfg.weights.path {
+        Some(p) => format!("checkpoint {}", cfg.resolve(p).display()),
+        None => format!("generator (seed {})", cfg.weights.seed),
+    }
+}
+
+/// The weight source of a configuration: the `[weights].path` checkpoint (resolved against
+/// the configuration file's directory) if set, else the deterministic generator seeded with
+/// `[weights].seed`.
+pub fn open(cfg: &Config) -> Result<WeightSource, WeightsError> {
+    match &cfg.weights.path {
+        Some(p) => {
+            let path = cfg.resolve(p);
+            WeightSource::from_file(&path).map_err(|source| WeightsError::Open { path, source })
+        }
+        None => Ok(WeightSource::generator(cfg.weights.seed)),
+    }
+}
+
+/// Validates what one stage process built: every tensor it requested present, of the right
+/// shape and finite. Tensors of the other stages are allowed (the checkpoint is shared).
+pub fn finish_stage(src: &WeightSource) -> Result<LoadReport, WeightsError> {
+    src.finish(true).map_err(WeightsError::Check)
+}
+
+/// The perception options every process derives from the configuration.
+pub fn perception_options(cfg: &Config) -> PerceptionOptions {
+    PerceptionOptions::from_planning(&cfg.planning)
+}
+
+/// Builds every stage of the graph against `src` and validates strictly: every expected
+/// tensor present, shapes, finite, and (unless `[weights].allow_unexpected`) nothing unused.
+/// All problems come back in one error.
+pub fn build_all(cfg: &Config, src: &WeightSource) -> Result<LoadReport, WeightsError> {
+    let root = src.root();
+    let _perception = Perception::load_with(&cfg.model, &perception_options(cfg), &root);
+    let planner = Planner::from_config(cfg, &root.pp(HEAD_PREFIX));
+    let report = src.finish(cfg.weights.allow_unexpected);
+    // Report the weight problems first: they are the likelier cause of a size refusal.
+    let report = report.map_err(WeightsError::Check)?;
+    planner?;
+    Ok(report)
+}
+
+/// `gen-weights`: generates the whole graph from `[weights].seed` and writes the checkpoint.
+pub fn generate(cfg: &Config, out: &Path) -> Result<LoadReport, WeightsError> {
+    let src = WeightSource::generator(cfg.weights.seed);
+    let report = build_all(cfg, &src)?;
+    src.save_safetensors(out).map_err(WeightsError::Save)?;
+    Ok(report)
+}
+
+/// `check-weights`: opens the configuration's weights and validates the whole graph.
+pub fn check(cfg: &Config) -> Result<LoadReport, WeightsError> {
+    build_all(cfg, &open(cfg)?)
+}
