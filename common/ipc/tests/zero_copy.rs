@@ -44,7 +44,9 @@ fn producer_writes_and_consumer_reads_the_same_shared_segment() {
     let out = sample.payload_mut();
     let wrote_at = out.as_ptr() as usize;
     // The "model" writes its outputs into sub-slices carved from the loaned chunk.
-    let fpn0 = layout.tensor_mut(out, aligndrive_contracts::layout::features::FPN).unwrap();
+    let fpn0 = layout
+        .tensor_mut(out, aligndrive_contracts::layout::features::FPN)
+        .unwrap();
     let fpn0_at = fpn0.as_ptr() as usize;
     for (i, x) in fpn0.iter_mut().enumerate() {
         *x = i as f32 * 0.5;
@@ -66,7 +68,10 @@ fn producer_writes_and_consumer_reads_the_same_shared_segment() {
         "consumer reads the producer's segment in place"
     );
     assert_eq!(got.payload().len(), n);
-    let l0 = sub.layout().tensor(got.payload(), aligndrive_contracts::layout::features::FPN).unwrap();
+    let l0 = sub
+        .layout()
+        .tensor(got.payload(), aligndrive_contracts::layout::features::FPN)
+        .unwrap();
     assert!(l0.iter().enumerate().all(|(i, x)| *x == i as f32 * 0.5));
     sub.layout()
         .check(got.user_header(), got.payload().len())
