@@ -51,15 +51,16 @@ impl BatchNorm {
     /// marks `num_batches_tracked` as consumed if present. Generator: γ N(1,0.1), β N(0,0.1),
     /// mean N(0,0.1), var U(0.5,1.5).
     pub fn load(vb: &Vb, c: usize) -> Self {
+        Self::load_with_gain(vb, c, 1.0)
+    }
+
+    /// As [`BatchNorm::load`], with the generator's γ drawn from N(`gain`, 0.2·`gain`): a
+    /// damped gain (e.g. 0.2) on the last BN of a residual block keeps a deep generated ResNet's
+    /// activations well scaled ("zero-init residual"). A checkpoint's values are used as they are.
+    pub fn load_with_gain(vb: &Vb, c: usize, gain: f32) -> Self {
+        let std = if gain == 1.0 { 0.1 } else { 0.2 * gain };
         let bn = Self {
-            weight: vb.get(
-                &[c],
-                "weight",
-                Init::Normal {
-                    mean: 1.0,
-                    std: 0.1,
-                },
-            ),
+            weight: vb.get(&[c], "weight", Init::Normal { mean: gain, std }),
             bias: vb.get(
                 &[c],
                 "bias",

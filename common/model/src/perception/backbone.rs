@@ -7,7 +7,7 @@
 //! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
 
 use aligndrive_nn::conv::BatchNorm;
-use aligndrive_nn::{Conv2d, ConvScratch, Init, NORM_EPS, Vb, max_pool2d, relu_inplace};
+use aligndrive_nn::{Conv2d, ConvScratch, Vb, max_pool2d, relu_inplace};
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
@@ -39,45 +39,9 @@ pub(crate) struct BackboneScratch {
     pub ch: [usize; 4],
 }
 
-/// A BN whose γ is damped for the generator (the last BN of a residual block).
+/// A BN whose γ is damped for the generator (the last BN of a residual block): N(0.2, 0.04).
 fn damped_bn(vb: &Vb, c: usize) -> BatchNorm {
-    let bn = BatchNorm {
-        weight: vb.get(
-            &[c],
-            "weight",
-            Init::Normal {
-                mean: 0.2,
-                std: 0.04,
-            },
-        ),
-        bias: vb.get(
-            &[c],
-            "bias",
-            Init::Normal {
-                mean: 0.0,
-                std: 0.1,
-            },
-        ),
-        running_mean: vb.get(
-            &[c],
-            "running_mean",
-            Init::Normal {
-                mean: 0.0,
-                std: 0.1,
-            },
-        ),
-        running_var: vb.get(
-            &[c],
-            "running_var",
-            Init::UniformRange {
-                low: 0.5,
-                high: 1.5,
-            },
-        ),
-        eps: NORM_EPS,
-    };
-    vb.ignore("num_batches_tracked");
-    bn
+    BatchNorm::load_with_gain(vb, c, 0.2)
 }
 
 fn conv_bn(
