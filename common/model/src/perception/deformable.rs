@@ -13,7 +13,7 @@ use super::anchor_encoder::grow;
 use super::keypoints::KeyPoints;
 
 /// Work buffers of one deformable call (shared by every block of a modality).
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub(crate) struct DfaScratch {
     kp: Vec<f32>,
     lin: Vec<f32>,
@@ -26,7 +26,7 @@ pub(crate) struct DfaScratch {
 }
 
 /// One deformable block.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub(crate) struct Dfa {
     kps: KeyPoints,
     camera_encoder: Seq,

@@ -27,7 +27,7 @@ const FIX_SCALE: [f32; 21] = [
 ];
 
 /// Which generator a deformable block uses.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub(crate) enum KeyPoints {
     /// Box key points (learnable offsets from the anchor embedding).
     Box {

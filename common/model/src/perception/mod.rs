@@ -17,10 +17,10 @@ mod anchors;
 mod attention;
 mod backbone;
 mod decoder;
-mod deformable;
+pub(crate) mod deformable;
 mod fpn;
 mod instance_bank;
-mod keypoints;
+pub(crate) mod keypoints;
 mod refine;
 
 use aligndrive_config::ModelConfig;

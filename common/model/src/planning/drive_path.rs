@@ -22,8 +22,9 @@ use aligndrive_nn::{
 
 use super::anchors::path_anchors;
 use super::attn::{FlashAttn, Keys};
-use super::deformable::PathDeformable;
 use super::{PlanningError, check_len};
+use crate::perception::deformable::{Cameras, Dfa, DfaScratch};
+use crate::perception::keypoints::KeyPoints;
 
 /// Length of the command one-hot (HiP-AD: `RoadOption` − 1, LANEFOLLOW → 3, VOID → 3).
 pub const NUM_COMMANDS: usize = 6;
@@ -105,7 +106,7 @@ struct Block {
     temp: Option<FlashAttn>,
     inter: FlashAttn,
     norm1: LayerNorm,
-    dfa: PathDeformable,
+    dfa: Dfa,
     ffn: AsymmetricFfn,
     norm2: LayerNorm,
     reg: Seq,
@@ -154,6 +155,7 @@ pub struct DrivePath {
     order: Vec<usize>,
     seq: SeqScratch,
     ffn_scratch: FfnScratch,
+    dfa_scratch: DfaScratch,
 }
 
 impl DrivePath {
@@ -217,13 +219,15 @@ impl DrivePath {
                         nk,
                     ),
                     norm1: LayerNorm::load(&layer(ops.norm1), c),
-                    dfa: PathDeformable::load(
+                    dfa: Dfa::load(
                         &vb.pp("plan_deformable").pp(b),
+                        KeyPoints::load_polyline(
+                            &vb.pp("plan_deformable").pp(b).pp("kps_generator"),
+                            c,
+                            w,
+                        ),
                         c,
                         model.num_groups,
-                        model.cameras,
-                        w,
-                        n,
                     ),
                     ffn: AsymmetricFfn::load(&layer(ops.ffn), 2 * c, 4 * c, c),
                     norm2: LayerNorm::load(&layer(ops.norm2), c),
@@ -279,6 +283,7 @@ impl DrivePath {
             order: Vec::with_capacity(n),
             seq: SeqScratch::default(),
             ffn_scratch: FfnScratch::default(),
+            dfa_scratch: DfaScratch::default(),
         })
     }
 
@@ -473,15 +478,20 @@ impl DrivePath {
                 AttnMask::None,
             );
             blk.norm1.forward_inplace(&mut self.feat, n);
+            let cams = Cameras {
+                projection: x.projection,
+                ncam: self.cams,
+                image_wh: (self.image_wh[0], self.image_wh[1]),
+            };
             blk.dfa.forward(
                 &self.feat,
                 &self.anchor,
                 &self.emb,
                 n,
                 x.maps,
-                x.projection,
-                self.image_wh,
+                &cams,
                 &mut self.dfa_out,
+                &mut self.dfa_scratch,
             );
             blk.ffn
                 .forward(&self.dfa_out, n, &mut self.feat, &mut self.ffn_scratch);

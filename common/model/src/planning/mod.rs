@@ -13,7 +13,6 @@ pub mod agents;
 pub mod anchors;
 mod attn;
 pub mod control;
-mod deformable;
 pub mod drive_path;
 pub mod geometry;
 pub mod longitudinal;
