@@ -253,7 +253,13 @@ mod tests {
         // 2 consumers + 2 spare, buffer 2 + borrowed 2, history 0, 1 loaned.
         assert_eq!(q.chunks(), 4 * 4 + 1);
         assert_eq!(q.segment_bytes(), 17 * q.chunk_bytes as u64);
-        assert_eq!(q.deadline, Some(Duration::from_millis(20_000)));
+        // The features deadline is the perception stage's, from the config.
+        assert_eq!(
+            q.deadline,
+            Some(Duration::from_millis(
+                cfg.runtime.stages.perception.deadline_ms
+            ))
+        );
         let c = TopicQos::new(Topic::Command, &cfg).unwrap();
         assert_eq!(c.slice_len, 1);
     }
