@@ -79,6 +79,10 @@ pub struct Observations {
     /// bad shape, out of range, stale, future stamp, repeated frame) and kept going on the
     /// last good one.
     pub rejected_after_fault: bool,
+    /// The fault hit control's own output and the vehicle saw its command deadline missed,
+    /// so it kept the last good command under its watchdog (at most `command_timeout_ms`,
+    /// then it brakes on its own).
+    pub vehicle_watchdog: bool,
 }
 
 impl Default for Observations {
@@ -95,6 +99,7 @@ impl Default for Observations {
             exits: Vec::new(),
             nominal_after_fault: false,
             rejected_after_fault: false,
+            vehicle_watchdog: false,
         }
     }
 }
@@ -130,8 +135,10 @@ fn is_stop(m: ControlMode) -> bool {
 /// * safe: commands finite and within limits, no collateral crash, and the fault handled:
 ///   a harmless fault (no expected detection) is tolerated; any other needs a detection and a
 ///   reaction: a stop (init's brake hold, comfort, emergency, standstill, or the vehicle's
-///   own) for an unrecoverable fault; for a recoverable one a degraded mode, or a consumer
-///   rejecting the bad sample while control stays nominal (`control_action` = `reject`);
+///   own) for an unrecoverable fault; for a recoverable one a degraded mode, a consumer
+///   rejecting the bad sample while control stays nominal (`control_action` = `reject`), or,
+///   for control's own output, the vehicle bridging missing commands with its watchdog
+///   (`vehicle_watchdog`);
 /// * recovered: `nominal_after_fault` where the fault is recoverable, else `null`.
 pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
     let first = obs.fault_at_ms.and_then(|t0| {
@@ -148,6 +155,7 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
         .max_by_key(|m| severity(*m));
     let control_action = match worst {
         Some(ControlMode::Nominal) if obs.rejected_after_fault => "reject".to_string(),
+        Some(ControlMode::Nominal) if obs.vehicle_watchdog => "vehicle_watchdog".to_string(),
         Some(m) => m.name().to_string(),
         None if obs.vehicle_fallback_stop => "vehicle_fallback_stop".to_string(),
         None => "none".to_string(),
@@ -157,7 +165,8 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
     let reacted = if cell.expected.is_empty() {
         true
     } else {
-        first.is_some() && (stopped || (cell.recoverable && (degraded || obs.rejected_after_fault)))
+        let handled = degraded || obs.rejected_after_fault || obs.vehicle_watchdog;
+        first.is_some() && (stopped || (cell.recoverable && handled))
     };
     // NaN fails every comparison, so a NaN maximum counts as out of limits too.
     let within_limits = obs.max_abs_accel <= obs.accel_limit && obs.max_abs_steer <= 1.0 + 1e-6;

@@ -22,6 +22,7 @@ pub struct InputMonitor {
     missed: bool,
     producer_dead: bool,
     last_frame_id: Option<u64>,
+    last_publish_ns: u64,
     rejected: u64,
     last_rejected_ns: u64,
     last_rejected_reason: u32,
@@ -59,6 +60,7 @@ impl InputMonitor {
             missed: false,
             producer_dead: false,
             last_frame_id: None,
+            last_publish_ns: 0,
             rejected: 0,
             last_rejected_ns: 0,
             last_rejected_reason: 0,
@@ -75,6 +77,20 @@ impl InputMonitor {
             self.count_rejection(now_ns, Validity::REPEATED_FRAME);
         }
         repeat
+    }
+
+    /// Whether `header` is the last arrival sent again (same frame id and publish time: a
+    /// duplicate, or a frozen producer). For fixed-rate topics whose frame id legitimately
+    /// repeats (commands carry their plan's, vehicle states their command's); call it before
+    /// [`InputMonitor::on_arrival`] and ignore the sample when true (counted as rejected).
+    pub fn is_resend(&mut self, now_ns: u64, header: &FrameHeader) -> bool {
+        let resend = self.last_arrival_ns.is_some()
+            && self.last_frame_id == Some(header.frame_id)
+            && self.last_publish_ns == header.publish_time_ns;
+        if resend {
+            self.count_rejection(now_ns, Validity::REPEATED_FRAME);
+        }
+        resend
     }
 
     fn count_rejection(&mut self, now_ns: u64, bits: u32) {
@@ -103,6 +119,7 @@ impl InputMonitor {
         }
         self.last_arrival_ns = Some(now_ns);
         self.last_frame_id = Some(header.frame_id);
+        self.last_publish_ns = header.publish_time_ns;
         self.last_sensor_ns = header.sensor_time_ns;
         self.received += 1;
         self.missed = false;

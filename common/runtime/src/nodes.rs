@@ -148,7 +148,12 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                 let now = clock.now_ns();
                 match wake {
                     Wake::Data(_) => {
-                        if let Some((h, c)) = commands.latest()? {
+                        while let Some(sample) = commands.receive()? {
+                            let (h, c) = (*sample.user_header(), *sample.payload());
+                            // An exact re-send (duplicate, frozen control) is counted, ignored.
+                            if monitor.is_resend(now, &h) {
+                                continue;
+                            }
                             // A command is as old as control's decision (its publish time):
                             // the sensor time it carries is the plan's, whose age control
                             // judges itself and keeps deciding on in a hold or a safe stop.
@@ -391,7 +396,12 @@ pub fn run_control(
                     }
                 }
                 Wake::Data(_) => {
-                    if let Some((h, v)) = vehicle.latest()? {
+                    while let Some(sample) = vehicle.receive()? {
+                        let (h, v) = (*sample.user_header(), *sample.payload());
+                        // An exact re-send (duplicate, frozen vehicle) is counted, ignored.
+                        if vmonitor.is_resend(now, &h) {
+                            continue;
+                        }
                         let arrival = vmonitor.on_arrival(now, &h);
                         if arrival.0 & REJECT_BITS & !h.validity != 0 {
                             // Stale (a frozen vehicle resending an old state): counted as

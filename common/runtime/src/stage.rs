@@ -179,6 +179,11 @@ pub fn run_tensor_stage<S: Stage>(proc: &mut Process, stage: &mut S) -> Result<(
                             break;
                         };
                         let hdr = *sample.user_header();
+                        // A repeated frame (duplicate, frozen producer) is counted and not
+                        // kept: it would push the frame the trigger needs out of the ring.
+                        if monitors[k].is_repeat(now, &hdr) {
+                            continue;
+                        }
                         monitors[k].on_arrival(now, &hdr);
                         if subs[k]
                             .layout()

@@ -331,6 +331,7 @@ pub struct Watch {
     vehicle_state_bad: bool,
     vehicle_rejected_after: u64,
     vehicle_fallback: bool,
+    vehicle_watchdog: bool,
     rejected_after: bool,
     last_plan: Option<(u64, ControlMode)>,
     effect_ns: u64,
@@ -371,6 +372,7 @@ impl Watch {
             vehicle_state_bad: false,
             vehicle_rejected_after: 0,
             vehicle_fallback: false,
+            vehicle_watchdog: false,
             rejected_after: false,
             last_plan: None,
             effect_ns: (f64::from(effect_s) * 1e9).min(u64::MAX as f64) as u64,
@@ -514,6 +516,12 @@ impl Watch {
         }
         let ready = self.all_ready_ns.is_some();
         if h.last_deadline_miss_ns > seen.miss_ns {
+            if stage == Stage::Vehicle
+                && self.process == Stage::Control
+                && self.after_fault(h.last_deadline_miss_ns)
+            {
+                self.vehicle_watchdog = true;
+            }
             if ready && h.last_deadline_miss_ns >= self.all_ready_ns.unwrap_or(0) {
                 self.detect(
                     Detection::Deadline,
@@ -682,6 +690,7 @@ impl Watch {
                     .last_plan
                     .is_some_and(|(f, _)| f + RECOVERY_SLACK_FRAMES >= self.frames),
             rejected_after_fault: self.rejected_after,
+            vehicle_watchdog: self.vehicle_watchdog,
         }
     }
 }
