@@ -12,7 +12,8 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use aligndrive_faults::FaultKind;
+use aligndrive_contracts::Stage;
+use aligndrive_faults::{FaultKind, FaultPlan};
 use aligndrive_services::cmd::faults::{
     CellOutcome, DEFAULT_TRIGGER_S, MatrixOptions, frames_for, parse_kinds, parse_processes,
     progress_line, run_parallel, select_cells, timing_for,
@@ -69,6 +70,32 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     )
     .unwrap();
     assert_eq!(cells.len(), 55);
+    // Beyond NaN: a wrong declared shape and out-of-range values in what each frame stage
+    // publishes must be rejected by its consumer (counted in health), never crash it.
+    let mut cells = cells;
+    let extra: Vec<_> = cells
+        .iter()
+        .filter(|c| {
+            c.kind == FaultKind::Corrupt
+                && matches!(
+                    c.process,
+                    Stage::Perception | Stage::DrivePath | Stage::Longitudinal
+                )
+        })
+        .flat_map(|c| {
+            ["shape", "range"].into_iter().map(move |what| {
+                let label = c
+                    .plan
+                    .to_string()
+                    .replace("what=nan", &format!("what={what}"));
+                let mut cell = c.clone();
+                cell.plan = FaultPlan::parse(&label).unwrap_or_else(|e| panic!("{label}: {e}"));
+                cell
+            })
+        })
+        .collect();
+    assert_eq!(extra.len(), 6);
+    cells.extend(extra);
     let log_dir = std::env::temp_dir().join(format!("aligndrive-fm-test-{}", std::process::id()));
     std::fs::create_dir_all(&log_dir).unwrap();
     let opts = MatrixOptions {
