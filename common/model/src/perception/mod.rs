@@ -242,16 +242,17 @@ impl OutputLayout {
                 expected: self.total,
             });
         }
+        // Carve the views off the front one entry at a time (no per-frame allocation). The
+        // order below is OUTPUT_NAMES's; `new` builds exactly 20 entries, whose lengths sum to
+        // `total`, so every `split_at_mut` is in bounds.
         let mut rest = &mut buf[..self.total];
-        let mut views: Vec<&'a mut [f32]> = Vec::with_capacity(self.entries.len());
-        for e in &self.entries {
-            let (head, tail) = rest.split_at_mut(e.len);
-            views.push(head);
+        let mut lens = self.entries.iter().map(|e| e.len);
+        let mut next = || -> &'a mut [f32] {
+            let len = lens.next().unwrap_or(0);
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
             rest = tail;
-        }
-        let mut it = views.into_iter();
-        // The order below is OUTPUT_NAMES's; `new` builds exactly 20 entries.
-        let mut next = || it.next().unwrap_or_default();
+            head
+        };
         Ok(PerceptionOutputs {
             features: next(),
             det_layer_feat: next(),
