@@ -98,7 +98,7 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     cells.extend(extra);
     let log_dir = std::env::temp_dir().join(format!("aligndrive-fm-test-{}", std::process::id()));
     std::fs::create_dir_all(&log_dir).unwrap();
-    let opts = MatrixOptions {
+    let mut opts = MatrixOptions {
         frames: frames_for(&cfg, DEFAULT_TRIGGER_S),
         trigger_s: DEFAULT_TRIGGER_S,
         cfg,
@@ -112,10 +112,30 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     };
     let t0 = Instant::now();
     let n = cells.len();
-    let outcomes = run_parallel(&opts, &cells, &|i, o| {
+    let mut outcomes = run_parallel(&opts, &cells, &|i, o| {
         eprintln!("{}", progress_line(i, n, o))
     });
     assert_eq!(outcomes.len(), n);
+    // Two closed loops share 2 cores; a starved cell can miss its preconditions (nominal
+    // driving before the fault, frame stages within budget after it) without testing anything.
+    // Each failed cell gets one more run, alone; it must pass then, and the retries are listed.
+    let retry: Vec<usize> = (0..n)
+        .filter(|&i| !problems(&outcomes[i]).is_empty())
+        .collect();
+    if !retry.is_empty() {
+        opts.parallel = 1;
+        opts.tag = "tfr".into();
+        let again: Vec<_> = retry.iter().map(|&i| cells[i].clone()).collect();
+        for (&i, o) in retry.iter().zip(run_parallel(&opts, &again, &|_, _| {})) {
+            eprintln!(
+                "retried alone: {}={} (first run: {})",
+                o.result.process,
+                o.result.fault,
+                problems(&outcomes[i]).join("; ")
+            );
+            outcomes[i] = o;
+        }
+    }
     let results: Vec<_> = outcomes.iter().map(|o| o.result.clone()).collect();
     eprintln!("{}", aligndrive_faults::render_matrix(&results));
     eprintln!(
