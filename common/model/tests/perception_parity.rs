@@ -12,38 +12,14 @@
 #[path = "../examples/common/mod.rs"]
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use aligndrive_config::{Config, TINY_TOML};
 use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionOptions};
 use aligndrive_nn::WeightSource;
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc_count::Counting = common::alloc_count::Counting;
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/tiny")
@@ -81,9 +57,9 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
                 timestamp: 0.5 * step as f64,
             };
             let mut out = layout.split(&mut buf).expect("layout");
-            let before = ALLOCS.load(Ordering::SeqCst);
+            let before = common::alloc_count::allocations();
             model.forward(&input, &mut out).expect("forward");
-            counts.push(ALLOCS.load(Ordering::SeqCst) - before);
+            counts.push(common::alloc_count::allocations() - before);
         }
         counts
     };

@@ -17,40 +17,15 @@
 #[path = "../examples/common/mod.rs"]
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use aligndrive_config::Config;
 use aligndrive_model::planning::{HEAD_PREFIX, PidController, Planner, PlanningBuffers};
 use aligndrive_nn::WeightSource;
 use common::planning::{PlanningFixtures, run_planning_parity};
 
-/// Counts heap allocations so the test can check that a steady-state forward makes none.
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator unchanged; only counts calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc_count::Counting = common::alloc_count::Counting;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -115,18 +90,18 @@ fn planning_matches_torch_reference_over_two_frames() {
     let mut pid = PidController::new(&cfg.planning.pid);
     let (x0, _) = fx.frame(0).expect("frame 0");
     let (x1, speed) = fx.frame(1).expect("frame 1");
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = common::alloc_count::allocations();
     p.forward(&x0, &mut buf.view()).expect("forward");
     println!(
         "f0: forward made {} heap allocations",
-        ALLOCS.load(Ordering::Relaxed) - before
+        common::alloc_count::allocations() - before
     );
     p.forward(&x1, &mut buf.view()).expect("forward");
     let mut again = p.clone();
     let mut b2 = buf.clone();
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = common::alloc_count::allocations();
     again.forward(&x1, &mut b2.view()).expect("forward");
-    let steady = ALLOCS.load(Ordering::Relaxed) - before;
+    let steady = common::alloc_count::allocations() - before;
     println!("f1: repeated forward made {steady} heap allocations");
     // What remains (3 with RAYON_NUM_THREADS=1, ~30 with 2 threads) comes from rayon's
     // cross-thread job injection inside the nn kernels, not from planning buffers.
@@ -134,7 +109,11 @@ fn planning_matches_torch_reference_over_two_frames() {
         steady < 64,
         "steady-state forward made {steady} allocations"
     );
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = common::alloc_count::allocations();
     pid.step(&b2.displacement, &b2.path, speed);
-    assert_eq!(ALLOCS.load(Ordering::Relaxed), before, "PID step allocated");
+    assert_eq!(
+        common::alloc_count::allocations(),
+        before,
+        "PID step allocated"
+    );
 }
