@@ -245,54 +245,20 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
     Ok(Column { name, rust, torch })
 }
 
-fn parse() -> Result<Opts, String> {
-    let mut o = Opts {
-        configs: Vec::new(),
-        frames: 3,
-        warmup: 1,
-        threads: 2,
-        torch: true,
-    };
-    let mut args = std::env::args().skip(1);
-    while let Some(a) = args.next() {
-        let mut val = || args.next().ok_or_else(|| format!("{a} needs a value"));
-        let num = |v: String| v.parse::<usize>().map_err(|e| format!("{a}: {e}"));
-        match a.as_str() {
-            "--configs" | "--config" => o.configs.extend(
-                val()?
-                    .split(',')
-                    .filter(|s| !s.is_empty())
-                    .map(PathBuf::from),
-            ),
-            "--frames" => o.frames = num(val()?)?.max(1),
-            "--warmup" => o.warmup = num(val()?)?,
-            "--threads" => o.threads = num(val()?)?.max(1),
-            "--no-torch" => o.torch = false,
-            other => return Err(format!("unknown argument `{other}`")),
+impl From<bench::BenchArgs> for Opts {
+    fn from(a: bench::BenchArgs) -> Self {
+        Self {
+            configs: a.configs,
+            frames: a.repeats.unwrap_or(3).max(1),
+            warmup: a.warmup.unwrap_or(1),
+            threads: a.threads.max(1),
+            torch: !a.no_torch,
         }
     }
-    if o.configs.is_empty() {
-        o.configs = vec!["config/default.toml".into(), "config/small.toml".into()];
-    }
-    Ok(o)
 }
 
 fn main() -> ExitCode {
-    let o = match parse() {
-        Ok(o) => o,
-        Err(e) => {
-            eprintln!(
-                "error: {e}\nusage: bench_perception [--configs A.toml,B.toml] [--frames N] [--warmup N] [--threads N] [--no-torch]"
-            );
-            return ExitCode::from(2);
-        }
-    };
-    if let Err(e) = rayon::ThreadPoolBuilder::new()
-        .num_threads(o.threads)
-        .build_global()
-    {
-        eprintln!("warning: rayon pool: {e}");
-    }
+    let o = Opts::from(bench::BenchArgs::init());
     bench::install(SpanTimer {
         spans: SPANS,
         index_field: "block",

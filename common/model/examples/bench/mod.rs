@@ -15,6 +15,45 @@ use tracing::{Subscriber, field};
 use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
 use tracing_subscriber::registry::LookupSpan;
 
+/// Command line shared by `bench_perception` and `bench_planning`.
+#[derive(Debug, clap::Parser)]
+pub struct BenchArgs {
+    /// Configurations to benchmark, comma separated.
+    #[arg(
+        long = "configs",
+        alias = "config",
+        value_delimiter = ',',
+        default_values = ["config/default.toml", "config/small.toml"]
+    )]
+    pub configs: Vec<PathBuf>,
+    /// Timed repetitions (frames for perception, calls for planning); default per benchmark.
+    #[arg(long, visible_aliases = ["frames", "iters"])]
+    pub repeats: Option<usize>,
+    /// Untimed warm-up repetitions; default per benchmark.
+    #[arg(long)]
+    pub warmup: Option<usize>,
+    /// Threads of each side (rayon pool here, torch's there).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Skip the torch reference even where it is installed.
+    #[arg(long)]
+    pub no_torch: bool,
+}
+
+impl BenchArgs {
+    /// Parses the command line and sizes the global rayon pool.
+    pub fn init() -> Self {
+        let a = <Self as clap::Parser>::parse();
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(a.threads.max(1))
+            .build_global()
+        {
+            eprintln!("warning: rayon pool: {e}");
+        }
+        a
+    }
+}
+
 /// Accumulated milliseconds per key since the last [`take`].
 static TIMES: Mutex<BTreeMap<String, f64>> = Mutex::new(BTreeMap::new());
 
