@@ -168,25 +168,17 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
         Some(py) => {
             let dir = bench::scratch_dir(&name)?;
             let run = || -> Result<_, String> {
-                let w = dir.join("weights.safetensors");
-                let inputs = dir.join("inputs.safetensors");
-                src.save_safetensors(&w).map_err(|e| e.to_string())?;
-                let args: Vec<String> = vec![
-                    "--config".into(),
-                    path.display().to_string(),
-                    "--weights".into(),
-                    w.display().to_string(),
-                    "--frames".into(),
-                    o.frames.to_string(),
-                    "--warmup".into(),
-                    o.warmup.to_string(),
-                    "--threads".into(),
-                    o.threads.to_string(),
-                    "--inputs-out".into(),
-                    inputs.display().to_string(),
-                ];
-                let (med, json) =
-                    bench::run_torch(&py, "bench_perception.py", &args, &dir.join("torch.json"))?;
+                let (med, json, inputs) = bench::TorchRun {
+                    python: &py,
+                    script: "bench_perception.py",
+                    config: path,
+                    weights: &src,
+                    dir: &dir,
+                    repeats: ("--frames", o.frames),
+                    warmup: o.warmup,
+                    threads: o.threads,
+                }
+                .run()?;
                 eprintln!(
                     "torch {} ({} threads) done",
                     json["torch"].as_str().unwrap_or("?"),

@@ -199,25 +199,17 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
         Some(py) => {
             let dir = bench::scratch_dir(&format!("plan-{name}"))?;
             let run = || -> Result<_, String> {
-                let w = dir.join("weights.safetensors");
-                let inputs = dir.join("inputs.safetensors");
-                src.save_safetensors(&w).map_err(|e| e.to_string())?;
-                let args: Vec<String> = vec![
-                    "--config".into(),
-                    path.display().to_string(),
-                    "--weights".into(),
-                    w.display().to_string(),
-                    "--iters".into(),
-                    o.iters.to_string(),
-                    "--warmup".into(),
-                    o.warmup.to_string(),
-                    "--threads".into(),
-                    o.threads.to_string(),
-                    "--inputs-out".into(),
-                    inputs.display().to_string(),
-                ];
-                let (med, _) =
-                    bench::run_torch(&py, "bench_planning.py", &args, &dir.join("torch.json"))?;
+                let (med, _, inputs) = bench::TorchRun {
+                    python: &py,
+                    script: "bench_planning.py",
+                    config: path,
+                    weights: &src,
+                    dir: &dir,
+                    repeats: ("--iters", o.iters),
+                    warmup: o.warmup,
+                    threads: o.threads,
+                }
+                .run()?;
                 let fx = PlanningFixtures {
                     inputs: common::read_safetensors(&inputs)?,
                     expected: HashMap::new(),

@@ -195,6 +195,60 @@ pub fn run_torch(
     Ok((med, v))
 }
 
+/// What one torch run of a benchmark script needs: the same config, weights and repetitions.
+pub struct TorchRun<'a> {
+    /// The venv's python.
+    pub python: &'a Path,
+    /// Script under `tests/reference/`.
+    pub script: &'a str,
+    /// The configuration file.
+    pub config: &'a Path,
+    /// The weights both sides use (saved to `dir/weights.safetensors`).
+    pub weights: &'a aligndrive_nn::WeightSource,
+    /// Scratch directory.
+    pub dir: &'a Path,
+    /// The script's repetition flag and count (`--frames 3`, `--iters 20`).
+    pub repeats: (&'a str, usize),
+    /// Untimed warm-up repetitions.
+    pub warmup: usize,
+    /// Torch threads.
+    pub threads: usize,
+}
+
+impl TorchRun<'_> {
+    /// Saves the weights, runs the script (which writes the inputs it generated to
+    /// `dir/inputs.safetensors`, so the Rust side uses the same ones) and returns torch's
+    /// medians, its JSON report and the inputs' path.
+    pub fn run(&self) -> Result<(BTreeMap<String, f64>, serde_json::Value, PathBuf), String> {
+        let w = self.dir.join("weights.safetensors");
+        let inputs = self.dir.join("inputs.safetensors");
+        self.weights
+            .save_safetensors(&w)
+            .map_err(|e| e.to_string())?;
+        let args: Vec<String> = vec![
+            "--config".into(),
+            self.config.display().to_string(),
+            "--weights".into(),
+            w.display().to_string(),
+            self.repeats.0.into(),
+            self.repeats.1.to_string(),
+            "--warmup".into(),
+            self.warmup.to_string(),
+            "--threads".into(),
+            self.threads.to_string(),
+            "--inputs-out".into(),
+            inputs.display().to_string(),
+        ];
+        let (med, json) = run_torch(
+            self.python,
+            self.script,
+            &args,
+            &self.dir.join("torch.json"),
+        )?;
+        Ok((med, json, inputs))
+    }
+}
+
 /// A scratch directory under the system temp dir (removed by the caller).
 pub fn scratch_dir(tag: &str) -> Result<PathBuf, String> {
     let d = std::env::temp_dir().join(format!("aligndrive-bench-{tag}-{}", std::process::id()));
