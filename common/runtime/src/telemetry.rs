@@ -113,23 +113,6 @@ impl FrameLog {
     }
 }
 
-/// Adds what `from` knows about its frame to `into`: stamps still unknown, publish times.
-pub fn merge_record(into: &mut FrameRecord, from: &FrameRecord) {
-    if into.sensor_time_ns == 0 {
-        into.sensor_time_ns = from.sensor_time_ns;
-    }
-    for i in 0..STAGES {
-        if into.stage_end_ns[i] == 0 && from.stage_end_ns[i] != 0 {
-            into.stage_start_ns[i] = from.stage_start_ns[i];
-            into.stage_end_ns[i] = from.stage_end_ns[i];
-        }
-        if into.publish_ns[i] == 0 {
-            into.publish_ns[i] = from.publish_ns[i];
-        }
-    }
-    into.validity |= from.validity;
-}
-
 fn parse_line(line: &str) -> Result<FrameRecord, String> {
     let v: serde_json::Value = serde_json::from_str(line).map_err(|e| e.to_string())?;
     let int = |k: &str| v[k].as_u64().ok_or_else(|| format!("`{k}` missing"));
@@ -224,7 +207,7 @@ pub fn read_frame_logs(dir: &Path) -> Result<Vec<FrameRecord>, FrameLogError> {
         for r in read_frame_log(&path)? {
             let m = by_frame
                 .entry(r.frame_id)
-                .and_modify(|m| merge_record(m, &r))
+                .and_modify(|m| m.absorb(&r))
                 .or_insert(r);
             if let Some(s) = own {
                 take_own_stamps(m, &r, s);

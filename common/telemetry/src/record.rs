@@ -79,18 +79,14 @@ impl FrameRecord {
         if h.frame_id != self.frame_id {
             return false;
         }
-        if self.sensor_time_ns == 0 {
-            self.sensor_time_ns = h.sensor_time_ns;
-        }
-        for i in 0..STAGES {
-            if self.stage_end_ns[i] == 0 && h.stage_end_ns[i] != 0 {
-                self.stage_start_ns[i] = h.stage_start_ns[i];
-                self.stage_end_ns[i] = h.stage_end_ns[i];
-            }
-            if self.publish_ns[i] == 0 {
-                self.publish_ns[i] = h.stage_publish_ns[i];
-            }
-        }
+        self.absorb(&FrameRecord {
+            frame_id: h.frame_id,
+            sensor_time_ns: h.sensor_time_ns,
+            stage_start_ns: h.stage_start_ns,
+            stage_end_ns: h.stage_end_ns,
+            publish_ns: h.stage_publish_ns,
+            validity: 0,
+        });
         if let Some(p) = h.producer()
             && h.publish_time_ns != 0
         {
@@ -98,6 +94,24 @@ impl FrameRecord {
         }
         self.validity |= h.validity;
         true
+    }
+
+    /// Adds what another record of the same frame knows: the capture time and the stamps and
+    /// publish times still unknown here, and its validity bits (the frame id is not checked).
+    pub fn absorb(&mut self, from: &FrameRecord) {
+        if self.sensor_time_ns == 0 {
+            self.sensor_time_ns = from.sensor_time_ns;
+        }
+        for i in 0..STAGES {
+            if self.stage_end_ns[i] == 0 && from.stage_end_ns[i] != 0 {
+                self.stage_start_ns[i] = from.stage_start_ns[i];
+                self.stage_end_ns[i] = from.stage_end_ns[i];
+            }
+            if self.publish_ns[i] == 0 {
+                self.publish_ns[i] = from.publish_ns[i];
+            }
+        }
+        self.validity |= from.validity;
     }
 
     /// Whether `stage` has both stamps.
