@@ -1,8 +1,15 @@
 //! mmcv `AsymmetricFFN`: `x = LN(x); y = L2(ReLU(L1 x)) + identity_fc(x)`.
 //!
 //! Keys: `pre_norm.{weight,bias} [in]`, `layers.0.0.{weight,bias}` (in→ff),
-//! `layers.1.{weight,bias}` (ff→out), `identity_fc.{weight,bias}` (in→out; absent when
-//! `in == out`, where mmcv uses `nn.Identity`). The identity path takes the *normed* x.
+//! `layers.1.{weight,bias}` (ff→out), `identity_fc.{weight,bias}` (in→out). The identity path
+//! takes the *normed* x.
+//!
+//! Official quirk (`official:projects_sp/mmdet3d_plugin/models/blocks.py AsymmetricFFN.__init__`,
+//! as in SparseDrive): the test for `in == out` reads the loop variable `in_channels` after the
+//! layer loop has overwritten it with `feedforward_channels`, so the skip path is a learned
+//! `identity_fc` Linear for every FFN of the released model, also when `in == out` (the twelve
+//! 256-wide FFNs of the planning heads). [`AsymmetricFfn::load`] therefore always loads it;
+//! [`AsymmetricFfn::new`] still accepts `None` (an identity skip) when the widths are equal.
 
 use crate::activation::relu_inplace;
 use crate::linear::Linear;
@@ -27,7 +34,7 @@ pub struct FfnScratch {
 }
 
 impl AsymmetricFfn {
-    /// From modules in hand; `identity_fc` must be `Some` iff in ≠ out.
+    /// From modules in hand; `identity_fc` may be `None` (identity skip) only when in = out.
     ///
     /// # Panics
     /// If widths are inconsistent.
@@ -62,9 +69,8 @@ impl AsymmetricFfn {
         let pre_norm = LayerNorm::load(&vb.pp("pre_norm"), in_dim);
         let fc1 = Linear::load(&vb.pp("layers").pp(0).pp(0), in_dim, ff_dim, true);
         let fc2 = Linear::load(&vb.pp("layers").pp(1), ff_dim, out_dim, true);
-        let identity_fc =
-            (in_dim != out_dim).then(|| Linear::load(&vb.pp("identity_fc"), in_dim, out_dim, true));
-        Self::new(pre_norm, fc1, fc2, identity_fc)
+        let identity_fc = Linear::load(&vb.pp("identity_fc"), in_dim, out_dim, true);
+        Self::new(pre_norm, fc1, fc2, Some(identity_fc))
     }
 
     /// Input width.
