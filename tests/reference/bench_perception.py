@@ -9,11 +9,13 @@ generated checkpoint (the same weights as Rust), reads the inputs this script wr
 its table. Without `--weights` the module's random init is used (timing only).
 
 Modules (median over `frames` frames after `warmup` frames, milliseconds):
-`backbone` (ResNet, all cameras as one batch), `fpn`, `decoder.b{i}` (block i: concat .. refine
-and re-encode, motion excluded; the Rust span `decoder_layer{block=i}`), `motion` (the motion
-head of the last block), `deformable` (every deformable-aggregation sampling call of the frame,
-det and map, all blocks: `sample_aggregate`, the CUDA op's counterpart; the Rust span
-`deformable_aggregation`; it is part of the decoder blocks), `total` (the whole frame), `other` (total − backbone − fpn − decoder blocks − motion, per frame).
+`backbone` (ResNet, all cameras as one batch), `fpn`, `decoder.b{i}` (layer i of the official
+`UnifiedHead` loop, perception half: det and map stages 0 and 1 and, for i >= 1, the fusion
+layer's selections and agent_cross_map; the Rust span `decoder_layer{block=i}`), `deformable`
+(every deformable-aggregation sampling call of the frame, det and map, all layers:
+`sample_aggregate`, the CUDA op's counterpart; the Rust span `deformable_aggregation`; it is part
+of the decoder layers), `total` (the whole frame), `other` (total − backbone − fpn − decoder
+layers, per frame: bank get/cache and the output decoding).
 """
 
 from __future__ import annotations
@@ -60,15 +62,12 @@ def main() -> int:
     cfg = load_config(args.config)
     model = Perception(cfg).eval()
     if args.weights:
-        from export import planning_keys
-        model.load_weights(args.weights, other=planning_keys(args.config))
+        model.load_weights(args.weights)
     n = args.warmup + args.frames
     inputs = make_inputs(cfg, n, args.seed)
     if args.inputs_out:
         save_file({k: v.contiguous() for k, v in inputs.items()}, args.inputs_out)
     dfa_mod.sample_aggregate = timed_sample_aggregate(dfa_mod.sample_aggregate)
-    head = model.head.onedecoder_head
-    image_wh = torch.tensor([cfg.image_width, cfg.image_height], dtype=torch.float32)
     samples: dict[str, list[float]] = {}
     with torch.no_grad():
         for k in range(n):
@@ -80,18 +79,17 @@ def main() -> int:
             t1 = time.perf_counter()
             feats = model.img_neck(c)
             t2 = time.perf_counter()
-            out, _ = head(feats, proj, image_wh, ts, l2g)
+            out, _ = model.head_frame(feats, proj, ts, l2g)
             out["features"] = torch.cat([torch.cat([f[cam].reshape(-1) for f in feats])
                                          for cam in range(images.shape[0])])
             t3 = time.perf_counter()
             row = {"backbone": t1 - t0, "fpn": t2 - t1}
-            for b, t in enumerate(head.block_times):
+            for b, t in enumerate(model.layer_times):
                 row[f"decoder.b{b}"] = t
-            row["motion"] = head.motion_time
             row["deformable"] = DFA_TIME[0]
             row["total"] = t3 - t0
             row["other"] = row["total"] - sum(v for key, v in row.items()
-                                              if key in ("backbone", "fpn", "motion") or key.startswith("decoder."))
+                                              if key in ("backbone", "fpn") or key.startswith("decoder."))
             if k >= args.warmup:
                 for key, v in row.items():
                     samples.setdefault(key, []).append(v * 1e3)

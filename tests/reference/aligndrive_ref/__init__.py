@@ -1,8 +1,11 @@
-"""Torch reference of the AlignDrive perception graph (parity oracle for the Rust runtime).
+"""Torch reference of the perception half of the official AlignDrive (parity oracle for the Rust
+runtime), written from our reading of `YanhaoWu/AlignDrive` (cited per module).
 
-Modules: config (TOML), layers (primitives), backbone (ResNet + FPN), deformable (DFA),
-head (unified decoder: det, map, motion, instance banks), model (the whole graph), inputs
-(synthetic camera rig and images), selfcheck (DFA sampling vs a loop transcription of the CUDA op).
+Modules: config (TOML `[model]`), layers (primitives), backbone (ResNet + FPN), deformable (DFA
+and key points), bank (det/map instance banks), heads (det and map `Sparse4DHead`), fusion (the
+perception half of `QueryFusion` and the `fusion.*` exports), model (the `UnifiedHead` loop),
+checkpoint (strict subset loading), inputs (synthetic rig and images), selfcheck (DFA sampling vs
+a loop transcription of the CUDA op).
 """
 
 from .config import ModelCfg, load_config

@@ -1,36 +1,40 @@
-"""Loading one stage's subset of the one generated checkpoint (perception + planning).
+"""Loading the perception subset of the one checkpoint (the official module tree).
 
-`cargo run --release -p aligndrive-model --example gen_weights` writes a single file holding both
-stages (shared tensors once). Each torch module loads its own key set **strictly** (every own
-tensor present, right shape) and accepts the other stage's tensors; anything that belongs to
-neither stage is an error unless `allow_unexpected`.
+The file (the Rust generator's, or a converted official checkpoint) holds every head. The
+perception graph loads its own tensors **strictly** (each present with its shape, nothing of
+its own missing) and accepts exactly the tensors CONTRACT.md gives to the other processes:
+`head.motion_plan_head.*`, `head.longitudinal_head.*` and the `head.fusion_model.*` tensors that
+are not perception's (`position_embd.weight`, `class_embed.weight`, the plan's fusion ops).
+Any other tensor is an error naming it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import torch.nn as nn
 from safetensors.torch import load_file
 
+OTHER_PREFIXES = ("head.motion_plan_head.", "head.longitudinal_head.", "head.fusion_model.")
 
-def load_subset(module: nn.Module, path: str, other: Iterable[str] | None = None,
-                allow_unexpected: bool = False) -> dict[str, int]:
-    """Strict load of `module`'s state dict from `path`; returns counts (own, other, unknown).
 
-    `other`: the key names of the other stage (allowed, ignored). With `other=None` every
-    non-own tensor is ignored (the loose behaviour). BN's `num_batches_tracked` buffers (unused
-    in eval, never written by the Rust generator) are filled in when absent.
-    """
+def load_subset(module: nn.Module, path: str) -> dict[str, int]:
+    """Strict load of `module`'s state dict from `path`; returns counts (own, other).
+
+    BN `num_batches_tracked` (int64, unused in eval) is accepted and filled in when absent."""
     sd = load_file(path)
     own = module.state_dict()
     for k, v in own.items():
         if k.endswith("num_batches_tracked") and k not in sd:
             sd[k] = v
+    missing = sorted(k for k in own if k not in sd)
+    if missing:
+        raise ValueError(f"{path}: {len(missing)} perception tensors missing, e.g. {missing[:5]}")
+    wrong = [(k, tuple(sd[k].shape), tuple(v.shape)) for k, v in own.items() if sd[k].shape != v.shape]
+    if wrong:
+        raise ValueError(f"{path}: {len(wrong)} tensors with the wrong shape, e.g. "
+                         + ", ".join(f"{k} {g} (want {w})" for k, g, w in wrong[:5]))
     foreign = [k for k in sd if k not in own]
-    allowed = set(other) if other is not None else None
-    unknown = [k for k in foreign if allowed is not None and k not in allowed]
-    if unknown and not allow_unexpected:
-        raise ValueError(f"{path}: {len(unknown)} tensors belong to neither stage, e.g. {sorted(unknown)[:5]}")
-    module.load_state_dict({k: v for k, v in sd.items() if k in own}, strict=True)
-    return {"own": len(own), "other": len(foreign) - len(unknown), "unknown": len(unknown)}
+    unknown = sorted(k for k in foreign if not k.startswith(OTHER_PREFIXES))
+    if unknown:
+        raise ValueError(f"{path}: {len(unknown)} tensors belong to no process, e.g. {unknown[:5]}")
+    module.load_state_dict({k: sd[k] for k in own}, strict=True)
+    return {"own": len(own), "other": len(foreign)}

@@ -1,14 +1,22 @@
-"""The `[model]` (and the few `[planning]`) keys the perception reference needs, read from TOML.
+"""The `[model]` keys the perception reference reads from a config TOML.
 
-Mirrors `common/config/src/model.rs` (same names, same defaults).
+Mirrors `common/config/src/model.rs` (same key names). At `config/default.toml` the values are
+those of the official inference config (`projects_sp/configs/inference/aligndrive_sota.py`,
+`model.head.{det_head,map_head,fusion_model}`); the comments name the official key.
 """
 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 FPN_LEVELS = 4
+# Box layout of the official code (SparseDrive's `core/box3d.py`):
+# X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ
+BOX_DIM = 11
+# Fixed key points of the det DFA (`det_head.deformable_model.kps_generator.fix_scale`).
+DET_FIX_SCALE = ((0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0), (0.0, 0.45, 0.0),
+                 (0.0, -0.45, 0.0), (0.0, 0.0, 0.45), (0.0, 0.0, -0.45))
 
 
 @dataclass
@@ -20,25 +28,20 @@ class ModelCfg:
     embed_dims: int
     num_heads: int
     num_groups: int
-    decoder_layers: int
-    det_queries: int
-    det_temporal: int
-    det_classes: int
-    map_queries: int
-    map_temporal: int
-    map_points: int
-    map_classes: int
-    motion_modes: int
-    motion_steps: int
-    det_static_classes: list = field(default_factory=list)
-    det_learnable_points: int = 6
-    motion_interval: float = 0.5
-    bank_decay: float = 0.6
-    bank_max_time_interval: float = 2.0
-    bank_default_time_interval: float = 0.5
-    # From [planning]: the 5 Hz agent trajectory has horizon+1 steps of step_dt seconds.
-    traj_steps: int = 16
-    traj_dt: float = 0.2
+    decoder_layers: int          # num_decoder
+    det_queries: int             # det instance_bank.num_anchor
+    det_temporal: int            # det instance_bank.num_temp_instances
+    det_classes: int             # det refine_layer.num_cls
+    det_learnable_points: int    # det kps_generator.num_learnable_pts
+    det_traj_steps: int          # traj_layers output / 2 (official: 6 steps at 2 Hz)
+    map_queries: int             # map instance_bank.num_anchor
+    map_points: int              # map num_sample
+    map_classes: int             # map refine_layer.num_cls
+    fusion_agents: int           # fusion_model.plan_num_det
+    fusion_map: int              # fusion_model.plan_num_map
+    bank_decay: float            # det instance_bank.confidence_decay
+    bank_max_time_interval: float      # InstanceBank default max_time_interval
+    bank_default_time_interval: float  # InstanceBank default default_time_interval
     seed: int = 20260101
 
     def level_hw(self, level: int) -> tuple[int, int]:
@@ -47,19 +50,38 @@ class ModelCfg:
 
     @property
     def det_points(self) -> int:
-        return 7 + self.det_learnable_points
+        return len(DET_FIX_SCALE) + self.det_learnable_points
 
     @property
     def map_kps(self) -> int:
-        return self.map_points * 15
+        return self.map_points * 5 * 3  # samples x fix heights x learnable points
+
+
+KEYS = [f for f in ModelCfg.__dataclass_fields__ if f != "seed"]
 
 
 def load_config(path: str) -> ModelCfg:
+    """Reads `[model]` (flat keys, or the same keys under `[model.det]`, `[model.map]`,
+    `[model.fusion]`, `[model.bank]`), and `[weights].seed`. A missing key is an error naming it."""
     with open(path, "rb") as f:
         raw = tomllib.load(f)
-    m = dict(raw["model"])
-    plan = raw.get("planning", {})
-    m["traj_steps"] = int(plan.get("horizon", 15)) + 1
-    m["traj_dt"] = float(plan.get("step_dt", 0.2))
-    m["seed"] = int(raw.get("weights", {}).get("seed", 20260101))
-    return ModelCfg(**m)
+    if "model" not in raw:
+        raise ValueError(f"{path}: no [model] section")
+    flat = {}
+    for k, v in raw["model"].items():
+        if isinstance(v, dict):
+            for k2, v2 in v.items():
+                flat.setdefault(k2 if k2 in KEYS else f"{k}_{k2}", v2)
+        else:
+            flat[k] = v
+    missing = [k for k in KEYS if k not in flat]
+    if missing:
+        raise ValueError(f"{path}: [model] lacks {', '.join(missing)} (the reference needs every one)")
+    vals = {k: flat[k] for k in KEYS}
+    vals["seed"] = int(raw.get("weights", {}).get("seed", 20260101))
+    cfg = ModelCfg(**vals)
+    if not (0 < cfg.fusion_agents <= min(cfg.det_queries, cfg.det_temporal)):
+        raise ValueError(f"{path}: model.fusion_agents = {cfg.fusion_agents} must be in 1..=min(det_queries, det_temporal)")
+    if not (0 < cfg.fusion_map <= cfg.map_queries):
+        raise ValueError(f"{path}: model.fusion_map = {cfg.fusion_map} must be in 1..=map_queries")
+    return cfg

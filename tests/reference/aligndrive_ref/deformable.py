@@ -1,6 +1,9 @@
-"""DeformableFeatureAggregation (spec §6) with box and polyline key points.
+"""The official `DeformableFeatureAggregation` (`models/blocks.py`) with the box
+(`detection3d_blocks.py SparseBox3DKeyPointsGenerator`) and polyline
+(`map/map_blocks.py SparsePoint3DKeyPointsGenerator`) key-point generators.
 
-Sampling uses `F.grid_sample(align_corners=False, padding_mode='zeros')` and then applies the CUDA
+Both generators take their learnable offsets from the INSTANCE FEATURE (the DFA's `forward`
+calls `kps_generator(anchor, instance_feature)`). Sampling uses `F.grid_sample(align_corners=False, padding_mode='zeros')` and then applies the CUDA
 op's mask: a sample whose u or v lies outside the open interval (0, 1) contributes nothing (the
 pure-PyTorch fallback of SparseDrive would keep those border samples).
 """
@@ -19,12 +22,14 @@ MAP_LEARNABLE = 3
 
 
 class BoxKeyPoints(nn.Module):
-    """SparseBox3DKeyPointsGenerator: 7 fixed + n learnable points (from the ANCHOR EMBEDDING, HiP-AD)."""
+    """SparseBox3DKeyPointsGenerator: fixed points `fix_scale·exp(wlh)` + n learnable
+    `(σ(learnable_fc(f)) − 0.5)·exp(wlh)`, rotated by the raw (cos, sin) of the anchor, + centre.
+    `fix_scale` is a frozen Parameter of the checkpoint (loaded, never recomputed)."""
 
-    def __init__(self, c: int, n_learnable: int):
+    def __init__(self, c: int, n_fixed: int, n_learnable: int):
         super().__init__()
         self.n = n_learnable
-        self.fix_scale = nn.Parameter(torch.zeros(7, 3), requires_grad=False)
+        self.fix_scale = nn.Parameter(torch.zeros(n_fixed, 3), requires_grad=False)
         self.learnable_fc = nn.Linear(c, n_learnable * 3)
 
     def forward(self, anchor, source):
@@ -113,12 +118,13 @@ def sample_aggregate_naive(feats, uv, weights, groups):
 
 
 class Dfa(nn.Module):
-    """Key points -> projection -> weights (camera encoder, joint softmax) -> sampling -> proj -> cat."""
+    """Key points -> projection -> weights (camera encoder, joint softmax) -> sampling -> proj -> cat.
 
-    def __init__(self, c: int, groups: int, levels: int, kps: nn.Module, n_points: int, kps_from_embed: bool):
+    `residual_mode='cat'` (det and map): returns `[output_proj(agg) ‖ f]` (2C)."""
+
+    def __init__(self, c: int, groups: int, levels: int, kps: nn.Module, n_points: int):
         super().__init__()
         self.c, self.groups, self.levels, self.p = c, groups, levels, n_points
-        self.kps_from_embed = kps_from_embed
         self.kps_generator = kps
         self.camera_encoder = nn.Sequential(*lrl(c, 1, 2, 12))
         self.weights_fc = nn.Linear(c, groups * levels * n_points)
@@ -132,7 +138,7 @@ class Dfa(nn.Module):
         return w.reshape(f.shape[0], ncam, self.levels, self.p, self.groups)
 
     def forward(self, f, anchor, emb, feats, proj, image_wh, debug=None):
-        kp = self.kps_generator(anchor, emb if self.kps_from_embed else f)
+        kp = self.kps_generator(anchor, f)
         w = self.weights(f, emb, proj)
         uv = project_points(kp, proj, image_wh)
         agg = sample_aggregate(feats, uv, w, self.groups)

@@ -1,6 +1,10 @@
 """Deterministic synthetic inputs: a 6-camera rig in the lidar frame and smooth random images.
 
-Lidar frame (HiP-AD, Bench2Drive): x = right, y = forward, z = up, origin 1.84 m above ground.
+Lidar frame (official, Bench2Drive): x = right, y = forward, z = up, origin 1.84 m above ground.
+Camera order and fields of view as the official agent (`aligndrive_b2d_agent.py CAMERAS`):
+FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT; 70 degrees, BACK 110 degrees.
+Frames are 0.1 s apart (the official 10 Hz loop) and the ego drives forward and turns a little
+between them, so the det bank's projection and velocity paths are exercised.
 """
 
 from __future__ import annotations
@@ -16,8 +20,11 @@ from .config import ModelCfg
 MEAN = (123.675, 116.28, 103.53)
 STD = (58.395, 57.12, 57.375)
 # (name, yaw about z in degrees (positive = to the left), horizontal FOV in degrees)
-RIG = [("FRONT", 0.0, 70.0), ("FRONT_LEFT", 55.0, 70.0), ("FRONT_RIGHT", -55.0, 70.0),
+RIG = [("FRONT", 0.0, 70.0), ("FRONT_RIGHT", -55.0, 70.0), ("FRONT_LEFT", 55.0, 70.0),
        ("BACK", 180.0, 110.0), ("BACK_LEFT", 110.0, 70.0), ("BACK_RIGHT", -110.0, 70.0)]
+FRAME_DT = 0.1      # s, the official 10 Hz
+EGO_SPEED = 8.0     # m/s forward
+EGO_YAW_RATE = 0.2  # rad/s
 CAMERA_Z = 1.6 - 1.84  # 1.6 m above the ground, which lies at z = -1.84 in the lidar frame
 
 
@@ -66,12 +73,14 @@ def make_inputs(cfg: ModelCfg, frames: int = 2, seed: int = 0) -> dict[str, torc
     proj = np.stack([camera_projection(yaw, fov, cfg.image_width, cfg.image_height)
                      for _, yaw, fov in RIG[: cfg.cameras]])
     yaw0 = 0.3
+    x, y = 120.0, 40.0
     for k in range(frames):
-        yaw = yaw0 + 0.05 * k
-        fwd = (-math.sin(yaw0), math.cos(yaw0))  # lidar +y in the global frame
-        l2g = pose(120.0 + 2.0 * k * fwd[0], 40.0 + 2.0 * k * fwd[1], yaw)
+        yaw = yaw0 + EGO_YAW_RATE * FRAME_DT * k
+        l2g = pose(x, y, yaw)
+        step = EGO_SPEED * FRAME_DT
+        x, y = x - step * math.sin(yaw), y + step * math.cos(yaw)  # lidar +y in the global frame
         out[f"f{k}.images"] = make_images(cfg, k, seed)
         out[f"f{k}.projection"] = torch.tensor(proj, dtype=torch.float32)
         out[f"f{k}.lidar2global"] = torch.tensor(l2g, dtype=torch.float32)
-        out[f"f{k}.timestamp"] = torch.tensor([0.5 * k], dtype=torch.float64)
+        out[f"f{k}.timestamp"] = torch.tensor([12.3 + FRAME_DT * k], dtype=torch.float64)
     return out

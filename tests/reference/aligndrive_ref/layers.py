@@ -1,11 +1,11 @@
-"""Primitives of the decoder (spec §3), written with torch's own ops.
+"""Primitives of the official heads, written with torch's own ops.
 
-Module numbering follows mmcv so that state-dict names match the Rust loader exactly.
+Module numbering follows the official modules (`models/blocks.py linear_relu_ln`,
+`AsymmetricFFN`, `models/attention.py MultiheadFlashAttention`) so that state-dict names equal
+the checkpoint's.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn as nn
@@ -35,7 +35,10 @@ class Scale(nn.Module):
 
 
 class AsymmetricFFN(nn.Module):
-    """`x = LN(x); identity_fc(x) + L2(ReLU(L1 x))` (keys pre_norm, layers.0.0, layers.1, identity_fc)."""
+    """`x = LN(x); identity_fc(x) + L2(ReLU(L1 x))`.
+
+    The official `AsymmetricFFN.__init__` tests `in_channels == embed_dims` after its loop set
+    `in_channels` to the hidden width, so `identity_fc` is always a Linear (quirk kept)."""
 
     def __init__(self, in_ch: int, ff: int, out: int):
         super().__init__()
@@ -49,10 +52,11 @@ class AsymmetricFFN(nn.Module):
 
 
 class Mha(nn.Module):
-    """MultiheadFlashAttention: `identity + out_proj(MHA(q+qpos, k+kpos, v))`, torch packed in_proj.
+    """`MultiheadFlashAttention` (FlashMHA core, fp32 here): `identity + out_proj(MHA(q+qpos, k+kpos, v))`.
 
-    Defaults as in HiP-AD: missing key = query, missing value = key (before any pos is added),
-    missing key_pos = query_pos, identity = query.
+    Defaults as in the official `forward`: key = query, value = key (both before any positional
+    term is added), key_pos = query_pos when the shapes agree, identity = query. The official
+    core runs in fp16 (flash-attn); this reference keeps fp32 (see docs/perception-graph.md).
     """
 
     def __init__(self, dims: int, heads: int):
@@ -73,15 +77,10 @@ class Mha(nn.Module):
         return identity + out[0]
 
 
-def gen_sineembed_for_position(pos: torch.Tensor, hidden: int) -> torch.Tensor:
-    """DAB-DETR sine embedding of (x, y) in raw units; output cat(pos_y, pos_x), `hidden` dims."""
-    half = hidden // 2
-    dim_t = torch.arange(half, dtype=torch.float32)
-    dim_t = 10000 ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / half)
-    x = pos[..., 0] * (2 * math.pi)
-    y = pos[..., 1] * (2 * math.pi)
-    px = x[..., None] / dim_t
-    py = y[..., None] / dim_t
-    px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=-1).flatten(-2)
-    py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=-1).flatten(-2)
-    return torch.cat((py, px), dim=-1)
+def topk_indices(conf: torch.Tensor, k: int) -> torch.Tensor:
+    """The official `instance_bank.topk` indices for batch 1: the k largest, descending.
+
+    `torch.topk` on CUDA leaves the order of equal values unspecified; here equal values keep
+    the lower index first (stable sort), the rule the Rust side follows too.
+    """
+    return torch.sort(conf, descending=True, stable=True).indices[:k]
