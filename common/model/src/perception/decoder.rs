@@ -13,7 +13,7 @@ use aligndrive_nn::{
 
 use super::anchor_encoder::{BoxEncoder, EncScratch, PolylineEncoder};
 use super::attention::{AttnBufs, DecoupledKv, Decoupler, plain};
-use super::deformable::{Cameras, Dfa, DfaScratch};
+use super::deformable::{Cameras, Dfa, DfaScratch, Residual};
 use super::instance_bank::{BankKind, BankSpec, InstanceBank, Pose};
 use super::keypoints::KeyPoints;
 use super::refine::{BoxRefine, Motion, MotionOut, MotionScratch, PolylineRefine, RefineScratch};
@@ -73,6 +73,7 @@ impl Block {
                 ),
                 c,
                 d.groups,
+                Residual::Cat,
             ),
             map_dfa: Dfa::load(
                 &head.pp("map_deformable").pp(b),
@@ -83,6 +84,7 @@ impl Block {
                 ),
                 c,
                 d.groups,
+                Residual::Cat,
             ),
             det_refine: BoxRefine::load(&head.pp("det_refine").pp(b), c, d.det_classes),
             map_refine: PolylineRefine::load(

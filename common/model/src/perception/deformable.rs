@@ -1,8 +1,10 @@
 //! DeformableFeatureAggregation (spec §6, `blocks.py`): key points → projection → weights
 //! (camera encoder, softmax jointly over cam × level × point per group) → aggregation (the CUDA
-//! op's semantics, `aligndrive_nn::deformable_aggregation`) → `output_proj` → `[out ‖ f]`.
+//! op's semantics, `aligndrive_nn::deformable_aggregation`) → `output_proj` → residual
+//! (`residual_mode`: `cat` → `[out ‖ f]` for det and map, `add` → `out + f` for the plan head).
+//! Official: `models/blocks.py DeformableFeatureAggregation.{forward,_get_weights,project_points}`.
 //!
-//! Keys under `{det,map}_deformable.k.`: `kps_generator.*`, `camera_encoder.{0,3}` Linear
+//! Keys under the op's prefix (e.g. `head.det_head.layers.{7b}.`): `kps_generator.*`, `camera_encoder.{0,3}` Linear
 //! `{2,5}` LN (`lrl(C,1,2,in=12)` on `projection_mat[:3,:]` flattened), `weights_fc` (C → L·P·G,
 //! G fastest), `output_proj` (C → C).
 
@@ -25,10 +27,20 @@ pub(crate) struct DfaScratch {
     seq: SeqScratch,
 }
 
+/// How the aggregated feature joins the instance feature (official `residual_mode`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Residual {
+    /// `[output_proj(agg) ‖ f]`, `[n, 2C]` (det and map heads).
+    Cat,
+    /// `output_proj(agg) + f`, `[n, C]` (the plan head).
+    Add,
+}
+
 /// One deformable block.
 #[derive(Clone, Debug)]
 pub(crate) struct Dfa {
     kps: KeyPoints,
+    residual: Residual,
     camera_encoder: Seq,
     weights_fc: Linear,
     output_proj: Linear,
@@ -48,10 +60,18 @@ pub(crate) struct Cameras<'a> {
 }
 
 impl Dfa {
-    pub(crate) fn load(vb: &Vb, kps: KeyPoints, c: usize, groups: usize) -> Self {
+    /// Loads the op at `vb` (its `kps_generator` already built from `vb.pp("kps_generator")`).
+    pub(crate) fn load(
+        vb: &Vb,
+        kps: KeyPoints,
+        c: usize,
+        groups: usize,
+        residual: Residual,
+    ) -> Self {
         let pts = kps.num_points();
         Self {
             kps,
+            residual,
             camera_encoder: Seq::lrl(&vb.pp("camera_encoder"), c, 1, 2, 12),
             weights_fc: Linear::load(&vb.pp("weights_fc"), c, groups * FPN_LEVELS * pts, true),
             output_proj: Linear::load(&vb.pp("output_proj"), c, c, true),
@@ -61,7 +81,17 @@ impl Dfa {
         }
     }
 
-    /// `out[n, 2C] = [output_proj(DFA(f)) ‖ f]`. Allocates only while `s` grows.
+    /// Output width per instance: 2C for [`Residual::Cat`], C for [`Residual::Add`].
+    pub(crate) fn out_dim(&self) -> usize {
+        match self.residual {
+            Residual::Cat => 2 * self.c,
+            Residual::Add => self.c,
+        }
+    }
+
+    /// `out[n, out_dim]` = residual of `output_proj(DFA(f))` with `f` (see [`Residual`]); key
+    /// points from `anchor` and `f`, weights from `f + emb` and the camera embedding.
+    /// Allocates only while `s` grows.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
@@ -78,8 +108,7 @@ impl Dfa {
         let lpg = FPN_LEVELS * p * g;
         // Key points.
         grow(&mut s.kp, n * p * 3);
-        let src = if self.kps.uses_embed() { emb } else { f };
-        self.kps.forward(anchor, src, n, &mut s.kp, &mut s.lin);
+        self.kps.forward(anchor, f, n, &mut s.kp, &mut s.lin);
         // Camera embeddings from projection_mat[:3, :].
         grow(&mut s.lin, nc * 12);
         for cam in 0..nc {
@@ -152,9 +181,22 @@ impl Dfa {
         // `feat` is free again: reuse it for output_proj's result.
         self.output_proj
             .forward(&s.agg[..n * c], n, &mut s.feat[..n * c]);
-        for i in 0..n {
-            out[i * 2 * c..i * 2 * c + c].copy_from_slice(&s.feat[i * c..(i + 1) * c]);
-            out[i * 2 * c + c..(i + 1) * 2 * c].copy_from_slice(&f[i * c..(i + 1) * c]);
+        match self.residual {
+            Residual::Cat => {
+                for i in 0..n {
+                    out[i * 2 * c..i * 2 * c + c].copy_from_slice(&s.feat[i * c..(i + 1) * c]);
+                    out[i * 2 * c + c..(i + 1) * 2 * c].copy_from_slice(&f[i * c..(i + 1) * c]);
+                }
+            }
+            Residual::Add => {
+                for ((o, a), x) in out[..n * c]
+                    .iter_mut()
+                    .zip(&s.feat[..n * c])
+                    .zip(&f[..n * c])
+                {
+                    *o = a + x;
+                }
+            }
         }
     }
 }

@@ -2,8 +2,10 @@
 //!
 //! - Box (`SparseBox3DKeyPointsGenerator`): `kps_generator.fix_scale [7,3]` fixed points plus
 //!   `n` learnable ones `σ(learnable_fc(src)) − 0.5`; each scaled by `exp(W,L,H)`, rotated by the
-//!   anchor's (cos, sin) **without renormalising**, offset by the centre. HiP-AD calls the
-//!   generator as `(anchor, anchor_embed, feat)`, so `src` is the **anchor embedding**.
+//!   anchor's (cos, sin) **without renormalising**, offset by the centre. The official DFA calls
+//!   the generator as `kps_generator(anchor, instance_feature)` (`models/blocks.py
+//!   DeformableFeatureAggregation.forward`), so the learnable offsets come from the **instance
+//!   feature**.
 //! - Polyline (`SparsePoint3DKeyPointsGenerator`): `learnable_fc(feat)` → offsets `[S,5,3,2]`
 //!   (raw metres) added to the anchor points; `z = −1.84023 + h`, `h ∈ (0, .5, −.5, 1, −1)`;
 //!   flattened sample-major, then height, then learnable point (P = 15·S).
@@ -29,7 +31,7 @@ const FIX_SCALE: [f32; 21] = [
 /// Which generator a deformable block uses.
 #[derive(Clone, Debug)]
 pub(crate) enum KeyPoints {
-    /// Box key points (learnable offsets from the anchor embedding).
+    /// Box key points (learnable offsets from the instance feature).
     Box {
         /// `[7, 3]`.
         fix_scale: Tensor,
@@ -77,12 +79,7 @@ impl KeyPoints {
         }
     }
 
-    /// `true` if the learnable offsets come from the anchor embedding (box), else the feature.
-    pub(crate) fn uses_embed(&self) -> bool {
-        matches!(self, Self::Box { .. })
-    }
-
-    /// `kp[n, P, 3]` from `anchor` and `src` (`[n, C]`, see [`Self::uses_embed`]).
+    /// `kp[n, P, 3]` from `anchor` and the instance feature `src` (`[n, C]`).
     pub(crate) fn forward(
         &self,
         anchor: &[f32],
