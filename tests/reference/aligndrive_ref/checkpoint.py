@@ -5,7 +5,8 @@ perception graph loads its own tensors **strictly** (each present with its shape
 its own missing) and accepts exactly the tensors CONTRACT.md gives to the other processes:
 `head.motion_plan_head.*`, `head.longitudinal_head.*` and the `head.fusion_model.*` tensors that
 are not perception's (`position_embd.weight`, `class_embed.weight`, the plan's fusion ops).
-Any other tensor is an error naming it.
+Any other tensor, a missing or mis-shaped own tensor, or a non-finite value is an error
+naming the tensor.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def load_subset(module: nn.Module, path: str) -> dict[str, int]:
     if wrong:
         raise ValueError(f"{path}: {len(wrong)} tensors with the wrong shape, e.g. "
                          + ", ".join(f"{k} {g} (want {w})" for k, g, w in wrong[:5]))
+    bad = [k for k in own if sd[k].is_floating_point() and not bool(sd[k].isfinite().all())]
+    if bad:
+        raise ValueError(f"{path}: {len(bad)} tensors hold NaN or infinity, e.g. {bad[:5]}")
     foreign = [k for k in sd if k not in own]
     unknown = sorted(k for k in foreign if not k.startswith(OTHER_PREFIXES))
     if unknown:

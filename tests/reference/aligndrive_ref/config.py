@@ -58,6 +58,8 @@ class ModelCfg:
 
 
 KEYS = [f for f in ModelCfg.__dataclass_fields__ if f != "seed"]
+# official key names accepted for the same values (`[model.fusion] plan_num_det = 50`)
+OFFICIAL = {"plan_num_det": "fusion_agents", "plan_num_map": "fusion_map"}
 
 
 def load_config(path: str) -> ModelCfg:
@@ -71,9 +73,9 @@ def load_config(path: str) -> ModelCfg:
     for k, v in raw["model"].items():
         if isinstance(v, dict):
             for k2, v2 in v.items():
-                flat.setdefault(k2 if k2 in KEYS else f"{k}_{k2}", v2)
+                flat.setdefault(OFFICIAL.get(k2, k2 if k2 in KEYS else f"{k}_{k2}"), v2)
         else:
-            flat[k] = v
+            flat[OFFICIAL.get(k, k)] = v
     missing = [k for k in KEYS if k not in flat]
     if missing:
         raise ValueError(f"{path}: [model] lacks {', '.join(missing)} (the reference needs every one)")

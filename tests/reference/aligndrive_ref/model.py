@@ -93,8 +93,10 @@ class Perception(nn.Module):
             "det.anchor": a, "det.cls": cls, "det.quality": q, "det.traj": det["traj"][-1],
             "det.final_feat": det["instance_feature"], "det.final_embed": det["anchor_embed"],
             "det.boxes": decode_boxes(a),
-            # SparseBox3DDecoder with instance ids: max σ(cls) · σ(centerness), per query
-            "det.score": cls.sigmoid().max(dim=-1).values * q[:, 0].sigmoid(),
+            # max σ(cls) per query (CONTRACT.md; the confidence every official consumer uses:
+            # QueryFusion / DrivePathPredictor top-k). The official SparseBox3DDecoder's
+            # `scores_3d` also multiplies σ(quality[:, CNS]); det.quality carries it.
+            "det.score": cls.sigmoid().max(dim=-1).values,
             "map.anchor": mp["anchor"], "map.cls": mp["classification"][-1],
             "map.final_feat": mp["instance_feature"], "map.final_embed": mp["anchor_embed"],
             "map.score": mp["classification"][-1].sigmoid().max(dim=-1).values,
