@@ -3,8 +3,8 @@
 (`map/map_blocks.py SparsePoint3DKeyPointsGenerator`) key-point generators.
 
 Both generators take their learnable offsets from the INSTANCE FEATURE (the DFA's `forward`
-calls `kps_generator(anchor, instance_feature)`). Sampling uses `F.grid_sample(align_corners=False, padding_mode='zeros')` and then applies the CUDA
-op's mask: a sample whose u or v lies outside the open interval (0, 1) contributes nothing (the
+calls `kps_generator(anchor, instance_feature)`). Sampling uses
+`F.grid_sample(align_corners=False, padding_mode='zeros')` and then applies the CUDA op's mask: a sample whose u or v lies outside the open interval (0, 1) contributes nothing (the
 pure-PyTorch fallback of SparseDrive would keep those border samples).
 """
 
@@ -32,10 +32,10 @@ class BoxKeyPoints(nn.Module):
         self.fix_scale = nn.Parameter(torch.zeros(n_fixed, 3), requires_grad=False)
         self.learnable_fc = nn.Linear(c, n_learnable * 3)
 
-    def forward(self, anchor, source):
+    def forward(self, anchor, feature):
         size = anchor[:, None, 3:6].exp()  # [N,1,3]
         kp = self.fix_scale[None] * size
-        learn = self.learnable_fc(source).reshape(-1, self.n, 3).sigmoid() - 0.5
+        learn = self.learnable_fc(feature).reshape(-1, self.n, 3).sigmoid() - 0.5
         kp = torch.cat([kp, learn * size], dim=1)  # [N,P,3]
         s, c = anchor[:, 6:7], anchor[:, 7:8]
         x = c * kp[..., 0] - s * kp[..., 1]
@@ -52,10 +52,10 @@ class PolylineKeyPoints(nn.Module):
         self.s = n_points
         self.learnable_fc = nn.Linear(c, n_points * len(FIX_HEIGHTS) * MAP_LEARNABLE * 2)
 
-    def forward(self, anchor, source):
+    def forward(self, anchor, feature):
         n = anchor.shape[0]
         pts = anchor.reshape(n, self.s, 2)
-        off = self.learnable_fc(source).reshape(n, self.s, len(FIX_HEIGHTS), MAP_LEARNABLE, 2)
+        off = self.learnable_fc(feature).reshape(n, self.s, len(FIX_HEIGHTS), MAP_LEARNABLE, 2)
         xy = off + pts[:, :, None, None, :]
         h = torch.tensor(FIX_HEIGHTS, dtype=anchor.dtype)[None, None, :, None].expand(xy.shape[:-1])
         z = GROUND_HEIGHT + h
