@@ -14,6 +14,9 @@ FPN_LEVELS = 4
 # Box layout of the official code (SparseDrive's `core/box3d.py`):
 # X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ
 BOX_DIM = 11
+# `traj_layers` ends in Linear(C, 12) reshaped to 6 steps x 2 (hard-coded in the official
+# SparseBox3DRefinementModule): 6 per-step displacements at 2 Hz.
+TRAJ_STEPS = 6
 # Fixed key points of the det DFA (`det_head.deformable_model.kps_generator.fix_scale`).
 DET_FIX_SCALE = ((0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0), (0.0, 0.45, 0.0),
                  (0.0, -0.45, 0.0), (0.0, 0.0, 0.45), (0.0, 0.0, -0.45))
@@ -28,17 +31,17 @@ class ModelCfg:
     embed_dims: int
     num_heads: int
     num_groups: int
+    ffn_dims: int                # AsymmetricFFN feedforward_channels
     decoder_layers: int          # num_decoder
     det_queries: int             # det instance_bank.num_anchor
     det_temporal: int            # det instance_bank.num_temp_instances
     det_classes: int             # det refine_layer.num_cls
     det_learnable_points: int    # det kps_generator.num_learnable_pts
-    det_traj_steps: int          # traj_layers output / 2 (official: 6 steps at 2 Hz)
     map_queries: int             # map instance_bank.num_anchor
     map_points: int              # map num_sample
     map_classes: int             # map refine_layer.num_cls
-    fusion_agents: int           # fusion_model.plan_num_det
-    fusion_map: int              # fusion_model.plan_num_map
+    plan_num_det: int            # fusion_model.plan_num_det
+    plan_num_map: int            # fusion_model.plan_num_map
     bank_decay: float            # det instance_bank.confidence_decay
     bank_max_time_interval: float      # InstanceBank default max_time_interval
     bank_default_time_interval: float  # InstanceBank default default_time_interval
@@ -58,32 +61,24 @@ class ModelCfg:
 
 
 KEYS = [f for f in ModelCfg.__dataclass_fields__ if f != "seed"]
-# official key names accepted for the same values (`[model.fusion] plan_num_det = 50`)
-OFFICIAL = {"plan_num_det": "fusion_agents", "plan_num_map": "fusion_map"}
 
 
 def load_config(path: str) -> ModelCfg:
-    """Reads `[model]` (flat keys, or the same keys under `[model.det]`, `[model.map]`,
-    `[model.fusion]`, `[model.bank]`), and `[weights].seed`. A missing key is an error naming it."""
+    """Reads the flat `[model]` keys and `[weights].seed`. A missing key is an error naming it;
+    keys the reference does not use (other stages' sizes) are ignored."""
     with open(path, "rb") as f:
         raw = tomllib.load(f)
     if "model" not in raw:
         raise ValueError(f"{path}: no [model] section")
-    flat = {}
-    for k, v in raw["model"].items():
-        if isinstance(v, dict):
-            for k2, v2 in v.items():
-                flat.setdefault(OFFICIAL.get(k2, k2 if k2 in KEYS else f"{k}_{k2}"), v2)
-        else:
-            flat[OFFICIAL.get(k, k)] = v
-    missing = [k for k in KEYS if k not in flat]
+    m = raw["model"]
+    missing = [k for k in KEYS if k not in m]
     if missing:
         raise ValueError(f"{path}: [model] lacks {', '.join(missing)} (the reference needs every one)")
-    vals = {k: flat[k] for k in KEYS}
+    vals = {k: m[k] for k in KEYS}
     vals["seed"] = int(raw.get("weights", {}).get("seed", 20260101))
     cfg = ModelCfg(**vals)
-    if not (0 < cfg.fusion_agents <= min(cfg.det_queries, cfg.det_temporal)):
-        raise ValueError(f"{path}: model.fusion_agents = {cfg.fusion_agents} must be in 1..=min(det_queries, det_temporal)")
-    if not (0 < cfg.fusion_map <= cfg.map_queries):
-        raise ValueError(f"{path}: model.fusion_map = {cfg.fusion_map} must be in 1..=map_queries")
+    if not (0 < cfg.plan_num_det <= min(cfg.det_queries, cfg.det_temporal)):
+        raise ValueError(f"{path}: model.plan_num_det = {cfg.plan_num_det} must be in 1..=min(det_queries, det_temporal)")
+    if not (0 < cfg.plan_num_map <= cfg.map_queries):
+        raise ValueError(f"{path}: model.plan_num_map = {cfg.plan_num_map} must be in 1..=map_queries")
     return cfg

@@ -47,7 +47,7 @@ class PerceptionFusion(nn.Module):
         the confidence `get` returned; key = cached feature, key_pos = value = embedding of the
         projected cached anchor, distance = ‖xy‖ of the projected anchor. Without memory the plan
         self-attends with zero distances (`fusion.temp_valid` = 0, the rest zeros)."""
-        k, c = self.cfg.fusion_agents, self.cfg.embed_dims
+        k, c = self.cfg.plan_num_det, self.cfg.embed_dims
         if det["temp_instance_feature"] is None:
             return {"fusion.temp_feat": torch.zeros(k, c), "fusion.temp_embed": torch.zeros(k, c),
                     "fusion.temp_dist": torch.zeros(k), "fusion.temp_valid": torch.zeros(1)}, None
@@ -67,8 +67,8 @@ class PerceptionFusion(nn.Module):
         while `instance_feature` / `anchor_embed` are after it; the indices chosen on the former
         gather the latter (frames with memory only). Every later layer is consistent."""
         cfg = self.cfg
-        a_idx = topk_indices(det["classification"][-1].sigmoid().max(dim=-1).values, cfg.fusion_agents)
-        m_idx = topk_indices(mp["classification"][-1].sigmoid().max(dim=-1).values, cfg.fusion_map)
+        a_idx = topk_indices(det["classification"][-1].sigmoid().max(dim=-1).values, cfg.plan_num_det)
+        m_idx = topk_indices(mp["classification"][-1].sigmoid().max(dim=-1).values, cfg.plan_num_map)
         out = {
             "agent_feat": det["instance_feature"][a_idx],
             "agent_embed": det["anchor_embed"][a_idx],

@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 
 from .bank import DetBank, MapBank
-from .config import DET_FIX_SCALE, FPN_LEVELS, ModelCfg
+from .config import DET_FIX_SCALE, FPN_LEVELS, TRAJ_STEPS, ModelCfg
 from .deformable import BoxKeyPoints, Dfa, PolylineKeyPoints
 from .layers import AsymmetricFFN, Mha, Scale, lrl
 
@@ -121,7 +121,7 @@ class SparseHead(nn.Module):
             elif op == "norm":
                 mods.append(nn.LayerNorm(c))
             elif op == "ffn":
-                mods.append(AsymmetricFFN(2 * c, 4 * c, c))
+                mods.append(AsymmetricFFN(2 * c, cfg.ffn_dims, c))
             elif op == "deformable":
                 if kind == "det":
                     kps = BoxKeyPoints(c, len(DET_FIX_SCALE), cfg.det_learnable_points)
@@ -130,7 +130,7 @@ class SparseHead(nn.Module):
                     mods.append(Dfa(c, cfg.num_groups, FPN_LEVELS, PolylineKeyPoints(c, cfg.map_points), cfg.map_kps))
             elif op == "refine":
                 if kind == "det":
-                    mods.append(BoxRefine(c, cfg.det_classes, cfg.det_traj_steps))
+                    mods.append(BoxRefine(c, cfg.det_classes, TRAJ_STEPS))
                 else:
                     mods.append(PolylineRefine(c, 2 * cfg.map_points, cfg.map_classes))
         self.layers = nn.ModuleList(mods)
