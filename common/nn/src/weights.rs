@@ -766,6 +766,17 @@ impl WeightSource {
         })
     }
 
+    /// `(tensors, scalar parameters)` resolved so far whose names start with one of `prefixes`
+    /// (e.g. `["img_backbone.", "head.det_head."]`): the size of one stage's part of the
+    /// checkpoint, cheap to call after building it.
+    pub fn resolved_count(&self, prefixes: &[&str]) -> (usize, usize) {
+        let st = self.lock();
+        st.records
+            .iter()
+            .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p)))
+            .fold((0, 0), |(t, p), (_, x)| (t + 1, p + x.numel()))
+    }
+
     /// Every resolved tensor as `(name, shape, values)`, sorted by name (aliases deduplicated to
     /// their canonical name for the generator).
     pub fn resolved_tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
@@ -939,6 +950,21 @@ mod tests {
             CheckpointError::Validation { problems, .. } => problems,
             other => panic!("expected validation error, got {other}"),
         }
+    }
+
+    #[test]
+    fn resolved_count_filters_by_prefix() {
+        let src = WeightSource::generator(3);
+        let vb = src.root();
+        let _ = vb
+            .pp("a")
+            .pp("fc")
+            .get(&[3, 2], "weight", Init::Constant(0.5));
+        let _ = vb.pp("a").get(&[4], "bias", Init::Constant(0.0));
+        let _ = vb.pp("b").get(&[5], "x", Init::Constant(0.0));
+        assert_eq!(src.resolved_count(&["a."]), (2, 10));
+        assert_eq!(src.resolved_count(&["a.", "b."]), (3, 15));
+        assert_eq!(src.resolved_count(&["c."]), (0, 0));
     }
 
     #[test]
