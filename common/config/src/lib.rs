@@ -9,7 +9,6 @@ mod error;
 pub mod faults;
 mod locate;
 pub mod model;
-pub mod planning;
 pub mod runtime;
 pub mod telemetry;
 
@@ -20,7 +19,6 @@ use serde::Deserialize;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use model::{ModelConfig, WeightsConfig};
-pub use planning::PlanningConfig;
 pub use runtime::RuntimeConfig;
 pub use telemetry::TelemetryConfig;
 
@@ -33,9 +31,6 @@ pub struct Config {
     /// Where the weights come from (`[weights]`).
     #[serde(default)]
     pub weights: WeightsConfig,
-    /// Drive path, longitudinal planning, selection and control (`[planning]`).
-    #[serde(default)]
-    pub planning: PlanningConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -103,7 +98,6 @@ impl Config {
         let mut problems = Vec::new();
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
-        self.planning.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
@@ -140,9 +134,10 @@ mod tests {
         }
         let d = Config::embedded_default();
         assert_eq!(d.model.decoder_layers, 6);
-        assert_eq!(d.planning.long_blocks, 6);
+        assert_eq!((d.model.det_classes, d.model.map_classes), (12, 6));
+        assert_eq!((d.model.plan_num_det, d.model.plan_num_map), (50, 25));
         let s = Config::from_toml_str(SMALL_TOML, "small").unwrap();
-        assert_eq!((s.model.decoder_layers, s.planning.long_blocks), (4, 3));
+        assert_eq!(s.model.decoder_layers, 4);
     }
 
     #[test]

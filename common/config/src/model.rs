@@ -1,76 +1,77 @@
 //! `[model]` and `[weights]`: the perception graph's sizes and where the weights come from.
 //!
-//! Defaults are the paper's (AlignDrive, ResNet-50, 6 cameras of 640x352, C=256, 900 agent and
-//! 100 map queries, L=6) with the spec's choices where the paper is silent (see
-//! `docs/perception-graph.md`).
+//! `config/default.toml` is the official SOTA inference config
+//! (`YanhaoWu/AlignDrive projects_sp/configs/inference/aligndrive_sota.py`, `model.head.det_head`,
+//! `map_head`, `fusion_model`); every key's doc names the official key it mirrors. Keys that
+//! the official code hard-codes (op lists, the 6x2 `traj_layers`, the 7 fixed box key points,
+//! the 5 map key-point heights with 3 learnable points each) are constants of the graph, not configurable.
 
 use std::path::PathBuf;
 
 use serde::Deserialize;
 
+/// Steps of the per-layer single-mode agent trajectory (`traj_layers` → `Linear(C, 12)` reshaped
+/// to `[6, 2]`, hard-coded in `SparseBox3DRefinementModule`; 0.5 s per step).
+pub const DET_TRAJ_STEPS: usize = 6;
+
 /// Sizes and hyper-parameters of the perception graph (shared by every stage).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// ResNet depth: 18, 34 or 50.
+    /// ResNet depth: 18, 34 or 50 (`img_backbone.depth`).
     pub backbone_depth: usize,
-    /// Number of camera views (order FRONT, FRONT_LEFT, FRONT_RIGHT, BACK, BACK_LEFT, BACK_RIGHT).
+    /// Number of camera views (`num_cams`; official order FRONT, FRONT_RIGHT, FRONT_LEFT, BACK,
+    /// BACK_LEFT, BACK_RIGHT).
     pub cameras: usize,
-    /// Network input width in pixels (multiple of 32).
+    /// Network input width in pixels (multiple of 32; official `image_wh[0]` = 640).
     pub image_width: usize,
-    /// Network input height in pixels (multiple of 32).
+    /// Network input height in pixels (multiple of 32; official 352 after the crop).
     pub image_height: usize,
-    /// Feature width C of the FPN and of every query.
+    /// Feature width C of the FPN and of every query (`embed_dims`).
     pub embed_dims: usize,
-    /// Attention heads of every multi-head attention.
+    /// Attention heads of every multi-head attention (`num_heads`).
     pub num_heads: usize,
-    /// Groups of the deformable aggregation (channels per group = C / groups).
+    /// Groups of the deformable aggregation (`deformable_model.num_groups`).
     pub num_groups: usize,
-    /// Decoder blocks L (shared by perception and the drive-path predictor).
+    /// Hidden width of every `AsymmetricFFN` (`ffn.feedforward_channels`).
+    pub ffn_dims: usize,
+    /// Decoder layers L of every head (`head.num_decoder`, the length of each op list).
     pub decoder_layers: usize,
-    /// Agent (detection) queries N_a.
+    /// Agent (detection) queries N_a (`det_head.instance_bank.num_anchor`).
     pub det_queries: usize,
-    /// Agent queries carried over between frames by the instance bank.
+    /// Agent queries cached between frames (`det_head.instance_bank.num_temp_instances`).
     pub det_temporal: usize,
-    /// Agent classes.
+    /// Agent classes (`det_head.refine_layer.num_cls`).
     pub det_classes: usize,
-    /// Classes whose cached velocity is zeroed (HiP-AD: traffic sign, cone, light).
-    #[serde(default)]
-    pub det_static_classes: Vec<usize>,
-    /// Learnable key points per agent in the deformable aggregation (plus 7 fixed ones).
+    /// Learnable box key points (`det_head.deformable_model.kps_generator.num_learnable_pts`),
+    /// plus the 7 fixed ones.
     #[serde(default = "default_det_learnable_points")]
     pub det_learnable_points: usize,
-    /// Map queries N_m.
+    /// Map queries N_m (`map_head.instance_bank.num_anchor`); the map has no temporal memory
+    /// (`num_temp_instances = 0`, `temp_graph_model = None`).
     pub map_queries: usize,
-    /// Map queries carried over between frames.
-    pub map_temporal: usize,
-    /// Points per map polyline.
+    /// Points per map polyline (`map_head.*.num_sample`).
     pub map_points: usize,
-    /// Map element classes.
+    /// Map element classes (`map_head.refine_layer.num_cls`).
     pub map_classes: usize,
-    /// Motion modes per agent.
-    pub motion_modes: usize,
-    /// Motion steps per mode (at `motion_interval` seconds).
-    pub motion_steps: usize,
-    /// Seconds between motion steps (HiP-AD: 0.5 s, 2 Hz).
-    #[serde(default = "default_motion_interval")]
-    pub motion_interval: f32,
-    /// Instance-bank confidence decay per frame.
+    /// Agents the fusion hands to the plan per layer, F_a (`fusion_model.plan_num_det`).
+    pub plan_num_det: usize,
+    /// Map queries the fusion selects per layer, F_m (`fusion_model.plan_num_map`).
+    pub plan_num_map: usize,
+    /// Det instance-bank confidence decay per frame (`det_head.instance_bank.confidence_decay`).
     #[serde(default = "default_bank_decay")]
     pub bank_decay: f32,
-    /// Largest frame gap (s) over which the bank keeps its memory.
+    /// Largest frame gap (s) over which the det bank keeps its memory (`max_time_interval`).
     #[serde(default = "default_bank_max_time_interval")]
     pub bank_max_time_interval: f32,
-    /// Time interval (s) used for the velocity refinement when none is known.
+    /// Time interval (s) for the velocity refinement when the bank knows none
+    /// (`default_time_interval`).
     #[serde(default = "default_bank_default_time_interval")]
     pub bank_default_time_interval: f32,
 }
 
 fn default_det_learnable_points() -> usize {
     6
-}
-fn default_motion_interval() -> f32 {
-    0.5
 }
 fn default_bank_decay() -> f32 {
     0.6
@@ -108,6 +109,12 @@ impl ModelConfig {
     pub fn box_encoder_dims(&self) -> [usize; 4] {
         let c = self.embed_dims;
         [c / 2, c / 8, c / 8, c / 4]
+    }
+
+    /// Layers at which the query fusion runs (`1..L`), i.e. the leading dimension of the
+    /// per-layer `fusion.*` tensors.
+    pub fn fusion_layers(&self) -> usize {
+        self.decoder_layers.saturating_sub(1)
     }
 
     pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
@@ -153,45 +160,59 @@ impl ModelConfig {
                 ),
             );
         }
-        if self.decoder_layers < 1 {
-            bad("decoder_layers", "must be at least 1".into());
-        }
-        for (k, n, t) in [
-            ("det_temporal", self.det_queries, self.det_temporal),
-            ("map_temporal", self.map_queries, self.map_temporal),
-        ] {
-            if t >= n {
-                bad(
-                    k,
-                    format!("must be smaller than the query count {n}, got {t}"),
-                );
-            }
-        }
-        for (k, v) in [
-            ("det_queries", self.det_queries),
-            ("map_queries", self.map_queries),
-            ("det_classes", self.det_classes),
-            ("map_classes", self.map_classes),
-            ("map_points", self.map_points),
-            ("motion_modes", self.motion_modes),
-            ("motion_steps", self.motion_steps),
-        ] {
-            if v == 0 {
-                bad(k, "must be positive".into());
-            }
-        }
-        if let Some(c) = self
-            .det_static_classes
-            .iter()
-            .find(|&&c| c >= self.det_classes)
-        {
+        if self.decoder_layers < 2 {
             bad(
-                "det_static_classes",
-                format!("class {c} is out of range 0..{}", self.det_classes),
+                "decoder_layers",
+                format!(
+                    "must be at least 2 (the query fusion runs in layers 1..L), got {}",
+                    self.decoder_layers
+                ),
             );
         }
         for (k, v) in [
-            ("motion_interval", self.motion_interval),
+            ("ffn_dims", self.ffn_dims),
+            ("det_queries", self.det_queries),
+            ("det_temporal", self.det_temporal),
+            ("det_classes", self.det_classes),
+            ("map_queries", self.map_queries),
+            ("map_classes", self.map_classes),
+            ("map_points", self.map_points),
+            ("plan_num_det", self.plan_num_det),
+            ("plan_num_map", self.plan_num_map),
+        ] {
+            if v == 0 {
+                bad(k, "must be positive, got 0".into());
+            }
+        }
+        if self.det_temporal >= self.det_queries {
+            bad(
+                "det_temporal",
+                format!(
+                    "must be smaller than det_queries ({}), got {}",
+                    self.det_queries, self.det_temporal
+                ),
+            );
+        }
+        // torch.topk(k) over the cached agents (temp_cross_gnn) and over all agents (cross_gnn).
+        if self.plan_num_det > self.det_temporal {
+            bad(
+                "plan_num_det",
+                format!(
+                    "must not exceed det_temporal ({}), the cached agents it selects from, got {}",
+                    self.det_temporal, self.plan_num_det
+                ),
+            );
+        }
+        if self.plan_num_map > self.map_queries {
+            bad(
+                "plan_num_map",
+                format!(
+                    "must not exceed map_queries ({}), got {}",
+                    self.map_queries, self.plan_num_map
+                ),
+            );
+        }
+        for (k, v) in [
             ("bank_max_time_interval", self.bank_max_time_interval),
             (
                 "bank_default_time_interval",
