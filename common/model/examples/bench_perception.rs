@@ -1,4 +1,4 @@
-//! Perception latency per module — backbone, FPN, each decoder layer, the motion head, the
+//! Perception latency per module — backbone, FPN, each decoder layer (det + map + fusion), the
 //! deformable aggregation total — in Rust and, in the same run, in the PyTorch reference on the
 //! same inputs and weights.
 //!
@@ -14,9 +14,9 @@
 //! `warmup` frames; the table puts them side by side.
 //!
 //! Rust times come from the graph's own tracing spans (`backbone`, `fpn` per camera, summed;
-//! `decoder_layer{block}`; `motion`; `deformable_aggregation`, the sampling kernel, summed over
+//! `decoder_layer{block}`; `deformable_aggregation`, the sampling kernel, summed over
 //! det and map and all blocks — it is part of the decoder rows). `other` = total − backbone −
-//! FPN − decoder blocks − motion per frame (instance-bank get/cache, anchor encoders, outputs).
+//! FPN − decoder layers per frame (instance-bank get/cache, anchor encoders, outputs).
 
 mod bench;
 mod common;
@@ -26,7 +26,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use aligndrive_config::Config;
-use aligndrive_model::perception::{Perception, PerceptionInput, PerceptionOptions};
+use aligndrive_model::perception::{Perception, PerceptionInput};
 use aligndrive_nn::WeightSource;
 use bench::{Column, Samples, SpanTimer};
 
@@ -34,7 +34,6 @@ const SPANS: &[(&str, &str)] = &[
     ("backbone", "backbone"),
     ("fpn", "fpn"),
     ("decoder_layer", "decoder"),
-    ("motion", "motion"),
     ("deformable_aggregation", "deformable"),
 ];
 
@@ -125,13 +124,11 @@ fn read_frames(path: &Path, n: usize) -> Result<Vec<Frame>, String> {
         .collect()
 }
 
-/// backbone + FPN + decoder blocks + motion of one frame (`other` = total − this).
+/// backbone + FPN + decoder layers of one frame (`other` = total − this).
 fn other_parts(spans: &std::collections::BTreeMap<String, f64>) -> f64 {
     spans
         .iter()
-        .filter(|(k, _)| {
-            matches!(k.as_str(), "backbone" | "fpn" | "motion") || k.starts_with("decoder.b")
-        })
+        .filter(|(k, _)| matches!(k.as_str(), "backbone" | "fpn") || k.starts_with("decoder.b"))
         .map(|(_, v)| v)
         .sum()
 }
@@ -140,11 +137,7 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
     let cfg = Config::from_file(path).map_err(|e| e.to_string())?;
     let m = &cfg.model;
     let src = WeightSource::generator(cfg.weights.seed);
-    let mut model = Perception::load_with(
-        m,
-        &PerceptionOptions::from_planning(&cfg.planning),
-        &src.root(),
-    );
+    let mut model = Perception::load(&src.root(), m).map_err(|e| e.to_string())?;
     let report = src.finish(false).map_err(|e| e.to_string())?;
     let n = o.warmup + o.frames;
     let name = path
@@ -269,7 +262,6 @@ fn main() -> ExitCode {
             }
         }
     }
-    keys.push(("motion".into(), "motion head".into()));
     keys.push(("other".into(), "other (banks, encoders, outputs)".into()));
     keys.push(("total".into(), "**total**".into()));
     keys.push((

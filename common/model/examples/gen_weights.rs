@@ -1,15 +1,15 @@
-//! Writes the deterministic generated checkpoint of the whole graph — perception **and**
-//! planning — to one safetensors file.
+//! Writes the deterministic generated checkpoint of the perception part of the graph —
+//! `img_backbone.*`, `img_neck.*`, `head.det_head.*`, `head.map_head.*` and the fusion's
+//! `agent_cross_map` (+ norm) — under the official names, to one safetensors file.
 //!
 //! `cargo run --release -p aligndrive-model --example gen_weights -- --config config/tiny.toml
 //! --out /tmp/w.safetensors` (seed from `[weights].seed`; stands in for `aligndrive
 //! gen-weights` until the launcher has it).
 //!
-//! Both stages are built against one `WeightSource::generator(seed)`: the generator is
-//! deterministic by name, so a tensor both stages request (the shared `layers.i` norm/FFN, the
-//! shared `fc_before`/`fc_after`) is generated once and stored once. The torch reference loads
-//! its subsets from this one file (`export.py`, `export_planning.py`: strict within each
-//! module's own key set, the other stage's tensors allowed).
+//! Every part is built against one `WeightSource::generator(seed)` from the checkpoint root
+//! (`Perception::load(&root, &cfg.model)`; the drive-path and longitudinal parts add their
+//! `load(&root, cfg)` in `common::load_graph`); the generator is deterministic by name. The torch
+//! reference loads its part from this one file (`tests/reference/export.py`).
 
 mod common;
 
@@ -40,7 +40,7 @@ fn main() -> ExitCode {
         let g = common::load_graph(&cfg, None)?;
         g.source.save_safetensors(&out).map_err(|e| e.to_string())?;
         println!(
-            "{}: {} tensors, {} parameters (perception + planning, seed {})",
+            "{}: {} tensors, {} parameters (perception, seed {})",
             out.display(),
             g.report.tensors,
             g.report.parameters,

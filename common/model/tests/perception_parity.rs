@@ -1,10 +1,11 @@
-//! Rust vs torch parity of the perception graph at `config/tiny.toml`, two consecutive frames,
-//! plus the steady-state allocation check of `Perception::forward`.
+//! Rust vs torch parity of the perception graph at `config/tiny.toml`, two consecutive frames
+//! 0.1 s apart (the official 10 Hz, so the det bank's temporal path runs in frame 1), plus the
+//! steady-state allocation check of `Perception::forward`.
 //!
 //! The weights are regenerated in memory from the seed in tiny.toml (the same generator that
 //! `examples/gen_weights.rs` writes to disk for `tests/reference/export.py`); inputs and expected
-//! outputs are the committed fixtures in `tests/fixtures/tiny/`. Every output and every per-layer
-//! snapshot must match to `1e-4 × max |expected|`. Regenerate the fixtures with
+//! outputs are the committed fixtures in `tests/fixtures/tiny/`. Every exported key must be
+//! compared and match to `1e-4 × max |expected|`. Regenerate the fixtures with
 //! `tests/reference/parity.sh config/tiny.toml --write-fixtures`.
 //!
 //! One `#[test]` only: the counting allocator is global, so nothing else may run concurrently.
@@ -15,7 +16,7 @@ mod common;
 use std::path::Path;
 
 use aligndrive_config::{Config, TINY_TOML};
-use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionOptions};
+use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput};
 use aligndrive_nn::WeightSource;
 
 #[global_allocator]
@@ -28,33 +29,44 @@ fn fixtures() -> std::path::PathBuf {
 #[test]
 fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
     let cfg = Config::from_toml_str(TINY_TOML, "config/tiny.toml").expect("tiny config");
+    let inputs = common::read_safetensors(&fixtures().join("inputs.safetensors")).expect("inputs");
+    let ts: Vec<f64> = (0..)
+        .map_while(|k| inputs.get(&format!("f{k}.timestamp")).map(|t| t.f64[0]))
+        .collect();
+    assert!(ts.len() >= 2, "the fixtures need two frames, got {ts:?}");
+    assert!(
+        (ts[1] - ts[0] - 0.1).abs() < 1e-9,
+        "frames must be 0.1 s apart (10 Hz): {ts:?}"
+    );
     let rows = common::run_parity(&cfg, None, &fixtures())
         .unwrap_or_else(|e| panic!("parity run failed: {e}"));
     let bad = common::print_rows(&rows, 1e-4);
-    assert_eq!(rows.len(), 2 * OUTPUT_NAMES.len());
+    let outputs = rows.iter().filter(|r| !r.name.contains(".dbg.")).count();
+    assert_eq!(outputs, ts.len() * OUTPUT_NAMES.len());
+    println!("{} per-layer dbg tensors compared", rows.len() - outputs);
     assert_eq!(bad, 0, "{bad} tensors above tolerance (table above)");
+    // Frame 1 must have used the bank's memory (else the temporal path went untested).
+    let valid = common::read_safetensors(&fixtures().join("expected.safetensors"))
+        .expect("expected")
+        .get("f1.fusion.temp_valid")
+        .map(|t| t.f32[0]);
+    assert_eq!(valid, Some(1.0), "frame 1 ran without temporal memory");
 
     // Steady state: the third and later frames allocate nothing.
-    let inputs = common::read_safetensors(&fixtures().join("inputs.safetensors")).expect("inputs");
     let src = WeightSource::generator(cfg.weights.seed);
-    let mut model = Perception::load_with(
-        &cfg.model,
-        &PerceptionOptions::from_planning(&cfg.planning),
-        &src.root(),
-    );
+    let mut model = Perception::load(&src.root(), &cfg.model).expect("load");
     src.finish(false).expect("weights");
     let layout = model.layout().clone();
     let mut buf = vec![0.0f32; layout.total_len()];
-    let t = |k: &str| &inputs[k].f32;
     let mut run = |steps: std::ops::Range<usize>| -> Vec<usize> {
         let mut counts = Vec::new();
         for step in steps {
-            let f = step.min(1);
+            let base = common::frame_input(&inputs, step.min(1))
+                .expect("inputs")
+                .expect("frame");
             let input = PerceptionInput {
-                images: t(&format!("f{f}.images")),
-                projection: t(&format!("f{f}.projection")),
-                lidar2global: t(&format!("f{f}.lidar2global")),
-                timestamp: 0.5 * step as f64,
+                timestamp: 0.1 * step as f64,
+                ..base
             };
             let mut out = layout.split(&mut buf).expect("layout");
             let before = common::alloc_count::allocations();

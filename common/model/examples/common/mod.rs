@@ -1,19 +1,16 @@
-//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity tests:
-//! build the whole graph from one weight source, read the fixtures written by
-//! `tests/reference/export.py` / `export_planning.py`, run the Rust graph frame by frame,
-//! compare.
+//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity test:
+//! build the perception graph from one weight source, read the fixtures written by
+//! `tests/reference/export.py`, run the Rust graph frame by frame, compare every exported key.
 
 #![allow(dead_code)]
 
 pub mod alloc_count;
-pub mod planning;
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use aligndrive_config::Config;
-use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionOptions};
-use aligndrive_model::planning::{HEAD_PREFIX, Planner};
+use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionTrace};
 use aligndrive_nn::{LoadReport, WeightSource};
 use safetensors::SafeTensors;
 use safetensors::tensor::Dtype;
@@ -71,33 +68,29 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, S
     Ok(out)
 }
 
-/// The whole graph (perception and planning) built against one weight source.
+/// The perception graph built against one weight source.
 pub struct Graph {
     pub perception: Perception,
-    pub planner: Planner,
-    /// The source both stages were built from (for `gen_weights`: the generated checkpoint).
+    /// The source it was built from (for `gen_weights`: the generated checkpoint).
     pub source: WeightSource,
     pub report: LoadReport,
 }
 
-/// Builds Perception and the Planner from `weights` (one checkpoint holding both stages) or,
-/// when `None`, from `WeightSource::generator([weights].seed)`; validated strictly (every
-/// tensor of the file must be used by one of the two stages, unless `allow_unexpected`).
+/// Builds Perception from `weights` or, when `None`, from `WeightSource::generator(seed)`;
+/// validated strictly (every tensor of the file must be used, unless `allow_unexpected`).
+/// The drive-path and longitudinal parts join here with their own `load(&root, cfg)` calls on
+/// the same root before `finish`.
 pub fn load_graph(cfg: &Config, weights: Option<&Path>) -> Result<Graph, String> {
     let source = match weights {
         Some(p) => WeightSource::from_file(p).map_err(|e| e.to_string())?,
         None => WeightSource::generator(cfg.weights.seed),
     };
-    let opts = PerceptionOptions::from_planning(&cfg.planning);
-    let perception = Perception::load_with(&cfg.model, &opts, &source.root());
-    let planner =
-        Planner::from_config(cfg, &source.root().pp(HEAD_PREFIX)).map_err(|e| e.to_string())?;
+    let perception = Perception::load(&source.root(), &cfg.model).map_err(|e| e.to_string())?;
     let report = source
         .finish(cfg.weights.allow_unexpected)
         .map_err(|e| e.to_string())?;
     Ok(Graph {
         perception,
-        planner,
         source,
         report,
     })
@@ -108,52 +101,50 @@ pub struct Row {
     pub name: String,
     pub max_abs: f32,
     pub max_ref: f32,
-    /// Queries (rows) the instance bank ordered differently (a top-k near-tie), compared after
-    /// aligning the rows; empty when compared as is.
-    pub permuted: Vec<usize>,
+    /// `(selection, rows)`: rows a top-k near-tie ordered differently, compared after aligning
+    /// them (reported by name, never silently); empty when compared as is.
+    pub permuted: Vec<(String, Vec<usize>)>,
     /// Indices / flags: must match exactly (`max_abs` is the largest difference).
     pub exact: bool,
 }
 
-/// The query group of a tensor and whether it is a per-layer snapshot `[L, N, ..]` (whose
-/// block-0 slice precedes the bank update and keeps the learned order).
-fn query_axis(name: &str) -> Option<(&'static str, bool)> {
+/// The row group of an output: the tensor whose rows define the order (`det.anchor` for the
+/// det queries, `map.anchor`, the fusion selections per layer) and whether it is per layer
+/// (`[L−1, rows, ..]`).
+fn row_group(name: &str) -> Option<(&'static str, bool)> {
     match name {
-        "det.layer_feat" | "det.layer_embed" => Some(("det", true)),
-        "map.layer_feat" | "map.layer_embed" => Some(("map", true)),
-        n if n.starts_with("det.") || n.starts_with("motion.") => Some(("det", false)),
-        n if n.starts_with("map.") => Some(("map", false)),
+        "features" | "fusion.temp_valid" => None,
+        n if n.starts_with("det.") => Some(("det.anchor", false)),
+        n if n.starts_with("map.") => Some(("map.anchor", false)),
+        n if n.starts_with("fusion.agent_") => Some(("fusion.agent_feat", true)),
+        n if n.starts_with("fusion.map_") => Some(("fusion.map_feat", true)),
+        n if n.starts_with("fusion.temp_") => Some(("fusion.temp_feat", false)),
         _ => None,
     }
 }
 
-/// `p` with `got[i] ≈ want[p[i]]` (nearest row), if it is a bijection.
+/// `p` with `got[i] ≈ want[p[i]]` (nearest row), if it is a bijection other than the identity.
 fn row_perm(want: &[f32], got: &[f32], rows: usize) -> Option<Vec<usize>> {
     let w = want.len() / rows.max(1);
     let mut p = Vec::with_capacity(rows);
     let mut used = vec![false; rows];
+    let dist = |a: usize, g: &[f32]| -> f32 {
+        want[a * w..(a + 1) * w]
+            .iter()
+            .zip(g)
+            .map(|(x, y)| (x - y).abs())
+            .sum()
+    };
     for i in 0..rows {
         let g = &got[i * w..(i + 1) * w];
-        let j = (0..rows).min_by(|&a, &b| {
-            let da: f32 = want[a * w..(a + 1) * w]
-                .iter()
-                .zip(g)
-                .map(|(x, y)| (x - y).abs())
-                .sum();
-            let db: f32 = want[b * w..(b + 1) * w]
-                .iter()
-                .zip(g)
-                .map(|(x, y)| (x - y).abs())
-                .sum();
-            da.total_cmp(&db)
-        })?;
+        let j = (0..rows).min_by(|&a, &b| dist(a, g).total_cmp(&dist(b, g)))?;
         if used[j] {
             return None;
         }
         used[j] = true;
         p.push(j);
     }
-    Some(p)
+    p.iter().enumerate().any(|(i, &j)| i != j).then_some(p)
 }
 
 fn max_errs(want: &[f32], got: &[f32]) -> (f32, f32) {
@@ -192,13 +183,34 @@ impl Row {
 /// `weights`, or generated from the config's seed) and compares with `dir/expected.safetensors`.
 pub fn run_parity(cfg: &Config, weights: Option<&Path>, dir: &Path) -> Result<Vec<Row>, String> {
     let mut g = load_graph(cfg, weights)?;
-    run_parity_dump(cfg, &mut g.perception, dir, None)
+    run_parity_dump(&mut g.perception, dir, None)
+}
+
+/// The frame inputs of `f{frame}` in `inputs`, if that frame exists.
+pub fn frame_input(
+    inputs: &HashMap<String, FixtureTensor>,
+    frame: usize,
+) -> Result<Option<PerceptionInput<'_>>, String> {
+    if !inputs.contains_key(&format!("f{frame}.images")) {
+        return Ok(None);
+    }
+    let get = |k: String| {
+        inputs
+            .get(&k)
+            .ok_or_else(|| format!("inputs.safetensors lacks `{k}`"))
+    };
+    Ok(Some(PerceptionInput {
+        images: &get(format!("f{frame}.images"))?.f32,
+        projection: &get(format!("f{frame}.projection"))?.f32,
+        lidar2global: &get(format!("f{frame}.lidar2global"))?.f32,
+        timestamp: get(format!("f{frame}.timestamp"))?.f64[0],
+    }))
 }
 
 /// [`run_parity`] on an already loaded graph, optionally writing every Rust output
-/// (`f{k}.{name}`) to `dump`.
+/// (`f{k}.{name}`) to `dump`. Every key of `expected.safetensors` must be an output of a frame
+/// that ran (a key exported but not compared is an error), and every output must be there.
 pub fn run_parity_dump(
-    cfg: &Config,
     model: &mut Perception,
     dir: &Path,
     dump: Option<&Path>,
@@ -209,60 +221,67 @@ pub fn run_parity_dump(
     let layout = model.layout().clone();
     let mut buf = vec![0.0f32; layout.total_len()];
     let mut rows = Vec::new();
-    let get = |k: &str| {
-        inputs
-            .get(k)
-            .ok_or_else(|| format!("inputs.safetensors lacks `{k}`"))
-    };
+    let mut compared = std::collections::HashSet::new();
+    let mut trace = PerceptionTrace::default();
     let mut frame = 0;
-    while inputs.contains_key(&format!("f{frame}.images")) {
-        let images = get(&format!("f{frame}.images"))?;
-        let proj = get(&format!("f{frame}.projection"))?;
-        let l2g = get(&format!("f{frame}.lidar2global"))?;
-        let ts = get(&format!("f{frame}.timestamp"))?;
-        let input = PerceptionInput {
-            images: &images.f32,
-            projection: &proj.f32,
-            lidar2global: &l2g.f32,
-            timestamp: ts.f64[0],
-        };
+    while let Some(input) = frame_input(&inputs, frame)? {
         {
             let mut out = layout.split(&mut buf).map_err(|e| e.to_string())?;
-            model.forward(&input, &mut out).map_err(|e| e.to_string())?;
+            model
+                .forward_traced(&input, &mut out, &mut trace)
+                .map_err(|e| e.to_string())?;
         }
         let out = layout.split(&mut buf).map_err(|e| e.to_string())?;
-        // Row permutations of the det / map queries (from the final anchors), used only if a
-        // tensor of that group fails as is.
-        let mut perms: HashMap<&str, Option<Vec<usize>>> = HashMap::new();
-        for (group, key, rows) in [
-            ("det", "det.anchor", cfg.model.det_queries),
-            ("map", "map.polylines", cfg.model.map_queries),
-        ] {
-            let want = expected
-                .get(&format!("f{frame}.{key}"))
-                .ok_or_else(|| format!("expected lacks f{frame}.{key}"))?;
-            let got = out.get(key).ok_or_else(|| format!("no output `{key}`"))?;
+        let want = |name: &str| {
+            let key = format!("f{frame}.{name}");
+            expected
+                .get(&key)
+                .ok_or_else(|| format!("expected.safetensors lacks `{key}`"))
+        };
+        // Per row group (and layer): the alignment its reference tensor implies, used only if
+        // a tensor of that group fails as is.
+        let mut perms: HashMap<&str, Vec<Option<Vec<usize>>>> = HashMap::new();
+        for name in OUTPUT_NAMES {
+            let Some((group, layered)) = row_group(name) else {
+                continue;
+            };
+            if group != name {
+                continue;
+            }
+            let entry = layout
+                .entry(name)
+                .ok_or_else(|| format!("no layout entry `{name}`"))?;
+            let (layers, n) = if layered {
+                (entry.shape[0], entry.shape[1])
+            } else {
+                (1, entry.shape[0])
+            };
+            let (w, g) = (&want(name)?.f32, out.get(name).unwrap_or_default());
+            if w.len() != g.len() {
+                continue;
+            }
+            let per = entry.len / layers.max(1);
             perms.insert(
                 group,
-                row_perm(&want.f32, got, rows)
-                    .filter(|p| p.iter().enumerate().any(|(i, &j)| i != j)),
+                (0..layers)
+                    .map(|l| row_perm(&w[l * per..(l + 1) * per], &g[l * per..(l + 1) * per], n))
+                    .collect(),
             );
         }
         for name in OUTPUT_NAMES {
             let key = format!("f{frame}.{name}");
-            let want = expected
-                .get(&key)
-                .ok_or_else(|| format!("expected.safetensors lacks `{key}`"))?;
+            let want = want(name)?;
             let got = out.get(name).ok_or_else(|| format!("no output `{name}`"))?;
             let entry = layout
                 .entry(name)
                 .ok_or_else(|| format!("no layout entry `{name}`"))?;
-            if want.f32.len() != got.len() || want.shape.iter().product::<usize>() != entry.len {
+            if want.shape != entry.shape {
                 return Err(format!(
                     "{key}: expected shape {:?}, Rust layout {:?}",
                     want.shape, entry.shape
                 ));
             }
+            compared.insert(key.clone());
             if dump.is_some() {
                 dumped.push((
                     key.clone(),
@@ -272,29 +291,36 @@ pub fn run_parity_dump(
             }
             let (mut max_abs, max_ref) = max_errs(&want.f32, got);
             let mut permuted = Vec::new();
-            let tol = 1e-4 * max_ref;
-            let group = query_axis(name).filter(|_| max_abs > tol);
+            let group = row_group(name).filter(|_| max_abs > 1e-4 * max_ref);
             if let Some((group, layered)) = group
-                && let Some(Some(p)) = perms.get(group)
+                && let Some(layer_perms) = perms.get(group)
+                && layer_perms.iter().any(Option::is_some)
             {
-                // Align expected rows: aligned[.., i, ..] = want[.., p[i], ..].
-                let rows = p.len();
-                let (layers, first) = if layered { (entry.shape[0], 1) } else { (1, 0) };
-                let w = entry.len / layers / rows;
+                // aligned[l, i, ..] = want[l, p_l[i], ..].
+                let layers = if layered { entry.shape[0] } else { 1 };
+                let per = entry.len / layers.max(1);
                 let mut aligned = want.f32.clone();
-                for l in first..layers {
+                for (l, p) in layer_perms.iter().enumerate() {
+                    let Some(p) = p else { continue };
+                    let w = per / p.len();
                     for (i, &j) in p.iter().enumerate() {
-                        let (dst, src) = ((l * rows + i) * w, (l * rows + j) * w);
+                        let (dst, src) = (l * per + i * w, l * per + j * w);
                         aligned[dst..dst + w].copy_from_slice(&want.f32[src..src + w]);
                     }
+                    let moved: Vec<usize> = p
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, j)| i != *j)
+                        .map(|(i, _)| i)
+                        .collect();
+                    let sel = if layered {
+                        format!("{group}[layer {}]", l + 1)
+                    } else {
+                        group.to_string()
+                    };
+                    permuted.push((sel, moved));
                 }
                 max_abs = max_errs(&aligned, got).0;
-                permuted = p
-                    .iter()
-                    .enumerate()
-                    .filter(|(i, j)| i != *j)
-                    .map(|(i, _)| i)
-                    .collect();
             }
             rows.push(Row {
                 name: key,
@@ -304,10 +330,53 @@ pub fn run_parity_dump(
                 exact: false,
             });
         }
+        // Per-layer intermediates (`dbg.*`, exported by `export.py --debug`): when the file has
+        // any for this frame, every one Rust records must be there.
+        let prefix = format!("f{frame}.dbg.");
+        if expected.keys().any(|k| k.starts_with(&prefix)) {
+            for e in trace.entries() {
+                let key = format!("f{frame}.{}", e.name);
+                let want = expected.get(&key).ok_or_else(|| {
+                    format!("expected.safetensors lacks `{key}` (Rust records it)")
+                })?;
+                if want.f32.len() != e.data.len() {
+                    return Err(format!(
+                        "{key}: expected {} values (shape {:?}), Rust {}",
+                        want.f32.len(),
+                        want.shape,
+                        e.data.len()
+                    ));
+                }
+                compared.insert(key.clone());
+                if dump.is_some() {
+                    dumped.push((
+                        key.clone(),
+                        want.shape.clone(),
+                        e.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    ));
+                }
+                let (max_abs, max_ref) = max_errs(&want.f32, &e.data);
+                rows.push(Row {
+                    name: key,
+                    max_abs,
+                    max_ref,
+                    permuted: Vec::new(),
+                    exact: e.exact,
+                });
+            }
+        }
         frame += 1;
     }
     if frame == 0 {
         return Err("inputs.safetensors holds no frame (`f0.images`)".into());
+    }
+    let mut extra: Vec<&String> = expected.keys().filter(|k| !compared.contains(*k)).collect();
+    if !extra.is_empty() {
+        extra.sort();
+        return Err(format!(
+            "expected.safetensors exports {} key(s) the Rust side does not compare: {extra:?}",
+            extra.len()
+        ));
     }
     if let Some(path) = dump {
         let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = dumped
@@ -337,14 +406,13 @@ pub fn print_rows(rows: &[Row], tol: f32) -> usize {
         } else {
             ""
         };
-        let note = if r.permuted.is_empty() {
-            String::new()
-        } else {
-            format!(
-                "  (rows {:?} reordered by a top-k near-tie; compared after alignment)",
-                r.permuted
-            )
-        };
+        let note: String = r
+            .permuted
+            .iter()
+            .map(|(sel, moved)| {
+                format!("  (near-tie in {sel}: rows {moved:?} reordered; compared after alignment)")
+            })
+            .collect();
         println!(
             "{:<28} {:>12.4e} {:>12.3e} {:>10.2e}{flag}{note}",
             r.name,

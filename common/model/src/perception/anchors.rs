@@ -4,9 +4,10 @@
 //! that every generated checkpoint starts from the same scene-shaped priors:
 //! - det boxes spread over x∈[−15,15], y∈[−30,30] (lidar frame), z≈−1, log sizes ≈
 //!   ln(1.9, 4.5, 1.6), random yaw as (sin, cos), zero velocity;
-//! - map polylines: straight or gently curved lines 10–30 m long inside the ROI;
-//! - motion anchors per class and mode: straight or curved futures at several speeds, in the
-//!   agent frame (x = heading), at `interval` s steps.
+//! - map polylines: straight or gently curved lines 10–30 m long inside the ROI.
+//!
+//! (The official anchors come from k-means files, `kmeans_det_900.npy` / `kmeans_map_100.npy`,
+//! and are `nn.Parameter`s of the checkpoint.)
 
 use std::f32::consts::PI;
 
@@ -80,43 +81,6 @@ pub fn default_map_anchors(n: usize, points: usize) -> Vec<f32> {
             };
             v.push((x0 + dx).clamp(-15.0, 15.0));
             v.push((y0 + dy).clamp(-30.0, 30.0));
-        }
-    }
-    v
-}
-
-/// Motion anchors `[classes, modes, steps, 2]` in the agent frame (x = heading), step `interval` s.
-pub fn default_motion_anchors(
-    classes: usize,
-    modes: usize,
-    steps: usize,
-    interval: f32,
-) -> Vec<f32> {
-    let mut r = Rng(seed_of("motion_anchor"));
-    let mut v = Vec::with_capacity(classes * modes * steps * 2);
-    for _ in 0..classes {
-        for m in 0..modes {
-            // Mode 0 stands still; the others mix speeds and turn rates.
-            let speed = if m == 0 { 0.0 } else { r.uniform(1.0, 12.0) };
-            let yaw_rate = if m % 3 == 1 {
-                0.0
-            } else {
-                r.uniform(-0.3, 0.3)
-            };
-            for k in 1..=steps {
-                let t = k as f32 * interval;
-                let (x, y) = if yaw_rate.abs() < 1e-6 {
-                    (speed * t, 0.0)
-                } else {
-                    let rad = speed / yaw_rate;
-                    (
-                        rad * (yaw_rate * t).sin(),
-                        rad * (1.0 - (yaw_rate * t).cos()),
-                    )
-                };
-                v.push(x);
-                v.push(y);
-            }
         }
     }
     v

@@ -1,8 +1,12 @@
-//! The decoder's attention patterns (HiP-AD `graph_model` / `MultiheadFlashAttention`).
+//! The decoders' attention patterns (official `Sparse4DHead.graph_model` around
+//! `models/attention.py MultiheadFlashAttention.forward`: `key = query` and `value = key` when
+//! absent, `key_pos = query_pos` when absent, the identity is the query before its position).
 //!
-//! - Decoupled (det, 2C): `q = [f ‖ emb]`, key `[k ‖ kemb]` (or `q`), value `fc_before(k)` (or,
-//!   when HiP-AD passes no value, the 2C key itself), `f ← fc_after(q + MHA(q, k, v))`.
-//! - Plain (C): `f ← f + MHA(f + emb, k + kemb, k)` — the value is always the keys' own features.
+//! - Decoupled (det head, 2C wide, `decouple_attn=True`): `q = [f ‖ emb]`, key `[k ‖ kemb]` (or
+//!   `q`), value `fc_before(k)` (or, when the official call passes no value — temp_gnn on the
+//!   first frame — the 2C key itself), `f ← fc_after(q + MHA(q, k, v))`.
+//! - Plain (C wide: map gnn, agent_cross_map): `f ← f + MHA(f + emb, k + kemb, k)` — the value
+//!   is the keys' own features.
 
 use aligndrive_nn::{AttnMask, AttnScratch, Linear, MultiheadAttention};
 
@@ -32,7 +36,7 @@ pub(crate) struct AttnBufs {
     scratch: AttnScratch,
 }
 
-/// Shared projections of all decoupled attention.
+/// The det head's `fc_before` / `fc_after` (shared by its temp_gnn and gnn ops).
 #[derive(Debug)]
 pub(crate) struct Decoupler {
     pub fc_before: Linear,

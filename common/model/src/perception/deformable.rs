@@ -18,6 +18,7 @@ use super::keypoints::KeyPoints;
 #[derive(Clone, Debug, Default)]
 pub(crate) struct DfaScratch {
     kp: Vec<f32>,
+    kp_len: usize,
     lin: Vec<f32>,
     cam: Vec<f32>,
     feat: Vec<f32>,
@@ -32,8 +33,16 @@ pub(crate) struct DfaScratch {
 pub(crate) enum Residual {
     /// `[output_proj(agg) ‖ f]`, `[n, 2C]` (det and map heads).
     Cat,
-    /// `output_proj(agg) + f`, `[n, C]` (the plan head).
+    /// `output_proj(agg) + f`, `[n, C]` (the plan head, in the drive-path process).
+    #[cfg_attr(not(test), allow(dead_code))]
     Add,
+}
+
+impl DfaScratch {
+    /// The key points `[n, P, 3]` of the last [`Dfa::forward`] call.
+    pub(crate) fn key_points(&self) -> &[f32] {
+        &self.kp[..self.kp_len]
+    }
 }
 
 /// One deformable block.
@@ -108,6 +117,7 @@ impl Dfa {
         let lpg = FPN_LEVELS * p * g;
         // Key points.
         grow(&mut s.kp, n * p * 3);
+        s.kp_len = n * p * 3;
         self.kps.forward(anchor, f, n, &mut s.kp, &mut s.lin);
         // Camera embeddings from projection_mat[:3, :].
         grow(&mut s.lin, nc * 12);
@@ -198,5 +208,57 @@ impl Dfa {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aligndrive_nn::WeightSource;
+
+    #[test]
+    fn add_residual_is_the_sum_of_the_cat_halves() {
+        let src = WeightSource::generator(5);
+        let vb = src.root().pp("dfa");
+        let (c, g, n, s_pts) = (16, 4, 3, 4);
+        let kps = KeyPoints::load_polyline(&vb.pp("kps_generator"), c, s_pts);
+        let cat = Dfa::load(&vb, kps.clone(), c, g, Residual::Cat);
+        let add = Dfa::load(&vb, kps, c, g, Residual::Add);
+        assert_eq!((cat.out_dim(), add.out_dim()), (2 * c, c));
+        let hw = [(8, 16), (4, 8), (2, 4), (1, 2)];
+        let mut maps = FeatureMaps::new(1, c, &hw);
+        for (l, &(h, w)) in hw.iter().enumerate() {
+            let v: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i * 7 + l) % 13) as f32 / 6.0 - 1.0)
+                .collect();
+            maps.set_camera_level(0, l, &v);
+        }
+        // Pinhole looking along +y: u = 20x/y + 32, v = −20z/y + 16, depth y.
+        let projection = [
+            20.0, 32.0, 0.0, 0.0, 0.0, 16.0, -20.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let cams = Cameras {
+            projection: &projection,
+            ncam: 1,
+            image_wh: (64.0, 32.0),
+        };
+        let anchor: Vec<f32> = (0..n * s_pts)
+            .flat_map(|k| [k as f32 * 0.5 - 2.0, 10.0])
+            .collect();
+        let f: Vec<f32> = (0..n * c).map(|i| (i % 5) as f32 * 0.1).collect();
+        let e: Vec<f32> = (0..n * c).map(|i| (i % 3) as f32 * 0.2).collect();
+        let (mut oc, mut oa) = (vec![0.0; n * 2 * c], vec![0.0; n * c]);
+        let mut s = DfaScratch::default();
+        cat.forward(&f, &anchor, &e, n, &maps, &cams, &mut oc, &mut s);
+        add.forward(&f, &anchor, &e, n, &maps, &cams, &mut oa, &mut s);
+        assert_eq!(s.key_points().len(), n * add.pts * 3);
+        for i in 0..n {
+            for k in 0..c {
+                let (agg, skip) = (oc[i * 2 * c + k], oc[i * 2 * c + c + k]);
+                assert_eq!(skip, f[i * c + k]);
+                assert!((oa[i * c + k] - (agg + skip)).abs() < 1e-6);
+            }
+        }
+        assert!(oc.iter().step_by(2 * c).any(|v| v.abs() > 1e-3), "{oc:?}");
     }
 }

@@ -1,5 +1,8 @@
-//! SparseDrive/HiP-AD `InstanceBank` (spec §5): learned anchors and features, plus the temporal
-//! top-k memory with ego-motion compensation.
+//! The official `InstanceBank` (`models/instance_bank.py InstanceBank.{get,update,cache}`, with
+//! `SparseBox3DKeyPointsGenerator.anchor_projection` / `SparsePoint3DKeyPointsGenerator` as the
+//! anchor handler): learned anchors and features, plus the temporal top-k memory with
+//! ego-motion compensation. At the SOTA config only the det bank keeps memory (600 of 900,
+//! decay 0.6, `queue_length = 1`); the map bank has `num_temp_instances = 0`.
 //!
 //! - `get`: `dt = t_cur − t_prev`, `mask = |dt| ≤ max`; cached anchors are moved into the current
 //!   frame with `T = inv(lidar2global_cur)·lidar2global_prev` (boxes: `c' = R(c + v·dt) + t`,
@@ -8,9 +11,12 @@
 //! - `update` (after block 0's refine): `[cached ; top (N − T) current by max logit]` where the
 //!   mask holds; the stored confidence is zeroed where it does not.
 //! - `cache` (frame end): `c = σ(max logit)`, `c[:T] = max(c_prev·decay, c[:T])`, keep the top T
-//!   features, anchors and confidences; zero the velocity of cached static classes (HiP-AD).
+//!   features, anchors and confidences (no velocity zeroing of static classes: that was HiP-AD).
+//!   With `T = 0` nothing is cached and `get` never reports memory.
 //!
-//! Keys: `{det,map}_instance_bank.{anchor, instance_feature}`.
+//! Keys: `head.{det,map}_head.instance_bank.{anchor, instance_feature}` and, for the box bank,
+//! `anchor_handler.fix_scale [1, 3]` (the default `SparseBox3DKeyPointsGenerator()` handler's
+//! frozen parameter: loaded and checked, never read by `anchor_projection`).
 
 use aligndrive_nn::{Init, Tensor, Vb, sigmoid, topk_indices_into};
 
@@ -102,7 +108,6 @@ pub(crate) struct InstanceBank {
     c: usize,
     anchor: Tensor,
     feature: Tensor,
-    static_classes: Vec<usize>,
     decay: f32,
     max_dt: f32,
     default_dt: f32,
@@ -110,6 +115,9 @@ pub(crate) struct InstanceBank {
     pub cached_feature: Vec<f32>,
     /// Cached anchors `[T, dim]`, projected into the current frame by `get`.
     pub cached_anchor: Vec<f32>,
+    /// Cached confidences `[T]` as the last `cache` stored them (`temp_confidence`); `update`
+    /// zeroes [`Self::confidence`] when the mask fails but never this copy.
+    pub cached_confidence: Vec<f32>,
     confidence: Vec<f32>,
     has_cache: bool,
     has_confidence: bool,
@@ -118,7 +126,6 @@ pub(crate) struct InstanceBank {
     prev_pose: Pose,
     idx: Vec<usize>,
     conf: Vec<f32>,
-    cls_idx: Vec<usize>,
     sel_f: Vec<f32>,
     sel_a: Vec<f32>,
 }
@@ -130,7 +137,6 @@ pub(crate) struct BankSpec {
     pub n_temp: usize,
     pub dim: usize,
     pub c: usize,
-    pub static_classes: Vec<usize>,
     pub decay: f32,
     pub max_dt: f32,
     pub default_dt: f32,
@@ -151,6 +157,12 @@ impl InstanceBank {
             Init::Constant(0.0)
         };
         let feature = vb.get(&[spec.n, spec.c], "instance_feature", feat_init);
+        if spec.kind == BankKind::Box {
+            // Frozen parameter of the anchor handler: loaded (strict checkpoint), never read.
+            let _ = vb
+                .pp("anchor_handler")
+                .get(&[1, 3], "fix_scale", Init::Constant(0.0));
+        }
         let (t, n) = (spec.n_temp, spec.n);
         Self {
             kind: spec.kind,
@@ -160,12 +172,12 @@ impl InstanceBank {
             c: spec.c,
             anchor,
             feature,
-            static_classes: spec.static_classes,
             decay: spec.decay,
             max_dt: spec.max_dt,
             default_dt: spec.default_dt,
             cached_feature: vec![0.0; t * spec.c],
             cached_anchor: vec![0.0; t * spec.dim],
+            cached_confidence: vec![0.0; t],
             confidence: vec![0.0; t],
             has_cache: false,
             has_confidence: false,
@@ -174,7 +186,6 @@ impl InstanceBank {
             prev_pose: Pose([0.0; 16]),
             idx: Vec::with_capacity(n),
             conf: vec![0.0; n],
-            cls_idx: vec![0; n],
             sel_f: vec![0.0; n * spec.c],
             sel_a: vec![0.0; n * spec.dim],
         }
@@ -294,14 +305,8 @@ impl InstanceBank {
             return;
         }
         for (i, row) in cls[..n * classes].chunks_exact(classes).enumerate() {
-            let (mut best, mut arg) = (f32::NEG_INFINITY, 0);
-            for (k, &v) in row.iter().enumerate() {
-                if v > best {
-                    (best, arg) = (v, k);
-                }
-            }
+            let best = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             self.conf[i] = sigmoid(best);
-            self.cls_idx[i] = arg;
         }
         if self.has_confidence {
             for i in 0..t {
@@ -313,10 +318,8 @@ impl InstanceBank {
             self.confidence[j] = self.conf[i];
             self.cached_feature[j * c..(j + 1) * c].copy_from_slice(&feat[i * c..(i + 1) * c]);
             self.cached_anchor[j * d..(j + 1) * d].copy_from_slice(&anchor[i * d..(i + 1) * d]);
-            if self.kind == BankKind::Box && self.static_classes.contains(&self.cls_idx[i]) {
-                self.cached_anchor[j * d + 8..j * d + 11].fill(0.0);
-            }
         }
+        self.cached_confidence.copy_from_slice(&self.confidence);
         self.has_cache = true;
         self.has_confidence = true;
         self.prev_ts = ts;
@@ -359,7 +362,6 @@ mod tests {
             n_temp: 1,
             dim: BOX_DIM,
             c: 4,
-            static_classes: vec![],
             decay: 0.6,
             max_dt: 2.0,
             default_dt: 0.5,

@@ -1,36 +1,51 @@
-//! Perception: camera images to agents, map and per-layer queries.
+//! Perception: camera images to agents, map and the fusion tensors of the drive-path head.
 //!
-//! The graph follows HiP-AD's unified decoder (spec §8, perception half): ResNet + FPN, then
-//! `decoder_layers` blocks over the det and map queries sharing one op list
-//! (`head.onedecoder_head.layers.i`), with SparseDrive's temporal instance banks and HiP-AD's
-//! motion head at the last block. `docs/perception-graph.md` lists the op order, the shapes,
-//! the tensor names and every choice the paper leaves open.
+//! The official AlignDrive graph up to and including the query fusion
+//! (`YanhaoWu/AlignDrive projects_sp/mmdet3d_plugin/models/unified_head.py UnifiedHead.forward`):
+//! ResNet + FPN (`img_backbone`, `img_neck`), then L decoder layers of the agent head
+//! `head.det_head` ([`det_head`]) and the map head `head.map_head` ([`map_head`]), each split at
+//! its deformable op, with the perception side of `head.fusion_model` ([`fusion`]) between the
+//! halves of layers 1..L−1. `docs/perception-graph.md` lists the op order, shapes, names,
+//! sources and every quirk reproduced.
 //!
 //! Zero-copy contract: [`Perception::forward`] writes every output into caller-provided slices
 //! ([`PerceptionOutputs`], usually carved from one shared-memory sample by
-//! [`OutputLayout::split`]); the FPN writes its features straight into `features`. All other
-//! buffers are allocated in [`Perception::load`]; `forward` allocates nothing in steady state
-//! (the kernels' scratch buffers grow once on the first frame).
+//! [`OutputLayout::split`]); the FPN writes its features straight into `features`, the fusion its
+//! selections straight into `fusion.*`. All other buffers are allocated in [`Perception::load`];
+//! `forward` allocates nothing in steady state (the kernels' scratch buffers grow once on the
+//! first frame).
 
 mod anchor_encoder;
 mod anchors;
 mod attention;
 mod backbone;
-mod decoder;
 pub(crate) mod deformable;
+mod det_head;
 mod fpn;
+mod fusion;
 mod instance_bank;
 pub(crate) mod keypoints;
+mod map_head;
+mod outputs;
 mod refine;
+mod trace;
+mod unified;
 
 use aligndrive_config::ModelConfig;
-use aligndrive_config::model::FPN_LEVELS;
-use aligndrive_nn::{FeatureMaps, Vb};
+use aligndrive_config::model::{DET_TRAJ_STEPS, FPN_LEVELS};
+use aligndrive_nn::{FeatureMaps, FfnScratch, Vb};
 
-pub use anchors::{default_det_anchors, default_map_anchors, default_motion_anchors};
+pub use anchors::{default_det_anchors, default_map_anchors};
+pub use outputs::{OUTPUT_NAMES, OutputEntry, OutputLayout, PerceptionOutputs};
+pub use trace::{PerceptionTrace, TraceEntry};
+
+use anchor_encoder::EncScratch;
+use attention::AttnBufs;
 use backbone::{Backbone, BackboneScratch};
-use decoder::Decoder;
+use deformable::DfaScratch;
 use fpn::{Fpn, FpnScratch};
+use refine::RefineScratch;
+use unified::Heads;
 
 /// Box state width (`X,Y,Z,W,L,H,SIN_YAW,COS_YAW,VX,VY,VZ`).
 pub const BOX_DIM: usize = 11;
@@ -40,39 +55,33 @@ pub const DECODED_BOX_DIM: usize = 10;
 pub const BOX_FIXED_POINTS: usize = 7;
 /// Fixed heights × learnable points per polyline sample of the map key-point generator.
 pub const MAP_POINTS_PER_SAMPLE: usize = 15;
+/// Steps of `det.traj` (re-exported from the config: the official 6 × 0.5 s).
+pub const TRAJ_STEPS: usize = DET_TRAJ_STEPS;
 
-/// Options of the perception graph that come from outside `[model]`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct PerceptionOptions {
-    /// Steps of `motion.traj_5hz` (planning's `horizon + 1`; 16).
-    pub traj_steps: usize,
-    /// Seconds between `motion.traj_5hz` steps (planning's `step_dt`; 0.2).
-    pub traj_dt: f32,
-}
+/// Checkpoint prefixes the perception process loads (the fusion part is
+/// `head.fusion_model.layers.{6(b−1)+4, 6(b−1)+5}` only).
+pub const WEIGHT_PREFIXES: [&str; 5] = [
+    "img_backbone.",
+    "img_neck.",
+    "head.det_head.",
+    "head.map_head.",
+    "head.fusion_model.layers.",
+];
 
-impl Default for PerceptionOptions {
-    fn default() -> Self {
-        Self {
-            traj_steps: 16,
-            traj_dt: 0.2,
-        }
-    }
-}
-
-impl PerceptionOptions {
-    /// From the planning section: `traj_steps = horizon + 1`, `traj_dt = step_dt`.
-    pub fn from_planning(p: &aligndrive_config::PlanningConfig) -> Self {
-        Self {
-            traj_steps: p.steps(),
-            traj_dt: p.step_dt,
-        }
-    }
-}
-
-/// Errors of [`Perception::forward`] and [`OutputLayout::split`]: bad caller buffers or inputs.
+/// Errors of [`Perception::load`], [`Perception::forward`] and [`OutputLayout::split`].
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum PerceptionError {
+    /// A model size the graph cannot run with (config validation refuses it too).
+    #[error("model.{key} = {value} is out of range: {bound}")]
+    Config {
+        /// `[model]` key.
+        key: &'static str,
+        /// Its value.
+        value: usize,
+        /// The rule it breaks.
+        bound: String,
+    },
     /// An input slice has the wrong length.
     #[error("input `{name}` has {got} values, expected {expected} (shape {shape:?})")]
     InputSize {
@@ -122,263 +131,17 @@ pub struct PerceptionInput<'a> {
     pub projection: &'a [f32],
     /// Ego pose `lidar2global [4, 4]`.
     pub lidar2global: &'a [f32],
-    /// Seconds (monotonic); the instance bank uses differences.
+    /// Seconds (the camera's; the det bank uses differences: 0.1 s at the official 10 Hz).
     pub timestamp: f64,
 }
 
-/// Names of the outputs, in layout order (`features` first so it can sit at the sample start).
-pub const OUTPUT_NAMES: [&str; 20] = [
-    "features",
-    "det.layer_feat",
-    "det.layer_embed",
-    "map.layer_feat",
-    "map.layer_embed",
-    "det.anchor",
-    "det.cls",
-    "det.quality",
-    "det.score",
-    "det.boxes",
-    "det.final_feat",
-    "det.final_embed",
-    "motion.traj",
-    "motion.cls",
-    "motion.traj_5hz",
-    "map.polylines",
-    "map.cls",
-    "map.score",
-    "map.final_feat",
-    "map.final_embed",
-];
-
-/// One named tensor of an [`OutputLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct OutputEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
-
-/// Named offsets of every perception output inside one flat `[f32]` buffer.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct OutputLayout {
-    entries: Vec<OutputEntry>,
-    total: usize,
-}
-
-impl OutputLayout {
-    /// The layout for a model config (shapes in `docs/perception-graph.md`).
-    pub fn new(cfg: &ModelConfig, opts: &PerceptionOptions) -> Self {
-        let c = cfg.embed_dims;
-        let (na, nm, l) = (cfg.det_queries, cfg.map_queries, cfg.decoder_layers);
-        let shapes: [Vec<usize>; 20] = [
-            vec![cfg.feature_len()],
-            vec![l, na, c],
-            vec![l, na, c],
-            vec![l, nm, c],
-            vec![l, nm, c],
-            vec![na, BOX_DIM],
-            vec![na, cfg.det_classes],
-            vec![na, 2],
-            vec![na],
-            vec![na, DECODED_BOX_DIM],
-            vec![na, c],
-            vec![na, c],
-            vec![na, cfg.motion_modes, cfg.motion_steps, 2],
-            vec![na, cfg.motion_modes],
-            vec![na, opts.traj_steps, 2],
-            vec![nm, cfg.map_points, 2],
-            vec![nm, cfg.map_classes],
-            vec![nm],
-            vec![nm, c],
-            vec![nm, c],
-        ];
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes)
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = OutputEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
-    }
-
-    /// Total number of f32 values.
-    pub fn total_len(&self) -> usize {
-        self.total
-    }
-
-    /// Every output in layout order.
-    pub fn entries(&self) -> &[OutputEntry] {
-        &self.entries
-    }
-
-    /// The entry called `name`.
-    pub fn entry(&self, name: &str) -> Option<&OutputEntry> {
-        self.entries.iter().find(|e| e.name == name)
-    }
-
-    /// Carves the named views out of `buf` (which must hold at least [`Self::total_len`] values).
-    pub fn split<'a>(&self, buf: &'a mut [f32]) -> Result<PerceptionOutputs<'a>, PerceptionError> {
-        if buf.len() < self.total {
-            return Err(PerceptionError::BufferSize {
-                got: buf.len(),
-                expected: self.total,
-            });
-        }
-        // Carve the views off the front one entry at a time (no per-frame allocation). The
-        // order below is OUTPUT_NAMES's; `new` builds exactly 20 entries, whose lengths sum to
-        // `total`, so every `split_at_mut` is in bounds.
-        let mut rest = &mut buf[..self.total];
-        let mut lens = self.entries.iter().map(|e| e.len);
-        let mut next = || -> &'a mut [f32] {
-            let len = lens.next().unwrap_or(0);
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
-            rest = tail;
-            head
-        };
-        Ok(PerceptionOutputs {
-            features: next(),
-            det_layer_feat: next(),
-            det_layer_embed: next(),
-            map_layer_feat: next(),
-            map_layer_embed: next(),
-            det_anchor: next(),
-            det_cls: next(),
-            det_quality: next(),
-            det_score: next(),
-            det_boxes: next(),
-            det_final_feat: next(),
-            det_final_embed: next(),
-            motion_traj: next(),
-            motion_cls: next(),
-            motion_traj_5hz: next(),
-            map_polylines: next(),
-            map_cls: next(),
-            map_score: next(),
-            map_final_feat: next(),
-            map_final_embed: next(),
-        })
-    }
-}
-
-/// Caller-provided output views (row-major; shapes in [`OutputLayout`]).
-#[derive(Debug, Default)]
-pub struct PerceptionOutputs<'a> {
-    /// FPN features of every camera and level: per camera, per level `[C, H_l, W_l]`.
-    pub features: &'a mut [f32],
-    /// Det features before each block's inter_gnn `[L, Na, C]` (the plan attends to them).
-    pub det_layer_feat: &'a mut [f32],
-    /// Det anchor embeddings before each block's inter_gnn `[L, Na, C]`.
-    pub det_layer_embed: &'a mut [f32],
-    /// Map features before each block's inter_gnn `[L, Nm, C]`.
-    pub map_layer_feat: &'a mut [f32],
-    /// Map anchor embeddings before each block's inter_gnn `[L, Nm, C]`.
-    pub map_layer_embed: &'a mut [f32],
-    /// Final box states `[Na, 11]`.
-    pub det_anchor: &'a mut [f32],
-    /// Final class logits `[Na, det_classes]`.
-    pub det_cls: &'a mut [f32],
-    /// Final quality logits (centerness, yawness) `[Na, 2]`.
-    pub det_quality: &'a mut [f32],
-    /// `max σ(cls) · σ(centerness)` `[Na]`.
-    pub det_score: &'a mut [f32],
-    /// Decoded boxes `[Na, 10]`: xyz, exp(wlh), yaw, vxyz.
-    pub det_boxes: &'a mut [f32],
-    /// Final det features `[Na, C]`.
-    pub det_final_feat: &'a mut [f32],
-    /// Anchor embedding of the final boxes `[Na, C]`.
-    pub det_final_embed: &'a mut [f32],
-    /// Agent trajectories in the lidar frame `[Na, modes, steps, 2]` (absolute positions).
-    pub motion_traj: &'a mut [f32],
-    /// Mode logits `[Na, modes]`.
-    pub motion_cls: &'a mut [f32],
-    /// Top-1 mode resampled at `traj_dt` with t=0 the box centre `[Na, traj_steps, 2]`.
-    pub motion_traj_5hz: &'a mut [f32],
-    /// Final polylines `[Nm, map_points, 2]`.
-    pub map_polylines: &'a mut [f32],
-    /// Map class logits `[Nm, map_classes]`.
-    pub map_cls: &'a mut [f32],
-    /// `max σ(cls)` `[Nm]`.
-    pub map_score: &'a mut [f32],
-    /// Final map features `[Nm, C]`.
-    pub map_final_feat: &'a mut [f32],
-    /// Anchor embedding of the final polylines `[Nm, C]`.
-    pub map_final_embed: &'a mut [f32],
-}
-
-impl PerceptionOutputs<'_> {
-    /// The view called `name` (read-only), if any.
-    pub fn get(&self, name: &str) -> Option<&[f32]> {
-        self.views()
-            .into_iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, v)| v)
-    }
-
-    fn views(&self) -> [(&'static str, &[f32]); 20] {
-        [
-            ("features", self.features),
-            ("det.layer_feat", self.det_layer_feat),
-            ("det.layer_embed", self.det_layer_embed),
-            ("map.layer_feat", self.map_layer_feat),
-            ("map.layer_embed", self.map_layer_embed),
-            ("det.anchor", self.det_anchor),
-            ("det.cls", self.det_cls),
-            ("det.quality", self.det_quality),
-            ("det.score", self.det_score),
-            ("det.boxes", self.det_boxes),
-            ("det.final_feat", self.det_final_feat),
-            ("det.final_embed", self.det_final_embed),
-            ("motion.traj", self.motion_traj),
-            ("motion.cls", self.motion_cls),
-            ("motion.traj_5hz", self.motion_traj_5hz),
-            ("map.polylines", self.map_polylines),
-            ("map.cls", self.map_cls),
-            ("map.score", self.map_score),
-            ("map.final_feat", self.map_final_feat),
-            ("map.final_embed", self.map_final_embed),
-        ]
-    }
-
-    /// Checks every view's length against `layout`.
-    pub fn check(&self, layout: &OutputLayout) -> Result<(), PerceptionError> {
-        for ((name, v), e) in self.views().into_iter().zip(layout.entries()) {
-            if v.len() != e.len {
-                return Err(PerceptionError::OutputSize {
-                    name,
-                    got: v.len(),
-                    expected: e.len,
-                    shape: e.shape.clone(),
-                });
-            }
-        }
-        Ok(())
-    }
-}
-
-/// Sizes derived once from [`ModelConfig`] (plain numbers, shared by every block).
+/// Sizes derived once from [`ModelConfig`] (plain numbers, shared by every head).
 #[derive(Clone, Debug)]
 pub(crate) struct Dims {
     pub c: usize,
     pub heads: usize,
     pub groups: usize,
+    pub ffn: usize,
     pub layers: usize,
     pub ncam: usize,
     pub img_h: usize,
@@ -387,28 +150,83 @@ pub(crate) struct Dims {
     pub na: usize,
     pub det_temporal: usize,
     pub det_classes: usize,
-    pub det_static: Vec<usize>,
     pub det_learnable: usize,
     pub nm: usize,
-    pub map_temporal: usize,
     pub map_points: usize,
     pub map_classes: usize,
-    pub modes: usize,
-    pub steps: usize,
-    pub motion_interval: f32,
+    pub fa: usize,
+    pub fm: usize,
     pub decay: f32,
     pub max_dt: f32,
     pub default_dt: f32,
-    pub traj_steps: usize,
-    pub traj_dt: f32,
 }
 
 impl Dims {
-    pub(crate) fn new(cfg: &ModelConfig, opts: &PerceptionOptions) -> Self {
-        Self {
-            c: cfg.embed_dims,
+    /// Checks the sizes the graph relies on (the config's validation checks the same rules;
+    /// this guards a hand-built [`ModelConfig`]) and derives the dims.
+    pub(crate) fn new(cfg: &ModelConfig) -> Result<Self, PerceptionError> {
+        let bad = |key: &'static str, value: usize, bound: String| {
+            Err(PerceptionError::Config { key, value, bound })
+        };
+        let c = cfg.embed_dims;
+        if c == 0 || !c.is_multiple_of(8) {
+            return bad("embed_dims", c, "a positive multiple of 8".into());
+        }
+        for (key, v) in [("num_heads", cfg.num_heads), ("num_groups", cfg.num_groups)] {
+            if v == 0 || !c.is_multiple_of(v) {
+                return bad(key, v, format!("must divide embed_dims = {c}"));
+            }
+        }
+        if cfg.decoder_layers < 2 {
+            return bad("decoder_layers", cfg.decoder_layers, "at least 2".into());
+        }
+        for (key, v) in [
+            ("cameras", cfg.cameras),
+            ("ffn_dims", cfg.ffn_dims),
+            ("det_classes", cfg.det_classes),
+            ("map_classes", cfg.map_classes),
+            ("map_points", cfg.map_points),
+            ("plan_num_det", cfg.plan_num_det),
+            ("plan_num_map", cfg.plan_num_map),
+        ] {
+            if v == 0 {
+                return bad(key, v, "must be positive".into());
+            }
+        }
+        for (key, v) in [
+            ("image_width", cfg.image_width),
+            ("image_height", cfg.image_height),
+        ] {
+            if v == 0 || !v.is_multiple_of(32) {
+                return bad(key, v, "a positive multiple of 32".into());
+            }
+        }
+        if cfg.det_temporal == 0 || cfg.det_temporal >= cfg.det_queries {
+            return bad(
+                "det_temporal",
+                cfg.det_temporal,
+                format!("1..det_queries (= {})", cfg.det_queries),
+            );
+        }
+        if cfg.plan_num_det > cfg.det_temporal {
+            return bad(
+                "plan_num_det",
+                cfg.plan_num_det,
+                format!("at most det_temporal = {}", cfg.det_temporal),
+            );
+        }
+        if cfg.plan_num_map > cfg.map_queries {
+            return bad(
+                "plan_num_map",
+                cfg.plan_num_map,
+                format!("at most map_queries = {}", cfg.map_queries),
+            );
+        }
+        Ok(Self {
+            c,
             heads: cfg.num_heads,
             groups: cfg.num_groups,
+            ffn: cfg.ffn_dims,
             layers: cfg.decoder_layers,
             ncam: cfg.cameras,
             img_h: cfg.image_height,
@@ -417,27 +235,32 @@ impl Dims {
             na: cfg.det_queries,
             det_temporal: cfg.det_temporal,
             det_classes: cfg.det_classes,
-            det_static: cfg.det_static_classes.clone(),
             det_learnable: cfg.det_learnable_points,
             nm: cfg.map_queries,
-            map_temporal: cfg.map_temporal,
             map_points: cfg.map_points,
             map_classes: cfg.map_classes,
-            modes: cfg.motion_modes,
-            steps: cfg.motion_steps,
-            motion_interval: cfg.motion_interval,
+            fa: cfg.plan_num_det,
+            fm: cfg.plan_num_map,
             decay: cfg.bank_decay,
             max_dt: cfg.bank_max_time_interval,
             default_dt: cfg.bank_default_time_interval,
-            traj_steps: opts.traj_steps,
-            traj_dt: opts.traj_dt,
-        }
+        })
     }
 
     /// Floats of one camera's FPN features (all levels).
     pub(crate) fn features_per_camera(&self) -> usize {
         self.level_hw.iter().map(|&(h, w)| h * w).sum::<usize>() * self.c
     }
+}
+
+/// Kernel scratch shared by every op of both heads (grown once on the first frame).
+#[derive(Debug, Default)]
+pub(crate) struct Scratch {
+    pub attn: AttnBufs,
+    pub dfa: DfaScratch,
+    pub enc: EncScratch,
+    pub refine: RefineScratch,
+    pub ffn: FfnScratch,
 }
 
 /// The perception graph with its instance-bank state and every work buffer.
@@ -447,40 +270,45 @@ pub struct Perception {
     layout: OutputLayout,
     backbone: Backbone,
     fpn: Fpn,
-    decoder: Decoder,
+    heads: Heads,
     backbone_scratch: BackboneScratch,
     fpn_scratch: FpnScratch,
     maps: FeatureMaps,
 }
 
 impl Perception {
-    /// Builds the graph from `vb` (the checkpoint root) with default [`PerceptionOptions`].
+    /// Builds the graph from the checkpoint ROOT `vb`: `img_backbone.*`, `img_neck.*`,
+    /// `head.det_head.*`, `head.map_head.*` and `head.fusion_model.layers.{6(b−1)+4,+5}.*`
+    /// (official names and shapes at `cfg`). Traces the number of tensors and parameters it
+    /// requested.
     ///
-    /// Never fails: weight problems are collected by `vb` and reported by `vb.finish(..)`,
-    /// which the caller must check before running the graph.
-    pub fn load(cfg: &ModelConfig, vb: &Vb) -> Self {
-        Self::load_with(cfg, &PerceptionOptions::default(), vb)
-    }
-
-    /// [`Self::load`] with explicit options.
-    pub fn load_with(cfg: &ModelConfig, opts: &PerceptionOptions, vb: &Vb) -> Self {
-        let dims = Dims::new(cfg, opts);
+    /// Weight problems are collected by `vb` and reported by `vb.finish(..)`, which the caller
+    /// must check before running the graph; an `Err` here means sizes the graph cannot run with.
+    pub fn load(vb: &Vb, cfg: &ModelConfig) -> Result<Self, PerceptionError> {
+        let dims = Dims::new(cfg)?;
         let backbone = Backbone::load(&vb.pp("img_backbone"), cfg.backbone_depth);
         let fpn = Fpn::load(&vb.pp("img_neck"), &backbone.out_channels(), dims.c);
-        let decoder = Decoder::load(&vb.pp("head").pp("onedecoder_head"), &dims);
+        let heads = Heads::load(vb, &dims);
+        let (tensors, parameters) = vb.source().resolved_count(&WEIGHT_PREFIXES);
+        tracing::info!(
+            tensors,
+            parameters,
+            "perception loaded (img_backbone, img_neck, head.det_head, head.map_head, \
+             head.fusion_model agent_cross_map)"
+        );
         let backbone_scratch = BackboneScratch::new(&backbone, dims.img_h, dims.img_w);
         let fpn_scratch = FpnScratch::new(&dims);
         let maps = FeatureMaps::new(dims.ncam, dims.c, &dims.level_hw);
-        Self {
-            layout: OutputLayout::new(cfg, opts),
+        Ok(Self {
+            layout: OutputLayout::new(cfg),
             dims,
             backbone,
             fpn,
-            decoder,
+            heads,
             backbone_scratch,
             fpn_scratch,
             maps,
-        }
+        })
     }
 
     /// The output layout this graph writes.
@@ -490,39 +318,53 @@ impl Perception {
 
     /// Forgets the temporal memory (next frame behaves like the first).
     pub fn reset(&mut self) {
-        self.decoder.reset();
+        self.heads.reset();
     }
 
-    /// Runs one frame: writes every output into `out` and updates the instance banks.
+    /// Runs one frame: writes every output into `out` and updates the det instance bank.
     ///
-    /// Allocates nothing in steady state. On error nothing is computed and the banks are left
+    /// Allocates nothing in steady state. On error nothing is computed and the bank is left
     /// untouched.
     pub fn forward(
         &mut self,
         input: &PerceptionInput<'_>,
         out: &mut PerceptionOutputs<'_>,
     ) -> Result<(), PerceptionError> {
+        self.run(input, out, None)
+    }
+
+    /// [`Self::forward`] that also records the per-layer intermediates into `trace` (cleared
+    /// first; allocates): the `dbg.*` keys of the reference export.
+    pub fn forward_traced(
+        &mut self,
+        input: &PerceptionInput<'_>,
+        out: &mut PerceptionOutputs<'_>,
+        trace: &mut PerceptionTrace,
+    ) -> Result<(), PerceptionError> {
+        trace.clear();
+        self.run(input, out, Some(trace))
+    }
+
+    fn run(
+        &mut self,
+        input: &PerceptionInput<'_>,
+        out: &mut PerceptionOutputs<'_>,
+        trace: Option<&mut PerceptionTrace>,
+    ) -> Result<(), PerceptionError> {
         let d = &self.dims;
-        let checks: [(&'static str, usize, [usize; 4]); 3] = [
-            ("images", input.images.len(), [d.ncam, 3, d.img_h, d.img_w]),
-            ("projection", input.projection.len(), [d.ncam, 4, 4, 1]),
-            ("lidar2global", input.lidar2global.len(), [4, 4, 1, 1]),
+        let checks: [(&'static str, usize, &[usize]); 3] = [
+            ("images", input.images.len(), &[d.ncam, 3, d.img_h, d.img_w]),
+            ("projection", input.projection.len(), &[d.ncam, 4, 4]),
+            ("lidar2global", input.lidar2global.len(), &[4, 4]),
         ];
         for (name, got, shape) in checks {
             let expected = shape.iter().product();
             if got != expected {
-                let rank = if name == "images" {
-                    4
-                } else if name == "projection" {
-                    3
-                } else {
-                    2
-                };
                 return Err(PerceptionError::InputSize {
                     name,
                     got,
                     expected,
-                    shape: shape[..rank].to_vec(),
+                    shape: shape.to_vec(),
                 });
             }
         }
@@ -553,42 +395,7 @@ impl Perception {
                 off += n;
             }
         }
-        self.decoder.forward(&self.maps, input, &l2g, out);
+        self.heads.forward(&self.maps, input, &l2g, out, trace);
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn layout_is_contiguous_and_split_matches() {
-        let cfg = aligndrive_config::Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny")
-            .expect("tiny");
-        let layout = OutputLayout::new(&cfg.model, &PerceptionOptions::default());
-        let mut off = 0;
-        for e in layout.entries() {
-            assert_eq!(e.offset, off, "{}", e.name);
-            assert_eq!(e.len, e.shape.iter().product::<usize>());
-            off += e.len;
-        }
-        assert_eq!(off, layout.total_len());
-        assert_eq!(
-            layout.entry("features").map(|e| e.len),
-            Some(cfg.model.feature_len())
-        );
-        let mut buf = vec![0.0; layout.total_len()];
-        let out = layout.split(&mut buf).expect("split");
-        out.check(&layout).expect("lengths");
-        assert_eq!(
-            out.get("motion.traj_5hz").map(<[f32]>::len),
-            Some(32 * 16 * 2)
-        );
-        let mut short = vec![0.0; 3];
-        assert!(matches!(
-            layout.split(&mut short),
-            Err(PerceptionError::BufferSize { .. })
-        ));
     }
 }
