@@ -273,3 +273,70 @@ impl WeightsConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::{Config, DEFAULT_TOML, TINY_TOML};
+
+    fn error(text: &str) -> String {
+        Config::from_toml_str(text, "t.toml")
+            .expect_err("must be refused")
+            .to_string()
+    }
+
+    #[test]
+    fn default_is_the_official_sota_config() {
+        let m = Config::from_toml_str(DEFAULT_TOML, "default")
+            .unwrap()
+            .model;
+        assert_eq!(
+            (
+                m.det_queries,
+                m.det_temporal,
+                m.det_classes,
+                m.det_learnable_points
+            ),
+            (900, 600, 12, 6)
+        );
+        assert_eq!((m.map_queries, m.map_points, m.map_classes), (100, 20, 6));
+        assert_eq!((m.plan_num_det, m.plan_num_map), (50, 25));
+        assert_eq!((m.embed_dims, m.ffn_dims, m.decoder_layers), (256, 1024, 6));
+        assert_eq!(m.fusion_layers(), 5);
+    }
+
+    #[test]
+    fn fusion_selection_bounds_name_key_value_and_bound() {
+        let e = error(&TINY_TOML.replacen("plan_num_det = 8", "plan_num_det = 17", 1));
+        assert!(e.contains("model.plan_num_det"), "{e}");
+        assert!(
+            e.contains("det_temporal (16)") && e.contains("got 17"),
+            "{e}"
+        );
+        let e = error(&TINY_TOML.replacen("plan_num_map = 4", "plan_num_map = 9", 1));
+        assert!(
+            e.contains("model.plan_num_map") && e.contains("map_queries (8)"),
+            "{e}"
+        );
+        assert!(e.contains("got 9"), "{e}");
+    }
+
+    #[test]
+    fn one_decoder_layer_is_refused() {
+        let e = error(&TINY_TOML.replacen("decoder_layers = 3", "decoder_layers = 1", 1));
+        assert!(e.contains("model.decoder_layers"), "{e}");
+        assert!(e.contains("at least 2") && e.contains("got 1"), "{e}");
+    }
+
+    #[test]
+    fn removed_hip_ad_keys_are_unknown() {
+        for key in [
+            "map_temporal = 3",
+            "det_static_classes = [4]",
+            "motion_modes = 6",
+        ] {
+            let e = error(&TINY_TOML.replacen("[model]\n", &format!("[model]\n{key}\n"), 1));
+            let name = key.split(' ').next().unwrap_or_default();
+            assert!(e.contains(name), "{e}");
+        }
+    }
+}

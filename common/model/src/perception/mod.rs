@@ -399,3 +399,86 @@ impl Perception {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> ModelConfig {
+        aligndrive_config::Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny")
+            .expect("tiny")
+            .model
+    }
+
+    #[test]
+    fn unusable_sizes_are_refused_at_load_by_name() {
+        let src = aligndrive_nn::WeightSource::generator(1);
+        let mut m = tiny();
+        m.plan_num_det = m.det_temporal + 1;
+        let e = Perception::load(&src.root(), &m).expect_err("refused");
+        let msg = e.to_string();
+        assert!(msg.contains("model.plan_num_det = 17"), "{msg}");
+        assert!(msg.contains("det_temporal = 16"), "{msg}");
+        let mut m = tiny();
+        m.decoder_layers = 1;
+        assert!(matches!(
+            Perception::load(&src.root(), &m),
+            Err(PerceptionError::Config {
+                key: "decoder_layers",
+                value: 1,
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn loads_exactly_the_official_tensor_set_at_tiny() {
+        let src = aligndrive_nn::WeightSource::generator(1);
+        let m = tiny();
+        let p = Perception::load(&src.root(), &m).expect("load");
+        let report = src.finish(false).expect("weights");
+        let names: Vec<String> = src.resolved_tensors().into_iter().map(|t| t.0).collect();
+        assert!(
+            names
+                .iter()
+                .all(|n| WEIGHT_PREFIXES.iter().any(|p| n.starts_with(p)))
+        );
+        // agent_cross_map (+ norm) only: layers 6(b-1)+4 and +5 for b = 1..L-1.
+        let fusion: Vec<&String> = names
+            .iter()
+            .filter(|n| n.starts_with("head.fusion_model."))
+            .collect();
+        assert_eq!(fusion.len(), 6 * (m.decoder_layers - 1));
+        assert!(fusion.iter().all(|n| {
+            let i: usize = n
+                .split('.')
+                .nth(3)
+                .and_then(|x| x.parse().ok())
+                .unwrap_or(0);
+            i % 6 == 4 || i % 6 == 5
+        }));
+        // Every head op list: det 4 + 7(L-1) ops, map 6 + 7(L-1) (the map temp_gnn slots are empty).
+        let max_op = |head: &str| {
+            names
+                .iter()
+                .filter_map(|n| n.strip_prefix(head))
+                .filter_map(|r| r.split('.').next()?.parse::<usize>().ok())
+                .max()
+        };
+        let l = m.decoder_layers;
+        assert_eq!(max_op("head.det_head.layers."), Some(4 + 7 * (l - 1) - 1));
+        assert_eq!(max_op("head.map_head.layers."), Some(6 + 7 * (l - 1) - 1));
+        for n in [
+            "head.det_head.instance_bank.anchor_handler.fix_scale",
+            "head.det_head.layers.3.traj_layers.10.weight",
+            "head.det_head.layers.7.kps_generator.fix_scale",
+            "head.det_head.layers.8.identity_fc.weight",
+            "head.map_head.layers.3.identity_fc.weight",
+            "head.det_head.fc_before.weight",
+        ] {
+            assert!(names.iter().any(|x| x == n), "missing {n}");
+        }
+        assert_eq!(report.tensors, names.len());
+        assert_eq!(p.layout().entries().len(), OUTPUT_NAMES.len());
+    }
+}
