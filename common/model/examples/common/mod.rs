@@ -123,6 +123,25 @@ fn row_group(name: &str) -> Option<(&'static str, bool)> {
     }
 }
 
+/// The row group of a per-layer intermediate and whether it holds row indices of that group:
+/// every det tensor after the layer-0 bank update (the update fixes the row order for the rest
+/// of the frame) follows `det.anchor`'s rows, the cache its first T rows; layer 0's refine
+/// outputs precede the update (learned order, no group).
+fn dbg_group(name: &str) -> Option<(&'static str, bool)> {
+    let rest = name.strip_prefix("dbg.")?;
+    match rest {
+        "bank.dt" | "bank.temp_conf" => None,
+        "bank.temp_anchor" => Some(("det.anchor", false)),
+        "temp_idx" => Some(("det.anchor", true)),
+        r if r.ends_with(".fusion.agent_idx") => Some(("det.anchor", true)),
+        r if r.ends_with(".fusion.map_idx") => Some(("map.anchor", true)),
+        r if r.starts_with("l0.det.") && !r.ends_with(".embed") => None,
+        r if r.contains(".det.") => Some(("det.anchor", false)),
+        r if r.contains(".map.") => Some(("map.anchor", false)),
+        _ => None,
+    }
+}
+
 /// `p` with `got[i] ≈ want[p[i]]` (nearest row), if it is a bijection other than the identity.
 fn row_perm(want: &[f32], got: &[f32], rows: usize) -> Option<Vec<usize>> {
     let w = want.len() / rows.max(1);
@@ -355,12 +374,51 @@ pub fn run_parity_dump(
                         e.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
                     ));
                 }
-                let (max_abs, max_ref) = max_errs(&want.f32, &e.data);
+                let (mut max_abs, max_ref) = max_errs(&want.f32, &e.data);
+                let mut permuted = Vec::new();
+                let fails = if e.exact {
+                    max_abs != 0.0
+                } else {
+                    max_abs > 1e-4 * max_ref
+                };
+                if fails
+                    && let Some((group, index)) = dbg_group(&e.name)
+                    && let Some(Some(p)) = perms.get(group).and_then(|v| v.first())
+                {
+                    let n = want.shape.first().copied().unwrap_or(0);
+                    if index {
+                        // A Rust row v is the reference's row p[v].
+                        let mapped: Vec<f32> = e
+                            .data
+                            .iter()
+                            .map(|&v| p.get(v as usize).map_or(f32::NAN, |&j| j as f32))
+                            .collect();
+                        max_abs = max_errs(&want.f32, &mapped).0;
+                        let moved = e
+                            .data
+                            .iter()
+                            .enumerate()
+                            .filter(|&(_, &v)| p.get(v as usize) != Some(&(v as usize)))
+                            .map(|(k, _)| k)
+                            .collect();
+                        permuted.push((group.to_string(), moved));
+                    } else if n > 0 && n <= p.len() && p[..n].iter().all(|&j| j < n) {
+                        let w = want.f32.len() / n;
+                        let mut aligned = want.f32.clone();
+                        for (i, &j) in p[..n].iter().enumerate() {
+                            aligned[i * w..(i + 1) * w]
+                                .copy_from_slice(&want.f32[j * w..(j + 1) * w]);
+                        }
+                        max_abs = max_errs(&aligned, &e.data).0;
+                        let moved = (0..n).filter(|&i| p[i] != i).collect();
+                        permuted.push((group.to_string(), moved));
+                    }
+                }
                 rows.push(Row {
                     name: key,
                     max_abs,
                     max_ref,
-                    permuted: Vec::new(),
+                    permuted,
                     exact: e.exact,
                 });
             }
