@@ -766,14 +766,13 @@ impl WeightSource {
         })
     }
 
-    /// `(tensors, scalar parameters)` resolved so far whose names start with one of `prefixes`
-    /// (e.g. `["img_backbone.", "head.det_head."]`): the size of one stage's part of the
-    /// checkpoint, cheap to call after building it.
-    pub fn resolved_count(&self, prefixes: &[&str]) -> (usize, usize) {
+    /// `(tensors, scalar parameters)` resolved so far whose names `keep` accepts (e.g. one
+    /// stage's part of a checkpoint several stages share), cheap to call after building it.
+    pub fn resolved_count(&self, keep: impl Fn(&str) -> bool) -> (usize, usize) {
         let st = self.lock();
         st.records
             .iter()
-            .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p)))
+            .filter(|(n, _)| keep(n))
             .fold((0, 0), |(t, p), (_, x)| (t + 1, p + x.numel()))
     }
 
@@ -953,7 +952,7 @@ mod tests {
     }
 
     #[test]
-    fn resolved_count_filters_by_prefix() {
+    fn resolved_count_filters_by_name() {
         let src = WeightSource::generator(3);
         let vb = src.root();
         let _ = vb
@@ -962,9 +961,9 @@ mod tests {
             .get(&[3, 2], "weight", Init::Constant(0.5));
         let _ = vb.pp("a").get(&[4], "bias", Init::Constant(0.0));
         let _ = vb.pp("b").get(&[5], "x", Init::Constant(0.0));
-        assert_eq!(src.resolved_count(&["a."]), (2, 10));
-        assert_eq!(src.resolved_count(&["a.", "b."]), (3, 15));
-        assert_eq!(src.resolved_count(&["c."]), (0, 0));
+        assert_eq!(src.resolved_count(|n| n.starts_with("a.")), (2, 10));
+        assert_eq!(src.resolved_count(|n| n.len() > 2), (3, 15));
+        assert_eq!(src.resolved_count(|n| n.starts_with("c.")), (0, 0));
     }
 
     #[test]

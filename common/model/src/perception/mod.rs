@@ -58,15 +58,25 @@ pub const MAP_POINTS_PER_SAMPLE: usize = 15;
 /// Steps of `det.traj` (re-exported from the config: the official 6 × 0.5 s).
 pub const TRAJ_STEPS: usize = DET_TRAJ_STEPS;
 
-/// Checkpoint prefixes the perception process loads (the fusion part is
-/// `head.fusion_model.layers.{6(b−1)+4, 6(b−1)+5}` only).
-pub const WEIGHT_PREFIXES: [&str; 5] = [
-    "img_backbone.",
-    "img_neck.",
-    "head.det_head.",
-    "head.map_head.",
-    "head.fusion_model.layers.",
-];
+/// Whether checkpoint tensor `name` belongs to the perception process: `img_backbone.*`,
+/// `img_neck.*`, `head.det_head.*`, `head.map_head.*` and the fusion's agent_cross_map and its
+/// norm, `head.fusion_model.layers.{6(b−1)+4, 6(b−1)+5}.*` (the rest of `head.fusion_model` is
+/// the drive-path process's).
+pub fn is_perception_tensor(name: &str) -> bool {
+    const PREFIXES: [&str; 4] = [
+        "img_backbone.",
+        "img_neck.",
+        "head.det_head.",
+        "head.map_head.",
+    ];
+    if PREFIXES.iter().any(|p| name.starts_with(p)) {
+        return true;
+    }
+    name.strip_prefix("head.fusion_model.layers.")
+        .and_then(|r| r.split('.').next())
+        .and_then(|i| i.parse::<usize>().ok())
+        .is_some_and(|i| i % 6 == 4 || i % 6 == 5)
+}
 
 /// Errors of [`Perception::load`], [`Perception::forward`] and [`OutputLayout::split`].
 #[derive(Debug, thiserror::Error)]
@@ -289,7 +299,7 @@ impl Perception {
         let backbone = Backbone::load(&vb.pp("img_backbone"), cfg.backbone_depth);
         let fpn = Fpn::load(&vb.pp("img_neck"), &backbone.out_channels(), dims.c);
         let heads = Heads::load(vb, &dims);
-        let (tensors, parameters) = vb.source().resolved_count(&WEIGHT_PREFIXES);
+        let (tensors, parameters) = vb.source().resolved_count(is_perception_tensor);
         tracing::info!(
             tensors,
             parameters,
@@ -438,11 +448,14 @@ mod tests {
         let p = Perception::load(&src.root(), &m).expect("load");
         let report = src.finish(false).expect("weights");
         let names: Vec<String> = src.resolved_tensors().into_iter().map(|t| t.0).collect();
-        assert!(
-            names
-                .iter()
-                .all(|n| WEIGHT_PREFIXES.iter().any(|p| n.starts_with(p)))
-        );
+        assert!(names.iter().all(|n| is_perception_tensor(n)), "{names:?}");
+        assert!(!is_perception_tensor(
+            "head.fusion_model.layers.2.attn.proj.weight"
+        ));
+        assert!(!is_perception_tensor(
+            "head.fusion_model.class_embed.weight"
+        ));
+        assert!(is_perception_tensor("head.fusion_model.layers.11.weight"));
         // agent_cross_map (+ norm) only: layers 6(b-1)+4 and +5 for b = 1..L-1.
         let fusion: Vec<&String> = names
             .iter()
