@@ -5,6 +5,7 @@
 //! offending key *and its line*, so a user can fix the file without reading code.
 #![deny(missing_docs)]
 
+pub mod drive_path;
 mod error;
 pub mod faults;
 mod locate;
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub use drive_path::DrivePathConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use model::{ModelConfig, WeightsConfig};
@@ -33,6 +35,9 @@ pub struct Config {
     /// Where the weights come from (`[weights]`).
     #[serde(default)]
     pub weights: WeightsConfig,
+    /// The official drive-path predictor and the plan side of the query fusion (`[drive_path]`).
+    #[serde(default)]
+    pub drive_path: DrivePathConfig,
     /// Drive path, longitudinal planning, selection and control (`[planning]`).
     #[serde(default)]
     pub planning: PlanningConfig,
@@ -103,6 +108,7 @@ impl Config {
         let mut problems = Vec::new();
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
+        self.drive_path.validate(&mut problems);
         self.planning.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
