@@ -1,7 +1,10 @@
 //! The AlignDrive inference graph (arXiv 2601.01762), one module per paper concept.
 //!
 //! `perception`: ResNet + FPN, agent and map decoders with the temporal instance bank, motion.
+//! `drive_path`: the official drive-path predictor (`head.motion_plan_head`) and the plan side of
+//! the query fusion, with its plan history.
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
+pub mod drive_path;
 pub mod perception;
