@@ -585,30 +585,39 @@ impl DrivePath {
             return Err(DrivePathError::ImageSize(inp.image_wh));
         }
         let f = &inp.fusion;
-        let inputs: [(&'static str, &[f32], Vec<usize>); 10] = [
-            ("projection", inp.projection, vec![s.cameras, 4, 4]),
-            ("fusion.agent_feat", f.agent_feat, vec![fl, fa, c]),
-            ("fusion.agent_embed", f.agent_embed, vec![fl, fa, c]),
-            ("fusion.agent_dist", f.agent_dist, vec![fl, fa]),
-            ("fusion.map_feat", f.map_feat, vec![fl, fm, c]),
-            ("fusion.map_embed", f.map_embed, vec![fl, fm, c]),
-            ("fusion.map_dist", f.map_dist, vec![fl, fm]),
-            ("fusion.temp_feat", f.temp_feat, vec![fa, c]),
-            ("fusion.temp_embed", f.temp_embed, vec![fa, c]),
-            ("fusion.temp_dist", f.temp_dist, vec![fa]),
+        let (pc, fl3a, fl2a, fl3m, fl2m, t2, t1) = (
+            [s.cameras, 4, 4],
+            [fl, fa, c],
+            [fl, fa],
+            [fl, fm, c],
+            [fl, fm],
+            [fa, c],
+            [fa],
+        );
+        let inputs: [(&'static str, &[f32], &[usize]); 10] = [
+            ("projection", inp.projection, &pc),
+            ("fusion.agent_feat", f.agent_feat, &fl3a),
+            ("fusion.agent_embed", f.agent_embed, &fl3a),
+            ("fusion.agent_dist", f.agent_dist, &fl2a),
+            ("fusion.map_feat", f.map_feat, &fl3m),
+            ("fusion.map_embed", f.map_embed, &fl3m),
+            ("fusion.map_dist", f.map_dist, &fl2m),
+            ("fusion.temp_feat", f.temp_feat, &t2),
+            ("fusion.temp_embed", f.temp_embed, &t2),
+            ("fusion.temp_dist", f.temp_dist, &t1),
         ];
-        for (name, data, shape) in &inputs {
+        for &(name, data, shape) in &inputs {
             let expected: usize = shape.iter().product();
             if data.len() != expected {
                 return Err(DrivePathError::InputSize {
                     name,
                     got: data.len(),
                     expected,
-                    shape: shape.clone(),
+                    shape: shape.to_vec(),
                 });
             }
         }
-        for (name, data, _) in &inputs {
+        for &(name, data, _) in &inputs {
             // The temporal rows are not read without memory (the official None branch).
             let unused = name.starts_with("fusion.temp") && !f.temp_valid;
             if !unused && !data.iter().all(|v| v.is_finite()) {
@@ -631,17 +640,14 @@ impl DrivePath {
             });
         }
         let sp = s.dp.path_points;
-        let outputs: [(&'static str, usize, Vec<usize>); 6] = [
-            ("path.step", out.path_step.len(), vec![m, sp, 2]),
-            ("path.abs", out.path_abs.len(), vec![m, sp, 2]),
-            ("path.logits", out.logits.len(), vec![m]),
-            ("path.mode_feat", out.mode_feat.len(), vec![m, c]),
-            ("path.prediction", out.prediction.len(), vec![q, a]),
-            (
-                "path.ego_status",
-                out.ego_status.len(),
-                vec![m, EGO_STATUS_DIM],
-            ),
+        let (path, ms, mc, qa, st) = ([m, sp, 2], [m], [m, c], [q, a], [m, EGO_STATUS_DIM]);
+        let outputs: [(&'static str, usize, &[usize]); 6] = [
+            ("path.step", out.path_step.len(), &path),
+            ("path.abs", out.path_abs.len(), &path),
+            ("path.logits", out.logits.len(), &ms),
+            ("path.mode_feat", out.mode_feat.len(), &mc),
+            ("path.prediction", out.prediction.len(), &qa),
+            ("path.ego_status", out.ego_status.len(), &st),
         ];
         for (name, got, shape) in outputs {
             let expected: usize = shape.iter().product();
@@ -650,7 +656,7 @@ impl DrivePath {
                     name,
                     got,
                     expected,
-                    shape,
+                    shape: shape.to_vec(),
                 });
             }
         }
