@@ -154,8 +154,8 @@ impl PlanFusion {
         e: &[f32],
         inp: &FusionInputs<'_>,
         s: &mut FusionScratch,
-        mut temp_out: Option<&mut [f32]>,
-        mut cross_out: Option<&mut [f32]>,
+        temp_out: Option<&mut [f32]>,
+        cross_out: Option<&mut [f32]>,
     ) {
         let (c, fa, fm) = (self.c, self.fa, self.fm);
         let fl = &self.layers[layer - 1];
@@ -196,31 +196,32 @@ impl PlanFusion {
             );
         }
         residual_norm(f, &s.attn[..q * c], &fl.temp_norm, q);
-        if let Some(t) = temp_out.as_deref_mut() {
+        if let Some(t) = temp_out {
             t[..q * c].copy_from_slice(&f[..q * c]);
         }
 
         // cross_gnn + cross_norm
         add_into(&mut s.query[..q * c], &f[..q * c], &e[..q * c]);
         let (ce0, ce1) = self.class_embed.data.split_at(c);
-        let off_a = (layer - 1) * fa * c;
-        let off_m = (layer - 1) * fm * c;
-        for i in 0..fa {
-            for k in 0..c {
-                let j = off_a + i * c + k;
-                s.key[i * c + k] = inp.agent_feat[j] + ce0[k] + inp.agent_embed[j];
-                s.value[i * c + k] = inp.agent_embed[j];
-            }
-            s.dist[i] = inp.agent_dist[(layer - 1) * fa + i];
-        }
-        for i in 0..fm {
-            for k in 0..c {
-                let j = off_m + i * c + k;
-                s.key[(fa + i) * c + k] = inp.map_feat[j] + ce1[k] + inp.map_embed[j];
-                s.value[(fa + i) * c + k] = inp.map_embed[j];
-            }
-            s.dist[fa + i] = inp.map_dist[(layer - 1) * fm + i];
-        }
+        let (ra, rm) = ((layer - 1) * fa, (layer - 1) * fm);
+        let (ka, km) = s.key[..nk * c].split_at_mut(fa * c);
+        let (va, vm) = s.value[..nk * c].split_at_mut(fa * c);
+        keys_values(
+            ka,
+            va,
+            &inp.agent_feat[ra * c..(ra + fa) * c],
+            &inp.agent_embed[ra * c..(ra + fa) * c],
+            ce0,
+        );
+        keys_values(
+            km,
+            vm,
+            &inp.map_feat[rm * c..(rm + fm) * c],
+            &inp.map_embed[rm * c..(rm + fm) * c],
+            ce1,
+        );
+        s.dist[..fa].copy_from_slice(&inp.agent_dist[ra..ra + fa]);
+        s.dist[fa..nk].copy_from_slice(&inp.map_dist[rm..rm + fm]);
         fl.cross.forward(
             &s.query[..q * c],
             q,
@@ -232,9 +233,25 @@ impl PlanFusion {
             &mut s.da,
         );
         residual_norm(f, &s.attn[..q * c], &fl.cross_norm, q);
-        if let Some(t) = cross_out.as_deref_mut() {
+        if let Some(t) = cross_out {
             t[..q * c].copy_from_slice(&f[..q * c]);
         }
+    }
+}
+
+/// cross_gnn keys `feat + class + embed` and values `embed`, row by row (`class [C]`).
+fn keys_values(key: &mut [f32], value: &mut [f32], feat: &[f32], embed: &[f32], class: &[f32]) {
+    let c = class.len();
+    for (((k, v), f), e) in key
+        .chunks_exact_mut(c)
+        .zip(value.chunks_exact_mut(c))
+        .zip(feat.chunks_exact(c))
+        .zip(embed.chunks_exact(c))
+    {
+        for i in 0..c {
+            k[i] = f[i] + class[i] + e[i];
+        }
+        v.copy_from_slice(e);
     }
 }
 

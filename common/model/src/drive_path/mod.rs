@@ -827,3 +827,142 @@ impl DrivePath {
         Ok(FrameInfo { history_cleared })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aligndrive_config::{Config, TINY_TOML};
+    use aligndrive_nn::WeightSource;
+
+    struct Owned {
+        maps: FeatureMaps,
+        proj: Vec<f32>,
+        fusion: Vec<Vec<f32>>,
+    }
+
+    fn setup() -> (DrivePath, DrivePathLayout, Owned) {
+        let cfg = Config::from_toml_str(TINY_TOML, "tiny").expect("tiny");
+        let shape = DrivePathShape::new(&cfg.model, &cfg.drive_path);
+        let src = WeightSource::generator(5);
+        let model = DrivePath::load(&src.root(), &shape);
+        src.finish(false).expect("strict");
+        let levels: Vec<_> = (0..FPN_LEVELS).map(|l| cfg.model.level_hw(l)).collect();
+        let maps = FeatureMaps::new(shape.cameras, shape.embed_dims, &levels);
+        let mut proj = vec![0.0; shape.cameras * 16];
+        for cam in 0..shape.cameras {
+            for d in 0..4 {
+                proj[cam * 16 + d * 5] = 1.0;
+            }
+        }
+        let (fl, fa, fm, c) = (
+            shape.fusion_layers(),
+            shape.dp.fusion_agents,
+            shape.dp.fusion_map,
+            shape.embed_dims,
+        );
+        let fusion = vec![
+            vec![0.1; fl * fa * c],
+            vec![0.2; fl * fa * c],
+            vec![5.0; fl * fa],
+            vec![0.1; fl * fm * c],
+            vec![0.2; fl * fm * c],
+            vec![7.0; fl * fm],
+            vec![0.3; fa * c],
+            vec![0.4; fa * c],
+            vec![3.0; fa],
+        ];
+        let layout = DrivePathLayout::new(&shape);
+        (model, layout, Owned { maps, proj, fusion })
+    }
+
+    fn inputs(o: &Owned, t: f64) -> DrivePathInputs<'_> {
+        let f = &o.fusion;
+        DrivePathInputs {
+            features: &o.maps,
+            projection: &o.proj,
+            image_wh: (128.0, 64.0),
+            fusion: FusionInputs {
+                agent_feat: &f[0],
+                agent_embed: &f[1],
+                agent_dist: &f[2],
+                map_feat: &f[3],
+                map_embed: &f[4],
+                map_dist: &f[5],
+                temp_feat: &f[6],
+                temp_embed: &f[7],
+                temp_dist: &f[8],
+                temp_valid: true,
+            },
+            command: 3,
+            tp_near: [0.5, 10.0],
+            tp_far: [-2.0, 40.0],
+            timestamp: t,
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_named_and_change_nothing() {
+        let (mut model, layout, o) = setup();
+        let mut buf = vec![0.0; layout.len()];
+        let mut out = layout.split(&mut buf).expect("layout");
+        let mut i = inputs(&o, 0.0);
+        i.command = 7;
+        let e = model.forward(&i, &mut out).unwrap_err().to_string();
+        assert!(e.contains("nav.command 7"), "{e}");
+        let mut i = inputs(&o, 0.0);
+        i.tp_far = [f32::NAN, 1.0];
+        assert!(matches!(
+            model.forward(&i, &mut out),
+            Err(DrivePathError::NonFinite("nav.tp_far"))
+        ));
+        let short = vec![0.0; 3];
+        let mut i = inputs(&o, 0.0);
+        i.fusion.map_dist = &short;
+        let e = model.forward(&i, &mut out).unwrap_err().to_string();
+        assert!(e.contains("fusion.map_dist") && e.contains("[2, 4]"), "{e}");
+        let mut nan = o.fusion[6].clone();
+        nan[3] = f32::INFINITY;
+        let mut i = inputs(&o, 0.0);
+        i.fusion.temp_feat = &nan;
+        assert!(matches!(
+            model.forward(&i, &mut out),
+            Err(DrivePathError::NonFinite("fusion.temp_feat"))
+        ));
+        // without det memory the temporal rows are not read, so they are not checked
+        i.fusion.temp_valid = false;
+        let first = model.forward(&i, &mut out).expect("valid frame");
+        assert!(
+            first.history_cleared,
+            "the rejected frames never reached the history"
+        );
+        let mut small = vec![0.0; 4];
+        let e = layout.split(&mut small).unwrap_err().to_string();
+        assert!(e.contains("layout needs"), "{e}");
+    }
+
+    #[test]
+    fn history_restarts_after_a_gap_and_outputs_are_consistent() {
+        let (mut model, layout, o) = setup();
+        let mut buf = vec![0.0; layout.len()];
+        let mut run = |t: f64| {
+            let mut out = layout.split(&mut buf).expect("layout");
+            let info = model.forward(&inputs(&o, t), &mut out).expect("frame");
+            (info.history_cleared, buf.clone())
+        };
+        assert!(run(0.0).0);
+        assert!(!run(0.1).0);
+        let (cleared, b) = run(2.5);
+        assert!(cleared, "a 2.4 s gap clears the history");
+        // path.abs is the cumsum of path.step, and path.step is granularity 0 of path.prediction
+        let e = layout.entries();
+        let (step, abs, pred) = (&b[e[0].offset..], &b[e[1].offset..], &b[e[4].offset..]);
+        let (mut x, mut y) = (0.0, 0.0);
+        for k in 0..15 {
+            x += step[2 * k];
+            y += step[2 * k + 1];
+            assert_eq!((abs[2 * k], abs[2 * k + 1]), (x, y));
+            assert_eq!(step[2 * k], pred[2 * k]);
+        }
+        assert!(b.iter().all(|v| v.is_finite()));
+    }
+}
