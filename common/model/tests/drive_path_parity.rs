@@ -10,6 +10,9 @@
 //! expected, or expected but not produced, fails. Regenerate the fixtures with the commands in
 //! `docs/drive-path.md` ("Parity").
 //!
+//! `ALIGNDRIVE_DP_PARITY_CONFIG=config/default.toml ALIGNDRIVE_DP_PARITY_DIR=DIR` runs the same
+//! comparison on an export at another config (see docs/drive-path.md, "Parity").
+//!
 //! One `#[test]` only: the counting allocator is global, so nothing else may run concurrently.
 
 #[path = "../examples/common/alloc_count.rs"]
@@ -30,8 +33,20 @@ use safetensors::{Dtype, SafeTensors};
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
+/// The fixture directory: `tests/fixtures/tiny`, or `ALIGNDRIVE_DP_PARITY_DIR` (with
+/// `ALIGNDRIVE_DP_PARITY_CONFIG`) for a run at another config, e.g. default.
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/tiny")
+    match std::env::var_os("ALIGNDRIVE_DP_PARITY_DIR") {
+        Some(d) => PathBuf::from(d),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/tiny"),
+    }
+}
+
+fn config() -> Config {
+    match std::env::var_os("ALIGNDRIVE_DP_PARITY_CONFIG") {
+        Some(p) => Config::from_file(Path::new(&p)).unwrap_or_else(|e| panic!("{e}")),
+        None => Config::from_toml_str(TINY_TOML, "config/tiny.toml").expect("tiny config"),
+    }
 }
 
 /// name → (shape, values as f64).
@@ -171,7 +186,7 @@ fn produced(
 
 #[test]
 fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
-    let cfg = Config::from_toml_str(TINY_TOML, "config/tiny.toml").expect("tiny config");
+    let cfg = config();
     let inputs = read(&fixtures().join("drive_path_inputs.safetensors"));
     let expected = read(&fixtures().join("drive_path_expected.safetensors"));
     let shape = DrivePathShape::new(&cfg.model, &cfg.drive_path);
