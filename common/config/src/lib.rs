@@ -5,6 +5,7 @@
 //! offending key *and its line*, so a user can fix the file without reading code.
 #![deny(missing_docs)]
 
+pub mod drive_path;
 mod error;
 pub mod faults;
 mod locate;
@@ -16,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub use drive_path::DrivePathConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use model::{ModelConfig, WeightsConfig};
@@ -31,6 +33,9 @@ pub struct Config {
     /// Where the weights come from (`[weights]`).
     #[serde(default)]
     pub weights: WeightsConfig,
+    /// The official drive-path predictor and the plan side of the query fusion (`[drive_path]`).
+    #[serde(default)]
+    pub drive_path: DrivePathConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -98,6 +103,7 @@ impl Config {
         let mut problems = Vec::new();
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
+        self.drive_path.validate(&mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
