@@ -8,6 +8,7 @@
 mod error;
 pub mod faults;
 mod locate;
+pub mod longitudinal;
 pub mod model;
 pub mod planning;
 pub mod runtime;
@@ -19,6 +20,7 @@ use serde::Deserialize;
 
 pub use error::ConfigError;
 pub use faults::FaultSpec;
+pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
 pub use model::{ModelConfig, WeightsConfig};
 pub use planning::PlanningConfig;
 pub use runtime::RuntimeConfig;
@@ -36,6 +38,9 @@ pub struct Config {
     /// Drive path, longitudinal planning, selection and control (`[planning]`).
     #[serde(default)]
     pub planning: PlanningConfig,
+    /// The official longitudinal head (`[longitudinal]`).
+    #[serde(default)]
+    pub longitudinal: LongitudinalConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -104,6 +109,7 @@ impl Config {
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
         self.planning.validate(&self.model, &mut problems);
+        self.longitudinal.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
