@@ -9,6 +9,20 @@ pub fn relu_inplace(x: &mut [f32]) {
     }
 }
 
+/// torch `nn.GELU()` (exact form, `approximate='none'`): `x·½·(1 + erf(x/√2))` in place,
+/// with `erf` from `libm` in f32.
+pub fn gelu_inplace(x: &mut [f32]) {
+    for v in x {
+        *v = *v * 0.5 * (1.0 + libm::erff(*v * std::f32::consts::FRAC_1_SQRT_2));
+    }
+}
+
+/// Reference twin of [`gelu_inplace`]: the same formula in f64 (`libm::erf`).
+pub fn gelu_reference(x: f32) -> f32 {
+    let v = f64::from(x);
+    (v * 0.5 * (1.0 + libm::erf(v / std::f64::consts::SQRT_2))) as f32
+}
+
 /// Logistic sigmoid `1/(1+e^-x)`, computed without overflow for large |x|.
 pub fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 {
@@ -116,6 +130,26 @@ pub fn argmax(values: &[f32]) -> Option<usize> {
 mod tests {
     use super::*;
     use crate::testutil::randn;
+
+    #[test]
+    fn gelu_matches_f64_twin_and_known_values() {
+        let x = randn(1000, 9).iter().map(|v| v * 4.0).collect::<Vec<_>>();
+        let mut y = x.clone();
+        gelu_inplace(&mut y);
+        for (a, b) in y.iter().zip(&x) {
+            let r = gelu_reference(*b);
+            assert!((a - r).abs() <= 1e-6 * r.abs().max(1.0), "{a} vs {r}");
+        }
+        // torch.nn.GELU()(torch.tensor([-1., 0., 1., 3.]))
+        let mut k = [-1.0f32, 0.0, 1.0, 3.0];
+        gelu_inplace(&mut k);
+        for (a, b) in k
+            .iter()
+            .zip([-0.158_655_25f32, 0.0, 0.841_344_7, 2.995_950_4])
+        {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
 
     #[test]
     fn softmax_hand_checked() {

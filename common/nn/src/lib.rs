@@ -33,8 +33,8 @@ pub mod weights;
 mod testutil;
 
 pub use activation::{
-    argmax, relu_inplace, sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows_inplace,
-    topk_indices, topk_indices_into,
+    argmax, gelu_inplace, gelu_reference, relu_inplace, sigmoid, sigmoid_inplace, softmax_inplace,
+    softmax_rows_inplace, topk_indices, topk_indices_into,
 };
 pub use attention::{AttnMask, AttnScratch, MultiheadAttention};
 pub use conv::{BatchNorm, Conv2d, ConvScratch};
@@ -43,7 +43,9 @@ pub use linear::Linear;
 pub use matmul::{matmul_nn, matmul_xwt};
 pub use norm::{LayerNorm, NORM_EPS};
 pub use pool::{max_pool2d, pool_out_size, upsample_nearest_add, upsample_nearest2x_add};
-pub use posenc::{gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d};
+pub use posenc::{
+    gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d, sincos_1d_table,
+};
 pub use sampling::{FeatureMaps, deformable_aggregation, deformable_aggregation_reference};
 pub use seq::{Layer, Seq, SeqBuilder, SeqScratch};
 pub use weights::{

@@ -20,6 +20,31 @@ fn interleaved(v: f32, n: usize, temperature: f32, out: &mut [f32]) {
     }
 }
 
+/// Official `models/attention.py get_1d_sincos_pos_embed_from_grid(embed_dim, arange(n))`:
+/// row `m` of the `[n, embed_dim]` table is `[sin(m·ω_0..ω_{D/2}), cos(m·ω_0..ω_{D/2})]` with
+/// `ω_i = 1/10000^(i/(D/2))`, computed in f64 as numpy does, then rounded to f32 (the official
+/// module copies the numpy table into an f32 tensor). Used for the frozen tables the
+/// checkpoint holds (generator values) and for the non-persistent buffers that it does not.
+///
+/// # Panics
+/// If `embed_dim` is odd or `out` is shorter than `n × embed_dim`.
+pub fn sincos_1d_table(embed_dim: usize, n: usize, out: &mut [f32]) {
+    assert!(
+        embed_dim.is_multiple_of(2),
+        "sincos table: embed_dim must be even"
+    );
+    assert!(out.len() >= n * embed_dim, "sincos table: out too short");
+    let half = embed_dim / 2;
+    for (m, row) in out.chunks_exact_mut(embed_dim).take(n).enumerate() {
+        for i in 0..half {
+            let omega = 1.0 / 10000f64.powf(i as f64 / half as f64);
+            let a = m as f64 * omega;
+            row[i] = a.sin() as f32;
+            row[half + i] = a.cos() as f32;
+        }
+    }
+}
+
 /// SparseDrive `gen_sineembed_for_position(pos, hidden_dim)`: for each of `n` points (rows of
 /// `stride ≥ 2` values, x at 0 and y at 1, raw metres) writes `hidden_dim` values
 /// `cat(pos_y, pos_x)`, each half `h = hidden_dim/2` long with `dim_t[i] = 10000^(2⌊i/2⌋/h)`,
@@ -107,6 +132,25 @@ pub fn nerf_positional_encoding(x: &[f32], n: usize, d: usize, l: usize, out: &m
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sincos_table_layout() {
+        let mut t = vec![0.0; 3 * 4];
+        sincos_1d_table(4, 3, &mut t);
+        // D/2 = 2: omega = [1, 1/100]; row m = [sin m, sin m/100, cos m, cos m/100]
+        let want = [
+            0.0,
+            0.0,
+            1.0,
+            1.0,
+            1f64.sin() as f32,
+            0.01f64.sin() as f32,
+            1f64.cos() as f32,
+            0.01f64.cos() as f32,
+        ];
+        assert_eq!(&t[..8], &want);
+        assert_eq!(t[8], 2f64.sin() as f32);
+    }
 
     #[test]
     fn sineembed_layout() {
