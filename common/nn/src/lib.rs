@@ -19,6 +19,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+pub mod distance_attention;
 pub mod ffn;
 pub mod linear;
 pub mod matmul;
@@ -38,6 +39,7 @@ pub use activation::{
 };
 pub use attention::{AttnMask, AttnScratch, MultiheadAttention};
 pub use conv::{BatchNorm, Conv2d, ConvScratch};
+pub use distance_attention::{DistanceAttention, DistanceAttnScratch};
 pub use ffn::{AsymmetricFfn, FfnScratch};
 pub use linear::Linear;
 pub use matmul::{matmul_nn, matmul_xwt};
