@@ -1,9 +1,11 @@
 //! The AlignDrive inference graph (arXiv 2601.01762), one module per paper concept.
 //!
 //! `perception`: ResNet + FPN, agent and map decoders with the temporal instance bank, motion.
+//! `longitudinal`: the official longitudinal head (`head.longitudinal_head`).
 //! `planning`: drive-path predictor, agent re-encode, longitudinal module, selection, PID.
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
+pub mod longitudinal;
 pub mod perception;
 pub mod planning;

@@ -1,0 +1,868 @@
+//! The official longitudinal planning module, `head.longitudinal_head` (official class
+//! `DrivePathPredictor` in `projects_sp/mmdet3d_plugin/models/drive_path/drive_path_predictor.py`,
+//! driven by `models/unified_head.py UnifiedHead.forward` after the six decoder layers;
+//! `docs/longitudinal.md` documents every choice and quirk with its official source).
+//!
+//! One frame: 30 query sets (M = 6 drive-path modes × S = 5 constant speeds, index
+//! `S·mode + speed`) of 16 step queries. Anchors are built at run time from the speeds along
+//! each mode's 2 m path ([`path`]); the perceived agents are prepared ([`agents`]); then K
+//! layers of `reference_cross_gnn, norm, cross_gnn, norm, map_cross_gnn, norm,
+//! mutil_step_fusion, norm, ffn, refine` (weights `layers.{10k + 0..9}`). Outputs:
+//! [`LongitudinalOutputs`].
+//!
+//! Everything is sized at load; [`LongitudinalHead::forward`] allocates nothing once its
+//! kernel scratch has grown (first frame).
+
+pub mod agents;
+pub mod block_ar;
+pub mod path;
+pub mod refine;
+
+use aligndrive_config::{LongitudinalConfig, ModelConfig};
+use aligndrive_nn::{
+    AsymmetricFfn, AttnMask, AttnScratch, DistanceAttention, DistanceAttnScratch, FfnScratch, Init,
+    LayerNorm, Linear, MultiheadAttention, Seq, SeqScratch, Tensor, Vb, gen_sineembed_for_position,
+    relu_inplace, sigmoid, sincos_1d_table, topk_indices_into,
+};
+
+pub use agents::{AgentDims, Agents, BOX_DIM, LightRule};
+pub use block_ar::{BlockAr, BlockArScratch};
+pub use path::PathGeometry;
+pub use refine::SpeedAwareRefine;
+
+/// The weight prefix of the longitudinal head.
+pub const HEAD_PREFIX: &str = "head.longitudinal_head";
+/// Weights per layer in the official flat op list.
+pub const OPS_PER_LAYER: usize = 10;
+/// Sine-embedding width per corner coordinate pair (official `hidden_dim=16`).
+pub const CORNER_EMBED: usize = 16;
+/// Corners per box.
+pub const CORNERS: usize = 4;
+
+/// Errors of the longitudinal head.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LongitudinalError {
+    /// An input slice has the wrong length.
+    #[error(
+        "longitudinal: input `{name}` has {got} values, expected {expected} (check the producer and the [model]/[longitudinal] sizes)"
+    )]
+    Shape {
+        /// Which input.
+        name: &'static str,
+        /// Values expected.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// An input holds NaN or ±inf.
+    #[error(
+        "longitudinal: input `{name}` holds a non-finite value at flat index {index} (the producer emitted garbage; the frame is rejected)"
+    )]
+    NonFinite {
+        /// Which input.
+        name: &'static str,
+        /// First bad index.
+        index: usize,
+    },
+    /// The sizes cannot build this head.
+    #[error("longitudinal: {0}")]
+    Config(String),
+}
+
+/// Input sizes the head is built for (from the producers' configs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LongitudinalDims {
+    /// Embedding width C.
+    pub embed_dims: usize,
+    /// Detection queries Na.
+    pub num_det: usize,
+    /// Detection classes (must equal `longitudinal.agent_classes`).
+    pub det_classes: usize,
+    /// Steps of `det.traj` (2 Hz).
+    pub det_traj_steps: usize,
+    /// Map queries Nm.
+    pub num_map: usize,
+    /// Map classes.
+    pub map_classes: usize,
+    /// Points per map polyline P.
+    pub map_points: usize,
+}
+
+impl LongitudinalDims {
+    /// From `[model]` and `[longitudinal]` (detection classes are the longitudinal head's
+    /// `agent_classes`, the rows of `agents_class_embedding`).
+    pub fn from_config(model: &ModelConfig, long: &LongitudinalConfig) -> Self {
+        Self {
+            embed_dims: model.embed_dims,
+            num_det: model.det_queries,
+            det_classes: long.agent_classes,
+            det_traj_steps: model.motion_steps,
+            num_map: model.map_queries,
+            map_classes: model.map_classes,
+            map_points: model.map_points,
+        }
+    }
+}
+
+/// One frame's inputs, read in place (row-major slices; shapes in the field docs).
+#[derive(Clone, Copy, Debug)]
+pub struct LongitudinalInputs<'a> {
+    /// `det.anchor [Na, 11]` (final det prediction).
+    pub det_anchor: &'a [f32],
+    /// `det.cls [Na, classes]` (final det logits).
+    pub det_cls: &'a [f32],
+    /// `det.traj [Na, Td, 2]` (final per-step trajectory, 2 Hz).
+    pub det_traj: &'a [f32],
+    /// `map.anchor [Nm, 2P]`.
+    pub map_anchor: &'a [f32],
+    /// `map.cls [Nm, map classes]` (logits).
+    pub map_cls: &'a [f32],
+    /// `map.final_feat [Nm, C]`.
+    pub map_feat: &'a [f32],
+    /// `map.final_embed [Nm, C]`.
+    pub map_embed: &'a [f32],
+    /// The 2 m path of each mode, per-step `[M, 2T]` (drive-path head, final layer).
+    pub drive_paths: &'a [f32],
+    /// The mean final plan feature of each mode over its 4 granularities `[M, C]`.
+    pub mode_feature: &'a [f32],
+}
+
+/// One frame's outputs (allocated by [`LongitudinalOutputs::new`], overwritten each frame).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LongitudinalOutputs {
+    /// Final per-step candidates `[M, S, T, 2]`.
+    pub candidates: Vec<f32>,
+    /// Their cumulative positions `[M, S, T, 2]`.
+    pub candidates_abs: Vec<f32>,
+    /// Final scores (logits) `[M, S]`.
+    pub scores: Vec<f32>,
+    /// Final predicted per-step distances `[M, S, T]`.
+    pub distances: Vec<f32>,
+    /// The run-time speed anchors, per-step `[M, S, T, 2]`.
+    pub anchors: Vec<f32>,
+    /// Selected det indices `[K]`.
+    pub agent_index: Vec<u32>,
+    /// Their max σ(cls) `[K]`.
+    pub agent_confidence: Vec<f32>,
+    /// Their argmax class `[K]`.
+    pub agent_class: Vec<u32>,
+    /// Corners at 5 Hz `[K, T+1, 4, 2]`.
+    pub agent_corners: Vec<f32>,
+    /// Centres at 5 Hz `[K, T+1, 2]`.
+    pub agent_centers: Vec<f32>,
+    /// 0 none, 1/2/3 = `traffic_light_0/1/2`.
+    pub light_state: u32,
+}
+
+impl LongitudinalOutputs {
+    /// Buffers for `head`.
+    pub fn new(head: &LongitudinalHead) -> Self {
+        let (q, t, k, u) = (head.queries(), head.points, head.top_k, head.steps());
+        Self {
+            candidates: vec![0.0; q * t * 2],
+            candidates_abs: vec![0.0; q * t * 2],
+            scores: vec![0.0; q],
+            distances: vec![0.0; q * t],
+            anchors: vec![0.0; q * t * 2],
+            agent_index: vec![0; k],
+            agent_confidence: vec![0.0; k],
+            agent_class: vec![0; k],
+            agent_corners: vec![0.0; k * u * 8],
+            agent_centers: vec![0.0; k * u * 2],
+            light_state: 0,
+        }
+    }
+}
+
+/// Per-layer intermediates for parity (allocated by [`LongitudinalTrace::new`]).
+#[derive(Clone, Debug, Default)]
+pub struct LongitudinalTrace {
+    /// Per layer: features after each op stage, `[Q, T+1, C]` each:
+    /// `[reference (normed), cross (normed), map (normed), temporal (normed), ffn]`.
+    pub feat: Vec<[Vec<f32>; 5]>,
+    /// Per layer: the refined per-step anchors `[Q, 2T]`.
+    pub prediction: Vec<Vec<f32>>,
+    /// Per layer: scores `[M, S]`.
+    pub scores: Vec<Vec<f32>>,
+    /// Per layer: predicted distances `[Q, T]`.
+    pub distance: Vec<Vec<f32>>,
+    /// Agent step embeddings (traj encoder + class) `[K, T+1, C]`.
+    pub agent_embed: Vec<f32>,
+    /// Agent distances `[K]`.
+    pub agent_dist: Vec<f32>,
+    /// Map top-k indices `[Fm]`.
+    pub map_index: Vec<u32>,
+    /// Map distances `[Fm]`.
+    pub map_dist: Vec<f32>,
+    /// Reference-attention key per query set (path embedding + mode feature) `[Q, C]`.
+    pub path_embed: Vec<f32>,
+}
+
+impl LongitudinalTrace {
+    /// Buffers for `head`.
+    pub fn new(head: &LongitudinalHead) -> Self {
+        let (q, t, u, e) = (head.queries(), head.points, head.steps(), head.e);
+        let n = head.layers.len();
+        let feat = q * u * e;
+        Self {
+            feat: (0..n)
+                .map(|_| std::array::from_fn(|_| vec![0.0; feat]))
+                .collect(),
+            prediction: vec![vec![0.0; q * 2 * t]; n],
+            scores: vec![vec![0.0; q]; n],
+            distance: vec![vec![0.0; q * t]; n],
+            agent_embed: vec![0.0; head.top_k * u * e],
+            agent_dist: vec![0.0; head.top_k],
+            map_index: vec![0; head.map_k],
+            map_dist: vec![0.0; head.map_k],
+            path_embed: vec![0.0; q * e],
+        }
+    }
+}
+
+/// One decoder layer's weights (official ops `layers.{10k + i}`).
+#[derive(Clone, Debug)]
+struct Layer {
+    reference: MultiheadAttention,
+    reference_norm: LayerNorm,
+    cross: DistanceAttention,
+    cross_norm: LayerNorm,
+    map: DistanceAttention,
+    map_norm: LayerNorm,
+    temporal: BlockAr,
+    temporal_norm: LayerNorm,
+    ffn: AsymmetricFfn,
+    refine: SpeedAwareRefine,
+}
+
+/// Scratch of one forward (sized at load; kernel scratch grows on the first frame).
+#[derive(Clone, Debug)]
+struct State {
+    anchor: Vec<f32>,
+    embed: Vec<f32>,
+    path_kv: Vec<f32>,
+    f: Vec<f32>,
+    q: Vec<f32>,
+    out: Vec<f32>,
+    agent_embed: Vec<f32>,
+    agent_kv: Vec<f32>,
+    agent_dist: Vec<f32>,
+    corner_embed: Vec<f32>,
+    map_conf: Vec<f32>,
+    map_order: Vec<usize>,
+    map_key: Vec<f32>,
+    map_val: Vec<f32>,
+    map_dist: Vec<f32>,
+    reg: Vec<f32>,
+    score: Vec<f32>,
+    dist: Vec<f32>,
+    mode_embed: Vec<f32>,
+    geo: Vec<PathGeometry>,
+    anchor_geo: PathGeometry,
+    agents: Agents,
+    mha: AttnScratch,
+    da: DistanceAttnScratch,
+    ar: BlockArScratch,
+    ffn: FfnScratch,
+    seq: SeqScratch,
+}
+
+/// The official longitudinal head (see the module docs).
+#[derive(Clone, Debug)]
+pub struct LongitudinalHead {
+    cfg: LongitudinalConfig,
+    dims: LongitudinalDims,
+    e: usize,
+    modes: usize,
+    speeds: Vec<f32>,
+    points: usize,
+    top_k: usize,
+    map_k: usize,
+    light: LightRule,
+    class_embed: Tensor,
+    instance_feature: Tensor,
+    anchor_encoder: Seq,
+    traj_encoder: Linear,
+    history_embedding: Tensor,
+    agent_pe: Vec<f32>,
+    step_pe: Vec<f32>,
+    layers: Vec<Layer>,
+    st: State,
+}
+
+impl LongitudinalHead {
+    /// Builds the head from the checkpoint root `vb_root` (it requests every tensor under
+    /// [`HEAD_PREFIX`]; the caller finishes the weight source strictly).
+    pub fn load(
+        vb_root: &Vb,
+        cfg: &LongitudinalConfig,
+        dims: LongitudinalDims,
+    ) -> Result<Self, LongitudinalError> {
+        let e = dims.embed_dims;
+        let (m, t, k, fm) = (cfg.modes, cfg.path_points, cfg.agents_top_k, cfg.map_top_k);
+        let s = cfg.speed_range.len();
+        let u = t + 1;
+        let bad = |m: String| Err(LongitudinalError::Config(m));
+        if e == 0 || e % 2 != 0 || cfg.num_heads == 0 || e % cfg.num_heads != 0 {
+            return bad(format!(
+                "embed_dims {e} must be even and divisible by longitudinal.num_heads ({})",
+                cfg.num_heads
+            ));
+        }
+        if dims.det_classes != cfg.agent_classes {
+            return bad(format!(
+                "detection classes ({}) differ from longitudinal.agent_classes ({})",
+                dims.det_classes, cfg.agent_classes
+            ));
+        }
+        if k > dims.num_det || k == 0 {
+            return bad(format!(
+                "longitudinal.agents_top_k ({k}) must lie in 1..={} (detection queries)",
+                dims.num_det
+            ));
+        }
+        if fm > dims.num_map || fm == 0 {
+            return bad(format!(
+                "longitudinal.map_top_k ({fm}) must lie in 1..={} (map queries)",
+                dims.num_map
+            ));
+        }
+        let adims = AgentDims {
+            num_det: dims.num_det,
+            classes: dims.det_classes,
+            traj_steps: dims.det_traj_steps,
+            top_k: k,
+            steps: u,
+        };
+        if adims.interpolated_points() < u {
+            return bad(format!(
+                "{} detection trajectory steps at 2 Hz give {} points at 5 Hz, fewer than the {u} step queries (longitudinal.path_points + 1)",
+                dims.det_traj_steps,
+                adims.interpolated_points()
+            ));
+        }
+        if m == 0 || s == 0 || t < 2 {
+            return bad("modes, speed_range and path_points (>= 2) must be non-empty".into());
+        }
+        let vb = vb_root.pp(HEAD_PREFIX);
+        let table = |rows: usize| {
+            let mut v = vec![0.0; rows * e];
+            sincos_1d_table(e, rows, &mut v);
+            v
+        };
+        let class_embed = vb.get(
+            &[cfg.agent_classes, e],
+            "agents_class_embedding",
+            Init::Values(table(cfg.agent_classes)),
+        );
+        let instance_feature = vb.pp("instance_bank").get(
+            &[m * s, u, e],
+            "instance_feature",
+            Init::Normal {
+                mean: 0.0,
+                std: 1.0,
+            },
+        );
+        let anchor_encoder = Seq::lrl(&vb.pp("anchor_encoder").pp("pos_fc"), e, 1, 2, 2 * t);
+        let traj_encoder = Linear::load(
+            &vb.pp("traj_encoder").pp(0),
+            CORNERS * CORNER_EMBED,
+            e,
+            true,
+        );
+        let history_embedding = vb.pp("HistoryPlanBank").get(
+            &[cfg.history_slots, e],
+            "temporal_posi_embedding",
+            Init::Values(table(cfg.history_slots)),
+        );
+        let layers = (0..cfg.layers)
+            .map(|l| {
+                let at = |i: usize| vb.pp("layers").pp(OPS_PER_LAYER * l + i);
+                Layer {
+                    reference: MultiheadAttention::load(&at(0).pp("attn"), e, cfg.num_heads),
+                    reference_norm: LayerNorm::load(&at(1), e),
+                    cross: DistanceAttention::load(&at(2).pp("attn"), e, cfg.num_heads),
+                    cross_norm: LayerNorm::load(&at(3), e),
+                    map: DistanceAttention::load(&at(4).pp("attn"), e, cfg.num_heads),
+                    map_norm: LayerNorm::load(&at(5), e),
+                    temporal: BlockAr::load(&at(6), e, cfg.num_heads),
+                    temporal_norm: LayerNorm::load(&at(7), e),
+                    ffn: AsymmetricFfn::load(&at(8), e, cfg.ffn_dims, e),
+                    refine: SpeedAwareRefine::load(&at(9), e),
+                }
+            })
+            .collect();
+        // Official speeds: numpy means (f64) × speed_scale (f64), cast to f32 by
+        // `speed_set.to(drive_path.dtype)`.
+        let speeds = cfg
+            .speeds()
+            .iter()
+            .map(|v| (v * cfg.step_dt) as f32)
+            .collect();
+        let q = m * s;
+        let st = State {
+            anchor: vec![0.0; q * 2 * t],
+            embed: vec![0.0; q * e],
+            path_kv: vec![0.0; q * e],
+            f: vec![0.0; q * u * e],
+            q: vec![0.0; q * u * e],
+            out: vec![0.0; q * u * e],
+            agent_embed: vec![0.0; k * u * e],
+            agent_kv: vec![0.0; u * k * e],
+            agent_dist: vec![0.0; u * k],
+            corner_embed: vec![0.0; k * u * CORNERS * CORNER_EMBED],
+            map_conf: vec![0.0; dims.num_map],
+            map_order: Vec::with_capacity(dims.num_map),
+            map_key: vec![0.0; fm * e],
+            map_val: vec![0.0; fm * e],
+            map_dist: vec![0.0; fm],
+            reg: vec![0.0; q * u],
+            score: vec![0.0; q * u],
+            dist: vec![0.0; q * t],
+            mode_embed: vec![0.0; m * e],
+            geo: (0..m).map(|_| PathGeometry::new(t)).collect(),
+            anchor_geo: PathGeometry::new(t),
+            agents: Agents::new(adims),
+            mha: AttnScratch::default(),
+            da: DistanceAttnScratch::default(),
+            ar: BlockArScratch::default(),
+            ffn: FfnScratch::default(),
+            seq: SeqScratch::default(),
+        };
+        Ok(Self {
+            light: LightRule {
+                classes: cfg.light_classes.clone(),
+                max_angle_deg: cfg.light_max_angle_deg,
+                min_dist: cfg.light_min_dist,
+                max_dist: cfg.light_max_dist,
+            },
+            cfg: cfg.clone(),
+            dims,
+            e,
+            modes: m,
+            speeds,
+            points: t,
+            top_k: k,
+            map_k: fm,
+            class_embed,
+            instance_feature,
+            anchor_encoder,
+            traj_encoder,
+            history_embedding,
+            agent_pe: table(k),
+            step_pe: table(u),
+            layers,
+            st,
+        })
+    }
+
+    /// Query sets Q = M·S.
+    pub fn queries(&self) -> usize {
+        self.modes * self.speeds.len()
+    }
+
+    /// Step queries per set (T+1).
+    pub fn steps(&self) -> usize {
+        self.points + 1
+    }
+
+    /// The input sizes the head was built for.
+    pub fn dims(&self) -> LongitudinalDims {
+        self.dims
+    }
+
+    /// The configuration it was built from.
+    pub fn config(&self) -> &LongitudinalConfig {
+        &self.cfg
+    }
+
+    /// `HistoryPlanBank.temporal_posi_embedding [history_slots, C]`: loaded because the
+    /// checkpoint holds it, never read (the SOTA op list has no temporal op; the official
+    /// `HistoryPlanBank.get` output is unused).
+    pub fn history_embedding(&self) -> &Tensor {
+        &self.history_embedding
+    }
+
+    fn validate(&self, x: &LongitudinalInputs<'_>) -> Result<(), LongitudinalError> {
+        let d = &self.dims;
+        let e = self.e;
+        let t = self.points;
+        for (name, v, n) in [
+            ("det.anchor", x.det_anchor, d.num_det * BOX_DIM),
+            ("det.cls", x.det_cls, d.num_det * d.det_classes),
+            ("det.traj", x.det_traj, d.num_det * d.det_traj_steps * 2),
+            ("map.anchor", x.map_anchor, d.num_map * d.map_points * 2),
+            ("map.cls", x.map_cls, d.num_map * d.map_classes),
+            ("map.final_feat", x.map_feat, d.num_map * e),
+            ("map.final_embed", x.map_embed, d.num_map * e),
+            ("drive_path.paths", x.drive_paths, self.modes * 2 * t),
+            ("drive_path.mode_feature", x.mode_feature, self.modes * e),
+        ] {
+            if v.len() != n {
+                return Err(LongitudinalError::Shape {
+                    name,
+                    expected: n,
+                    got: v.len(),
+                });
+            }
+            if let Some(index) = v.iter().position(|a| !a.is_finite()) {
+                return Err(LongitudinalError::NonFinite { name, index });
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs one frame into `out`. Allocates nothing once the kernel scratch has grown.
+    pub fn forward(
+        &mut self,
+        x: &LongitudinalInputs<'_>,
+        out: &mut LongitudinalOutputs,
+    ) -> Result<(), LongitudinalError> {
+        self.forward_traced(x, out, None)
+    }
+
+    /// [`LongitudinalHead::forward`] that also copies the per-layer intermediates into
+    /// `trace` (parity).
+    pub fn forward_traced(
+        &mut self,
+        x: &LongitudinalInputs<'_>,
+        out: &mut LongitudinalOutputs,
+        mut trace: Option<&mut LongitudinalTrace>,
+    ) -> Result<(), LongitudinalError> {
+        self.validate(x)?;
+        let (e, t, u, k, fm) = (self.e, self.points, self.steps(), self.top_k, self.map_k);
+        let (m, s) = (self.modes, self.speeds.len());
+        let q = m * s;
+        let st = &mut self.st;
+
+        // Anchors (DrivePathBank.get): per mode and speed, from the vertex-differenced path.
+        for mi in 0..m {
+            let path = &x.drive_paths[mi * 2 * t..(mi + 1) * 2 * t];
+            st.anchor_geo.set(path, true);
+            st.geo[mi].set(path, false);
+            for (si, &step) in self.speeds.iter().enumerate() {
+                let qi = mi * s + si;
+                st.anchor_geo.speed_anchor(
+                    step,
+                    self.cfg.anchor_segments,
+                    &mut st.anchor[qi * 2 * t..(qi + 1) * 2 * t],
+                );
+            }
+        }
+        out.anchors.copy_from_slice(&st.anchor);
+        self.anchor_encoder
+            .forward(&st.anchor, q, &mut st.embed, &mut st.seq);
+        // Reference key: anchor_encoder(drive path) + the mode's mean plan feature.
+        self.anchor_encoder
+            .forward(x.drive_paths, m, &mut st.mode_embed, &mut st.seq);
+        for qi in 0..q {
+            let mi = qi / s;
+            let dst = &mut st.path_kv[qi * e..(qi + 1) * e];
+            for c in 0..e {
+                dst[c] = x.mode_feature[mi * e + c] + st.mode_embed[mi * e + c];
+            }
+        }
+        st.f.copy_from_slice(&self.instance_feature.data);
+
+        // Agents (obtain_perception_object_features).
+        st.agents.prepare(
+            x.det_anchor,
+            x.det_cls,
+            x.det_traj,
+            self.cfg.agent_confidence,
+            &self.light,
+        );
+        let ag = &st.agents;
+        gen_sineembed_for_position(
+            &ag.corners,
+            k * u * CORNERS,
+            2,
+            CORNER_EMBED,
+            &mut st.corner_embed,
+        );
+        self.traj_encoder
+            .forward(&st.corner_embed, k * u, &mut st.agent_embed);
+        relu_inplace(&mut st.agent_embed);
+        for j in 0..k {
+            let cls = ag.class[j] as usize;
+            let ce = &self.class_embed.data[cls * e..(cls + 1) * e];
+            for ti in 0..u {
+                let row = &mut st.agent_embed[(j * u + ti) * e..(j * u + ti + 1) * e];
+                row.iter_mut().zip(ce).for_each(|(a, b)| *a += b);
+                // cross_gnn key/value: step-t embedding + the agent's sin-cos index, t-major
+                let kv = &mut st.agent_kv[(ti * k + j) * e..(ti * k + j + 1) * e];
+                for c in 0..e {
+                    kv[c] = row[c] + self.agent_pe[j * e + c];
+                }
+                st.agent_dist[ti * k + j] = ag.dist[j];
+            }
+        }
+
+        // Map (perception_cross_gnn): top-Fm by max σ(cls).
+        let (nm, cm, p) = (
+            self.dims.num_map,
+            self.dims.map_classes,
+            self.dims.map_points,
+        );
+        for i in 0..nm {
+            st.map_conf[i] = x.map_cls[i * cm..(i + 1) * cm]
+                .iter()
+                .map(|&v| sigmoid(v))
+                .fold(f32::NEG_INFINITY, f32::max);
+        }
+        topk_indices_into(&st.map_conf, fm, &mut st.map_order);
+        for (j, &i) in st.map_order.iter().enumerate() {
+            for c in 0..e {
+                let (f, em) = (x.map_feat[i * e + c], x.map_embed[i * e + c]);
+                st.map_key[j * e + c] = f + em;
+                st.map_val[j * e + c] = f;
+            }
+            let pts = &x.map_anchor[i * 2 * p..(i + 1) * 2 * p];
+            let (mut sx, mut sy) = (0.0f32, 0.0f32);
+            for pt in pts.chunks_exact(2) {
+                sx += pt[0];
+                sy += pt[1];
+            }
+            let (mx, my) = (sx / p as f32, sy / p as f32);
+            st.map_dist[j] = (mx * mx + my * my).sqrt();
+        }
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.agent_embed.copy_from_slice(&st.agent_embed);
+            tr.agent_dist.copy_from_slice(&st.agents.dist);
+            for (d, &i) in tr.map_index.iter_mut().zip(&st.map_order) {
+                *d = i as u32;
+            }
+            tr.map_dist.copy_from_slice(&st.map_dist);
+            tr.path_embed.copy_from_slice(&st.path_kv);
+        }
+
+        let rows = q * u;
+        for (li, layer) in self.layers.iter().enumerate() {
+            // (1) reference_cross_gnn: each set's 16 queries attend to its path key.
+            layer.reference.forward_batched(
+                q,
+                u,
+                1,
+                &st.f,
+                &st.path_kv,
+                &st.path_kv,
+                AttnMask::None,
+                &mut st.out,
+                &mut st.mha,
+            );
+            add_into(&mut st.f, &st.out);
+            layer.reference_norm.forward_inplace(&mut st.f, rows);
+            trace_feat(&mut trace, li, 0, &st.f);
+
+            // (2) cross_gnn per step t: the Q queries (f + e) attend to the K agents' step-t
+            // embeddings; the residual is the query with e.
+            for qi in 0..q {
+                for ti in 0..u {
+                    let src = &st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
+                    let em = &st.embed[qi * e..(qi + 1) * e];
+                    let dst = &mut st.q[(ti * q + qi) * e..(ti * q + qi + 1) * e];
+                    for c in 0..e {
+                        dst[c] = src[c] + em[c];
+                    }
+                }
+            }
+            layer.cross.forward_batched(
+                u,
+                q,
+                k,
+                &st.q,
+                &st.agent_kv,
+                &st.agent_kv,
+                Some(&st.agent_dist),
+                &mut st.out,
+                &mut st.da,
+            );
+            for qi in 0..q {
+                for ti in 0..u {
+                    let a = (ti * q + qi) * e;
+                    let dst = &mut st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
+                    for c in 0..e {
+                        dst[c] = st.q[a + c] + st.out[a + c];
+                    }
+                }
+            }
+            layer.cross_norm.forward_inplace(&mut st.f, rows);
+            trace_feat(&mut trace, li, 1, &st.f);
+
+            // (3) map_cross_gnn: all Q·16 queries (query_pos = e) attend to the top-Fm map.
+            add_embed(&st.f, &st.embed, u, e, &mut st.q);
+            layer.map.forward_batched(
+                1,
+                rows,
+                fm,
+                &st.q,
+                &st.map_key,
+                &st.map_val,
+                Some(&st.map_dist),
+                &mut st.out,
+                &mut st.da,
+            );
+            add_into(&mut st.f, &st.out);
+            layer.map_norm.forward_inplace(&mut st.f, rows);
+            trace_feat(&mut trace, li, 2, &st.f);
+
+            // (4) mutil_step_fusion: x = f + PE_t + e, BlockAR over the 16 steps of each set.
+            for qi in 0..q {
+                for ti in 0..u {
+                    let row = &mut st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
+                    for c in 0..e {
+                        row[c] = row[c] + self.step_pe[ti * e + c] + st.embed[qi * e + c];
+                    }
+                }
+            }
+            layer.temporal.forward(&mut st.f, q, u, &mut st.ar);
+            layer.temporal_norm.forward_inplace(&mut st.f, rows);
+            trace_feat(&mut trace, li, 3, &st.f);
+
+            // (5) ffn (AsymmetricFFN with identity_fc).
+            layer.ffn.forward(&st.f, rows, &mut st.out, &mut st.ffn);
+            std::mem::swap(&mut st.f, &mut st.out);
+            trace_feat(&mut trace, li, 4, &st.f);
+
+            // (6) refine.
+            add_embed(&st.f, &st.embed, u, e, &mut st.q);
+            layer
+                .refine
+                .heads(&st.q, &st.f, rows, &mut st.reg, &mut st.score, &mut st.seq);
+            for qi in 0..q {
+                let mi = qi / s;
+                let sc = &st.score[qi * u..(qi + 1) * u];
+                out.scores[qi] = sc.iter().sum::<f32>() / u as f32;
+                for ti in 0..t {
+                    let (ax, ay) = (
+                        st.anchor[qi * 2 * t + 2 * ti],
+                        st.anchor[qi * 2 * t + 2 * ti + 1],
+                    );
+                    st.dist[qi * t + ti] = st.reg[qi * u + ti + 1] + (ax * ax + ay * ay).sqrt();
+                }
+                st.geo[mi].project_distances(
+                    &st.dist[qi * t..(qi + 1) * t],
+                    self.cfg.path_projection,
+                    &mut st.anchor[qi * 2 * t..(qi + 1) * 2 * t],
+                );
+            }
+            self.anchor_encoder
+                .forward(&st.anchor, q, &mut st.embed, &mut st.seq);
+            if let Some(tr) = trace.as_deref_mut() {
+                tr.prediction[li].copy_from_slice(&st.anchor);
+                tr.scores[li].copy_from_slice(&out.scores);
+                tr.distance[li].copy_from_slice(&st.dist);
+            }
+        }
+
+        out.candidates.copy_from_slice(&st.anchor);
+        out.distances.copy_from_slice(&st.dist);
+        for qi in 0..q {
+            let (mut cx, mut cy) = (0.0f32, 0.0f32);
+            for ti in 0..t {
+                let i = qi * 2 * t + 2 * ti;
+                cx += st.anchor[i];
+                cy += st.anchor[i + 1];
+                out.candidates_abs[i] = cx;
+                out.candidates_abs[i + 1] = cy;
+            }
+        }
+        let ag = &st.agents;
+        out.agent_index.copy_from_slice(&ag.index);
+        out.agent_confidence.copy_from_slice(&ag.confidence);
+        out.agent_class.copy_from_slice(&ag.class);
+        out.agent_corners.copy_from_slice(&ag.corners);
+        out.agent_centers.copy_from_slice(&ag.centers);
+        out.light_state = ag.light_state;
+        Ok(())
+    }
+}
+
+fn add_into(dst: &mut [f32], src: &[f32]) {
+    dst.iter_mut().zip(src).for_each(|(a, b)| *a += b);
+}
+
+/// `out[(q, t)] = f[(q, t)] + embed[q]` for `u` steps per set.
+fn add_embed(f: &[f32], embed: &[f32], u: usize, e: usize, out: &mut [f32]) {
+    for (r, (o, x)) in out.chunks_exact_mut(e).zip(f.chunks_exact(e)).enumerate() {
+        let em = &embed[(r / u) * e..(r / u + 1) * e];
+        for c in 0..e {
+            o[c] = x[c] + em[c];
+        }
+    }
+}
+
+fn trace_feat(trace: &mut Option<&mut LongitudinalTrace>, layer: usize, stage: usize, f: &[f32]) {
+    if let Some(tr) = trace.as_deref_mut() {
+        tr.feat[layer][stage].copy_from_slice(f);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aligndrive_config::Config;
+    use aligndrive_nn::WeightSource;
+
+    fn tiny() -> (LongitudinalConfig, LongitudinalDims) {
+        let cfg = Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").expect("tiny");
+        let mut d = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+        d.det_traj_steps = 6;
+        (cfg.longitudinal, d)
+    }
+
+    #[test]
+    fn loads_the_official_names_and_rejects_bad_inputs() {
+        let (cfg, dims) = tiny();
+        let src = WeightSource::generator(1);
+        let head = LongitudinalHead::load(&src.root(), &cfg, dims).expect("head");
+        let names: Vec<String> = src.resolved_tensors().into_iter().map(|t| t.0).collect();
+        for n in [
+            "head.longitudinal_head.agents_class_embedding",
+            "head.longitudinal_head.HistoryPlanBank.temporal_posi_embedding",
+            "head.longitudinal_head.layers.16.temporal_attn.scale",
+            "head.longitudinal_head.layers.18.identity_fc.weight",
+            "head.longitudinal_head.layers.19.regress_layers.11.scale",
+            "head.longitudinal_head.layers.12.attn.dist_mlp.2.weight",
+        ] {
+            assert!(names.iter().any(|x| x == n), "missing {n}");
+        }
+        let mut head = head;
+        let mut out = LongitudinalOutputs::new(&head);
+        let z = |n: usize| vec![0.0f32; n];
+        let (e, d) = (dims.embed_dims, dims);
+        let (a, c, tr) = (z(d.num_det * 11), z(d.num_det * 12), z(d.num_det * 12));
+        let (ma, mc, mf) = (
+            z(d.num_map * d.map_points * 2),
+            z(d.num_map * d.map_classes),
+            z(d.num_map * e),
+        );
+        let mut paths = z(6 * 30);
+        let mf6 = z(6 * e);
+        paths[3] = f32::NAN;
+        let inputs = LongitudinalInputs {
+            det_anchor: &a,
+            det_cls: &c,
+            det_traj: &tr,
+            map_anchor: &ma,
+            map_cls: &mc,
+            map_feat: &mf,
+            map_embed: &mf,
+            drive_paths: &paths,
+            mode_feature: &mf6,
+        };
+        let err = head.forward(&inputs, &mut out).unwrap_err().to_string();
+        assert!(
+            err.contains("drive_path.paths") && err.contains("index 3"),
+            "{err}"
+        );
+        let short = &c[1..];
+        let bad = LongitudinalInputs {
+            det_cls: short,
+            ..inputs
+        };
+        let err = head.forward(&bad, &mut out).unwrap_err().to_string();
+        assert!(err.contains("det.cls"), "{err}");
+    }
+}
