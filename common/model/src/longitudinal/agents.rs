@@ -171,17 +171,17 @@ impl Agents {
             }
             self.dist[j] = (b[0] * b[0] + b[1] * b[1]).sqrt();
             // 2 Hz per-step trajectory with a zero first step, summed to positions
+            let tr = &traj[i * traj_steps * 2..(i + 1) * traj_steps * 2];
+            let (mut ax, mut ay) = (0.0f64, 0.0f64);
             self.abs[0] = 0.0;
             self.abs[1] = 0.0;
-            let tr = &traj[i * traj_steps * 2..(i + 1) * traj_steps * 2];
             for s in 0..traj_steps {
-                let (dx, dy) = if keep {
-                    (tr[2 * s], tr[2 * s + 1])
-                } else {
-                    (0.0, 0.0)
-                };
-                self.abs[2 * (s + 1)] = self.abs[2 * s] + dx;
-                self.abs[2 * (s + 1) + 1] = self.abs[2 * s + 1] + dy;
+                if keep {
+                    ax += f64::from(tr[2 * s]);
+                    ay += f64::from(tr[2 * s + 1]);
+                }
+                self.abs[2 * (s + 1)] = ax as f32;
+                self.abs[2 * (s + 1) + 1] = ay as f32;
             }
             interpolate_to_steps(&self.abs, traj_steps + 1, &mut self.steps5);
             let (hl, hw) = (b[3] / 2.0, b[4] / 2.0);
@@ -278,8 +278,9 @@ pub fn corners(
     let s = steps.len() / 2;
     let lx = [hl, hl, -hl, -hl];
     let ly = [hw, -hw, -hw, hw];
-    let (mut prev_angle, mut first_angle, mut yaw_sum) = (0.0f32, 0.0f32, 0.0f32);
-    let (mut cx, mut cy) = (0.0f32, 0.0f32);
+    // cumulative sums accumulate in f64 and round each output (torch's CPU cumsum)
+    let (mut prev_angle, mut first_angle, mut yaw_sum) = (0.0f32, 0.0f32, 0.0f64);
+    let (mut cx, mut cy) = (0.0f64, 0.0f64);
     for t in 0..s {
         let (dx, dy) = (steps[2 * t], steps[2 * t + 1]);
         let nonzero = dx.abs() > 1e-6 || dy.abs() > 1e-6;
@@ -302,13 +303,13 @@ pub fn corners(
             if m != 0.0 && (m < 0.0) != (two_pi < 0.0) {
                 m += two_pi;
             }
-            yaw_sum += m - PI;
-            first_angle + yaw_sum
+            yaw_sum += f64::from(m - PI);
+            first_angle + yaw_sum as f32
         };
         prev_angle = angle;
-        cx += dx;
-        cy += dy;
-        let (px, py) = (cx + init[0], cy + init[1]);
+        cx += f64::from(dx);
+        cy += f64::from(dy);
+        let (px, py) = (cx as f32 + init[0], cy as f32 + init[1]);
         centers[2 * t] = px;
         centers[2 * t + 1] = py;
         let (c, sn) = (yaw.cos(), yaw.sin());

@@ -759,13 +759,13 @@ impl LongitudinalHead {
         out.candidates.copy_from_slice(&st.anchor);
         out.distances.copy_from_slice(&st.dist);
         for qi in 0..q {
-            let (mut cx, mut cy) = (0.0f32, 0.0f32);
+            let (mut cx, mut cy) = (0.0f64, 0.0f64);
             for ti in 0..t {
                 let i = qi * 2 * t + 2 * ti;
-                cx += st.anchor[i];
-                cy += st.anchor[i + 1];
-                out.candidates_abs[i] = cx;
-                out.candidates_abs[i + 1] = cy;
+                cx += f64::from(st.anchor[i]);
+                cy += f64::from(st.anchor[i + 1]);
+                out.candidates_abs[i] = cx as f32;
+                out.candidates_abs[i + 1] = cy as f32;
             }
         }
         let ag = &st.agents;

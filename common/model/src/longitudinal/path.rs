@@ -4,8 +4,8 @@
 //! `models/utils.py project_distance_to_drivepath`, called by `longitudinal_planning/decoder.py
 //! SpeedAwarePlanQueryDecoder.forward`).
 //!
-//! Both follow the official f32 arithmetic order (sequential cumulative sums, the same
-//! divisions and clamps) and reproduce its quirks by default; the fixed behaviours sit behind
+//! Both follow the official f32 arithmetic (the same divisions and clamps; cumulative sums
+//! accumulate in f64 and round each output, as torch's CPU `cumsum` does) and reproduce its quirks by default; the fixed behaviours sit behind
 //! [`AnchorSegments::Fixed`] and [`PathProjection::Fixed`].
 
 use aligndrive_config::{AnchorSegments, PathProjection};
@@ -56,12 +56,17 @@ impl PathGeometry {
     pub fn set(&mut self, steps: &[f32], from_vertices: bool) {
         let t = self.points;
         assert_eq!(steps.len(), 2 * t, "path: steps must be [{t}, 2]");
+        // torch's CPU cumsum accumulates f32 in f64 and rounds each output.
+        let (mut ax, mut ay) = (0.0f64, 0.0f64);
         self.vertices[0] = 0.0;
         self.vertices[1] = 0.0;
         for i in 0..t {
-            self.vertices[2 * (i + 1)] = self.vertices[2 * i] + steps[2 * i];
-            self.vertices[2 * (i + 1) + 1] = self.vertices[2 * i + 1] + steps[2 * i + 1];
+            ax += f64::from(steps[2 * i]);
+            ay += f64::from(steps[2 * i + 1]);
+            self.vertices[2 * (i + 1)] = ax as f32;
+            self.vertices[2 * (i + 1) + 1] = ay as f32;
         }
+        let mut acc = 0.0f64;
         self.cum[0] = 0.0;
         for i in 0..t {
             let (dx, dy) = if from_vertices {
@@ -73,12 +78,13 @@ impl PathGeometry {
                 (steps[2 * i], steps[2 * i + 1])
             };
             self.seg_len[i] = (dx * dx + dy * dy).sqrt();
-            self.cum[i + 1] = self.cum[i] + self.seg_len[i];
+            acc += f64::from(self.seg_len[i]);
+            self.cum[i + 1] = acc as f32;
         }
     }
 
     /// Official `obtain_traj_given_speed` for a constant step length: the positions at the
-    /// arc lengths `step, 2·step, …, T·step` (sequential f32 sums), returned as per-step
+    /// arc lengths `step, 2·step, …, T·step` (cumulative sums accumulated in f64 and rounded, as torch's CPU `cumsum`), returned as per-step
     /// displacements `out [T, 2]`. The path must have been loaded with `from_vertices = true`.
     ///
     /// Segment choice: `i = searchsorted(cum, target, left)` (first vertex whose cumulative
@@ -97,10 +103,11 @@ impl PathGeometry {
             AnchorSegments::Fixed => (t, t + 1),
         };
         let v = &self.vertices;
-        let mut target = 0.0f32;
+        let mut acc = 0.0f64;
         let (mut px, mut py) = (0.0f32, 0.0f32);
         for k in 0..t {
-            target += step;
+            acc += f64::from(step);
+            let target = acc as f32;
             let idx = self.cum.partition_point(|&c| c < target);
             let (x, y) = if idx >= out_from {
                 (v[2 * t], v[2 * t + 1])
@@ -121,7 +128,7 @@ impl PathGeometry {
     }
 
     /// Official `project_distance_to_drivepath`: per-step distances `dist [T]` are summed
-    /// (sequential f32), clamped at the path length, and placed on the path (loaded with
+    /// (f64 accumulation, as torch's CPU `cumsum`), clamped at the path length, and placed on the path (loaded with
     /// `from_vertices = false`); returns per-step displacements `out [T, 2]`.
     ///
     /// For each segment `j`, `ratio = clamp((d − cum_j)/(len_j + 1e-6), 0, 1)` and the segment
@@ -140,10 +147,11 @@ impl PathGeometry {
         );
         let total = self.cum[t];
         let v = &self.vertices;
-        let mut d = 0.0f32;
+        let mut acc = 0.0f64;
         let (mut px, mut py) = (0.0f32, 0.0f32);
         for k in 0..t {
-            d += dist[k];
+            acc += f64::from(dist[k]);
+            let d = acc as f32;
             let dc = if d > total { total } else { d };
             let (mut x, mut y) = (0.0f32, 0.0f32);
             for j in 0..t {

@@ -1,0 +1,234 @@
+//! Parity of the longitudinal head with the torch reference
+//! (`tests/reference/aligndrive_ref/longitudinal.py`, fixtures written by
+//! `tests/reference/export_longitudinal.py`) on the tiny fixtures over two frames: every
+//! exported key is compared (an exported key this test cannot produce is a failure), floats
+//! within `1e-4 · max|expected|`, indices and the light state exactly; plus the steady-state
+//! allocation check of `LongitudinalHead::forward`.
+//!
+//! The weights are regenerated in memory from tiny.toml's seed (the generator is deterministic
+//! by name, as `examples/gen_longitudinal_weights.rs` writes them for the reference).
+//! Regenerate the fixtures:
+//! `cargo run --release -p aligndrive-model --example gen_longitudinal_weights -- --config
+//! config/tiny.toml --out /tmp/w.safetensors && (cd tests/reference && python
+//! export_longitudinal.py --config ../../config/tiny.toml --weights /tmp/w.safetensors --out
+//! ../fixtures/tiny)`.
+
+#[path = "../examples/common/alloc_count.rs"]
+mod alloc_count;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+
+use aligndrive_config::Config;
+use aligndrive_model::longitudinal::{
+    LongitudinalDims, LongitudinalHead, LongitudinalInputs, LongitudinalOutputs, LongitudinalTrace,
+};
+use aligndrive_nn::WeightSource;
+use safetensors::SafeTensors;
+use safetensors::tensor::Dtype;
+
+#[global_allocator]
+static GLOBAL: alloc_count::Counting = alloc_count::Counting;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Every tensor of a fixture file as f64 values (F32 and I64).
+fn read(name: &str) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
+    let path = root().join("tests/fixtures/tiny").join(name);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
+    st.iter()
+        .map(|(k, v)| {
+            let d = v.data();
+            let vals: Vec<f64> = match v.dtype() {
+                Dtype::F32 => d
+                    .chunks_exact(4)
+                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+                    .collect(),
+                Dtype::I64 => d
+                    .chunks_exact(8)
+                    .map(|b| {
+                        i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64
+                    })
+                    .collect(),
+                other => panic!("{k}: unexpected dtype {other:?}"),
+            };
+            (k.to_string(), (v.shape().to_vec(), vals))
+        })
+        .collect()
+}
+
+/// A Rust value to compare: floats, or exact integers.
+enum Got {
+    F(Vec<f32>),
+    I(Vec<u32>),
+}
+
+fn produced(out: &LongitudinalOutputs, tr: &LongitudinalTrace) -> BTreeMap<String, Got> {
+    let mut m = BTreeMap::new();
+    let mut f = |k: &str, v: &[f32]| {
+        m.insert(k.to_string(), Got::F(v.to_vec()));
+    };
+    f("long.candidates", &out.candidates);
+    f("long.candidates_abs", &out.candidates_abs);
+    f("long.scores", &out.scores);
+    f("long.distances", &out.distances);
+    f("long.anchors", &out.anchors);
+    f("long.agent_confidence", &out.agent_confidence);
+    f("long.agent_corners", &out.agent_corners);
+    f("long.agent_centers", &out.agent_centers);
+    f("dbg.agent_embed", &tr.agent_embed);
+    f("dbg.agent_dist", &tr.agent_dist);
+    f("dbg.map_dist", &tr.map_dist);
+    f("dbg.path_embed", &tr.path_embed);
+    let stages = ["ref", "cross", "map", "temporal", "ffn"];
+    for (l, feats) in tr.feat.iter().enumerate() {
+        for (s, v) in stages.iter().zip(feats) {
+            f(&format!("dbg.layer{l}.feat_{s}"), v);
+        }
+        f(&format!("dbg.layer{l}.prediction"), &tr.prediction[l]);
+        f(&format!("dbg.layer{l}.scores"), &tr.scores[l]);
+        f(&format!("dbg.layer{l}.distance"), &tr.distance[l]);
+    }
+    m.insert("long.agent_index".into(), Got::I(out.agent_index.clone()));
+    m.insert("long.agent_class".into(), Got::I(out.agent_class.clone()));
+    m.insert("long.light_state".into(), Got::I(vec![out.light_state]));
+    m.insert("dbg.map_index".into(), Got::I(tr.map_index.clone()));
+    m
+}
+
+fn input<'a>(x: &'a HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize, name: &str) -> Vec<f32> {
+    let key = format!("f{k}.{name}");
+    let (_, v) = x
+        .get(&key)
+        .unwrap_or_else(|| panic!("input `{key}` missing"));
+    v.iter().map(|&a| a as f32).collect()
+}
+
+struct Frame {
+    v: Vec<Vec<f32>>,
+}
+
+impl Frame {
+    fn load(x: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize) -> Self {
+        let names = [
+            "det.anchor",
+            "det.cls",
+            "det.traj",
+            "map.anchor",
+            "map.cls",
+            "map.final_feat",
+            "map.final_embed",
+            "drive_path.paths",
+            "drive_path.mode_feature",
+        ];
+        Self {
+            v: names.iter().map(|n| input(x, k, n)).collect(),
+        }
+    }
+
+    fn inputs(&self) -> LongitudinalInputs<'_> {
+        let v = &self.v;
+        LongitudinalInputs {
+            det_anchor: &v[0],
+            det_cls: &v[1],
+            det_traj: &v[2],
+            map_anchor: &v[3],
+            map_cls: &v[4],
+            map_feat: &v[5],
+            map_embed: &v[6],
+            drive_paths: &v[7],
+            mode_feature: &v[8],
+        }
+    }
+}
+
+#[test]
+fn longitudinal_head_matches_torch_reference_over_two_frames() {
+    let cfg = Config::from_file(&root().join("config/tiny.toml")).expect("tiny config");
+    let src = WeightSource::generator(cfg.weights.seed);
+    let dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+    let mut head = LongitudinalHead::load(&src.root(), &cfg.longitudinal, dims).expect("head");
+    src.finish(false)
+        .expect("every longitudinal tensor generated");
+    let fresh = head.clone();
+
+    let x = read("longitudinal_inputs.safetensors");
+    let want = read("longitudinal_expected.safetensors");
+    let mut out = LongitudinalOutputs::new(&head);
+    let mut tr = LongitudinalTrace::new(&head);
+    let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
+    let mut frames = Vec::new();
+    for k in 0..2 {
+        let fr = Frame::load(&x, k);
+        head.forward_traced(&fr.inputs(), &mut out, Some(&mut tr))
+            .expect("forward");
+        let got = produced(&out, &tr);
+        let prefix = format!("f{k}.");
+        for (key, (shape, exp)) in want.iter().filter(|(n, _)| n.starts_with(&prefix)) {
+            let name = &key[prefix.len()..];
+            let Some(g) = got.get(name) else {
+                bad.push(format!("{key}: exported but not produced by the Rust head"));
+                continue;
+            };
+            compared += 1;
+            match g {
+                Got::I(v) => {
+                    let e: Vec<u32> = exp.iter().map(|&a| a as u32).collect();
+                    if *v != e {
+                        bad.push(format!("{key}: indices differ: rust {v:?} torch {e:?}"));
+                    }
+                }
+                Got::F(v) => {
+                    if v.len() != exp.len() {
+                        bad.push(format!(
+                            "{key}: {} values, expected {} {shape:?}",
+                            v.len(),
+                            exp.len()
+                        ));
+                        continue;
+                    }
+                    let scale = exp.iter().fold(0.0f64, |a, b| a.max(b.abs())).max(1e-12);
+                    let err = v
+                        .iter()
+                        .zip(exp)
+                        .fold(0.0f64, |a, (r, t)| a.max((f64::from(*r) - t).abs()));
+                    let rel = err / scale;
+                    worst = worst.max(rel);
+                    println!("{key:40} max|err| {err:.3e}  rel {rel:.3e}");
+                    if rel > 1e-4 {
+                        bad.push(format!(
+                            "{key}: max|err| {err:.3e} = {rel:.3e} of max|expected|"
+                        ));
+                    }
+                }
+            }
+        }
+        frames.push(fr);
+    }
+    println!("{compared} tensors compared, worst relative error {worst:.3e}");
+    assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
+    assert!(compared >= 50, "only {compared} tensors compared");
+    // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
+    // sub-threshold agent is zeroed (all corners at the origin).
+    assert_eq!(want["f0.long.light_state"].1, [1.0]);
+    assert_eq!(want["f1.long.light_state"].1, [0.0]);
+
+    // Steady state: a repeated frame on a warmed clone must not grow any buffer.
+    let mut h = fresh;
+    let mut o = LongitudinalOutputs::new(&h);
+    h.forward(&frames[0].inputs(), &mut o).expect("forward");
+    h.forward(&frames[1].inputs(), &mut o).expect("forward");
+    let before = alloc_count::allocations();
+    h.forward(&frames[1].inputs(), &mut o).expect("forward");
+    let steady = alloc_count::allocations() - before;
+    println!("steady-state forward made {steady} heap allocations");
+    // What can remain comes from rayon's cross-thread job injection inside the nn kernels
+    // (a few per parallel region), never from the head's buffers.
+    assert!(
+        steady < 64,
+        "steady-state forward made {steady} allocations"
+    );
+}
