@@ -216,19 +216,22 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     assert_eq!(want["f0.long.light_state"].1, [1.0]);
     assert_eq!(want["f1.long.light_state"].1, [0.0]);
 
-    // Steady state: a repeated frame on a warmed clone must not grow any buffer.
-    let mut h = fresh;
-    let mut o = LongitudinalOutputs::new(&h);
-    h.forward(&frames[0].inputs(), &mut o).expect("forward");
-    h.forward(&frames[1].inputs(), &mut o).expect("forward");
-    let before = alloc_count::allocations();
-    h.forward(&frames[1].inputs(), &mut o).expect("forward");
-    let steady = alloc_count::allocations() - before;
+    // Steady state: a repeated frame on a warmed clone must not grow any buffer. Run on a
+    // one-thread pool: with more threads rayon's cross-thread job injection inside the nn
+    // kernels allocates (about 40 per frame with 2 threads), the head itself never does.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("one-thread pool");
+    let steady = pool.install(|| {
+        let mut h = fresh;
+        let mut o = LongitudinalOutputs::new(&h);
+        h.forward(&frames[0].inputs(), &mut o).expect("forward");
+        h.forward(&frames[1].inputs(), &mut o).expect("forward");
+        let before = alloc_count::allocations();
+        h.forward(&frames[1].inputs(), &mut o).expect("forward");
+        alloc_count::allocations() - before
+    });
     println!("steady-state forward made {steady} heap allocations");
-    // What can remain comes from rayon's cross-thread job injection inside the nn kernels
-    // (a few per parallel region), never from the head's buffers.
-    assert!(
-        steady < 64,
-        "steady-state forward made {steady} allocations"
-    );
+    assert_eq!(steady, 0, "steady-state forward allocated");
 }
