@@ -129,8 +129,8 @@ INPUT_NAMES = {
     "map_cls": "map.cls",
     "map_feat": "map.final_feat",
     "map_embed": "map.final_embed",
-    "drive_paths": "drive_path.paths",
-    "mode_feature": "drive_path.mode_feature",
+    "drive_paths": "path.step",
+    "mode_feature": "path.mode_feat",
 }
 
 

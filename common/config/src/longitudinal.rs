@@ -153,7 +153,7 @@ impl LongitudinalConfig {
                 ),
             );
         }
-        if model.embed_dims % 2 != 0 {
+        if !model.embed_dims.is_multiple_of(2) {
             bad(
                 "num_heads",
                 format!(

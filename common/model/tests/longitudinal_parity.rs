@@ -21,7 +21,8 @@ use std::path::PathBuf;
 
 use aligndrive_config::Config;
 use aligndrive_model::longitudinal::{
-    LongitudinalDims, LongitudinalHead, LongitudinalInputs, LongitudinalOutputs, LongitudinalTrace,
+    LongitudinalDims, LongitudinalHead, LongitudinalInputs, LongitudinalLayout,
+    LongitudinalOutputs, LongitudinalTrace,
 };
 use aligndrive_nn::WeightSource;
 use safetensors::SafeTensors;
@@ -66,19 +67,19 @@ enum Got {
     I(Vec<u32>),
 }
 
-fn produced(out: &LongitudinalOutputs, tr: &LongitudinalTrace) -> BTreeMap<String, Got> {
+fn produced(out: &LongitudinalOutputs<'_>, tr: &LongitudinalTrace) -> BTreeMap<String, Got> {
     let mut m = BTreeMap::new();
     let mut f = |k: &str, v: &[f32]| {
         m.insert(k.to_string(), Got::F(v.to_vec()));
     };
-    f("long.candidates", &out.candidates);
-    f("long.candidates_abs", &out.candidates_abs);
-    f("long.scores", &out.scores);
-    f("long.distances", &out.distances);
-    f("long.anchors", &out.anchors);
-    f("long.agent_confidence", &out.agent_confidence);
-    f("long.agent_corners", &out.agent_corners);
-    f("long.agent_centers", &out.agent_centers);
+    f("long.candidates", out.candidates);
+    f("long.candidates_abs", out.candidates_abs);
+    f("long.scores", out.scores);
+    f("long.distances", out.distances);
+    f("long.anchors", out.anchors);
+    f("long.agent_confidence", out.agent_confidence);
+    f("long.agent_corners", out.agent_corners);
+    f("long.agent_centers", out.agent_centers);
     f("dbg.agent_embed", &tr.agent_embed);
     f("dbg.agent_dist", &tr.agent_dist);
     f("dbg.map_dist", &tr.map_dist);
@@ -92,14 +93,15 @@ fn produced(out: &LongitudinalOutputs, tr: &LongitudinalTrace) -> BTreeMap<Strin
         f(&format!("dbg.layer{l}.scores"), &tr.scores[l]);
         f(&format!("dbg.layer{l}.distance"), &tr.distance[l]);
     }
-    m.insert("long.agent_index".into(), Got::I(out.agent_index.clone()));
-    m.insert("long.agent_class".into(), Got::I(out.agent_class.clone()));
-    m.insert("long.light_state".into(), Got::I(vec![out.light_state]));
+    let ints = |v: &[f32]| Got::I(v.iter().map(|&a| a as u32).collect());
+    m.insert("long.agent_index".into(), ints(out.agent_index));
+    m.insert("long.agent_class".into(), ints(out.agent_class));
+    m.insert("long.light_state".into(), ints(out.light_state));
     m.insert("dbg.map_index".into(), Got::I(tr.map_index.clone()));
     m
 }
 
-fn input<'a>(x: &'a HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize, name: &str) -> Vec<f32> {
+fn input(x: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize, name: &str) -> Vec<f32> {
     let key = format!("f{k}.{name}");
     let (_, v) = x
         .get(&key)
@@ -121,8 +123,8 @@ impl Frame {
             "map.cls",
             "map.final_feat",
             "map.final_embed",
-            "drive_path.paths",
-            "drive_path.mode_feature",
+            "path.step",
+            "path.mode_feat",
         ];
         Self {
             v: names.iter().map(|n| input(x, k, n)).collect(),
@@ -157,7 +159,9 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
 
     let x = read("longitudinal_inputs.safetensors");
     let want = read("longitudinal_expected.safetensors");
-    let mut out = LongitudinalOutputs::new(&head);
+    let layout = LongitudinalLayout::new(&head);
+    let mut buf = vec![0.0f32; layout.len()];
+    let mut out = layout.split(&mut buf).expect("layout");
     let mut tr = LongitudinalTrace::new(&head);
     let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
     let mut frames = Vec::new();
@@ -225,7 +229,10 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
         .expect("one-thread pool");
     let steady = pool.install(|| {
         let mut h = fresh;
-        let mut o = LongitudinalOutputs::new(&h);
+        let mut b = vec![0.0f32; layout.len()];
+        let Ok(mut o) = layout.split(&mut b) else {
+            panic!("layout");
+        };
         h.forward(&frames[0].inputs(), &mut o).expect("forward");
         h.forward(&frames[1].inputs(), &mut o).expect("forward");
         let before = alloc_count::allocations();

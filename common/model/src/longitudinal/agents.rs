@@ -154,7 +154,7 @@ impl Agents {
             }
             self.class[j] = best as u32;
             let a = &anchor[i * BOX_DIM..(i + 1) * BOX_DIM];
-            let keep = !(conf < threshold);
+            let keep = conf >= threshold; // inputs are finite (validated)
             let b = &mut self.boxes[j * 7..(j + 1) * 7];
             if keep {
                 b.copy_from_slice(&[
@@ -206,7 +206,7 @@ impl Agents {
         for j in 0..self.dims.top_k {
             let c = self.class[j] as usize;
             let (x, y) = (self.boxes[j * 7], self.boxes[j * 7 + 1]);
-            if !rule.classes.contains(&c) || !(y > 0.0) {
+            if !rule.classes.contains(&c) || y <= 0.0 {
                 continue;
             }
             let angle = x.atan2(y + 0.0001).to_degrees();

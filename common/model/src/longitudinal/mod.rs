@@ -43,12 +43,12 @@ pub const CORNERS: usize = 4;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum LongitudinalError {
-    /// An input slice has the wrong length.
+    /// An input or output slice has the wrong length.
     #[error(
-        "longitudinal: input `{name}` has {got} values, expected {expected} (check the producer and the [model]/[longitudinal] sizes)"
+        "longitudinal: `{name}` has {got} values, expected {expected} (check the producer and the [model]/[longitudinal] sizes)"
     )]
     Shape {
-        /// Which input.
+        /// Which tensor.
         name: &'static str,
         /// Values expected.
         expected: usize,
@@ -68,6 +68,16 @@ pub enum LongitudinalError {
     /// The sizes cannot build this head.
     #[error("longitudinal: {0}")]
     Config(String),
+    /// The output buffer is too short for [`LongitudinalLayout`].
+    #[error(
+        "longitudinal: output buffer holds {got} values, the layout needs {expected} (size the sample with LongitudinalLayout::len)"
+    )]
+    BufferSize {
+        /// Values given.
+        got: usize,
+        /// Values needed.
+        expected: usize,
+    },
 }
 
 /// Input sizes the head is built for (from the producers' configs).
@@ -128,50 +138,155 @@ pub struct LongitudinalInputs<'a> {
     pub mode_feature: &'a [f32],
 }
 
-/// One frame's outputs (allocated by [`LongitudinalOutputs::new`], overwritten each frame).
-#[derive(Clone, Debug, PartialEq)]
-pub struct LongitudinalOutputs {
-    /// Final per-step candidates `[M, S, T, 2]`.
-    pub candidates: Vec<f32>,
-    /// Their cumulative positions `[M, S, T, 2]`.
-    pub candidates_abs: Vec<f32>,
-    /// Final scores (logits) `[M, S]`.
-    pub scores: Vec<f32>,
-    /// Final predicted per-step distances `[M, S, T]`.
-    pub distances: Vec<f32>,
-    /// The run-time speed anchors, per-step `[M, S, T, 2]`.
-    pub anchors: Vec<f32>,
-    /// Selected det indices `[K]`.
-    pub agent_index: Vec<u32>,
-    /// Their max σ(cls) `[K]`.
-    pub agent_confidence: Vec<f32>,
-    /// Their argmax class `[K]`.
-    pub agent_class: Vec<u32>,
-    /// Corners at 5 Hz `[K, T+1, 4, 2]`.
-    pub agent_corners: Vec<f32>,
-    /// Centres at 5 Hz `[K, T+1, 2]`.
-    pub agent_centers: Vec<f32>,
-    /// 0 none, 1/2/3 = `traffic_light_0/1/2`.
-    pub light_state: u32,
+/// Where [`LongitudinalHead::forward`] writes: views into one flat `[f32]` buffer (usually the
+/// loaned shared-memory sample), carved by [`LongitudinalLayout::split`]. Names in
+/// [`OUTPUT_NAMES`] order; indices and the light state are stored as exact f32 integers.
+#[derive(Debug)]
+pub struct LongitudinalOutputs<'a> {
+    /// `long.candidates [M, S, T, 2]`: final per-step candidates (5 Hz, on the mode's path).
+    pub candidates: &'a mut [f32],
+    /// `long.candidates_abs [M, S, T, 2]`: their cumulative positions (ego frame, m).
+    pub candidates_abs: &'a mut [f32],
+    /// `long.scores [M, S]`: final logits (mean over the step queries of `score_layer`).
+    pub scores: &'a mut [f32],
+    /// `long.distances [M, S, T]`: final `predicted_distance` (per step, before projection).
+    pub distances: &'a mut [f32],
+    /// `long.anchors [M, S, T, 2]`: the run-time speed anchors, per step.
+    pub anchors: &'a mut [f32],
+    /// `long.agent_index [K]`: selected det query indices (top-K order).
+    pub agent_index: &'a mut [f32],
+    /// `long.agent_confidence [K]`: their max σ(cls) (not zeroed).
+    pub agent_confidence: &'a mut [f32],
+    /// `long.agent_class [K]`: their argmax class.
+    pub agent_class: &'a mut [f32],
+    /// `long.agent_corners [K, T+1, 4, 2]`: box corners at 5 Hz (t = 0 … T·0.2 s).
+    pub agent_corners: &'a mut [f32],
+    /// `long.agent_centers [K, T+1, 2]`: box centres at 5 Hz.
+    pub agent_centers: &'a mut [f32],
+    /// `long.light_state [1]`: 0 none, 1/2/3 = `traffic_light_0/1/2`.
+    pub light_state: &'a mut [f32],
 }
 
-impl LongitudinalOutputs {
-    /// Buffers for `head`.
+/// Output names, in [`LongitudinalLayout`] order (the reference export's `f{k}.<name>`).
+pub const OUTPUT_NAMES: [&str; 11] = [
+    "long.candidates",
+    "long.candidates_abs",
+    "long.scores",
+    "long.distances",
+    "long.anchors",
+    "long.agent_index",
+    "long.agent_confidence",
+    "long.agent_class",
+    "long.agent_corners",
+    "long.agent_centers",
+    "long.light_state",
+];
+
+/// One named tensor of a [`LongitudinalLayout`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LongitudinalEntry {
+    /// Name (see [`OUTPUT_NAMES`]).
+    pub name: &'static str,
+    /// Shape, outermost first.
+    pub shape: Vec<usize>,
+    /// Offset (in f32 values) into the flat buffer.
+    pub offset: usize,
+    /// Number of values.
+    pub len: usize,
+}
+
+/// Named offsets of every longitudinal output inside one flat `[f32]` buffer.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LongitudinalLayout {
+    entries: Vec<LongitudinalEntry>,
+    total: usize,
+}
+
+impl LongitudinalLayout {
+    /// The layout of `head`'s outputs.
     pub fn new(head: &LongitudinalHead) -> Self {
-        let (q, t, k, u) = (head.queries(), head.points, head.top_k, head.steps());
+        let (m, s, t, k) = (head.modes, head.speeds.len(), head.points, head.top_k);
+        let u = t + 1;
+        let shapes = [
+            vec![m, s, t, 2],
+            vec![m, s, t, 2],
+            vec![m, s],
+            vec![m, s, t],
+            vec![m, s, t, 2],
+            vec![k],
+            vec![k],
+            vec![k],
+            vec![k, u, CORNERS, 2],
+            vec![k, u, 2],
+            vec![1],
+        ];
+        let mut offset = 0;
+        let entries = OUTPUT_NAMES
+            .iter()
+            .zip(shapes)
+            .map(|(&name, shape)| {
+                let len = shape.iter().product();
+                let e = LongitudinalEntry {
+                    name,
+                    shape,
+                    offset,
+                    len,
+                };
+                offset += len;
+                e
+            })
+            .collect();
         Self {
-            candidates: vec![0.0; q * t * 2],
-            candidates_abs: vec![0.0; q * t * 2],
-            scores: vec![0.0; q],
-            distances: vec![0.0; q * t],
-            anchors: vec![0.0; q * t * 2],
-            agent_index: vec![0; k],
-            agent_confidence: vec![0.0; k],
-            agent_class: vec![0; k],
-            agent_corners: vec![0.0; k * u * 8],
-            agent_centers: vec![0.0; k * u * 2],
-            light_state: 0,
+            entries,
+            total: offset,
         }
+    }
+
+    /// Every entry, in order.
+    pub fn entries(&self) -> &[LongitudinalEntry] {
+        &self.entries
+    }
+
+    /// Total values.
+    pub fn len(&self) -> usize {
+        self.total
+    }
+
+    /// Whether the layout is empty (never, for a loaded head).
+    pub fn is_empty(&self) -> bool {
+        self.total == 0
+    }
+
+    /// Carves the output views out of one flat buffer (no allocation).
+    pub fn split<'a>(
+        &self,
+        buf: &'a mut [f32],
+    ) -> Result<LongitudinalOutputs<'a>, LongitudinalError> {
+        if buf.len() < self.total {
+            return Err(LongitudinalError::BufferSize {
+                got: buf.len(),
+                expected: self.total,
+            });
+        }
+        let mut rest = buf;
+        let mut take = |i: usize| {
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(self.entries[i].len);
+            rest = b;
+            a
+        };
+        Ok(LongitudinalOutputs {
+            candidates: take(0),
+            candidates_abs: take(1),
+            scores: take(2),
+            distances: take(3),
+            anchors: take(4),
+            agent_index: take(5),
+            agent_confidence: take(6),
+            agent_class: take(7),
+            agent_corners: take(8),
+            agent_centers: take(9),
+            light_state: take(10),
+        })
     }
 }
 
@@ -304,7 +419,8 @@ impl LongitudinalHead {
         let s = cfg.speed_range.len();
         let u = t + 1;
         let bad = |m: String| Err(LongitudinalError::Config(m));
-        if e == 0 || e % 2 != 0 || cfg.num_heads == 0 || e % cfg.num_heads != 0 {
+        if e == 0 || !e.is_multiple_of(2) || cfg.num_heads == 0 || !e.is_multiple_of(cfg.num_heads)
+        {
             return bad(format!(
                 "embed_dims {e} must be even and divisible by longitudinal.num_heads ({})",
                 cfg.num_heads
@@ -496,8 +612,8 @@ impl LongitudinalHead {
             ("map.cls", x.map_cls, d.num_map * d.map_classes),
             ("map.final_feat", x.map_feat, d.num_map * e),
             ("map.final_embed", x.map_embed, d.num_map * e),
-            ("drive_path.paths", x.drive_paths, self.modes * 2 * t),
-            ("drive_path.mode_feature", x.mode_feature, self.modes * e),
+            ("path.step", x.drive_paths, self.modes * 2 * t),
+            ("path.mode_feat", x.mode_feature, self.modes * e),
         ] {
             if v.len() != n {
                 return Err(LongitudinalError::Shape {
@@ -513,11 +629,42 @@ impl LongitudinalHead {
         Ok(())
     }
 
+    fn check_outputs(&self, o: &LongitudinalOutputs<'_>) -> Result<(), LongitudinalError> {
+        let (q, t, k) = (self.queries(), self.points, self.top_k);
+        let u = t + 1;
+        for (name, got, expected) in [
+            ("long.candidates", o.candidates.len(), q * t * 2),
+            ("long.candidates_abs", o.candidates_abs.len(), q * t * 2),
+            ("long.scores", o.scores.len(), q),
+            ("long.distances", o.distances.len(), q * t),
+            ("long.anchors", o.anchors.len(), q * t * 2),
+            ("long.agent_index", o.agent_index.len(), k),
+            ("long.agent_confidence", o.agent_confidence.len(), k),
+            ("long.agent_class", o.agent_class.len(), k),
+            (
+                "long.agent_corners",
+                o.agent_corners.len(),
+                k * u * CORNERS * 2,
+            ),
+            ("long.agent_centers", o.agent_centers.len(), k * u * 2),
+            ("long.light_state", o.light_state.len(), 1),
+        ] {
+            if got != expected {
+                return Err(LongitudinalError::Shape {
+                    name,
+                    expected,
+                    got,
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// Runs one frame into `out`. Allocates nothing once the kernel scratch has grown.
     pub fn forward(
         &mut self,
         x: &LongitudinalInputs<'_>,
-        out: &mut LongitudinalOutputs,
+        out: &mut LongitudinalOutputs<'_>,
     ) -> Result<(), LongitudinalError> {
         self.forward_traced(x, out, None)
     }
@@ -527,10 +674,11 @@ impl LongitudinalHead {
     pub fn forward_traced(
         &mut self,
         x: &LongitudinalInputs<'_>,
-        out: &mut LongitudinalOutputs,
+        out: &mut LongitudinalOutputs<'_>,
         mut trace: Option<&mut LongitudinalTrace>,
     ) -> Result<(), LongitudinalError> {
         self.validate(x)?;
+        self.check_outputs(out)?;
         let (e, t, u, k, fm) = (self.e, self.points, self.steps(), self.top_k, self.map_k);
         let (m, s) = (self.modes, self.speeds.len());
         let q = m * s;
@@ -559,8 +707,9 @@ impl LongitudinalHead {
         for qi in 0..q {
             let mi = qi / s;
             let dst = &mut st.path_kv[qi * e..(qi + 1) * e];
-            for c in 0..e {
-                dst[c] = x.mode_feature[mi * e + c] + st.mode_embed[mi * e + c];
+            let (mf, me) = (&x.mode_feature[mi * e..], &st.mode_embed[mi * e..]);
+            for ((d, a), b) in dst.iter_mut().zip(mf).zip(me) {
+                *d = a + b;
             }
         }
         st.f.copy_from_slice(&self.instance_feature.data);
@@ -592,8 +741,9 @@ impl LongitudinalHead {
                 row.iter_mut().zip(ce).for_each(|(a, b)| *a += b);
                 // cross_gnn key/value: step-t embedding + the agent's sin-cos index, t-major
                 let kv = &mut st.agent_kv[(ti * k + j) * e..(ti * k + j + 1) * e];
-                for c in 0..e {
-                    kv[c] = row[c] + self.agent_pe[j * e + c];
+                let pe = &self.agent_pe[j * e..(j + 1) * e];
+                for ((d, a), b) in kv.iter_mut().zip(row.iter()).zip(pe) {
+                    *d = a + b;
                 }
                 st.agent_dist[ti * k + j] = ag.dist[j];
             }
@@ -662,8 +812,8 @@ impl LongitudinalHead {
                     let src = &st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
                     let em = &st.embed[qi * e..(qi + 1) * e];
                     let dst = &mut st.q[(ti * q + qi) * e..(ti * q + qi + 1) * e];
-                    for c in 0..e {
-                        dst[c] = src[c] + em[c];
+                    for ((d, a), b) in dst.iter_mut().zip(src).zip(em) {
+                        *d = a + b;
                     }
                 }
             }
@@ -682,8 +832,9 @@ impl LongitudinalHead {
                 for ti in 0..u {
                     let a = (ti * q + qi) * e;
                     let dst = &mut st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
-                    for c in 0..e {
-                        dst[c] = st.q[a + c] + st.out[a + c];
+                    let (qa, oa) = (&st.q[a..a + e], &st.out[a..a + e]);
+                    for ((d, x), y) in dst.iter_mut().zip(qa).zip(oa) {
+                        *d = x + y;
                     }
                 }
             }
@@ -711,8 +862,10 @@ impl LongitudinalHead {
             for qi in 0..q {
                 for ti in 0..u {
                     let row = &mut st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
-                    for c in 0..e {
-                        row[c] = row[c] + self.step_pe[ti * e + c] + st.embed[qi * e + c];
+                    let pe = &self.step_pe[ti * e..(ti + 1) * e];
+                    let em = &st.embed[qi * e..(qi + 1) * e];
+                    for ((r, p), m) in row.iter_mut().zip(pe).zip(em) {
+                        *r = *r + p + m;
                     }
                 }
             }
@@ -751,7 +904,7 @@ impl LongitudinalHead {
                 .forward(&st.anchor, q, &mut st.embed, &mut st.seq);
             if let Some(tr) = trace.as_deref_mut() {
                 tr.prediction[li].copy_from_slice(&st.anchor);
-                tr.scores[li].copy_from_slice(&out.scores);
+                tr.scores[li].copy_from_slice(out.scores);
                 tr.distance[li].copy_from_slice(&st.dist);
             }
         }
@@ -769,12 +922,14 @@ impl LongitudinalHead {
             }
         }
         let ag = &st.agents;
-        out.agent_index.copy_from_slice(&ag.index);
+        for j in 0..k {
+            out.agent_index[j] = ag.index[j] as f32;
+            out.agent_class[j] = ag.class[j] as f32;
+        }
         out.agent_confidence.copy_from_slice(&ag.confidence);
-        out.agent_class.copy_from_slice(&ag.class);
         out.agent_corners.copy_from_slice(&ag.corners);
         out.agent_centers.copy_from_slice(&ag.centers);
-        out.light_state = ag.light_state;
+        out.light_state[0] = ag.light_state as f32;
         Ok(())
     }
 }
@@ -829,7 +984,11 @@ mod tests {
             assert!(names.iter().any(|x| x == n), "missing {n}");
         }
         let mut head = head;
-        let mut out = LongitudinalOutputs::new(&head);
+        let layout = LongitudinalLayout::new(&head);
+        let mut buf = vec![0.0; layout.len()];
+        let err = layout.split(&mut buf[1..]).unwrap_err().to_string();
+        assert!(err.contains("LongitudinalLayout::len"), "{err}");
+        let mut out = layout.split(&mut buf).expect("layout");
         let z = |n: usize| vec![0.0f32; n];
         let (e, d) = (dims.embed_dims, dims);
         let (a, c, tr) = (z(d.num_det * 11), z(d.num_det * 12), z(d.num_det * 12));
@@ -854,7 +1013,7 @@ mod tests {
         };
         let err = head.forward(&inputs, &mut out).unwrap_err().to_string();
         assert!(
-            err.contains("drive_path.paths") && err.contains("index 3"),
+            err.contains("path.step") && err.contains("index 3"),
             "{err}"
         );
         let short = &c[1..];
@@ -864,5 +1023,64 @@ mod tests {
         };
         let err = head.forward(&bad, &mut out).unwrap_err().to_string();
         assert!(err.contains("det.cls"), "{err}");
+    }
+
+    #[test]
+    fn default_config_runs_on_a_plausible_frame() {
+        let cfg =
+            Config::from_toml_str(aligndrive_config::DEFAULT_TOML, "default").expect("default");
+        let mut dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+        dims.det_classes = cfg.longitudinal.agent_classes;
+        dims.det_traj_steps = 6;
+        let src = WeightSource::generator(cfg.weights.seed);
+        let mut head = LongitudinalHead::load(&src.root(), &cfg.longitudinal, dims).expect("head");
+        src.finish(false).expect("weights");
+        let e = dims.embed_dims;
+        let wave = |n: usize, a: f32| -> Vec<f32> {
+            (0..n).map(|i| a * (i as f32 * 0.37).sin()).collect()
+        };
+        let mut anchor = wave(dims.num_det * BOX_DIM, 1.0);
+        for i in 0..dims.num_det {
+            anchor[i * BOX_DIM] *= 20.0;
+            anchor[i * BOX_DIM + 1] *= 30.0;
+        }
+        let mut paths = Vec::new();
+        for m in 0..6 {
+            for t in 0..15 {
+                let th = (m as f32 - 2.5) * 0.03 * t as f32;
+                paths.extend([2.0 * th.sin(), 2.0 * th.cos()]);
+            }
+        }
+        let (cls, traj) = (
+            wave(dims.num_det * dims.det_classes, 3.0),
+            wave(dims.num_det * 12, 0.5),
+        );
+        let (ma, mc) = (
+            wave(dims.num_map * dims.map_points * 2, 15.0),
+            wave(dims.num_map * dims.map_classes, 2.0),
+        );
+        let (mf, mm) = (wave(dims.num_map * e, 1.0), wave(6 * e, 1.0));
+        let x = LongitudinalInputs {
+            det_anchor: &anchor,
+            det_cls: &cls,
+            det_traj: &traj,
+            map_anchor: &ma,
+            map_cls: &mc,
+            map_feat: &mf,
+            map_embed: &mf,
+            drive_paths: &paths,
+            mode_feature: &mm,
+        };
+        let layout = LongitudinalLayout::new(&head);
+        assert_eq!(layout.entries()[0].shape, [6, 5, 15, 2]);
+        assert_eq!(layout.entries()[8].shape, [30, 16, 4, 2]);
+        let mut buf = vec![f32::NAN; layout.len()];
+        let mut out = layout.split(&mut buf).expect("layout");
+        head.forward(&x, &mut out).expect("forward");
+        assert!(buf.iter().all(|v| v.is_finite()), "non-finite output");
+        // the slowest anchor of the straightest mode covers 15 · 0.05 m
+        let a = &buf[layout.entries()[4].offset..];
+        let y: f32 = (0..15).map(|t| a[2 * 5 * 15 * 2 + 2 * t + 1]).sum();
+        assert!((y - 0.75).abs() < 1e-3, "{y}");
     }
 }
