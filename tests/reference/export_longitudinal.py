@@ -6,7 +6,8 @@ per-layer tensor of the torch reference, for 2 frames.
 `--weights`: `cargo run --release -p aligndrive-model --example gen_longitudinal_weights`
 (`head.longitudinal_head.*`, loaded strictly; other tensors are ignored).
 Outputs: `DIR/longitudinal_inputs.safetensors` (`f{k}.<input>`),
-`DIR/longitudinal_expected.safetensors` (`f{k}.long.<output>`, `f{k}.dbg.<intermediate>`).
+`DIR/longitudinal_expected.safetensors` (`f{k}.long.<output>`, `f{k}.dbg.<intermediate>`, and
+`f{k}.fixed.long.<output>`: the same frame with `anchor_segments = path_projection = "fixed"`).
 
 The scene: six curving drive paths; confident agents on and beside the paths (a slow car
 ahead on the straight mode, a crossing car, a parked car beside a curve), low-confidence ones
@@ -160,7 +161,16 @@ def main():
             if ".feat_" in name and not name.endswith("feat_ffn") and k > 0:
                 continue
             expected[f"f{k}.dbg.{name}"] = v.clone().contiguous()
-        print(f"frame {k}: light_state {int(out['light_state'])}, scores {out['scores'].flatten()[:5].tolist()}")
+        # the fixed geometry (both quirk switches "fixed"): final outputs only
+        official = dict(head.cfg)
+        head.cfg = dict(official, anchor_segments="fixed", path_projection="fixed")
+        fixed, _ = head(x)
+        head.cfg = official
+        for name, v in fixed.items():
+            expected[f"f{k}.fixed.long.{name}"] = v.clone().contiguous()
+        moved = float((fixed["anchors"] - out["anchors"]).abs().max())
+        print(f"frame {k}: light_state {int(out['light_state'])}, scores {out['scores'].flatten()[:5].tolist()}, "
+              f"fixed anchors differ by up to {moved:.3f} m")
     os.makedirs(a.out, exist_ok=True)
     save_file(inputs, os.path.join(a.out, "longitudinal_inputs.safetensors"))
     save_file(expected, os.path.join(a.out, "longitudinal_expected.safetensors"))

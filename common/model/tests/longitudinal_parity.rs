@@ -1,7 +1,8 @@
 //! Parity of the longitudinal head with the torch reference
 //! (`tests/reference/aligndrive_ref/longitudinal.py`, fixtures written by
 //! `tests/reference/export_longitudinal.py`) on the tiny fixtures over two frames: every
-//! exported key is compared (an exported key this test cannot produce is a failure), floats
+//! exported key is compared (an exported key this test cannot produce is a failure), including
+//! the outputs with both quirk switches on "fixed" (`f{k}.fixed.long.*`), floats
 //! within `1e-4 · max|expected|`, indices and the light state exactly; plus the steady-state
 //! allocation check of `LongitudinalHead::forward`.
 //!
@@ -19,7 +20,7 @@ mod alloc_count;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
-use aligndrive_config::Config;
+use aligndrive_config::{AnchorSegments, Config, PathProjection};
 use aligndrive_model::longitudinal::{
     LongitudinalDims, LongitudinalHead, LongitudinalInputs, LongitudinalLayout,
     LongitudinalOutputs, LongitudinalTrace,
@@ -156,6 +157,13 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     src.finish(false)
         .expect("every longitudinal tensor generated");
     let fresh = head.clone();
+    // The same weights with both quirk switches on "fixed" (exported as `f{k}.fixed.long.*`).
+    let mut fixed_cfg = cfg.longitudinal.clone();
+    fixed_cfg.anchor_segments = AnchorSegments::Fixed;
+    fixed_cfg.path_projection = PathProjection::Fixed;
+    let fixed_src = WeightSource::generator(cfg.weights.seed);
+    let mut fixed_head =
+        LongitudinalHead::load(&fixed_src.root(), &fixed_cfg, dims).expect("fixed head");
 
     let x = read("longitudinal_inputs.safetensors");
     let want = read("longitudinal_expected.safetensors");
@@ -163,13 +171,33 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     let mut buf = vec![0.0f32; layout.len()];
     let mut out = layout.split(&mut buf).expect("layout");
     let mut tr = LongitudinalTrace::new(&head);
+    let mut ftr = LongitudinalTrace::new(&head);
     let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
     let mut frames = Vec::new();
     for k in 0..2 {
         let fr = Frame::load(&x, k);
         head.forward_traced(&fr.inputs(), &mut out, Some(&mut tr))
             .expect("forward");
-        let got = produced(&out, &tr);
+        let mut got = produced(&out, &tr);
+        let mut fbuf = vec![0.0f32; layout.len()];
+        let mut fout = layout.split(&mut fbuf).expect("layout");
+        fixed_head
+            .forward_traced(&fr.inputs(), &mut fout, Some(&mut ftr))
+            .expect("fixed forward");
+        for (name, v) in produced(&fout, &ftr) {
+            if name.starts_with("long.") {
+                got.insert(format!("fixed.{name}"), v);
+            }
+        }
+        let moved = fout
+            .anchors
+            .iter()
+            .zip(out.anchors.iter())
+            .fold(0.0f32, |a, (x, y)| a.max((x - y).abs()));
+        assert!(
+            moved > 0.1,
+            "frame {k}: the fixed anchors should differ ({moved})"
+        );
         let prefix = format!("f{k}.");
         for (key, (shape, exp)) in want.iter().filter(|(n, _)| n.starts_with(&prefix)) {
             let name = &key[prefix.len()..];
@@ -214,7 +242,7 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     }
     println!("{compared} tensors compared, worst relative error {worst:.3e}");
     assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
-    assert!(compared >= 50, "only {compared} tensors compared");
+    assert!(compared >= 70, "only {compared} tensors compared");
     // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
     // sub-threshold agent is zeroed (all corners at the origin).
     assert_eq!(want["f0.long.light_state"].1, [1.0]);

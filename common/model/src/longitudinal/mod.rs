@@ -68,6 +68,17 @@ pub enum LongitudinalError {
     /// The sizes cannot build this head.
     #[error("longitudinal: {0}")]
     Config(String),
+    /// An output came out non-finite (inputs far outside the trained range, e.g. a huge
+    /// log-size in `det.anchor`); the frame is rejected rather than published.
+    #[error(
+        "longitudinal: output `{name}` is non-finite at flat index {index}; the inputs are out of range (check det.anchor sizes and the drive paths)"
+    )]
+    NonFiniteOutput {
+        /// Which output.
+        name: &'static str,
+        /// First bad index.
+        index: usize,
+    },
     /// The output buffer is too short for [`LongitudinalLayout`].
     #[error(
         "longitudinal: output buffer holds {got} values, the layout needs {expected} (size the sample with LongitudinalLayout::len)"
@@ -930,6 +941,15 @@ impl LongitudinalHead {
         out.agent_corners.copy_from_slice(&ag.corners);
         out.agent_centers.copy_from_slice(&ag.centers);
         out.light_state[0] = ag.light_state as f32;
+        for (name, v) in [
+            ("long.candidates", &*out.candidates),
+            ("long.scores", &*out.scores),
+            ("long.agent_corners", &*out.agent_corners),
+        ] {
+            if let Some(index) = v.iter().position(|a| !a.is_finite()) {
+                return Err(LongitudinalError::NonFiniteOutput { name, index });
+            }
+        }
         Ok(())
     }
 }
@@ -1023,6 +1043,20 @@ mod tests {
         };
         let err = head.forward(&bad, &mut out).unwrap_err().to_string();
         assert!(err.contains("det.cls"), "{err}");
+        // finite but absurd inputs: a confident agent with a log-size of 200 (exp overflows)
+        let mut big = a.clone();
+        big[3] = 200.0;
+        let mut conf = c.clone();
+        conf[0] = 5.0;
+        let ok_paths = z(6 * 30);
+        let absurd = LongitudinalInputs {
+            det_anchor: &big,
+            det_cls: &conf,
+            drive_paths: &ok_paths,
+            ..inputs
+        };
+        let err = head.forward(&absurd, &mut out).unwrap_err().to_string();
+        assert!(err.contains("non-finite"), "{err}");
     }
 
     #[test]
