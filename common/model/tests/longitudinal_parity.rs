@@ -18,7 +18,7 @@
 mod alloc_count;
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use aligndrive_config::{AnchorSegments, Config, PathProjection};
 use aligndrive_model::longitudinal::{
@@ -37,8 +37,8 @@ fn root() -> PathBuf {
 }
 
 /// Every tensor of a fixture file as f64 values (F32 and I64).
-fn read(name: &str) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
-    let path = root().join("tests/fixtures/tiny").join(name);
+fn read(dir: &Path, name: &str) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
+    let path = dir.join(name);
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
     st.iter()
@@ -150,7 +150,38 @@ impl Frame {
 
 #[test]
 fn longitudinal_head_matches_torch_reference_over_two_frames() {
-    let cfg = Config::from_file(&root().join("config/tiny.toml")).expect("tiny config");
+    let compared = run_parity(
+        &root().join("config/tiny.toml"),
+        &root().join("tests/fixtures/tiny"),
+    );
+    assert!(compared >= 70, "only {compared} tensors compared");
+}
+
+/// The same comparison at another size: `LONG_PARITY_CONFIG` (a config file) and
+/// `LONG_PARITY_DIR` (written by `export_longitudinal.py` with weights from
+/// `gen_longitudinal_weights` for that config). Run with `--ignored`; fails if either is unset.
+#[test]
+#[ignore = "needs LONG_PARITY_CONFIG and LONG_PARITY_DIR (e.g. the default config, exported to /tmp)"]
+fn longitudinal_parity_at_another_config() {
+    let var = |k: &str| {
+        std::env::var(k).unwrap_or_else(|_| panic!("{k} is not set: this check cannot run"))
+    };
+    let compared = run_parity(
+        Path::new(&var("LONG_PARITY_CONFIG")),
+        Path::new(&var("LONG_PARITY_DIR")),
+    );
+    assert!(compared >= 70, "only {compared} tensors compared");
+}
+
+/// Serialises the parity runs: the allocation counter is process-wide.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Runs both frames of the fixtures in `dir` at `config`; returns the tensors compared.
+fn run_parity(config: &Path, dir: &Path) -> usize {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let cfg = Config::from_file(config).expect("config");
     let src = WeightSource::generator(cfg.weights.seed);
     let dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
     let mut head = LongitudinalHead::load(&src.root(), &cfg.longitudinal, dims).expect("head");
@@ -165,8 +196,8 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     let mut fixed_head =
         LongitudinalHead::load(&fixed_src.root(), &fixed_cfg, dims).expect("fixed head");
 
-    let x = read("longitudinal_inputs.safetensors");
-    let want = read("longitudinal_expected.safetensors");
+    let x = read(dir, "longitudinal_inputs.safetensors");
+    let want = read(dir, "longitudinal_expected.safetensors");
     let layout = LongitudinalLayout::new(&head);
     let mut buf = vec![0.0f32; layout.len()];
     let mut out = layout.split(&mut buf).expect("layout");
@@ -242,7 +273,6 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     }
     println!("{compared} tensors compared, worst relative error {worst:.3e}");
     assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
-    assert!(compared >= 70, "only {compared} tensors compared");
     // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
     // sub-threshold agent is zeroed (all corners at the origin).
     assert_eq!(want["f0.long.light_state"].1, [1.0]);
@@ -269,4 +299,5 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     });
     println!("steady-state forward made {steady} heap allocations");
     assert_eq!(steady, 0, "steady-state forward allocated");
+    compared
 }
