@@ -9,6 +9,7 @@ pub mod drive_path;
 mod error;
 pub mod faults;
 mod locate;
+pub mod longitudinal;
 pub mod model;
 pub mod runtime;
 pub mod telemetry;
@@ -20,6 +21,7 @@ use serde::Deserialize;
 pub use drive_path::DrivePathConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
+pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
 pub use model::{ModelConfig, WeightsConfig};
 pub use runtime::RuntimeConfig;
 pub use telemetry::TelemetryConfig;
@@ -36,6 +38,9 @@ pub struct Config {
     /// The official drive-path predictor and the plan side of the query fusion (`[drive_path]`).
     #[serde(default)]
     pub drive_path: DrivePathConfig,
+    /// The official longitudinal head (`[longitudinal]`).
+    #[serde(default)]
+    pub longitudinal: LongitudinalConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -104,6 +109,7 @@ impl Config {
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
         self.drive_path.validate(&mut problems);
+        self.longitudinal.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {

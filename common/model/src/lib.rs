@@ -3,8 +3,10 @@
 //! `perception`: ResNet + FPN, agent and map decoders with the temporal instance bank, motion.
 //! `drive_path`: the official drive-path predictor (`head.motion_plan_head`) and the plan side of
 //! the query fusion, with its plan history.
+//! `longitudinal`: the official longitudinal head (`head.longitudinal_head`).
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
 pub mod drive_path;
+pub mod longitudinal;
 pub mod perception;
