@@ -5,23 +5,27 @@
 //! offending key *and its line*, so a user can fix the file without reading code.
 #![deny(missing_docs)]
 
+pub mod control;
 mod error;
 pub mod faults;
 mod locate;
 pub mod model;
 pub mod planning;
 pub mod runtime;
+pub mod selection;
 pub mod telemetry;
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub use control::ControlConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use model::{ModelConfig, WeightsConfig};
 pub use planning::PlanningConfig;
 pub use runtime::RuntimeConfig;
+pub use selection::SelectionConfig;
 pub use telemetry::TelemetryConfig;
 
 /// The whole configuration file.
@@ -36,6 +40,12 @@ pub struct Config {
     /// Drive path, longitudinal planning, selection and control (`[planning]`).
     #[serde(default)]
     pub planning: PlanningConfig,
+    /// The official rule-based selection of the longitudinal candidates (`[selection]`).
+    #[serde(default)]
+    pub selection: SelectionConfig,
+    /// The official agent's PID controller, stuck/creep and navigation rules (`[control]`).
+    #[serde(default)]
+    pub control: ControlConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -104,6 +114,8 @@ impl Config {
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
         self.planning.validate(&self.model, &mut problems);
+        self.selection.validate(&mut problems);
+        self.control.validate(&mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {

@@ -7,3 +7,4 @@
 
 pub mod perception;
 pub mod planning;
+pub mod selection;
