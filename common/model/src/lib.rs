@@ -5,6 +5,7 @@
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
+pub mod control;
 pub mod perception;
 pub mod planning;
 pub mod selection;
