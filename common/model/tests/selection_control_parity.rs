@@ -1,0 +1,256 @@
+//! Parity of the selection and the controller with our torch/numpy reference
+//! (`tests/reference/export_selection_control.py`) over a seeded 16-frame drive: moving and
+//! stopping selections, a red light, every fallback, the soft retry, a stuck episode with a
+//! creep; the controller with the official defects (`f{k}.control.*`) and fixed
+//! (`f{k}.control_fixed.*`); the official controller's creep state feeds the next frame's
+//! selection as `is_stuck`, as in the official agent.
+//!
+//! Every exported key is compared (a key left uncompared fails the test): floats within
+//! `1e-4 · max|expected|`, indices and flags exactly.
+//!
+//! Regenerate: `cd tests/reference && OMP_NUM_THREADS=1 .venv/bin/python
+//! export_selection_control.py --out ../fixtures/tiny`.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+use aligndrive_config::{ControlConfig, SelectionConfig};
+use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
+use aligndrive_model::selection::{SelectionDims, SelectionInputs, SelectionOutputs, Selector};
+use safetensors::{Dtype, SafeTensors};
+
+fn load(name: &str) -> BTreeMap<String, Vec<f32>> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures/tiny")
+        .join(name);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e}; regenerate with tests/reference/export_selection_control.py",
+            path.display()
+        )
+    });
+    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
+    st.tensors()
+        .into_iter()
+        .map(|(n, t)| {
+            assert_eq!(t.dtype(), Dtype::F32, "{n}: fixtures are float32");
+            let v = t
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (n, v)
+        })
+        .collect()
+}
+
+/// Compares and records the keys; floats to 1e-4 of max|expected|, exact ones exactly.
+struct Checker {
+    expected: BTreeMap<String, Vec<f32>>,
+    seen: BTreeSet<String>,
+    failures: Vec<String>,
+    worst: f32,
+}
+
+impl Checker {
+    fn cmp(&mut self, key: &str, got: &[f32], exact: bool) {
+        let Some(want) = self.expected.get(key) else {
+            self.failures.push(format!("{key}: not exported"));
+            return;
+        };
+        self.seen.insert(key.to_string());
+        if want.len() != got.len() {
+            self.failures.push(format!(
+                "{key}: {} values, expected {}",
+                got.len(),
+                want.len()
+            ));
+            return;
+        }
+        let scale = want.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let err = want
+            .iter()
+            .zip(got)
+            .fold(0.0f32, |m, (w, g)| m.max((w - g).abs()));
+        let tol = if exact { 0.0 } else { 1e-4 * scale.max(1e-12) };
+        if err > tol {
+            self.failures.push(format!(
+                "{key}: max |diff| {err:.3e} > {tol:.3e} (got {got:?}, expected {want:?})"
+            ));
+        }
+        if !exact && scale > 0.0 {
+            self.worst = self.worst.max(err / scale);
+        }
+    }
+
+    fn flag(&mut self, key: &str, v: bool) {
+        self.cmp(key, &[if v { 1.0 } else { 0.0 }], true);
+    }
+
+    fn index(&mut self, key: &str, v: usize) {
+        self.cmp(key, &[v as f32], true);
+    }
+}
+
+fn control_keys(c: &mut Checker, pre: &str, o: &ControlOutput) {
+    c.cmp(&format!("{pre}.steer"), &[o.steer], false);
+    c.cmp(&format!("{pre}.throttle"), &[o.throttle], false);
+    c.cmp(&format!("{pre}.brake"), &[o.brake], true);
+    c.cmp(
+        &format!("{pre}.throttle_pid"),
+        &[o.throttle_pid as f32],
+        false,
+    );
+    c.cmp(
+        &format!("{pre}.desired_speed"),
+        &[o.desired_speed as f32],
+        false,
+    );
+    c.cmp(&format!("{pre}.angle"), &[o.angle as f32], false);
+    c.cmp(&format!("{pre}.delta"), &[o.delta as f32], false);
+    c.flag(&format!("{pre}.is_stuck"), o.is_stuck);
+    c.flag(&format!("{pre}.stuck_range"), o.stuck_range);
+    c.flag(&format!("{pre}.window_reset"), o.window_reset);
+    c.index(&format!("{pre}.stuck_counter"), o.stuck_counter as usize);
+    c.index(&format!("{pre}.creep_frame"), o.creep_frame as usize);
+}
+
+#[test]
+fn selection_and_control_match_the_reference_over_a_drive() {
+    let inp = load("selection_control_inputs.safetensors");
+    let mut c = Checker {
+        expected: load("selection_control_expected.safetensors"),
+        seen: BTreeSet::new(),
+        failures: Vec::new(),
+        worst: 0.0,
+    };
+    let dims_v = &inp["dims"];
+    let dims = SelectionDims {
+        modes: dims_v[0] as usize,
+        candidates: dims_v[1] as usize,
+        steps: dims_v[2] as usize,
+        path_points: dims_v[3] as usize,
+        agents: dims_v[4] as usize,
+    };
+    let frames = inp["frames"][0] as usize;
+    let over = |k: &str| inp[&format!("cfg.control.{k}")][0] as u32;
+    let official_cfg = ControlConfig {
+        stuck_frames: over("stuck_frames"),
+        stuck_frames_light: over("stuck_frames_light"),
+        creep_frames: over("creep_frames"),
+        creep_frames_light: over("creep_frames_light"),
+        ..ControlConfig::default()
+    };
+    let fixed_cfg = ControlConfig {
+        official_state_bugs: false,
+        ..official_cfg.clone()
+    };
+    let mut selector = Selector::new(&SelectionConfig::default(), dims).expect("selector");
+    let mut out = SelectionOutputs::new(dims);
+    let mut official = Controller::new(&official_cfg);
+    let mut fixed = Controller::new(&fixed_cfg);
+    let mut is_stuck = false;
+    let (mut moving, mut stopping) = (0, 0);
+    let mut fallbacks = BTreeSet::new();
+    for k in 0..frames {
+        let g = |n: &str| inp[&format!("f{k}.{n}")].as_slice();
+        let light = g("light_state")[0] as u8;
+        let si = SelectionInputs {
+            mode_logits: g("mode_logits"),
+            candidates: g("candidates"),
+            scores: g("scores"),
+            drive_paths: g("drive_paths"),
+            agent_corners: g("agent_corners"),
+            agent_confidence: g("agent_confidence"),
+            agent_class: g("agent_class"),
+            light_state: light,
+            ego_speed: g("ego_speed")[0],
+            is_stuck,
+        };
+        selector.select(&si, &mut out).expect("select");
+        let s = format!("f{k}.select");
+        c.flag(&format!("{s}.is_stuck"), is_stuck);
+        c.index(&format!("{s}.mode"), out.mode);
+        c.index(&format!("{s}.candidate"), out.candidate);
+        c.index(&format!("{s}.reference_candidate"), out.reference_candidate);
+        c.cmp(&format!("{s}.waypoints"), &out.waypoints, false);
+        let fastest = out.fastest_threshold.map_or(-1.0, |j| j as f32);
+        c.cmp(&format!("{s}.fastest_threshold"), &[fastest], true);
+        c.cmp(
+            &format!("{s}.fastest_waypoints"),
+            &out.fastest_waypoints,
+            false,
+        );
+        c.cmp(
+            &format!("{s}.reference_scores"),
+            &out.reference_scores,
+            false,
+        );
+        c.cmp(&format!("{s}.rule_hard"), &out.rule_hard, true);
+        c.cmp(&format!("{s}.rule_soft"), &out.rule_soft, true);
+        c.cmp(&format!("{s}.rule_used"), &out.rule_used, true);
+        let idx = |v: &[usize]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+        c.cmp(
+            &format!("{s}.first_collision_hard"),
+            &idx(&out.first_collision_hard),
+            true,
+        );
+        c.cmp(
+            &format!("{s}.first_collision_soft"),
+            &idx(&out.first_collision_soft),
+            true,
+        );
+        let flags = |v: &[bool]| {
+            v.iter()
+                .map(|&x| f32::from(u8::from(x)))
+                .collect::<Vec<_>>()
+        };
+        c.cmp(&format!("{s}.collides"), &flags(&out.collides), true);
+        c.cmp(&format!("{s}.overlap"), &flags(&out.overlap), true);
+        c.cmp(&format!("{s}.min_gap"), &out.min_gap, false);
+        c.flag(&format!("{s}.current_collision"), out.current_collision);
+        c.flag(&format!("{s}.red_light_boost"), out.red_light_boost);
+        c.flag(&format!("{s}.soft_retry"), out.soft_retry);
+        c.index(&format!("{s}.fallback"), usize::from(out.fallback.code()));
+        fallbacks.insert(out.fallback.code());
+        let travel =
+            out.waypoints[out.waypoints.len() - 2].hypot(out.waypoints[out.waypoints.len() - 1]);
+        moving += usize::from(travel > 5.0);
+        stopping += usize::from(travel < 2.0);
+
+        let ci = ControlInputs {
+            waypoints: &out.waypoints,
+            fastest_waypoints: &out.fastest_waypoints,
+            speed: g("ego_speed")[0],
+            command: g("command")[0] as u8,
+            light_state: light,
+        };
+        let o = official.step(&ci).expect("control");
+        control_keys(&mut c, &format!("f{k}.control"), &o);
+        let f = fixed.step(&ci).expect("control (fixed)");
+        control_keys(&mut c, &format!("f{k}.control_fixed"), &f);
+        is_stuck = o.is_stuck;
+    }
+    let unseen: Vec<&String> = c.expected.keys().filter(|k| !c.seen.contains(*k)).collect();
+    assert!(unseen.is_empty(), "exported but not compared: {unseen:?}");
+    assert!(
+        c.failures.is_empty(),
+        "{} mismatches:\n{}",
+        c.failures.len(),
+        c.failures.join("\n")
+    );
+    assert!(
+        moving > 0 && stopping > 0,
+        "both a moving and a stopping selection"
+    );
+    assert_eq!(
+        fallbacks.len(),
+        4,
+        "every fallback is exercised: {fallbacks:?}"
+    );
+    eprintln!(
+        "{} keys compared over {frames} frames, worst relative error {:.2e}",
+        c.seen.len(),
+        c.worst
+    );
+}

@@ -1,0 +1,219 @@
+"""Writes the selection + control parity fixtures: a seeded 16-frame drive.
+
+    OMP_NUM_THREADS=1 python export_selection_control.py --out tests/fixtures/tiny [--seed 7]
+
+Phases (one continuous drive; the controller's creep state feeds the next frame's selection as
+`is_stuck`, as in the official agent):
+  f0-f3   moving, scattered agents and a crossing car: the fast candidates collide, a moving
+          candidate is chosen; commands LANEFOLLOW, RIGHT, CHANGE_LANE_LEFT, LANEFOLLOW;
+  f4-f6   red light, a car ahead (stopped, oncoming, overlapping): the stopping selection
+          (boost, the best-rule and first-candidate fallbacks, the soft retry);
+  f7-f12  standing still -> stuck counter -> creep (soft scores, no boost, the fastest passing
+          candidate; f10 has a car on top of us: stuck + colliding now);
+  f13-f15 moving again (the official stuck range stays, the fixed one returns).
+The stuck/creep frame counts are shortened (`cfg.control.*` keys in the inputs) so the episode
+fits in 16 frames. The controller runs twice: official defects on (`f{k}.control.*`) and fixed
+(`f{k}.control_fixed.*`).
+
+Near-ties (a rectangle distance within 1e-4 of 0, 0.3 or 0.05 m, a reference-score tie) would
+make a flag depend on float rounding: such an agent set is re-drawn and the frame is named in
+the log.
+
+Outputs: OUT/selection_control_inputs.safetensors, OUT/selection_control_expected.safetensors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from aligndrive_ref.control import Agent, ControlCfg  # noqa: E402
+from aligndrive_ref.selection import (  # noqa: E402
+    SelectionCfg, box_corners, rect_signed_distance, select, speed_limited)
+
+M, C, T, P, A = 6, 5, 15, 15, 10
+SPEEDS = [0.25, 1.7, 4.0, 6.0, 8.5]
+F32 = torch.float32
+OVERRIDES = dict(stuck_frames=3, stuck_frames_light=5, creep_frames=4, creep_frames_light=3)
+
+PHASE = (["move"] * 4) + (["red"] * 3) + (["stand"] * 6) + (["move"] * 3)
+SPEED = [5.0, 5.5, 6.0, 5.8, 3.0, 1.0, 0.2, 0.0, 0.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+COMMAND = [3, 1, 4, 3, 3, 3, 2, 3, 3, 3, 3, 3, 3, 3, 0, 3]
+LIGHT = [0, 3, 0, 0, 1, 1, 1, 3, 3, 0, 0, 0, 0, 0, 3, 0]
+
+
+def paths(rng):
+    """[M, P, 2] per-step 2 m paths with a curvature per mode; [M] heading function."""
+    out = np.zeros((M, P, 2), np.float32)
+    kappa = rng.uniform(-0.06, 0.06, M)
+    kappa[0] = 0.0
+    for m in range(M):
+        for k in range(P):
+            th = math.pi / 2 - kappa[m] * 2.0 * (k + 0.5)
+            out[m, k] = 2.0 * math.cos(th), 2.0 * math.sin(th)
+    return out, kappa
+
+
+def candidates(rng, kappa, scale):
+    out = np.zeros((M, C, T, 2), np.float32)
+    for m in range(M):
+        for c, v in enumerate(SPEEDS):
+            s = 0.0
+            for t in range(T):
+                d = v * scale * 0.2 * (1 + 0.05 * rng.standard_normal())
+                th = math.pi / 2 - kappa[m] * (s + d / 2)
+                out[m, c, t] = d * math.cos(th), d * math.sin(th)
+                s += d
+    return out
+
+
+def agent(x, y, yaw, v, yaw_rate=0.0, length=4.5, width=2.0):
+    steps = [(0.0, 0.0)]
+    h = yaw
+    for _ in range(T):
+        h += yaw_rate * 0.2
+        steps.append((v * 0.2 * math.cos(h), v * 0.2 * math.sin(h)))
+    st = torch.tensor(steps, dtype=F32)
+    return box_corners(st, x, y, yaw, length / 2, width / 2, 0.1)
+
+
+def agents(rng, k):
+    """Per-frame agent set: [A, T+1, 4, 2] corners, confidence, class."""
+    corners, conf, cls = [], [], []
+    phase = PHASE[k]
+    # scattered background traffic
+    for _ in range(A - 3):
+        x, y = rng.uniform(-14, 14), rng.uniform(-6, 45)
+        if abs(x) < 3.5 and -4 < y < 25:
+            x += 8.0 * np.sign(x if x != 0 else 1)
+        corners.append(agent(x, y, rng.uniform(-math.pi, math.pi), rng.uniform(0, 7),
+                             rng.uniform(-0.2, 0.2), rng.uniform(3.8, 5.2), rng.uniform(1.7, 2.2)))
+        conf.append(rng.uniform(0.0, 1.0))
+        cls.append(int(rng.choice([0, 0, 0, 1, 2, 3, 4, 5, 6, 9, 10, 11])))
+    # scene-defining agents
+    if phase == "move":
+        # a car crossing from the right ~14-20 m ahead: the fastest candidates meet it
+        y = rng.uniform(14, 20)
+        corners.append(agent(rng.uniform(9, 12), y, math.pi + rng.uniform(-0.1, 0.1), rng.uniform(4, 6)))
+        corners.append(agent(rng.uniform(-3, 3) + 6.0, rng.uniform(30, 40), -math.pi / 2, rng.uniform(0, 3)))
+        corners.append(agent(-4.0, rng.uniform(-8, -5), math.pi / 2, rng.uniform(3, 5)))
+    elif phase == "red":
+        if k == 5:   # oncoming in our lane: every candidate meets it late -> best rule score
+            corners.append(agent(0.0, 10.6, -math.pi / 2, 3.0))
+        else:        # stopped ahead; at f6 overlapping our front: everything collides now
+            lead = [9.0, 6.5, 4.25][k - 4]
+            corners.append(agent(rng.uniform(-0.2, 0.2), lead, math.pi / 2 + rng.uniform(-0.05, 0.05), 0.0))
+        corners.append(agent(-3.6, rng.uniform(2, 8), math.pi / 2, 0.0))
+        corners.append(agent(rng.uniform(-1, 1), rng.uniform(25, 30), math.pi / 2, 0.0, length=0.4, width=0.4))
+    else:  # standing still in a queue
+        if k == 10:
+            corners.append(agent(0.3, 3.0, math.pi / 2, 0.0))       # on top of us
+        else:
+            corners.append(agent(rng.uniform(-0.3, 0.3), rng.uniform(5.0, 5.6), math.pi / 2, 0.0))
+        corners.append(agent(3.7, rng.uniform(-3, 3), math.pi / 2, rng.uniform(0, 1)))
+        corners.append(agent(-3.7, rng.uniform(8, 14), -math.pi / 2, rng.uniform(2, 6)))
+    conf += [0.9, 0.8, 0.7 if phase != "red" else 0.9]
+    cls += [0, 0, 7 if phase == "red" else 0]   # in "red" the small box is a traffic light
+    return torch.stack(corners), torch.tensor(conf, dtype=F32), torch.tensor(cls, dtype=F32)
+
+
+def near_ties(inp, cfg, is_stuck):
+    """Names of the quantities of this frame within 1e-4 of a decision boundary."""
+    mode = int(torch.argmax(inp["mode_logits"]))
+    ties = []
+    ref = inp["scores"][mode]
+    if torch.unique(ref).numel() != ref.numel():
+        ties.append("reference tie")
+    steps = torch.cat([torch.zeros(C, 1, 2), inp["candidates"][mode]], 1)
+    lim = speed_limited(steps, float(inp["ego_speed"]), cfg)
+    ego = box_corners(lim, 0.0, 0.0, cfg.ego_start_heading, cfg.ego_half_length, cfg.ego_half_width,
+                      cfg.heading_hold_distance)
+    _, d = rect_signed_distance(ego[:, None], inp["agent_corners"][None])
+    ok = (inp["agent_confidence"] >= 0.3)[None, :, None].expand_as(d)
+    for thr, name in [(0.0, "overlap"), (cfg.hard_gap, "hard gap"), (cfg.soft_gap, "soft gap")]:
+        if ((d - thr).abs() < 1e-4)[ok].any():
+            ties.append(name)
+    return ties
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args()
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    scfg = SelectionCfg()
+    official = Agent(ControlCfg(official_state_bugs=True, **OVERRIDES))
+    fixed = Agent(ControlCfg(official_state_bugs=False, **OVERRIDES))
+    inputs, expected = {}, {}
+    is_stuck = False
+    moving = stopping = 0
+    for k in range(len(PHASE)):
+        drive, kappa = paths(rng)
+        logits = torch.tensor(rng.standard_normal(M), dtype=F32)
+        scale = 0.35 if PHASE[k] != "move" else 1.0
+        cands = torch.tensor(candidates(rng, kappa, scale))
+        scores = torch.tensor(rng.standard_normal((M, C)), dtype=F32)
+        if PHASE[k] == "move":
+            scores[:, 3:] += 1.0     # the network likes going fast
+        for attempt in range(20):
+            corners, conf, cls = agents(rng, k)
+            inp = {
+                "mode_logits": logits, "candidates": cands, "scores": scores,
+                "drive_paths": torch.tensor(drive), "agent_corners": corners,
+                "agent_confidence": conf, "agent_class": cls,
+                "light_state": torch.tensor([float(LIGHT[k])]),
+                "ego_speed": torch.tensor([SPEED[k]], dtype=F32),
+                "command": torch.tensor([float(COMMAND[k])]),
+            }
+            ties = near_ties(inp, scfg, is_stuck)
+            if not ties:
+                break
+            print(f"f{k}: near-tie ({', '.join(ties)}), agents re-drawn (attempt {attempt + 1})")
+        else:
+            raise SystemExit(f"f{k}: could not avoid near-ties")
+        out = select(inp, scfg, is_stuck)
+        inputs.update({f"f{k}.{n}": v.clone().contiguous() for n, v in inp.items()})
+        expected.update({f"f{k}.select.{n}": v.clone().contiguous() for n, v in out.items()})
+        wp = out["waypoints"].numpy().astype(np.float32)
+        fw = out["fastest_waypoints"].numpy().astype(np.float32)
+        # the controller sees the float32 trajectories as the official agent does
+        for agent_, pre in [(official, "control"), (fixed, "control_fixed")]:
+            o = agent_.step(wp, fw, float(np.float32(SPEED[k])), COMMAND[k], LIGHT[k])
+            expected.update({f"f{k}.{pre}.{n}": torch.tensor([v], dtype=torch.float64).to(F32)
+                             for n, v in o.items()})
+        is_stuck = bool(expected[f"f{k}.control.is_stuck"][0] > 0.5)
+        cand = int(out["candidate"][0])
+        travel = float(out["waypoints"][-1].norm())
+        moving += travel > 5.0
+        stopping += travel < 2.0
+        print(f"f{k} {PHASE[k]:5s} mode {int(out['mode'][0])} cand {cand} rule "
+              f"{out['rule_used'].tolist()} fallback {int(out['fallback'][0])} retry "
+              f"{int(out['soft_retry'][0])} boost {int(out['red_light_boost'][0])} "
+              f"stuck_in {int(out['is_stuck'][0])} travel {travel:.1f} m | steer "
+              f"{expected[f'f{k}.control.steer'][0]:.3f} thr {expected[f'f{k}.control.throttle'][0]:.2f}"
+              f" brake {expected[f'f{k}.control.brake'][0]:.0f} creep "
+              f"{expected[f'f{k}.control.creep_frame'][0]:.0f}")
+    if not (moving and stopping):
+        raise SystemExit(f"the drive must contain moving and stopping selections ({moving}, {stopping})")
+    inputs["frames"] = torch.tensor([float(len(PHASE))])
+    inputs["dims"] = torch.tensor([M, C, T, P, A], dtype=F32)
+    for n, v in OVERRIDES.items():
+        inputs[f"cfg.control.{n}"] = torch.tensor([float(v)])
+    os.makedirs(args.out, exist_ok=True)
+    save_file(inputs, os.path.join(args.out, "selection_control_inputs.safetensors"))
+    save_file(expected, os.path.join(args.out, "selection_control_expected.safetensors"))
+    print(f"{len(inputs)} input and {len(expected)} expected tensors -> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
