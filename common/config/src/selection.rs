@@ -55,6 +55,8 @@ pub struct SelectionConfig {
 }
 
 impl Default for SelectionConfig {
+    // The official ego start heading is the literal `3.14/2`, not pi/2: kept on purpose.
+    #[allow(clippy::approx_constant)]
     fn default() -> Self {
         Self {
             rule_threshold: 0.6,
