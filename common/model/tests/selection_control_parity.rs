@@ -6,7 +6,9 @@
 //! selection as `is_stuck`, as in the official agent.
 //!
 //! Every exported key is compared (a key left uncompared fails the test): floats within
-//! `1e-4 · max|expected|`, indices and flags exactly.
+//! `1e-4 · max|expected|`, indices and flags exactly. `Selector::select` and
+//! `Controller::step` make no heap allocation in any frame (buffers are allocated at
+//! construction).
 //!
 //! Regenerate: `cd tests/reference && OMP_NUM_THREADS=1 .venv/bin/python
 //! export_selection_control.py --out ../fixtures/tiny`.
@@ -18,6 +20,12 @@ use aligndrive_config::{ControlConfig, SelectionConfig};
 use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
 use aligndrive_model::selection::{SelectionDims, SelectionInputs, SelectionOutputs, Selector};
 use safetensors::{Dtype, SafeTensors};
+
+#[path = "../examples/common/alloc_count.rs"]
+mod alloc_count;
+
+#[global_allocator]
+static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
 fn load(name: &str) -> BTreeMap<String, Vec<f32>> {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -150,6 +158,7 @@ fn selection_and_control_match_the_reference_over_a_drive() {
     let mut official = Controller::new(&official_cfg);
     let mut fixed = Controller::new(&fixed_cfg);
     let mut is_stuck = false;
+    let mut hot_allocs = 0;
     let (mut moving, mut stopping) = (0, 0);
     let mut fallbacks = BTreeSet::new();
     for k in 0..frames {
@@ -167,7 +176,10 @@ fn selection_and_control_match_the_reference_over_a_drive() {
             ego_speed: g("ego_speed")[0],
             is_stuck,
         };
-        selector.select(&si, &mut out).expect("select");
+        let before = alloc_count::allocations();
+        let selected = selector.select(&si, &mut out);
+        hot_allocs += alloc_count::allocations() - before;
+        selected.expect("select");
         let s = format!("f{k}.select");
         c.flag(&format!("{s}.is_stuck"), is_stuck);
         c.index(&format!("{s}.mode"), out.mode);
@@ -225,9 +237,12 @@ fn selection_and_control_match_the_reference_over_a_drive() {
             command: g("command")[0] as u8,
             light_state: light,
         };
-        let o = official.step(&ci).expect("control");
+        let before = alloc_count::allocations();
+        let (o, f) = (official.step(&ci), fixed.step(&ci));
+        hot_allocs += alloc_count::allocations() - before;
+        let o = o.expect("control");
         control_keys(&mut c, &format!("f{k}.control"), &o);
-        let f = fixed.step(&ci).expect("control (fixed)");
+        let f = f.expect("control (fixed)");
         control_keys(&mut c, &format!("f{k}.control_fixed"), &f);
         is_stuck = o.is_stuck;
     }
@@ -238,6 +253,10 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         "{} mismatches:\n{}",
         c.failures.len(),
         c.failures.join("\n")
+    );
+    assert_eq!(
+        hot_allocs, 0,
+        "Selector::select and Controller::step allocate per frame"
     );
     assert!(
         moving > 0 && stopping > 0,

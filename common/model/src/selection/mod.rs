@@ -228,12 +228,27 @@ pub enum SelectionError {
         /// The value.
         value: f32,
     },
-    /// The light state is out of range.
-    #[error("light_state {0} is outside 0..=3 (0 none, 1-3 traffic_light_0/1/2)")]
+    /// The light state is out of range or not an integer.
+    #[error("light_state {0} is not one of 0..=3 (0 none, 1-3 traffic_light_0/1/2)")]
     BadLightState(u8),
     /// The configuration does not fit the sizes.
     #[error("[selection] does not fit the selection sizes: {0}")]
     Config(String),
+}
+
+/// The light state from its topic value (`long.light_state`, an integral f32 in 0..=3).
+pub fn light_state_from_f32(v: f32) -> Result<u8, SelectionError> {
+    if v.is_finite() && v.fract() == 0.0 && (0.0..=3.0).contains(&v) {
+        Ok(v as u8)
+    } else if v.is_finite() {
+        Err(SelectionError::BadLightState(v.clamp(0.0, 255.0) as u8))
+    } else {
+        Err(SelectionError::NonFinite {
+            name: "light_state",
+            index: 0,
+            value: v,
+        })
+    }
 }
 
 /// The selection with its scratch buffers (no allocation per frame).
@@ -296,57 +311,26 @@ impl Selector {
     fn check(&self, inp: &SelectionInputs) -> Result<(), SelectionError> {
         let d = self.dims;
         let t1 = d.steps + 1;
-        let shapes: [(&'static str, &[f32], usize, String); 7] = [
-            (
-                "mode_logits",
-                inp.mode_logits,
-                d.modes,
-                format!("[{}]", d.modes),
-            ),
+        let shapes: [(&'static str, &[f32], usize); 7] = [
+            ("mode_logits", inp.mode_logits, d.modes),
             (
                 "candidates",
                 inp.candidates,
                 d.modes * d.candidates * d.steps * 2,
-                format!("[{}, {}, {}, 2]", d.modes, d.candidates, d.steps),
             ),
-            (
-                "scores",
-                inp.scores,
-                d.modes * d.candidates,
-                format!("[{}, {}]", d.modes, d.candidates),
-            ),
-            (
-                "drive_paths",
-                inp.drive_paths,
-                d.modes * d.path_points * 2,
-                format!("[{}, {}, 2]", d.modes, d.path_points),
-            ),
-            (
-                "agent_corners",
-                inp.agent_corners,
-                d.agents * t1 * 8,
-                format!("[{}, {t1}, 4, 2]", d.agents),
-            ),
-            (
-                "agent_confidence",
-                inp.agent_confidence,
-                d.agents,
-                format!("[{}]", d.agents),
-            ),
-            (
-                "agent_class",
-                inp.agent_class,
-                d.agents,
-                format!("[{}]", d.agents),
-            ),
+            ("scores", inp.scores, d.modes * d.candidates),
+            ("drive_paths", inp.drive_paths, d.modes * d.path_points * 2),
+            ("agent_corners", inp.agent_corners, d.agents * t1 * 8),
+            ("agent_confidence", inp.agent_confidence, d.agents),
+            ("agent_class", inp.agent_class, d.agents),
         ];
-        for (name, v, expected, shape) in shapes {
+        for (name, v, expected) in shapes {
             if v.len() != expected {
                 return Err(SelectionError::Shape {
                     name,
                     expected,
                     got: v.len(),
-                    shape,
+                    shape: shape_of(name, d),
                 });
             }
             if let Some(index) = v.iter().position(|x| !x.is_finite()) {
@@ -594,6 +578,19 @@ impl Selector {
             out[2 * t] = x;
             out[2 * t + 1] = y;
         }
+    }
+}
+
+/// The expected shape of an input in words (only built for an error message).
+fn shape_of(name: &str, d: SelectionDims) -> String {
+    let t1 = d.steps + 1;
+    match name {
+        "mode_logits" => format!("[{}]", d.modes),
+        "candidates" => format!("[{}, {}, {}, 2]", d.modes, d.candidates, d.steps),
+        "scores" => format!("[{}, {}]", d.modes, d.candidates),
+        "drive_paths" => format!("[{}, {}, 2]", d.modes, d.path_points),
+        "agent_corners" => format!("[{}, {t1}, 4, 2]", d.agents),
+        _ => format!("[{}]", d.agents),
     }
 }
 

@@ -359,3 +359,11 @@ fn bad_inputs_are_refused_with_the_name() {
     let e = Selector::new(&cfg, s.dims).unwrap_err().to_string();
     assert!(e.contains("preferred_candidate"), "{e}");
 }
+
+#[test]
+fn light_state_topic_values_are_checked() {
+    assert_eq!(light_state_from_f32(1.0).unwrap(), 1);
+    assert!(light_state_from_f32(1.5).is_err());
+    assert!(light_state_from_f32(4.0).is_err());
+    assert!(light_state_from_f32(f32::NAN).is_err());
+}
