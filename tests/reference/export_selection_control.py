@@ -35,7 +35,7 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from aligndrive_ref.control import Agent, ControlCfg  # noqa: E402
+from aligndrive_ref.control import Agent, ControlCfg, Navigation  # noqa: E402
 from aligndrive_ref.selection import (  # noqa: E402
     SelectionCfg, box_corners, rect_signed_distance, select, speed_limited)
 
@@ -144,6 +144,49 @@ def near_ties(inp, cfg, is_stuck):
     return ties
 
 
+def route_drive(rng, frames):
+    """A route (planner frame, metres; RoadOption per node) and the ego's pose per frame:
+    sparse STRAIGHT nodes with the ego 2 m right then left of them (refine to lane changes,
+    collapsed far points -> force_two_tp), lane following, a RIGHT turn, a VOID node, a lane
+    change left (then extended)."""
+    nodes, opts = [(0.0, 0.0)], [3]
+    def add(dx, dy, opt):
+        x, y = nodes[-1]
+        nodes.append((x + dx, y + dy))
+        opts.append(opt)
+    for _ in range(5):
+        add(0.0, -10.0, 3)
+    for _ in range(4):
+        add(0.0, -3.0, 4)
+    for i in range(5):
+        a = 0.3 * (i + 1)
+        add(3.0 * math.sin(a), -3.0 * math.cos(a), 2)
+    add(3.0, -1.0, -1)
+    for i in range(3):
+        add(3.0, 1.2, 5)
+    for _ in range(8):
+        add(3.0, 0.0, 4)
+    pts = np.array(nodes)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    poses = []
+    for k in range(frames):
+        s = 7.0 * k
+        i = min(int(np.searchsorted(arc, s, side="right")) - 1, len(seg) - 1)
+        t = (s - arc[i]) / seg[i]
+        p = pts[i] + t * (pts[i + 1] - pts[i])
+        d = (pts[i + 1] - pts[i]) / seg[i]
+        right = np.array([-d[1], d[0]])   # the ego's right in the planner frame
+        # 2 m left of the STRAIGHT nodes (they are on our right: refined to CHANGE_LANE_RIGHT),
+        # then 2 m right of them (CHANGE_LANE_LEFT), then near the route
+        offset = -2.0 if k < 2 else (2.0 if k < 5 else rng.uniform(-0.3, 0.3))
+        p = p + offset * right
+        compass = math.pi / 2 - math.atan2(-d[1], d[0]) + rng.uniform(-0.03, 0.03)
+        poses.append((p.astype(np.float32), np.float32(compass)))
+    route = np.array([[x, y, o] for (x, y), o in zip(nodes, opts)], np.float32)
+    return route, poses
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
@@ -205,6 +248,19 @@ def main():
               f"{expected[f'f{k}.control.creep_frame'][0]:.0f}")
     if not (moving and stopping):
         raise SystemExit(f"the drive must contain moving and stopping selections ({moving}, {stopping})")
+    route, poses = route_drive(rng, len(PHASE))
+    nav = Navigation([(float(x), float(y), int(o)) for x, y, o in route])
+    inputs["nav.route"] = torch.tensor(route)
+    commands = []
+    for k, (pos, compass) in enumerate(poses):
+        cmd, tp_near, tp_far = nav.step((float(pos[0]), float(pos[1])), float(compass))
+        commands.append((cmd, round(float(np.hypot(*(tp_far - tp_near))), 1)))
+        inputs[f"f{k}.nav.pos"] = torch.tensor(pos)
+        inputs[f"f{k}.nav.compass"] = torch.tensor([compass])
+        expected[f"f{k}.nav.command"] = torch.tensor([float(cmd)])
+        expected[f"f{k}.nav.tp_near"] = torch.tensor(tp_near, dtype=torch.float64).to(F32)
+        expected[f"f{k}.nav.tp_far"] = torch.tensor(tp_far, dtype=torch.float64).to(F32)
+    print("navigation (command, |tp_far - tp_near|)", commands)
     inputs["frames"] = torch.tensor([float(len(PHASE))])
     inputs["dims"] = torch.tensor([M, C, T, P, A], dtype=F32)
     for n, v in OVERRIDES.items():

@@ -3,11 +3,13 @@
 //! stopping selections, a red light, every fallback, the soft retry, a stuck episode with a
 //! creep; the controller with the official defects (`f{k}.control.*`) and fixed
 //! (`f{k}.control_fixed.*`); the official controller's creep state feeds the next frame's
-//! selection as `is_stuck`, as in the official agent.
+//! selection as `is_stuck`, as in the official agent. The navigation (route planners,
+//! `force_two_tp`, ego-frame target points, `extend_cmd`/`refine_cmd`) over a route with
+//! sparse STRAIGHT nodes, a RIGHT turn, a VOID node and a lane change (`f{k}.nav.*`).
 //!
 //! Every exported key is compared (a key left uncompared fails the test): floats within
 //! `1e-4 · max|expected|`, indices and flags exactly. `Selector::select` and
-//! `Controller::step` make no heap allocation in any frame (buffers are allocated at
+//! `Controller::step` and `Navigator::step` make no heap allocation in any frame (buffers are allocated at
 //! construction).
 //!
 //! Regenerate: `cd tests/reference && OMP_NUM_THREADS=1 .venv/bin/python
@@ -17,6 +19,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
 use aligndrive_config::{ControlConfig, SelectionConfig};
+use aligndrive_model::control::navigation::{Navigator, RouteNode};
 use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
 use aligndrive_model::selection::{SelectionDims, SelectionInputs, SelectionOutputs, Selector};
 use safetensors::{Dtype, SafeTensors};
@@ -157,6 +160,14 @@ fn selection_and_control_match_the_reference_over_a_drive() {
     let mut out = SelectionOutputs::new(dims);
     let mut official = Controller::new(&official_cfg);
     let mut fixed = Controller::new(&fixed_cfg);
+    let route: Vec<RouteNode> = inp["nav.route"]
+        .chunks_exact(3)
+        .map(|r| RouteNode {
+            position: [f64::from(r[0]), f64::from(r[1])],
+            road_option: r[2] as i32,
+        })
+        .collect();
+    let mut nav = Navigator::new(&route, &ControlConfig::default()).expect("navigator");
     let mut is_stuck = false;
     let mut hot_allocs = 0;
     let (mut moving, mut stopping) = (0, 0);
@@ -245,6 +256,17 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         let f = f.expect("control (fixed)");
         control_keys(&mut c, &format!("f{k}.control_fixed"), &f);
         is_stuck = o.is_stuck;
+
+        let pos = g("nav.pos");
+        let compass = f64::from(g("nav.compass")[0]);
+        let before = alloc_count::allocations();
+        let frame = nav.step([f64::from(pos[0]), f64::from(pos[1])], compass);
+        hot_allocs += alloc_count::allocations() - before;
+        let frame = frame.expect("navigation");
+        c.index(&format!("f{k}.nav.command"), usize::from(frame.command));
+        let f32s = |v: [f64; 2]| [v[0] as f32, v[1] as f32];
+        c.cmp(&format!("f{k}.nav.tp_near"), &f32s(frame.tp_near), false);
+        c.cmp(&format!("f{k}.nav.tp_far"), &f32s(frame.tp_far), false);
     }
     let unseen: Vec<&String> = c.expected.keys().filter(|k| !c.seen.contains(*k)).collect();
     assert!(unseen.is_empty(), "exported but not compared: {unseen:?}");
@@ -256,7 +278,7 @@ fn selection_and_control_match_the_reference_over_a_drive() {
     );
     assert_eq!(
         hot_allocs, 0,
-        "Selector::select and Controller::step allocate per frame"
+        "Selector::select, Controller::step or Navigator::step allocate per frame"
     );
     assert!(
         moving > 0 && stopping > 0,

@@ -141,3 +141,65 @@ class Agent:
             "window_reset": float(reset), "stuck_counter": float(self.counter),
             "creep_frame": float(self.creep),
         }
+
+
+# ---------------------------------------------------------------- navigation (sensor side)
+
+class Route:
+    """Route points (x, y, road_option) consumed as the vehicle reaches them: each frame the
+    farthest point within `radius` (looking at most `lookahead` metres of route ahead) and
+    all before it are dropped, at least two points stay."""
+
+    def __init__(self, nodes, radius: float, lookahead: float):
+        self.nodes = [tuple(n) for n in nodes]
+        self.radius, self.lookahead = radius, lookahead
+
+    def step(self, pos):
+        n = self.nodes
+        if len(n) == 1:
+            return n[0], n[0]
+        travelled, reach, drop = 0.0, -np.inf, 0
+        for i in range(1, len(n)):
+            if travelled > self.lookahead:
+                break
+            travelled += float(np.hypot(n[i][0] - n[i - 1][0], n[i][1] - n[i - 1][1]))
+            d = float(np.hypot(n[i][0] - pos[0], n[i][1] - pos[1]))
+            if reach < d <= self.radius:
+                reach, drop = d, i
+        for _ in range(drop):
+            if len(n) > 2:
+                n.pop(0)
+        return (n[1], n[2]) if len(n) > 2 else (n[1], n[1])
+
+
+def ego_point(node, pos, compass: float):
+    c = 0.0 if np.isnan(compass) else compass
+    dx, dy = node[0] - pos[0], -(node[1] - pos[1])
+    return np.array([np.cos(c) * dx - np.sin(c) * dy, np.sin(c) * dx + np.cos(c) * dy])
+
+
+class Navigation:
+    def __init__(self, nodes, history=30, lateral=1.5, min_gap=0.5):
+        self.near, self.far = Route(nodes, 4.0, 50.0), Route(nodes, 7.5, 25.0)
+        self.raw_history = []
+        self.history, self.lateral, self.min_gap = history, lateral, min_gap
+
+    def step(self, pos, compass):
+        near, near_next = self.near.step(pos)
+        far, _ = self.far.step(pos)
+        if np.hypot(near[0] - far[0], near[1] - far[1]) < self.min_gap:
+            far = near_next
+        tp_near, tp_far = ego_point(near, pos, compass), ego_point(far, pos, compass)
+        raw = 3 if near[2] < 0 else int(near[2]) - 1
+        cmd = raw
+        if cmd not in (4, 5):
+            cmd = next((lc for lc in (4, 5) if lc in self.raw_history), cmd)
+        x = tp_near[0]
+        if cmd == 4 and x >= 0 or cmd == 5 and x <= 0:
+            cmd = 3
+        elif cmd == 2 and x <= -self.lateral:
+            cmd = 4
+        elif cmd == 2 and x >= self.lateral:
+            cmd = 5
+        self.raw_history = (self.raw_history + [int(near[2]) - 1])[-self.history:]
+        return cmd, tp_near, tp_far
