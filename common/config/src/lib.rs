@@ -5,6 +5,7 @@
 //! offending key *and its line*, so a user can fix the file without reading code.
 #![deny(missing_docs)]
 
+pub mod control;
 pub mod drive_path;
 mod error;
 pub mod faults;
@@ -12,18 +13,21 @@ mod locate;
 pub mod longitudinal;
 pub mod model;
 pub mod runtime;
+pub mod selection;
 pub mod telemetry;
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub use control::ControlConfig;
 pub use drive_path::DrivePathConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
 pub use model::{ModelConfig, WeightsConfig};
 pub use runtime::RuntimeConfig;
+pub use selection::SelectionConfig;
 pub use telemetry::TelemetryConfig;
 
 /// The whole configuration file.
@@ -41,6 +45,12 @@ pub struct Config {
     /// The official longitudinal head (`[longitudinal]`).
     #[serde(default)]
     pub longitudinal: LongitudinalConfig,
+    /// The official rule-based selection of the longitudinal candidates (`[selection]`).
+    #[serde(default)]
+    pub selection: SelectionConfig,
+    /// The official agent's PID controller, stuck/creep and navigation rules (`[control]`).
+    #[serde(default)]
+    pub control: ControlConfig,
     /// Processes, topics, deadlines and safe stop (`[runtime]`).
     #[serde(default)]
     pub runtime: RuntimeConfig,
@@ -110,6 +120,8 @@ impl Config {
         self.weights.validate(&mut problems);
         self.drive_path.validate(&mut problems);
         self.longitudinal.validate(&self.model, &mut problems);
+        self.selection.validate(&mut problems);
+        self.control.validate(&mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {

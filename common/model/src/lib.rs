@@ -4,9 +4,13 @@
 //! `drive_path`: the official drive-path predictor (`head.motion_plan_head`) and the plan side of
 //! the query fusion, with its plan history.
 //! `longitudinal`: the official longitudinal head (`head.longitudinal_head`).
+//! `selection`: the official rule-based post-process that picks the trajectory (fast collision mode).
+//! `control`: the official agent's `control_2m5hz` PID, its stuck/creep logic and navigation inputs.
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
+pub mod control;
 pub mod drive_path;
 pub mod longitudinal;
 pub mod perception;
+pub mod selection;
