@@ -147,7 +147,7 @@ class SparseHead(nn.Module):
         # cached anchors; UnifiedHead re-reads it from this dict for every layer.
         s["temp_anchor_embed"] = (self.anchor_encoder(s["temp_anchor"])
                                   if s["temp_anchor"] is not None else None)
-        s.update(prediction=[], classification=[], quality=[], traj=[], key_points=[])
+        s.update(prediction=[], classification=[], quality=[], traj=[])
         return s
 
     def end(self, s: dict, timestamp: float, l2g: torch.Tensor) -> None:
@@ -193,7 +193,6 @@ class SparseHead(nn.Module):
             elif op == "deformable":
                 d = {}
                 f = m(f, anchor, emb, feats, proj, image_wh, debug=d)
-                s["key_points"].append(d["kp"])
                 if self.kind == "det":
                     dbg[f"{tag}.kp"] = d["kp"]
             elif op == "refine":
