@@ -31,7 +31,7 @@ fn main() -> ExitCode {
     let run = || -> Result<(), String> {
         let cfg = Config::from_file(&args.config).map_err(|e| e.to_string())?;
         let src = WeightSource::generator(cfg.weights.seed);
-        let dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+        let dims = LongitudinalDims::from_config(&cfg.model);
         LongitudinalHead::load(&src.root(), &cfg.longitudinal, dims).map_err(|e| e.to_string())?;
         let report = src.finish(false).map_err(|e| e.to_string())?;
         src.save_safetensors(&args.out).map_err(|e| e.to_string())?;

@@ -183,7 +183,7 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let cfg = Config::from_file(config).expect("config");
     let src = WeightSource::generator(cfg.weights.seed);
-    let dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+    let dims = LongitudinalDims::from_config(&cfg.model);
     let mut head = LongitudinalHead::load(&src.root(), &cfg.longitudinal, dims).expect("head");
     src.finish(false)
         .expect("every longitudinal tensor generated");

@@ -36,7 +36,7 @@ use aligndrive_nn::{
     MultiheadAttention, SeqScratch, Tensor, Vb,
 };
 
-use crate::perception::deformable::{Cameras, Dfa, DfaScratch};
+use crate::perception::deformable::{Cameras, Dfa, DfaScratch, Residual};
 use crate::perception::keypoints::KeyPoints;
 
 pub use anchors::default_plan_anchors;
@@ -479,7 +479,7 @@ impl DrivePath {
                     temp_gnn: (i > 0)
                         .then(|| MultiheadAttention::load(&l(0).pp("attn"), c, shape.num_heads)),
                     norm0: LayerNorm::load(&l(1 + off), c),
-                    dfa: Dfa::load(&dfa_vb, kps, c, shape.num_groups),
+                    dfa: Dfa::load(&dfa_vb, kps, c, shape.num_groups, Residual::Add),
                     ffn: AsymmetricFfn::load(&l(3 + off), c, shape.ffn_dims(), c),
                     norm1: LayerNorm::load(&l(4 + off), c),
                     refine: PlanRefine::load(&l(5 + off), c, a),
@@ -505,7 +505,7 @@ impl DrivePath {
             anchor_abs: vec![0.0; q * a],
             query: vec![0.0; q * c],
             tmp: vec![0.0; q * c],
-            dfa_out: vec![0.0; q * 2 * c],
+            dfa_out: vec![0.0; q * c],
             hist_k: vec![0.0; q * h * c],
             hist_v: vec![0.0; q * h * c],
             nav: vec![0.0; c],
@@ -759,7 +759,7 @@ impl DrivePath {
                     t.cross = cr;
                 }
             }
-            // Stage 1: deformable on the cumsum'd anchors, `add` residual.
+            // Stage 1: deformable on the cumsum'd anchors, `add` residual (`Residual::Add`).
             cumsum_steps(&b.anchor, q, s.dp.path_points, &mut b.anchor_abs);
             layer.dfa.forward(
                 &b.f,
@@ -771,10 +771,7 @@ impl DrivePath {
                 &mut b.dfa_out,
                 &mut sc.dfa,
             );
-            for (r, row) in b.f.chunks_exact_mut(c).enumerate() {
-                let proj = &b.dfa_out[r * 2 * c..r * 2 * c + c];
-                row.iter_mut().zip(proj).for_each(|(f, p)| *f += p);
-            }
+            std::mem::swap(&mut b.f, &mut b.dfa_out);
             if let Some(t) = lt.as_mut() {
                 t.dfa = b.f.clone();
             }

@@ -111,14 +111,15 @@ pub struct LongitudinalDims {
 }
 
 impl LongitudinalDims {
-    /// From `[model]` and `[longitudinal]` (detection classes are the longitudinal head's
-    /// `agent_classes`, the rows of `agents_class_embedding`).
-    pub fn from_config(model: &ModelConfig, long: &LongitudinalConfig) -> Self {
+    /// From `[model]` (`det.traj` has the official 6 steps at 2 Hz; [`LongitudinalHead::load`]
+    /// checks that the detection classes equal `longitudinal.agent_classes`, the rows of
+    /// `agents_class_embedding`).
+    pub fn from_config(model: &ModelConfig) -> Self {
         Self {
             embed_dims: model.embed_dims,
             num_det: model.det_queries,
-            det_classes: long.agent_classes,
-            det_traj_steps: model.motion_steps,
+            det_classes: model.det_classes,
+            det_traj_steps: crate::perception::TRAJ_STEPS,
             num_map: model.map_queries,
             map_classes: model.map_classes,
             map_points: model.map_points,
@@ -982,7 +983,7 @@ mod tests {
 
     fn tiny() -> (LongitudinalConfig, LongitudinalDims) {
         let cfg = Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").expect("tiny");
-        let mut d = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+        let mut d = LongitudinalDims::from_config(&cfg.model);
         d.det_traj_steps = 6;
         (cfg.longitudinal, d)
     }
@@ -1063,7 +1064,7 @@ mod tests {
     fn default_config_runs_on_a_plausible_frame() {
         let cfg =
             Config::from_toml_str(aligndrive_config::DEFAULT_TOML, "default").expect("default");
-        let mut dims = LongitudinalDims::from_config(&cfg.model, &cfg.longitudinal);
+        let mut dims = LongitudinalDims::from_config(&cfg.model);
         dims.det_classes = cfg.longitudinal.agent_classes;
         dims.det_traj_steps = 6;
         let src = WeightSource::generator(cfg.weights.seed);

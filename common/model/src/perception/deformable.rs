@@ -34,7 +34,6 @@ pub(crate) enum Residual {
     /// `[output_proj(agg) ‖ f]`, `[n, 2C]` (det and map heads).
     Cat,
     /// `output_proj(agg) + f`, `[n, C]` (the plan head, in the drive-path process).
-    #[cfg_attr(not(test), allow(dead_code))]
     Add,
 }
 
