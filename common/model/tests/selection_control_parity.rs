@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use aligndrive_config::{ControlConfig, SelectionConfig};
 use aligndrive_model::control::navigation::{Navigator, RouteNode};
 use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
-use aligndrive_model::selection::{SelectionDims, SelectionInputs, SelectionOutputs, Selector};
+use aligndrive_model::selection::{SelectionBuffers, SelectionDims, SelectionInputs, Selector};
 use safetensors::{Dtype, SafeTensors};
 
 #[path = "../examples/common/alloc_count.rs"]
@@ -157,7 +157,7 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         ..official_cfg.clone()
     };
     let mut selector = Selector::new(&SelectionConfig::default(), dims).expect("selector");
-    let mut out = SelectionOutputs::new(dims);
+    let mut bufs = SelectionBuffers::new(dims);
     let mut official = Controller::new(&official_cfg);
     let mut fixed = Controller::new(&fixed_cfg);
     let route: Vec<RouteNode> = inp["nav.route"]
@@ -188,62 +188,27 @@ fn selection_and_control_match_the_reference_over_a_drive() {
             is_stuck,
         };
         let before = alloc_count::allocations();
-        let selected = selector.select(&si, &mut out);
+        let selected = selector.select(&si, &mut bufs.outputs());
         hot_allocs += alloc_count::allocations() - before;
-        selected.expect("select");
-        let s = format!("f{k}.select");
-        c.flag(&format!("{s}.is_stuck"), is_stuck);
-        c.index(&format!("{s}.mode"), out.mode);
-        c.index(&format!("{s}.candidate"), out.candidate);
-        c.index(&format!("{s}.reference_candidate"), out.reference_candidate);
-        c.cmp(&format!("{s}.waypoints"), &out.waypoints, false);
-        let fastest = out.fastest_threshold.map_or(-1.0, |j| j as f32);
-        c.cmp(&format!("{s}.fastest_threshold"), &[fastest], true);
-        c.cmp(
-            &format!("{s}.fastest_waypoints"),
-            &out.fastest_waypoints,
-            false,
-        );
-        c.cmp(
-            &format!("{s}.reference_scores"),
-            &out.reference_scores,
-            false,
-        );
-        c.cmp(&format!("{s}.rule_hard"), &out.rule_hard, true);
-        c.cmp(&format!("{s}.rule_soft"), &out.rule_soft, true);
-        c.cmp(&format!("{s}.rule_used"), &out.rule_used, true);
-        let idx = |v: &[usize]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
-        c.cmp(
-            &format!("{s}.first_collision_hard"),
-            &idx(&out.first_collision_hard),
-            true,
-        );
-        c.cmp(
-            &format!("{s}.first_collision_soft"),
-            &idx(&out.first_collision_soft),
-            true,
-        );
-        let flags = |v: &[bool]| {
-            v.iter()
-                .map(|&x| f32::from(u8::from(x)))
-                .collect::<Vec<_>>()
-        };
-        c.cmp(&format!("{s}.collides"), &flags(&out.collides), true);
-        c.cmp(&format!("{s}.overlap"), &flags(&out.overlap), true);
-        c.cmp(&format!("{s}.min_gap"), &out.min_gap, false);
-        c.flag(&format!("{s}.current_collision"), out.current_collision);
-        c.flag(&format!("{s}.red_light_boost"), out.red_light_boost);
-        c.flag(&format!("{s}.soft_retry"), out.soft_retry);
-        c.index(&format!("{s}.fallback"), usize::from(out.fallback.code()));
-        fallbacks.insert(out.fallback.code());
-        let travel =
-            out.waypoints[out.waypoints.len() - 2].hypot(out.waypoints[out.waypoints.len() - 1]);
+        let summary = selected.expect("select");
+        // Every tensor of the layout is an exported key.
+        for e in bufs.layout().entries() {
+            let exact = !matches!(
+                e.name,
+                "waypoints" | "fastest_waypoints" | "reference_scores" | "min_gap"
+            );
+            let got = bufs.get(e.name).expect("layout name").to_vec();
+            c.cmp(&format!("f{k}.select.{}", e.name), &got, exact);
+        }
+        fallbacks.insert(summary.fallback.code());
+        let w = bufs.get("waypoints").expect("waypoints");
+        let travel = w[w.len() - 2].hypot(w[w.len() - 1]);
         moving += usize::from(travel > 5.0);
         stopping += usize::from(travel < 2.0);
 
         let ci = ControlInputs {
-            waypoints: &out.waypoints,
-            fastest_waypoints: &out.fastest_waypoints,
+            waypoints: bufs.get("waypoints").expect("waypoints"),
+            fastest_waypoints: bufs.get("fastest_waypoints").expect("fastest"),
             speed: g("ego_speed")[0],
             command: g("command")[0] as u8,
             light_state: light,

@@ -28,6 +28,7 @@
 //! `torch.argsort` is not stable, so an exact tie there is implementation-defined.
 
 pub mod geometry;
+mod outputs;
 mod rule_score;
 mod speed_limit;
 
@@ -35,6 +36,9 @@ use aligndrive_config::SelectionConfig;
 use nalgebra::Point2;
 
 use geometry::{Pose, Rect, corners_along_steps, place_on_polyline, signed_rect_distance};
+pub use outputs::{
+    SCALARS, SelectionBuffers, SelectionLayout, SelectionOutputs, SelectionSummary, TensorEntry,
+};
 pub use rule_score::time_score;
 pub use speed_limit::limit_steps;
 
@@ -113,78 +117,6 @@ impl Fallback {
             Fallback::BestRule => 1,
             Fallback::StuckReference => 2,
             Fallback::First => 3,
-        }
-    }
-}
-
-/// One frame's selection result; allocated once by [`SelectionOutputs::new`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct SelectionOutputs {
-    /// Selected drive-path mode.
-    pub mode: usize,
-    /// Selected candidate of that mode (official `winner_grand_rule`).
-    pub candidate: usize,
-    /// First argmax of the raw longitudinal logits of the mode (official `winner_grand`).
-    pub reference_candidate: usize,
-    /// Final waypoints at 5 Hz, absolute, `[steps, 2]` (t = 0.2 … 3.0 s).
-    pub waypoints: Vec<f32>,
-    /// Highest candidate index with rule score above the threshold.
-    pub fastest_threshold: Option<usize>,
-    /// Its waypoints, absolute `[steps, 2]` (not re-projected; zeros when there is none).
-    pub fastest_waypoints: Vec<f32>,
-    /// Reference scores after the red-light boost, `[candidates]`.
-    pub reference_scores: Vec<f32>,
-    /// Hard rule scores `[candidates]`.
-    pub rule_hard: Vec<f32>,
-    /// Soft rule scores `[candidates]`.
-    pub rule_soft: Vec<f32>,
-    /// The rule scores the choice used (official `rule_scores`): soft when stuck or retried.
-    pub rule_used: Vec<f32>,
-    /// First colliding future step per candidate (hard), `steps` when none.
-    pub first_collision_hard: Vec<usize>,
-    /// The same for the soft gap.
-    pub first_collision_soft: Vec<usize>,
-    /// Per candidate: collides within the horizon under the scores used.
-    pub collides: Vec<bool>,
-    /// SAT overlap with any agent per candidate and step, `[candidates, steps + 1]`.
-    pub overlap: Vec<bool>,
-    /// Smallest clamped gap to any agent per candidate and step, `[candidates, steps + 1]`
-    /// (100 m where no proper agent rectangle exists, as the official sentinel).
-    pub min_gap: Vec<f32>,
-    /// The ego rectangle at t = 0 overlaps an agent.
-    pub current_collision: bool,
-    /// The red-light boost was applied.
-    pub red_light_boost: bool,
-    /// No candidate passed the threshold with the first scores; redone with soft scores.
-    pub soft_retry: bool,
-    /// Which fallback chose the candidate (of the final pass).
-    pub fallback: Fallback,
-}
-
-impl SelectionOutputs {
-    /// Buffers for `dims`.
-    pub fn new(dims: SelectionDims) -> Self {
-        let (c, t) = (dims.candidates, dims.steps);
-        Self {
-            mode: 0,
-            candidate: 0,
-            reference_candidate: 0,
-            waypoints: vec![0.0; t * 2],
-            fastest_threshold: None,
-            fastest_waypoints: vec![0.0; t * 2],
-            reference_scores: vec![0.0; c],
-            rule_hard: vec![0.0; c],
-            rule_soft: vec![0.0; c],
-            rule_used: vec![0.0; c],
-            first_collision_hard: vec![t; c],
-            first_collision_soft: vec![t; c],
-            collides: vec![false; c],
-            overlap: vec![false; c * (t + 1)],
-            min_gap: vec![0.0; c * (t + 1)],
-            current_collision: false,
-            red_light_boost: false,
-            soft_retry: false,
-            fallback: Fallback::None,
         }
     }
 }
@@ -364,12 +296,14 @@ impl Selector {
         Ok(())
     }
 
-    /// Runs the selection of one frame into `out` (sized by [`SelectionOutputs::new`]).
+    /// Runs the selection of one frame, writing every tensor into `out` (views of the plan
+    /// sample, [`SelectionLayout::split`], or [`SelectionBuffers::outputs`]); returns the
+    /// typed scalars.
     pub fn select(
         &mut self,
         inp: &SelectionInputs,
-        out: &mut SelectionOutputs,
-    ) -> Result<(), SelectionError> {
+        out: &mut SelectionOutputs<'_>,
+    ) -> Result<SelectionSummary, SelectionError> {
         self.check(inp)?;
         let SelectionDims {
             candidates: nc,
@@ -379,21 +313,26 @@ impl Selector {
             ..
         } = self.dims;
         let t1 = nt + 1;
+        if out.waypoints.len() != nt * 2 || out.min_gap.len() != nc * t1 {
+            return Err(SelectionError::Config(format!(
+                "the output views are not sized for {:?}; carve them with SelectionLayout",
+                self.dims
+            )));
+        }
         let cfg = &self.cfg;
 
         let mode = first_argmax(inp.mode_logits);
-        out.mode = mode;
         let scores = &inp.scores[mode * nc..(mode + 1) * nc];
-        out.reference_candidate = first_argmax(scores);
+        let reference_candidate = first_argmax(scores);
         out.reference_scores.copy_from_slice(scores);
         let path = &inp.drive_paths[mode * np * 2..(mode + 1) * np * 2];
 
         // Red-light boost on the not-turning path.
         let k = cfg.not_turning_waypoint;
         let lateral: f32 = (0..=k).map(|i| path[2 * i]).fold(0.0, |a, x| a + x);
-        out.red_light_boost =
+        let red_light_boost =
             inp.light_state == 1 && !inp.is_stuck && lateral.abs() < cfg.not_turning_lateral;
-        if out.red_light_boost {
+        if red_light_boost {
             for s in &mut out.reference_scores[..cfg.light_boost_candidates] {
                 *s += cfg.light_boost;
             }
@@ -407,7 +346,7 @@ impl Selector {
         }
 
         // Collision and gap per candidate and step.
-        out.current_collision = false;
+        let mut current_collision = false;
         let start = Pose {
             position: Point2::origin(),
             yaw: cfg.ego_start_heading,
@@ -447,10 +386,10 @@ impl Selector {
                     overlap |= d < 0.0;
                     gap = gap.min(d.max(0.0));
                 }
-                out.overlap[c * t1 + t] = overlap;
+                out.overlap[c * t1 + t] = flag(overlap);
                 out.min_gap[c * t1 + t] = gap;
                 if t == 0 {
-                    out.current_collision |= overlap;
+                    current_collision |= overlap;
                     continue;
                 }
                 if first_hard.is_none() && (overlap || gap < cfg.hard_gap) {
@@ -460,57 +399,69 @@ impl Selector {
                     first_soft = Some(t - 1);
                 }
             }
-            out.first_collision_hard[c] = first_hard.unwrap_or(nt);
-            out.first_collision_soft[c] = first_soft.unwrap_or(nt);
+            out.first_collision_hard[c] = first_hard.unwrap_or(nt) as f32;
+            out.first_collision_soft[c] = first_soft.unwrap_or(nt) as f32;
             out.rule_hard[c] = time_score(first_hard, nt);
             out.rule_soft[c] = time_score(first_soft, nt);
         }
 
         // Choice, fallbacks, soft retry.
-        let first = if inp.is_stuck {
-            &out.rule_soft
+        let first: &[f32] = if inp.is_stuck {
+            out.rule_soft
         } else {
-            &out.rule_hard
+            out.rule_hard
         };
-        let mut pick = self.choose(&out.reference_scores, first, inp, out.current_collision);
+        let mut pick = self.choose(out.reference_scores, first, inp, current_collision);
         out.rule_used.copy_from_slice(first);
-        out.soft_retry = pick.fallback != Fallback::None;
-        if out.soft_retry {
-            pick = self.choose(
-                &out.reference_scores,
-                &out.rule_soft,
-                inp,
-                out.current_collision,
-            );
-            out.rule_used.copy_from_slice(&out.rule_soft);
+        let soft_retry = pick.fallback != Fallback::None;
+        if soft_retry {
+            pick = self.choose(out.reference_scores, out.rule_soft, inp, current_collision);
+            out.rule_used.copy_from_slice(out.rule_soft);
         }
-        out.candidate = pick.winner;
-        out.fallback = pick.fallback;
-        out.fastest_threshold = pick.fastest;
-        let used = if inp.is_stuck || out.soft_retry {
-            &out.first_collision_soft
+        let used: &[f32] = if inp.is_stuck || soft_retry {
+            out.first_collision_soft
         } else {
-            &out.first_collision_hard
+            out.first_collision_hard
         };
-        for (flag, &k) in out.collides.iter_mut().zip(used.iter()) {
-            *flag = k < nt;
+        for (f, &k) in out.collides.iter_mut().zip(used.iter()) {
+            *f = flag(k < nt as f32);
         }
 
         // Final waypoints.
         let chosen = &inp.candidates[(mode * nc + pick.winner) * nt * 2..][..nt * 2];
         if self.cfg.close_loop {
-            self.place_on_path(chosen, path, &mut out.waypoints);
+            self.place_on_path(chosen, path, out.waypoints);
         } else {
-            cumsum_into(chosen, &mut out.waypoints);
+            cumsum_into(chosen, out.waypoints);
         }
         match pick.fastest {
             Some(j) => cumsum_into(
                 &inp.candidates[(mode * nc + j) * nt * 2..][..nt * 2],
-                &mut out.fastest_waypoints,
+                out.fastest_waypoints,
             ),
             None => out.fastest_waypoints.fill(0.0),
         }
-        Ok(())
+
+        let summary = SelectionSummary {
+            mode,
+            candidate: pick.winner,
+            reference_candidate,
+            fastest_threshold: pick.fastest,
+            current_collision,
+            red_light_boost,
+            soft_retry,
+            fallback: pick.fallback,
+        };
+        *out.mode = mode as f32;
+        *out.candidate = pick.winner as f32;
+        *out.reference_candidate = reference_candidate as f32;
+        *out.fastest_threshold = pick.fastest.map_or(-1.0, |j| j as f32);
+        *out.current_collision = flag(current_collision);
+        *out.red_light_boost = flag(red_light_boost);
+        *out.soft_retry = flag(soft_retry);
+        *out.fallback = f32::from(pick.fallback.code());
+        *out.is_stuck = flag(inp.is_stuck);
+        Ok(summary)
     }
 
     /// Official `select_final_waypoints` for one sample.
@@ -598,6 +549,10 @@ struct Pick {
     winner: usize,
     fallback: Fallback,
     fastest: Option<usize>,
+}
+
+fn flag(b: bool) -> f32 {
+    if b { 1.0 } else { 0.0 }
 }
 
 fn norm2(x: f32, y: f32) -> f32 {

@@ -80,11 +80,30 @@ impl Scene {
         }
     }
 
-    fn run(&self) -> SelectionOutputs {
+    fn run(&self) -> Out {
         let mut s = Selector::new(&SelectionConfig::default(), self.dims).expect("selector");
-        let mut out = SelectionOutputs::new(self.dims);
-        s.select(&self.inputs(), &mut out).expect("select");
-        out
+        let mut b = SelectionBuffers::new(self.dims);
+        let sum = s.select(&self.inputs(), &mut b.outputs()).expect("select");
+        Out { sum, b }
+    }
+}
+
+/// A frame's result: the summary and the written tensors.
+struct Out {
+    sum: SelectionSummary,
+    b: SelectionBuffers,
+}
+
+impl std::ops::Deref for Out {
+    type Target = SelectionSummary;
+    fn deref(&self) -> &SelectionSummary {
+        &self.sum
+    }
+}
+
+impl Out {
+    fn v(&self, name: &str) -> Vec<f32> {
+        self.b.get(name).expect("layout name").to_vec()
     }
 }
 
@@ -93,17 +112,17 @@ fn empty_road_takes_the_best_reference_and_the_fastest_is_the_last() {
     let out = Scene::new(2).run();
     assert_eq!(out.mode, 1);
     assert_eq!(out.candidate, 4);
-    assert_eq!(out.rule_hard, [1.0; 5]);
+    assert_eq!(out.v("rule_hard"), [1.0; 5]);
     assert_eq!(out.fallback, Fallback::None);
     assert!(!out.soft_retry && !out.current_collision && !out.red_light_boost);
     assert_eq!(out.fastest_threshold, Some(4));
     // close loop on a straight 2 m path = the candidate itself, absolute.
     for t in 0..15 {
-        assert!((out.waypoints[2 * t + 1] - 8.5 * 0.2 * (t + 1) as f32).abs() < 1e-4);
-        assert!(out.waypoints[2 * t].abs() < 1e-6);
+        assert!((out.v("waypoints")[2 * t + 1] - 8.5 * 0.2 * (t + 1) as f32).abs() < 1e-4);
+        assert!(out.v("waypoints")[2 * t].abs() < 1e-6);
     }
     assert_eq!(
-        out.min_gap,
+        out.v("min_gap"),
         vec![100.0; 5 * 16],
         "no proper agent: the sentinel"
     );
@@ -116,21 +135,21 @@ fn head_on_rejects_the_fast_candidates() {
     s.agent(0, |t| (0.0, 30.0 - 8.0 * t, -FRAC_PI_2));
     let out = s.run();
     assert!(
-        out.rule_hard[4] < 0.6 && out.rule_hard[3] < 0.6,
+        out.v("rule_hard")[4] < 0.6 && out.v("rule_hard")[3] < 0.6,
         "{:?}",
-        out.rule_hard
+        out.v("rule_hard")
     );
-    assert_eq!(out.rule_hard[0], 1.0);
+    assert_eq!(out.v("rule_hard")[0], 1.0);
     assert_eq!(out.fallback, Fallback::None);
     // the best reference among the passing candidates, and the fastest passing one.
-    let passing: Vec<usize> = (0..5).filter(|&c| out.rule_hard[c] >= 0.6).collect();
+    let passing: Vec<usize> = (0..5).filter(|&c| out.v("rule_hard")[c] >= 0.6).collect();
     assert_eq!(out.candidate, *passing.last().unwrap());
     assert_eq!(
         out.fastest_threshold,
-        (0..5).rev().find(|&c| out.rule_hard[c] > 0.6)
+        (0..5).rev().find(|&c| out.v("rule_hard")[c] > 0.6)
     );
-    assert!(out.collides[4] && !out.collides[0]);
-    assert!(out.first_collision_hard[4] < out.first_collision_hard[2]);
+    assert!(out.v("collides")[4] == 1.0 && out.v("collides")[0] == 0.0);
+    assert!(out.v("first_collision_hard")[4] < out.v("first_collision_hard")[2]);
 }
 
 #[test]
@@ -139,12 +158,12 @@ fn gap_below_the_hard_threshold_retries_with_soft_scores() {
     // parked alongside, 0.2 m from our side for the whole horizon.
     s.agent(0, |_| (0.925 + 0.2 + 1.0, 1.0, FRAC_PI_2));
     let out = s.run();
-    let g = out.min_gap[0];
+    let g = out.v("min_gap")[0];
     assert!((g - 0.2).abs() < 5e-3, "gap {g}");
-    assert!(!out.overlap.iter().any(|&o| o));
-    assert_eq!(out.rule_hard, [0.0; 5], "0.2 m < 0.3 m everywhere");
+    assert!(!out.v("overlap").iter().any(|&o| o > 0.5));
+    assert_eq!(out.v("rule_hard"), [0.0; 5], "0.2 m < 0.3 m everywhere");
     assert!(out.soft_retry, "nothing passed the hard scores");
-    assert_eq!(out.rule_used, out.rule_soft);
+    assert_eq!(out.v("rule_used"), out.v("rule_soft"));
     assert_eq!(out.candidate, 4, "soft scores all pass: best reference");
     assert_eq!(out.fallback, Fallback::None);
 }
@@ -156,12 +175,12 @@ fn all_colliding_falls_back_to_the_slowest_or_to_the_best_reference_when_stuck()
     s.agent(0, |_| (0.0, 3.0, FRAC_PI_2));
     let out = s.run();
     assert!(out.current_collision);
-    assert_eq!(out.rule_hard, [0.0; 5]);
-    assert_eq!(out.rule_soft, [0.0; 5]);
+    assert_eq!(out.v("rule_hard"), [0.0; 5]);
+    assert_eq!(out.v("rule_soft"), [0.0; 5]);
     assert!(out.soft_retry);
     assert_eq!((out.candidate, out.fallback), (0, Fallback::First));
     assert_eq!(out.fastest_threshold, None);
-    assert_eq!(out.fastest_waypoints, vec![0.0; 30]);
+    assert_eq!(out.v("fastest_waypoints"), vec![0.0; 30]);
 
     s.stuck = true;
     let out = s.run();
@@ -176,26 +195,26 @@ fn late_collisions_retry_soft_and_else_take_the_best_rule_score() {
     // only at the last step → the soft retry passes it (1.01).
     s.agent(0, |_| (0.0, 2.042 + 0.5 + 0.3 + 2.25, FRAC_PI_2));
     let out = s.run();
-    assert_eq!(out.rule_hard, [0.3, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(out.v("rule_hard"), [0.3, 0.0, 0.0, 0.0, 0.0]);
     assert!(out.soft_retry);
     assert_eq!((out.candidate, out.fallback), (0, Fallback::None));
     assert!(
-        (out.rule_used[0] - 1.01).abs() < 1e-6,
+        (out.v("rule_used")[0] - 1.01).abs() < 1e-6,
         "{:?}",
-        out.rule_used
+        out.v("rule_used")
     );
 
     // 0.35 m closer: the soft scores fail too; the best rule score (> 0) wins.
     s.agent(0, |_| (0.0, 2.042 + 0.5 + 0.3 + 2.25 - 0.35, FRAC_PI_2));
     let out = s.run();
     assert!(
-        out.rule_soft[0] > 0.0 && out.rule_soft[0] < 0.6,
+        out.v("rule_soft")[0] > 0.0 && out.v("rule_soft")[0] < 0.6,
         "{:?}",
-        out.rule_soft
+        out.v("rule_soft")
     );
     assert_eq!((out.candidate, out.fallback), (0, Fallback::BestRule));
     assert!(out.soft_retry);
-    assert_eq!(out.rule_used, out.rule_soft);
+    assert_eq!(out.v("rule_used"), out.v("rule_soft"));
 }
 
 #[test]
@@ -204,7 +223,7 @@ fn red_light_boosts_the_two_slowest_unless_turning_or_stuck() {
     s.light = 1;
     let out = s.run();
     assert!(out.red_light_boost);
-    assert_eq!(out.reference_scores, [3.0, 3.1, 0.2, 0.3, 0.4]);
+    assert_eq!(out.v("reference_scores"), [3.0, 3.1, 0.2, 0.3, 0.4]);
     assert_eq!(out.candidate, 1);
     assert_eq!(
         out.reference_candidate, 4,
@@ -237,7 +256,7 @@ fn stuck_uses_soft_scores_from_the_start() {
     s.agent(0, |_| (0.925 + 0.2 + 1.0, 1.0, FRAC_PI_2));
     s.stuck = true;
     let out = s.run();
-    assert_eq!(out.rule_used, [1.0; 5]);
+    assert_eq!(out.v("rule_used"), [1.0; 5]);
     assert!(!out.soft_retry);
     assert_eq!(out.candidate, 4);
 }
@@ -250,7 +269,7 @@ fn filtered_agents_are_ignored() {
         s.conf[0] = conf;
         s.class[0] = class;
         let out = s.run();
-        assert_eq!(out.rule_hard, [1.0; 5], "conf {conf} class {class}");
+        assert_eq!(out.v("rule_hard"), [1.0; 5], "conf {conf} class {class}");
         assert!(!out.current_collision);
     }
 }
@@ -286,8 +305,8 @@ fn close_loop_places_the_step_lengths_on_the_drive_path() {
         let (x1, y1) = vertices[k + 1];
         let (wx, wy) = (x0 + f * (x1 - x0), y0 + f * (y1 - y0));
         assert!(
-            (out.waypoints[2 * t] - wx).abs() < 1e-3
-                && (out.waypoints[2 * t + 1] - wy).abs() < 1e-3,
+            (out.v("waypoints")[2 * t] - wx).abs() < 1e-3
+                && (out.v("waypoints")[2 * t + 1] - wy).abs() < 1e-3,
             "t {t}"
         );
     }
@@ -297,9 +316,10 @@ fn close_loop_places_the_step_lengths_on_the_drive_path() {
         ..SelectionConfig::default()
     };
     let mut sel = Selector::new(&cfg, s.dims).unwrap();
-    let mut o = SelectionOutputs::new(s.dims);
-    sel.select(&s.inputs(), &mut o).unwrap();
-    assert!(o.waypoints[0].abs() < 1e-6 && (o.waypoints[29] - 25.5).abs() < 1e-4);
+    let mut o = SelectionBuffers::new(s.dims);
+    sel.select(&s.inputs(), &mut o.outputs()).unwrap();
+    let w = o.get("waypoints").unwrap();
+    assert!(w[0].abs() < 1e-6 && (w[29] - 25.5).abs() < 1e-4);
 }
 
 #[test]
@@ -319,7 +339,8 @@ fn preferred_candidate_reorders_like_reset_indices() {
 fn bad_inputs_are_refused_with_the_name() {
     let s = Scene::new(1);
     let mut sel = Selector::new(&SelectionConfig::default(), s.dims).unwrap();
-    let mut out = SelectionOutputs::new(s.dims);
+    let mut bufs = SelectionBuffers::new(s.dims);
+    let mut out = bufs.outputs();
     let mut nan = s.scores.clone();
     nan[3] = f32::NAN;
     let inp = SelectionInputs {
