@@ -144,6 +144,14 @@ impl Default for ControlConfig {
 }
 
 impl ControlConfig {
+    /// Every rule of the section as `(key, message)` problems (empty when valid); for a
+    /// section built in code rather than read from a file.
+    pub fn problems(&self) -> Vec<(String, String)> {
+        let mut p = Vec::new();
+        self.validate(&mut p);
+        p
+    }
+
     pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
         let mut bad = |k: &str, m: String| p.push((format!("control.{k}"), m));
         for (k, v) in [
@@ -260,5 +268,52 @@ impl ControlConfig {
                 );
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_a_bad_value_names_key_value_and_bound() {
+        assert!(ControlConfig::default().problems().is_empty());
+        let bad = ControlConfig {
+            aim_waypoint_change_lane: 6,
+            speed_pairs: vec![0, 5],
+            turn_n: 1,
+            ..ControlConfig::default()
+        };
+        let p = bad.problems();
+        for key in [
+            "control.aim_waypoint_change_lane",
+            "control.speed_pairs",
+            "control.turn_n",
+        ] {
+            assert!(p.iter().any(|(k, _)| k == key), "{key}: {p:?}");
+        }
+        assert!(
+            p.iter().any(|(_, m)| m.contains("valid_waypoints is 6")),
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn a_toml_error_names_the_key_and_line() {
+        let at = crate::TINY_TOML
+            .find("[control]")
+            .expect("tiny.toml has [control]");
+        let (head, tail) = crate::TINY_TOML.split_at(at);
+        let text = format!(
+            "{head}{}",
+            tail.replacen("brake_ratio = 1.1", "brake_ratio = -1.0", 1)
+        );
+        let e = crate::Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("control.brake_ratio") && e.contains("line") && e.contains("-1"),
+            "{e}"
+        );
     }
 }

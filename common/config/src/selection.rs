@@ -82,6 +82,14 @@ impl Default for SelectionConfig {
 }
 
 impl SelectionConfig {
+    /// Every rule of the section as `(key, message)` problems (empty when valid); for a
+    /// section built in code rather than read from a file.
+    pub fn problems(&self) -> Vec<(String, String)> {
+        let mut p = Vec::new();
+        self.validate(&mut p);
+        p
+    }
+
     pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
         let mut bad = |k: &str, m: String| p.push((format!("selection.{k}"), m));
         for (k, v) in [
@@ -172,5 +180,39 @@ impl SelectionConfig {
                 ),
             ));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_a_bad_value_names_key_value_and_bound() {
+        assert!(SelectionConfig::default().problems().is_empty());
+        let bad = SelectionConfig {
+            rule_threshold: 1.5,
+            soft_gap: 0.5,
+            ..SelectionConfig::default()
+        };
+        let p = bad.problems();
+        assert!(
+            p.iter().any(|(k, m)| k == "selection.rule_threshold"
+                && m.contains("1.5")
+                && m.contains("[0, 1]")),
+            "{p:?}"
+        );
+        assert!(
+            p.iter()
+                .any(|(k, m)| k == "selection.soft_gap" && m.contains("hard_gap (0.3)")),
+            "{p:?}"
+        );
+        let mut sizes = Vec::new();
+        SelectionConfig {
+            preferred_candidate: Some(7),
+            ..SelectionConfig::default()
+        }
+        .validate_sizes(5, 15, &mut sizes);
+        assert_eq!(sizes[0].0, "selection.preferred_candidate");
     }
 }

@@ -158,8 +158,8 @@ fn selection_and_control_match_the_reference_over_a_drive() {
     };
     let mut selector = Selector::new(&SelectionConfig::default(), dims).expect("selector");
     let mut bufs = SelectionBuffers::new(dims);
-    let mut official = Controller::new(&official_cfg);
-    let mut fixed = Controller::new(&fixed_cfg);
+    let mut official = Controller::new(&official_cfg).expect("controller");
+    let mut fixed = Controller::new(&fixed_cfg).expect("controller");
     let route: Vec<RouteNode> = inp["nav.route"]
         .chunks_exact(3)
         .map(|r| RouteNode {

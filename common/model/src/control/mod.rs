@@ -106,6 +106,9 @@ pub enum ControlError {
     /// A value is NaN or infinite.
     #[error("control input `{0}` is not finite; the upstream stage emitted garbage")]
     NonFinite(&'static str),
+    /// The configuration breaks a rule.
+    #[error("[control] is invalid: {0}")]
+    Config(String),
     /// Command or light state out of range.
     #[error("control input `{name}` = {value} is out of range 0..={max}")]
     Range {
@@ -131,10 +134,13 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// A controller with fresh state.
-    pub fn new(cfg: &ControlConfig) -> Self {
+    /// A controller with fresh state; refuses a `[control]` that breaks its rules.
+    pub fn new(cfg: &ControlConfig) -> Result<Self, ControlError> {
+        if let Some((key, msg)) = cfg.problems().into_iter().next() {
+            return Err(ControlError::Config(format!("{key}: {msg}")));
+        }
         let bugs = cfg.official_state_bugs;
-        Self {
+        Ok(Self {
             cfg: cfg.clone(),
             turn: Pid::new(cfg.turn_kp, cfg.turn_ki, cfg.turn_kd, cfg.turn_n, bugs),
             speed: Pid::new(cfg.speed_kp, cfg.speed_ki, cfg.speed_kd, cfg.speed_n, false),
@@ -142,7 +148,7 @@ impl Controller {
             creep: CreepState::default(),
             stuck_range: false,
             w: vec![[0.0; 2]; cfg.valid_waypoints.max(2)],
-        }
+        })
     }
 
     /// The creep state.

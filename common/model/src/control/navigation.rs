@@ -39,6 +39,9 @@ pub enum NavigationError {
     /// A position is NaN or infinite.
     #[error("navigation input `{0}` is not finite")]
     NonFinite(&'static str),
+    /// The `[control]` navigation keys break a rule.
+    #[error("[control] is invalid: {0}")]
+    Config(String),
 }
 
 /// CARLA `RoadOption` (its integer value) → command 0..=5 (`VOID` → LANEFOLLOW).
@@ -205,6 +208,9 @@ pub struct Navigator {
 impl Navigator {
     /// A navigator over `route` with the `[control]` navigation rules.
     pub fn new(route: &[RouteNode], cfg: &ControlConfig) -> Result<Self, NavigationError> {
+        if let Some((key, msg)) = cfg.problems().into_iter().next() {
+            return Err(NavigationError::Config(format!("{key}: {msg}")));
+        }
         if let Some(n) = route
             .iter()
             .find(|n| command_from_road_option(n.road_option).is_err())

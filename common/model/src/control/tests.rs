@@ -20,7 +20,7 @@ fn inputs<'a>(w: &'a [f32], fastest: &'a [f32], speed: f32, command: u8) -> Cont
 #[test]
 fn accelerates_towards_the_desired_speed_without_steering() {
     let w = straight(5.0);
-    let mut c = Controller::new(&ControlConfig::default());
+    let mut c = Controller::new(&ControlConfig::default()).unwrap();
     let o = c.step(&inputs(&w, &w, 0.0, 3)).unwrap();
     assert!((o.desired_speed - 5.0).abs() < 1e-5);
     assert_eq!(o.angle, 0.0);
@@ -32,7 +32,7 @@ fn accelerates_towards_the_desired_speed_without_steering() {
 
 #[test]
 fn brakes_for_a_stop_an_overspeed_and_at_the_ceiling() {
-    let mut c = Controller::new(&ControlConfig::default());
+    let mut c = Controller::new(&ControlConfig::default()).unwrap();
     let stop = vec![0.0; 30];
     let o = c.step(&inputs(&stop, &stop, 3.0, 3)).unwrap();
     assert_eq!((o.throttle, o.brake), (0.0, 1.0));
@@ -51,11 +51,11 @@ fn brakes_for_a_stop_an_overspeed_and_at_the_ceiling() {
 fn steers_at_waypoint_0_with_gains_per_command_and_at_waypoint_4_for_a_lane_change() {
     let mut w = straight(5.0);
     w[0] = 1.0; // waypoint 0 at (1, 1): 45° right → angle 0.5
-    let mut c = Controller::new(&ControlConfig::default());
+    let mut c = Controller::new(&ControlConfig::default()).unwrap();
     let o = c.step(&inputs(&w, &w, 5.0, 3)).unwrap();
     assert!((o.angle - 0.5).abs() < 1e-6);
     assert!((o.steer - 1.0).abs() < 1e-6, "3.0·0.5 clipped to 1");
-    let mut r = Controller::new(&ControlConfig::default());
+    let mut r = Controller::new(&ControlConfig::default()).unwrap();
     let o = r.step(&inputs(&w, &w, 5.0, 1)).unwrap();
     // RIGHT: 1.8·0.5 + 0.2·(0.5/40)
     assert!(
@@ -63,7 +63,7 @@ fn steers_at_waypoint_0_with_gains_per_command_and_at_waypoint_4_for_a_lane_chan
         "{}",
         o.steer
     );
-    let mut l = Controller::new(&ControlConfig::default());
+    let mut l = Controller::new(&ControlConfig::default()).unwrap();
     let o = l.step(&inputs(&w, &w, 5.0, 4)).unwrap();
     assert_eq!(
         o.angle, 0.0,
@@ -82,7 +82,7 @@ fn steer_after_resets(bugs: bool) -> Vec<f32> {
         official_state_bugs: bugs,
         ..ControlConfig::default()
     };
-    let mut c = Controller::new(&cfg);
+    let mut c = Controller::new(&cfg).unwrap();
     let mut out = Vec::new();
     for x in [1.0, -1.0, 1.0, -1.0] {
         let mut w = straight(5.0);
@@ -127,7 +127,7 @@ fn ranges_after_creep(bugs: bool) -> Vec<(bool, bool, f64)> {
         creep_frames: 2,
         ..ControlConfig::default()
     };
-    let mut c = Controller::new(&cfg);
+    let mut c = Controller::new(&cfg).unwrap();
     // steps 0.2, 0.2, 1, 1, 1, 1 m
     let w: Vec<f32> = [0.2, 0.4, 1.4, 2.4, 3.4, 4.4]
         .iter()
@@ -166,7 +166,7 @@ fn creep_follows_the_fastest_passing_candidate() {
         stuck_frames: 0,
         ..ControlConfig::default()
     };
-    let mut c = Controller::new(&cfg);
+    let mut c = Controller::new(&cfg).unwrap();
     let stop = vec![0.0; 30];
     let go = straight(2.0);
     let o = c.step(&inputs(&stop, &go, 0.0, 3)).unwrap();
@@ -176,7 +176,7 @@ fn creep_follows_the_fastest_passing_candidate() {
 
 #[test]
 fn bad_inputs_are_refused() {
-    let mut c = Controller::new(&ControlConfig::default());
+    let mut c = Controller::new(&ControlConfig::default()).unwrap();
     let w = straight(5.0);
     let mut nan = w.clone();
     nan[3] = f32::NAN;
@@ -190,4 +190,14 @@ fn bad_inputs_are_refused() {
     ));
     assert!(c.step(&inputs(&w, &w, f32::INFINITY, 3)).is_err());
     assert!(c.step(&inputs(&w, &w, 1.0, 6)).is_err());
+}
+
+#[test]
+fn an_invalid_config_is_refused_not_indexed() {
+    let cfg = ControlConfig {
+        aim_waypoint: 9,
+        ..ControlConfig::default()
+    };
+    let e = Controller::new(&cfg).unwrap_err().to_string();
+    assert!(e.contains("control.aim_waypoint"), "{e}");
 }

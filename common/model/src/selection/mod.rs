@@ -213,7 +213,7 @@ impl Selector {
                 "every size must be positive, got {dims:?}"
             )));
         }
-        let mut problems = Vec::new();
+        let mut problems = cfg.problems();
         cfg.validate_sizes(dims.candidates, dims.path_points, &mut problems);
         if let Some((k, m)) = problems.first() {
             return Err(SelectionError::Config(format!("{k}: {m}")));
