@@ -1,6 +1,10 @@
 """Writes the selection + control parity fixtures: a seeded 16-frame drive.
 
-    OMP_NUM_THREADS=1 python export_selection_control.py --out tests/fixtures/tiny [--seed 7]
+    OMP_NUM_THREADS=1 python export_selection_control.py --out tests/fixtures/tiny [--seed 7] \
+        [--agents 10]
+
+`--agents 30` gives the SOTA size (the committed tiny fixtures use 10 to stay small); the Rust
+test reads another directory from `ALIGNDRIVE_SC_FIXTURES`.
 
 Phases (one continuous drive; the controller's creep state feeds the next frame's selection as
 `is_stuck`, as in the official agent):
@@ -191,7 +195,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--agents", type=int, default=10, help="agents per frame (SOTA: 30)")
     args = ap.parse_args()
+    global A
+    if args.agents < 4:
+        raise SystemExit("--agents must be at least 4 (three scene agents + background)")
+    A = args.agents
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     scfg = SelectionCfg()

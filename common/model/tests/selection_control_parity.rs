@@ -13,7 +13,10 @@
 //! construction).
 //!
 //! Regenerate: `cd tests/reference && OMP_NUM_THREADS=1 .venv/bin/python
-//! export_selection_control.py --out ../fixtures/tiny`.
+//! export_selection_control.py --out ../fixtures/tiny`. At the SOTA size (30 agents):
+//! `export_selection_control.py --agents 30 --out DIR` then
+//! `ALIGNDRIVE_SC_FIXTURES=DIR cargo test --release -p aligndrive-model --test
+//! selection_control_parity`.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -30,10 +33,17 @@ mod alloc_count;
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
+/// The fixtures directory: `ALIGNDRIVE_SC_FIXTURES` (e.g. a SOTA-size export from
+/// `parity.sh`) or the committed tiny fixtures.
+fn fixtures_dir() -> PathBuf {
+    std::env::var_os("ALIGNDRIVE_SC_FIXTURES").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/tiny"),
+        PathBuf::from,
+    )
+}
+
 fn load(name: &str) -> BTreeMap<String, Vec<f32>> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/tiny")
-        .join(name);
+    let path = fixtures_dir().join(name);
     let bytes = std::fs::read(&path).unwrap_or_else(|e| {
         panic!(
             "{}: {e}; regenerate with tests/reference/export_selection_control.py",
