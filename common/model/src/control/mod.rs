@@ -12,7 +12,7 @@
 //!    y < 0; the turn window resets on a sign change of the angle; gains per command (RIGHT:
 //!    1.8/0.2, CHANGE_LANE_LEFT: 3.0/0.2, else 3.0/0); clipped to ±`max_steer`;
 //! 4. desired speed = mean over the pairs (i, i+1) of `speed_pairs` ([0, 1]; stuck: [0..4])
-//!    of ‖w[i+1] − w[i]‖ × 5 Hz, clamped to [0, 10];
+//!    of `‖w[i+1] − w[i]‖` × 5 Hz, clamped to [0, 10];
 //! 5. brake when desired < 0.4 or speed/desired > 1.1, or speed ≥ 10; throttle =
 //!    speed PID (5/0.2/1.0, n 40) on clip(desired − speed, 0, 5), clipped to [0, 8], 0 when
 //!    braking;
