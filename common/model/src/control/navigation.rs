@@ -234,6 +234,10 @@ impl Navigator {
         if !(pos[0].is_finite() && pos[1].is_finite()) {
             return Err(NavigationError::NonFinite("position"));
         }
+        // NaN is the IMU's known glitch (treated as 0 like the official agent); ±inf is not.
+        if compass.is_infinite() {
+            return Err(NavigationError::NonFinite("compass"));
+        }
         let (near, near_next) = self.near.run_step(pos);
         let (mut far, _) = self.far.run_step(pos);
         if self.cfg.force_two_tp {
