@@ -388,3 +388,25 @@ fn light_state_topic_values_are_checked() {
     assert!(light_state_from_f32(4.0).is_err());
     assert!(light_state_from_f32(f32::NAN).is_err());
 }
+
+#[test]
+fn the_result_does_not_depend_on_the_agent_order() {
+    let mut s = Scene::new(3);
+    s.agent(0, |t| (0.0, 30.0 - 8.0 * t, -FRAC_PI_2));
+    s.agent(1, |_| (0.925 + 0.2 + 1.0, 1.0, FRAC_PI_2));
+    s.agent(2, |t| (9.0 - 5.0 * t, 15.0, std::f32::consts::PI));
+    let a = s.run();
+    // reverse the agents
+    let mut r = Scene::new(3);
+    for n in 0..3 {
+        let src = 2 - n;
+        r.corners[n * 128..(n + 1) * 128].copy_from_slice(&s.corners[src * 128..(src + 1) * 128]);
+        r.conf[n] = s.conf[src];
+        r.class[n] = s.class[src];
+    }
+    let b = r.run();
+    assert_eq!(a.sum, b.sum);
+    for e in a.b.layout().entries() {
+        assert_eq!(a.v(e.name), b.v(e.name), "{}", e.name);
+    }
+}
