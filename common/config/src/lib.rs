@@ -176,7 +176,7 @@ mod tests {
 
     #[test]
     fn negative_size_is_refused_with_line() {
-        let text = TINY_TOML.replacen("cameras = 2", "cameras = -2", 1);
+        let text = TINY_TOML.replacen("cameras = 6", "cameras = -6", 1);
         let e = Config::from_toml_str(&text, "t.toml")
             .unwrap_err()
             .to_string();

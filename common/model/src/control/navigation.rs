@@ -39,6 +39,9 @@ pub enum NavigationError {
     /// A position is NaN or infinite.
     #[error("navigation input `{0}` is not finite")]
     NonFinite(&'static str),
+    /// The `[control]` navigation keys break a rule.
+    #[error("[control] is invalid: {0}")]
+    Config(String),
 }
 
 /// CARLA `RoadOption` (its integer value) → command 0..=5 (`VOID` → LANEFOLLOW).
@@ -205,6 +208,9 @@ pub struct Navigator {
 impl Navigator {
     /// A navigator over `route` with the `[control]` navigation rules.
     pub fn new(route: &[RouteNode], cfg: &ControlConfig) -> Result<Self, NavigationError> {
+        if let Some((key, msg)) = cfg.problems().into_iter().next() {
+            return Err(NavigationError::Config(format!("{key}: {msg}")));
+        }
         if let Some(n) = route
             .iter()
             .find(|n| command_from_road_option(n.road_option).is_err())
@@ -227,6 +233,10 @@ impl Navigator {
     ) -> Result<NavigationFrame, NavigationError> {
         if !(pos[0].is_finite() && pos[1].is_finite()) {
             return Err(NavigationError::NonFinite("position"));
+        }
+        // NaN is the IMU's known glitch (treated as 0 like the official agent); ±inf is not.
+        if compass.is_infinite() {
+            return Err(NavigationError::NonFinite("compass"));
         }
         let (near, near_next) = self.near.run_step(pos);
         let (mut far, _) = self.far.run_step(pos);
