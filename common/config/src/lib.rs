@@ -7,6 +7,7 @@
 
 mod error;
 pub mod faults;
+pub mod input;
 mod locate;
 pub mod model;
 pub mod planning;
@@ -19,6 +20,7 @@ use serde::Deserialize;
 
 pub use error::ConfigError;
 pub use faults::FaultSpec;
+pub use input::InputConfig;
 pub use model::{ModelConfig, WeightsConfig};
 pub use planning::PlanningConfig;
 pub use runtime::RuntimeConfig;
@@ -33,6 +35,10 @@ pub struct Config {
     /// Where the weights come from (`[weights]`).
     #[serde(default)]
     pub weights: WeightsConfig,
+    /// The native camera frames and their preprocessing (`[input]`; default: the official
+    /// agent's).
+    #[serde(default)]
+    pub input: InputConfig,
     /// Drive path, longitudinal planning, selection and control (`[planning]`).
     #[serde(default)]
     pub planning: PlanningConfig,
@@ -103,6 +109,7 @@ impl Config {
         let mut problems = Vec::new();
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
+        self.input.validate(&self.model, &mut problems);
         self.planning.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
