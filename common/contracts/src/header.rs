@@ -5,20 +5,22 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Most named tensors one payload may declare (the features topic has 25: the model's 20
 /// outputs and 5 frame tensors passed through).
 pub const MAX_TENSORS: usize = 32;
 
-/// Offset and shape of one named tensor inside an `[f32]` payload, as declared by the producer.
+/// Offset, shape and element type of one named tensor inside a payload of 4-byte words
+/// (`[f32]`), as declared by the producer. A `u8` tensor packs four elements per word and is
+/// padded to a whole word.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::TensorDesc::v2")]
+#[type_name("aligndrive::TensorDesc::v3")]
 pub struct TensorDesc {
-    /// Offset of the first element, in floats.
+    /// Offset of the first element, in words.
     pub offset: u64,
-    /// Number of floats.
+    /// Number of words the tensor occupies (elements for `f32`, ⌈elements / 4⌉ for `u8`).
     pub len: u64,
     /// Dimensions; the first `rank` are used.
     pub shape: [u32; 4],
@@ -26,13 +28,17 @@ pub struct TensorDesc {
     pub rank: u32,
     /// Index of the tensor in the layout (its name lives in the layout, not in shared memory).
     pub index: u32,
+    /// Element type: [`crate::Dtype::code`] (0 = `f32`, 1 = `u8`).
+    pub dtype: u32,
+    /// Zero; keeps the size a multiple of 8.
+    pub reserved: u32,
 }
 
 /// Header of every message: frame id, sensor time, per-stage stamps, validity, producer and
 /// the declared tensor layout.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v3")]
+#[type_name("aligndrive::FrameHeader::v4")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -159,7 +165,7 @@ mod tests {
     #[test]
     fn header_is_plain_old_data_of_stable_size() {
         // The header lives in shared memory; a size change is a schema change.
-        assert_eq!(std::mem::size_of::<TensorDesc>(), 40);
+        assert_eq!(std::mem::size_of::<TensorDesc>(), 48);
         assert_eq!(std::mem::align_of::<FrameHeader>(), 8);
     }
 }

@@ -1,12 +1,68 @@
-//! Named tensors inside one `[f32]` payload.
+//! Named tensors inside one payload of 4-byte words (`[f32]` in shared memory).
 //!
 //! Producer and consumer both build the layout from the configuration; the producer declares
 //! it in the header ([`TensorLayout::declare`]) and the consumer checks the declaration against
-//! its own ([`TensorLayout::check`]) before reading a single float.
+//! its own ([`TensorLayout::check`]) before reading a single element.
+//!
+//! Every tensor has an element type ([`Dtype`]): `f32` tensors take one word per element,
+//! `u8` tensors (the native camera frames) pack four elements per word and are padded to a
+//! whole word, so every tensor starts word-aligned and a corruption or a copy of a span of
+//! words never straddles two tensors. `f32` tensors are read with [`TensorLayout::tensor`],
+//! `u8` tensors with [`TensorLayout::tensor_u8`]; asking for the wrong type is an error.
 
 use aligndrive_config::Config;
 
 use crate::header::{FrameHeader, MAX_TENSORS, TensorDesc};
+
+/// Element type of a tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Dtype {
+    /// 32-bit float, one word per element.
+    F32,
+    /// Byte, four elements per word (camera pixels).
+    U8,
+}
+
+impl Dtype {
+    /// The code declared in [`TensorDesc::dtype`].
+    pub fn code(self) -> u32 {
+        match self {
+            Dtype::F32 => 0,
+            Dtype::U8 => 1,
+        }
+    }
+
+    /// The type with this code.
+    pub fn from_code(c: u32) -> Option<Self> {
+        match c {
+            0 => Some(Dtype::F32),
+            1 => Some(Dtype::U8),
+            _ => None,
+        }
+    }
+
+    /// Words (4 bytes) that `elements` elements occupy.
+    pub fn words(self, elements: usize) -> usize {
+        match self {
+            Dtype::F32 => elements,
+            Dtype::U8 => elements.div_ceil(4),
+        }
+    }
+
+    /// Lower-case name (`f32`, `u8`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Dtype::F32 => "f32",
+            Dtype::U8 => "u8",
+        }
+    }
+}
+
+impl std::fmt::Display for Dtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// Why a layout could not be built, or a payload does not match it.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -26,6 +82,30 @@ pub enum LayoutError {
     /// No tensor of that name.
     #[error("no tensor named `{0}` in the layout")]
     UnknownTensor(String),
+    /// The tensor has another element type than the accessor reads.
+    #[error("tensor `{name}` holds {got} elements, it was read as {want}")]
+    WrongDtype {
+        /// The tensor.
+        name: String,
+        /// Its element type.
+        got: Dtype,
+        /// The type the caller asked for.
+        want: Dtype,
+    },
+    /// The header declares another element type for a tensor than the configuration gives.
+    #[error(
+        "declared tensor #{index} (`{name}`) has dtype code {got}, the configuration says {want}"
+    )]
+    DtypeMismatch {
+        /// Position in the layout.
+        index: usize,
+        /// Its name.
+        name: &'static str,
+        /// Declared code.
+        got: u32,
+        /// Expected type.
+        want: Dtype,
+    },
     /// The header declares another layout than the configuration gives.
     #[error(
         "declared tensor #{index} (`{name}`) is offset {got_offset} shape {got_shape:?}, the configuration says offset {want_offset} shape {want_shape:?}"
@@ -59,11 +139,11 @@ pub enum LayoutError {
         want_id: u64,
     },
     /// The payload slice is shorter or longer than the layout.
-    #[error("payload holds {got} floats, the layout needs {want}")]
+    #[error("payload holds {got} words, the layout needs {want}")]
     WrongLength {
-        /// Floats in the payload.
+        /// Words in the payload.
         got: usize,
-        /// Floats the layout needs.
+        /// Words the layout needs.
         want: usize,
     },
 }
@@ -77,16 +157,58 @@ pub struct TensorSpec {
     pub shape: [usize; 4],
     /// Number of dimensions.
     pub rank: usize,
-    /// Offset of the first float.
+    /// Offset of the first element, in words.
     pub offset: usize,
-    /// Number of floats.
+    /// Number of words the tensor occupies (its element count for `f32`).
     pub len: usize,
+    /// Element type.
+    pub dtype: Dtype,
 }
 
 impl TensorSpec {
     /// The used dimensions.
     pub fn dims(&self) -> &[usize] {
         &self.shape[..self.rank]
+    }
+
+    /// Number of elements (the product of the dimensions).
+    pub fn elements(&self) -> usize {
+        self.dims().iter().product()
+    }
+
+    /// The bytes of this `u8` tensor inside `words`, its own span of the payload (as
+    /// [`TensorLayout::split`] gives it); the padding of the last word is left out.
+    pub fn bytes<'a>(&self, words: &'a [f32]) -> Result<&'a [u8], LayoutError> {
+        self.expect(Dtype::U8)?;
+        let b: &[u8] = bytemuck::cast_slice(words);
+        b.get(..self.elements()).ok_or(LayoutError::WrongLength {
+            got: words.len(),
+            want: self.len,
+        })
+    }
+
+    /// As [`Self::bytes`], mutable.
+    pub fn bytes_mut<'a>(&self, words: &'a mut [f32]) -> Result<&'a mut [u8], LayoutError> {
+        self.expect(Dtype::U8)?;
+        let got = words.len();
+        let b: &mut [u8] = bytemuck::cast_slice_mut(words);
+        b.get_mut(..self.elements())
+            .ok_or(LayoutError::WrongLength {
+                got,
+                want: self.len,
+            })
+    }
+
+    fn expect(&self, want: Dtype) -> Result<(), LayoutError> {
+        if self.dtype == want {
+            Ok(())
+        } else {
+            Err(LayoutError::WrongDtype {
+                name: self.name.to_string(),
+                got: self.dtype,
+                want,
+            })
+        }
     }
 }
 
@@ -100,10 +222,12 @@ pub struct TensorLayout {
 
 /// Tensor names of the sensor frame.
 pub mod frame {
-    /// Normalised images `[cameras, 3, H, W]`: RGB, `(x − mean) / std` with the ImageNet
-    /// mean and std (what `Perception` expects).
+    /// The native camera frames, `u8` `[cameras, native_height, native_width, 3]`: BGR,
+    /// row-major, as CARLA delivers them (official camera order FRONT, FRONT_RIGHT,
+    /// FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT). Perception preprocesses them itself.
     pub const IMAGES: &str = "images";
-    /// Projection matrices (lidar to image pixels of the network input) `[cameras, 4, 4]`.
+    /// Projection matrices, lidar to native image pixels (`viewpad(K) · lidar2cam`),
+    /// row-major `[cameras, 4, 4]`.
     pub const PROJECTION: &str = "projection";
     /// Ego pose `lidar2global` `[4, 4]` (row-major; lidar x right, y forward, z up).
     pub const LIDAR2GLOBAL: &str = "lidar2global";
@@ -182,7 +306,9 @@ pub mod features {
         MAP_FINAL_FEAT,
         MAP_FINAL_EMBED,
     ];
-    /// The frame's projection, passed through `[cameras, 4, 4]`.
+    /// The projection to the network input's pixels `[cameras, 4, 4]`: the frame's native
+    /// projection after perception's resize and crop (what every deformable aggregation
+    /// samples with).
     pub const PROJECTION: &str = "frame.projection";
     /// The frame's `lidar2global`, passed through `[4, 4]`.
     pub const LIDAR2GLOBAL: &str = "frame.lidar2global";
@@ -192,9 +318,9 @@ pub mod features {
     pub const COMMAND: &str = "frame.command";
     /// The frame's target point, passed through `[2]`.
     pub const TARGET_POINT: &str = "frame.target_point";
-    /// The pass-through tensors, in order, with the frame tensor each copies.
-    pub const PASS_THROUGH: [(&str, &str); 5] = [
-        (PROJECTION, super::frame::PROJECTION),
+    /// The tensors copied unchanged from the frame, with the frame tensor each copies
+    /// ([`PROJECTION`] is not among them: perception writes the network-input projection).
+    pub const PASS_THROUGH: [(&str, &str); 4] = [
         (LIDAR2GLOBAL, super::frame::LIDAR2GLOBAL),
         (EGO_STATUS, super::frame::EGO_STATUS),
         (COMMAND, super::frame::COMMAND),
@@ -241,8 +367,14 @@ pub const BOX_DIM: usize = 11;
 pub const DECODED_BOX_DIM: usize = 10;
 
 impl TensorLayout {
-    /// Builds a contiguous layout from `(name, shape)` pairs.
+    /// Builds a contiguous layout of `f32` tensors from `(name, shape)` pairs.
     pub fn new(tensors: &[(&'static str, &[usize])]) -> Result<Self, LayoutError> {
+        let typed: Vec<_> = tensors.iter().map(|(n, d)| (*n, Dtype::F32, *d)).collect();
+        Self::typed(&typed)
+    }
+
+    /// Builds a contiguous layout from `(name, element type, shape)` triples.
+    pub fn typed(tensors: &[(&'static str, Dtype, &[usize])]) -> Result<Self, LayoutError> {
         if tensors.len() > MAX_TENSORS {
             return Err(LayoutError::TooManyTensors(tensors.len()));
         }
@@ -256,7 +388,7 @@ impl TensorLayout {
                 id = id.wrapping_mul(0x0100_0000_01b3);
             }
         };
-        for (name, dims) in tensors {
+        for (name, dtype, dims) in tensors {
             if dims.is_empty() || dims.len() > 4 || dims.contains(&0) {
                 return Err(LayoutError::BadShape {
                     name,
@@ -265,8 +397,9 @@ impl TensorLayout {
             }
             let mut shape = [1usize; 4];
             shape[..dims.len()].copy_from_slice(dims);
-            let len = dims.iter().product();
+            let len = dtype.words(dims.iter().product());
             mix(name.as_bytes());
+            mix(&dtype.code().to_le_bytes());
             for d in *dims {
                 mix(&(*d as u64).to_le_bytes());
             }
@@ -276,6 +409,7 @@ impl TensorLayout {
                 rank: dims.len(),
                 offset,
                 len,
+                dtype: *dtype,
             });
             offset += len;
         }
@@ -286,19 +420,21 @@ impl TensorLayout {
         })
     }
 
-    /// The sensor frame.
+    /// The sensor frame: the native `u8` BGR camera frames (`[input]` size), their native
+    /// projections, the pose and the navigation inputs.
     pub fn frame(cfg: &Config) -> Result<Self, LayoutError> {
-        let m = &cfg.model;
-        Self::new(&[
+        let (m, i) = (&cfg.model, &cfg.input);
+        Self::typed(&[
             (
                 frame::IMAGES,
-                &[m.cameras, 3, m.image_height, m.image_width],
+                Dtype::U8,
+                &[m.cameras, i.native_height, i.native_width, 3],
             ),
-            (frame::PROJECTION, &[m.cameras, 4, 4]),
-            (frame::LIDAR2GLOBAL, &[4, 4]),
-            (frame::EGO_STATUS, &[8]),
-            (frame::COMMAND, &[6]),
-            (frame::TARGET_POINT, &[2]),
+            (frame::PROJECTION, Dtype::F32, &[m.cameras, 4, 4]),
+            (frame::LIDAR2GLOBAL, Dtype::F32, &[4, 4]),
+            (frame::EGO_STATUS, Dtype::F32, &[8]),
+            (frame::COMMAND, Dtype::F32, &[6]),
+            (frame::TARGET_POINT, Dtype::F32, &[2]),
         ])
     }
 
@@ -375,7 +511,7 @@ impl TensorLayout {
         ])
     }
 
-    /// Total floats.
+    /// Total words (4 bytes each) of a payload.
     pub fn len(&self) -> usize {
         self.total
     }
@@ -403,14 +539,15 @@ impl TensorLayout {
             .ok_or_else(|| LayoutError::UnknownTensor(name.to_string()))
     }
 
-    /// The floats of tensor `name` inside `data` (a payload of this layout).
+    /// The floats of `f32` tensor `name` inside `data` (a payload of this layout).
     pub fn tensor<'a>(&self, data: &'a [f32], name: &str) -> Result<&'a [f32], LayoutError> {
         self.check_len(data.len())?;
         let s = self.get(name)?;
+        s.expect(Dtype::F32)?;
         Ok(&data[s.offset..s.offset + s.len])
     }
 
-    /// The floats of tensor `name` inside `data`, mutable.
+    /// The floats of `f32` tensor `name` inside `data`, mutable.
     pub fn tensor_mut<'a>(
         &self,
         data: &'a mut [f32],
@@ -418,7 +555,26 @@ impl TensorLayout {
     ) -> Result<&'a mut [f32], LayoutError> {
         self.check_len(data.len())?;
         let s = self.get(name)?;
+        s.expect(Dtype::F32)?;
         Ok(&mut data[s.offset..s.offset + s.len])
+    }
+
+    /// The bytes of `u8` tensor `name` inside `data` (read in place, no copy).
+    pub fn tensor_u8<'a>(&self, data: &'a [f32], name: &str) -> Result<&'a [u8], LayoutError> {
+        self.check_len(data.len())?;
+        let s = self.get(name)?;
+        s.bytes(&data[s.offset..s.offset + s.len])
+    }
+
+    /// The bytes of `u8` tensor `name` inside `data`, mutable.
+    pub fn tensor_u8_mut<'a>(
+        &self,
+        data: &'a mut [f32],
+        name: &str,
+    ) -> Result<&'a mut [u8], LayoutError> {
+        self.check_len(data.len())?;
+        let s = self.get(name)?;
+        s.bytes_mut(&mut data[s.offset..s.offset + s.len])
     }
 
     /// Splits a payload into one disjoint mutable slice per tensor, in layout order, without
@@ -479,6 +635,8 @@ impl TensorLayout {
                 shape,
                 rank: s.rank as u32,
                 index: i as u32,
+                dtype: s.dtype.code(),
+                reserved: 0,
             };
         }
     }
@@ -507,6 +665,14 @@ impl TensorLayout {
                     got_shape: d.shape[..(d.rank as usize).min(4)].to_vec(),
                     want_offset: s.offset,
                     want_shape: s.dims().to_vec(),
+                });
+            }
+            if d.dtype != s.dtype.code() {
+                return Err(LayoutError::DtypeMismatch {
+                    index: i,
+                    name: s.name,
+                    got: d.dtype,
+                    want: s.dtype,
                 });
             }
         }
@@ -586,6 +752,63 @@ mod tests {
         );
         assert_eq!(l.tensor(&data, paths::PATH_SCORES).unwrap(), &[3.0; 18]);
         assert!(l.split_mut::<3>(&mut data).is_err());
+    }
+
+    #[test]
+    fn frame_images_are_native_u8_packed_four_per_word() {
+        let cfg = Config::embedded_default();
+        let l = TensorLayout::frame(&cfg).unwrap();
+        let img = l.get(frame::IMAGES).unwrap();
+        assert_eq!(img.dims(), &[6, 900, 1600, 3]);
+        assert_eq!((img.dtype, img.elements()), (Dtype::U8, 25_920_000));
+        assert_eq!(img.len, 6_480_000);
+        let proj = l.get(frame::PROJECTION).unwrap();
+        assert_eq!((proj.offset, proj.dtype), (img.len, Dtype::F32));
+        // A byte count that is not a multiple of 4 is padded to a whole word.
+        let odd = TensorLayout::typed(&[("b", Dtype::U8, &[5]), ("f", Dtype::F32, &[2])]).unwrap();
+        assert_eq!((odd.get("f").unwrap().offset, odd.len()), (2, 4));
+    }
+
+    #[test]
+    fn u8_tensors_are_read_as_bytes_and_refuse_float_access() {
+        let l =
+            TensorLayout::typed(&[("px", Dtype::U8, &[2, 3]), ("x", Dtype::F32, &[2])]).unwrap();
+        let mut data = vec![0.0f32; l.len()];
+        l.tensor_u8_mut(&mut data, "px")
+            .unwrap()
+            .copy_from_slice(&[1, 2, 3, 4, 5, 255]);
+        l.tensor_mut(&mut data, "x").unwrap().fill(7.0);
+        assert_eq!(l.tensor_u8(&data, "px").unwrap(), &[1, 2, 3, 4, 5, 255]);
+        assert_eq!(l.tensor(&data, "x").unwrap(), &[7.0, 7.0]);
+        assert!(matches!(
+            l.tensor(&data, "px"),
+            Err(LayoutError::WrongDtype {
+                got: Dtype::U8,
+                want: Dtype::F32,
+                ..
+            })
+        ));
+        assert!(l.tensor_u8(&data, "x").is_err());
+        let [px, _] = l.split::<2>(&data).unwrap();
+        assert_eq!(l.specs()[0].bytes(px).unwrap()[5], 255);
+    }
+
+    #[test]
+    fn a_declared_dtype_change_is_refused() {
+        let cfg = tiny();
+        let l = TensorLayout::frame(&cfg).unwrap();
+        let mut h = FrameHeader::new(Stage::Sensor, 1, 1);
+        l.declare(&mut h);
+        l.check(&h, l.len()).unwrap();
+        h.tensors[0].dtype = Dtype::F32.code();
+        assert!(matches!(
+            l.check(&h, l.len()),
+            Err(LayoutError::DtypeMismatch { index: 0, .. })
+        ));
+        // The element type is part of the layout id.
+        let a = TensorLayout::typed(&[("t", Dtype::U8, &[8])]).unwrap();
+        let b = TensorLayout::typed(&[("t", Dtype::F32, &[8])]).unwrap();
+        assert_ne!(a.id(), b.id());
     }
 
     #[test]

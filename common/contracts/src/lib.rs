@@ -4,8 +4,9 @@
 //! * [`Stage`] names the pipeline stages (and indexes the per-stage stamps of a header).
 //! * [`Validity`] is the validity flag with its reason bits; it propagates downstream.
 //! * [`FrameHeader`] is the `#[repr(C)]` user header of every topic.
-//! * [`TensorLayout`] gives each named tensor's offset and shape inside an `[f32]` payload; it
-//!   is derived from the model configuration by producer and consumer alike.
+//! * [`TensorLayout`] gives each named tensor's offset, shape and element type ([`Dtype`])
+//!   inside a payload of 4-byte words (`[f32]`; `u8` camera pixels pack four to a word); it is
+//!   derived from the configuration by producer and consumer alike.
 //! * [`Topic`] is the one topic table; [`TopicQos`] derives queue sizes, slice lengths and
 //!   deadlines from the configuration, so every process opens every service identically.
 //! * [`messages`] holds the fixed-size payloads (control command, vehicle state, health).
@@ -19,7 +20,7 @@ mod topic;
 mod validity;
 
 pub use header::{FrameHeader, MAX_TENSORS, SCHEMA_VERSION, TensorDesc};
-pub use layout::{LayoutError, TensorLayout, TensorSpec};
+pub use layout::{Dtype, LayoutError, TensorLayout, TensorSpec};
 pub use stage::{STAGES, Stage};
 pub use topic::{PayloadKind, Topic, TopicQos};
 pub use validity::Validity;

@@ -11,7 +11,8 @@ use crate::{FrameHeader, Stage};
 /// Every topic of the pipeline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Topic {
-    /// Sensor frame (`[f32]`: images, rig, ego status, command, target point).
+    /// Sensor frame (words: native `u8` BGR images, `f32` rig, ego status, command, target
+    /// point).
     Frame,
     /// Perception output (`[f32]`: FPN features, queries, boxes, map).
     Features,

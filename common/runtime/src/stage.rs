@@ -48,9 +48,10 @@ pub trait Stage {
     fn inputs(&self) -> &[Topic];
     /// The topic produced.
     fn output(&self) -> Topic;
-    /// Names of the tensors of input `k` the stage reads; the loop checks them for NaN and
-    /// infinity before calling [`Stage::process`] (and skips the computation when one is not
-    /// finite: a stage with temporal memory must never ingest NaN).
+    /// Names of the tensors of input `k` the stage reads; the loop checks the `f32` ones for
+    /// NaN, infinity and range before calling [`Stage::process`] (and skips the computation
+    /// when one is not finite: a stage with temporal memory must never ingest NaN); `u8`
+    /// tensors (camera pixels) have no invalid values.
     fn reads(&self, k: usize) -> &[&'static str];
     /// Computes the output payload in place from the input payloads (same order as
     /// [`Stage::inputs`]); `layouts` are the inputs' layouts, `out_layout` the output's.
@@ -299,6 +300,14 @@ fn process_frame<S: Stage>(
             }
             let mut bad = 0u32;
             for name in stage.reads(k) {
+                // `u8` tensors (camera pixels) have no invalid values; every `f32` one is
+                // checked.
+                let float = layouts[k]
+                    .get(name)
+                    .is_ok_and(|s| s.dtype == aligndrive_contracts::Dtype::F32);
+                if !float {
+                    continue;
+                }
                 if let Ok(t) = layouts[k].tensor(payloads[k], name) {
                     if !all_finite(t) {
                         bad |= Validity::NON_FINITE;
