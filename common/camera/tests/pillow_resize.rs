@@ -1,0 +1,138 @@
+//! The project's preprocessing against Pillow 10.4 itself, on the committed fixture written by
+//! `tests/reference/make_resize_fixture.py` (a 400x225 BGR image, scale 0.4 as 1600x900 ->
+//! 640x360; Pillow's resize; libjpeg-turbo's quality-20 round trip through Pillow, which uses
+//! the library and defaults OpenCV's `imencode`/`imdecode` use).
+//!
+//! Asserted: our resize is within 1 (u8) of Pillow's everywhere. Reported (and bounded
+//! loosely, so a broken codec fails): the JPEG round trip against libjpeg-turbo's, and the
+//! whole JPEG + resize chain against Pillow's.
+
+use aligndrive_camera::jpeg::JpegRoundTrip;
+use aligndrive_camera::resize::PillowBicubic;
+
+struct Fixture {
+    w: usize,
+    h: usize,
+    ow: usize,
+    oh: usize,
+    quality: u8,
+    image: Vec<u8>,
+    resized: Vec<u8>,
+    jpeg: Vec<u8>,
+    jpeg_resized: Vec<u8>,
+}
+
+fn fixture() -> Fixture {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/pillow_resize.bin"
+    );
+    let bytes = std::fs::read(path).unwrap_or_else(|e| {
+        panic!("{path}: {e}; regenerate it with tests/reference/make_resize_fixture.py")
+    });
+    assert_eq!(&bytes[..8], b"ADRSZ001", "{path}: not a resize fixture");
+    let word =
+        |i: usize| u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize;
+    let (w, h, ow, oh, q) = (word(0), word(1), word(2), word(3), word(4));
+    let (big, small) = (w * h * 3, ow * oh * 3);
+    let mut at = 28;
+    let mut take = |n: usize| {
+        let v = bytes[at..at + n].to_vec();
+        at += n;
+        v
+    };
+    let f = Fixture {
+        w,
+        h,
+        ow,
+        oh,
+        quality: q as u8,
+        image: take(big),
+        resized: take(small),
+        jpeg: take(big),
+        jpeg_resized: take(small),
+    };
+    assert_eq!(at, bytes.len(), "{path}: trailing bytes");
+    f
+}
+
+/// (max, mean, share of values that differ) of |a − b|.
+fn diff(a: &[u8], b: &[u8]) -> (u8, f64, f64) {
+    assert_eq!(a.len(), b.len());
+    let max = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| x.abs_diff(*y))
+        .max()
+        .unwrap_or(0);
+    let sum: u64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| u64::from(x.abs_diff(*y)))
+        .sum();
+    let n = a.iter().zip(b).filter(|(x, y)| x != y).count();
+    (max, sum as f64 / a.len() as f64, n as f64 / a.len() as f64)
+}
+
+#[test]
+fn resize_is_within_one_of_pillow() {
+    let f = fixture();
+    assert_eq!(
+        (f.w * 2, f.h * 2),
+        (f.ow * 5, f.oh * 5),
+        "the fixture keeps the 0.4 scale"
+    );
+    let mut r = PillowBicubic::new(f.w, f.h, f.ow, f.oh).unwrap();
+    let mut out = vec![0u8; f.ow * f.oh * 3];
+    r.run(&f.image, &mut out).unwrap();
+    let (max, mean, share) = diff(&out, &f.resized);
+    eprintln!(
+        "resize vs Pillow 10.4 BICUBIC ({}x{} -> {}x{}): max |d| = {max}, mean |d| = {mean:.5}, \
+         {:.3}% of values differ",
+        f.w,
+        f.h,
+        f.ow,
+        f.oh,
+        share * 100.0
+    );
+    assert!(max <= 1, "max difference to Pillow {max} > 1");
+    // The same on the JPEG-degraded image (what the official agent resizes).
+    r.run(&f.jpeg, &mut out).unwrap();
+    let (max, mean, _) = diff(&out, &f.jpeg_resized);
+    eprintln!("resize of the JPEG image vs Pillow: max |d| = {max}, mean |d| = {mean:.5}");
+    assert!(max <= 1, "max difference to Pillow {max} > 1");
+}
+
+#[test]
+fn jpeg_round_trip_is_close_to_libjpeg_turbo() {
+    let f = fixture();
+    let mut rt = JpegRoundTrip::new(f.quality, f.w, f.h).unwrap();
+    let mut ours = vec![0u8; f.image.len()];
+    rt.run(&f.image, &mut ours).unwrap();
+    let (max, mean, share) = diff(&ours, &f.jpeg);
+    let (_, err_ours, _) = diff(&ours, &f.image);
+    let (_, err_turbo, _) = diff(&f.jpeg, &f.image);
+    eprintln!(
+        "JPEG q{} round trip vs libjpeg-turbo: max |d| = {max}, mean |d| = {mean:.3}, {:.1}% \
+         differ; error to the original: ours {err_ours:.3}, libjpeg-turbo {err_turbo:.3}; \
+         stream {} bytes",
+        f.quality,
+        share * 100.0,
+        rt.encoded_len()
+    );
+    // Same tables, subsampling and upsampling: the two codecs degrade the image alike. The
+    // bounds are loose (the numbers are the report); they catch a wrong table, colour order
+    // or subsampling, which give mean differences of 5 and more.
+    assert!(mean < 2.0, "mean difference to libjpeg-turbo {mean}");
+    assert!(
+        (err_ours - err_turbo).abs() < 0.25 * err_turbo,
+        "{err_ours} vs {err_turbo}"
+    );
+    // The whole chain of the official agent up to the crop.
+    let mut r = PillowBicubic::new(f.w, f.h, f.ow, f.oh).unwrap();
+    let mut out = vec![0u8; f.ow * f.oh * 3];
+    r.run(&ours, &mut out).unwrap();
+    let (max, mean, _) = diff(&out, &f.jpeg_resized);
+    eprintln!("JPEG + resize vs libjpeg-turbo + Pillow: max |d| = {max}, mean |d| = {mean:.3}");
+    assert!(mean < 1.5, "mean difference of the chain {mean}");
+}
