@@ -54,11 +54,10 @@ struct Frame {
     timestamp: f64,
 }
 
-/// Fallback inputs when torch is absent: seeded noise images, a 6-camera ring, a pose moving
+/// Fallback inputs when torch is absent: seeded noise images, the official rig, a pose moving
 /// 2 m per frame (timing only; the torch run supplies `make_inputs`' frames instead).
-fn synthetic_frames(cfg: &Config, n: usize) -> Vec<Frame> {
+fn synthetic_frames(cfg: &Config, n: usize) -> Result<Vec<Frame>, String> {
     let m = &cfg.model;
-    let (w, h) = (m.image_width as f32, m.image_height as f32);
     let mut s = 0x5eed_u64;
     let mut next = move || {
         s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
@@ -67,27 +66,15 @@ fn synthetic_frames(cfg: &Config, n: usize) -> Vec<Frame> {
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
     };
-    let yaws = [0.0f32, 55.0, -55.0, 180.0, 110.0, -110.0];
-    let mut projection = Vec::new();
-    for &yaw in yaws.iter().take(m.cameras) {
-        // lidar (x right, y forward, z up) → camera (x right, y down, z forward), then K
-        let f = (w / 2.0) / 35f32.to_radians().tan();
-        let (c, sn) = (yaw.to_radians().cos(), yaw.to_radians().sin());
-        // camera forward = (−sin, cos, 0), right = (cos, sin, 0), down = (0, 0, −1)
-        let r = [[c, sn, 0.0], [0.0, 0.0, -1.0], [-sn, c, 0.0]];
-        let t = [0.0, -0.24, 0.0];
-        for row in 0..3 {
-            let k = match row {
-                0 => [f, 0.0, w / 2.0],
-                1 => [0.0, f, h / 2.0],
-                _ => [0.0, 0.0, 1.0],
-            };
-            projection.extend((0..3).map(|col| (0..3).map(|i| k[i] * r[i][col]).sum::<f32>()));
-            projection.push((0..3).map(|i| k[i] * t[i]).sum());
-        }
-        projection.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
-    }
-    (0..n)
+    // The official rig, projected to the network input's pixels.
+    let native = aligndrive_camera::CameraRig::from_config(cfg)
+        .map_err(|e| e.to_string())?
+        .projections();
+    let mut projection = vec![0.0f32; native.len()];
+    aligndrive_camera::ImageTransform::from_config(&cfg.input)
+        .apply(&native, &mut projection)
+        .map_err(|e| e.to_string())?;
+    Ok((0..n)
         .map(|k| {
             let images = (0..m.cameras * 3 * m.image_height * m.image_width)
                 .map(|_| next())
@@ -104,7 +91,7 @@ fn synthetic_frames(cfg: &Config, n: usize) -> Vec<Frame> {
                 timestamp: 0.5 * k as f64,
             }
         })
-        .collect()
+        .collect())
 }
 
 fn read_frames(path: &Path, n: usize) -> Result<Vec<Frame>, String> {
@@ -192,13 +179,13 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
                 Ok((med, frames)) => (Some(med), frames),
                 Err(e) => {
                     eprintln!("torch: skipped ({e})");
-                    (None, synthetic_frames(&cfg, n))
+                    (None, synthetic_frames(&cfg, n)?)
                 }
             }
         }
         None => {
             eprintln!("torch: skipped (no tests/reference/.venv/bin/python or --no-torch)");
-            (None, synthetic_frames(&cfg, n))
+            (None, synthetic_frames(&cfg, n)?)
         }
     };
     let layout = model.layout().clone();

@@ -1,28 +1,21 @@
 //! Frame sources: the embedded synthetic scene and the replay of a recorded sequence.
 //!
 //! Both write straight into the loaned frame sample (the tensors of
-//! [`aligndrive_contracts::TensorLayout::frame`]).
+//! [`aligndrive_contracts::TensorLayout::frame`]): native `u8` BGR camera frames of the
+//! `[input]` size, as CARLA delivers them, and the projections of the official rig
+//! ([`aligndrive_camera::CameraRig`]). Perception preprocesses them itself.
 
 use std::io::{Read, Write};
 use std::path::Path;
 
+use aligndrive_camera::{CameraRig, RigError};
 use aligndrive_config::Config;
+use aligndrive_contracts::layout::frame;
 use aligndrive_contracts::messages::VehicleState;
 use aligndrive_contracts::{LayoutError, TensorLayout};
 
-/// Camera yaw offsets (deg) and horizontal fields of view (deg) in the order FRONT,
-/// FRONT_LEFT, FRONT_RIGHT, BACK, BACK_LEFT, BACK_RIGHT (lidar frame: x right, y forward, z up;
-/// positive yaw turns left). The same rig as the reference's `inputs.py`.
-const CAMERA_YAW_DEG: [f32; 6] = [0.0, 55.0, -55.0, 180.0, 110.0, -110.0];
-const CAMERA_FOV_DEG: [f32; 6] = [70.0, 70.0, 70.0, 110.0, 70.0, 70.0];
-/// Height of the lidar origin above the ground (m; Bench2Drive).
+/// Height of the lidar origin above the ground (m; the official `LIDAR_TOP` mount).
 const LIDAR_HEIGHT: f32 = 1.84;
-/// Camera height above the ground (m) and distance out from the roof centre (m).
-const CAMERA_HEIGHT: f32 = 1.6;
-const CAMERA_OUT: f32 = 0.5;
-/// RGB normalisation (HiP-AD preprocessing).
-const MEAN: [f32; 3] = [123.675, 116.28, 103.53];
-const STD: [f32; 3] = [58.395, 57.12, 57.375];
 
 /// Why a frame source failed.
 #[derive(Debug, thiserror::Error)]
@@ -31,6 +24,9 @@ pub enum SceneError {
     /// The layout could not be built.
     #[error(transparent)]
     Layout(#[from] LayoutError),
+    /// The camera rig could not be built.
+    #[error(transparent)]
+    Rig(#[from] RigError),
     /// The replay file could not be read or written.
     #[error("replay file {path}: {source}")]
     Io {
@@ -47,39 +43,6 @@ pub enum SceneError {
         /// What is wrong.
         detail: String,
     },
-}
-
-/// The camera rig: one 4×4 lidar-to-image projection `K·[R|t]` per camera (row-major), in
-/// pixels of the network input (OpenCV camera axes: x right, y down, z forward).
-pub fn camera_rig(cfg: &Config) -> Vec<[f32; 16]> {
-    let (w, h) = (cfg.model.image_width as f32, cfg.model.image_height as f32);
-    let (cx, cy) = (0.5 * w, 0.5 * h);
-    (0..cfg.model.cameras)
-        .map(|c| {
-            let yaw = CAMERA_YAW_DEG[c % 6].to_radians();
-            let f = 0.5 * w / (0.5 * CAMERA_FOV_DEG[c % 6].to_radians()).tan();
-            let (s, co) = yaw.sin_cos();
-            // Rows of R: the camera's right, down and forward axes in the lidar frame.
-            let r = [[co, s, 0.0], [0.0, 0.0, -1.0], [-s, co, 0.0]];
-            let centre = [
-                -s * CAMERA_OUT,
-                co * CAMERA_OUT,
-                CAMERA_HEIGHT - LIDAR_HEIGHT,
-            ];
-            let t: [f32; 3] =
-                std::array::from_fn(|i| -(0..3).map(|j| r[i][j] * centre[j]).sum::<f32>());
-            let k = [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]];
-            let mut p = [0.0f32; 16];
-            for i in 0..3 {
-                for j in 0..3 {
-                    p[i * 4 + j] = (0..3).map(|m| k[i][m] * r[m][j]).sum();
-                }
-                p[i * 4 + 3] = (0..3).map(|m| k[i][m] * t[m]).sum();
-            }
-            p[15] = 1.0;
-            p
-        })
-        .collect()
 }
 
 /// `lidar2global` (row-major 4×4) of the ego pose: the lidar's y axis is the vehicle's heading
@@ -108,13 +71,13 @@ pub fn lidar2global(ego: &VehicleState) -> [f32; 16] {
 }
 
 /// The embedded synthetic scene: a straight road along world +x with lane markings, a
-/// horizon and seeded texture, seen by every camera of the rig; the target point lies
-/// ahead on the road.
+/// horizon and seeded texture, seen by every camera of the rig at the native frame size
+/// (BGR bytes); the target point lies ahead on the road.
 #[derive(Debug, Clone)]
 pub struct SyntheticScene {
     layout: TensorLayout,
-    rig: Vec<[f32; 16]>,
-    cameras: usize,
+    /// The rig's native projections `[cameras, 4, 4]`.
+    projections: Vec<f32>,
     width: usize,
     height: usize,
     seed: u64,
@@ -127,10 +90,9 @@ impl SyntheticScene {
     pub fn new(cfg: &Config) -> Result<Self, SceneError> {
         Ok(Self {
             layout: TensorLayout::frame(cfg)?,
-            rig: camera_rig(cfg),
-            cameras: cfg.model.cameras,
-            width: cfg.model.image_width,
-            height: cfg.model.image_height,
+            projections: CameraRig::from_config(cfg)?.projections(),
+            width: cfg.input.native_width,
+            height: cfg.input.native_height,
             seed: cfg.runtime.sensor.seed,
             command: cfg.runtime.sensor.command,
             target_distance: cfg.runtime.sensor.target_distance,
@@ -145,46 +107,42 @@ impl SyntheticScene {
         out: &mut [f32],
     ) -> Result<(), SceneError> {
         let [images, projection, l2g, status, command, target] = self.layout.split_mut::<6>(out)?;
+        let images = self.layout.get(frame::IMAGES)?.bytes_mut(images)?;
         let (w, h) = (self.width, self.height);
-        let plane = w * h;
-        let shift = (ego.odometer as f32 * 8.0) as usize; // markings flow with distance
-        for c in 0..self.cameras {
-            let cam = &mut images[c * 3 * plane..(c + 1) * 3 * plane];
-            let facing_road = c == 0 || c == 3;
-            for yy in 0..h {
+        // Lane markings flow with distance, 4 rows per metre of a 900-row frame.
+        let shift = (ego.odometer as f32 * 8.0 * h as f32 / 900.0) as usize;
+        let stripe_rows = (4 * h / 900).max(1);
+        for (c, cam) in images.chunks_exact_mut(w * h * 3).enumerate() {
+            let facing_road = c == 0 || c == 3; // FRONT and BACK
+            for (yy, row) in cam.chunks_exact_mut(w * 3).enumerate() {
                 let ground = yy > h / 2;
-                for xx in 0..w {
-                    let noise = hash(
-                        self.seed
-                            ^ (c as u64) << 40
-                            ^ (yy * w + xx) as u64
-                            ^ frame_id.rotate_left(17),
-                    );
+                let depth = yy.saturating_sub(h / 2) as f32 / (h / 2).max(1) as f32;
+                let stripe = ((yy + shift) / stripe_rows).is_multiple_of(2);
+                let line_seed = self.seed ^ (c as u64) << 40 ^ frame_id.rotate_left(17);
+                for (xx, px) in row.chunks_exact_mut(3).enumerate() {
+                    let noise = hash(line_seed ^ (yy * w + xx) as u64);
                     let n = (noise & 0xff) as f32 / 255.0 * 12.0;
-                    let rgb = if !ground {
-                        [135.0, 170.0, 215.0] // sky
+                    // BGR, as the camera delivers it.
+                    let bgr = if !ground {
+                        [215.0, 170.0, 135.0] // sky
                     } else {
                         let dx = xx as f32 - w as f32 * 0.5;
-                        let depth = (yy - h / 2) as f32 / (h / 2) as f32;
                         let lane = (dx / (depth * w as f32 * 0.5 + 1.0)).abs();
-                        let stripe = ((yy + shift) / 4).is_multiple_of(2);
                         if facing_road && (lane - 0.5).abs() < 0.03 && stripe {
                             [230.0, 230.0, 230.0]
                         } else if facing_road && lane < 0.9 {
-                            [90.0, 90.0, 95.0]
+                            [95.0, 90.0, 90.0]
                         } else {
-                            [70.0, 120.0, 60.0]
+                            [60.0, 120.0, 70.0]
                         }
                     };
-                    for ch in 0..3 {
-                        cam[ch * plane + yy * w + xx] = (rgb[ch] + n - MEAN[ch]) / STD[ch];
+                    for (o, v) in px.iter_mut().zip(bgr) {
+                        *o = (v + n).min(255.0) as u8;
                     }
                 }
             }
         }
-        for (c, p) in self.rig.iter().enumerate() {
-            projection[c * 16..(c + 1) * 16].copy_from_slice(p);
-        }
+        projection.copy_from_slice(&self.projections);
         l2g.copy_from_slice(&lidar2global(ego));
         status.copy_from_slice(&[
             ego.x,
@@ -316,23 +274,39 @@ mod tests {
     }
 
     #[test]
-    fn synthetic_frame_is_finite_and_projects_the_road_ahead() {
+    fn synthetic_frame_is_native_bgr_and_projects_the_road_ahead() {
         let cfg = tiny();
         let s = SyntheticScene::new(&cfg).unwrap();
         let l = TensorLayout::frame(&cfg).unwrap();
         let mut out = vec![f32::NAN; l.len()];
         s.render(3, &VehicleState::default(), &mut out).unwrap();
-        assert!(out.iter().all(|x| x.is_finite()));
-        let tp = l.tensor(&out, "target_point").unwrap();
+        for spec in l.specs().iter().skip(1) {
+            assert!(
+                l.tensor(&out, spec.name)
+                    .unwrap()
+                    .iter()
+                    .all(|x| x.is_finite())
+            );
+        }
+        let tp = l.tensor(&out, frame::TARGET_POINT).unwrap();
         assert!(tp[0].abs() < 1e-4 && (tp[1] - 20.0).abs() < 1e-4);
-        // A point 10 m ahead projects into the front camera's image centre column.
-        let p = &camera_rig(&cfg)[0];
+        // Native frames: sky at the top (BGR: blue brightest), road lower in the front camera.
+        let img = l.tensor_u8(&out, frame::IMAGES).unwrap();
+        let (w, h) = (cfg.input.native_width, cfg.input.native_height);
+        assert_eq!(img.len(), cfg.model.cameras * h * w * 3);
+        let px = |c: usize, x: usize, y: usize| &img[((c * h + y) * w + x) * 3..][..3];
+        let sky = px(0, w / 2, 2);
+        assert!(sky[0] > sky[2] && sky[0] >= 215, "{sky:?}");
+        let road = px(0, w / 2, h - 2);
+        assert!(road[0] < 120 && road[2] < 120, "{road:?}");
+        // A point 10 m ahead projects into the front camera's native centre column.
+        let p = l.tensor(&out, frame::PROJECTION).unwrap();
         let pt = [0.0, 10.0, 0.0, 1.0];
         let uvw: Vec<f32> = (0..3)
             .map(|i| (0..4).map(|j| p[i * 4 + j] * pt[j]).sum())
             .collect();
         let u = uvw[0] / uvw[2];
-        assert!((u - cfg.model.image_width as f32 / 2.0).abs() < 1e-3 && uvw[2] > 0.0);
+        assert!((u - w as f32 / 2.0).abs() < 1e-3 && uvw[2] > 0.0);
     }
 
     #[test]

@@ -50,7 +50,7 @@ impl DrivePathStage {
         let level_hw: [(usize, usize); FPN_LEVELS] = std::array::from_fn(|l| m.level_hw(l));
         let (h, w) = level_hw[FPN_LEVELS - 1];
         let features = TensorLayout::features(cfg)?;
-        let neutral = super::neutral_payload(cfg, &features);
+        let neutral = super::neutral_payload(cfg, &features)?;
         Ok(Self {
             warm: Some((features, neutral)),
             model: DrivePath::load(m, &cfg.planning, &root.pp(HEAD_PREFIX))?,

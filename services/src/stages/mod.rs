@@ -32,6 +32,15 @@ pub enum BuildError {
     /// The weights do not fit the stage.
     #[error(transparent)]
     Weights(#[from] crate::weights::WeightsError),
+    /// The camera rig could not be built.
+    #[error(transparent)]
+    Rig(#[from] aligndrive_camera::RigError),
+    /// The camera preprocessing could not be set up.
+    #[error(transparent)]
+    Preprocess(#[from] aligndrive_camera::PreprocessError),
+    /// The network-input projection could not be computed.
+    #[error(transparent)]
+    Transform(#[from] aligndrive_camera::transform::TransformError),
     /// A planning module refused the configuration's sizes.
     #[error(transparent)]
     Planning(#[from] aligndrive_model::planning::PlanningError),
@@ -53,21 +62,27 @@ pub(crate) fn stage_err(e: impl std::fmt::Display) -> StageError {
     StageError(e.to_string())
 }
 
-/// A neutral payload of `layout` for warm-up: zeros, with the camera rig, an identity-heading
-/// pose and the lane-follow command where the layout has them (allocated once, at start-up).
-pub(crate) fn neutral_payload(cfg: &aligndrive_config::Config, layout: &TensorLayout) -> Vec<f32> {
+/// A neutral payload of `layout` for warm-up: zeros (black frames), with the camera rig's
+/// projections (native in a frame, network-input in the features), an identity-heading pose
+/// and the lane-follow command where the layout has them (allocated once, at start-up).
+pub(crate) fn neutral_payload(
+    cfg: &aligndrive_config::Config,
+    layout: &TensorLayout,
+) -> Result<Vec<f32>, BuildError> {
     use aligndrive_contracts::layout::{features as f, frame};
     use aligndrive_contracts::messages::VehicleState;
     let mut v = vec![0.0f32; layout.len()];
-    let rig: Vec<f32> = aligndrive_runtime::scene::camera_rig(cfg).concat();
+    let native = aligndrive_camera::CameraRig::from_config(cfg)?.projections();
+    let mut network = vec![0.0f32; native.len()];
+    aligndrive_camera::ImageTransform::from_config(&cfg.input).apply(&native, &mut network)?;
     let pose = aligndrive_runtime::scene::lidar2global(&VehicleState::default());
     let mut lane_follow = [0.0f32; 6];
     lane_follow[cfg.runtime.sensor.command as usize % 6] = 1.0;
     let fills: [(&str, &[f32]); 6] = [
-        (frame::PROJECTION, &rig),
+        (frame::PROJECTION, &native),
         (frame::LIDAR2GLOBAL, &pose),
         (frame::COMMAND, &lane_follow),
-        (f::PROJECTION, &rig),
+        (f::PROJECTION, &network),
         (f::LIDAR2GLOBAL, &pose),
         (f::COMMAND, &lane_follow),
     ];
@@ -78,5 +93,5 @@ pub(crate) fn neutral_payload(cfg: &aligndrive_config::Config, layout: &TensorLa
             t.copy_from_slice(src);
         }
     }
-    v
+    Ok(v)
 }

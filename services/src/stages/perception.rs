@@ -1,7 +1,13 @@
-//! Perception: the sensor frame in, the features topic out. The model writes its twenty
-//! outputs (FPN features first) straight into the loaned sample; the frame tensors planning
-//! needs (rig, pose, command, target point) are passed through behind them.
+//! Perception: the sensor frame in, the features topic out. The native camera frames are
+//! preprocessed here, in the perception process, as the official agent does
+//! ([`aligndrive_camera::Preprocessor`]: JPEG round trip, Pillow bicubic resize, crop,
+//! BGR->RGB, normalisation) into the stage's own network-input buffer, and the native
+//! projections are updated to the network input's pixels. The model writes its twenty outputs
+//! (FPN features first) straight into the loaned sample; behind them go the network-input
+//! projection and the frame tensors planning needs (pose, command, target point), passed
+//! through.
 
+use aligndrive_camera::Preprocessor;
 use aligndrive_config::Config;
 use aligndrive_contracts::layout::{features as f, frame};
 use aligndrive_contracts::{TensorLayout, Topic};
@@ -27,6 +33,12 @@ const READS: [&str; 6] = [
 pub struct PerceptionStage {
     model: Perception,
     model_len: usize,
+    /// Native frames to the network input.
+    pre: Preprocessor,
+    /// The network input `[cameras, 3, H, W]` (allocated once).
+    images: Vec<f32>,
+    /// The network-input projections `[cameras, 4, 4]` (allocated once).
+    projection: Vec<f32>,
     /// A neutral frame for [`Stage::warm_up`] (dropped after it).
     warm: Option<(TensorLayout, Vec<f32>)>,
 }
@@ -79,10 +91,14 @@ impl PerceptionStage {
             Perception::load_with(&cfg.model, &crate::weights::perception_options(cfg), root);
         check_contract(model.layout(), &TensorLayout::features(cfg)?)?;
         let frame_layout = TensorLayout::frame(cfg)?;
-        let neutral = super::neutral_payload(cfg, &frame_layout);
+        let neutral = super::neutral_payload(cfg, &frame_layout)?;
+        let pre = Preprocessor::from_config(cfg)?;
         Ok(Self {
             model_len: model.layout().total_len(),
             model,
+            images: vec![0.0; pre.input_len()],
+            projection: vec![0.0; cfg.model.cameras * 16],
+            pre,
             warm: Some((frame_layout, neutral)),
         })
     }
@@ -110,9 +126,16 @@ impl Stage for PerceptionStage {
         out_layout: &TensorLayout,
     ) -> Result<(), StageError> {
         let (fl, fr) = (layouts[0], inputs[0]);
+        let frames = fl.tensor_u8(fr, frame::IMAGES).map_err(stage_err)?;
+        self.pre
+            .images(frames, &mut self.images)
+            .map_err(stage_err)?;
+        self.pre
+            .projections(tensor(fl, fr, frame::PROJECTION)?, &mut self.projection)
+            .map_err(stage_err)?;
         let input = PerceptionInput {
-            images: tensor(fl, fr, frame::IMAGES)?,
-            projection: tensor(fl, fr, frame::PROJECTION)?,
+            images: &self.images,
+            projection: &self.projection,
             lidar2global: tensor(fl, fr, frame::LIDAR2GLOBAL)?,
             // Seconds on CLOCK_MONOTONIC: the instance bank only uses differences.
             timestamp: ctx.sensor_time_ns as f64 * 1e-9,
@@ -122,6 +145,10 @@ impl Stage for PerceptionStage {
             let s = out_layout.get(dst).map_err(stage_err)?;
             output[s.offset..s.offset + s.len].copy_from_slice(tensor(fl, fr, src)?);
         }
+        out_layout
+            .tensor_mut(output, f::PROJECTION)
+            .map_err(stage_err)?
+            .copy_from_slice(&self.projection);
         let mut outs = self
             .model
             .layout()
