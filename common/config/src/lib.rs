@@ -9,6 +9,7 @@ pub mod control;
 pub mod drive_path;
 mod error;
 pub mod faults;
+pub mod input;
 mod locate;
 pub mod longitudinal;
 pub mod model;
@@ -24,6 +25,7 @@ pub use control::ControlConfig;
 pub use drive_path::DrivePathConfig;
 pub use error::ConfigError;
 pub use faults::FaultSpec;
+pub use input::InputConfig;
 pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
 pub use model::{ModelConfig, WeightsConfig};
 pub use runtime::RuntimeConfig;
@@ -39,6 +41,10 @@ pub struct Config {
     /// Where the weights come from (`[weights]`).
     #[serde(default)]
     pub weights: WeightsConfig,
+    /// The native camera frames and their preprocessing (`[input]`; default: the official
+    /// agent's).
+    #[serde(default)]
+    pub input: InputConfig,
     /// The official drive-path predictor and the plan side of the query fusion (`[drive_path]`).
     #[serde(default)]
     pub drive_path: DrivePathConfig,
@@ -122,6 +128,7 @@ impl Config {
         self.longitudinal.validate(&self.model, &mut problems);
         self.selection.validate(&mut problems);
         self.control.validate(&mut problems);
+        self.input.validate(&self.model, &mut problems);
         self.runtime.validate(&mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
