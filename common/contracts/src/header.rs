@@ -5,11 +5,11 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 4;
+pub const SCHEMA_VERSION: u32 = 5;
 
-/// Most named tensors one payload may declare (the features topic has 25: the model's 20
-/// outputs and 5 frame tensors passed through).
-pub const MAX_TENSORS: usize = 32;
+/// Most named tensors one payload may declare (the plan topic has 33: the longitudinal head's
+/// 11 outputs, the selection's 20 and 2 tensors passed through).
+pub const MAX_TENSORS: usize = 48;
 
 /// Offset, shape and element type of one named tensor inside a payload of 4-byte words
 /// (`[f32]`), as declared by the producer. A `u8` tensor packs four elements per word and is
@@ -36,9 +36,9 @@ pub struct TensorDesc {
 
 /// Header of every message: frame id, sensor time, per-stage stamps, validity, producer and
 /// the declared tensor layout.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v4")]
+#[type_name("aligndrive::FrameHeader::v5")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -69,6 +69,26 @@ pub struct FrameHeader {
     pub ego: [f32; 4],
     /// The declared layout.
     pub tensors: [TensorDesc; MAX_TENSORS],
+}
+
+impl Default for FrameHeader {
+    fn default() -> Self {
+        Self {
+            schema_version: 0,
+            producer: 0,
+            frame_id: 0,
+            sensor_time_ns: 0,
+            publish_time_ns: 0,
+            stage_start_ns: [0; STAGES],
+            stage_end_ns: [0; STAGES],
+            stage_publish_ns: [0; STAGES],
+            validity: 0,
+            n_tensors: 0,
+            layout_id: 0,
+            ego: [0.0; 4],
+            tensors: [TensorDesc::default(); MAX_TENSORS],
+        }
+    }
 }
 
 impl FrameHeader {

@@ -233,138 +233,154 @@ pub mod frame {
     pub const LIDAR2GLOBAL: &str = "lidar2global";
     /// Ego status `[x, y, yaw, speed, accel, steer, yaw_rate, 0]` (world frame).
     pub const EGO_STATUS: &str = "ego_status";
-    /// Navigation command, 6-way one-hot `[6]`.
-    pub const COMMAND: &str = "command";
-    /// Target point in the ego (lidar) frame `[2]`.
-    pub const TARGET_POINT: &str = "target_point";
+    /// The official agent's command after `extend_cmd`/`refine_cmd`, `[1]`: 0..=5, the row of
+    /// the drive-path head's `cmd_codebook` (LEFT, RIGHT, STRAIGHT, LANEFOLLOW,
+    /// CHANGELANELEFT, CHANGELANERIGHT).
+    pub const NAV_COMMAND: &str = "nav.command";
+    /// The near route target point in the ego (lidar) frame `[2]`, metres.
+    pub const NAV_TP_NEAR: &str = "nav.tp_near";
+    /// The far route target point in the ego (lidar) frame `[2]`, metres.
+    pub const NAV_TP_FAR: &str = "nav.tp_far";
 }
 
-/// Tensor names of the perception output: the model's outputs, in the model's order (so the
-/// graph writes them straight into the loaned sample), then the frame tensors the planning
-/// stages need, passed through (so planning never has to match frames to features).
+/// Tensor names of the perception output: the model's outputs
+/// (`aligndrive_model::perception::OUTPUT_NAMES`, in the model's order, so the graph writes
+/// them straight into the loaned sample), then the frame tensors the planning stages need,
+/// passed through (so planning never has to match frames to features).
 pub mod features {
     /// FPN features of every camera and level: per camera, per level `[C, h_l, w_l]`, flat.
     pub const FPN: &str = "features";
-    /// Agent features before each decoder block's inter-attention `[L, N_a, C]`.
-    pub const DET_LAYER_FEAT: &str = "det.layer_feat";
-    /// Agent anchor embeddings per block `[L, N_a, C]`.
-    pub const DET_LAYER_EMBED: &str = "det.layer_embed";
-    /// Map features per block `[L, N_m, C]`.
-    pub const MAP_LAYER_FEAT: &str = "map.layer_feat";
-    /// Map anchor embeddings per block `[L, N_m, C]`.
-    pub const MAP_LAYER_EMBED: &str = "map.layer_embed";
     /// Final box states `[N_a, 11]`.
     pub const DET_ANCHOR: &str = "det.anchor";
     /// Class logits `[N_a, classes]`.
     pub const DET_CLS: &str = "det.cls";
-    /// Quality logits `[N_a, 2]`.
-    pub const DET_QUALITY: &str = "det.quality";
+    /// Per-step 2 Hz trajectory of every agent `[N_a, 6, 2]`.
+    pub const DET_TRAJ: &str = "det.traj";
     /// Detection score `[N_a]`.
     pub const DET_SCORE: &str = "det.score";
-    /// Decoded boxes `[N_a, 10]` (`x, y, z, w, l, h, yaw, vx, vy, vz`, lidar frame).
+    /// Decoded boxes `[N_a, 10]`.
     pub const DET_BOXES: &str = "det.boxes";
-    /// Final agent features `[N_a, C]`.
-    pub const DET_FINAL_FEAT: &str = "det.final_feat";
-    /// Final agent embeddings `[N_a, C]`.
-    pub const DET_FINAL_EMBED: &str = "det.final_embed";
-    /// Agent motion `[N_a, modes, steps, 2]`.
-    pub const MOTION_TRAJ: &str = "motion.traj";
-    /// Motion mode logits `[N_a, modes]`.
-    pub const MOTION_CLS: &str = "motion.cls";
-    /// Top-1 mode at the planning rate `[N_a, T+1, 2]`.
-    pub const MOTION_TRAJ_5HZ: &str = "motion.traj_5hz";
-    /// Map polylines `[N_m, points, 2]`.
-    pub const MAP_POLYLINES: &str = "map.polylines";
-    /// Map class logits `[N_m, map_classes]`.
+    /// Final map polylines `[N_m, 2P]`.
+    pub const MAP_ANCHOR: &str = "map.anchor";
+    /// Map class logits `[N_m, classes]`.
     pub const MAP_CLS: &str = "map.cls";
-    /// Map score `[N_m]`.
-    pub const MAP_SCORE: &str = "map.score";
     /// Final map features `[N_m, C]`.
     pub const MAP_FINAL_FEAT: &str = "map.final_feat";
-    /// Final map embeddings `[N_m, C]`.
+    /// Final map anchor embeddings `[N_m, C]`.
     pub const MAP_FINAL_EMBED: &str = "map.final_embed";
-    /// The model's outputs, in its order.
-    pub const MODEL_OUTPUTS: [&str; 20] = [
-        FPN,
-        DET_LAYER_FEAT,
-        DET_LAYER_EMBED,
-        MAP_LAYER_FEAT,
-        MAP_LAYER_EMBED,
-        DET_ANCHOR,
-        DET_CLS,
-        DET_QUALITY,
-        DET_SCORE,
-        DET_BOXES,
-        DET_FINAL_FEAT,
-        DET_FINAL_EMBED,
-        MOTION_TRAJ,
-        MOTION_CLS,
-        MOTION_TRAJ_5HZ,
-        MAP_POLYLINES,
-        MAP_CLS,
-        MAP_SCORE,
-        MAP_FINAL_FEAT,
-        MAP_FINAL_EMBED,
-    ];
-    /// The projection to the network input's pixels `[cameras, 4, 4]`: the frame's native
-    /// projection after perception's resize and crop (what every deformable aggregation
-    /// samples with).
+    /// Map score `[N_m]`.
+    pub const MAP_SCORE: &str = "map.score";
+    /// Fusion: top agents per layer `[L-1, Fa, C]` (and `_embed`, `_dist`).
+    pub const FUSION_AGENT_FEAT: &str = "fusion.agent_feat";
+    /// Fusion: agent anchor embeddings `[L-1, Fa, C]`.
+    pub const FUSION_AGENT_EMBED: &str = "fusion.agent_embed";
+    /// Fusion: agent distances `[L-1, Fa]`.
+    pub const FUSION_AGENT_DIST: &str = "fusion.agent_dist";
+    /// Fusion: top map instances per layer `[L-1, Fm, C]`.
+    pub const FUSION_MAP_FEAT: &str = "fusion.map_feat";
+    /// Fusion: map anchor embeddings `[L-1, Fm, C]`.
+    pub const FUSION_MAP_EMBED: &str = "fusion.map_embed";
+    /// Fusion: map distances `[L-1, Fm]`.
+    pub const FUSION_MAP_DIST: &str = "fusion.map_dist";
+    /// Fusion: the previous frame's top agents `[Fa, C]`.
+    pub const FUSION_TEMP_FEAT: &str = "fusion.temp_feat";
+    /// Fusion: their embeddings `[Fa, C]`.
+    pub const FUSION_TEMP_EMBED: &str = "fusion.temp_embed";
+    /// Fusion: their distances `[Fa]`.
+    pub const FUSION_TEMP_DIST: &str = "fusion.temp_dist";
+    /// Fusion: 1 when the det bank had memory this frame `[1]`.
+    pub const FUSION_TEMP_VALID: &str = "fusion.temp_valid";
+    /// Projection matrices of the NETWORK input (after perception's resize and crop)
+    /// `[cameras, 4, 4]`: what every deformable aggregation downstream projects with.
     pub const PROJECTION: &str = "frame.projection";
-    /// The frame's `lidar2global`, passed through `[4, 4]`.
+    /// Passed-through ego pose `[4, 4]`.
     pub const LIDAR2GLOBAL: &str = "frame.lidar2global";
-    /// The frame's ego status, passed through `[8]`.
+    /// Passed-through ego status `[8]`.
     pub const EGO_STATUS: &str = "frame.ego_status";
-    /// The frame's command, passed through `[6]`.
-    pub const COMMAND: &str = "frame.command";
-    /// The frame's target point, passed through `[2]`.
-    pub const TARGET_POINT: &str = "frame.target_point";
-    /// The tensors copied unchanged from the frame, with the frame tensor each copies
-    /// ([`PROJECTION`] is not among them: perception writes the network-input projection).
-    pub const PASS_THROUGH: [(&str, &str); 4] = [
+    /// Passed-through command `[1]`.
+    pub const NAV_COMMAND: &str = "nav.command";
+    /// Passed-through near target point `[2]`.
+    pub const NAV_TP_NEAR: &str = "nav.tp_near";
+    /// Passed-through far target point `[2]`.
+    pub const NAV_TP_FAR: &str = "nav.tp_far";
+    /// Frame tensors copied unchanged behind the model's outputs `(features name, frame name)`
+    /// (the projection is written by perception's preprocessing, not copied).
+    pub const PASS_THROUGH: [(&str, &str); 5] = [
         (LIDAR2GLOBAL, super::frame::LIDAR2GLOBAL),
         (EGO_STATUS, super::frame::EGO_STATUS),
-        (COMMAND, super::frame::COMMAND),
-        (TARGET_POINT, super::frame::TARGET_POINT),
+        (NAV_COMMAND, super::frame::NAV_COMMAND),
+        (NAV_TP_NEAR, super::frame::NAV_TP_NEAR),
+        (NAV_TP_FAR, super::frame::NAV_TP_FAR),
     ];
 }
 
-/// Tensor names of the drive-path output.
+/// Tensor names of the drive-path output: the head's outputs
+/// (`aligndrive_model::drive_path::OUTPUT_NAMES`), then the pass-through for control.
 pub mod paths {
-    /// Refined paths after every block, ego (lidar) frame `[L, N_d, 2W]` (the last block is
-    /// the prediction).
-    pub const PATHS: &str = "paths";
-    /// Path confidence logits after every block `[L, N_d]`.
-    pub const PATH_SCORES: &str = "path_scores";
-    /// Final path queries (features) `[N_d, C]`.
-    pub const PATH_FEAT: &str = "path_feat";
-    /// Final path embeddings `[N_d, C]`.
-    pub const PATH_EMBED: &str = "path_embed";
+    /// Per-step 2 m path of every mode `[M, 15, 2]`.
+    pub const PATH_STEP: &str = "path.step";
+    /// Absolute 2 m path of every mode `[M, 15, 2]`.
+    pub const PATH_ABS: &str = "path.abs";
+    /// Mode logits `[M]`.
+    pub const PATH_LOGITS: &str = "path.logits";
+    /// Mean final plan feature per mode `[M, C]`.
+    pub const PATH_MODE_FEAT: &str = "path.mode_feat";
+    /// Passed-through ego status `[8]`.
+    pub const EGO_STATUS: &str = "frame.ego_status";
+    /// Passed-through command `[1]`.
+    pub const NAV_COMMAND: &str = "nav.command";
+    /// Copied from the features payload `(paths name, features name)`.
+    pub const PASS_THROUGH: [(&str, &str); 2] = [
+        (EGO_STATUS, super::features::EGO_STATUS),
+        (NAV_COMMAND, super::features::NAV_COMMAND),
+    ];
 }
 
-/// Tensor names of the longitudinal plan.
+/// Tensor names of the plan: the longitudinal head's outputs
+/// (`aligndrive_model::longitudinal::OUTPUT_NAMES`), the selection's
+/// (`aligndrive_model::selection::SelectionLayout`), then the pass-through for control.
 pub mod plan {
-    /// Displacements along each path after every longitudinal block `[K, N_d, M, T+1]`.
-    pub const DISPLACEMENTS: &str = "displacements";
-    /// Displacement logits after every block `[K, N_d, M]`.
-    pub const LONG_SCORES: &str = "long_scores";
-    /// The selected trajectory, ego (lidar) frame, x right, y forward, step_dt apart `[T+1, 2]`.
-    pub const TRAJECTORY: &str = "trajectory";
-    /// The selected drive path `[waypoints, 2]` (control steers along it in a safe stop).
-    pub const SELECTED_PATH: &str = "selected_path";
-    /// The selected displacement profile `[T+1]` (m along the selected path).
-    pub const SELECTED_PROFILE: &str = "selected_profile";
-    /// The selected path's collision-rescored displacement logits `[M]`.
-    pub const RESCORED: &str = "rescored";
-    /// `[path index, profile index, all collide, stopped, virtual agent injected]` as floats.
-    pub const SELECTION: &str = "selection";
-    /// Entries of [`SELECTION`].
-    pub const SELECTION_LEN: usize = 5;
+    /// Selected drive-path mode `[1]`.
+    pub const MODE: &str = "mode";
+    /// Selected speed candidate `[1]`.
+    pub const CANDIDATE: &str = "candidate";
+    /// Final 5 Hz waypoints `[15, 2]`, absolute, ego frame.
+    pub const WAYPOINTS: &str = "waypoints";
+    /// The fastest candidate above the rule threshold `[15, 2]` (the creep trajectory).
+    pub const FASTEST_WAYPOINTS: &str = "fastest_waypoints";
+    /// Traffic light state the head found `[1]` (0 none, 1..3).
+    pub const LIGHT_STATE: &str = "long.light_state";
+    /// Fallback the selection took `[1]` (0 none).
+    pub const FALLBACK: &str = "fallback";
+    /// Whether each candidate collides `[5]`.
+    pub const COLLIDES: &str = "collides";
+    /// Passed-through ego status `[8]`.
+    pub const EGO_STATUS: &str = "frame.ego_status";
+    /// Passed-through command `[1]`.
+    pub const NAV_COMMAND: &str = "nav.command";
+    /// Copied from the paths payload `(plan name, paths name)`.
+    pub const PASS_THROUGH: [(&str, &str); 2] = [
+        (EGO_STATUS, super::paths::EGO_STATUS),
+        (NAV_COMMAND, super::paths::NAV_COMMAND),
+    ];
 }
 
-/// Box state width of `det.anchor` (the model's `BOX_DIM`; a services test checks it).
-pub const BOX_DIM: usize = 11;
+/// Box state width of `det.anchor` (the model's `BOX_DIM`).
+pub const BOX_DIM: usize = aligndrive_model::perception::BOX_DIM;
 /// Decoded box width of `det.boxes` (the model's `DECODED_BOX_DIM`).
-pub const DECODED_BOX_DIM: usize = 10;
+pub const DECODED_BOX_DIM: usize = aligndrive_model::perception::DECODED_BOX_DIM;
+
+/// The selection's sizes at `cfg` (the longitudinal head's modes, speeds, steps and agents).
+pub fn selection_dims(cfg: &Config) -> aligndrive_model::selection::SelectionDims {
+    let l = &cfg.longitudinal;
+    aligndrive_model::selection::SelectionDims {
+        modes: l.modes,
+        candidates: l.speed_range.len(),
+        steps: l.path_points,
+        path_points: l.path_points,
+        agents: l.agents_top_k,
+    }
+}
 
 impl TensorLayout {
     /// Builds a contiguous layout of `f32` tensors from `(name, shape)` pairs.
@@ -421,7 +437,7 @@ impl TensorLayout {
     }
 
     /// The sensor frame: the native `u8` BGR camera frames (`[input]` size), their native
-    /// projections, the pose and the navigation inputs.
+    /// projections, the pose, the ego status and the navigation inputs.
     pub fn frame(cfg: &Config) -> Result<Self, LayoutError> {
         let (m, i) = (&cfg.model, &cfg.input);
         Self::typed(&[
@@ -433,82 +449,71 @@ impl TensorLayout {
             (frame::PROJECTION, Dtype::F32, &[m.cameras, 4, 4]),
             (frame::LIDAR2GLOBAL, Dtype::F32, &[4, 4]),
             (frame::EGO_STATUS, Dtype::F32, &[8]),
-            (frame::COMMAND, Dtype::F32, &[6]),
-            (frame::TARGET_POINT, Dtype::F32, &[2]),
+            (frame::NAV_COMMAND, Dtype::F32, &[1]),
+            (frame::NAV_TP_NEAR, Dtype::F32, &[2]),
+            (frame::NAV_TP_FAR, Dtype::F32, &[2]),
         ])
     }
 
-    /// The perception output: the model's outputs in its order (shapes as
-    /// `aligndrive_model::perception::OutputLayout`), then the pass-through frame tensors.
+    /// The perception output: the model's outputs in its order (its own
+    /// `perception::OutputLayout`, so the two cannot disagree), then the network projection and
+    /// the pass-through frame tensors.
     pub fn features(cfg: &Config) -> Result<Self, LayoutError> {
         use features as f;
-        let m = &cfg.model;
-        let c = m.embed_dims;
-        let (na, nm, l) = (m.det_queries, m.map_queries, m.decoder_layers);
-        let steps = cfg.planning.steps();
-        Self::new(&[
-            (f::FPN, &[m.feature_len()]),
-            (f::DET_LAYER_FEAT, &[l, na, c]),
-            (f::DET_LAYER_EMBED, &[l, na, c]),
-            (f::MAP_LAYER_FEAT, &[l, nm, c]),
-            (f::MAP_LAYER_EMBED, &[l, nm, c]),
-            (f::DET_ANCHOR, &[na, BOX_DIM]),
-            (f::DET_CLS, &[na, m.det_classes]),
-            (f::DET_QUALITY, &[na, 2]),
-            (f::DET_SCORE, &[na]),
-            (f::DET_BOXES, &[na, DECODED_BOX_DIM]),
-            (f::DET_FINAL_FEAT, &[na, c]),
-            (f::DET_FINAL_EMBED, &[na, c]),
-            (f::MOTION_TRAJ, &[na, m.motion_modes, m.motion_steps, 2]),
-            (f::MOTION_CLS, &[na, m.motion_modes]),
-            (f::MOTION_TRAJ_5HZ, &[na, steps, 2]),
-            (f::MAP_POLYLINES, &[nm, m.map_points, 2]),
-            (f::MAP_CLS, &[nm, m.map_classes]),
-            (f::MAP_SCORE, &[nm]),
-            (f::MAP_FINAL_FEAT, &[nm, c]),
-            (f::MAP_FINAL_EMBED, &[nm, c]),
-            (f::PROJECTION, &[m.cameras, 4, 4]),
-            (f::LIDAR2GLOBAL, &[4, 4]),
-            (f::EGO_STATUS, &[8]),
-            (f::COMMAND, &[6]),
-            (f::TARGET_POINT, &[2]),
-        ])
+        let model = aligndrive_model::perception::OutputLayout::new(&cfg.model);
+        let mut t: Vec<(&'static str, &[usize])> = model
+            .entries()
+            .iter()
+            .map(|e| (e.name, e.shape.as_slice()))
+            .collect();
+        let cams = [cfg.model.cameras, 4, 4];
+        t.extend([
+            (f::PROJECTION, &cams[..]),
+            (f::LIDAR2GLOBAL, &[4, 4][..]),
+            (f::EGO_STATUS, &[8][..]),
+            (f::NAV_COMMAND, &[1][..]),
+            (f::NAV_TP_NEAR, &[2][..]),
+            (f::NAV_TP_FAR, &[2][..]),
+        ]);
+        Self::new(&t)
     }
 
-    /// Floats of the model's outputs at the start of the features payload.
+    /// Words of the model's outputs at the start of the features payload.
     pub fn model_outputs_len(&self) -> usize {
         self.specs
             .iter()
-            .take_while(|s| features::MODEL_OUTPUTS.contains(&s.name))
+            .take_while(|s| aligndrive_model::perception::OUTPUT_NAMES.contains(&s.name))
             .map(|s| s.len)
             .sum()
     }
 
-    /// The drive-path output.
+    /// The drive-path output: the head's `DrivePathLayout`, then the pass-through.
     pub fn paths(cfg: &Config) -> Result<Self, LayoutError> {
-        let (m, p) = (&cfg.model, &cfg.planning);
-        let (l, n, c) = (m.decoder_layers, p.path_queries, m.embed_dims);
-        Self::new(&[
-            (paths::PATHS, &[l, n, 2 * p.path_waypoints]),
-            (paths::PATH_SCORES, &[l, n]),
-            (paths::PATH_FEAT, &[n, c]),
-            (paths::PATH_EMBED, &[n, c]),
-        ])
+        use aligndrive_model::drive_path::{DrivePathLayout, DrivePathShape};
+        let model = DrivePathLayout::new(&DrivePathShape::new(&cfg.model, &cfg.drive_path));
+        let mut t: Vec<(&'static str, &[usize])> = model
+            .entries()
+            .iter()
+            .map(|e| (e.name, e.shape.as_slice()))
+            .collect();
+        t.extend([(paths::EGO_STATUS, &[8][..]), (paths::NAV_COMMAND, &[1][..])]);
+        Self::new(&t)
     }
 
-    /// The longitudinal plan with the selected trajectory.
+    /// The plan: the longitudinal head's layout, the selection's, then the pass-through.
     pub fn plan(cfg: &Config) -> Result<Self, LayoutError> {
-        let p = &cfg.planning;
-        let (k, n, m, s) = (p.long_blocks, p.path_queries, p.long_anchors, p.steps());
-        Self::new(&[
-            (plan::DISPLACEMENTS, &[k, n, m, s]),
-            (plan::LONG_SCORES, &[k, n, m]),
-            (plan::TRAJECTORY, &[s, 2]),
-            (plan::SELECTED_PATH, &[p.path_waypoints, 2]),
-            (plan::SELECTED_PROFILE, &[s]),
-            (plan::RESCORED, &[m]),
-            (plan::SELECTION, &[plan::SELECTION_LEN]),
-        ])
+        use aligndrive_model::longitudinal::LongitudinalLayout;
+        use aligndrive_model::selection::SelectionLayout;
+        let long = LongitudinalLayout::from_config(&cfg.longitudinal);
+        let sel = SelectionLayout::new(crate::layout::selection_dims(cfg));
+        let mut t: Vec<(&'static str, &[usize])> = long
+            .entries()
+            .iter()
+            .map(|e| (e.name, e.shape.as_slice()))
+            .collect();
+        t.extend(sel.entries().iter().map(|e| (e.name, e.shape.as_slice())));
+        t.extend([(plan::EGO_STATUS, &[8][..]), (plan::NAV_COMMAND, &[1][..])]);
+        Self::new(&t)
     }
 
     /// Total words (4 bytes each) of a payload.

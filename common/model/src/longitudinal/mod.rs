@@ -217,7 +217,20 @@ pub struct LongitudinalLayout {
 impl LongitudinalLayout {
     /// The layout of `head`'s outputs.
     pub fn new(head: &LongitudinalHead) -> Self {
-        let (m, s, t, k) = (head.modes, head.speeds.len(), head.points, head.top_k);
+        Self::from_sizes(head.modes, head.speeds.len(), head.points, head.top_k)
+    }
+
+    /// The layout a head built from `cfg` writes (for consumers that load no head).
+    pub fn from_config(cfg: &LongitudinalConfig) -> Self {
+        Self::from_sizes(
+            cfg.modes,
+            cfg.speed_range.len(),
+            cfg.path_points,
+            cfg.agents_top_k,
+        )
+    }
+
+    fn from_sizes(m: usize, s: usize, t: usize, k: usize) -> Self {
         let u = t + 1;
         let shapes = [
             vec![m, s, t, 2],
