@@ -21,6 +21,8 @@ enum Cmd {
     GenWeights(cmd::gen_weights::Args),
     /// Validate the config's weights against every stage of the graph.
     CheckWeights(cmd::check_weights::Args),
+    /// Convert a PyTorch checkpoint (.pth) to safetensors, validated against the config's graph.
+    Convert(cmd::convert::Args),
     /// Planning-oriented augmentation of a dataset file.
     Augment(cmd::augment::Args),
     /// Benchmarks.
@@ -37,6 +39,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Run(a) => cmd::run::exec(a),
         Cmd::GenWeights(a) => cmd::gen_weights::exec(a),
         Cmd::CheckWeights(a) => cmd::check_weights::exec(a),
+        Cmd::Convert(a) => cmd::convert::exec(a),
         Cmd::Augment(a) => cmd::augment::exec(a),
         Cmd::Bench(a) => cmd::bench::exec(a),
         Cmd::Top(a) => cmd::top::exec(a),
