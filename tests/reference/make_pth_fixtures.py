@@ -99,6 +99,13 @@ def main():
         assert k == 'base' or not v.is_contiguous() or v.dim() == 0, k
     write('views', {'state_dict': views}, views)
 
+    # pickle protocol 4 (FRAME, SHORT_BINUNICODE, MEMOIZE, STACK_GLOBAL) and nn.Parameters
+    # (`_rebuild_parameter`) instead of detached tensors.
+    p4 = tiny_state_dict(g)
+    p4['param'] = torch.nn.Parameter(torch.randn(2, 2, generator=g))
+    write('protocol4_params', {'state_dict': p4}, collections.OrderedDict(
+        (k, v.detach()) for k, v in p4.items()), pickle_protocol=4)
+
     # A state dict with non-tensor values: must be refused, naming them.
     bad = tiny_state_dict(g)
     bad['step'] = 5

@@ -290,6 +290,17 @@ mod tests {
     }
 
     #[test]
+    fn protocol_4_and_parameters() {
+        let ck = read_pth(fixture("protocol4_params.pth")).unwrap();
+        assert_matches_companion(&ck, "protocol4_params");
+        assert!(
+            ck.tensors
+                .iter()
+                .any(|t| t.name == "param" && t.shape == [2, 2])
+        );
+    }
+
+    #[test]
     fn strided_views_are_materialised() {
         let ck = read_pth(fixture("views.pth")).unwrap();
         assert_matches_companion(&ck, "views");
