@@ -6,7 +6,8 @@ Each `NAME.pth` is written by `torch.save` exactly as a user's checkpoint would 
 `NAME.safetensors` holds what the converter must produce from it: the same names (after the
 `state_dict` key / `module.` prefix handling of mmcv's `load_checkpoint`), floats as contiguous
 f32, int64 tensors unchanged. Files that must be refused have no companion. Deterministic
-(seeded); every file is a few KB.
+(seeded), except `legacy.pth` and `torchscript.pth`, whose bytes vary per run (the legacy format
+keys storages by object id); every file is a few KB.
 """
 import collections
 import io
@@ -116,6 +117,15 @@ def main():
     u8 = collections.OrderedDict([('mask', torch.tensor([1, 0, 1], dtype=torch.uint8))])
     write('uint8', u8)
 
+    # `x` and `module.x`: the same name once mmcv strips the prefix (refused).
+    write('duplicate', {'state_dict': collections.OrderedDict(
+        [('fc.bias', torch.zeros(2)), ('module.fc.bias', torch.ones(2))])})
+
+    # A TorchScript archive, not a checkpoint (refused).
+    path = os.path.join(OUT, 'torchscript.pth')
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), path)
+    print(f'{path}: {os.path.getsize(path)} bytes')
+
     # The legacy (torch < 1.6) non-zip format: refused with the fix.
     write('legacy', tiny_state_dict(g), _use_new_zipfile_serialization=False)
 
@@ -128,6 +138,13 @@ def main():
             if info.filename.endswith('/byteorder'):
                 data = b'big'
             zout.writestr(info, data)
+    print(f'{dst}: {os.path.getsize(dst)} bytes')
+
+    # The same archive re-packed with deflate (torch never compresses; refused with the fix).
+    dst = os.path.join(OUT, 'deflated.pth')
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, 'w', zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, zin.read(info.filename))
     print(f'{dst}: {os.path.getsize(dst)} bytes')
 
 

@@ -70,6 +70,18 @@ fn check_magic(path: &Path, file: &mut File) -> Result<(), PthError> {
     })
 }
 
+/// A compression method's usual name (the codecs are not compiled in, so most show as numbers).
+fn method_name(m: CompressionMethod) -> String {
+    match format!("{m:?}").as_str() {
+        "Unsupported(8)" | "Deflated" => "deflate".into(),
+        "Unsupported(9)" | "Deflate64" => "deflate64".into(),
+        "Unsupported(12)" | "Bzip2" => "bzip2".into(),
+        "Unsupported(14)" | "Lzma" => "lzma".into(),
+        "Unsupported(93)" | "Zstd" => "zstd".into(),
+        other => format!("zip method {other}"),
+    }
+}
+
 impl Archive {
     /// Opens `path`, checks it is a `torch.save` zip archive and finds its top folder.
     pub(crate) fn open(path: &Path) -> Result<Self, PthError> {
@@ -90,6 +102,14 @@ impl Archive {
             .map(|n| n.map(|n| n.into_owned()))
             .collect::<Result<_, _>>()
             .map_err(zip_err)?;
+        // TorchScript archives also hold a data.pkl (the module's attributes): recognise them
+        // first.
+        if names
+            .iter()
+            .any(|n| n.ends_with("/constants.pkl") || n.contains("/code/"))
+        {
+            return Err(PthError::TorchScript { path: path.into() });
+        }
         let tops: Vec<&str> = names
             .iter()
             .filter_map(|n| n.strip_suffix("data.pkl"))
@@ -98,12 +118,6 @@ impl Archive {
         let top = match tops.as_slice() {
             [t] => t.to_string(),
             [] => {
-                let scripted = names
-                    .iter()
-                    .any(|n| n.ends_with("/constants.pkl") || n.contains("/code/"));
-                if scripted {
-                    return Err(PthError::TorchScript { path: path.into() });
-                }
                 return Err(PthError::MissingRecord {
                     path: path.into(),
                     record: "<top>/data.pkl".into(),
@@ -153,7 +167,7 @@ impl Archive {
             return Err(PthError::CompressedRecord {
                 path,
                 record,
-                method: format!("{:?}", entry.compression()),
+                method: method_name(entry.compression()),
             });
         }
         let size = entry.size();

@@ -351,6 +351,22 @@ mod tests {
         // a safetensors file given by mistake
         let err = read_pth(fixture("bare.safetensors")).unwrap_err();
         assert!(err.to_string().contains("safetensors file"), "{err}");
+        let err = read_pth(fixture("deflated.pth")).unwrap_err();
+        assert!(
+            matches!(&err, PthError::CompressedRecord { record, .. } if record == "bare/byteorder"),
+            "{err}"
+        );
+        assert!(
+            err.to_string().contains("(deflate)") && err.to_string().contains("zip -0"),
+            "{err}"
+        );
+        let err = read_pth(fixture("torchscript.pth")).unwrap_err();
+        assert!(matches!(err, PthError::TorchScript { .. }), "{err}");
+        let err = read_pth(fixture("duplicate.pth")).unwrap_err();
+        assert!(
+            matches!(&err, PthError::DuplicateName { name, .. } if name == "fc.bias"),
+            "{err}"
+        );
         let err = read_pth(fixture("absent.pth")).unwrap_err();
         assert!(matches!(err, PthError::Io { .. }), "{err}");
     }
