@@ -6,7 +6,8 @@ Each `NAME.pth` is written by `torch.save` exactly as a user's checkpoint would 
 `NAME.safetensors` holds what the converter must produce from it: the same names (after the
 `state_dict` key / `module.` prefix handling of mmcv's `load_checkpoint`), floats as contiguous
 f32, int64 tensors unchanged. Files that must be refused have no companion. Deterministic
-(seeded); every file is a few KB.
+(seeded), except `legacy.pth` and `torchscript.pth`, whose bytes vary per run (the legacy format
+keys storages by object id); every file is a few KB.
 """
 import collections
 import io
@@ -99,6 +100,13 @@ def main():
         assert k == 'base' or not v.is_contiguous() or v.dim() == 0, k
     write('views', {'state_dict': views}, views)
 
+    # pickle protocol 4 (FRAME, SHORT_BINUNICODE, MEMOIZE, STACK_GLOBAL) and nn.Parameters
+    # (`_rebuild_parameter`) instead of detached tensors.
+    p4 = tiny_state_dict(g)
+    p4['param'] = torch.nn.Parameter(torch.randn(2, 2, generator=g))
+    write('protocol4_params', {'state_dict': p4}, collections.OrderedDict(
+        (k, v.detach()) for k, v in p4.items()), pickle_protocol=4)
+
     # A state dict with non-tensor values: must be refused, naming them.
     bad = tiny_state_dict(g)
     bad['step'] = 5
@@ -108,6 +116,15 @@ def main():
     # Integer tensors other than int64 (refused: unsupported storage type).
     u8 = collections.OrderedDict([('mask', torch.tensor([1, 0, 1], dtype=torch.uint8))])
     write('uint8', u8)
+
+    # `x` and `module.x`: the same name once mmcv strips the prefix (refused).
+    write('duplicate', {'state_dict': collections.OrderedDict(
+        [('fc.bias', torch.zeros(2)), ('module.fc.bias', torch.ones(2))])})
+
+    # A TorchScript archive, not a checkpoint (refused).
+    path = os.path.join(OUT, 'torchscript.pth')
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), path)
+    print(f'{path}: {os.path.getsize(path)} bytes')
 
     # The legacy (torch < 1.6) non-zip format: refused with the fix.
     write('legacy', tiny_state_dict(g), _use_new_zipfile_serialization=False)
@@ -121,6 +138,13 @@ def main():
             if info.filename.endswith('/byteorder'):
                 data = b'big'
             zout.writestr(info, data)
+    print(f'{dst}: {os.path.getsize(dst)} bytes')
+
+    # The same archive re-packed with deflate (torch never compresses; refused with the fix).
+    dst = os.path.join(OUT, 'deflated.pth')
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, 'w', zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, zin.read(info.filename))
     print(f'{dst}: {os.path.getsize(dst)} bytes')
 
 
