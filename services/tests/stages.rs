@@ -82,6 +82,38 @@ fn features_contract_is_the_models_output_layout() {
 }
 
 #[test]
+fn perception_preprocesses_native_frames_and_writes_the_network_projection() {
+    use aligndrive_contracts::layout::frame;
+    let cfg = tiny();
+    let src = WeightSource::generator(cfg.weights.seed);
+    let mut per = PerceptionStage::new(&cfg, &src.root()).unwrap();
+    let mut b = buffers(&cfg);
+    let scene = SyntheticScene::new(&cfg).unwrap();
+    scene
+        .render(0, &VehicleState::default(), &mut b.fr)
+        .unwrap();
+    per.process(&ctx(0, 0.0), &[&b.fr], &[&b.lf], &mut b.fx, &b.lx)
+        .unwrap();
+    // The features carry the native projection after the x0.4 scale and the 8 px crop.
+    let native = b.lf.tensor(&b.fr, frame::PROJECTION).unwrap();
+    let mut want = vec![0.0f32; native.len()];
+    aligndrive_camera::ImageTransform::from_config(&cfg.input)
+        .apply(native, &mut want)
+        .unwrap();
+    let got = b.lx.tensor(&b.fx, f::PROJECTION).unwrap();
+    assert_eq!(got, &want[..]);
+    assert_ne!(got, native);
+    // A frame whose pixels change gives other features (the images reach the model).
+    let fpn = b.lx.tensor(&b.fx, f::FPN).unwrap().to_vec();
+    b.lf.tensor_u8_mut(&mut b.fr, frame::IMAGES)
+        .unwrap()
+        .fill(0);
+    per.process(&ctx(1, 0.0), &[&b.fr], &[&b.lf], &mut b.fx, &b.lx)
+        .unwrap();
+    assert_ne!(b.lx.tensor(&b.fx, f::FPN).unwrap(), &fpn[..]);
+}
+
+#[test]
 fn split_stages_compute_what_the_whole_planner_computes() {
     let cfg = tiny();
     let src = WeightSource::generator(cfg.weights.seed);
