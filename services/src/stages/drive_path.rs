@@ -1,13 +1,16 @@
-//! Drive path: the features topic in (FPN features and per-block agent/map queries, read in
-//! place; the frame's rig, command and target point passed through by perception), the paths
-//! topic out (every block's paths and scores written by the model into the loaned sample, then
-//! the final path queries and embeddings the longitudinal stage attends with).
+//! Drive path: the features topic in (FPN features read into the sampling store, the `fusion.*`
+//! selections, the network projection and the navigation inputs perception passed through),
+//! the paths topic out: the official drive-path head (`head.motion_plan_head` with the plan
+//! side of `head.fusion_model`) writes its outputs straight into the loaned sample, then the
+//! ego status and command go behind them for control.
 
 use aligndrive_config::Config;
 use aligndrive_config::model::FPN_LEVELS;
 use aligndrive_contracts::layout::{features as f, paths as p};
 use aligndrive_contracts::{TensorLayout, Topic};
-use aligndrive_model::planning::{DrivePath, DrivePathInputs, DrivePathOutputs, HEAD_PREFIX};
+use aligndrive_model::drive_path::{
+    DrivePath, DrivePathInputs, DrivePathLayout, DrivePathShape, FusionInputs,
+};
 use aligndrive_nn::{FeatureMaps, Vb};
 use aligndrive_runtime::stage::FrameContext;
 use aligndrive_runtime::{Stage, StageError};
@@ -15,56 +18,75 @@ use aligndrive_runtime::{Stage, StageError};
 use super::{BuildError, stage_err, tensor};
 
 const INPUTS: [Topic; 1] = [Topic::Features];
-const READS: [&str; 8] = [
+const READS: [&str; 15] = [
     f::FPN,
-    f::DET_LAYER_FEAT,
-    f::DET_LAYER_EMBED,
-    f::MAP_LAYER_FEAT,
-    f::MAP_LAYER_EMBED,
+    f::FUSION_AGENT_FEAT,
+    f::FUSION_AGENT_EMBED,
+    f::FUSION_AGENT_DIST,
+    f::FUSION_MAP_FEAT,
+    f::FUSION_MAP_EMBED,
+    f::FUSION_MAP_DIST,
+    f::FUSION_TEMP_FEAT,
+    f::FUSION_TEMP_EMBED,
+    f::FUSION_TEMP_DIST,
+    f::FUSION_TEMP_VALID,
     f::PROJECTION,
-    f::COMMAND,
-    f::TARGET_POINT,
+    f::NAV_COMMAND,
+    f::NAV_TP_NEAR,
+    f::NAV_TP_FAR,
 ];
 
 /// The drive-path stage.
 #[derive(Debug)]
 pub struct DrivePathStage {
     model: DrivePath,
+    layout: DrivePathLayout,
     level_hw: [(usize, usize); FPN_LEVELS],
     cameras: usize,
     c: usize,
-    /// The channels-last sampling store the deformable aggregation reads (the model's own
-    /// layout; filled from the shared sample once per frame).
+    image_wh: (f32, f32),
+    /// Rows of the command codebook (`drive_path.commands`).
+    commands: usize,
+    /// The channels-last sampling store the deformable aggregation reads (filled from the
+    /// shared sample once per frame).
     maps: FeatureMaps,
-    /// FRONT camera's stride-32 map `[C, h, w]`.
-    front_s32: Vec<f32>,
     /// Neutral features for [`Stage::warm_up`] (dropped after it).
     warm: Option<(TensorLayout, Vec<f32>)>,
 }
 
+/// The official command index of a `nav.command` value: an integer in `0..commands`.
+pub(crate) fn command_index(v: f32, commands: usize) -> Result<usize, StageError> {
+    if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && (v as usize) < commands {
+        Ok(v as usize)
+    } else {
+        Err(StageError(format!(
+            "nav.command is {v}, expected an integer command 0..{commands} (the official \
+             RoadOption - 1 after extend/refine)"
+        )))
+    }
+}
+
 impl DrivePathStage {
-    /// Builds the drive path from `root` (the checkpoint root; its tensors live under
-    /// `head.onedecoder_head`).
+    /// Builds the head from `root` (the checkpoint root) and checks the paths contract.
     pub fn new(cfg: &Config, root: &Vb) -> Result<Self, BuildError> {
         let m = &cfg.model;
+        let shape = DrivePathShape::new(m, &cfg.drive_path);
+        let model = DrivePath::load(root, &shape).map_err(|e| BuildError::Model(e.to_string()))?;
+        let layout = DrivePathLayout::new(&shape);
         let level_hw: [(usize, usize); FPN_LEVELS] = std::array::from_fn(|l| m.level_hw(l));
-        let (h, w) = level_hw[FPN_LEVELS - 1];
         let features = TensorLayout::features(cfg)?;
         let neutral = super::neutral_payload(cfg, &features)?;
         Ok(Self {
             warm: Some((features, neutral)),
-            model: DrivePath::load(m, &cfg.planning, &root.pp(HEAD_PREFIX))?,
+            model,
+            layout,
             maps: FeatureMaps::new(m.cameras, m.embed_dims, &level_hw),
-            front_s32: vec![0.0; m.embed_dims * h * w],
             level_hw,
             cameras: m.cameras,
             c: m.embed_dims,
+            image_wh: (m.image_width as f32, m.image_height as f32),
+            commands: cfg.drive_path.commands,
         })
-    }
-
-    /// The model (final features, memory).
-    pub fn model(&self) -> &DrivePath {
-        &self.model
     }
 }
 
@@ -83,7 +105,7 @@ impl Stage for DrivePathStage {
 
     fn process(
         &mut self,
-        _ctx: &FrameContext,
+        ctx: &FrameContext,
         inputs: &[&[f32]],
         layouts: &[&TensorLayout],
         output: &mut [f32],
@@ -98,33 +120,47 @@ impl Stage for DrivePathStage {
                 let len = self.c * h * w;
                 self.maps
                     .set_camera_level(cam, l, &features[off..off + len]);
-                if cam == 0 && l == FPN_LEVELS - 1 {
-                    self.front_s32.copy_from_slice(&features[off..off + len]);
-                }
                 off += len;
             }
         }
-        let tp = tensor(fl, x, f::TARGET_POINT)?;
-        let [paths, scores, feat, embed] = out_layout.split_mut::<4>(output).map_err(stage_err)?;
-        self.model
-            .forward(
-                &DrivePathInputs {
-                    maps: &self.maps,
-                    front_s32: &self.front_s32,
-                    projection: tensor(fl, x, f::PROJECTION)?,
-                    det_layer_feat: tensor(fl, x, f::DET_LAYER_FEAT)?,
-                    det_layer_embed: tensor(fl, x, f::DET_LAYER_EMBED)?,
-                    map_layer_feat: tensor(fl, x, f::MAP_LAYER_FEAT)?,
-                    map_layer_embed: tensor(fl, x, f::MAP_LAYER_EMBED)?,
-                    command: tensor(fl, x, f::COMMAND)?,
-                    target_point: [tp[0], tp[1]],
-                },
-                &mut DrivePathOutputs { paths, scores },
-            )
+        let t = |name| tensor(fl, x, name);
+        let two = |name| -> Result<[f32; 2], StageError> {
+            let v = tensor(fl, x, name)?;
+            Ok([v[0], v[1]])
+        };
+        let command = command_index(t(f::NAV_COMMAND)?[0], self.commands)?;
+        let inp = DrivePathInputs {
+            features: &self.maps,
+            projection: t(f::PROJECTION)?,
+            image_wh: self.image_wh,
+            fusion: FusionInputs {
+                agent_feat: t(f::FUSION_AGENT_FEAT)?,
+                agent_embed: t(f::FUSION_AGENT_EMBED)?,
+                agent_dist: t(f::FUSION_AGENT_DIST)?,
+                map_feat: t(f::FUSION_MAP_FEAT)?,
+                map_embed: t(f::FUSION_MAP_EMBED)?,
+                map_dist: t(f::FUSION_MAP_DIST)?,
+                temp_feat: t(f::FUSION_TEMP_FEAT)?,
+                temp_embed: t(f::FUSION_TEMP_EMBED)?,
+                temp_dist: t(f::FUSION_TEMP_DIST)?,
+                temp_valid: t(f::FUSION_TEMP_VALID)?[0] > 0.5,
+            },
+            command,
+            tp_near: two(f::NAV_TP_NEAR)?,
+            tp_far: two(f::NAV_TP_FAR)?,
+            timestamp: ctx.sensor_time_ns as f64 * 1e-9,
+        };
+        for (dst, src) in p::PASS_THROUGH {
+            out_layout
+                .tensor_mut(output, dst)
+                .map_err(stage_err)?
+                .copy_from_slice(tensor(fl, x, src)?);
+        }
+        let mut outs = self
+            .layout
+            .split(&mut output[..self.layout.len()])
             .map_err(stage_err)?;
-        feat.copy_from_slice(self.model.final_feat());
-        embed.copy_from_slice(self.model.final_embed());
-        debug_assert_eq!(out_layout.specs()[2].name, p::PATH_FEAT);
+        self.model.forward(&inp, &mut outs).map_err(stage_err)?;
         Ok(())
     }
 
@@ -138,7 +174,7 @@ impl Stage for DrivePathStage {
             ego: [0.0; 4],
         };
         let r = self.process(&ctx, &[&features], &[&layout], output, out_layout);
-        // The first real frame starts without temporal memory.
+        // The first real frame starts with an empty plan history.
         self.model.reset();
         r
     }

@@ -4,8 +4,8 @@
 //! BGR->RGB, normalisation) into the stage's own network-input buffer, and the native
 //! projections are updated to the network input's pixels. The model writes its twenty outputs
 //! (FPN features first) straight into the loaned sample; behind them go the network-input
-//! projection and the frame tensors planning needs (pose, command, target point), passed
-//! through.
+//! projection and the frame tensors planning needs (pose, ego status, command, target
+//! points), passed through.
 
 use aligndrive_camera::Preprocessor;
 use aligndrive_config::Config;
@@ -19,13 +19,14 @@ use aligndrive_runtime::{Stage, StageError};
 use super::{BuildError, stage_err, tensor};
 
 const INPUTS: [Topic; 1] = [Topic::Frame];
-const READS: [&str; 6] = [
+const READS: [&str; 7] = [
     frame::IMAGES,
     frame::PROJECTION,
     frame::LIDAR2GLOBAL,
     frame::EGO_STATUS,
-    frame::COMMAND,
-    frame::TARGET_POINT,
+    frame::NAV_COMMAND,
+    frame::NAV_TP_NEAR,
+    frame::NAV_TP_FAR,
 ];
 
 /// The perception stage.
@@ -87,8 +88,7 @@ impl PerceptionStage {
     /// Builds the graph from `root` (the checkpoint root) and checks the features contract.
     /// The caller validates the weights (`weights::finish_stage`) before running.
     pub fn new(cfg: &Config, root: &Vb) -> Result<Self, BuildError> {
-        let model =
-            Perception::load_with(&cfg.model, &crate::weights::perception_options(cfg), root);
+        let model = Perception::load(root, &cfg.model)?;
         check_contract(model.layout(), &TensorLayout::features(cfg)?)?;
         let frame_layout = TensorLayout::frame(cfg)?;
         let neutral = super::neutral_payload(cfg, &frame_layout)?;
