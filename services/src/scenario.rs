@@ -65,7 +65,8 @@ impl ScenarioInjector {
         let aug = AugmentConfig {
             step_s: p.step_dt,
             horizon_s: p.horizon as f32 * p.step_dt,
-            ..AugmentConfig::default()
+            // Run-time injection follows the paper's Algorithm 1 (roles, arrival times).
+            ..AugmentConfig::paper()
         };
         aug.validate()
             .map_err(|e| ScenarioError::Config(e.to_string()))?;

@@ -1,12 +1,15 @@
-//! One frame through Algorithms 1 and 2: eligibility, insertion, relabel, verification.
+//! One frame through the configured algorithm: the official augmentation ([`crate::official`],
+//! default) or the paper's Algorithms 1 and 2 (eligibility, insertion, relabel, verification).
 
 use rand::RngExt;
 use tracing::trace;
 
-use crate::config::AugmentConfig;
+use crate::config::{Algorithm, AugmentConfig};
 use crate::error::FrameError;
 use crate::frame::{Agent, GtFrame, frame_rng};
+use crate::geometry::Vec2;
 use crate::insertion::{InsertedAgent, Role, lowest_confidence_slot, sample_plan, select_role};
+use crate::official::{OfficialPlan, Scene, replaced_slot};
 use crate::relabel::{Relabel, is_safe, relabel};
 
 /// How the labels of an augmented frame were produced.
@@ -39,6 +42,36 @@ pub struct Insertion {
     pub attempts: u32,
 }
 
+/// A virtual car inserted by the official augmentation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OfficialInsertion {
+    /// The car, the distances, the safe distance and both targets.
+    pub plan: OfficialPlan,
+    /// The slot it took.
+    pub slot: usize,
+    /// The agent it replaced (`None` for a padding slot).
+    pub replaced: Option<Agent>,
+}
+
+impl OfficialInsertion {
+    /// The inserted agent at t = 0 with the given confidence: the box at the car's start,
+    /// its yaw and size, and the velocity of its 5 Hz track (the official box carries only a
+    /// scalar speed attribute, [`crate::official::virtual_car::VirtualCar::speed_attr_mps`]).
+    pub fn as_agent(&self, confidence: f32, step_s: f32) -> Agent {
+        let m = &self.plan.motion;
+        let velocity = match (m.first(), m.get(1)) {
+            (Some(a), Some(b)) => (*b - *a) * (1.0 / step_s),
+            _ => Vec2::ZERO,
+        };
+        Agent {
+            bbox: self.plan.car.box_at(self.plan.car.start),
+            velocity,
+            confidence,
+            valid: true,
+        }
+    }
+}
+
 /// What happened to a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
@@ -53,6 +86,14 @@ pub enum Outcome {
     NoSlot,
     /// An agent was inserted.
     Inserted(Insertion),
+    /// Official: the ego ends less than `official.min_travel_m` from its start (the official
+    /// `valid_flag = False`); the frame is left unchanged.
+    TooShort {
+        /// The straight-line travel (m).
+        travel_m: f32,
+    },
+    /// Official: a virtual car was inserted; the labels are its defensive target.
+    Official(Box<OfficialInsertion>),
     /// Every draw was unusable (too fast, a "non-threatening" agent that threatened, or a
     /// threat no β could avoid); the frame is left unchanged.
     Rejected {
@@ -76,6 +117,14 @@ impl Outcome {
                 RelabelKind::Refined => 5,
             },
             Outcome::Rejected { .. } => 6,
+            Outcome::TooShort { .. } => 7,
+            Outcome::Official(o) => {
+                if o.plan.defensive.kept {
+                    8
+                } else {
+                    9
+                }
+            }
         }
     }
 
@@ -88,14 +137,25 @@ impl Outcome {
             3 => "inserted, labels unchanged",
             4 => "inserted, paper beta",
             5 => "inserted, refined beta",
-            _ => "rejected",
+            6 => "rejected",
+            7 => "too short (official)",
+            8 => "official car, original kept",
+            _ => "official car, stopped",
         }
     }
 
-    /// The insertion, if any.
+    /// The paper's insertion, if any.
     pub fn insertion(&self) -> Option<&Insertion> {
         match self {
             Outcome::Inserted(i) => Some(i),
+            _ => None,
+        }
+    }
+
+    /// The official insertion, if any.
+    pub fn official(&self) -> Option<&OfficialInsertion> {
+        match self {
+            Outcome::Official(o) => Some(o),
             _ => None,
         }
     }
@@ -110,10 +170,15 @@ pub struct AugmentedFrame {
     pub outcome: Outcome,
 }
 
-/// Augments one frame. Deterministic in `(cfg, frame)`: the random stream is
-/// [`frame_rng`]`(cfg.seed, frame.frame_id)`.
+/// Augments one frame with `cfg.algorithm`. Deterministic in `(cfg, frame)`: the random
+/// stream is [`frame_rng`]`(cfg.seed, frame.frame_id)`.
 ///
-/// Guarantees: a stationary frame is returned unchanged; a non-threatening insertion never
+/// Official: a frame whose ego ends less than `official.min_travel_m` away is
+/// [`Outcome::TooShort`]; else with probability α a virtual car takes a slot
+/// ([`replaced_slot`]) and the labels become its defensive target (which the official rules
+/// may keep equal to the original; the official code gives no per-step distance guarantee).
+///
+/// Paper guarantees: a stationary frame is returned unchanged; a non-threatening insertion never
 /// changes the labels; every inserted agent stays at least `safe_distance_m` from the
 /// returned ego trajectory at every step t = 0..=T.
 pub fn augment_frame(frame: &GtFrame, cfg: &AugmentConfig) -> Result<AugmentedFrame, FrameError> {
@@ -133,6 +198,9 @@ pub fn augment_frame(frame: &GtFrame, cfg: &AugmentConfig) -> Result<AugmentedFr
         frame: frame.clone(),
         outcome,
     };
+    if cfg.algorithm == Algorithm::Official {
+        return Ok(augment_official(frame, cfg));
+    }
     let travel_m = frame.travel_m(steps);
     if travel_m < cfg.displacement_threshold_m {
         return Ok(unchanged(Outcome::Stationary { travel_m }));
@@ -210,6 +278,40 @@ pub fn augment_frame(frame: &GtFrame, cfg: &AugmentConfig) -> Result<AugmentedFr
     }))
 }
 
+/// The official path of [`augment_frame`] (config and frame already validated).
+fn augment_official(frame: &GtFrame, cfg: &AugmentConfig) -> AugmentedFrame {
+    let unchanged = |outcome| AugmentedFrame {
+        frame: frame.clone(),
+        outcome,
+    };
+    let scene = Scene::from_frame(frame, cfg);
+    let travel_m = scene.travel_m();
+    if travel_m < cfg.official.min_travel_m {
+        return unchanged(Outcome::TooShort { travel_m });
+    }
+    let mut rng = frame_rng(cfg.seed, frame.frame_id);
+    if rng.random::<f32>() >= cfg.insert_probability {
+        return unchanged(Outcome::NotSampled);
+    }
+    let Some(slot) = replaced_slot(&frame.agents, cfg.official.num_agents) else {
+        return unchanged(Outcome::NoSlot);
+    };
+    let plan = crate::official::plan(&scene, &mut rng, cfg);
+    let ins = OfficialInsertion {
+        replaced: frame.agents[slot].valid.then_some(frame.agents[slot]),
+        slot,
+        plan,
+    };
+    let mut out = frame.clone();
+    out.ego_traj = ins.plan.defensive.traj.clone();
+    out.ego_disp = out.ego_traj.windows(2).map(|w| w[0].dist(w[1])).collect();
+    out.agents[slot] = ins.as_agent(cfg.inserted_confidence, cfg.step_s);
+    AugmentedFrame {
+        frame: out,
+        outcome: Outcome::Official(Box::new(ins)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -241,7 +343,7 @@ mod tests {
     fn always() -> AugmentConfig {
         AugmentConfig {
             insert_probability: 1.0,
-            ..AugmentConfig::default()
+            ..AugmentConfig::paper()
         }
     }
 
@@ -262,7 +364,7 @@ mod tests {
     fn alpha_zero_and_empty_slots_leave_the_frame_alone() {
         let none = AugmentConfig {
             insert_probability: 0.0,
-            ..AugmentConfig::default()
+            ..AugmentConfig::paper()
         };
         assert_eq!(
             augment_frame(&frame(2.0), &none).unwrap().outcome,

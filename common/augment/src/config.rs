@@ -1,4 +1,7 @@
-//! [`AugmentConfig`]: the hyperparameters of Algorithms 1 and 2, with the paper's presets.
+//! [`AugmentConfig`]: which augmentation runs ([`Algorithm`]: the official training-time
+//! augmentation by default, the paper's Algorithms 1 and 2 on request), the official one's
+//! parameters ([`OfficialConfig`], the `[official]` table) and the paper's hyperparameters with
+//! its presets.
 //!
 //! The paper's table (appendix, "Dataset-specific hyperparameters") fixes δ = 0.5 m,
 //! d_safe = 3.0 m, a 3 s horizon, and α = 0.05 (nuScenes) / 0.1 (Bench2Drive). The sampling
@@ -10,22 +13,104 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::ConfigError;
 
+/// Which augmentation [`crate::augment_frame`] runs (TOML `algorithm = "official" | "paper"`,
+/// CLI `--algorithm`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// The released code's augmentation (`generate_fake_bbox` in
+    /// `projects_sp/mmdet3d_plugin/datasets/utils.py`): one virtual car in one of three
+    /// geometries, corner distances, a defensive 5 Hz target ([`crate::official`]).
+    #[default]
+    Official,
+    /// The paper's Algorithms 1 and 2 (threatening / non-threatening roles, centre distances,
+    /// β scaling; [`crate::insertion`], [`crate::relabel`]).
+    Paper,
+}
+
+impl FromStr for Algorithm {
+    type Err = ConfigError;
+    fn from_str(s: &str) -> Result<Self, ConfigError> {
+        match s.to_ascii_lowercase().as_str() {
+            "official" => Ok(Algorithm::Official),
+            "paper" => Ok(Algorithm::Paper),
+            _ => Err(ConfigError::UnknownAlgorithm(s.to_string())),
+        }
+    }
+}
+
+/// How the official 5 Hz proximity check times the virtual car (TOML `[official] agent_timing`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AgentTiming {
+    /// As the released code: `compute_min_distance_between_vehicles(..., ego_frecy=5)` treats
+    /// the car's 5 Hz track as 2 Hz, and `interpolate_traj` cumulates the (already absolute)
+    /// positions before interpolating, so the checked car sits near its start, moving with a
+    /// fraction of its speed. Reproduced by default; see docs/augmentation.md.
+    #[default]
+    Official,
+    /// The car is checked where it really is at each 5 Hz step (its generated track).
+    Consistent,
+}
+
+/// Parameters of the official augmentation ([`crate::official`]). The geometry tables are the
+/// official constants ([`crate::official::virtual_car`]), not configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OfficialConfig {
+    /// `safety_threshold` of `generate_collision_positions` (m): a checked step is safe when its
+    /// corner distance is strictly above it. `_get_planning_augmentation` passes 5.0.
+    pub safety_threshold_m: f32,
+    /// Frames whose ego ends closer than this to where it started (straight line, m) are not
+    /// valid (`valid_flag = False` when `‖trajs[-1]‖ < 5`).
+    pub min_travel_m: f32,
+    /// Spacing of the 2 m drive path the car is placed on (`spatial_interval_2_traj`, m).
+    pub path_spacing_m: f32,
+    /// Points of that path after the ego (15 at SOTA: `anchor_encoder.num_sample`). More than
+    /// 9 selects the official "3 s" geometry table, fewer the "1.5 s" one.
+    pub path_points: usize,
+    /// Perceived agents the longitudinal head takes (`num_det`, 30 at SOTA); the fake box
+    /// takes the place of the last of them.
+    pub num_agents: usize,
+    /// The 5 Hz proximity-check timing: the official quirk or the consistent fix.
+    pub agent_timing: AgentTiming,
+}
+
+impl Default for OfficialConfig {
+    fn default() -> Self {
+        Self {
+            safety_threshold_m: 5.0,
+            min_travel_m: 5.0,
+            path_spacing_m: 2.0,
+            path_points: 15,
+            num_agents: 30,
+            agent_timing: AgentTiming::Official,
+        }
+    }
+}
+
 /// Hyperparameters of the augmentation. Parse with [`AugmentConfig::from_toml_str`], or start
 /// from [`Preset::config`]; every field has a default (the Bench2Drive preset).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AugmentConfig {
+    /// Which augmentation runs: `official` (default) or `paper`.
+    pub algorithm: Algorithm,
+    /// Parameters of the official augmentation (the `[official]` table).
+    pub official: OfficialConfig,
     /// Base seed; frame `i` draws from ChaCha8 seeded with `seed` on stream `frame_id`.
     pub seed: u64,
-    /// δ: frames whose ego travel over the horizon is below this are never augmented (m).
+    /// Paper only. δ: frames whose ego travel over the horizon is below this are never augmented (m).
     pub displacement_threshold_m: f32,
-    /// α: probability of inserting an agent into an eligible frame.
+    /// α: probability of inserting an agent into an eligible frame (both algorithms; 0.1 is
+    /// also the official `augment_bbox_pro` of the longitudinal head).
     pub insert_probability: f32,
-    /// d_safe: minimum centre distance between the ego and the inserted agent (m).
+    /// Paper only. d_safe: minimum centre distance between the ego and the inserted agent (m).
     pub safe_distance_m: f32,
     /// Horizon of the check and of the labels (s); the paper uses 3 s.
     pub horizon_s: f32,
-    /// Time between trajectory steps (s); 0.2 s is 5 Hz, so 3 s is 15 steps.
+    /// Time between trajectory steps (s); 0.2 s is 5 Hz, so 3 s is 15 steps. The official
+    /// algorithm needs 0.2 s (its target is the 5 Hz trajectory).
     pub step_s: f32,
     /// Probability that an inserted agent is threatening (else non-threatening).
     pub threat_probability: f32,
@@ -39,9 +124,9 @@ pub struct AugmentConfig {
     pub threat_arrival_jitter_s: f32,
     /// Arrival time of a non-threatening agent at its waypoint (s); beyond the horizon.
     pub far_arrival_range_s: [f32; 2],
-    /// Width of the inserted agent's box (m).
+    /// Paper only. Width of the inserted agent's box (m); the official car's is U(1.5, 2.5).
     pub agent_width_m: [f32; 2],
-    /// Length of the inserted agent's box (m).
+    /// Paper only. Length of the inserted agent's box (m); the official car's is U(4.0, 5.5).
     pub agent_length_m: [f32; 2],
     /// Samples faster than this are redrawn (m/s).
     pub max_agent_speed_mps: f32,
@@ -92,9 +177,12 @@ impl FromStr for Preset {
 }
 
 impl AugmentConfig {
-    /// The paper's Bench2Drive values (α = 0.1) and our sampling ranges.
+    /// The paper's Bench2Drive values (α = 0.1) and our sampling ranges; the algorithm is
+    /// the default ([`Algorithm::Official`]), which also uses α = 0.1.
     pub fn bench2drive() -> Self {
         Self {
+            algorithm: Algorithm::Official,
+            official: OfficialConfig::default(),
             seed: 0,
             displacement_threshold_m: 0.5,
             insert_probability: 0.1,
@@ -114,6 +202,14 @@ impl AugmentConfig {
             refine_grid: 64,
             refine_iters: 24,
             inserted_confidence: 1.0,
+        }
+    }
+
+    /// The paper's Algorithms 1 and 2 with the Bench2Drive values.
+    pub fn paper() -> Self {
+        Self {
+            algorithm: Algorithm::Paper,
+            ..Self::bench2drive()
         }
     }
 
@@ -210,6 +306,60 @@ impl AugmentConfig {
         if self.refine_grid == 0 {
             return Err(bad("refine_grid", self.refine_grid, "must be >= 1"));
         }
+        if self.algorithm == Algorithm::Official {
+            self.validate_official()?;
+        }
+        Ok(())
+    }
+
+    fn validate_official(&self) -> Result<(), ConfigError> {
+        fn bad(field: &'static str, value: impl std::fmt::Debug, fix: &'static str) -> ConfigError {
+            ConfigError::Invalid {
+                field,
+                value: format!("{value:?}"),
+                fix,
+            }
+        }
+        if (self.step_s - crate::official::STEP_S).abs() > 1e-6 {
+            return Err(bad(
+                "step_s",
+                self.step_s,
+                "must be 0.2 with algorithm = \"official\" (its target is the 5 Hz trajectory); \
+                 use algorithm = \"paper\" for other step lengths",
+            ));
+        }
+        let o = &self.official;
+        let pos = |field, v: f32| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(bad(field, v, "must be finite and > 0"))
+            }
+        };
+        pos("official.safety_threshold_m", o.safety_threshold_m)?;
+        pos("official.path_spacing_m", o.path_spacing_m)?;
+        if !(o.min_travel_m.is_finite() && o.min_travel_m >= 0.0) {
+            return Err(bad(
+                "official.min_travel_m",
+                o.min_travel_m,
+                "must be finite and >= 0",
+            ));
+        }
+        if o.path_points < crate::official::virtual_car::MIN_PATH_POINTS {
+            return Err(bad(
+                "official.path_points",
+                o.path_points,
+                "must be >= 4 (the official geometry tables place the collision point up to \
+                 the 4th path point; 15 at SOTA)",
+            ));
+        }
+        if o.num_agents == 0 {
+            return Err(bad(
+                "official.num_agents",
+                o.num_agents,
+                "must be >= 1 (30 at SOTA)",
+            ));
+        }
         Ok(())
     }
 }
@@ -240,6 +390,41 @@ mod tests {
                 .unwrap_err()
                 .to_string()
                 .contains("nuscenes")
+        );
+    }
+
+    #[test]
+    fn algorithm_switch_parses_and_validates() {
+        assert_eq!(AugmentConfig::default().algorithm, Algorithm::Official);
+        assert_eq!(AugmentConfig::paper().algorithm, Algorithm::Paper);
+        let cfg = AugmentConfig::from_toml_str("algorithm = \"paper\"").unwrap();
+        assert_eq!(cfg.algorithm, Algorithm::Paper);
+        let cfg = AugmentConfig::from_toml_str(
+            "[official]\nsafety_threshold_m = 4.0\nagent_timing = \"consistent\"",
+        )
+        .unwrap();
+        assert_eq!(cfg.official.safety_threshold_m, 4.0);
+        assert_eq!(cfg.official.agent_timing, AgentTiming::Consistent);
+        assert_eq!(cfg.official.path_points, 15);
+        let err = AugmentConfig::from_toml_str("algorithm = \"fancy\"").unwrap_err();
+        assert!(err.to_string().contains("algorithm"), "{err}");
+        let err = "fancy".parse::<Algorithm>().unwrap_err().to_string();
+        assert!(err.contains("official") && err.contains("paper"), "{err}");
+        assert_eq!("Paper".parse::<Algorithm>().unwrap(), Algorithm::Paper);
+        // The official algorithm needs 5 Hz; the paper one does not.
+        let err = AugmentConfig::from_toml_str("step_s = 0.5\nhorizon_s = 3.0").unwrap_err();
+        assert!(err.to_string().contains("step_s"), "{err}");
+        AugmentConfig::from_toml_str(
+            "algorithm = \"paper\"\nstep_s = 0.5\nhorizon_s = 3.0\nthreat_step_range = [1, 6]",
+        )
+        .unwrap();
+        let err = AugmentConfig::from_toml_str("[official]\npath_points = 2").unwrap_err();
+        assert!(err.to_string().contains("official.path_points"), "{err}");
+        let err =
+            AugmentConfig::from_toml_str("[official]\nsafety_threshold_m = -1.0").unwrap_err();
+        assert!(
+            err.to_string().contains("official.safety_threshold_m"),
+            "{err}"
         );
     }
 

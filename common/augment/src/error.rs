@@ -19,6 +19,11 @@ pub enum ConfigError {
         /// What the value must be.
         fix: &'static str,
     },
+    /// An unknown algorithm name.
+    #[error(
+        "unknown augmentation algorithm `{0}`: use `official` (the released code's, default) or `paper` (Algorithms 1 and 2)"
+    )]
+    UnknownAlgorithm(String),
     /// An unknown preset name.
     #[error("unknown augmentation preset `{0}`: use `nuscenes` or `b2d` (alias `bench2drive`)")]
     UnknownPreset(String),

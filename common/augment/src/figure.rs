@@ -316,7 +316,7 @@ mod tests {
         let cfg = AugmentConfig {
             insert_probability: 1.0,
             threat_probability: 1.0,
-            ..AugmentConfig::default()
+            ..AugmentConfig::paper()
         };
         let synth = SynthConfig {
             stationary_fraction: 0.0,

@@ -100,6 +100,32 @@ impl AgentBox {
     }
 }
 
+/// The smallest distance between a corner of `a` and a corner of `b` (16 pairs).
+///
+/// This is the official augmentation's proximity measure (`calculate_safe_distance` in
+/// `projects_sp/mmdet3d_plugin/datasets/utils.py`, a `cdist` of the two corner sets): it is a
+/// corner-to-corner distance, not the gap between the rectangles, so two boxes that overlap
+/// edge-on can still be metres apart by this measure.
+pub fn min_corner_distance(a: &AgentBox, b: &AgentBox) -> f32 {
+    let (ca, cb) = (a.corners(), b.corners());
+    ca.iter()
+        .flat_map(|p| cb.iter().map(move |q| p.dist(*q)))
+        .fold(f32::INFINITY, f32::min)
+}
+
+/// Arc length reached at each vertex of a polyline: `[0, |p1-p0|, ...]` (same length as `path`).
+pub fn vertex_arc_lengths(path: &[Vec2]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(path.len());
+    let mut s = 0.0f32;
+    for (i, p) in path.iter().enumerate() {
+        if i > 0 {
+            s += p.dist(path[i - 1]);
+        }
+        out.push(s);
+    }
+    out
+}
+
 /// Cumulative sums `[0, d0, d0+d1, ...]` (length `disp.len() + 1`): arc length reached at each step.
 pub fn cumulative(disp: &[f32]) -> Vec<f32> {
     let mut out = Vec::with_capacity(disp.len() + 1);
@@ -209,6 +235,26 @@ mod tests {
         // Front-left is ahead (+y) and to the left (-x).
         assert!(close(c[0].x, 0.0) && close(c[0].y, 12.0));
         assert!(close(c[2].x, 2.0) && close(c[2].y, 8.0));
+    }
+
+    #[test]
+    fn corner_distance_is_the_closest_corner_pair() {
+        let b = |x: f32, y: f32, yaw: f32| AgentBox {
+            center: Vec2::new(x, y),
+            width: 2.0,
+            length: 4.0,
+            yaw,
+        };
+        // Side by side, both heading +x: facing corners 3 m apart (gap 5 - 2).
+        let d = min_corner_distance(&b(0.0, 0.0, 0.0), &b(0.0, 5.0, 0.0));
+        assert!(close(d, 3.0), "{d}");
+        // A cross shape overlaps, yet no corner pair is closer than sqrt(1 + 1).
+        let d = min_corner_distance(&b(0.0, 0.0, 0.0), &b(0.0, 0.0, std::f32::consts::FRAC_PI_2));
+        assert!(close(d, 2f32.sqrt()), "{d}");
+        assert_eq!(
+            vertex_arc_lengths(&[Vec2::ZERO, Vec2::new(3.0, 4.0), Vec2::new(3.0, 5.0)]),
+            vec![0.0, 5.0, 6.0]
+        );
     }
 
     #[test]

@@ -318,7 +318,7 @@ mod tests {
 
     #[test]
     fn threatening_plans_aim_at_the_ego_on_time() {
-        let cfg = AugmentConfig::default();
+        let cfg = AugmentConfig::paper();
         let f = straight_frame(10.0); // 2 m per step
         for id in 0..200 {
             let mut rng = frame_rng(1, id);
@@ -338,7 +338,7 @@ mod tests {
 
     #[test]
     fn non_threatening_plans_start_far_and_arrive_late() {
-        let cfg = AugmentConfig::default();
+        let cfg = AugmentConfig::paper();
         let f = straight_frame(10.0);
         for id in 0..200 {
             let mut rng = frame_rng(2, id);

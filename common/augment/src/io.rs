@@ -375,6 +375,16 @@ pub fn encode_ground_truth(frames: &[GtFrame]) -> Result<Vec<u8>, EncodeError> {
     Ok(ground_truth_tensors(&refs, steps).encode(None)?)
 }
 
+/// The paper's insertion of a frame, if any.
+fn ins(f: &AugmentedFrame) -> Option<&crate::Insertion> {
+    f.outcome.insertion()
+}
+
+/// The official insertion of a frame, if any.
+fn off(f: &AugmentedFrame) -> Option<&crate::OfficialInsertion> {
+    f.outcome.official()
+}
+
 /// Encodes augmented frames: the ground-truth layout (with the new labels and agents), the
 /// extras, and the per-frame record:
 ///
@@ -390,6 +400,19 @@ pub fn encode_ground_truth(frames: &[GtFrame]) -> Result<Vec<u8>, EncodeError> {
 /// | `aug_waypoint`   | `[F, 2]`      | F32   | its waypoint on the drive path (0 if none)        |
 /// | `aug_arrival_s`  | `[F]`         | F32   | its arrival time at the waypoint (0 if none)      |
 /// | `aug_attempts`   | `[F]`         | I32   | draws used (0 if none tried)                      |
+///
+/// The official algorithm fills `aug_status` (7-9), `aug_slot`, `aug_agent`,
+/// `aug_agent_traj`, `aug_waypoint` (the collision point) and `aug_arrival_s` (its arrival
+/// step × `step_s`), and adds (zeros or the original labels when not official):
+///
+/// | name                  | shape            | dtype | meaning                                    |
+/// |-----------------------|------------------|-------|--------------------------------------------|
+/// | `aug_geometry`        | `[F]`            | U8    | 0 none, 1 rear-side, 2 close, 3 far        |
+/// | `aug_safe_distance_m` | `[F]`            | F32   | safe travel distance (m)                   |
+/// | `aug_min_distance_m`  | `[F]`            | F32   | minimum same-step corner distance (m)      |
+/// | `aug_aggressive_kept` | `[F]`            | U8    | the aggressive target kept the original    |
+/// | `aug_aggressive_traj` | `[F, T+1, 2]`    | F32   | the aggressive target (original if none)   |
+/// | `aug_agent_traj_2hz`  | `[F, 2T/5+1, 2]` | F32   | the car at 2 Hz, as the network receives it|
 pub fn encode_augmented(
     frames: &[AugmentedFrame],
     steps: usize,
@@ -400,7 +423,6 @@ pub fn encode_augmented(
     check_uniform(&refs, steps)?;
     let mut out = ground_truth_tensors(&refs, steps);
     let n = frames.len();
-    let ins = |f: &AugmentedFrame| f.outcome.insertion().cloned();
     out.push(
         "aug_status",
         Dtype::U8,
@@ -438,13 +460,26 @@ pub fn encode_augmented(
         "aug_agent",
         Dtype::F32,
         vec![n, 7],
-        le_f32(frames.iter().flat_map(|f| match ins(f) {
-            Some(i) => {
+        le_f32(frames.iter().flat_map(|f| match (ins(f), off(f)) {
+            (Some(i), _) => {
                 let b = i.agent.box_at(0);
                 let v = i.agent.velocity;
                 [b.center.x, b.center.y, b.width, b.length, b.yaw, v.x, v.y]
             }
-            None => [0.0; 7],
+            (None, Some(o)) => {
+                let a = f.frame.agents[o.slot];
+                let b = a.bbox;
+                [
+                    b.center.x,
+                    b.center.y,
+                    b.width,
+                    b.length,
+                    b.yaw,
+                    a.velocity.x,
+                    a.velocity.y,
+                ]
+            }
+            _ => [0.0; 7],
         })),
     );
     out.push(
@@ -452,13 +487,13 @@ pub fn encode_augmented(
         Dtype::F32,
         vec![n, steps + 1, 2],
         le_f32(frames.iter().flat_map(|f| {
-            match ins(f) {
-                Some(i) => i
-                    .agent
-                    .motion
-                    .iter()
-                    .flat_map(|q| [q.x, q.y])
-                    .collect::<Vec<_>>(),
+            let motion = match (ins(f), off(f)) {
+                (Some(i), _) => Some(&i.agent.motion),
+                (None, Some(o)) => Some(&o.plan.motion),
+                _ => None,
+            };
+            match motion {
+                Some(m) => m.iter().flat_map(|q| [q.x, q.y]).collect::<Vec<_>>(),
                 None => vec![0.0; 2 * (steps + 1)],
             }
         })),
@@ -467,21 +502,85 @@ pub fn encode_augmented(
         "aug_waypoint",
         Dtype::F32,
         vec![n, 2],
-        le_f32(frames.iter().flat_map(|f| {
-            ins(f).map_or([0.0; 2], |i| {
-                [i.agent.plan.waypoint.x, i.agent.plan.waypoint.y]
-            })
+        le_f32(frames.iter().flat_map(|f| match (ins(f), off(f)) {
+            (Some(i), _) => [i.agent.plan.waypoint.x, i.agent.plan.waypoint.y],
+            (None, Some(o)) => [o.plan.car.collision_point.x, o.plan.car.collision_point.y],
+            _ => [0.0; 2],
         })),
     );
     out.push(
         "aug_arrival_s",
         Dtype::F32,
         vec![n],
+        le_f32(frames.iter().map(|f| match (ins(f), off(f)) {
+            (Some(i), _) => i.agent.plan.arrival_s,
+            (None, Some(o)) => o.plan.car.arrival_step as f32 * crate::official::STEP_S,
+            _ => 0.0,
+        })),
+    );
+    out.push(
+        "aug_geometry",
+        Dtype::U8,
+        vec![n],
+        frames
+            .iter()
+            .map(|f| off(f).map_or(0, |o| o.plan.car.geometry.code()))
+            .collect(),
+    );
+    out.push(
+        "aug_safe_distance_m",
+        Dtype::F32,
+        vec![n],
         le_f32(
             frames
                 .iter()
-                .map(|f| ins(f).map_or(0.0, |i| i.agent.plan.arrival_s)),
+                .map(|f| off(f).map_or(0.0, |o| o.plan.safe.distance_m)),
         ),
+    );
+    out.push(
+        "aug_min_distance_m",
+        Dtype::F32,
+        vec![n],
+        le_f32(
+            frames
+                .iter()
+                .map(|f| off(f).map_or(0.0, |o| o.plan.proximity.min_distance_m)),
+        ),
+    );
+    out.push(
+        "aug_aggressive_kept",
+        Dtype::U8,
+        vec![n],
+        frames
+            .iter()
+            .map(|f| off(f).map_or(0, |o| u8::from(o.plan.aggressive.kept)))
+            .collect(),
+    );
+    out.push(
+        "aug_aggressive_traj",
+        Dtype::F32,
+        vec![n, steps + 1, 2],
+        le_f32(frames.iter().flat_map(|f| {
+            let t = off(f).map_or(&f.frame.ego_traj, |o| &o.plan.aggressive.traj);
+            t.iter().flat_map(|q| [q.x, q.y]).collect::<Vec<_>>()
+        })),
+    );
+    let steps_2hz = 2 * steps / 5;
+    out.push(
+        "aug_agent_traj_2hz",
+        Dtype::F32,
+        vec![n, steps_2hz + 1, 2],
+        le_f32(frames.iter().flat_map(|f| {
+            match off(f) {
+                Some(o) if o.plan.motion_2hz.len() == steps_2hz + 1 => o
+                    .plan
+                    .motion_2hz
+                    .iter()
+                    .flat_map(|q| [q.x, q.y])
+                    .collect::<Vec<_>>(),
+                _ => vec![0.0; 2 * (steps_2hz + 1)],
+            }
+        })),
     );
     out.push(
         "aug_attempts",

@@ -1,8 +1,14 @@
-//! Planning-oriented data augmentation of AlignDrive (paper §3.3 and appendix, Algorithms 1
-//! and 2): insert a virtual agent into a training frame and relabel the ego's longitudinal
-//! displacements so that the ground truth avoids it.
+//! Planning-oriented data augmentation of AlignDrive: insert a virtual agent into a training
+//! frame and relabel the ego's longitudinal target so that it yields to it. Two algorithms
+//! ([`Algorithm`], `algorithm = "official" | "paper"`):
 //!
-//! - [`config`]: [`AugmentConfig`] with the paper's nuScenes and Bench2Drive presets.
+//! - [`official`] (default): the released code's augmentation (`generate_fake_bbox` in
+//!   `projects_sp/mmdet3d_plugin/datasets/utils.py`): a virtual car in one of three geometries,
+//!   corner distances, a safe travel distance and the defensive 5 Hz target.
+//! - the paper's Algorithms 1 and 2 (§3.3 and appendix): [`insertion`] and [`relabel`].
+//!
+//! - [`config`]: [`AugmentConfig`] with the algorithm switch, the `[official]` table
+//!   ([`OfficialConfig`]) and the paper's nuScenes and Bench2Drive presets.
 //! - [`insertion`]: Algorithm 1 (role, start, waypoint, arrival time, constant-velocity motion,
 //!   lowest-confidence replacement).
 //! - [`relabel`]: Algorithm 2 (last safe step, uniform β) and our per-step safety refinement.
@@ -23,6 +29,7 @@ pub mod frame;
 pub mod geometry;
 pub mod insertion;
 pub mod io;
+pub mod official;
 pub mod relabel;
 pub mod scenario;
 pub mod synth;
@@ -33,12 +40,15 @@ use std::path::{Path, PathBuf};
 
 use tracing::{debug, info_span};
 
-pub use augment::{AugmentedFrame, Insertion, Outcome, RelabelKind, augment_frame};
-pub use config::{AugmentConfig, Preset};
+pub use augment::{
+    AugmentedFrame, Insertion, OfficialInsertion, Outcome, RelabelKind, augment_frame,
+};
+pub use config::{AgentTiming, Algorithm, AugmentConfig, OfficialConfig, Preset};
 pub use error::{AugmentError, ConfigError, EncodeError, FrameError, ScenarioParseError};
 pub use frame::{Agent, GtFrame};
 pub use geometry::{AgentBox, Vec2};
 pub use insertion::{InsertedAgent, Role, StartKind};
+pub use official::virtual_car::Geometry;
 pub use scenario::{AgentTrack, InjectOutcome, Injection, ScenarioContext, ScenarioPlan};
 
 /// Counts of what [`run_augment`] did.
@@ -64,6 +74,12 @@ pub struct AugmentReport {
     pub refined: usize,
     /// Frames whose every draw was rejected (left unchanged).
     pub rejected: usize,
+    /// Official: frames whose ego travels under `official.min_travel_m`.
+    pub too_short: usize,
+    /// Official: virtual cars inserted, by geometry (rear-side, close, far).
+    pub official_cars: [usize; 3],
+    /// Official: of those, targets that stop short (the rest keep the original).
+    pub official_stopped: usize,
     /// SVG figures written.
     pub figures: usize,
     /// The output file.
@@ -78,6 +94,11 @@ impl AugmentReport {
             Outcome::NotSampled => self.not_sampled += 1,
             Outcome::NoSlot => self.no_slot += 1,
             Outcome::Rejected { .. } => self.rejected += 1,
+            Outcome::TooShort { .. } => self.too_short += 1,
+            Outcome::Official(o) => {
+                self.official_cars[usize::from(o.plan.car.geometry.code() - 1)] += 1;
+                self.official_stopped += usize::from(!o.plan.defensive.kept);
+            }
             Outcome::Inserted(i) => {
                 self.inserted += 1;
                 self.threatening += usize::from(i.agent.plan.role == Role::Threatening);
@@ -93,6 +114,24 @@ impl AugmentReport {
 
 impl fmt::Display for AugmentReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let cars: usize = self.official_cars.iter().sum();
+        if cars > 0 || self.too_short > 0 {
+            let [rear, close, far] = self.official_cars;
+            return write!(
+                f,
+                "{} frames -> {}: {cars} virtual cars (official; {rear} rear-side, {close} close, \
+                 {far} far; {} stopped, {} kept), {} too short, {} not sampled, {} without a slot; \
+                 {} figures",
+                self.frames,
+                self.output.display(),
+                self.official_stopped,
+                cars - self.official_stopped,
+                self.too_short,
+                self.not_sampled,
+                self.no_slot,
+                self.figures
+            );
+        }
         write!(
             f,
             "{} frames -> {}: {} inserted ({} threatening; labels: {} unchanged, {} paper β, \

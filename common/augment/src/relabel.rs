@@ -152,7 +152,7 @@ mod tests {
     }
 
     fn cfg() -> AugmentConfig {
-        AugmentConfig::default()
+        AugmentConfig::paper()
     }
 
     #[test]

@@ -438,7 +438,7 @@ mod tests {
             drive_path: &path,
             ego_speed_mps: 10.0,
         };
-        let cfg = AugmentConfig::default();
+        let cfg = AugmentConfig::paper();
         let InjectOutcome::Inserted(inj) = plan.inject(&ctx, &tracks(), &cfg) else {
             panic!("expected an insertion")
         };
@@ -470,7 +470,7 @@ mod tests {
     #[test]
     fn unset_options_are_drawn_from_the_seed() {
         let path = [Vec2::ZERO, Vec2::new(0.0, 50.0)];
-        let cfg = AugmentConfig::default();
+        let cfg = AugmentConfig::paper();
         let run = |s: &str, frame| {
             let plan: ScenarioPlan = s.parse().unwrap();
             let ctx = ScenarioContext {

@@ -19,7 +19,7 @@ fn scratch(name: &str) -> PathBuf {
 fn always() -> AugmentConfig {
     AugmentConfig {
         insert_probability: 1.0,
-        ..AugmentConfig::default()
+        ..AugmentConfig::paper()
     }
 }
 

@@ -4,14 +4,16 @@
 use aligndrive_augment::geometry::cumulative;
 use aligndrive_augment::relabel::{Relabel, relabel};
 use aligndrive_augment::synth::{SynthConfig, synth_frame};
-use aligndrive_augment::{AugmentConfig, GtFrame, Outcome, RelabelKind, Role, Vec2, augment_frame};
+use aligndrive_augment::{
+    Algorithm, AugmentConfig, GtFrame, Outcome, RelabelKind, Role, Vec2, augment_frame,
+};
 
 const SCENES: u64 = 4000;
 
 fn configs() -> Vec<(&'static str, AugmentConfig)> {
     let always = AugmentConfig {
         insert_probability: 1.0,
-        ..AugmentConfig::bench2drive()
+        ..AugmentConfig::paper()
     };
     vec![
         ("b2d, α=1", always.clone()),
@@ -115,6 +117,9 @@ fn check_frame(name: &str, cfg: &AugmentConfig, f: &GtFrame, tally: &mut Tally) 
                 }
             }
         }
+        Outcome::TooShort { .. } | Outcome::Official(_) => {
+            panic!("{name} frame {id}: official outcome under algorithm = paper")
+        }
         Outcome::Rejected { .. } | Outcome::NoSlot | Outcome::NotSampled => {
             tally.rejected += usize::from(matches!(out.outcome, Outcome::Rejected { .. }));
             assert_eq!(
@@ -153,7 +158,7 @@ fn agents_driving_down_the_path_into_the_ego() {
     // Adversarial scenes: an agent drives head-on along the path's tangent at the waypoint and
     // passes it exactly when the ego would, the case where uniform scaling alone fails most
     // often and even standing still (β = 0) may not help.
-    let cfg = AugmentConfig::default();
+    let cfg = AugmentConfig::paper();
     let synth = SynthConfig {
         seed: 7,
         stationary_fraction: 0.0,
@@ -211,7 +216,7 @@ fn agents_driving_down_the_path_into_the_ego() {
 fn results_do_not_depend_on_frame_order() {
     let cfg = AugmentConfig {
         insert_probability: 0.5,
-        ..AugmentConfig::default()
+        ..AugmentConfig::paper()
     };
     let synth = SynthConfig::default();
     let frames: Vec<GtFrame> = (0..300).map(|i| synth_frame(&synth, i)).collect();
@@ -239,7 +244,10 @@ fn results_do_not_depend_on_frame_order() {
 #[test]
 fn alpha_controls_the_insertion_rate() {
     let synth = SynthConfig::default();
-    let cfg = AugmentConfig::nuscenes(); // α = 0.05
+    let cfg = AugmentConfig {
+        algorithm: Algorithm::Paper,
+        ..AugmentConfig::nuscenes() // α = 0.05
+    };
     let (mut eligible, mut drawn) = (0, 0);
     for id in 0..4000 {
         let out = augment_frame(&synth_frame(&synth, id), &cfg).unwrap();

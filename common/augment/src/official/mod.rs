@@ -1,0 +1,223 @@
+//! The official AlignDrive training-time augmentation (the default [`crate::Algorithm`]).
+//!
+//! Source: `projects_sp/mmdet3d_plugin/datasets/utils.py generate_fake_bbox`, called by
+//! `projects_sp/mmdet3d_plugin/datasets/b2d_3d_dataset.py _get_planning_augmentation` with
+//! `safety_threshold=5.0`; consumed by the longitudinal head
+//! (`DrivePathPredictor.obtain_perception_object_features`, `augment_bbox_pro = 0.1` after
+//! `start_iter`), which reads the 5 Hz branch: `fake_bboxes_3d_5hz`,
+//! `fake_agent_fut_trajs_5hz` and the target `fake_defensive_ego_fut_trajs_5hz`.
+//!
+//! Per frame ([`plan`]): a virtual car ([`virtual_car`]) placed on the 2 m drive path, its
+//! corner distances to the ego over the 5 Hz horizon ([`proximity`]), the safe travel distance
+//! and the defensive / aggressive targets ([`targets`]). docs/augmentation.md lists what is
+//! reproduced and where it differs from the comparison's §4.16.
+
+pub mod proximity;
+pub mod targets;
+pub mod virtual_car;
+
+use rand::Rng;
+
+use crate::config::AugmentConfig;
+use crate::frame::{Agent, GtFrame};
+use crate::geometry::{Vec2, point_at};
+use proximity::{
+    LOOK_AHEAD_STEPS, Proximity, checked_car_positions, ego_boxes, heading_boxes, proximity,
+};
+use targets::{
+    AGGRESSIVE, DEFENSIVE, SafeTravel, StyleTarget, safe_travel, stop_trajectory, style_target,
+};
+use virtual_car::{VirtualCar, sample_virtual_car};
+
+/// Step length the official algorithm works at (s): its target is the 5 Hz trajectory.
+pub const STEP_S: f32 = 0.2;
+
+/// The inputs of the official augmentation, derived from a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    /// The drive path sampled every `path_spacing_m` from the ego (`spatial_interval_2_traj`
+    /// with the origin prepended): `path_points + 1` points; a path shorter than that is
+    /// extended along its last segment.
+    pub path: Vec<Vec2>,
+    /// The ego's 5 Hz trajectory, t = 0..=T (`temporal_interval_2_traj` with the origin).
+    pub ego: Vec<Vec2>,
+}
+
+impl Scene {
+    /// The scene of `frame` under `cfg.official`.
+    pub fn from_frame(frame: &GtFrame, cfg: &AugmentConfig) -> Scene {
+        let path = frame.path();
+        let o = &cfg.official;
+        Scene {
+            path: (0..=o.path_points)
+                .map(|i| point_at(&path, o.path_spacing_m * i as f32).0)
+                .collect(),
+            ego: frame.ego_traj.clone(),
+        }
+    }
+
+    /// Straight-line distance from the ego's start to its position at the horizon: the
+    /// official validity test (`np.linalg.norm(trajs[-1])`).
+    pub fn travel_m(&self) -> f32 {
+        match (self.ego.first(), self.ego.last()) {
+            (Some(a), Some(b)) => a.dist(*b),
+            _ => 0.0,
+        }
+    }
+}
+
+/// Everything the official augmentation produced for one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OfficialPlan {
+    /// The virtual car.
+    pub car: VirtualCar,
+    /// The car's positions as the outputs place it, t = 0..=T ([`VirtualCar::motion`]).
+    pub motion: Vec<Vec2>,
+    /// Its track down-sampled to 2 Hz over the horizon, as the network receives it
+    /// (`resample_trajs(..., 5, 2)` then `fake_agent_fut_trajs_5hz`), from the box start.
+    pub motion_2hz: Vec<Vec2>,
+    /// Where the 5 Hz check placed the car after each step (see
+    /// [`proximity::checked_car_positions`]).
+    pub checked: Vec<Vec2>,
+    /// Corner distances ego vs car.
+    pub proximity: Proximity,
+    /// The safe travel distance.
+    pub safe: SafeTravel,
+    /// The stop trajectory (re-sampled on `[0, safe]`).
+    pub stop: Vec<Vec2>,
+    /// The defensive target (what the longitudinal head trains on).
+    pub defensive: StyleTarget,
+    /// The aggressive target (computed as the official code does; not used by the SOTA
+    /// training).
+    pub aggressive: StyleTarget,
+    /// Whether the ego travels at least `min_travel_m` (the official `valid_flag`).
+    pub valid: bool,
+}
+
+/// `resample_trajs(points, 5, 2)`: linear interpolation in time from 5 Hz to 2 Hz over the
+/// same duration (`int(duration * 2) + 1` points).
+pub fn resample_5hz_to_2hz(points: &[Vec2]) -> Vec<Vec2> {
+    let n = points.len();
+    if n < 2 {
+        return points.to_vec();
+    }
+    let steps_5hz = n - 1;
+    // duration = steps / 5 s; 2 Hz points = floor(duration * 2) + 1 = floor(2 steps / 5) + 1.
+    let m = 2 * steps_5hz / 5 + 1;
+    let duration = steps_5hz as f32 / 5.0;
+    (0..m)
+        .map(|i| {
+            let t = if m > 1 {
+                duration * i as f32 / (m - 1) as f32
+            } else {
+                0.0
+            };
+            let x = t * 5.0;
+            let j = (x.floor() as usize).min(n - 2);
+            let r = x - j as f32;
+            points[j] * (1.0 - r) + points[j + 1] * r
+        })
+        .collect()
+}
+
+/// Runs the official augmentation on `scene` with the frame's random stream.
+pub fn plan(scene: &Scene, rng: &mut impl Rng, cfg: &AugmentConfig) -> OfficialPlan {
+    let o = &cfg.official;
+    let car = sample_virtual_car(rng, &scene.path, &scene.ego);
+    let motion = car.motion();
+    let steps = scene.ego.len().saturating_sub(1);
+    let checked = checked_car_positions(car.start, &car.track, steps, o.agent_timing);
+    let car_boxes = heading_boxes(car.start, car.yaw, &checked, car.width, car.length);
+    let proximity = proximity(&ego_boxes(&scene.ego), &car_boxes, LOOK_AHEAD_STEPS);
+    let safe = safe_travel(
+        &scene.ego,
+        car.collision_index,
+        o.safety_threshold_m,
+        &proximity,
+    );
+    let stop = stop_trajectory(&scene.ego, safe.distance_m);
+    let defensive = style_target(&DEFENSIVE, &proximity, &scene.ego, &stop);
+    let aggressive = style_target(&AGGRESSIVE, &proximity, &scene.ego, &stop);
+    let rel: Vec<Vec2> = car.track.iter().map(|p| *p - car.start).collect();
+    let motion_2hz = resample_5hz_to_2hz(&rel)
+        .into_iter()
+        .map(|p| car.start + p - rel.first().copied().unwrap_or(Vec2::ZERO))
+        .collect();
+    OfficialPlan {
+        motion,
+        motion_2hz,
+        checked,
+        proximity,
+        safe,
+        stop,
+        defensive,
+        aggressive,
+        valid: scene.travel_m() >= o.min_travel_m,
+        car,
+    }
+}
+
+/// The slot the fake box takes among the frame's agents. The network drops the last of its
+/// top-`num_agents` perceived agents (by confidence) and puts the fake box in: ranking valid
+/// agents by confidence (ties: lower index first) with padding after them, the slot ranked
+/// `min(num_agents, slots) - 1` is replaced. `None` for zero slots.
+pub fn replaced_slot(agents: &[Agent], num_agents: usize) -> Option<usize> {
+    if agents.is_empty() || num_agents == 0 {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..agents.len()).collect();
+    order.sort_by(|&i, &j| {
+        let (a, b) = (&agents[i], &agents[j]);
+        b.valid
+            .cmp(&a.valid)
+            .then(b.confidence.total_cmp(&a.confidence))
+            .then(i.cmp(&j))
+    });
+    order.get(num_agents.min(agents.len()) - 1).copied()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::AgentBox;
+
+    fn agent(conf: f32, valid: bool) -> Agent {
+        Agent {
+            bbox: AgentBox {
+                center: Vec2::ZERO,
+                width: 2.0,
+                length: 4.0,
+                yaw: 0.0,
+            },
+            velocity: Vec2::ZERO,
+            confidence: conf,
+            valid,
+        }
+    }
+
+    #[test]
+    fn resampling_to_2hz_by_hand() {
+        let p: Vec<Vec2> = (0..16).map(|t| Vec2::new(t as f32, 0.0)).collect();
+        let q = resample_5hz_to_2hz(&p);
+        assert_eq!(q.len(), 7);
+        for (i, v) in q.iter().enumerate() {
+            assert!((v.x - 2.5 * i as f32).abs() < 1e-5, "{q:?}");
+        }
+    }
+
+    #[test]
+    fn the_replaced_slot_is_the_last_of_the_top_k() {
+        let a = [
+            agent(0.9, true),
+            agent(0.2, true),
+            agent(0.5, true),
+            agent(0.7, true),
+        ];
+        assert_eq!(replaced_slot(&a, 3), Some(2)); // ranks: 0.9, 0.7, 0.5 <- third
+        assert_eq!(replaced_slot(&a, 30), Some(1)); // fewer than 30: the lowest
+        let b = [agent(0.9, true), agent(0.95, false), agent(0.3, true)];
+        assert_eq!(replaced_slot(&b, 30), Some(1)); // padding ranks last
+        assert_eq!(replaced_slot(&b, 2), Some(2));
+        assert_eq!(replaced_slot(&[], 30), None);
+    }
+}
