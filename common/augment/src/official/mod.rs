@@ -122,8 +122,13 @@ pub fn resample_5hz_to_2hz(points: &[Vec2]) -> Vec<Vec2> {
 
 /// Runs the official augmentation on `scene` with the frame's random stream.
 pub fn plan(scene: &Scene, rng: &mut impl Rng, cfg: &AugmentConfig) -> OfficialPlan {
-    let o = &cfg.official;
     let car = sample_virtual_car(rng, &scene.path, &scene.ego);
+    plan_for_car(scene, car, cfg)
+}
+
+/// The official distances, safe distance and targets of `scene` against a given `car`.
+pub fn plan_for_car(scene: &Scene, car: VirtualCar, cfg: &AugmentConfig) -> OfficialPlan {
+    let o = &cfg.official;
     let motion = car.motion();
     let steps = scene.ego.len().saturating_sub(1);
     let checked = checked_car_positions(car.start, &car.track, steps, o.agent_timing);
@@ -193,6 +198,146 @@ mod tests {
             confidence: conf,
             valid,
         }
+    }
+
+    use crate::config::AgentTiming;
+    use virtual_car::{Geometry, straight_track};
+
+    /// Ego straight ahead at `v` m/s for 3 s (5 Hz) on a straight 2 m path.
+    fn scene(v: f32) -> Scene {
+        Scene {
+            path: (0..=15).map(|i| Vec2::new(0.0, 2.0 * i as f32)).collect(),
+            ego: (0..=15)
+                .map(|t| Vec2::new(0.0, v * 0.2 * t as f32))
+                .collect(),
+        }
+    }
+
+    fn car(geometry: Geometry, start: Vec2, index: usize, arrival: usize, s: &Scene) -> VirtualCar {
+        let cp = s.path[index];
+        let track = straight_track(start, cp, arrival, s.ego.len());
+        let d = track[1] - track[0];
+        VirtualCar {
+            geometry,
+            collision_index: index,
+            collision_point: cp,
+            arrival_step: arrival,
+            start,
+            width: 2.0,
+            length: 4.5,
+            yaw: d.y.atan2(d.x),
+            speed_attr_mps: track[15].dist(track[0]) / 3.0,
+            track,
+        }
+    }
+
+    fn consistent() -> AugmentConfig {
+        let mut cfg = AugmentConfig::default();
+        cfg.official.agent_timing = AgentTiming::Consistent;
+        cfg
+    }
+
+    #[test]
+    fn close_crossing_stops_the_ego_short_of_the_car() {
+        // Ego at 8 m/s (1.6 m per step). A car 9 m to the right of path point 7 (14 m ahead)
+        // crosses it at step 7 (1.4 s), when the ego's front is at 13.2 m.
+        let s = scene(8.0);
+        let c = car(Geometry::CloseCrossing, Vec2::new(9.0, 14.0), 7, 7, &s);
+        let p = plan_for_car(&s, c, &consistent());
+        assert!(
+            p.proximity.min_distance_m < 3.0,
+            "{}",
+            p.proximity.min_distance_m
+        );
+        assert!(!p.defensive.kept && !p.aggressive.kept);
+        // The leading safe run ends before the ego gets within 5 m of the car's corners.
+        let cur = p.proximity.current();
+        let last = p.safe.last_safe_motion.expect("the first steps are safe");
+        assert!(
+            cur[..=last].iter().all(|d| *d > 5.0) && cur[last + 1] <= 5.0,
+            "{cur:?}"
+        );
+        let stop = p.safe.stop_entry.expect("a stop entry");
+        assert!((p.safe.distance_m - 1.6 * stop as f32).abs() < 1e-3);
+        // The defensive target is the stop trajectory: uniform steps, ending at the safe distance.
+        let end = p.defensive.traj[15];
+        assert!((end.y - p.safe.distance_m.max(0.1)).abs() < 1e-3, "{end:?}");
+        assert!(p.valid);
+    }
+
+    #[test]
+    fn far_crossing_behind_the_ego_keeps_the_original() {
+        // A car 22 m to the left of path point 2 (4 m ahead) arrives at step 15: by then the
+        // ego (at 10 m/s) is 30 m ahead; the car never comes within 4 m.
+        let s = scene(10.0);
+        let c = car(Geometry::FarCrossing, Vec2::new(-22.0, 4.0), 2, 15, &s);
+        let p = plan_for_car(&s, c, &consistent());
+        assert!(
+            p.proximity.min_distance_m >= 4.0,
+            "{}",
+            p.proximity.min_distance_m
+        );
+        assert!(p.defensive.kept && p.aggressive.kept);
+        assert_eq!(p.defensive.traj, s.ego);
+    }
+
+    #[test]
+    fn rear_side_car_alongside_is_aggressive_but_not_defensive() {
+        // A car 5.5 m to the left (centre to centre) at the ego's speed: the corner gap is
+        // 5.5 - 0.925 - 1.0 = 3.575 m throughout, so the aggressive rule (>= 3) keeps the
+        // original and the defensive one (>= 4) does not.
+        let s = scene(8.0);
+        let start = Vec2::new(-5.5, 0.0);
+        let track: Vec<Vec2> = s.ego.iter().map(|p| *p + start).collect();
+        let c = VirtualCar {
+            geometry: Geometry::RearSide,
+            collision_index: 5,
+            collision_point: s.path[5],
+            arrival_step: 4,
+            start,
+            width: 2.0,
+            length: 2.0 * proximity::EGO_HALF_LENGTH_M,
+            yaw: std::f32::consts::FRAC_PI_2,
+            speed_attr_mps: 8.0,
+            track,
+        };
+        let p = plan_for_car(&s, c, &consistent());
+        assert!(
+            (p.proximity.min_distance_m - 3.575).abs() < 1e-3,
+            "{}",
+            p.proximity.min_distance_m
+        );
+        assert!((p.proximity.trend()).abs() < 1e-4);
+        assert!(p.aggressive.kept && !p.defensive.kept);
+        // Never above 5 m: nothing is safe, the stop trajectory creeps the official 0.1 m.
+        assert_eq!(p.safe.stop_entry, None);
+        assert!((p.defensive.traj[15].y - 0.1).abs() < 1e-5);
+    }
+
+    #[test]
+    fn official_timing_checks_the_car_near_its_start() {
+        // The same close crossing under the official timing: the checked car barely moves in
+        // the first steps (a fraction of its speed), unlike its real track.
+        let s = scene(8.0);
+        let c = car(Geometry::CloseCrossing, Vec2::new(6.0, 8.0), 4, 5, &s);
+        let p = plan_for_car(&s, c.clone(), &AugmentConfig::default());
+        let q = plan_for_car(&s, c, &consistent());
+        assert!((q.checked[0].x - 4.8).abs() < 1e-4); // real: 6 - 1.2
+        assert!(
+            (p.checked[0].x - (6.0 - 0.4 * 1.2)).abs() < 1e-4,
+            "{:?}",
+            p.checked[0]
+        );
+        assert_eq!(p.motion, q.motion);
+    }
+
+    #[test]
+    fn validity_is_the_straight_line_travel() {
+        let s = scene(5.0 / 3.0 - 0.01); // ends 4.97 m away
+        assert!(s.travel_m() < 5.0);
+        let c = car(Geometry::FarCrossing, Vec2::new(-22.0, 4.0), 2, 15, &s);
+        assert!(!plan_for_car(&s, c, &consistent()).valid);
+        assert!(scene(5.0 / 3.0 + 0.01).travel_m() >= 5.0);
     }
 
     #[test]

@@ -87,7 +87,14 @@ pub fn checked_car_positions(
     let first = track.first().copied().unwrap_or(start);
     match timing {
         AgentTiming::Consistent => (1..=steps)
-            .map(|t| start + (track.get(t).copied().unwrap_or(first) - first))
+            .map(|t| {
+                let p = track.get(t).copied().unwrap_or(first);
+                if first == start {
+                    p
+                } else {
+                    start + (p - first)
+                }
+            })
             .collect(),
         AgentTiming::Official => {
             // Running sums of the positions relative to the box start (`fake_traj - init`).
