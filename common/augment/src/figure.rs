@@ -1,13 +1,15 @@
 //! Hand-written SVG figures in the style of the paper's augmentation figure: the original
-//! trajectory as red points, the relabelled one as a blue line, the inserted agent as dashed
-//! boxes over time, the other agents as grey boxes, and the drive path.
+//! trajectory as red points, the relabelled one as a blue line, the inserted agent (the
+//! paper's, or the official virtual car) as dashed boxes over time, the other agents as grey
+//! boxes, and the drive path.
 
 use std::fmt::Write as _;
 
 use crate::augment::{AugmentedFrame, Outcome};
-use crate::frame::GtFrame;
+use crate::frame::{Agent, GtFrame};
 use crate::geometry::{AgentBox, Vec2};
 use crate::insertion::Role;
+use crate::official::virtual_car::Geometry;
 
 /// Pixels per metre.
 const SCALE: f32 = 9.0;
@@ -59,11 +61,60 @@ impl View {
     }
 }
 
+/// What is drawn of an inserted agent, whichever algorithm inserted it.
+struct Inserted {
+    /// Boxes at t = 0..=T.
+    boxes: Vec<AgentBox>,
+    /// Centres at t = 0..=T.
+    motion: Vec<Vec2>,
+    color: &'static str,
+    slot: usize,
+    replaced: Option<Agent>,
+    /// The paper's waypoint or the official collision point.
+    waypoint: Vec2,
+}
+
+fn inserted(outcome: &Outcome) -> Option<Inserted> {
+    match outcome {
+        Outcome::Inserted(i) => Some(Inserted {
+            boxes: (0..i.agent.motion.len())
+                .map(|t| i.agent.box_at(t))
+                .collect(),
+            motion: i.agent.motion.clone(),
+            color: match i.agent.plan.role {
+                Role::Threatening => "#e65100",
+                Role::NonThreatening => "#2e7d32",
+            },
+            slot: i.slot,
+            replaced: i.replaced,
+            waypoint: i.agent.plan.waypoint,
+        }),
+        Outcome::Official(o) => Some(Inserted {
+            boxes: o
+                .plan
+                .motion
+                .iter()
+                .map(|c| o.plan.car.box_at(*c))
+                .collect(),
+            motion: o.plan.motion.clone(),
+            color: match o.plan.car.geometry {
+                Geometry::RearSide => "#6a1b9a",
+                Geometry::CloseCrossing => "#e65100",
+                Geometry::FarCrossing => "#2e7d32",
+            },
+            slot: o.slot,
+            replaced: o.replaced,
+            waypoint: o.plan.car.collision_point,
+        }),
+        _ => None,
+    }
+}
+
 fn bounds(original: &GtFrame, augmented: &AugmentedFrame) -> View {
     let mut pts: Vec<Vec2> = original.ego_traj.clone();
     pts.extend(&augmented.frame.ego_traj);
-    if let Some(i) = augmented.outcome.insertion() {
-        pts.extend(&i.agent.motion);
+    if let Some(i) = inserted(&augmented.outcome) {
+        pts.extend(&i.motion);
     }
     let (mut min, mut max) = (Vec2::new(-10.0, -6.0), Vec2::new(10.0, 14.0));
     for p in pts.iter().filter(|p| p.is_finite()) {
@@ -135,9 +186,10 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
     );
 
     // Other agents (the augmented set, minus the inserted one).
-    let inserted = augmented.outcome.insertion();
+    let inserted = inserted(&augmented.outcome);
     for (j, a) in augmented.frame.agents.iter().enumerate() {
-        if !a.valid || inserted.is_some_and(|i| i.slot == j) || !v.contains(a.bbox.center) {
+        if !a.valid || inserted.as_ref().is_some_and(|i| i.slot == j) || !v.contains(a.bbox.center)
+        {
             continue;
         }
         s.push_str(&v.polygon(
@@ -146,6 +198,7 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
         ));
     }
     if let Some(r) = inserted
+        .as_ref()
         .and_then(|i| i.replaced)
         .filter(|r| v.contains(r.bbox.center))
     {
@@ -156,18 +209,15 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
     }
 
     // Inserted agent: dashed boxes over time, fading in, and its centre line.
-    if let Some(i) = inserted {
-        let color = match i.agent.plan.role {
-            Role::Threatening => "#e65100",
-            Role::NonThreatening => "#2e7d32",
-        };
+    if let Some(i) = &inserted {
+        let color = i.color;
         let _ = writeln!(
             s,
             "<polyline points=\"{}\" fill=\"none\" stroke=\"{color}\" stroke-width=\"1\" \
              stroke-dasharray=\"2,3\"/>",
-            v.points(&i.agent.motion)
+            v.points(&i.motion)
         );
-        let last = i.agent.motion.len().saturating_sub(1);
+        let last = i.motion.len().saturating_sub(1);
         let mut steps: Vec<usize> = (0..=last).step_by(AGENT_EVERY).collect();
         if steps.last() != Some(&last) {
             steps.push(last);
@@ -175,21 +225,21 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
         for &t in &steps {
             let opacity = 0.25 + 0.75 * (1.0 - t as f32 / last.max(1) as f32);
             s.push_str(&v.polygon(
-                &i.agent.box_at(t),
+                &i.boxes[t],
                 &format!(
                     "class=\"inserted\" fill=\"{color}\" fill-opacity=\"0.08\" stroke=\"{color}\" \
                      stroke-opacity=\"{opacity:.2}\" stroke-width=\"1.5\" stroke-dasharray=\"5,3\""
                 ),
             ));
         }
-        let (x, y) = v.px(i.agent.motion[0]);
+        let (x, y) = v.px(i.motion[0]);
         let _ = writeln!(
             s,
             "<text x=\"{:.1}\" y=\"{:.1}\" fill=\"{color}\">t=0</text>",
             x + 6.0,
             y - 6.0
         );
-        let (x, y) = v.px(i.agent.plan.waypoint);
+        let (x, y) = v.px(i.waypoint);
         let _ = writeln!(
             s,
             "<circle class=\"waypoint\" cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"4\" fill=\"none\" stroke=\"{color}\"/>"
@@ -240,6 +290,16 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
                 i.beta,
                 i.beta_paper,
                 i.agent.speed()
+            ),
+        ),
+        Outcome::Official(o) => (
+            o.plan.car.geometry.name(),
+            format!(
+                "official · {} · min corner distance {:.1} m · safe travel {:.1} m · car {:.1} m/s",
+                augmented.outcome.name(),
+                o.plan.proximity.min_distance_m,
+                o.plan.safe.distance_m,
+                o.plan.car.speed_attr_mps
             ),
         ),
         other => ("no insertion", other.name().to_string()),

@@ -254,3 +254,62 @@ fn bad_files_get_errors_that_name_the_tensor_and_leave_no_output() {
     let err = run_augment(&input, &output, None, &bad_cfg).unwrap_err();
     assert!(err.to_string().contains("safe_distance_m"), "{err}");
 }
+
+#[test]
+fn official_run_writes_its_record() {
+    let dir = scratch("official");
+    let frames = synth_frames(&SynthConfig::default(), 60);
+    let (input, output) = (dir.join("gt.safetensors"), dir.join("aug.safetensors"));
+    std::fs::write(&input, encode_ground_truth(&frames).unwrap()).unwrap();
+    let cfg = AugmentConfig {
+        insert_probability: 1.0,
+        ..AugmentConfig::default()
+    };
+    let report = run_augment(&input, &output, None, &cfg).unwrap();
+    let cars: usize = report.official_cars.iter().sum();
+    assert_eq!(cars + report.too_short + report.no_slot, 60, "{report}");
+    assert!(cars > 30 && report.too_short > 0, "{report}");
+    assert!(
+        report.to_string().contains("virtual cars (official"),
+        "{report}"
+    );
+    let bytes = std::fs::read(&output).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(st.tensor("aug_agent_traj_2hz").unwrap().shape(), [60, 7, 2]);
+    assert_eq!(
+        st.tensor("aug_aggressive_traj").unwrap().shape(),
+        [60, 16, 2]
+    );
+    let status = st.tensor("aug_status").unwrap().data().to_vec();
+    let geometry = st.tensor("aug_geometry").unwrap().data().to_vec();
+    let back = decode_frames(&edit(&bytes, "aug_status", None), &output).unwrap();
+    for (f, b) in frames.iter().zip(&back.frames) {
+        let a = augment_frame(f, &cfg).unwrap();
+        let row = f.frame_id as usize;
+        assert_eq!(status[row], a.outcome.status_code());
+        assert!([7, 8, 9].contains(&status[row]), "{}", status[row]);
+        assert_eq!(
+            geometry[row],
+            a.outcome
+                .official()
+                .map_or(0, |o| o.plan.car.geometry.code())
+        );
+        assert_eq!(a.frame.ego_traj, b.ego_traj);
+        assert_eq!(a.frame.agents, b.agents);
+    }
+    // The switch: the same file through the paper's algorithm writes paper statuses.
+    let paper = AugmentConfig {
+        insert_probability: 1.0,
+        ..AugmentConfig::paper()
+    };
+    run_augment(&input, &output, None, &paper).unwrap();
+    let bytes = std::fs::read(&output).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    assert!(
+        st.tensor("aug_status")
+            .unwrap()
+            .data()
+            .iter()
+            .all(|s| *s <= 6)
+    );
+}
