@@ -47,8 +47,9 @@ fn main() -> std::io::Result<()> {
         ..AugmentConfig::paper()
     };
     let mut panels = Vec::new();
-    // Official: a relabelled (stopping) target for the threatening geometries, the far one
-    // as it comes (usually kept).
+    // Official: a relabelled (stopping) target for the threatening geometries (the rear-side
+    // car starts within 5 m of the ego's corners, so its ego usually creeps 0.1 m), the far
+    // one kept.
     for (geometry, stopped) in [
         (Geometry::RearSide, true),
         (Geometry::CloseCrossing, true),
@@ -58,7 +59,7 @@ fn main() -> std::io::Result<()> {
             a.outcome.official().is_some_and(|o| {
                 o.plan.car.geometry == geometry
                     && o.plan.defensive.kept != stopped
-                    && (!stopped || o.plan.safe.distance_m > 3.0)
+                    && (!stopped || geometry == Geometry::RearSide || o.plan.safe.distance_m > 3.0)
             })
         }));
     }
