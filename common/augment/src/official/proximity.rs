@@ -16,7 +16,8 @@ use crate::geometry::{AgentBox, Vec2, min_corner_distance};
 pub const EGO_HALF_LENGTH_M: f32 = 2.042;
 /// Half the ego's width (m): the `compute_corners_torch` default.
 pub const EGO_HALF_WIDTH_M: f32 = 0.925;
-/// The ego's initial heading (rad): the official `3.14 / 2`, not π/2.
+/// The ego's initial heading (rad): the official `3.14 / 2`, deliberately not π/2.
+#[allow(clippy::approx_constant)]
 pub const EGO_INITIAL_YAW: f32 = 3.14 / 2.0;
 /// Steps shorter than this keep the previous heading (`safe_atan2`: magnitude < 1e-1 m).
 pub const MIN_HEADING_STEP_M: f32 = 0.1;
