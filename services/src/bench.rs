@@ -176,7 +176,7 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
         vec![0.0f32; lp.len()],
         vec![0.0f32; lq.len()],
     );
-    let scene = SyntheticScene::new(cfg)?;
+    let mut scene = SyntheticScene::new(cfg)?;
     let mut stats = [
         LatencyStats::default(),
         LatencyStats::default(),

@@ -15,7 +15,7 @@ pub mod weights;
 use std::path::PathBuf;
 
 use aligndrive_config::Config;
-use aligndrive_runtime::control::{PathFollower, PidOutput};
+use aligndrive_runtime::control::{ControlLaw, PidOutput, PlanView};
 
 /// Arguments every stage binary takes.
 #[derive(Debug, clap::Parser)]
@@ -171,23 +171,48 @@ pub fn load_config(path: Option<&std::path::Path>) -> anyhow::Result<Config> {
     Ok(cfg)
 }
 
-/// The model's PID behind the runtime's [`PathFollower`] seam.
+/// The official agent's controller (`aligndrive_model::control::Controller`) behind the
+/// runtime's [`ControlLaw`] seam.
 #[derive(Debug)]
-pub struct ModelPid(pub aligndrive_model::planning::control::PidController);
+pub struct OfficialController {
+    cfg: aligndrive_config::ControlConfig,
+    inner: aligndrive_model::control::Controller,
+}
 
-impl PathFollower for ModelPid {
-    fn step(&mut self, profile: &[f32], path: &[f32], speed: f32) -> PidOutput {
-        let c = self.0.step(profile, path, speed);
-        PidOutput {
-            throttle: c.throttle,
-            brake: c.brake,
-            steer: c.steer,
-            desired_speed: c.desired_speed,
-        }
+impl OfficialController {
+    /// From `[control]`; an invalid section is refused (never indexed with).
+    pub fn new(cfg: &aligndrive_config::ControlConfig) -> anyhow::Result<Self> {
+        Ok(Self {
+            cfg: cfg.clone(),
+            inner: aligndrive_model::control::Controller::new(cfg)?,
+        })
+    }
+}
+
+impl ControlLaw for OfficialController {
+    fn step(&mut self, plan: &PlanView<'_>, speed: f32) -> Result<PidOutput, String> {
+        let out = self
+            .inner
+            .step(&aligndrive_model::control::ControlInputs {
+                waypoints: plan.waypoints,
+                fastest_waypoints: plan.fastest_waypoints,
+                speed,
+                command: plan.command,
+                light_state: plan.light_state,
+            })
+            .map_err(|e| e.to_string())?;
+        Ok(PidOutput {
+            throttle: out.throttle,
+            brake: out.brake,
+            steer: out.steer,
+            desired_speed: out.desired_speed as f32,
+        })
     }
 
     fn reset(&mut self) {
-        self.0.reset();
+        if let Ok(c) = aligndrive_model::control::Controller::new(&self.cfg) {
+            self.inner = c;
+        }
     }
 }
 

@@ -1,15 +1,17 @@
 //! Run-time scenario injection: a what-if test of the planner. The longitudinal process hands
-//! its agent set (perception's boxes, classes, scores and 5 Hz motion) to
-//! [`ScenarioInjector::apply`], which asks `aligndrive_augment::ScenarioPlan::inject` for a
-//! virtual agent and writes it over the lowest-confidence slot of a private copy; the agent
-//! encoder, the longitudinal module and the collision-aware selection then see it like any
-//! perceived agent. Perception's sample is never modified.
+//! its agent inputs (perception's `det.anchor`, `det.cls` and `det.traj`, the tensors the
+//! official longitudinal head reads) to [`ScenarioInjector::apply`], which asks
+//! `aligndrive_augment::ScenarioPlan::inject` for a virtual agent and writes it over the
+//! lowest-confidence slot of a private copy; the head's agent preparation (top-k, corners at
+//! 5 Hz) and the rule-based selection then see it like any perceived agent. Perception's sample
+//! is never modified.
 
 use aligndrive_augment::{
     AgentBox, AgentTrack, AugmentConfig, InjectOutcome, ScenarioContext, ScenarioPlan, Vec2,
 };
 use aligndrive_config::Config;
-use aligndrive_contracts::layout::DECODED_BOX_DIM;
+use aligndrive_contracts::layout::BOX_DIM;
+use aligndrive_model::perception::TRAJ_STEPS;
 
 /// Class given to a virtual agent (Bench2Drive's `car`).
 pub const VIRTUAL_AGENT_CLASS: usize = 0;
@@ -30,13 +32,11 @@ pub enum ScenarioError {
 /// The agent set of one frame, as the planning modules read it (row-major slices).
 #[derive(Debug, Clone, Copy)]
 pub struct AgentSet<'a> {
-    /// `det.boxes [N_a, 10]`.
-    pub boxes: &'a [f32],
-    /// `det.cls [N_a, classes]` logits.
+    /// Box states `[N_a, 11]` (`X,Y,Z,log W,log L,log H,SIN,COS,VX,VY,VZ`).
+    pub anchor: &'a [f32],
+    /// Class logits `[N_a, classes]`.
     pub cls: &'a [f32],
-    /// `det.score [N_a]`.
-    pub score: &'a [f32],
-    /// `motion.traj_5hz [N_a, T+1, 2]`.
+    /// Per-step trajectories at 2 Hz `[N_a, 6, 2]`.
     pub traj: &'a [f32],
 }
 
@@ -47,35 +47,38 @@ pub struct ScenarioInjector {
     plan: ScenarioPlan,
     aug: AugmentConfig,
     classes: usize,
-    steps: usize,
     tracks: Vec<AgentTrack>,
     path: Vec<Vec2>,
-    boxes: Vec<f32>,
+    anchor: Vec<f32>,
     cls: Vec<f32>,
-    score: Vec<f32>,
     traj: Vec<f32>,
     injected: u64,
 }
 
+/// Seconds between the steps of `det.traj` (the official 2 Hz agent trajectory).
+const TRAJ_DT: f32 = 0.5;
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
 impl ScenarioInjector {
-    /// An injector for the configuration's sizes; the plan's time grid is planning's
-    /// (`step_dt`, `horizon`).
+    /// An injector for the configuration's sizes; the plan's time grid is the agent
+    /// trajectory's (6 steps of 0.5 s, the official `det.traj`).
     pub fn new(plan: ScenarioPlan, cfg: &Config) -> Result<Self, ScenarioError> {
-        let (m, p) = (&cfg.model, &cfg.planning);
+        let m = &cfg.model;
         let aug = AugmentConfig {
-            step_s: p.step_dt,
-            horizon_s: p.horizon as f32 * p.step_dt,
-            // Run-time injection follows the paper's Algorithm 1 (roles, arrival times).
+            step_s: TRAJ_DT,
+            horizon_s: TRAJ_STEPS as f32 * TRAJ_DT,
             ..AugmentConfig::paper()
         };
         aug.validate()
             .map_err(|e| ScenarioError::Config(e.to_string()))?;
-        let (na, steps) = (m.det_queries, p.steps());
+        let na = m.det_queries;
         Ok(Self {
             plan,
             aug,
             classes: m.det_classes,
-            steps,
             tracks: (0..na)
                 .map(|_| AgentTrack {
                     bbox: AgentBox {
@@ -84,16 +87,15 @@ impl ScenarioInjector {
                         length: 0.0,
                         yaw: 0.0,
                     },
-                    motion: Vec::with_capacity(steps),
+                    motion: Vec::with_capacity(TRAJ_STEPS + 1),
                     confidence: 0.0,
                     valid: true,
                 })
                 .collect(),
-            path: Vec::with_capacity(p.path_waypoints + 1),
-            boxes: vec![0.0; na * DECODED_BOX_DIM],
+            path: Vec::with_capacity(cfg.drive_path.path_points + 1),
+            anchor: vec![0.0; na * BOX_DIM],
             cls: vec![0.0; na * m.det_classes],
-            score: vec![0.0; na],
-            traj: vec![0.0; na * steps * 2],
+            traj: vec![0.0; na * TRAJ_STEPS * 2],
             injected: 0,
         })
     }
@@ -110,8 +112,8 @@ impl ScenarioInjector {
 
     /// The agent set the planner should see for `frame`: `agents` itself when the plan does
     /// not act on this frame (or finds no slot), else a copy with the virtual agent in the
-    /// lowest-confidence slot. `path` is the drive path the ego follows (`[W, 2]`, lidar
-    /// frame), `ego_speed` its speed. The flag says whether an agent was injected.
+    /// lowest-confidence slot. `path` is the drive path the ego follows (`[W, 2]` absolute,
+    /// lidar frame), `ego_speed` its speed. The flag says whether an agent was injected.
     pub fn apply<'a>(
         &'a mut self,
         frame: u64,
@@ -122,24 +124,28 @@ impl ScenarioInjector {
         if !self.plan.applies_to(frame) {
             return (agents, false);
         }
-        let s = self.steps;
-        let nc = self.classes;
+        let (s, nc) = (TRAJ_STEPS, self.classes);
         for (a, t) in self.tracks.iter_mut().enumerate() {
-            let b = &agents.boxes[a * DECODED_BOX_DIM..(a + 1) * DECODED_BOX_DIM];
+            let b = &agents.anchor[a * BOX_DIM..(a + 1) * BOX_DIM];
+            let center = Vec2::new(b[0], b[1]);
             t.bbox = AgentBox {
-                center: Vec2::new(b[0], b[1]),
-                width: b[3],
-                length: b[4],
-                yaw: b[6],
+                center,
+                width: b[3].exp(),
+                length: b[4].exp(),
+                yaw: b[6].atan2(b[7]),
             };
             t.motion.clear();
-            t.motion.extend(
-                agents.traj[a * s * 2..(a + 1) * s * 2]
-                    .chunks_exact(2)
-                    .map(|q| Vec2::new(q[0], q[1])),
-            );
-            t.confidence = agents.score[a];
-            t.valid = agents.score[a].is_finite();
+            t.motion.push(center);
+            let mut p = center;
+            for q in agents.traj[a * s * 2..(a + 1) * s * 2].chunks_exact(2) {
+                p = Vec2::new(p.x + q[0], p.y + q[1]);
+                t.motion.push(p);
+            }
+            let conf = agents.cls[a * nc..(a + 1) * nc]
+                .iter()
+                .fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            t.confidence = sigmoid(conf);
+            t.valid = t.confidence.is_finite();
         }
         // The path from the ego origin, so arc lengths count from the ego.
         self.path.clear();
@@ -155,21 +161,21 @@ impl ScenarioInjector {
             InjectOutcome::Inserted(i) => i,
             _ => return (agents, false),
         };
-        self.boxes.copy_from_slice(agents.boxes);
+        self.anchor.copy_from_slice(agents.anchor);
         self.cls.copy_from_slice(agents.cls);
-        self.score.copy_from_slice(agents.score);
         self.traj.copy_from_slice(agents.traj);
         let k = injection.slot;
         let ag = &injection.agent;
         let b0 = ag.box_at(0);
-        self.boxes[k * DECODED_BOX_DIM..(k + 1) * DECODED_BOX_DIM].copy_from_slice(&[
+        self.anchor[k * BOX_DIM..(k + 1) * BOX_DIM].copy_from_slice(&[
             b0.center.x,
             b0.center.y,
             0.0,
-            b0.width,
-            b0.length,
-            AGENT_HEIGHT,
-            b0.yaw,
+            b0.width.max(1e-3).ln(),
+            b0.length.max(1e-3).ln(),
+            AGENT_HEIGHT.ln(),
+            b0.yaw.sin(),
+            b0.yaw.cos(),
             ag.velocity.x,
             ag.velocity.y,
             0.0,
@@ -177,21 +183,20 @@ impl ScenarioInjector {
         let row = &mut self.cls[k * nc..(k + 1) * nc];
         row.fill(-CLASS_LOGIT);
         row[VIRTUAL_AGENT_CLASS] = CLASS_LOGIT;
-        self.score[k] = self.aug.inserted_confidence;
+        let last = ag.motion.len().saturating_sub(1);
         for (t, q) in self.traj[k * s * 2..(k + 1) * s * 2]
             .chunks_exact_mut(2)
             .enumerate()
         {
-            let p = ag.motion[t.min(ag.motion.len().saturating_sub(1))];
-            q[0] = p.x;
-            q[1] = p.y;
+            let (a, b) = (ag.motion[t.min(last)], ag.motion[(t + 1).min(last)]);
+            q[0] = b.x - a.x;
+            q[1] = b.y - a.y;
         }
         self.injected += 1;
         (
             AgentSet {
-                boxes: &self.boxes,
+                anchor: &self.anchor,
                 cls: &self.cls,
-                score: &self.score,
                 traj: &self.traj,
             },
             true,

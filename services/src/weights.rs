@@ -1,17 +1,19 @@
 //! Where the weights of a configuration come from, and the whole-graph checks.
 //!
-//! One checkpoint namespace holds every stage: perception under its module prefixes
-//! (`img_backbone`, `img_neck`, `head.onedecoder_head...`) and planning under
-//! [`HEAD_PREFIX`]; a tensor two stages share is stored once. A stage process builds only
-//! its own modules against [`open`]'s source and calls [`finish_stage`] (other stages' tensors
-//! are expected there); `gen-weights` and `check-weights` build the whole graph and validate
-//! strictly ([`build_all`]).
+//! One checkpoint holds every stage under the official names of the released AlignDrive:
+//! perception (`img_backbone.*`, `img_neck.*`, `head.det_head.*`, `head.map_head.*` and the
+//! agent_cross_map ops of `head.fusion_model`), the drive path (`head.motion_plan_head.*` and
+//! the plan ops of `head.fusion_model`) and the longitudinal head (`head.longitudinal_head.*`).
+//! A stage process builds only its own modules against [`open`]'s source and calls
+//! [`finish_stage`] (other stages' tensors are expected there); `gen-weights`,
+//! `check-weights` and `convert` build the whole graph and validate strictly ([`build_all`]).
 
 use std::path::{Path, PathBuf};
 
 use aligndrive_config::Config;
-use aligndrive_model::perception::{Perception, PerceptionOptions};
-use aligndrive_model::planning::{HEAD_PREFIX, Planner, PlanningError};
+use aligndrive_model::drive_path::{DrivePath, DrivePathShape};
+use aligndrive_model::longitudinal::{LongitudinalDims, LongitudinalHead};
+use aligndrive_model::perception::Perception;
 use aligndrive_nn::{CheckpointError, LoadReport, WeightSource};
 
 /// Why weights could not be opened, built or validated.
@@ -29,9 +31,9 @@ pub enum WeightsError {
     /// The weights do not match the graph (every problem listed in one error).
     #[error(transparent)]
     Check(CheckpointError),
-    /// A planning module refused the configuration's sizes.
-    #[error(transparent)]
-    Planning(#[from] PlanningError),
+    /// A model part refused the configuration's sizes.
+    #[error("model: {0}")]
+    Model(String),
     /// The checkpoint could not be written.
     #[error(transparent)]
     Save(CheckpointError),
@@ -64,22 +66,24 @@ pub fn finish_stage(src: &WeightSource) -> Result<LoadReport, WeightsError> {
     src.finish(true).map_err(WeightsError::Check)
 }
 
-/// The perception options every process derives from the configuration.
-pub fn perception_options(cfg: &Config) -> PerceptionOptions {
-    PerceptionOptions::from_planning(&cfg.planning)
-}
-
-/// Builds every stage of the graph against `src` and validates strictly: every expected
+/// Builds every part of the graph against `src` and validates strictly: every expected
 /// tensor present, shapes, finite, and (unless `[weights].allow_unexpected`) nothing unused.
 /// All problems come back in one error.
 pub fn build_all(cfg: &Config, src: &WeightSource) -> Result<LoadReport, WeightsError> {
     let root = src.root();
-    let _perception = Perception::load_with(&cfg.model, &perception_options(cfg), &root);
-    let planner = Planner::from_config(cfg, &root.pp(HEAD_PREFIX));
+    let perception = Perception::load(&root, &cfg.model).map(drop);
+    let _drive_path = DrivePath::load(&root, &DrivePathShape::new(&cfg.model, &cfg.drive_path));
+    let longitudinal = LongitudinalHead::load(
+        &root,
+        &cfg.longitudinal,
+        LongitudinalDims::from_config(&cfg.model),
+    )
+    .map(drop);
     let report = src.finish(cfg.weights.allow_unexpected);
     // Report the weight problems first: they are the likelier cause of a size refusal.
     let report = report.map_err(WeightsError::Check)?;
-    planner?;
+    perception.map_err(|e| WeightsError::Model(e.to_string()))?;
+    longitudinal.map_err(|e| WeightsError::Model(e.to_string()))?;
     Ok(report)
 }
 

@@ -332,10 +332,9 @@ pub struct SensorConfig {
     pub replay_file: Option<PathBuf>,
     /// Seed of the synthetic scene.
     pub seed: u64,
-    /// Navigation command (0..6, the 6-way one-hot; 3 = lane follow).
+    /// The synthetic route's command (official 0..6: LEFT, RIGHT, STRAIGHT, LANEFOLLOW,
+    /// CHANGELANELEFT, CHANGELANERIGHT; the route's RoadOption is this + 1).
     pub command: u32,
-    /// Distance of the target point ahead (m).
-    pub target_distance: f32,
 }
 
 impl Default for SensorConfig {
@@ -345,7 +344,6 @@ impl Default for SensorConfig {
             replay_file: None,
             seed: 1,
             command: 3,
-            target_distance: 20.0,
         }
     }
 }

@@ -1,8 +1,8 @@
 //! The control law's seam and its output guard.
 //!
-//! The PID itself is the planning engineers' (`aligndrive_model::planning::control`); the
-//! runtime only needs a [`PathFollower`] to close the loop and to steer during a safe stop,
-//! and the guard that keeps every command finite and in range.
+//! The controller itself is the model's (`aligndrive_model::control`: the official agent's
+//! `control_2m5hz` PID with its creep state machine); the runtime only needs a [`ControlLaw`]
+//! to close the loop, and the guard that keeps every command finite and in range.
 
 use aligndrive_config::runtime::VehicleConfig;
 use aligndrive_contracts::messages::ControlCommand;
@@ -20,12 +20,28 @@ pub struct PidOutput {
     pub desired_speed: f32,
 }
 
-/// A controller following a displacement profile along a path (ego frame at the call).
-pub trait PathFollower {
-    /// One step: `profile` is `s_0..s_T` (m along the path), `path` the waypoints
-    /// `[x0, y0, ...]` (lidar frame), `speed` the ego speed.
-    fn step(&mut self, profile: &[f32], path: &[f32], speed: f32) -> PidOutput;
-    /// Clears the controller's memory.
+/// The selected plan as the controller reads it: the official selection's final 5 Hz
+/// waypoints and the fastest passing candidate (the creep trajectory), both re-expressed in the
+/// ego frame at control time, the command and the light state of the frame.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanView<'a> {
+    /// Absolute waypoints `[steps, 2]` (lidar frame: x right, y forward), t = 0.2 s first.
+    pub waypoints: &'a [f32],
+    /// The fastest candidate above the rule threshold, same frame `[steps, 2]`.
+    pub fastest_waypoints: &'a [f32],
+    /// The official command index 0..=5.
+    pub command: u8,
+    /// Traffic light state 0..=3 (1 = red).
+    pub light_state: u8,
+}
+
+/// The seam between the safe stop and the model's controller (the official agent's PID with
+/// its creep state machine): one step per fresh valid plan.
+pub trait ControlLaw {
+    /// Throttle, brake and steer for `plan` at ego `speed` (m/s); an `Err` (non-finite or
+    /// out-of-range input) is never turned into a command: the caller brakes.
+    fn step(&mut self, plan: &PlanView<'_>, speed: f32) -> Result<PidOutput, String>;
+    /// Forgets the controller's state (windows, creep).
     fn reset(&mut self);
 }
 

@@ -13,7 +13,7 @@ use aligndrive_ipc::{
 };
 
 use crate::clock::{Clock, MonotonicClock};
-use crate::control::{PathFollower, command_from, decelerate, sanitize};
+use crate::control::{ControlLaw, PidOutput, PlanView, command_from, decelerate, sanitize};
 use crate::monitor::{InputMonitor, REJECT_BITS, all_finite};
 use crate::process::{Process, ProcessError};
 use crate::safe_stop::{Action, SafeStop};
@@ -47,7 +47,7 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
     let mut publisher = TensorPublisher::new(&proc.ipc, Topic::Frame)?;
     let vehicle: FixedSubscriber<VehicleState> =
         FixedSubscriber::new(&proc.ipc, Topic::VehicleState)?;
-    let scene = SyntheticScene::new(&proc.cfg)?;
+    let mut scene = SyntheticScene::new(&proc.cfg)?;
     let replay = match (
         proc.cfg.runtime.sensor.source,
         &proc.cfg.runtime.sensor.replay_file,
@@ -260,28 +260,23 @@ fn plan_implausible(
 ) -> Option<u32> {
     use crate::monitor::all_within;
     let bad = Some(Validity::OUT_OF_RANGE);
-    for name in [
-        plan_names::TRAJECTORY,
-        plan_names::SELECTED_PATH,
-        plan_names::SELECTED_PROFILE,
-    ] {
+    for name in [plan_names::WAYPOINTS, plan_names::FASTEST_WAYPOINTS] {
         match layout.tensor(payload, name) {
             Ok(t) if all_within(t, MAX_PLAN_M) => {}
             _ => return bad,
         }
     }
-    let (Ok(sel), Ok(disp)) = (
-        layout.tensor(payload, plan_names::SELECTION),
-        layout.get(plan_names::DISPLACEMENTS),
-    ) else {
-        return None;
-    };
-    // DISPLACEMENTS is [K, N_d, M, T+1]: the path index must lie in N_d, the profile in M.
-    let dims = &disp.shape;
-    if sel.len() >= 2 && dims.len() == 4 {
-        let index_ok = |x: f32, n: usize| x >= 0.0 && x.fract() == 0.0 && (x as usize) < n;
-        if !index_ok(sel[0], dims[1]) || !index_ok(sel[1], dims[2]) {
-            return bad;
+    let index_ok = |x: f32, n: usize| x >= 0.0 && x.fract() == 0.0 && (x as usize) < n;
+    let codes = [
+        (plan_names::NAV_COMMAND, 6),
+        (plan_names::LIGHT_STATE, 4),
+        (plan_names::MODE, usize::MAX),
+        (plan_names::CANDIDATE, usize::MAX),
+    ];
+    for (name, n) in codes {
+        match layout.tensor(payload, name) {
+            Ok(t) if t.len() == 1 && index_ok(t[0], n) => {}
+            _ => return bad,
         }
     }
     None
@@ -304,24 +299,26 @@ fn reframe(src: &[f32], from: [f32; 4], to: &VehicleState, dst: &mut [f32]) {
 
 struct ControlState {
     layout: TensorLayout,
-    profile: Vec<f32>,
-    zero_profile: Vec<f32>,
     traj: Vec<f32>,
-    path: Vec<f32>,
+    fastest: Vec<f32>,
     traj_now: Vec<f32>,
-    path_now: Vec<f32>,
+    fastest_now: Vec<f32>,
+    command: u8,
+    light_state: u8,
+    /// The controller's output for the current plan (held between plans).
+    last_out: Option<PidOutput>,
     plan_hdr: Option<FrameHeader>,
     last_plan_hdr: FrameHeader,
     vehicle: VehicleState,
     last_cmd_ns: u64,
 }
 
-/// Control: safe stop and PID (`follower`, the model's controller). Steps on every plan, on a
-/// missed plan deadline and on the control tick when no command went out for a control period.
-pub fn run_control(
-    proc: &mut Process,
-    follower: &mut dyn PathFollower,
-) -> Result<(), ProcessError> {
+/// Control: safe stop and the model's controller (`law`: the official agent's PID). The
+/// controller steps once per fresh valid plan (the official agent steps it once per model
+/// frame) on the plan re-expressed at the current pose; its output is held between plans.
+/// Control publishes on every plan, on a missed plan deadline and on the control tick when no
+/// command went out for a control period.
+pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), ProcessError> {
     let clock = MonotonicClock;
     let plans = TensorSubscriber::new(&proc.ipc, Topic::Plan)?;
     let vehicle: FixedSubscriber<VehicleState> =
@@ -333,17 +330,16 @@ pub fn run_control(
     let mut vmonitor = InputMonitor::new(Stage::Vehicle, rt.vehicle_hz, vehicle.qos());
     let mut live = crate::telemetry::LiveStats::new(&proc.ipc, &proc.cfg)?;
     let layout = plans.layout().clone();
-    let tl = layout.get(plan_names::TRAJECTORY)?.len;
-    let pl = layout.get(plan_names::SELECTED_PATH)?.len;
-    let sl = layout.get(plan_names::SELECTED_PROFILE)?.len;
+    let tl = layout.get(plan_names::WAYPOINTS)?.len;
     let mut st = ControlState {
         layout,
-        profile: vec![0.0; sl],
-        zero_profile: vec![0.0; sl],
         traj: vec![0.0; tl],
-        path: vec![0.0; pl],
+        fastest: vec![0.0; tl],
         traj_now: vec![0.0; tl],
-        path_now: vec![0.0; pl],
+        fastest_now: vec![0.0; tl],
+        command: 3,
+        light_state: 0,
+        last_out: None,
         plan_hdr: None,
         last_plan_hdr: FrameHeader::default(),
         vehicle: VehicleState::default(),
@@ -379,16 +375,14 @@ pub fn run_control(
                         }
                         st.last_plan_hdr = h;
                         if monitor.status(now).is_valid() {
-                            st.traj.copy_from_slice(
-                                st.layout.tensor(s.payload(), plan_names::TRAJECTORY)?,
-                            );
-                            st.path.copy_from_slice(
-                                st.layout.tensor(s.payload(), plan_names::SELECTED_PATH)?,
-                            );
-                            st.profile.copy_from_slice(
-                                st.layout
-                                    .tensor(s.payload(), plan_names::SELECTED_PROFILE)?,
-                            );
+                            let t = |name| st.layout.tensor(s.payload(), name);
+                            st.traj.copy_from_slice(t(plan_names::WAYPOINTS)?);
+                            st.fastest
+                                .copy_from_slice(t(plan_names::FASTEST_WAYPOINTS)?);
+                            // Integers 0..6 and 0..4 (checked by `plan_implausible`).
+                            st.command = t(plan_names::NAV_COMMAND)?[0] as u8;
+                            st.light_state = t(plan_names::LIGHT_STATE)?[0] as u8;
+                            st.last_out = None;
                             st.plan_hdr = Some(h);
                         }
                         fresh = true;
@@ -461,27 +455,43 @@ pub fn run_control(
                 let d = safe.step(now, plan_status, fresh, st.vehicle.speed);
                 if let Some(ph) = &st.plan_hdr {
                     reframe(&st.traj, ph.ego, &st.vehicle, &mut st.traj_now);
-                    reframe(&st.path, ph.ego, &st.vehicle, &mut st.path_now);
+                    reframe(&st.fastest, ph.ego, &st.vehicle, &mut st.fastest_now);
                 }
                 let veh = &rt.vehicle;
                 let have = st.plan_hdr.is_some();
-                let mut cmd = match d.action {
-                    Action::FollowPlan | Action::FollowLastValid if have => command_from(
-                        follower.step(&st.profile, &st.path_now, st.vehicle.speed),
-                        veh,
-                    ),
-                    Action::Decelerate {
-                        accel,
-                        steer_along_last,
-                    } => {
-                        // Steer along the last valid path; the controller's speed output is
-                        // ignored (the manoeuvre sets the deceleration).
-                        let steer = if steer_along_last && have && st.vehicle.speed > 0.05 {
-                            follower
-                                .step(&st.zero_profile, &st.path_now, st.vehicle.speed)
-                                .steer
-                        } else {
-                            0.0
+                let following = matches!(d.action, Action::FollowPlan | Action::FollowLastValid);
+                if following && have && st.last_out.is_none() {
+                    let view = PlanView {
+                        waypoints: &st.traj_now,
+                        fastest_waypoints: &st.fastest_now,
+                        command: st.command,
+                        light_state: st.light_state,
+                    };
+                    match law.step(&view, st.vehicle.speed) {
+                        Ok(out) => st.last_out = Some(out),
+                        Err(e) => {
+                            // Never a command from a refused input: brake (counted).
+                            tracing::warn!(error = %e, "controller refused the plan; braking");
+                            proc.health.published_invalid += 1;
+                        }
+                    }
+                }
+                let mut cmd = match (d.action, st.last_out) {
+                    (Action::FollowPlan | Action::FollowLastValid, Some(out)) if have => {
+                        command_from(out, veh)
+                    }
+                    (
+                        Action::Decelerate {
+                            accel,
+                            steer_along_last,
+                        },
+                        _,
+                    ) => {
+                        // Steer as the controller last did on the valid plan; the manoeuvre
+                        // sets the deceleration.
+                        let steer = match st.last_out {
+                            Some(o) if steer_along_last && st.vehicle.speed > 0.05 => o.steer,
+                            _ => 0.0,
                         };
                         decelerate(accel, steer, veh)
                     }

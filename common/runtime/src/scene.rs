@@ -35,6 +35,9 @@ pub enum SceneError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// The route's navigation could not be computed (non-finite pose, bad route).
+    #[error("navigation: {0}")]
+    Navigation(#[from] aligndrive_model::control::navigation::NavigationError),
     /// The replay file is not a recording of this configuration.
     #[error("replay file {path}: {detail}")]
     Format {
@@ -70,10 +73,16 @@ pub fn lidar2global(ego: &VehicleState) -> [f32; 16] {
     ]
 }
 
+/// Length of the synthetic route (m) and the spacing of its nodes.
+const ROUTE_LENGTH_M: f64 = 5000.0;
+const ROUTE_SPACING_M: f64 = 2.0;
+
 /// The embedded synthetic scene: a straight road along world +x with lane markings, a
 /// horizon and seeded texture, seen by every camera of the rig at the native frame size
-/// (BGR bytes); the target point lies ahead on the road.
-#[derive(Debug, Clone)]
+/// (BGR bytes), and a route along the road centre line whose near and far target points and
+/// command come from the official agent's route planners (`aligndrive_model::control::
+/// navigation::Navigator`: the two planners, `force_two_tp`, `extend_cmd`, `refine_cmd`).
+#[derive(Debug)]
 pub struct SyntheticScene {
     layout: TensorLayout,
     /// The rig's native projections `[cameras, 4, 4]`.
@@ -81,8 +90,20 @@ pub struct SyntheticScene {
     width: usize,
     height: usize,
     seed: u64,
-    command: u32,
-    target_distance: f32,
+    navigator: aligndrive_model::control::navigation::Navigator,
+}
+
+/// The route of the synthetic scene: nodes every 2 m on the road centre line (world y = 0),
+/// each with the CARLA RoadOption of `[runtime.sensor] command` (official command + 1).
+fn route(command: u32) -> Vec<aligndrive_model::control::navigation::RouteNode> {
+    let n = (ROUTE_LENGTH_M / ROUTE_SPACING_M) as usize;
+    (1..=n)
+        .map(|i| aligndrive_model::control::navigation::RouteNode {
+            // The planner frame of our world: (x, −y) (see `SyntheticScene::render`).
+            position: [i as f64 * ROUTE_SPACING_M, 0.0],
+            road_option: command as i32 + 1,
+        })
+        .collect()
 }
 
 impl SyntheticScene {
@@ -94,19 +115,23 @@ impl SyntheticScene {
             width: cfg.input.native_width,
             height: cfg.input.native_height,
             seed: cfg.runtime.sensor.seed,
-            command: cfg.runtime.sensor.command,
-            target_distance: cfg.runtime.sensor.target_distance,
+            navigator: aligndrive_model::control::navigation::Navigator::new(
+                &route(cfg.runtime.sensor.command),
+                &cfg.control,
+            )?,
         })
     }
 
-    /// Writes frame `frame_id` seen from `ego` into `out` (a frame payload).
+    /// Writes frame `frame_id` seen from `ego` into `out` (a frame payload) and advances the
+    /// route planners (once per frame, as the official agent's `tick`).
     pub fn render(
-        &self,
+        &mut self,
         frame_id: u64,
         ego: &VehicleState,
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        let [images, projection, l2g, status, command, target] = self.layout.split_mut::<6>(out)?;
+        let [images, projection, l2g, status, command, tp_near, tp_far] =
+            self.layout.split_mut::<7>(out)?;
         let images = self.layout.get(frame::IMAGES)?.bytes_mut(images)?;
         let (w, h) = (self.width, self.height);
         // Lane markings flow with distance, 4 rows per metre of a 900-row frame.
@@ -154,13 +179,16 @@ impl SyntheticScene {
             ego.yaw_rate,
             0.0,
         ]);
-        command.fill(0.0);
-        command[self.command as usize % 6] = 1.0;
-        // Target on the road centre line (world y = 0) ahead, in the ego (lidar) frame.
-        let (tx, ty) = (ego.x + self.target_distance - ego.x, -ego.y);
-        let (s, co) = ego.yaw.sin_cos();
-        target[0] = tx * s - ty * co; // right component
-        target[1] = tx * co + ty * s; // forward component
+        // Our world (x along the road, yaw counter-clockwise from +x) in the official planner
+        // frame: position (x, −y), compass π/2 − yaw, so that the official ego-frame rule
+        // `R(compass)·(dx, −dy)` gives lidar axes (x right, y forward).
+        let nav = self.navigator.step(
+            [f64::from(ego.x), -f64::from(ego.y)],
+            std::f64::consts::FRAC_PI_2 - f64::from(ego.yaw),
+        )?;
+        command[0] = f32::from(nav.command);
+        tp_near.copy_from_slice(&[nav.tp_near[0] as f32, nav.tp_near[1] as f32]);
+        tp_far.copy_from_slice(&[nav.tp_far[0] as f32, nav.tp_far[1] as f32]);
         Ok(())
     }
 }
@@ -276,7 +304,7 @@ mod tests {
     #[test]
     fn synthetic_frame_is_native_bgr_and_projects_the_road_ahead() {
         let cfg = tiny();
-        let s = SyntheticScene::new(&cfg).unwrap();
+        let mut s = SyntheticScene::new(&cfg).unwrap();
         let l = TensorLayout::frame(&cfg).unwrap();
         let mut out = vec![f32::NAN; l.len()];
         s.render(3, &VehicleState::default(), &mut out).unwrap();
@@ -288,8 +316,14 @@ mod tests {
                     .all(|x| x.is_finite())
             );
         }
-        let tp = l.tensor(&out, frame::TARGET_POINT).unwrap();
-        assert!(tp[0].abs() < 1e-4 && (tp[1] - 20.0).abs() < 1e-4);
+        // The route runs straight ahead: both target points on the centre line, in front, the
+        // far one beyond the near one; the command is the configured one.
+        let near = l.tensor(&out, frame::NAV_TP_NEAR).unwrap();
+        let far = l.tensor(&out, frame::NAV_TP_FAR).unwrap();
+        assert!(near[0].abs() < 1e-4 && near[1] > 0.0, "{near:?}");
+        assert!(far[0].abs() < 1e-4 && far[1] > near[1], "{near:?} {far:?}");
+        let cmd = l.tensor(&out, frame::NAV_COMMAND).unwrap();
+        assert_eq!(cmd[0], cfg.runtime.sensor.command as f32);
         // Native frames: sky at the top (BGR: blue brightest), road lower in the front camera.
         let img = l.tensor_u8(&out, frame::IMAGES).unwrap();
         let (w, h) = (cfg.input.native_width, cfg.input.native_height);

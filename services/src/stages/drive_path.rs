@@ -71,7 +71,7 @@ impl DrivePathStage {
     pub fn new(cfg: &Config, root: &Vb) -> Result<Self, BuildError> {
         let m = &cfg.model;
         let shape = DrivePathShape::new(m, &cfg.drive_path);
-        let model = DrivePath::load(root, &shape).map_err(|e| BuildError::Model(e.to_string()))?;
+        let model = DrivePath::load(root, &shape);
         let layout = DrivePathLayout::new(&shape);
         let level_hw: [(usize, usize); FPN_LEVELS] = std::array::from_fn(|l| m.level_hw(l));
         let features = TensorLayout::features(cfg)?;

@@ -1,15 +1,24 @@
 //! Longitudinal: the paths topic (trigger) and the features topic of the same frame (agents
-//! and map, read in place) in; the plan topic out. Agent re-encode → longitudinal module →
-//! collision-aware selection; every block's displacements and scores and the selection are
-//! written by the model into the loaned sample. An optional [`ScenarioInjector`] adds a
-//! virtual agent to the agent set first (run-time what-if testing).
+//! and map, read in place) in; the plan topic out. The official longitudinal head
+//! (`head.longitudinal_head`) writes its candidates, scores and prepared agents straight into
+//! the loaned sample; the official rule-based selection then reads them there and writes its
+//! choice, flags and final 5 Hz waypoints behind them. An optional [`ScenarioInjector`] adds a
+//! virtual agent to the agent inputs first (run-time what-if testing).
+//!
+//! The selection's `is_stuck` input (the official `motion_plan_head.is_stuck`, set by the
+//! agent's creep state machine on the previous frame) is tracked here with the controller's
+//! own [`CreepState`] on the same inputs the control process uses (the ego speed at capture
+//! and this head's light state), so no topic has to flow back from control.
 
 use aligndrive_config::Config;
-use aligndrive_contracts::layout::{features as f, paths as p, plan};
+use aligndrive_contracts::layout::{features as f, paths as p, plan, selection_dims};
 use aligndrive_contracts::{TensorLayout, Topic};
-use aligndrive_model::planning::{
-    AgentEncoder, AgentInputs, HEAD_PREFIX, Longitudinal, LongitudinalInputs, LongitudinalOutputs,
-    Selection, SelectionInputs, SelectionOutputs, SelectionResult,
+use aligndrive_model::control::creep::CreepState;
+use aligndrive_model::longitudinal::{
+    LongitudinalDims, LongitudinalHead, LongitudinalInputs, LongitudinalLayout,
+};
+use aligndrive_model::selection::{
+    SelectionInputs, SelectionLayout, SelectionSummary, Selector, light_state_from_f32,
 };
 use aligndrive_nn::Vb;
 use aligndrive_runtime::stage::FrameContext;
@@ -19,34 +28,31 @@ use super::{BuildError, stage_err, tensor};
 use crate::scenario::{AgentSet, ScenarioInjector};
 
 const INPUTS: [Topic; 2] = [Topic::Paths, Topic::Features];
-const READS_PATHS: [&str; 4] = [p::PATHS, p::PATH_SCORES, p::PATH_FEAT, p::PATH_EMBED];
+const READS_PATHS: [&str; 4] = [p::PATH_STEP, p::PATH_ABS, p::PATH_LOGITS, p::PATH_MODE_FEAT];
 const READS_FEATURES: [&str; 7] = [
-    f::DET_BOXES,
+    f::DET_ANCHOR,
     f::DET_CLS,
-    f::DET_SCORE,
-    f::MOTION_TRAJ_5HZ,
+    f::DET_TRAJ,
+    f::MAP_ANCHOR,
+    f::MAP_CLS,
     f::MAP_FINAL_FEAT,
     f::MAP_FINAL_EMBED,
-    f::MAP_SCORE,
 ];
 
-/// The longitudinal stage.
+/// The longitudinal stage: head, selection and the creep tracker.
 #[derive(Debug)]
 pub struct LongitudinalStage {
-    agents: AgentEncoder,
-    model: Longitudinal,
-    selection: Selection,
+    head: LongitudinalHead,
+    head_layout: LongitudinalLayout,
+    selector: Selector,
+    selection_layout: SelectionLayout,
+    control: aligndrive_config::ControlConfig,
+    creep: CreepState,
+    is_stuck: bool,
     scenario: Option<ScenarioInjector>,
-    blocks: usize,
-    long_blocks: usize,
-    paths: usize,
-    path_len: usize,
-    c: usize,
-    agents_n: usize,
-    classes: usize,
-    steps: usize,
-    map_n: usize,
-    last: Option<SelectionResult>,
+    last: Option<SelectionSummary>,
+    /// Neutral inputs for [`Stage::warm_up`] (dropped after it).
+    warm: Option<(TensorLayout, Vec<f32>, TensorLayout, Vec<f32>)>,
 }
 
 /// The plan of one frame from planning's inputs, written into `output` (a plan payload):
@@ -56,158 +62,159 @@ pub struct PlanInputs<'a> {
     pub frame: u64,
     /// Ego speed at capture (m/s).
     pub ego_speed: f32,
-    /// Every block's paths `[L, N_d, 2W]`.
-    pub paths: &'a [f32],
-    /// Every block's path logits `[L, N_d]`.
-    pub path_scores: &'a [f32],
-    /// Final path features `[N_d, C]`.
-    pub path_feat: &'a [f32],
-    /// Final path embeddings `[N_d, C]`.
-    pub path_embed: &'a [f32],
-    /// The perceived agents.
+    /// `path.step [M, 15, 2]`.
+    pub path_step: &'a [f32],
+    /// `path.abs [M, 15, 2]`.
+    pub path_abs: &'a [f32],
+    /// `path.logits [M]`.
+    pub path_logits: &'a [f32],
+    /// `path.mode_feat [M, C]`.
+    pub mode_feat: &'a [f32],
+    /// Perception's agents.
     pub agents: AgentSet<'a>,
+    /// `map.anchor [N_m, 2P]`.
+    pub map_anchor: &'a [f32],
+    /// `map.cls [N_m, classes]`.
+    pub map_cls: &'a [f32],
     /// `map.final_feat [N_m, C]`.
     pub map_feat: &'a [f32],
     /// `map.final_embed [N_m, C]`.
     pub map_embed: &'a [f32],
-    /// `map.score [N_m]`.
-    pub map_score: &'a [f32],
 }
 
 impl LongitudinalStage {
-    /// Builds the agent encoder, the longitudinal module and the selection from `root` (the
-    /// checkpoint root; tensors under `head.onedecoder_head`).
+    /// Builds the head from `root` (the checkpoint root) and the selection from `[selection]`,
+    /// and checks that the plan contract starts with the head's and the selection's layouts.
     pub fn new(
         cfg: &Config,
         root: &Vb,
         scenario: Option<ScenarioInjector>,
     ) -> Result<Self, BuildError> {
-        let (m, pl) = (&cfg.model, &cfg.planning);
-        let head = root.pp(HEAD_PREFIX);
-        let layout = TensorLayout::plan(cfg)?;
-        if layout.get(plan::SELECTION)?.len != plan::SELECTION_LEN {
+        let head = LongitudinalHead::load(
+            root,
+            &cfg.longitudinal,
+            LongitudinalDims::from_config(&cfg.model),
+        )
+        .map_err(|e| BuildError::Model(e.to_string()))?;
+        let head_layout = LongitudinalLayout::new(&head);
+        let dims = selection_dims(cfg);
+        let selector =
+            Selector::new(&cfg.selection, dims).map_err(|e| BuildError::Model(e.to_string()))?;
+        let selection_layout = SelectionLayout::new(dims);
+        let contract = TensorLayout::plan(cfg)?;
+        let first = head_layout.len() + selection_layout.len();
+        if contract.len() < first {
             return Err(BuildError::Contract {
                 topic: "longitudinal/plan",
-                detail: "selection tensor size".into(),
+                detail: format!(
+                    "the head and the selection write {first} floats, the contract holds {}",
+                    contract.len()
+                ),
             });
         }
+        let (paths, features) = (TensorLayout::paths(cfg)?, TensorLayout::features(cfg)?);
+        let (np, nf) = (
+            super::neutral_payload(cfg, &paths)?,
+            super::neutral_payload(cfg, &features)?,
+        );
         Ok(Self {
-            agents: AgentEncoder::load(m, pl, &head),
-            model: Longitudinal::load(m, pl, &head),
-            selection: Selection::new(m, pl),
+            head,
+            head_layout,
+            selector,
+            selection_layout,
+            control: cfg.control.clone(),
+            creep: CreepState::default(),
+            is_stuck: false,
             scenario,
-            blocks: m.decoder_layers,
-            long_blocks: pl.long_blocks,
-            paths: pl.path_queries,
-            path_len: 2 * pl.path_waypoints,
-            c: m.embed_dims,
-            agents_n: m.det_queries,
-            classes: m.det_classes,
-            steps: pl.steps(),
-            map_n: m.map_queries,
             last: None,
+            warm: Some((paths, np, features, nf)),
         })
     }
 
-    /// The selection of the last frame.
-    pub fn last_selection(&self) -> Option<SelectionResult> {
+    /// The selection of the last planned frame.
+    pub fn last_selection(&self) -> Option<SelectionSummary> {
         self.last
     }
 
-    /// The scenario injector, if any.
+    /// The scenario being injected, if any.
     pub fn scenario(&self) -> Option<&ScenarioInjector> {
         self.scenario.as_ref()
     }
 
-    /// Plans one frame into `output` (a payload of `out_layout`).
+    /// Plans one frame into `output` (a plan payload of `out_layout`).
     pub fn plan(
         &mut self,
         x: &PlanInputs<'_>,
         output: &mut [f32],
         out_layout: &TensorLayout,
-    ) -> Result<SelectionResult, StageError> {
-        let (l, n, w2) = (self.blocks, self.paths, self.path_len);
-        if x.paths.len() != l * n * w2 || x.path_scores.len() != l * n {
-            return Err(StageError("paths input has another block count".into()));
-        }
-        let final_paths = &x.paths[(l - 1) * n * w2..];
-        let final_scores = &x.path_scores[(l - 1) * n..];
+    ) -> Result<SelectionSummary, StageError> {
         // The path the ego most likely follows: the scenario places its agent along it.
-        let best = aligndrive_nn::argmax(final_scores).unwrap_or(0);
-        let (agents, injected) = match self.scenario.as_mut() {
+        let best = aligndrive_nn::argmax(x.path_logits).unwrap_or(0);
+        let w2 = x.path_abs.len() / x.path_logits.len().max(1);
+        let (agents, _injected) = match self.scenario.as_mut() {
             Some(s) => s.apply(
                 x.frame,
                 x.ego_speed,
-                &final_paths[best * w2..(best + 1) * w2],
+                &x.path_abs[best * w2..(best + 1) * w2],
                 x.agents,
             ),
             None => (x.agents, false),
         };
-        self.agents
-            .forward(&AgentInputs {
-                boxes: agents.boxes,
-                cls: agents.cls,
-                score: agents.score,
-                traj: agents.traj,
-            })
-            .map_err(stage_err)?;
-        let [
-            disp,
-            long_scores,
-            trajectory,
-            path,
-            profile,
-            rescored,
-            selection,
-        ] = out_layout.split_mut::<7>(output).map_err(stage_err)?;
-        self.model
+        let (hl, sl) = (self.head_layout.len(), self.selection_layout.len());
+        if out_layout.len() < hl + sl {
+            return Err(StageError(format!(
+                "plan sample holds {} floats, the head and the selection write {}",
+                out_layout.len(),
+                hl + sl
+            )));
+        }
+        let (head_buf, rest) = output.split_at_mut(hl);
+        let mut outs = self.head_layout.split(head_buf).map_err(stage_err)?;
+        self.head
             .forward(
                 &LongitudinalInputs {
-                    paths: final_paths,
-                    path_feat: x.path_feat,
-                    path_embed: x.path_embed,
-                    agents: self.agents.embed(),
+                    det_anchor: agents.anchor,
+                    det_cls: agents.cls,
+                    det_traj: agents.traj,
+                    map_anchor: x.map_anchor,
+                    map_cls: x.map_cls,
                     map_feat: x.map_feat,
                     map_embed: x.map_embed,
-                    map_score: x.map_score,
+                    drive_paths: x.path_step,
+                    mode_feature: x.mode_feat,
                 },
-                &mut LongitudinalOutputs {
-                    displacements: disp,
-                    scores: long_scores,
-                },
+                &mut outs,
             )
             .map_err(stage_err)?;
-        let k = self.long_blocks;
-        let (nms, nm) = (disp.len() / k, long_scores.len() / k);
-        let r = self
-            .selection
-            .forward(
+        let light_state = light_state_from_f32(outs.light_state[0]).map_err(stage_err)?;
+        let mut sel = self
+            .selection_layout
+            .split(&mut rest[..sl])
+            .map_err(stage_err)?;
+        let summary = self
+            .selector
+            .select(
                 &SelectionInputs {
-                    paths: final_paths,
-                    path_scores: final_scores,
-                    displacements: &disp[(k - 1) * nms..],
-                    long_scores: &long_scores[(k - 1) * nm..],
-                    boxes: agents.boxes,
-                    cls: agents.cls,
-                    traj: agents.traj,
+                    mode_logits: x.path_logits,
+                    candidates: outs.candidates,
+                    scores: outs.scores,
+                    drive_paths: x.path_step,
+                    agent_corners: outs.agent_corners,
+                    agent_confidence: outs.agent_confidence,
+                    agent_class: outs.agent_class,
+                    light_state,
+                    ego_speed: x.ego_speed,
+                    is_stuck: self.is_stuck,
                 },
-                &mut SelectionOutputs {
-                    trajectory,
-                    displacement: profile,
-                    path,
-                    rescored,
-                },
+                &mut sel,
             )
             .map_err(stage_err)?;
-        selection.copy_from_slice(&[
-            r.path_index as f32,
-            r.anchor_index as f32,
-            f32::from(u8::from(r.all_collide)),
-            f32::from(u8::from(r.stopped)),
-            f32::from(u8::from(injected)),
-        ]);
-        self.last = Some(r);
-        Ok(r)
+        // The agent's creep state after this frame feeds the next frame's selection.
+        self.is_stuck = self
+            .creep
+            .update(&self.control, f64::from(x.ego_speed), light_state);
+        self.last = Some(summary);
+        Ok(summary)
     }
 }
 
@@ -238,59 +245,47 @@ impl Stage for LongitudinalStage {
     ) -> Result<(), StageError> {
         let (pl, pa) = (layouts[0], inputs[0]);
         let (fl, fe) = (layouts[1], inputs[1]);
+        for (dst, src) in plan::PASS_THROUGH {
+            out_layout
+                .tensor_mut(output, dst)
+                .map_err(stage_err)?
+                .copy_from_slice(tensor(pl, pa, src)?);
+        }
         let x = PlanInputs {
             frame: ctx.frame_id,
             ego_speed: ctx.ego[3],
-            paths: tensor(pl, pa, p::PATHS)?,
-            path_scores: tensor(pl, pa, p::PATH_SCORES)?,
-            path_feat: tensor(pl, pa, p::PATH_FEAT)?,
-            path_embed: tensor(pl, pa, p::PATH_EMBED)?,
+            path_step: tensor(pl, pa, p::PATH_STEP)?,
+            path_abs: tensor(pl, pa, p::PATH_ABS)?,
+            path_logits: tensor(pl, pa, p::PATH_LOGITS)?,
+            mode_feat: tensor(pl, pa, p::PATH_MODE_FEAT)?,
             agents: AgentSet {
-                boxes: tensor(fl, fe, f::DET_BOXES)?,
+                anchor: tensor(fl, fe, f::DET_ANCHOR)?,
                 cls: tensor(fl, fe, f::DET_CLS)?,
-                score: tensor(fl, fe, f::DET_SCORE)?,
-                traj: tensor(fl, fe, f::MOTION_TRAJ_5HZ)?,
+                traj: tensor(fl, fe, f::DET_TRAJ)?,
             },
+            map_anchor: tensor(fl, fe, f::MAP_ANCHOR)?,
+            map_cls: tensor(fl, fe, f::MAP_CLS)?,
             map_feat: tensor(fl, fe, f::MAP_FINAL_FEAT)?,
             map_embed: tensor(fl, fe, f::MAP_FINAL_EMBED)?,
-            map_score: tensor(fl, fe, f::MAP_SCORE)?,
         };
         self.plan(&x, output, out_layout).map(|_| ())
     }
 
     fn warm_up(&mut self, output: &mut [f32], out_layout: &TensorLayout) -> Result<(), StageError> {
-        // Neutral inputs, allocated once here (start-up), without the scenario.
-        let (l, n, w2, c) = (self.blocks, self.paths, self.path_len, self.c);
-        let (na, s, nm) = (self.agents_n, self.steps, self.map_n);
-        let z = |len: usize| vec![0.0f32; len];
-        let (paths, scores, feat, embed) = (z(l * n * w2), z(l * n), z(n * c), z(n * c));
-        let (boxes, cls, score, traj) = (
-            z(na * aligndrive_contracts::layout::DECODED_BOX_DIM),
-            vec![-10.0f32; na * self.classes],
-            z(na),
-            z(na * s * 2),
-        );
-        let (mf, me, ms) = (z(nm * c), z(nm * c), z(nm));
-        let x = PlanInputs {
-            frame: u64::MAX,
-            ego_speed: 0.0,
-            paths: &paths,
-            path_scores: &scores,
-            path_feat: &feat,
-            path_embed: &embed,
-            agents: AgentSet {
-                boxes: &boxes,
-                cls: &cls,
-                score: &score,
-                traj: &traj,
-            },
-            map_feat: &mf,
-            map_embed: &me,
-            map_score: &ms,
+        let Some((pl, pa, fl, fe)) = self.warm.take() else {
+            return Ok(());
         };
+        let ctx = FrameContext {
+            frame_id: u64::MAX,
+            sensor_time_ns: 0,
+            ego: [0.0; 4],
+        };
+        // Without the scenario: warm-up must not count as an injection.
         let scenario = self.scenario.take();
-        let r = self.plan(&x, output, out_layout).map(|_| ());
+        let r = self.process(&ctx, &[&pa, &fe], &[&pl, &fl], output, out_layout);
         self.scenario = scenario;
+        self.creep = CreepState::default();
+        self.is_stuck = false;
         self.last = None;
         r
     }

@@ -41,9 +41,9 @@ pub enum BuildError {
     /// The network-input projection could not be computed.
     #[error(transparent)]
     Transform(#[from] aligndrive_camera::transform::TransformError),
-    /// A planning module refused the configuration's sizes.
-    #[error(transparent)]
-    Planning(#[from] aligndrive_model::planning::PlanningError),
+    /// A model part refused the configuration's sizes.
+    #[error("model: {0}")]
+    Model(String),
 }
 
 /// The floats of tensor `name` in a payload of `layout` (the loop checked the length).
@@ -64,7 +64,7 @@ pub(crate) fn stage_err(e: impl std::fmt::Display) -> StageError {
 
 /// A neutral payload of `layout` for warm-up: zeros (black frames), with the camera rig's
 /// projections (native in a frame, network-input in the features), an identity-heading pose
-/// and the lane-follow command where the layout has them (allocated once, at start-up).
+/// the configured command and straight-ahead target points where the layout has them (allocated once, at start-up).
 pub(crate) fn neutral_payload(
     cfg: &aligndrive_config::Config,
     layout: &TensorLayout,
@@ -76,15 +76,20 @@ pub(crate) fn neutral_payload(
     let mut network = vec![0.0f32; native.len()];
     aligndrive_camera::ImageTransform::from_config(&cfg.input).apply(&native, &mut network)?;
     let pose = aligndrive_runtime::scene::lidar2global(&VehicleState::default());
-    let mut lane_follow = [0.0f32; 6];
-    lane_follow[cfg.runtime.sensor.command as usize % 6] = 1.0;
-    let fills: [(&str, &[f32]); 6] = [
+    let command = [cfg.runtime.sensor.command as f32];
+    // Straight ahead, at the official route planners' near and far distances.
+    let (near, far) = ([0.0f32, 4.0], [0.0f32, 7.5]);
+    let fills: [(&str, &[f32]); 10] = [
         (frame::PROJECTION, &native),
         (frame::LIDAR2GLOBAL, &pose),
-        (frame::COMMAND, &lane_follow),
+        (frame::NAV_COMMAND, &command),
+        (frame::NAV_TP_NEAR, &near),
+        (frame::NAV_TP_FAR, &far),
         (f::PROJECTION, &network),
         (f::LIDAR2GLOBAL, &pose),
-        (f::COMMAND, &lane_follow),
+        (f::NAV_COMMAND, &command),
+        (f::NAV_TP_NEAR, &near),
+        (f::NAV_TP_FAR, &far),
     ];
     for (name, src) in fills {
         if let Ok(t) = layout.tensor_mut(&mut v, name)

@@ -88,7 +88,8 @@ impl PerceptionStage {
     /// Builds the graph from `root` (the checkpoint root) and checks the features contract.
     /// The caller validates the weights (`weights::finish_stage`) before running.
     pub fn new(cfg: &Config, root: &Vb) -> Result<Self, BuildError> {
-        let model = Perception::load(root, &cfg.model)?;
+        let model =
+            Perception::load(root, &cfg.model).map_err(|e| BuildError::Model(e.to_string()))?;
         check_contract(model.layout(), &TensorLayout::features(cfg)?)?;
         let frame_layout = TensorLayout::frame(cfg)?;
         let neutral = super::neutral_payload(cfg, &frame_layout)?;
