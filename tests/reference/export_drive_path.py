@@ -2,9 +2,10 @@
 
     python export_drive_path.py --config ../../config/tiny.toml --weights W --out DIR [--frames 2]
 
-W comes from the Rust generator (`cargo run --release -p aligndrive-model --example
-gen_drive_path_weights -- --config CFG --out W`) and is loaded strictly (every tensor of both
-prefixes, nothing else). Seeded synthetic inputs for `frames` frames 0.1 s apart (the official
+W is the one checkpoint of the whole graph from the Rust generator (`cargo run --release -p
+aligndrive-model --example gen_weights -- --config CFG --out W`); the drive-path tensors are
+loaded strictly (every tensor of both prefixes present with its shape; the other processes'
+tensors are accepted and ignored, anything else is an error). Seeded synthetic inputs for `frames` frames 0.1 s apart (the official
 10 Hz): FPN feature maps of the config's shapes, the synthetic camera rig's projection, the
 `fusion.*` tensors (the first frame without det memory, `temp_valid = 0`, later ones with),
 command, near/far route points and ego speed (passed through). Writes
@@ -25,7 +26,7 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from aligndrive_ref.checkpoint import load_subset  # noqa: E402
+from aligndrive_ref.checkpoint import DRIVE_PATH_OTHER, load_subset  # noqa: E402
 from aligndrive_ref.drive_path import FPN_LEVELS, DrivePathRef, load_drive_path_config  # noqa: E402
 from aligndrive_ref.inputs import RIG, camera_projection  # noqa: E402
 
@@ -70,7 +71,7 @@ def make_inputs(cfg, frames: int, seed: int) -> dict[str, torch.Tensor]:
 
 def run(cfg, weights: str, inputs, frames: int):
     model = DrivePathRef(cfg).eval()
-    load_subset(model, weights, other=[])
+    load_subset(model, weights, other=DRIVE_PATH_OTHER)
     res = {}
     for k in range(frames):
         p = f"f{k}."

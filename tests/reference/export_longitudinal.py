@@ -3,7 +3,7 @@ per-layer tensor of the torch reference, for 2 frames.
 
     python export_longitudinal.py --config config/tiny.toml --weights W.safetensors --out DIR
 
-`--weights`: `cargo run --release -p aligndrive-model --example gen_longitudinal_weights`
+`--weights`: `cargo run --release -p aligndrive-model --example gen_weights` (the whole graph)
 (`head.longitudinal_head.*`, loaded strictly; other tensors are ignored).
 Outputs: `DIR/longitudinal_inputs.safetensors` (`f{k}.<input>`),
 `DIR/longitudinal_expected.safetensors` (`f{k}.long.<output>`, `f{k}.dbg.<intermediate>`, and
@@ -41,7 +41,7 @@ def logit(p):
 
 def scene(cfg: dict, model: dict, frame: int, g: torch.Generator) -> dict[str, torch.Tensor]:
     e, na, nm = model["embed_dims"], model["det_queries"], model["map_queries"]
-    p, cm, td = model["map_points"], model["map_classes"], model["motion_steps"]
+    p, cm, td = model["map_points"], model["map_classes"], 6  # det.traj: the official 6 steps at 2 Hz (fixed)
     m, t, classes = cfg["modes"], cfg["path_points"], cfg["agent_classes"]
     r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
     u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=g)  # noqa: E731

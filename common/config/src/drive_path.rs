@@ -2,8 +2,9 @@
 //! `LongitudinalPlanningModule` in `models/longitudinal_planning/longitudinal_planning_module.py`)
 //! and the plan side of the query fusion. Defaults are the SOTA inference config
 //! (`projects_sp/configs/inference/aligndrive_sota.py`); the official key each field comes from is
-//! named on it. The embedding width, heads, deformable groups, cameras and the number of decoder
-//! layers are shared with perception and read from `[model]`.
+//! named on it. The embedding width, heads, deformable groups, cameras, the number of decoder
+//! layers and the fusion's top-k sizes (`[model] plan_num_det` / `plan_num_map`, the rows of the
+//! `fusion.*` tensors perception writes) are shared with perception and read from `[model]`.
 
 use serde::Deserialize;
 
@@ -38,12 +39,6 @@ pub struct DrivePathConfig {
     /// Points of the target line built from the near and far route points (official
     /// `Build_Navaigation` with `gloalpoint_extend = True`: 6 points, `tp_encoder` input 12).
     pub target_line_points: usize,
-    /// Agents the plan attends to per fusion layer (official `fusion_model.plan_num_det = 50`);
-    /// must equal the perception export `fusion.agent_*` rows.
-    pub fusion_agents: usize,
-    /// Map elements the plan attends to per fusion layer (official `fusion_model.plan_num_map =
-    /// 25`); must equal the perception export `fusion.map_*` rows.
-    pub fusion_map: usize,
     /// Rows of the fusion model's frozen sin-cos `position_embd` (official `num_query = 1024`;
     /// loaded for strictness, used only by the fusion `gnn` op the SOTA op list does not have).
     pub fusion_position_rows: usize,
@@ -60,8 +55,6 @@ impl Default for DrivePathConfig {
             force_check_timeinterval: true,
             commands: 7,
             target_line_points: 6,
-            fusion_agents: 50,
-            fusion_map: 25,
             fusion_position_rows: 1024,
         }
     }
@@ -84,8 +77,6 @@ impl DrivePathConfig {
             ("modes", self.modes),
             ("path_points", self.path_points),
             ("history_frames", self.history_frames),
-            ("fusion_agents", self.fusion_agents),
-            ("fusion_map", self.fusion_map),
         ] {
             if v == 0 {
                 bad(k, format!("must be at least 1, got {v}"));

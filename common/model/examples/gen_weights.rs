@@ -1,15 +1,16 @@
-//! Writes the deterministic generated checkpoint of the perception part of the graph —
-//! `img_backbone.*`, `img_neck.*`, `head.det_head.*`, `head.map_head.*` and the fusion's
-//! `agent_cross_map` (+ norm) — under the official names, to one safetensors file.
+//! Writes the deterministic generated checkpoint of the whole graph — `img_backbone.*`,
+//! `img_neck.*`, `head.det_head.*`, `head.map_head.*`, `head.fusion_model.*`,
+//! `head.motion_plan_head.*`, `head.longitudinal_head.*` — under the official names and shapes,
+//! to one safetensors file (at `config/default.toml`: the released checkpoint's tensor set).
 //!
 //! `cargo run --release -p aligndrive-model --example gen_weights -- --config config/tiny.toml
 //! --out /tmp/w.safetensors` (seed from `[weights].seed`; stands in for `aligndrive
 //! gen-weights` until the launcher has it).
 //!
 //! Every part is built against one `WeightSource::generator(seed)` from the checkpoint root
-//! (`Perception::load(&root, &cfg.model)`; the drive-path and longitudinal parts add their
-//! `load(&root, cfg)` in `common::load_graph`); the generator is deterministic by name. The torch
-//! reference loads its part from this one file (`tests/reference/export.py`).
+//! (`common::load_graph`: `Perception::load`, `DrivePath::load`, `LongitudinalHead::load`, then
+//! a strict `finish`); the generator is deterministic by name. Every torch reference export
+//! loads its part from this one file (`tests/reference/export*.py`).
 
 mod common;
 
@@ -40,7 +41,7 @@ fn main() -> ExitCode {
         let g = common::load_graph(&cfg, None)?;
         g.source.save_safetensors(&out).map_err(|e| e.to_string())?;
         println!(
-            "{}: {} tensors, {} parameters (perception, seed {})",
+            "{}: {} tensors, {} parameters (whole graph, seed {})",
             out.display(),
             g.report.tensors,
             g.report.parameters,

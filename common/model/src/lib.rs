@@ -5,12 +5,14 @@
 //! the query fusion, with its plan history.
 //! `longitudinal`: the official longitudinal head (`head.longitudinal_head`).
 //! `selection`: the official rule-based post-process that picks the trajectory (fast collision mode).
+//! `graph`: the one loader of every weighted part from one checkpoint root.
 //! `control`: the official agent's `control_2m5hz` PID, its stuck/creep logic and navigation inputs.
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
 
 pub mod control;
 pub mod drive_path;
+pub mod graph;
 pub mod longitudinal;
 pub mod perception;
 pub mod selection;

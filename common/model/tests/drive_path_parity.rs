@@ -3,7 +3,7 @@
 //! the steady-state allocation check of `DrivePath::forward`.
 //!
 //! The weights are regenerated in memory from the seed in tiny.toml (the generator
-//! `examples/gen_drive_path_weights.rs` writes to disk for `tests/reference/export_drive_path.py`);
+//! `examples/gen_weights.rs` writes to disk for `tests/reference/export_drive_path.py`);
 //! inputs and expected tensors are the committed fixtures
 //! `tests/fixtures/tiny/drive_path_{inputs,expected}.safetensors`. Every expected key must be
 //! produced and match to `1e-4 × max |expected|` (flags exactly); a key produced but not

@@ -7,9 +7,9 @@
 //! allocation check of `LongitudinalHead::forward`.
 //!
 //! The weights are regenerated in memory from tiny.toml's seed (the generator is deterministic
-//! by name, as `examples/gen_longitudinal_weights.rs` writes them for the reference).
+//! by name, as `examples/gen_weights.rs` writes them for the reference).
 //! Regenerate the fixtures:
-//! `cargo run --release -p aligndrive-model --example gen_longitudinal_weights -- --config
+//! `cargo run --release -p aligndrive-model --example gen_weights -- --config
 //! config/tiny.toml --out /tmp/w.safetensors && (cd tests/reference && python
 //! export_longitudinal.py --config ../../config/tiny.toml --weights /tmp/w.safetensors --out
 //! ../fixtures/tiny)`.
@@ -159,7 +159,7 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
 
 /// The same comparison at another size: `LONG_PARITY_CONFIG` (a config file) and
 /// `LONG_PARITY_DIR` (written by `export_longitudinal.py` with weights from
-/// `gen_longitudinal_weights` for that config). Run with `--ignored`; fails if either is unset.
+/// `gen_weights` for that config). Run with `--ignored`; fails if either is unset.
 #[test]
 #[ignore = "needs LONG_PARITY_CONFIG and LONG_PARITY_DIR (e.g. the default config, exported to /tmp)"]
 fn longitudinal_parity_at_another_config() {

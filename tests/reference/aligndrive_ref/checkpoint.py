@@ -15,10 +15,18 @@ import torch.nn as nn
 from safetensors.torch import load_file
 
 OTHER_PREFIXES = ("head.motion_plan_head.", "head.longitudinal_head.", "head.fusion_model.")
+"""What the perception graph accepts besides its own tensors."""
+
+PERCEPTION_PREFIXES = ("img_backbone.", "img_neck.", "head.det_head.", "head.map_head.")
+DRIVE_PATH_OTHER = PERCEPTION_PREFIXES + ("head.longitudinal_head.", "head.fusion_model.")
+"""What the drive-path graph accepts besides its own tensors (it owns part of `fusion_model`)."""
 
 
-def load_subset(module: nn.Module, path: str) -> dict[str, int]:
+def load_subset(module: nn.Module, path: str, other: tuple[str, ...] = OTHER_PREFIXES) -> dict[str, int]:
     """Strict load of `module`'s state dict from `path`; returns counts (own, other).
+
+    `other`: the prefixes of the other processes' tensors (accepted, ignored); the default is
+    perception's view of the checkpoint.
 
     BN `num_batches_tracked` (int64, unused in eval) is accepted and filled in when absent."""
     sd = load_file(path)
@@ -28,7 +36,7 @@ def load_subset(module: nn.Module, path: str) -> dict[str, int]:
             sd[k] = v
     missing = sorted(k for k in own if k not in sd)
     if missing:
-        raise ValueError(f"{path}: {len(missing)} perception tensors missing, e.g. {missing[:5]}")
+        raise ValueError(f"{path}: {len(missing)} tensors of this stage missing, e.g. {missing[:5]}")
     wrong = [(k, tuple(sd[k].shape), tuple(v.shape)) for k, v in own.items() if sd[k].shape != v.shape]
     if wrong:
         raise ValueError(f"{path}: {len(wrong)} tensors with the wrong shape, e.g. "
@@ -37,7 +45,7 @@ def load_subset(module: nn.Module, path: str) -> dict[str, int]:
     if bad:
         raise ValueError(f"{path}: {len(bad)} tensors hold NaN or infinity, e.g. {bad[:5]}")
     foreign = [k for k in sd if k not in own]
-    unknown = sorted(k for k in foreign if not k.startswith(OTHER_PREFIXES))
+    unknown = sorted(k for k in foreign if not k.startswith(other))
     if unknown:
         raise ValueError(f"{path}: {len(unknown)} tensors belong to no process, e.g. {unknown[:5]}")
     module.load_state_dict({k: sd[k] for k in own}, strict=True)

@@ -66,7 +66,8 @@ def load_drive_path_config(path: str) -> DrivePathCfg:
     m = raw["model"]
     return DrivePathCfg(embed_dims=m["embed_dims"], num_heads=m["num_heads"], num_groups=m["num_groups"],
                         cameras=m["cameras"], layers=m["decoder_layers"], image_width=m["image_width"],
-                        image_height=m["image_height"], seed=int(raw.get("weights", {}).get("seed", 0)),
+                        image_height=m["image_height"], fusion_agents=m["plan_num_det"],
+                        fusion_map=m["plan_num_map"], seed=int(raw.get("weights", {}).get("seed", 0)),
                         **raw.get("drive_path", {}))
 
 
@@ -208,7 +209,7 @@ class MotionPlanHead(nn.Module):
             if i > 0:
                 mods[b] = Mha(c, cfg.num_heads)
             mods[b + 1 + off] = nn.LayerNorm(c)
-            mods[b + 2 + off] = Dfa(c, cfg.num_groups, FPN_LEVELS, PolylineKeyPoints(c, s), s * 15, False)
+            mods[b + 2 + off] = Dfa(c, cfg.num_groups, FPN_LEVELS, PolylineKeyPoints(c, s), s * 15)
             mods[b + 3 + off] = AsymmetricFFN(c, 4 * c, c)
             mods[b + 4 + off] = nn.LayerNorm(c)
             mods[b + 5 + off] = MultiHeadRefine(c, cfg.modes, cfg.anchor_dim)

@@ -7,6 +7,8 @@ the checkpoint's.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 
@@ -84,3 +86,17 @@ def topk_indices(conf: torch.Tensor, k: int) -> torch.Tensor:
     the lower index first (stable sort), the rule the Rust side follows too.
     """
     return torch.sort(conf, descending=True, stable=True).indices[:k]
+
+
+def gen_sineembed_for_position(pos: torch.Tensor, hidden: int) -> torch.Tensor:
+    """DAB-DETR sine embedding of (x, y) in raw units; output cat(pos_y, pos_x), `hidden` dims."""
+    half = hidden // 2
+    dim_t = torch.arange(half, dtype=torch.float32)
+    dim_t = 10000 ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / half)
+    x = pos[..., 0] * (2 * math.pi)
+    y = pos[..., 1] * (2 * math.pi)
+    px = x[..., None] / dim_t
+    py = y[..., None] / dim_t
+    px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=-1).flatten(-2)
+    py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=-1).flatten(-2)
+    return torch.cat((py, px), dim=-1)

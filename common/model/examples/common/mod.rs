@@ -1,6 +1,7 @@
-//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity test:
-//! build the perception graph from one weight source, read the fixtures written by
-//! `tests/reference/export.py`, run the Rust graph frame by frame, compare every exported key.
+//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity tests:
+//! build the whole graph (perception, drive path, longitudinal head) from ONE weight source —
+//! the one checkpoint generator — read the fixtures written by `tests/reference/export.py`, run
+//! the Rust perception graph frame by frame, compare every exported key.
 
 #![allow(dead_code)]
 
@@ -10,6 +11,8 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use aligndrive_config::Config;
+use aligndrive_model::drive_path::DrivePath;
+use aligndrive_model::longitudinal::LongitudinalHead;
 use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionTrace};
 use aligndrive_nn::{LoadReport, WeightSource};
 use safetensors::SafeTensors;
@@ -68,29 +71,32 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, S
     Ok(out)
 }
 
-/// The perception graph built against one weight source.
+/// The whole graph built against one weight source (selection and control have no weights).
 pub struct Graph {
     pub perception: Perception,
+    pub drive_path: DrivePath,
+    pub longitudinal: LongitudinalHead,
     /// The source it was built from (for `gen_weights`: the generated checkpoint).
     pub source: WeightSource,
     pub report: LoadReport,
 }
 
-/// Builds Perception from `weights` or, when `None`, from `WeightSource::generator(seed)`;
-/// validated strictly (every tensor of the file must be used, unless `allow_unexpected`).
-/// The drive-path and longitudinal parts join here with their own `load(&root, cfg)` calls on
-/// the same root before `finish`.
+/// Builds every part ([`aligndrive_model::graph::Graph::load`]) from ONE root of `weights` or,
+/// when `None`, of `WeightSource::generator(seed)` (the one checkpoint generator), then finishes
+/// strictly: every tensor of the file must be used, unless `[weights].allow_unexpected`.
 pub fn load_graph(cfg: &Config, weights: Option<&Path>) -> Result<Graph, String> {
     let source = match weights {
         Some(p) => WeightSource::from_file(p).map_err(|e| e.to_string())?,
         None => WeightSource::generator(cfg.weights.seed),
     };
-    let perception = Perception::load(&source.root(), &cfg.model).map_err(|e| e.to_string())?;
+    let g = aligndrive_model::graph::Graph::load(&source.root(), cfg).map_err(|e| e.to_string())?;
     let report = source
         .finish(cfg.weights.allow_unexpected)
         .map_err(|e| e.to_string())?;
     Ok(Graph {
-        perception,
+        perception: g.perception,
+        drive_path: g.drive_path,
+        longitudinal: g.longitudinal,
         source,
         report,
     })

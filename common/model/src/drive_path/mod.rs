@@ -76,6 +76,12 @@ pub struct DrivePathShape {
     pub cameras: usize,
     /// Decoder layers L (`[model].decoder_layers`).
     pub layers: usize,
+    /// Agents the plan attends to per fusion layer, F_a (`[model].plan_num_det`, official
+    /// `fusion_model.plan_num_det`): the rows of perception's `fusion.agent_*`.
+    pub fusion_agents: usize,
+    /// Map elements the plan attends to per fusion layer, F_m (`[model].plan_num_map`, official
+    /// `fusion_model.plan_num_map`): the rows of perception's `fusion.map_*`.
+    pub fusion_map: usize,
     /// The `[drive_path]` section.
     pub dp: DrivePathConfig,
 }
@@ -89,6 +95,8 @@ impl DrivePathShape {
             num_groups: model.num_groups,
             cameras: model.cameras,
             layers: model.decoder_layers,
+            fusion_agents: model.plan_num_det,
+            fusion_map: model.plan_num_map,
             dp: dp.clone(),
         }
     }
@@ -491,8 +499,8 @@ impl DrivePath {
             c,
             shape.num_heads,
             shape.layers,
-            dp.fusion_agents,
-            dp.fusion_map,
+            shape.fusion_agents,
+            shape.fusion_map,
             dp.fusion_position_rows,
         );
         let mut scratch = Scratch::default();
@@ -567,7 +575,7 @@ impl DrivePath {
     ) -> Result<(), DrivePathError> {
         let s = &self.shape;
         let (c, m, q, a) = (s.embed_dims, s.dp.modes, s.queries(), s.anchor_dim());
-        let (fl, fa, fm) = (s.fusion_layers(), s.dp.fusion_agents, s.dp.fusion_map);
+        let (fl, fa, fm) = (s.fusion_layers(), s.fusion_agents, s.fusion_map);
         let maps = inp.features;
         if maps.num_cams() != s.cameras || maps.channels() != c || maps.levels().len() != FPN_LEVELS
         {
@@ -853,8 +861,8 @@ mod tests {
         }
         let (fl, fa, fm, c) = (
             shape.fusion_layers(),
-            shape.dp.fusion_agents,
-            shape.dp.fusion_map,
+            shape.fusion_agents,
+            shape.fusion_map,
             shape.embed_dims,
         );
         let fusion = vec![
