@@ -19,7 +19,6 @@
 //! FPN − decoder layers per frame (instance-bank get/cache, anchor encoders, outputs).
 
 mod bench;
-mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -107,7 +106,7 @@ fn synthetic_frames(cfg: &Config, n: usize) -> Vec<Frame> {
 }
 
 fn read_frames(path: &Path, n: usize) -> Result<Vec<Frame>, String> {
-    let t = common::read_safetensors(path)?;
+    let t = aligndrive_testkit::read_safetensors(path)?;
     let get = |k: String| {
         t.get(&k)
             .ok_or_else(|| format!("{}: no `{k}`", path.display()))

@@ -8,11 +8,9 @@
 //! gen-weights` until the launcher has it).
 //!
 //! Every part is built against one `WeightSource::generator(seed)` from the checkpoint root
-//! (`common::load_graph`: `Perception::load`, `DrivePath::load`, `LongitudinalHead::load`, then
+//! (`aligndrive_testkit::load_graph` on `aligndrive_model::graph::Graph::load`: `Perception::load`, `DrivePath::load`, `LongitudinalHead::load`, then
 //! a strict `finish`); the generator is deterministic by name. Every torch reference export
 //! loads its part from this one file (`tests/reference/export*.py`).
-
-mod common;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -38,7 +36,7 @@ fn main() -> ExitCode {
     };
     let run = || -> Result<(), String> {
         let cfg = Config::from_file(&config).map_err(|e| e.to_string())?;
-        let g = common::load_graph(&cfg, None)?;
+        let g = aligndrive_testkit::load_graph(&cfg, None)?;
         g.source.save_safetensors(&out).map_err(|e| e.to_string())?;
         println!(
             "{}: {} tensors, {} parameters (whole graph, seed {})",

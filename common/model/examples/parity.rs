@@ -11,13 +11,11 @@
 //! summary, and exits non-zero if any output exceeds `tol` × max |expected|. Weights from
 //! `--weights` (a `gen_weights` file) or, without it, the config's seed.
 
-mod common;
-
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use aligndrive_config::Config;
-use common::Row;
+use aligndrive_testkit::perception::{self, Row};
 
 fn usage(e: &str) -> ExitCode {
     eprintln!(
@@ -83,7 +81,7 @@ fn main() -> ExitCode {
     };
     let run = || -> Result<usize, String> {
         let t0 = std::time::Instant::now();
-        let mut g = common::load_graph(&cfg, weights.as_deref())?;
+        let mut g = aligndrive_testkit::load_graph(&cfg, weights.as_deref())?;
         println!(
             "weights: {} tensors, {} parameters ({})",
             g.report.tensors,
@@ -94,9 +92,10 @@ fn main() -> ExitCode {
                     .display()
                     .to_string())
         );
-        let rows = common::run_parity_dump(&mut g.perception, &fixtures, dump.as_deref())?;
+        let rows = perception::run_parity_dump(&mut g.perception, &fixtures, dump.as_deref())?;
         println!("== perception ({:.1} s)", t0.elapsed().as_secs_f32());
-        let bad = common::print_rows(&rows, tol);
+        let (table, bad) = perception::format_rows(&rows, tol);
+        print!("{table}");
         println!(
             "== summary ({}, tol {tol:e} x max|expected|)",
             config.display()

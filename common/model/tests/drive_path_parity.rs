@@ -15,9 +15,6 @@
 //!
 //! One `#[test]` only: the counting allocator is global, so nothing else may run concurrently.
 
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -28,7 +25,7 @@ use aligndrive_model::drive_path::{
     OUTPUT_NAMES,
 };
 use aligndrive_nn::{FeatureMaps, WeightSource};
-use safetensors::{Dtype, SafeTensors};
+use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -51,26 +48,7 @@ fn config() -> Config {
 
 /// name → (shape, values as f64).
 fn read(path: &Path) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
-    let bytes =
-        std::fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    st.iter()
-        .map(|(name, v)| {
-            let d = v.data();
-            let vals: Vec<f64> = match v.dtype() {
-                Dtype::F32 => d
-                    .chunks_exact(4)
-                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-                    .collect(),
-                Dtype::F64 => d
-                    .chunks_exact(8)
-                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-                    .collect(),
-                other => panic!("{name}: unexpected dtype {other:?}"),
-            };
-            (name.to_string(), (v.shape().to_vec(), vals))
-        })
-        .collect()
+    read_f64(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The frame's inputs as owned f32 (and the f64 timestamp).

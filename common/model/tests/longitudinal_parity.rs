@@ -14,9 +14,6 @@
 //! export_longitudinal.py --config ../../config/tiny.toml --weights /tmp/w.safetensors --out
 //! ../fixtures/tiny)`.
 
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -26,8 +23,7 @@ use aligndrive_model::longitudinal::{
     LongitudinalOutputs, LongitudinalTrace,
 };
 use aligndrive_nn::WeightSource;
-use safetensors::SafeTensors;
-use safetensors::tensor::Dtype;
+use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -38,28 +34,7 @@ fn root() -> PathBuf {
 
 /// Every tensor of a fixture file as f64 values (F32 and I64).
 fn read(dir: &Path, name: &str) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
-    let path = dir.join(name);
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
-    st.iter()
-        .map(|(k, v)| {
-            let d = v.data();
-            let vals: Vec<f64> = match v.dtype() {
-                Dtype::F32 => d
-                    .chunks_exact(4)
-                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-                    .collect(),
-                Dtype::I64 => d
-                    .chunks_exact(8)
-                    .map(|b| {
-                        i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64
-                    })
-                    .collect(),
-                other => panic!("{k}: unexpected dtype {other:?}"),
-            };
-            (k.to_string(), (v.shape().to_vec(), vals))
-        })
-        .collect()
+    read_f64(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// A Rust value to compare: floats, or exact integers.

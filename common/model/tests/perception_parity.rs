@@ -10,17 +10,15 @@
 //!
 //! One `#[test]` only: the counting allocator is global, so nothing else may run concurrently.
 
-#[path = "../examples/common/mod.rs"]
-mod common;
-
 use std::path::Path;
 
 use aligndrive_config::{Config, TINY_TOML};
 use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput};
 use aligndrive_nn::WeightSource;
+use aligndrive_testkit::{alloc_count, perception, read_safetensors};
 
 #[global_allocator]
-static GLOBAL: common::alloc_count::Counting = common::alloc_count::Counting;
+static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/tiny")
@@ -29,7 +27,7 @@ fn fixtures() -> std::path::PathBuf {
 #[test]
 fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
     let cfg = Config::from_toml_str(TINY_TOML, "config/tiny.toml").expect("tiny config");
-    let inputs = common::read_safetensors(&fixtures().join("inputs.safetensors")).expect("inputs");
+    let inputs = read_safetensors(&fixtures().join("inputs.safetensors")).expect("inputs");
     let ts: Vec<f64> = (0..)
         .map_while(|k| inputs.get(&format!("f{k}.timestamp")).map(|t| t.f64[0]))
         .collect();
@@ -38,15 +36,16 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
         (ts[1] - ts[0] - 0.1).abs() < 1e-9,
         "frames must be 0.1 s apart (10 Hz): {ts:?}"
     );
-    let rows = common::run_parity(&cfg, None, &fixtures())
+    let rows = perception::run_parity(&cfg, None, &fixtures())
         .unwrap_or_else(|e| panic!("parity run failed: {e}"));
-    let bad = common::print_rows(&rows, 1e-4);
+    let (table, bad) = perception::format_rows(&rows, 1e-4);
+    print!("{table}");
     let outputs = rows.iter().filter(|r| !r.name.contains(".dbg.")).count();
     assert_eq!(outputs, ts.len() * OUTPUT_NAMES.len());
     println!("{} per-layer dbg tensors compared", rows.len() - outputs);
     assert_eq!(bad, 0, "{bad} tensors above tolerance (table above)");
     // Frame 1 must have used the bank's memory (else the temporal path went untested).
-    let valid = common::read_safetensors(&fixtures().join("expected.safetensors"))
+    let valid = read_safetensors(&fixtures().join("expected.safetensors"))
         .expect("expected")
         .get("f1.fusion.temp_valid")
         .map(|t| t.f32[0]);
@@ -61,7 +60,7 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
     let mut run = |steps: std::ops::Range<usize>| -> Vec<usize> {
         let mut counts = Vec::new();
         for step in steps {
-            let base = common::frame_input(&inputs, step.min(1))
+            let base = perception::frame_input(&inputs, step.min(1))
                 .expect("inputs")
                 .expect("frame");
             let input = PerceptionInput {
@@ -69,9 +68,9 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
                 ..base
             };
             let mut out = layout.split(&mut buf).expect("layout");
-            let before = common::alloc_count::allocations();
+            let before = alloc_count::allocations();
             model.forward(&input, &mut out).expect("forward");
-            counts.push(common::alloc_count::allocations() - before);
+            counts.push(alloc_count::allocations() - before);
         }
         counts
     };

@@ -25,10 +25,7 @@ use aligndrive_config::{ControlConfig, SelectionConfig};
 use aligndrive_model::control::navigation::{Navigator, RouteNode};
 use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
 use aligndrive_model::selection::{SelectionBuffers, SelectionDims, SelectionInputs, Selector};
-use safetensors::{Dtype, SafeTensors};
-
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
+use aligndrive_testkit::{alloc_count, read_safetensors};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -44,24 +41,12 @@ fn fixtures_dir() -> PathBuf {
 
 fn load(name: &str) -> BTreeMap<String, Vec<f32>> {
     let path = fixtures_dir().join(name);
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| {
-        panic!(
-            "{}: {e}; regenerate with tests/reference/export_selection_control.py",
-            path.display()
-        )
-    });
-    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
-    st.tensors()
-        .into_iter()
-        .map(|(n, t)| {
-            assert_eq!(t.dtype(), Dtype::F32, "{n}: fixtures are float32");
-            let v = t
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            (n, v)
+    read_safetensors(&path)
+        .unwrap_or_else(|e| {
+            panic!("{e}; regenerate with tests/reference/export_selection_control.py")
         })
+        .into_iter()
+        .map(|(n, t)| (n, t.f32))
         .collect()
 }
 

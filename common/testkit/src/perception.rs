@@ -1,111 +1,25 @@
-//! Shared by the examples (`parity`, `gen_weights`, `bench_perception`) and the parity tests:
-//! build the whole graph (perception, drive path, longitudinal head) from ONE weight source —
-//! the one checkpoint generator — read the fixtures written by `tests/reference/export.py`, run
-//! the Rust perception graph frame by frame, compare every exported key.
-
-#![allow(dead_code)]
-
-pub mod alloc_count;
+//! The perception parity comparison: runs the Rust perception graph over the frames of
+//! `tests/reference/export.py`'s fixtures and compares every exported key (outputs and the
+//! per-layer `dbg.*` intermediates), aligning rows only where a top-k near-tie reordered them
+//! (reported by name).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use aligndrive_config::Config;
-use aligndrive_model::drive_path::DrivePath;
-use aligndrive_model::longitudinal::LongitudinalHead;
 use aligndrive_model::perception::{OUTPUT_NAMES, Perception, PerceptionInput, PerceptionTrace};
-use aligndrive_nn::{LoadReport, WeightSource};
-use safetensors::SafeTensors;
 use safetensors::tensor::Dtype;
 
-/// A tensor read from a fixture: shape and values (f64 kept for timestamps).
-pub struct FixtureTensor {
-    pub shape: Vec<usize>,
-    pub f32: Vec<f32>,
-    pub f64: Vec<f64>,
-}
-
-/// Reads every F32/F64 tensor of a safetensors file.
-pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut out = HashMap::new();
-    for (name, view) in st.iter() {
-        let data = view.data();
-        let (f32v, f64v): (Vec<f32>, Vec<f64>) = match view.dtype() {
-            Dtype::F32 => {
-                let v: Vec<f32> = data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect();
-                (v.clone(), v.iter().map(|&x| f64::from(x)).collect())
-            }
-            Dtype::F64 => {
-                let v: Vec<f64> = data
-                    .chunks_exact(8)
-                    .map(|b| f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
-                    .collect();
-                (v.iter().map(|&x| x as f32).collect(), v)
-            }
-            Dtype::I64 => {
-                let v: Vec<i64> = data
-                    .chunks_exact(8)
-                    .map(|b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
-                    .collect();
-                (
-                    v.iter().map(|&x| x as f32).collect(),
-                    v.iter().map(|&x| x as f64).collect(),
-                )
-            }
-            other => return Err(format!("{name}: unsupported dtype {other:?}")),
-        };
-        out.insert(
-            name.to_string(),
-            FixtureTensor {
-                shape: view.shape().to_vec(),
-                f32: f32v,
-                f64: f64v,
-            },
-        );
-    }
-    Ok(out)
-}
-
-/// The whole graph built against one weight source (selection and control have no weights).
-pub struct Graph {
-    pub perception: Perception,
-    pub drive_path: DrivePath,
-    pub longitudinal: LongitudinalHead,
-    /// The source it was built from (for `gen_weights`: the generated checkpoint).
-    pub source: WeightSource,
-    pub report: LoadReport,
-}
-
-/// Builds every part ([`aligndrive_model::graph::Graph::load`]) from ONE root of `weights` or,
-/// when `None`, of `WeightSource::generator(seed)` (the one checkpoint generator), then finishes
-/// strictly: every tensor of the file must be used, unless `[weights].allow_unexpected`.
-pub fn load_graph(cfg: &Config, weights: Option<&Path>) -> Result<Graph, String> {
-    let source = match weights {
-        Some(p) => WeightSource::from_file(p).map_err(|e| e.to_string())?,
-        None => WeightSource::generator(cfg.weights.seed),
-    };
-    let g = aligndrive_model::graph::Graph::load(&source.root(), cfg).map_err(|e| e.to_string())?;
-    let report = source
-        .finish(cfg.weights.allow_unexpected)
-        .map_err(|e| e.to_string())?;
-    Ok(Graph {
-        perception: g.perception,
-        drive_path: g.drive_path,
-        longitudinal: g.longitudinal,
-        source,
-        report,
-    })
-}
+use crate::fixtures::{FixtureTensor, read_safetensors};
+use crate::graph::load_graph;
 
 /// One compared tensor.
 pub struct Row {
+    /// `f{k}.<name>`.
     pub name: String,
+    /// Largest absolute difference.
     pub max_abs: f32,
+    /// Largest |expected|.
     pub max_ref: f32,
     /// `(selection, rows)`: rows a top-k near-tie ordered differently, compared after aligning
     /// them (reported by name, never silently); empty when compared as is.
@@ -456,9 +370,12 @@ pub fn run_parity_dump(
     Ok(rows)
 }
 
-/// Prints the table; returns the number of tensors above `tol` (relative to max |expected|).
-pub fn print_rows(rows: &[Row], tol: f32) -> usize {
-    println!(
+/// The table of `rows` and the number of tensors above `tol` (relative to max |expected|).
+pub fn format_rows(rows: &[Row], tol: f32) -> (String, usize) {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
         "{:<28} {:>12} {:>12} {:>10}",
         "tensor", "max|exp|", "max abs err", "rel"
     );
@@ -477,7 +394,8 @@ pub fn print_rows(rows: &[Row], tol: f32) -> usize {
                 format!("  (near-tie in {sel}: rows {moved:?} reordered; compared after alignment)")
             })
             .collect();
-        println!(
+        let _ = writeln!(
+            s,
             "{:<28} {:>12.4e} {:>12.3e} {:>10.2e}{flag}{note}",
             r.name,
             r.max_ref,
@@ -485,5 +403,5 @@ pub fn print_rows(rows: &[Row], tol: f32) -> usize {
             r.rel()
         );
     }
-    bad
+    (s, bad)
 }

@@ -1,0 +1,14 @@
+//! Test support for the model's parity tests and tools (a dev-dependency only):
+//! `alloc_count` — a counting global allocator for the steady-state allocation checks;
+//! `fixtures` — reading the torch reference's safetensors exports;
+//! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
+//! load report; `perception` — the perception parity comparison of every exported key.
+#![deny(missing_docs)]
+
+pub mod alloc_count;
+pub mod fixtures;
+pub mod graph;
+pub mod perception;
+
+pub use fixtures::{FixtureTensor, read_f64, read_safetensors};
+pub use graph::{Graph, load_graph};
