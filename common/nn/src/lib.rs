@@ -47,6 +47,7 @@ pub use norm::{LayerNorm, NORM_EPS};
 pub use pool::{max_pool2d, pool_out_size, upsample_nearest_add, upsample_nearest2x_add};
 pub use posenc::{
     gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d, sincos_1d_table,
+    sincos_1d_table_vec,
 };
 pub use sampling::{FeatureMaps, deformable_aggregation, deformable_aggregation_reference};
 pub use seq::{Layer, Seq, SeqBuilder, SeqScratch};

@@ -45,6 +45,18 @@ pub fn sincos_1d_table(embed_dim: usize, n: usize, out: &mut [f32]) {
     }
 }
 
+/// [`sincos_1d_table`] into a new `[n, embed_dim]` vector (for the frozen tables the heads
+/// request through `Init::Values` at load: the drive path's `temporal_posi_embedding` and the
+/// fusion's `position_embd`, the longitudinal head's tables).
+///
+/// # Panics
+/// If `embed_dim` is odd.
+pub fn sincos_1d_table_vec(embed_dim: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0.0; n * embed_dim];
+    sincos_1d_table(embed_dim, n, &mut out);
+    out
+}
+
 /// SparseDrive `gen_sineembed_for_position(pos, hidden_dim)`: for each of `n` points (rows of
 /// `stride ≥ 2` values, x at 0 and y at 1, raw metres) writes `hidden_dim` values
 /// `cat(pos_y, pos_x)`, each half `h = hidden_dim/2` long with `dim_t[i] = 10000^(2⌊i/2⌋/h)`,
@@ -132,6 +144,17 @@ pub fn nerf_positional_encoding(x: &[f32], n: usize, d: usize, l: usize, out: &m
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sincos_table_matches_the_official_formula() {
+        let t = sincos_1d_table_vec(8, 50);
+        assert_eq!(t.len(), 50 * 8);
+        // row 0: sin 0 = 0, cos 0 = 1
+        assert_eq!(&t[..8], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
+        // row 3, i = 1: omega = 10000^(-1/4) = 0.1
+        assert!((t[3 * 8 + 1] - (0.3f64).sin() as f32).abs() < 1e-7);
+        assert!((t[3 * 8 + 5] - (0.3f64).cos() as f32).abs() < 1e-7);
+    }
 
     #[test]
     fn sincos_table_layout() {

@@ -19,7 +19,9 @@
 //! - cross_gnn: keys = `[a_f + class_embed[0] + a_e ; m_f + class_embed[1] + m_e]`, values =
 //!   `[a_e ; m_e]`, distances `[a_d ; m_d]`; `f = LN(f + DA(f + e, …))`.
 
-use aligndrive_nn::{DistanceAttention, DistanceAttnScratch, Init, LayerNorm, Tensor, Vb};
+use aligndrive_nn::{
+    DistanceAttention, DistanceAttnScratch, Init, LayerNorm, Tensor, Vb, sincos_1d_table_vec,
+};
 
 use super::grow;
 
@@ -78,22 +80,6 @@ pub(crate) struct PlanFusion {
     fm: usize,
 }
 
-/// The official `get_1d_sincos_pos_embed_from_grid(C, arange(rows))` (float64, then f32):
-/// row `p` = `[sin(p·ω_i) …, cos(p·ω_i) …]`, `ω_i = 10000^(−i/(C/2))`.
-pub(crate) fn sincos_table(rows: usize, c: usize) -> Vec<f32> {
-    let half = c / 2;
-    let mut out = vec![0.0f32; rows * c];
-    for p in 0..rows {
-        for i in 0..half {
-            let omega = 1.0 / 10000f64.powf(i as f64 / half as f64);
-            let a = p as f64 * omega;
-            out[p * c + i] = a.sin() as f32;
-            out[p * c + half + i] = a.cos() as f32;
-        }
-    }
-    out
-}
-
 impl PlanFusion {
     /// Loads the keys in the module docs under `fusion` (`head.fusion_model`) for `layers − 1`
     /// fusion layers.
@@ -119,7 +105,7 @@ impl PlanFusion {
         let _ = fusion.pp("position_embd").get(
             &[position_rows, c],
             "weight",
-            Init::Values(sincos_table(position_rows, c)),
+            Init::Values(sincos_1d_table_vec(c, position_rows)),
         );
         let layers = (1..layers)
             .map(|b| {
@@ -267,19 +253,4 @@ fn residual_norm(f: &mut [f32], attn: &[f32], ln: &LayerNorm, n: usize) {
     let c = ln.dim();
     f[..n * c].iter_mut().zip(attn).for_each(|(x, a)| *x += a);
     ln.forward_inplace(f, n);
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn sincos_table_matches_the_official_formula() {
-        let t = sincos_table(50, 8);
-        // row 0: sin 0 = 0, cos 0 = 1
-        assert_eq!(&t[..8], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
-        // row 3, i = 1: ω = 10000^(−1/4) = 0.1
-        assert!((t[3 * 8 + 1] - (0.3f64).sin() as f32).abs() < 1e-7);
-        assert!((t[3 * 8 + 5] - (0.3f64).cos() as f32).abs() < 1e-7);
-    }
 }

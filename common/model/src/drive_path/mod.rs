@@ -33,7 +33,7 @@ use aligndrive_config::model::FPN_LEVELS;
 use aligndrive_config::{DrivePathConfig, ModelConfig};
 use aligndrive_nn::{
     AsymmetricFfn, AttnMask, AttnScratch, FeatureMaps, FfnScratch, Init, LayerNorm,
-    MultiheadAttention, SeqScratch, Tensor, Vb,
+    MultiheadAttention, SeqScratch, Tensor, Vb, sincos_1d_table_vec,
 };
 
 use crate::perception::deformable::{Cameras, Dfa, DfaScratch, Residual};
@@ -42,7 +42,7 @@ use crate::perception::keypoints::KeyPoints;
 pub use anchors::default_plan_anchors;
 use anchors::{AnchorEncScratch, AnchorEncoder, cumsum_steps};
 pub use fusion::FusionInputs;
-use fusion::{FusionScratch, PlanFusion, sincos_table};
+use fusion::{FusionScratch, PlanFusion};
 use history::PlanHistory;
 use navigation::Navigation;
 pub use navigation::target_line;
@@ -473,7 +473,7 @@ impl DrivePath {
         let pe = bank.get(
             &[dp.history_frames, c],
             "temporal_posi_embedding",
-            Init::Values(sincos_table(dp.history_frames, c)),
+            Init::Values(sincos_1d_table_vec(c, dp.history_frames)),
         );
         let encoder = AnchorEncoder::load(&head, c, dp.path_points, dp.low_frequency_points);
         let navigation = Navigation::load(&head, c, dp.commands, dp.target_line_points);

@@ -10,6 +10,12 @@
 //! traffic light ahead gives the light state.
 
 use aligndrive_nn::{sigmoid, topk_indices_into};
+use nalgebra::Point2;
+
+use crate::selection::geometry::{Pose, Rect, poses_along_steps};
+
+/// Steps shorter than this keep the previous heading (official `compute_corners_torch`, 0.1 m).
+const HEADING_HOLD_DISTANCE: f32 = 0.1;
 
 /// Box layout of `det.anchor` (SparseDrive): x, y, z, log w, log l, log h, sin, cos, vx, vy, vz.
 pub const BOX_DIM: usize = 11;
@@ -260,12 +266,10 @@ pub fn interpolate_to_steps(abs: &[f32], n_in: usize, out: &mut [f32]) {
     }
 }
 
-/// Official `compute_corners_torch(steps, hl, hw, init_state=(x, y, yaw))`: the heading of
-/// each step is `atan2(dy, dx)` (components below 1e-6 in both axes replaced by 1e-6), held
-/// from the previous step (the initial yaw at step 0) when the step is shorter than 0.1 m;
-/// heading changes are wrapped to [−π, π) and summed; centres are the summed steps plus the
-/// initial centre. Corners (local x along the heading): (+l,+w), (+l,−w), (−l,−w), (−l,+w).
-/// `steps [S, 2]` → `corners [S, 4, 2]`, `centers [S, 2]`.
+/// Official `compute_corners_torch(steps, hl, hw, init_state=(x, y, yaw))` with its 0.1 m
+/// heading hold (the one implementation: [`poses_along_steps`]): `steps [S, 2]` →
+/// `corners [S, 4, 2]` (order (+l,+w), (+l,−w), (−l,−w), (−l,+w), local x along the heading),
+/// `centers [S, 2]`.
 pub fn corners(
     steps: &[f32],
     hl: f32,
@@ -274,50 +278,19 @@ pub fn corners(
     corners: &mut [f32],
     centers: &mut [f32],
 ) {
-    use std::f32::consts::PI;
-    let s = steps.len() / 2;
-    let lx = [hl, hl, -hl, -hl];
-    let ly = [hw, -hw, -hw, hw];
-    // cumulative sums accumulate in f64 and round each output (torch's CPU cumsum)
-    let (mut prev_angle, mut first_angle, mut yaw_sum) = (0.0f32, 0.0f32, 0.0f64);
-    let (mut cx, mut cy) = (0.0f64, 0.0f64);
-    for t in 0..s {
-        let (dx, dy) = (steps[2 * t], steps[2 * t + 1]);
-        let nonzero = dx.abs() > 1e-6 || dy.abs() > 1e-6;
-        let (xs, ys) = if nonzero { (dx, dy) } else { (1e-6, 1e-6) };
-        let raw = ys.clamp(-1e6, 1e6).atan2(xs.clamp(-1e6, 1e6));
-        let short = (dx * dx + dy * dy).sqrt() < 1e-1;
-        let angle = match (t, short) {
-            (0, true) => init[2],
-            (_, true) => prev_angle,
-            _ => raw,
-        };
-        let yaw = if t == 0 {
-            first_angle = angle;
-            angle
-        } else {
-            let d = angle - prev_angle + PI;
-            // torch.remainder (sign of the divisor)
-            let two_pi = 2.0 * PI;
-            let mut m = d % two_pi;
-            if m != 0.0 && (m < 0.0) != (two_pi < 0.0) {
-                m += two_pi;
-            }
-            yaw_sum += f64::from(m - PI);
-            first_angle + yaw_sum as f32
-        };
-        prev_angle = angle;
-        cx += f64::from(dx);
-        cy += f64::from(dy);
-        let (px, py) = (cx as f32 + init[0], cy as f32 + init[1]);
-        centers[2 * t] = px;
-        centers[2 * t + 1] = py;
-        let (c, sn) = (yaw.cos(), yaw.sin());
-        for m in 0..4 {
-            corners[t * 8 + 2 * m] = c * lx[m] - sn * ly[m] + px;
-            corners[t * 8 + 2 * m + 1] = sn * lx[m] + c * ly[m] + py;
+    let init = Pose {
+        position: Point2::new(init[0], init[1]),
+        yaw: init[2],
+    };
+    poses_along_steps(steps, init, HEADING_HOLD_DISTANCE, |t, p| {
+        centers[2 * t] = p.position.x;
+        centers[2 * t + 1] = p.position.y;
+        let rect = Rect::from_pose(p.position, p.yaw, hl, hw);
+        for (m, c) in rect.corners.iter().enumerate() {
+            corners[t * 8 + 2 * m] = c.x;
+            corners[t * 8 + 2 * m + 1] = c.y;
         }
-    }
+    });
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@ use aligndrive_config::{LongitudinalConfig, ModelConfig};
 use aligndrive_nn::{
     AsymmetricFfn, AttnMask, AttnScratch, DistanceAttention, DistanceAttnScratch, FfnScratch, Init,
     LayerNorm, Linear, MultiheadAttention, Seq, SeqScratch, Tensor, Vb, gen_sineembed_for_position,
-    relu_inplace, sigmoid, sincos_1d_table, topk_indices_into,
+    relu_inplace, sigmoid, sincos_1d_table_vec, topk_indices_into,
 };
 
 pub use agents::{AgentDims, Agents, BOX_DIM, LightRule};
@@ -474,11 +474,7 @@ impl LongitudinalHead {
             return bad("modes, speed_range and path_points (>= 2) must be non-empty".into());
         }
         let vb = vb_root.pp(HEAD_PREFIX);
-        let table = |rows: usize| {
-            let mut v = vec![0.0; rows * e];
-            sincos_1d_table(e, rows, &mut v);
-            v
-        };
+        let table = |rows: usize| sincos_1d_table_vec(e, rows);
         let class_embed = vb.get(
             &[cfg.agent_classes, e],
             "agents_class_embedding",

@@ -167,18 +167,60 @@ pub fn signed_rect_distance(a: &Rect, b: &Rect) -> f32 {
     }
 }
 
-/// Wraps an angle difference to `[−π, π)` as the official `(d + π) % 2π − π` (floor modulo).
+/// The official `(d + π) % 2π − π` with torch's remainder (the sign of the divisor): wraps an
+/// angle difference to `[−π, π)`.
 fn wrap_angle(d: f32) -> f32 {
-    let two_pi = 2.0 * std::f32::consts::PI;
-    let x = d + std::f32::consts::PI;
-    x - two_pi * (x / two_pi).floor() - std::f32::consts::PI
+    use std::f32::consts::PI;
+    let two_pi = 2.0 * PI;
+    let mut m = (d + PI) % two_pi;
+    if m != 0.0 && m < 0.0 {
+        m += two_pi;
+    }
+    m - PI
 }
 
-/// The rectangles of a box moving along per-step displacements `steps` (`[T, 2]`, flat), as
-/// the official `compute_corners_torch`: positions = `init.position + cumsum(steps)`; the
-/// heading of step t is `atan2(dy, dx)` of that step, held from the previous step (from
-/// `init.yaw` at t = 0) when the step is shorter than `hold_distance`; headings are unwrapped
-/// by accumulating wrapped differences. Writes `T` rectangles into `out`.
+/// The poses of a box moving along per-step displacements `steps` (`[T, 2]`, flat), as the
+/// official `compute_corners_torch(steps, hl, hw, init_state)`: the heading of step t is
+/// `atan2(dy, dx)` of that step (components both within 1e-6 of zero replaced by 1e-6), held from
+/// the previous step (from `init.yaw` at t = 0) when the step is shorter than `hold_distance`
+/// (official 0.1 m); the heading changes are wrapped to `[−π, π)` and summed onto the first
+/// heading; the positions are `init.position + cumsum(steps)`. Both cumulative sums accumulate
+/// in f64 and round each output, as torch's CPU `cumsum` does. Calls `emit(t, pose)` per step.
+pub fn poses_along_steps(
+    steps: &[f32],
+    init: Pose,
+    hold_distance: f32,
+    mut emit: impl FnMut(usize, Pose),
+) {
+    let (mut prev_angle, mut first_angle, mut yaw_sum) = (init.yaw, init.yaw, 0.0f64);
+    let (mut cx, mut cy) = (0.0f64, 0.0f64);
+    for (t, step) in steps.chunks_exact(2).enumerate() {
+        let (dx, dy) = (step[0], step[1]);
+        let short = (dx * dx + dy * dy).sqrt() < hold_distance;
+        let angle = if short {
+            prev_angle
+        } else if dx.abs() > 1e-6 || dy.abs() > 1e-6 {
+            dy.atan2(dx)
+        } else {
+            1e-6f32.atan2(1e-6)
+        };
+        let yaw = if t == 0 {
+            first_angle = angle;
+            angle
+        } else {
+            yaw_sum += f64::from(wrap_angle(angle - prev_angle));
+            first_angle + yaw_sum as f32
+        };
+        prev_angle = angle;
+        cx += f64::from(dx);
+        cy += f64::from(dy);
+        let position = Point2::new(cx as f32 + init.position.x, cy as f32 + init.position.y);
+        emit(t, Pose { position, yaw });
+    }
+}
+
+/// The rectangles of a box moving along per-step displacements `steps` ([`poses_along_steps`]):
+/// writes `min(T, out.len())` rectangles into `out`.
 pub fn corners_along_steps(
     steps: &[f32],
     init: Pose,
@@ -187,26 +229,11 @@ pub fn corners_along_steps(
     hold_distance: f32,
     out: &mut [Rect],
 ) {
-    let t_len = steps.len() / 2;
-    let mut pos = init.position;
-    let mut prev_angle = init.yaw;
-    let mut yaw = init.yaw;
-    for t in 0..t_len.min(out.len()) {
-        let step = Vector2::new(steps[2 * t], steps[2 * t + 1]);
-        let angle = if step.norm() < hold_distance {
-            prev_angle
-        } else {
-            step.y.atan2(step.x)
-        };
-        if t == 0 {
-            yaw = angle;
-        } else {
-            yaw += wrap_angle(angle - prev_angle);
+    poses_along_steps(steps, init, hold_distance, |t, p| {
+        if let Some(r) = out.get_mut(t) {
+            *r = Rect::from_pose(p.position, p.yaw, half_length, half_width);
         }
-        prev_angle = angle;
-        pos += step;
-        out[t] = Rect::from_pose(pos, yaw, half_length, half_width);
-    }
+    });
 }
 
 /// Places each arc length of `queries` on the polyline whose vertices are `points` (`[N, 2]`)
