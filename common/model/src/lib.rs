@@ -6,6 +6,7 @@
 //! `longitudinal`: the official longitudinal head (`head.longitudinal_head`).
 //! `selection`: the official rule-based post-process that picks the trajectory (fast collision mode).
 //! `graph`: the one loader of every weighted part from one checkpoint root.
+//! `layout`: named tensors packed in one flat buffer (every stage's output block).
 //! `control`: the official agent's `control_2m5hz` PID, its stuck/creep logic and navigation inputs.
 //! Every block is built from a weight-path prefix (`Vb::pp`) and never touches IPC.
 #![deny(missing_docs)]
@@ -13,6 +14,7 @@
 pub mod control;
 pub mod drive_path;
 pub mod graph;
+pub mod layout;
 pub mod longitudinal;
 pub mod perception;
 pub mod selection;

@@ -246,17 +246,7 @@ pub const OUTPUT_NAMES: [&str; 6] = [
 ];
 
 /// One named tensor of a [`DrivePathLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct DrivePathEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
+pub type DrivePathEntry = crate::layout::TensorEntry;
 
 /// Named offsets of every drive-path output inside one flat `[f32]` buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -282,26 +272,8 @@ impl DrivePathLayout {
             vec![q, 2 * s],
             vec![m, EGO_STATUS_DIM],
         ];
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes)
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = DrivePathEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
+        let (entries, total) = crate::layout::pack(OUTPUT_NAMES.iter().copied().zip(shapes));
+        Self { entries, total }
     }
 
     /// Every entry, in order.

@@ -195,17 +195,7 @@ pub const OUTPUT_NAMES: [&str; 11] = [
 ];
 
 /// One named tensor of a [`LongitudinalLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct LongitudinalEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
+pub type LongitudinalEntry = crate::layout::TensorEntry;
 
 /// Named offsets of every longitudinal output inside one flat `[f32]` buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -232,26 +222,8 @@ impl LongitudinalLayout {
             vec![k, u, 2],
             vec![1],
         ];
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes)
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = LongitudinalEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
+        let (entries, total) = crate::layout::pack(OUTPUT_NAMES.iter().copied().zip(shapes));
+        Self { entries, total }
     }
 
     /// Every entry, in order.

@@ -147,17 +147,7 @@ outputs! {
 }
 
 /// One named tensor of an [`OutputLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct OutputEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
+pub type OutputEntry = crate::layout::TensorEntry;
 
 /// Named offsets of every perception output inside one flat `[f32]` buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -169,26 +159,8 @@ pub struct OutputLayout {
 impl OutputLayout {
     /// The layout for a model config.
     pub fn new(cfg: &ModelConfig) -> Self {
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes(cfg))
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = OutputEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
+        let (entries, total) = crate::layout::pack(OUTPUT_NAMES.iter().copied().zip(shapes(cfg)));
+        Self { entries, total }
     }
 
     /// Total number of f32 values.

@@ -6,18 +6,7 @@
 
 use super::{Fallback, SelectionDims, SelectionError};
 
-/// One tensor of the layout.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorEntry {
-    /// Name (topic/export name without the `select.` prefix).
-    pub name: &'static str,
-    /// Shape.
-    pub shape: Vec<usize>,
-    /// Offset in floats from the start of the selection block.
-    pub offset: usize,
-    /// Number of floats.
-    pub len: usize,
-}
+pub use crate::layout::TensorEntry;
 
 /// The scalar tensors, in layout order (each of shape `[1]`).
 pub const SCALARS: [&str; 9] = [
@@ -58,25 +47,8 @@ impl SelectionLayout {
             ("overlap", vec![c, t + 1]),
             ("min_gap", vec![c, t + 1]),
         ]);
-        let mut offset = 0;
-        let entries = shapes
-            .into_iter()
-            .map(|(name, shape)| {
-                let len = shape.iter().product();
-                let e = TensorEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            len: offset,
-        }
+        let (entries, len) = crate::layout::pack(shapes);
+        Self { entries, len }
     }
 
     /// Floats of the whole block.
