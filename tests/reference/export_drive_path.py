@@ -11,6 +11,11 @@ tensors are accepted and ignored, anything else is an error). Seeded synthetic i
 command, near/far route points and ego speed (passed through). Writes
 DIR/drive_path_inputs.safetensors and DIR/drive_path_expected.safetensors: every output
 (`f{k}.path.*`, `f{k}.history_cleared`) and every per-layer tensor (`f{k}.dbg.*`).
+
+`--perception PDIR` (the chained graph, `parity.sh`): the FPN features, the `fusion.*` tensors,
+the projection and the timestamps of each frame come from the torch perception export in PDIR
+(`export.py`: `inputs.safetensors`, `expected.safetensors`) instead of synthetic ones; command,
+route points and ego speed stay the seeded ones. The written files have the same keys.
 """
 
 from __future__ import annotations
@@ -69,6 +74,37 @@ def make_inputs(cfg, frames: int, seed: int) -> dict[str, torch.Tensor]:
     return out
 
 
+FUSION = ("agent_feat", "agent_embed", "agent_dist", "map_feat", "map_embed", "map_dist",
+          "temp_feat", "temp_embed", "temp_dist", "temp_valid")
+
+
+def from_perception(cfg, inputs: dict[str, torch.Tensor], pdir: str, frames: int) -> None:
+    """Replaces the synthetic perception tensors of `inputs` by the perception export's."""
+    from safetensors.torch import load_file
+    p_in = load_file(os.path.join(pdir, "inputs.safetensors"))
+    p_out = load_file(os.path.join(pdir, "expected.safetensors"))
+    if f"f{frames - 1}.features" not in p_out:
+        raise SystemExit(f"{pdir}: the perception export has fewer than {frames} frames")
+    c, ncam = cfg.embed_dims, cfg.cameras
+    for k in range(frames):
+        p = f"f{k}."
+        flat, off = p_out[p + "features"], 0
+        levels = [[] for _ in range(FPN_LEVELS)]
+        for _cam in range(ncam):  # per camera, per level [C, h, w] (export.py's layout)
+            for lvl in range(FPN_LEVELS):
+                h, w = cfg.level_hw(lvl)
+                levels[lvl].append(flat[off:off + c * h * w].reshape(c, h, w))
+                off += c * h * w
+        if off != flat.numel():
+            raise SystemExit(f"{pdir}: {p}features has {flat.numel()} values, the config needs {off}")
+        for lvl in range(FPN_LEVELS):
+            inputs[p + f"features.l{lvl}"] = torch.stack(levels[lvl]).contiguous()
+        inputs[p + "projection"] = p_in[p + "projection"].float()
+        inputs[p + "timestamp"] = p_in[p + "timestamp"].double()
+        for n in FUSION:
+            inputs[p + "fusion." + n] = p_out[p + "fusion." + n].float()
+
+
 def run(cfg, weights: str, inputs, frames: int):
     model = DrivePathRef(cfg).eval()
     load_subset(model, weights, other=DRIVE_PATH_OTHER)
@@ -96,10 +132,14 @@ def main() -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--frames", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="input seed")
+    ap.add_argument("--perception", metavar="PDIR",
+                    help="take features, fusion.*, projection and timestamps from this perception export")
     args = ap.parse_args()
     torch.manual_seed(0)
     cfg = load_drive_path_config(args.config)
     inputs = make_inputs(cfg, args.frames, args.seed)
+    if args.perception:
+        from_perception(cfg, inputs, args.perception, args.frames)
     out = run(cfg, args.weights, inputs, args.frames)
     os.makedirs(args.out, exist_ok=True)
     save_file({k: v.contiguous() for k, v in inputs.items()},

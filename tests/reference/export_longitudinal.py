@@ -8,6 +8,9 @@ per-layer tensor of the torch reference, for 2 frames.
 Outputs: `DIR/longitudinal_inputs.safetensors` (`f{k}.<input>`),
 `DIR/longitudinal_expected.safetensors` (`f{k}.long.<output>`, `f{k}.dbg.<intermediate>`, and
 `f{k}.fixed.long.<output>`: the same frame with `anchor_segments = path_projection = "fixed"`).
+`--perception PDIR --drive-path DDIR` (the chained graph, `parity.sh`): the head's inputs are the
+torch perception export's (`det.*`, `map.*`) and the drive-path export's (`path.step`,
+`path.mode_feat`) of the same frames instead of the synthetic scene; same keys written.
 
 The scene: six curving drive paths; confident agents on and beside the paths (a slow car
 ahead on the straight mode, a crossing car, a parked car beside a curve), low-confidence ones
@@ -26,7 +29,7 @@ import tomllib
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -135,12 +138,33 @@ INPUT_NAMES = {
 }
 
 
+def chained(k: int, p_out: dict, d_out: dict, model: dict, cfg: dict) -> dict[str, torch.Tensor]:
+    """Frame k's head inputs from the perception and drive-path exports (`parity.sh`)."""
+    x = {}
+    for name, key in INPUT_NAMES.items():
+        src = d_out if key.startswith("path.") else p_out
+        if f"f{k}.{key}" not in src:
+            raise SystemExit(f"the chained exports lack f{k}.{key}")
+        x[name] = src[f"f{k}.{key}"].float()
+    x["drive_paths"] = x["drive_paths"].reshape(cfg["modes"], 2 * cfg["path_points"])
+    x["det_traj"] = x["det_traj"].reshape(model["det_queries"], -1, 2)
+    return x
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", required=True)
     ap.add_argument("--weights", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--perception", metavar="PDIR", help="perception export (export.py) to feed the head")
+    ap.add_argument("--drive-path", metavar="DDIR", help="drive-path export (export_drive_path.py) to feed the head")
     a = ap.parse_args()
+    if bool(a.perception) != bool(a.drive_path):
+        raise SystemExit("--perception and --drive-path go together (the chained graph)")
+    p_out = d_out = None
+    if a.perception:
+        p_out = load_file(os.path.join(a.perception, "expected.safetensors"))
+        d_out = load_file(os.path.join(a.drive_path, "drive_path_expected.safetensors"))
     with open(a.config, "rb") as f:
         toml = tomllib.load(f)
     cfg, model = toml["longitudinal"], toml["model"]
@@ -150,7 +174,7 @@ def main():
     g = torch.Generator().manual_seed(toml["weights"]["seed"] * 1009 + 11)
     inputs, expected = {}, {}
     for k in range(FRAMES):
-        x = scene(cfg, model, k, g)
+        x = scene(cfg, model, k, g) if p_out is None else chained(k, p_out, d_out, model, cfg)
         for name, v in x.items():
             inputs[f"f{k}.{INPUT_NAMES[name]}"] = v.contiguous().float()
         out, dbg = head(x)

@@ -23,6 +23,14 @@ Near-ties (a rectangle distance within 1e-4 of 0, 0.3 or 0.05 m, a reference-sco
 make a flag depend on float rounding: such an agent set is re-drawn and the frame is named in
 the log.
 
+`--longitudinal LDIR --drive-path DDIR` (the chained graph, `parity.sh`): the first frames (one
+per frame of those exports) take their selection inputs from the torch longitudinal export
+(candidates, scores, agent corners / confidence / class, light state) and the drive-path export
+(mode logits, 2 m paths, command, ego speed) instead of the synthetic scene, so the selection
+and the controller run on the graph's own outputs; `--agents` is then the head's top-k. The
+synthetic phases follow, so a moving and a stopping selection are always compared. A near-tie
+in a chained frame cannot be re-drawn: it is named in the log.
+
 Outputs: OUT/selection_control_inputs.safetensors, OUT/selection_control_expected.safetensors.
 """
 
@@ -191,13 +199,47 @@ def route_drive(rng, frames):
     return route, poses
 
 
+def chained_frames(ldir: str, ddir: str) -> list[dict[str, torch.Tensor]]:
+    """The selection inputs of every frame of the longitudinal and drive-path exports."""
+    from safetensors.torch import load_file
+    lo = load_file(os.path.join(ldir, "longitudinal_expected.safetensors"))
+    di = load_file(os.path.join(ddir, "drive_path_inputs.safetensors"))
+    do = load_file(os.path.join(ddir, "drive_path_expected.safetensors"))
+    frames = []
+    while f"f{len(frames)}.long.candidates" in lo:
+        p = f"f{len(frames)}."
+        cand = lo[p + "long.candidates"]
+        if tuple(cand.shape[:3]) != (M, C, T):
+            raise SystemExit(f"{ldir}: candidates {tuple(cand.shape)}, selection needs [{M},{C},{T},2]")
+        frames.append({
+            "mode_logits": do[p + "path.logits"].float(), "candidates": cand.float(),
+            "scores": lo[p + "long.scores"].float(), "drive_paths": do[p + "path.step"].float(),
+            "agent_corners": lo[p + "long.agent_corners"].float(),
+            "agent_confidence": lo[p + "long.agent_confidence"].float(),
+            "agent_class": lo[p + "long.agent_class"].float(),
+            "light_state": lo[p + "long.light_state"].float(),
+            "ego_speed": di[p + "ego.speed"].float(), "command": di[p + "nav.command"].float(),
+        })
+    if not frames:
+        raise SystemExit(f"{ldir}: no longitudinal frames")
+    return frames
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--agents", type=int, default=10, help="agents per frame (SOTA: 30)")
+    ap.add_argument("--longitudinal", metavar="LDIR", help="longitudinal export feeding the first frames")
+    ap.add_argument("--drive-path", metavar="DDIR", help="drive-path export feeding the first frames")
     args = ap.parse_args()
     global A
+    chained = []
+    if bool(args.longitudinal) != bool(args.drive_path):
+        raise SystemExit("--longitudinal and --drive-path go together (the chained graph)")
+    if args.longitudinal:
+        chained = chained_frames(args.longitudinal, args.drive_path)
+        args.agents = int(chained[0]["agent_confidence"].numel())
     if args.agents < 4:
         raise SystemExit("--agents must be at least 4 (three scene agents + background)")
     A = args.agents
@@ -218,6 +260,12 @@ def main():
         if PHASE[k] == "move":
             scores[:, 3:] += 1.0     # the network likes going fast
         for attempt in range(20):
+            if k < len(chained):
+                inp = chained[k]
+                ties = near_ties(inp, scfg, is_stuck)
+                if ties:
+                    print(f"f{k} (chained): near-tie ({', '.join(ties)}): kept, compared as is")
+                break
             corners, conf, cls = agents(rng, k)
             inp = {
                 "mode_logits": logits, "candidates": cands, "scores": scores,
@@ -233,6 +281,9 @@ def main():
             print(f"f{k}: near-tie ({', '.join(ties)}), agents re-drawn (attempt {attempt + 1})")
         else:
             raise SystemExit(f"f{k}: could not avoid near-ties")
+        if k < len(chained):
+            SPEED[k], COMMAND[k], LIGHT[k] = (float(inp["ego_speed"][0]), int(inp["command"][0]),
+                                              int(inp["light_state"][0]))
         out = select(inp, scfg, is_stuck)
         inputs.update({f"f{k}.{n}": v.clone().contiguous() for n, v in inp.items()})
         expected.update({f"f{k}.select.{n}": v.clone().contiguous() for n, v in out.items()})

@@ -200,6 +200,7 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
         "fixture key count"
     );
     let mut bad = 0;
+    let mut worst = (0.0f64, String::new());
     println!(
         "{:<34} {:>12} {:>12} {:>8}",
         "tensor", "max|diff|", "max|exp|", "rel"
@@ -232,7 +233,16 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
         if !ok {
             bad += 1;
         }
+        if !exact && rel > worst.0 {
+            worst = (rel, name.clone());
+        }
     }
+    println!(
+        "{} tensors compared, worst relative error {:.3e} ({})",
+        expected.len(),
+        worst.0,
+        worst.1
+    );
     assert_eq!(bad, 0, "{bad} tensors above tolerance (table above)");
 
     // Steady state: frames after the first two allocate nothing. Measured on a one-thread rayon

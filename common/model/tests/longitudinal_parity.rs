@@ -128,13 +128,15 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     let compared = run_parity(
         &root().join("config/tiny.toml"),
         &root().join("tests/fixtures/tiny"),
+        true,
     );
     assert!(compared >= 70, "only {compared} tensors compared");
 }
 
 /// The same comparison at another size: `LONG_PARITY_CONFIG` (a config file) and
 /// `LONG_PARITY_DIR` (written by `export_longitudinal.py` with weights from
-/// `gen_weights` for that config). Run with `--ignored`; fails if either is unset.
+/// `gen_weights` for that config; `LONG_PARITY_CHAINED=1` when its inputs are the chained
+/// graph's, as `parity.sh` writes them). Run with `--ignored`; fails if either is unset.
 #[test]
 #[ignore = "needs LONG_PARITY_CONFIG and LONG_PARITY_DIR (e.g. the default config, exported to /tmp)"]
 fn longitudinal_parity_at_another_config() {
@@ -144,6 +146,7 @@ fn longitudinal_parity_at_another_config() {
     let compared = run_parity(
         Path::new(&var("LONG_PARITY_CONFIG")),
         Path::new(&var("LONG_PARITY_DIR")),
+        std::env::var_os("LONG_PARITY_CHAINED").is_none(),
     );
     assert!(compared >= 70, "only {compared} tensors compared");
 }
@@ -151,8 +154,10 @@ fn longitudinal_parity_at_another_config() {
 /// Serialises the parity runs: the allocation counter is process-wide.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-/// Runs both frames of the fixtures in `dir` at `config`; returns the tensors compared.
-fn run_parity(config: &Path, dir: &Path) -> usize {
+/// Runs both frames of the fixtures in `dir` at `config`; returns the tensors compared. With
+/// `scene`, the fixtures are `export_longitudinal.py`'s synthetic scene and its facts are checked
+/// too (the light states, the fixed anchors moving); the chained graph (`parity.sh`) has others.
+fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
     let _serial = SERIAL
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -179,6 +184,7 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
     let mut tr = LongitudinalTrace::new(&head);
     let mut ftr = LongitudinalTrace::new(&head);
     let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
+    let mut worst_key = String::new();
     let mut frames = Vec::new();
     for k in 0..2 {
         let fr = Frame::load(&x, k);
@@ -201,7 +207,7 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
             .zip(out.anchors.iter())
             .fold(0.0f32, |a, (x, y)| a.max((x - y).abs()));
         assert!(
-            moved > 0.1,
+            !scene || moved > 0.1,
             "frame {k}: the fixed anchors should differ ({moved})"
         );
         let prefix = format!("f{k}.");
@@ -234,7 +240,10 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
                         .zip(exp)
                         .fold(0.0f64, |a, (r, t)| a.max((f64::from(*r) - t).abs()));
                     let rel = err / scale;
-                    worst = worst.max(rel);
+                    if rel > worst {
+                        worst = rel;
+                        worst_key = key.clone();
+                    }
                     println!("{key:40} max|err| {err:.3e}  rel {rel:.3e}");
                     if rel > 1e-4 {
                         bad.push(format!(
@@ -246,12 +255,14 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
         }
         frames.push(fr);
     }
-    println!("{compared} tensors compared, worst relative error {worst:.3e}");
+    println!("{compared} tensors compared, worst relative error {worst:.3e} ({worst_key})");
     assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
-    // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
-    // sub-threshold agent is zeroed (all corners at the origin).
-    assert_eq!(want["f0.long.light_state"].1, [1.0]);
-    assert_eq!(want["f1.long.light_state"].1, [0.0]);
+    if scene {
+        // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
+        // sub-threshold agent is zeroed (all corners at the origin).
+        assert_eq!(want["f0.long.light_state"].1, [1.0]);
+        assert_eq!(want["f1.long.light_state"].1, [0.0]);
+    }
 
     // Steady state: a repeated frame on a warmed clone must not grow any buffer. Run on a
     // one-thread pool: with more threads rayon's cross-thread job injection inside the nn

@@ -56,6 +56,7 @@ struct Checker {
     seen: BTreeSet<String>,
     failures: Vec<String>,
     worst: f32,
+    worst_key: String,
 }
 
 impl Checker {
@@ -84,8 +85,9 @@ impl Checker {
                 "{key}: max |diff| {err:.3e} > {tol:.3e} (got {got:?}, expected {want:?})"
             ));
         }
-        if !exact && scale > 0.0 {
-            self.worst = self.worst.max(err / scale);
+        if !exact && scale > 0.0 && err / scale > self.worst {
+            self.worst = err / scale;
+            self.worst_key = key.to_string();
         }
     }
 
@@ -129,6 +131,7 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         seen: BTreeSet::new(),
         failures: Vec::new(),
         worst: 0.0,
+        worst_key: String::new(),
     };
     let dims_v = &inp["dims"];
     let dims = SelectionDims {
@@ -250,8 +253,9 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         "every fallback is exercised: {fallbacks:?}"
     );
     eprintln!(
-        "{} keys compared over {frames} frames, worst relative error {:.2e}",
+        "{} keys compared over {frames} frames, worst relative error {:.2e} ({})",
         c.seen.len(),
-        c.worst
+        c.worst,
+        c.worst_key
     );
 }
