@@ -185,6 +185,9 @@ fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
     let mut ftr = LongitudinalTrace::new(&head);
     let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
     let mut worst_key = String::new();
+    // `LONG_PARITY_DUMP=FILE`: every compared float tensor of the Rust head, for offline
+    // analysis (e.g. against a float64 run of the reference).
+    let mut dumped: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     let mut frames = Vec::new();
     for k in 0..2 {
         let fr = Frame::load(&x, k);
@@ -218,6 +221,9 @@ fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
                 continue;
             };
             compared += 1;
+            if let Got::F(v) = g {
+                dumped.push((key.clone(), shape.clone(), v.clone()));
+            }
             match g {
                 Got::I(v) => {
                     let e: Vec<u32> = exp.iter().map(|&a| a as u32).collect();
@@ -256,6 +262,18 @@ fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
         frames.push(fr);
     }
     println!("{compared} tensors compared, worst relative error {worst:.3e} ({worst_key})");
+    if let Some(path) = std::env::var_os("LONG_PARITY_DUMP") {
+        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = dumped
+            .into_iter()
+            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+            .collect();
+        let views = bytes.iter().map(|(n, s, b)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .expect("dump view");
+            (n.clone(), view)
+        });
+        safetensors::tensor::serialize_to_file(views, None, Path::new(&path)).expect("dump");
+    }
     assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
     if scene {
         // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
