@@ -64,8 +64,11 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, FixtureTensor>, S
     Ok(out)
 }
 
-/// [`read_safetensors`] as `name -> (shape, values as f64)`.
-pub fn read_f64(path: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f64>)>, String> {
+/// Fixture tensors as `name -> (shape, values as f64)`.
+pub type F64Tensors = HashMap<String, (Vec<usize>, Vec<f64>)>;
+
+/// [`read_safetensors`] as [`F64Tensors`].
+pub fn read_f64(path: &Path) -> Result<F64Tensors, String> {
     Ok(read_safetensors(path)?
         .into_iter()
         .map(|(k, t)| (k, (t.shape, t.f64)))

@@ -10,5 +10,5 @@ pub mod fixtures;
 pub mod graph;
 pub mod perception;
 
-pub use fixtures::{FixtureTensor, read_f64, read_safetensors};
+pub use fixtures::{F64Tensors, FixtureTensor, read_f64, read_safetensors};
 pub use graph::{Graph, load_graph};

@@ -205,7 +205,7 @@ mod tests {
     fn a_gap_longer_than_max_clears_only_when_forced() {
         let (mut b, enc, mut s) = bank(2);
         b.begin_frame(0.0, 2.0, true);
-        b.push(0.0, &vec![1.0; 32], &vec![0.5; 120], &enc, &mut s);
+        b.push(0.0, &[1.0; 32], &[0.5; 120], &enc, &mut s);
         assert!(!b.begin_frame(2.0, 2.0, true), "exactly max is kept");
         assert!(
             !b.begin_frame(5.0, 2.0, false),
