@@ -3,7 +3,7 @@
 //! the steady-state allocation check of `DrivePath::forward`.
 //!
 //! The weights are regenerated in memory from the seed in tiny.toml (the generator
-//! `examples/gen_drive_path_weights.rs` writes to disk for `tests/reference/export_drive_path.py`);
+//! `examples/gen_weights.rs` writes to disk for `tests/reference/export_drive_path.py`);
 //! inputs and expected tensors are the committed fixtures
 //! `tests/fixtures/tiny/drive_path_{inputs,expected}.safetensors`. Every expected key must be
 //! produced and match to `1e-4 × max |expected|` (flags exactly); a key produced but not
@@ -15,9 +15,6 @@
 //!
 //! One `#[test]` only: the counting allocator is global, so nothing else may run concurrently.
 
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -28,7 +25,7 @@ use aligndrive_model::drive_path::{
     OUTPUT_NAMES,
 };
 use aligndrive_nn::{FeatureMaps, WeightSource};
-use safetensors::{Dtype, SafeTensors};
+use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -51,26 +48,7 @@ fn config() -> Config {
 
 /// name → (shape, values as f64).
 fn read(path: &Path) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
-    let bytes =
-        std::fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    st.iter()
-        .map(|(name, v)| {
-            let d = v.data();
-            let vals: Vec<f64> = match v.dtype() {
-                Dtype::F32 => d
-                    .chunks_exact(4)
-                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-                    .collect(),
-                Dtype::F64 => d
-                    .chunks_exact(8)
-                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-                    .collect(),
-                other => panic!("{name}: unexpected dtype {other:?}"),
-            };
-            (name.to_string(), (v.shape().to_vec(), vals))
-        })
-        .collect()
+    read_f64(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The frame's inputs as owned f32 (and the f64 timestamp).
@@ -222,6 +200,7 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
         "fixture key count"
     );
     let mut bad = 0;
+    let mut worst = (0.0f64, String::new());
     println!(
         "{:<34} {:>12} {:>12} {:>8}",
         "tensor", "max|diff|", "max|exp|", "rel"
@@ -254,7 +233,16 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
         if !ok {
             bad += 1;
         }
+        if !exact && rel > worst.0 {
+            worst = (rel, name.clone());
+        }
     }
+    println!(
+        "{} tensors compared, worst relative error {:.3e} ({})",
+        expected.len(),
+        worst.0,
+        worst.1
+    );
     assert_eq!(bad, 0, "{bad} tensors above tolerance (table above)");
 
     // Steady state: frames after the first two allocate nothing. Measured on a one-thread rayon

@@ -7,15 +7,12 @@
 //! allocation check of `LongitudinalHead::forward`.
 //!
 //! The weights are regenerated in memory from tiny.toml's seed (the generator is deterministic
-//! by name, as `examples/gen_longitudinal_weights.rs` writes them for the reference).
+//! by name, as `examples/gen_weights.rs` writes them for the reference).
 //! Regenerate the fixtures:
-//! `cargo run --release -p aligndrive-model --example gen_longitudinal_weights -- --config
+//! `cargo run --release -p aligndrive-model --example gen_weights -- --config
 //! config/tiny.toml --out /tmp/w.safetensors && (cd tests/reference && python
 //! export_longitudinal.py --config ../../config/tiny.toml --weights /tmp/w.safetensors --out
 //! ../fixtures/tiny)`.
-
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -26,8 +23,7 @@ use aligndrive_model::longitudinal::{
     LongitudinalOutputs, LongitudinalTrace,
 };
 use aligndrive_nn::WeightSource;
-use safetensors::SafeTensors;
-use safetensors::tensor::Dtype;
+use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -38,28 +34,7 @@ fn root() -> PathBuf {
 
 /// Every tensor of a fixture file as f64 values (F32 and I64).
 fn read(dir: &Path, name: &str) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
-    let path = dir.join(name);
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
-    st.iter()
-        .map(|(k, v)| {
-            let d = v.data();
-            let vals: Vec<f64> = match v.dtype() {
-                Dtype::F32 => d
-                    .chunks_exact(4)
-                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-                    .collect(),
-                Dtype::I64 => d
-                    .chunks_exact(8)
-                    .map(|b| {
-                        i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64
-                    })
-                    .collect(),
-                other => panic!("{k}: unexpected dtype {other:?}"),
-            };
-            (k.to_string(), (v.shape().to_vec(), vals))
-        })
-        .collect()
+    read_f64(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// A Rust value to compare: floats, or exact integers.
@@ -153,13 +128,15 @@ fn longitudinal_head_matches_torch_reference_over_two_frames() {
     let compared = run_parity(
         &root().join("config/tiny.toml"),
         &root().join("tests/fixtures/tiny"),
+        true,
     );
     assert!(compared >= 70, "only {compared} tensors compared");
 }
 
 /// The same comparison at another size: `LONG_PARITY_CONFIG` (a config file) and
 /// `LONG_PARITY_DIR` (written by `export_longitudinal.py` with weights from
-/// `gen_longitudinal_weights` for that config). Run with `--ignored`; fails if either is unset.
+/// `gen_weights` for that config; `LONG_PARITY_CHAINED=1` when its inputs are the chained
+/// graph's, as `parity.sh` writes them). Run with `--ignored`; fails if either is unset.
 #[test]
 #[ignore = "needs LONG_PARITY_CONFIG and LONG_PARITY_DIR (e.g. the default config, exported to /tmp)"]
 fn longitudinal_parity_at_another_config() {
@@ -169,6 +146,7 @@ fn longitudinal_parity_at_another_config() {
     let compared = run_parity(
         Path::new(&var("LONG_PARITY_CONFIG")),
         Path::new(&var("LONG_PARITY_DIR")),
+        std::env::var_os("LONG_PARITY_CHAINED").is_none(),
     );
     assert!(compared >= 70, "only {compared} tensors compared");
 }
@@ -176,8 +154,10 @@ fn longitudinal_parity_at_another_config() {
 /// Serialises the parity runs: the allocation counter is process-wide.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-/// Runs both frames of the fixtures in `dir` at `config`; returns the tensors compared.
-fn run_parity(config: &Path, dir: &Path) -> usize {
+/// Runs both frames of the fixtures in `dir` at `config`; returns the tensors compared. With
+/// `scene`, the fixtures are `export_longitudinal.py`'s synthetic scene and its facts are checked
+/// too (the light states, the fixed anchors moving); the chained graph (`parity.sh`) has others.
+fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
     let _serial = SERIAL
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -204,6 +184,10 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
     let mut tr = LongitudinalTrace::new(&head);
     let mut ftr = LongitudinalTrace::new(&head);
     let (mut bad, mut compared, mut worst) = (Vec::new(), 0usize, 0.0f64);
+    let mut worst_key = String::new();
+    // `LONG_PARITY_DUMP=FILE`: every compared float tensor of the Rust head, for offline
+    // analysis (e.g. against a float64 run of the reference).
+    let mut dumped: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     let mut frames = Vec::new();
     for k in 0..2 {
         let fr = Frame::load(&x, k);
@@ -226,7 +210,7 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
             .zip(out.anchors.iter())
             .fold(0.0f32, |a, (x, y)| a.max((x - y).abs()));
         assert!(
-            moved > 0.1,
+            !scene || moved > 0.1,
             "frame {k}: the fixed anchors should differ ({moved})"
         );
         let prefix = format!("f{k}.");
@@ -237,6 +221,9 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
                 continue;
             };
             compared += 1;
+            if let Got::F(v) = g {
+                dumped.push((key.clone(), shape.clone(), v.clone()));
+            }
             match g {
                 Got::I(v) => {
                     let e: Vec<u32> = exp.iter().map(|&a| a as u32).collect();
@@ -259,7 +246,10 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
                         .zip(exp)
                         .fold(0.0f64, |a, (r, t)| a.max((f64::from(*r) - t).abs()));
                     let rel = err / scale;
-                    worst = worst.max(rel);
+                    if rel > worst {
+                        worst = rel;
+                        worst_key = key.clone();
+                    }
                     println!("{key:40} max|err| {err:.3e}  rel {rel:.3e}");
                     if rel > 1e-4 {
                         bad.push(format!(
@@ -271,12 +261,26 @@ fn run_parity(config: &Path, dir: &Path) -> usize {
         }
         frames.push(fr);
     }
-    println!("{compared} tensors compared, worst relative error {worst:.3e}");
+    println!("{compared} tensors compared, worst relative error {worst:.3e} ({worst_key})");
+    if let Some(path) = std::env::var_os("LONG_PARITY_DUMP") {
+        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = dumped
+            .into_iter()
+            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+            .collect();
+        let views = bytes.iter().map(|(n, s, b)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .expect("dump view");
+            (n.clone(), view)
+        });
+        safetensors::tensor::serialize_to_file(views, None, Path::new(&path)).expect("dump");
+    }
     assert!(bad.is_empty(), "parity failures:\n{}", bad.join("\n"));
-    // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
-    // sub-threshold agent is zeroed (all corners at the origin).
-    assert_eq!(want["f0.long.light_state"].1, [1.0]);
-    assert_eq!(want["f1.long.light_state"].1, [0.0]);
+    if scene {
+        // The scene: a light ahead in frame 0 (state 1), none in range in frame 1; the
+        // sub-threshold agent is zeroed (all corners at the origin).
+        assert_eq!(want["f0.long.light_state"].1, [1.0]);
+        assert_eq!(want["f1.long.light_state"].1, [0.0]);
+    }
 
     // Steady state: a repeated frame on a warmed clone must not grow any buffer. Run on a
     // one-thread pool: with more threads rayon's cross-thread job injection inside the nn

@@ -25,10 +25,7 @@ use aligndrive_config::{ControlConfig, SelectionConfig};
 use aligndrive_model::control::navigation::{Navigator, RouteNode};
 use aligndrive_model::control::{ControlInputs, ControlOutput, Controller};
 use aligndrive_model::selection::{SelectionBuffers, SelectionDims, SelectionInputs, Selector};
-use safetensors::{Dtype, SafeTensors};
-
-#[path = "../examples/common/alloc_count.rs"]
-mod alloc_count;
+use aligndrive_testkit::{alloc_count, read_safetensors};
 
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
@@ -44,24 +41,12 @@ fn fixtures_dir() -> PathBuf {
 
 fn load(name: &str) -> BTreeMap<String, Vec<f32>> {
     let path = fixtures_dir().join(name);
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| {
-        panic!(
-            "{}: {e}; regenerate with tests/reference/export_selection_control.py",
-            path.display()
-        )
-    });
-    let st = SafeTensors::deserialize(&bytes).expect("safetensors");
-    st.tensors()
-        .into_iter()
-        .map(|(n, t)| {
-            assert_eq!(t.dtype(), Dtype::F32, "{n}: fixtures are float32");
-            let v = t
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            (n, v)
+    read_safetensors(&path)
+        .unwrap_or_else(|e| {
+            panic!("{e}; regenerate with tests/reference/export_selection_control.py")
         })
+        .into_iter()
+        .map(|(n, t)| (n, t.f32))
         .collect()
 }
 
@@ -71,6 +56,7 @@ struct Checker {
     seen: BTreeSet<String>,
     failures: Vec<String>,
     worst: f32,
+    worst_key: String,
 }
 
 impl Checker {
@@ -99,8 +85,9 @@ impl Checker {
                 "{key}: max |diff| {err:.3e} > {tol:.3e} (got {got:?}, expected {want:?})"
             ));
         }
-        if !exact && scale > 0.0 {
-            self.worst = self.worst.max(err / scale);
+        if !exact && scale > 0.0 && err / scale > self.worst {
+            self.worst = err / scale;
+            self.worst_key = key.to_string();
         }
     }
 
@@ -144,6 +131,7 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         seen: BTreeSet::new(),
         failures: Vec::new(),
         worst: 0.0,
+        worst_key: String::new(),
     };
     let dims_v = &inp["dims"];
     let dims = SelectionDims {
@@ -265,8 +253,9 @@ fn selection_and_control_match_the_reference_over_a_drive() {
         "every fallback is exercised: {fallbacks:?}"
     );
     eprintln!(
-        "{} keys compared over {frames} frames, worst relative error {:.2e}",
+        "{} keys compared over {frames} frames, worst relative error {:.2e} ({})",
         c.seen.len(),
-        c.worst
+        c.worst,
+        c.worst_key
     );
 }

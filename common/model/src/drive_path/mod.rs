@@ -33,7 +33,7 @@ use aligndrive_config::model::FPN_LEVELS;
 use aligndrive_config::{DrivePathConfig, ModelConfig};
 use aligndrive_nn::{
     AsymmetricFfn, AttnMask, AttnScratch, FeatureMaps, FfnScratch, Init, LayerNorm,
-    MultiheadAttention, SeqScratch, Tensor, Vb,
+    MultiheadAttention, SeqScratch, Tensor, Vb, sincos_1d_table_vec,
 };
 
 use crate::perception::deformable::{Cameras, Dfa, DfaScratch, Residual};
@@ -42,7 +42,7 @@ use crate::perception::keypoints::KeyPoints;
 pub use anchors::default_plan_anchors;
 use anchors::{AnchorEncScratch, AnchorEncoder, cumsum_steps};
 pub use fusion::FusionInputs;
-use fusion::{FusionScratch, PlanFusion, sincos_table};
+use fusion::{FusionScratch, PlanFusion};
 use history::PlanHistory;
 use navigation::Navigation;
 pub use navigation::target_line;
@@ -76,6 +76,12 @@ pub struct DrivePathShape {
     pub cameras: usize,
     /// Decoder layers L (`[model].decoder_layers`).
     pub layers: usize,
+    /// Agents the plan attends to per fusion layer, F_a (`[model].plan_num_det`, official
+    /// `fusion_model.plan_num_det`): the rows of perception's `fusion.agent_*`.
+    pub fusion_agents: usize,
+    /// Map elements the plan attends to per fusion layer, F_m (`[model].plan_num_map`, official
+    /// `fusion_model.plan_num_map`): the rows of perception's `fusion.map_*`.
+    pub fusion_map: usize,
     /// The `[drive_path]` section.
     pub dp: DrivePathConfig,
 }
@@ -89,6 +95,8 @@ impl DrivePathShape {
             num_groups: model.num_groups,
             cameras: model.cameras,
             layers: model.decoder_layers,
+            fusion_agents: model.plan_num_det,
+            fusion_map: model.plan_num_map,
             dp: dp.clone(),
         }
     }
@@ -238,17 +246,7 @@ pub const OUTPUT_NAMES: [&str; 6] = [
 ];
 
 /// One named tensor of a [`DrivePathLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct DrivePathEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
+pub type DrivePathEntry = crate::layout::TensorEntry;
 
 /// Named offsets of every drive-path output inside one flat `[f32]` buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -274,26 +272,8 @@ impl DrivePathLayout {
             vec![q, 2 * s],
             vec![m, EGO_STATUS_DIM],
         ];
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes)
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = DrivePathEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
+        let (entries, total) = crate::layout::pack(OUTPUT_NAMES.iter().copied().zip(shapes));
+        Self { entries, total }
     }
 
     /// Every entry, in order.
@@ -465,7 +445,7 @@ impl DrivePath {
         let pe = bank.get(
             &[dp.history_frames, c],
             "temporal_posi_embedding",
-            Init::Values(sincos_table(dp.history_frames, c)),
+            Init::Values(sincos_1d_table_vec(c, dp.history_frames)),
         );
         let encoder = AnchorEncoder::load(&head, c, dp.path_points, dp.low_frequency_points);
         let navigation = Navigation::load(&head, c, dp.commands, dp.target_line_points);
@@ -491,8 +471,8 @@ impl DrivePath {
             c,
             shape.num_heads,
             shape.layers,
-            dp.fusion_agents,
-            dp.fusion_map,
+            shape.fusion_agents,
+            shape.fusion_map,
             dp.fusion_position_rows,
         );
         let mut scratch = Scratch::default();
@@ -567,7 +547,7 @@ impl DrivePath {
     ) -> Result<(), DrivePathError> {
         let s = &self.shape;
         let (c, m, q, a) = (s.embed_dims, s.dp.modes, s.queries(), s.anchor_dim());
-        let (fl, fa, fm) = (s.fusion_layers(), s.dp.fusion_agents, s.dp.fusion_map);
+        let (fl, fa, fm) = (s.fusion_layers(), s.fusion_agents, s.fusion_map);
         let maps = inp.features;
         if maps.num_cams() != s.cameras || maps.channels() != c || maps.levels().len() != FPN_LEVELS
         {
@@ -853,8 +833,8 @@ mod tests {
         }
         let (fl, fa, fm, c) = (
             shape.fusion_layers(),
-            shape.dp.fusion_agents,
-            shape.dp.fusion_map,
+            shape.fusion_agents,
+            shape.fusion_map,
             shape.embed_dims,
         );
         let fusion = vec![

@@ -22,7 +22,7 @@ use aligndrive_config::{LongitudinalConfig, ModelConfig};
 use aligndrive_nn::{
     AsymmetricFfn, AttnMask, AttnScratch, DistanceAttention, DistanceAttnScratch, FfnScratch, Init,
     LayerNorm, Linear, MultiheadAttention, Seq, SeqScratch, Tensor, Vb, gen_sineembed_for_position,
-    relu_inplace, sigmoid, sincos_1d_table, topk_indices_into,
+    relu_inplace, sigmoid, sincos_1d_table_vec, topk_indices_into,
 };
 
 pub use agents::{AgentDims, Agents, BOX_DIM, LightRule};
@@ -195,17 +195,7 @@ pub const OUTPUT_NAMES: [&str; 11] = [
 ];
 
 /// One named tensor of a [`LongitudinalLayout`].
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct LongitudinalEntry {
-    /// Name (see [`OUTPUT_NAMES`]).
-    pub name: &'static str,
-    /// Shape, outermost first.
-    pub shape: Vec<usize>,
-    /// Offset (in f32 values) into the flat buffer.
-    pub offset: usize,
-    /// Number of values.
-    pub len: usize,
-}
+pub type LongitudinalEntry = crate::layout::TensorEntry;
 
 /// Named offsets of every longitudinal output inside one flat `[f32]` buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -245,26 +235,8 @@ impl LongitudinalLayout {
             vec![k, u, 2],
             vec![1],
         ];
-        let mut offset = 0;
-        let entries = OUTPUT_NAMES
-            .iter()
-            .zip(shapes)
-            .map(|(&name, shape)| {
-                let len = shape.iter().product();
-                let e = LongitudinalEntry {
-                    name,
-                    shape,
-                    offset,
-                    len,
-                };
-                offset += len;
-                e
-            })
-            .collect();
-        Self {
-            entries,
-            total: offset,
-        }
+        let (entries, total) = crate::layout::pack(OUTPUT_NAMES.iter().copied().zip(shapes));
+        Self { entries, total }
     }
 
     /// Every entry, in order.
@@ -487,11 +459,7 @@ impl LongitudinalHead {
             return bad("modes, speed_range and path_points (>= 2) must be non-empty".into());
         }
         let vb = vb_root.pp(HEAD_PREFIX);
-        let table = |rows: usize| {
-            let mut v = vec![0.0; rows * e];
-            sincos_1d_table(e, rows, &mut v);
-            v
-        };
+        let table = |rows: usize| sincos_1d_table_vec(e, rows);
         let class_embed = vb.get(
             &[cfg.agent_classes, e],
             "agents_class_embedding",
