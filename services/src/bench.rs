@@ -29,7 +29,7 @@ pub fn run_subscriber(cfg: &Config, iters: u64) -> anyhow::Result<()> {
     let iox = startup_checks(cfg)?;
     let ipc = Ipc::open("bench_sub", cfg, &iox)?;
     let sub = TensorSubscriber::new(&ipc, Topic::Features)?;
-    let mut stats = LatencyStats::default();
+    let mut stats = LatencyStats::with_window(iters as usize);
     let mut checksum = 0.0f32;
     println!("ready");
     let inputs: [&dyn Input; 1] = [&sub];
@@ -121,7 +121,7 @@ pub fn run_transport(
     // One memcpy of the same bytes into a touched buffer.
     let src = vec![1.0f32; floats];
     let mut dst = vec![0.0f32; floats];
-    let mut copy = LatencyStats::default();
+    let mut copy = LatencyStats::with_window(iters as usize);
     for _ in 0..iters.min(50) {
         let t = monotonic_ns();
         dst.copy_from_slice(&src);
@@ -178,9 +178,9 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
     );
     let scene = SyntheticScene::new(cfg)?;
     let mut stats = [
-        LatencyStats::default(),
-        LatencyStats::default(),
-        LatencyStats::default(),
+        LatencyStats::with_window(iters as usize),
+        LatencyStats::with_window(iters as usize),
+        LatencyStats::with_window(iters as usize),
     ];
     let dt_ns = (1e9 / f64::from(cfg.runtime.frame_hz)) as u64;
     for i in 0..=iters {
@@ -190,6 +190,7 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
             frame_id: i,
             sensor_time_ns: 1 + i * dt_ns,
             ego: [0.0; 4],
+            learn: true,
         };
         let t = monotonic_ns();
         perception.process(&ctx, &[&fr], &[&lf], &mut fx, &lx)?;
@@ -210,7 +211,7 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
     );
     for (name, s) in ["perception", "drive_path", "longitudinal"]
         .iter()
-        .zip(&stats)
+        .zip(stats.iter_mut())
     {
         out.push_str(&format!(
             "{name:<13} p50 {:>9.1} ms  max {:>9.1} ms\n",

@@ -15,8 +15,9 @@ use std::time::Instant;
 use aligndrive_contracts::Stage;
 use aligndrive_faults::{FaultKind, FaultPlan};
 use aligndrive_services::cmd::faults::{
-    CellOutcome, DEFAULT_TRIGGER_S, MatrixOptions, frames_for, parse_kinds, parse_processes,
-    progress_line, run_parallel, select_cells, timing_for,
+    CellOutcome, DEFAULT_TRIGGER_S, MAX_RETRIES, MatrixOptions, frames_for, parse_kinds,
+    parse_processes, precondition_failure, progress_line, report_json, run_with_retries,
+    select_cells, timing_for,
 };
 
 fn problems(o: &CellOutcome) -> Vec<String> {
@@ -27,16 +28,17 @@ fn problems(o: &CellOutcome) -> Vec<String> {
             p.push(what.to_string());
         }
     };
-    check(o.fault_seen, "the fault never took effect");
-    // A slow start and a skewed clock act from the first publish: before any nominal plan.
+    let why = precondition_failure(o).unwrap_or_default();
     check(
-        o.nominal_before_fault
-            || matches!(o.cell.kind, FaultKind::SlowStart | FaultKind::ClockSkew),
-        "control never nominal before the fault",
+        why.is_empty(),
+        &format!("preconditions not met after its retries: {why}"),
     );
     // A duplicate is harmless by design (no expected detector): consumers that take the
     // newest sample never see the second copy, so it only has to be tolerated.
-    check(r.detected || o.cell.expected.is_empty(), "not detected");
+    check(
+        r.detected || o.cell.expected.is_empty(),
+        "not detected by a detector listed for the cell",
+    );
     check(
         r.safe,
         "unsafe (no stop / degraded mode / rejection, or bad command)",
@@ -69,7 +71,9 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
         &timing,
     )
     .unwrap();
-    assert_eq!(cells.len(), 55);
+    // 6 processes x 11 kinds, clock skew only where a sensor time is stamped (sensor,
+    // vehicle), SIGSTOP only on the safety path (control, vehicle).
+    assert_eq!(cells.len(), 58);
     // Beyond NaN: a wrong declared shape and out-of-range values in what each frame stage
     // publishes must be rejected by its consumer (counted in health), never crash it.
     let mut cells = cells;
@@ -96,9 +100,21 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
         .collect();
     assert_eq!(extra.len(), 6);
     cells.extend(extra);
+    // The vehicle state (control's and the sensor's ego input) out of range, beyond NaN.
+    let vehicle_range = cells
+        .iter()
+        .find(|c| c.process == Stage::Vehicle && c.kind == FaultKind::Corrupt)
+        .map(|c| {
+            let label = c.plan.to_string().replace("what=nan", "what=range");
+            let mut cell = c.clone();
+            cell.plan = FaultPlan::parse(&label).unwrap_or_else(|e| panic!("{label}: {e}"));
+            cell
+        })
+        .expect("a vehicle corrupt cell");
+    cells.push(vehicle_range);
     let log_dir = std::env::temp_dir().join(format!("aligndrive-fm-test-{}", std::process::id()));
     std::fs::create_dir_all(&log_dir).unwrap();
-    let mut opts = MatrixOptions {
+    let opts = MatrixOptions {
         frames: frames_for(&cfg, DEFAULT_TRIGGER_S),
         trigger_s: DEFAULT_TRIGGER_S,
         cfg,
@@ -112,32 +128,29 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     };
     let t0 = Instant::now();
     let n = cells.len();
-    let mut outcomes = run_parallel(&opts, &cells, &|i, o| {
+    // Two closed loops share 2 cores; a starved run can miss its preconditions (the fault
+    // never fired, no nominal phase before it) without testing anything: only such a run is
+    // run again, alone, and never one with a safety violation (`run_with_retries`). Every
+    // retry is listed here and in the results.
+    let outcomes = run_with_retries(&opts, &cells, MAX_RETRIES, &|i, o| {
         eprintln!("{}", progress_line(i, n, o))
     });
     assert_eq!(outcomes.len(), n);
-    // Two closed loops share 2 cores; a starved cell can miss its preconditions (nominal
-    // driving before the fault, frame stages within budget after it) without testing anything.
-    // Each failed cell gets one more run, alone; it must pass then, and the retries are listed.
-    let retry: Vec<usize> = (0..n)
-        .filter(|&i| !problems(&outcomes[i]).is_empty())
-        .collect();
-    if !retry.is_empty() {
-        opts.parallel = 1;
-        opts.tag = "tfr".into();
-        let again: Vec<_> = retry.iter().map(|&i| cells[i].clone()).collect();
-        for (&i, o) in retry.iter().zip(run_parallel(&opts, &again, &|_, _| {})) {
-            eprintln!(
-                "retried alone: {}={} (first run: {})",
-                o.result.process,
-                o.result.fault,
-                problems(&outcomes[i]).join("; ")
-            );
-            outcomes[i] = o;
-        }
+    for o in outcomes.iter().filter(|o| !o.result.retries.is_empty()) {
+        eprintln!(
+            "retried: {}={}: {}",
+            o.result.process,
+            o.result.fault,
+            o.result.retries.join("; ")
+        );
     }
     let results: Vec<_> = outcomes.iter().map(|o| o.result.clone()).collect();
     eprintln!("{}", aligndrive_faults::render_matrix(&results));
+    // ALIGNDRIVE_MATRIX_JSON=FILE keeps this run's report (commit, date, machine, cells).
+    if let Some(p) = std::env::var_os("ALIGNDRIVE_MATRIX_JSON") {
+        let doc = report_json(&opts, &results, t0.elapsed().as_secs_f64());
+        std::fs::write(&p, format!("{doc:#}\n")).unwrap();
+    }
     eprintln!(
         "fault matrix: {n} cells in {:.0} s, 2 at a time",
         t0.elapsed().as_secs_f64()

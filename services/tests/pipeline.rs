@@ -73,12 +73,26 @@ fn rig(name: &str, overrides: &[(&str, &str)]) -> Rig {
 }
 
 fn launcher(r: &Rig, frames: Option<u64>) -> Child {
+    launcher_with(r, frames, &[], false)
+}
+
+fn launcher_with(r: &Rig, frames: Option<u64>, faults: &[&str], read_stdout: bool) -> Child {
     let mut c = Command::new(env!("CARGO_BIN_EXE_aligndrive"));
     c.arg("run").arg("--config").arg(&r.cfg_path);
+    for f in faults {
+        c.arg("--fault").arg(f);
+    }
     if let Some(n) = frames {
         c.arg("--frames").arg(n.to_string());
     }
-    c.stdout(Stdio::piped()).spawn().unwrap()
+    // One progress line per frame: a pipe nobody reads would fill and block the launcher.
+    c.stdout(if read_stdout {
+        Stdio::piped()
+    } else {
+        Stdio::null()
+    })
+    .spawn()
+    .unwrap()
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -237,7 +251,7 @@ fn nominal_run_emits_a_command_for_every_frame() {
     let r = rig("nom", &[("runtime.frame_hz", "2.5")]);
     let mut obs = Observer::new(&r);
     let frames = 25u64;
-    let l = launcher(&r, Some(frames));
+    let l = launcher_with(&r, Some(frames), &[], true);
     let mut seen = vec![false; frames as usize];
     let mut nominal = 0usize;
     obs.until(
@@ -289,7 +303,9 @@ fn sigkill_of_longitudinal_safe_stops_and_the_restart_recovers() {
 
 #[test]
 fn sigstop_of_perception_safe_stops_and_sigcont_recovers() {
-    let r = rig("stop", &[]);
+    // Supervision would kill the stopped stage after its heartbeat timeout: this test is about
+    // the pipeline's own reaction and the resumption, so the timeout is out of its way.
+    let r = rig("stop", &[("runtime.heartbeat_timeout_ms", "120000")]);
     let mut obs = Observer::new(&r);
     let mut l = launcher(&r, None);
     drive_nominal(&mut obs);
@@ -337,5 +353,181 @@ fn sigterm_to_the_launcher_ends_every_child_and_leaves_no_segments() {
     }
     let left: Vec<_> = shm(&r.prefix).difference(&before).cloned().collect();
     assert!(left.is_empty(), "segments left in /dev/shm: {left:?}");
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn non_finite_vehicle_states_start_the_mrm_within_one_control_period() {
+    // From the vehicle's 1000th state (20 s at 50 Hz: the pipeline drives nominally by then)
+    // 50 states (1 s) go out as NaN: control and the sensor reject every one. Control must
+    // enter a minimal-risk manoeuvre (not a hold) within one control period of the first bad
+    // state, and bring the vehicle to a standstill.
+    let r = rig("vnan", &[]);
+    let mut obs = Observer::new(&r);
+    let notes: FixedSubscriber<aligndrive_contracts::messages::FaultNote> =
+        FixedSubscriber::new(&obs._ipc, Topic::Fault(Stage::Vehicle)).unwrap();
+    let mut l = launcher_with(
+        &r,
+        None,
+        &["vehicle=corrupt@what=nan,from=1000,frames=50"],
+        false,
+    );
+    drive_nominal(&mut obs);
+    assert!(
+        notes.latest().unwrap().is_none(),
+        "precondition: the fault fired before nominal driving"
+    );
+    let mut t_fault = None;
+    obs.until(Duration::from_secs(40), "the fault note", |_, _, _, _| {
+        if let Ok(Some((_, n))) = notes.latest() {
+            t_fault = Some(n.time_ns);
+        }
+        t_fault.is_some()
+    });
+    let t_fault = t_fault.unwrap();
+    let period_ms = (1000.0 / r.cfg.runtime.control_hz) as u64;
+    let bound_ns = (period_ms + SLACK_MS) * 1_000_000;
+    let mut first = None;
+    obs.until(
+        Duration::from_secs(5),
+        "a degraded command",
+        |h, c, _, _| {
+            if c.mode().is_degraded() && h.publish_time_ns >= t_fault {
+                first = Some((h.publish_time_ns, c.mode(), c.reason));
+            }
+            first.is_some()
+        },
+    );
+    let (t, mode, reason) = first.unwrap();
+    let dt = t - t_fault;
+    eprintln!(
+        "{mode:?} ({}) {} ms after the first NaN state",
+        aligndrive_contracts::Validity(reason).describe(),
+        dt / 1_000_000
+    );
+    assert!(
+        matches!(mode, ControlMode::ComfortStop | ControlMode::EmergencyStop),
+        "a bad vehicle state must start the MRM, got {mode:?}"
+    );
+    assert!(
+        reason & aligndrive_contracts::Validity::NON_FINITE != 0,
+        "reason {reason:#x}"
+    );
+    assert!(
+        dt <= bound_ns,
+        "MRM after {} ms, bound {} ms",
+        dt / 1_000_000,
+        bound_ns / 1_000_000
+    );
+    let mut stopped = false;
+    obs.until(Duration::from_secs(20), "standstill", |_, c, v, still| {
+        assert!(c.accel.is_finite() && c.steer.abs() <= 1.0);
+        stopped |= still && v == 0.0;
+        stopped
+    });
+    signal(l.id(), libc::SIGTERM);
+    assert!(l.wait().unwrap().success());
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn a_stopped_stage_is_killed_by_supervision_and_restarted() {
+    // SIGSTOP of drive_path: no heartbeat. The launcher kills it after
+    // runtime.heartbeat_timeout_ms and restarts it under its restart policy (on_failure);
+    // control stops the vehicle meanwhile (the MRM latches) and drives again once released.
+    let r = rig("sup", &[]);
+    let mut obs = Observer::new(&r);
+    let l = launcher_with(&r, None, &[], true);
+    drive_nominal(&mut obs);
+    let pid = obs.pid_of(Stage::DrivePath);
+    let t = monotonic_ns();
+    signal(pid, libc::SIGSTOP);
+    expect_safe_stop(&mut obs, &r.cfg, t);
+    let timeout = Duration::from_millis(r.cfg.runtime.heartbeat_timeout_ms);
+    let t0 = Instant::now();
+    let row = loop {
+        let row = obs
+            .table
+            .latest()
+            .unwrap()
+            .map(|(_, t)| t.rows[Stage::DrivePath.index()]);
+        if let Some(row) = row.filter(|r| r.supervision_kills > 0 && r.pid != 0 && r.pid != pid) {
+            break row;
+        }
+        assert!(
+            t0.elapsed() < timeout + Duration::from_secs(30),
+            "drive_path not killed and restarted by supervision"
+        );
+        std::thread::sleep(Duration::from_millis(50)); // polling the process table, not data
+    };
+    assert_eq!((row.supervision_kills, row.restarts), (1, 1));
+    // SAFETY: signal 0 only checks existence.
+    assert!(
+        unsafe { libc::kill(pid as i32, 0) } != 0,
+        "the stopped process survived"
+    );
+    drive_nominal(&mut obs);
+    signal(l.id(), libc::SIGTERM);
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("killed by supervision"), "{text}");
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn control_sends_a_final_stop_when_terminated() {
+    let r = rig("fin", &[]);
+    let mut obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    drive_nominal(&mut obs);
+    let pid = obs.pid_of(Stage::Control);
+    signal(pid, libc::SIGTERM);
+    let mut last = None;
+    obs.until(
+        Duration::from_secs(10),
+        "control's final stop command",
+        |h, c, _, _| {
+            if c.reason & aligndrive_contracts::Validity::SHUTDOWN != 0 {
+                last = Some((*h, *c));
+            }
+            last.is_some()
+        },
+    );
+    let (h, c) = last.unwrap();
+    assert!(h.validity & aligndrive_contracts::Validity::SHUTDOWN != 0);
+    assert_eq!(c.mode(), ControlMode::EmergencyStop);
+    assert!(c.accel < 0.0 && c.throttle == 0.0 && c.brake > 0.0, "{c:?}");
+    // Control is on the safety path and not restarted: the launcher stops the run, failing.
+    let st = l.wait().unwrap();
+    assert!(!st.success(), "a dead control must fail the run");
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn a_second_launcher_on_the_same_prefixes_is_refused() {
+    let r = rig("dup", &[]);
+    let obs = Observer::new(&r);
+    let mut first = launcher(&r, None);
+    let pid = obs.pid_of(Stage::Sensor); // the first pipeline is up
+    assert_ne!(pid, 0);
+    let out = Command::new(env!("CARGO_BIN_EXE_aligndrive"))
+        .arg("run")
+        .arg("--config")
+        .arg(&r.cfg_path)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a second launcher started: {err}");
+    assert!(
+        err.contains("already runs")
+            && err.contains(&format!("launcher pid {}", first.id()))
+            && err.contains("config hash"),
+        "{err}"
+    );
+    // The first pipeline is untouched.
+    assert_eq!(obs.pid_of(Stage::Sensor), pid);
+    signal(first.id(), libc::SIGTERM);
+    assert!(first.wait().unwrap().success());
     let _ = std::fs::remove_dir_all(&r.dir);
 }

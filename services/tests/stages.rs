@@ -56,6 +56,7 @@ fn ctx(i: u64, speed: f32) -> FrameContext {
         frame_id: i,
         sensor_time_ns: 1_000_000_000 + i * 200_000_000,
         ego: [0.0, 0.0, 0.0, speed],
+        learn: true,
     }
 }
 

@@ -104,7 +104,8 @@ impl Config {
         self.model.validate(&mut problems);
         self.weights.validate(&mut problems);
         self.planning.validate(&self.model, &mut problems);
-        self.runtime.validate(&mut problems);
+        self.runtime
+            .validate(self.planning.horizon_ms(), &mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
             Ok(())

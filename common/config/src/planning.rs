@@ -140,6 +140,12 @@ impl Default for PidConfig {
 }
 
 impl PlanningConfig {
+    /// Time the plan spans (ms): T steps of `step_dt` (the runtime bounds the plan's
+    /// deadline and age by it).
+    pub fn horizon_ms(&self) -> f64 {
+        self.horizon as f64 * f64::from(self.step_dt) * 1000.0
+    }
+
     /// Steps of the longitudinal module, T+1.
     pub fn steps(&self) -> usize {
         self.horizon + 1

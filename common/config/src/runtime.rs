@@ -34,6 +34,10 @@ pub struct RuntimeConfig {
     pub ready_deadline_ms: u64,
     /// Grace period between SIGTERM and SIGKILL when stopping a child.
     pub stop_grace_ms: u64,
+    /// Supervision: a ready process whose health heartbeat (published every 1 / `health_hz`
+    /// from its loop) has not come for this long is killed and restarted under its restart
+    /// policy. Must exceed every stage's worst computation (no heartbeat while computing).
+    pub heartbeat_timeout_ms: u64,
     /// Longest time the launcher lets the pipeline drain after the sensor's last frame (it
     /// stops earlier once the last frame was planned).
     pub drain_ms: u64,
@@ -64,6 +68,7 @@ impl Default for RuntimeConfig {
             ready_timeout_ms: 60_000,
             ready_deadline_ms: 2_500,
             stop_grace_ms: 2_000,
+            heartbeat_timeout_ms: 1_000,
             drain_ms: 1_000,
             qos: QosConfig::default(),
             stages: StagesConfig::default(),
@@ -259,8 +264,13 @@ pub struct SafeStopConfig {
     /// Emergency deceleration (negative): used when the plan's producer is dead or no valid
     /// plan exists to steer along.
     pub emergency_decel: f32,
-    /// Consecutive valid plans needed to return to nominal.
+    /// Consecutive valid plans needed to return to nominal from a hold (or from start-up).
     pub recover_valid_plans: u32,
+    /// Consecutive valid plans needed to release a minimal-risk manoeuvre (it latches).
+    pub release_valid_plans: u32,
+    /// Who releases a minimal-risk manoeuvre: `auto` (the simulator) or `manual` (a vehicle:
+    /// an operator's release, SIGUSR1 to control, plus the valid plans).
+    pub release: ReleasePolicy,
     /// Below this speed the vehicle counts as standing (m/s).
     pub standstill_speed: f32,
 }
@@ -272,9 +282,22 @@ impl Default for SafeStopConfig {
             comfort_decel: -1.0,
             emergency_decel: -2.5,
             recover_valid_plans: 5,
+            release_valid_plans: 10,
+            release: ReleasePolicy::Auto,
             standstill_speed: 0.05,
         }
     }
+}
+
+/// Who releases control's latched minimal-risk manoeuvre.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ReleasePolicy {
+    /// After `release_valid_plans` consecutive valid plans (the simulator).
+    #[default]
+    Auto,
+    /// After an operator's release and `release_valid_plans` valid plans (a vehicle).
+    Manual,
 }
 
 /// The kinematic bicycle and the command limits control clamps to.
@@ -377,7 +400,72 @@ impl RuntimeConfig {
         ]
     }
 
-    pub(crate) fn validate(&self, p: &mut Vec<(String, String)>) {
+    /// Publish period (ms) of the process producing each stage's topic, in pipeline order:
+    /// the frame stages at `frame_hz`, control at `control_hz`, the vehicle at `vehicle_hz`.
+    pub fn producer_periods_ms(&self) -> [f64; 6] {
+        let ms = |hz: f32| 1000.0 / f64::from(hz);
+        let f = ms(self.frame_hz);
+        [f, f, f, f, ms(self.control_hz), ms(self.vehicle_hz)]
+    }
+
+    /// The deadline rules, given the time a plan spans (`plan_horizon_ms`, from the planner's
+    /// section): a consumer must not accept an output later than its producer can deliver one
+    /// (a deadline shorter than the producer's period calls every frame late), and control
+    /// must not follow a plan whose end it could reach: the plan's deadline and maximum age
+    /// plus the hold after them stay within the plan's horizon.
+    fn validate_deadlines(&self, plan_horizon_ms: f64, p: &mut Vec<(String, String)>) {
+        let names = [
+            "sensor",
+            "perception",
+            "drive_path",
+            "longitudinal",
+            "control",
+            "vehicle",
+        ];
+        let rates = [
+            "frame_hz",
+            "frame_hz",
+            "frame_hz",
+            "frame_hz",
+            "control_hz",
+            "vehicle_hz",
+        ];
+        let periods = self.producer_periods_ms();
+        for k in 0..6 {
+            let b = self.stage_budgets()[k];
+            if b.deadline_ms > 0 && (b.deadline_ms as f64) < periods[k] {
+                p.push((
+                    format!("runtime.stages.{}.deadline_ms", names[k]),
+                    format!(
+                        "= {} ms is shorter than the producer's period {:.1} ms (1 / runtime.{}): \
+                         every output would be late; raise it to at least {:.0}",
+                        b.deadline_ms,
+                        periods[k],
+                        rates[k],
+                        periods[k].ceil()
+                    ),
+                ));
+            }
+        }
+        let bound = plan_horizon_ms - self.safe_stop.hold_ms as f64;
+        let l = &self.stages.longitudinal;
+        for (key, v) in [("deadline_ms", l.deadline_ms), ("max_age_ms", l.max_age_ms)] {
+            if v as f64 > bound {
+                p.push((
+                    format!("runtime.stages.longitudinal.{key}"),
+                    format!(
+                        "= {v} ms is longer than the plan horizon {plan_horizon_ms:.0} ms minus \
+                         runtime.safe_stop.hold_ms {} ms = {bound:.0} ms: control could follow a \
+                         plan past its end; lower it (or shorten the hold)",
+                        self.safe_stop.hold_ms
+                    ),
+                ));
+            }
+        }
+    }
+
+    pub(crate) fn validate(&self, plan_horizon_ms: f64, p: &mut Vec<(String, String)>) {
+        self.validate_deadlines(plan_horizon_ms, p);
         let mut bad = |k: &str, m: String| p.push((format!("runtime.{k}"), m));
         if self.service_prefix.is_empty()
             || !self
@@ -437,6 +525,25 @@ impl RuntimeConfig {
                 );
             }
         }
+        let health_ms = 1000.0 / f64::from(self.health_hz);
+        let slowest = self
+            .stage_budgets()
+            .iter()
+            .map(|b| b.budget_ms)
+            .max()
+            .unwrap_or(0);
+        let floor = slowest as f64 + 2.0 * health_ms;
+        if (self.heartbeat_timeout_ms as f64) < floor {
+            bad(
+                "heartbeat_timeout_ms",
+                format!(
+                    "= {} ms is below the slowest stage budget ({slowest} ms) plus two health \
+                     periods ({:.0} ms) = {floor:.0} ms: healthy stages would be killed",
+                    self.heartbeat_timeout_ms,
+                    2.0 * health_ms
+                ),
+            );
+        }
         let s = &self.safe_stop;
         for (k, v) in [
             ("comfort_decel", s.comfort_decel),
@@ -454,6 +561,17 @@ impl RuntimeConfig {
         }
         if s.recover_valid_plans == 0 {
             bad("safe_stop.recover_valid_plans", "must be at least 1".into());
+        }
+        if s.release_valid_plans < s.recover_valid_plans.max(1) {
+            bad(
+                "safe_stop.release_valid_plans",
+                format!(
+                    "= {} must be at least safe_stop.recover_valid_plans ({}): leaving a \
+                     minimal-risk manoeuvre needs at least the evidence a hold needs",
+                    s.release_valid_plans,
+                    s.recover_valid_plans.max(1)
+                ),
+            );
         }
         let v = &self.vehicle;
         for (k, x) in [
@@ -500,7 +618,7 @@ mod tests {
         let r: RuntimeConfig = toml::from_str("").unwrap();
         assert_eq!(r, RuntimeConfig::default());
         let mut p = Vec::new();
-        r.validate(&mut p);
+        r.validate(3000.0, &mut p);
         assert!(p.is_empty(), "{p:?}");
         assert_eq!(r.safe_stop.comfort_decel, -1.0);
         assert_eq!(r.safe_stop.emergency_decel, -2.5);
@@ -527,7 +645,7 @@ mod tests {
         r.frame_hz = 0.0;
         r.service_prefix = "a b".into();
         let mut p = Vec::new();
-        r.validate(&mut p);
+        r.validate(3000.0, &mut p);
         let keys: Vec<_> = p.iter().map(|(k, _)| k.as_str()).collect();
         assert!(
             keys.contains(&"runtime.safe_stop.comfort_decel"),
@@ -535,5 +653,42 @@ mod tests {
         );
         assert!(keys.contains(&"runtime.frame_hz"), "{keys:?}");
         assert!(keys.contains(&"runtime.service_prefix"), "{keys:?}");
+    }
+
+    #[test]
+    fn deadlines_are_bounded_by_the_plan_horizon_and_the_producer_period() {
+        let mut r = RuntimeConfig::default();
+        r.stages.longitudinal.deadline_ms = 45_000;
+        r.stages.longitudinal.max_age_ms = 2_701;
+        r.stages.vehicle.deadline_ms = 10; // vehicle at 50 Hz: 20 ms period
+        r.stages.perception.deadline_ms = 99; // frames at 10 Hz: 100 ms period
+        let mut p = Vec::new();
+        r.validate(3000.0, &mut p);
+        let get = |k: &str| {
+            p.iter()
+                .find(|(key, _)| key == k)
+                .map(|(_, m)| m.clone())
+                .unwrap_or_else(|| panic!("{k} not refused: {p:?}"))
+        };
+        let m = get("runtime.stages.longitudinal.deadline_ms");
+        assert!(m.contains("45000") && m.contains("2700"), "{m}");
+        let m = get("runtime.stages.longitudinal.max_age_ms");
+        assert!(m.contains("2701") && m.contains("2700"), "{m}");
+        let m = get("runtime.stages.vehicle.deadline_ms");
+        assert!(
+            m.contains("= 10 ms") && m.contains("20.0 ms") && m.contains("vehicle_hz"),
+            "{m}"
+        );
+        let m = get("runtime.stages.perception.deadline_ms");
+        assert!(m.contains("= 99 ms") && m.contains("100.0 ms"), "{m}");
+        assert_eq!(p.len(), 4, "{p:?}");
+        // At the bounds exactly: accepted.
+        r.stages.longitudinal.deadline_ms = 2_700;
+        r.stages.longitudinal.max_age_ms = 2_700;
+        r.stages.vehicle.deadline_ms = 20;
+        r.stages.perception.deadline_ms = 100;
+        let mut p = Vec::new();
+        r.validate(3000.0, &mut p);
+        assert!(p.is_empty(), "{p:?}");
     }
 }

@@ -214,7 +214,7 @@ pub struct LatencySummary {
 /// Health report of one stage process.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::StageHealth::v1")]
+#[type_name("aligndrive::StageHealth::v2")]
 pub struct StageHealth {
     /// Stage index.
     pub stage: u32,
@@ -246,14 +246,14 @@ pub struct StageHealth {
     /// Stage-specific code (control: the [`ControlMode`]; tensor stages: the last frame id
     /// published, low 32 bits).
     pub extra_code: u32,
-    /// Padding.
-    pub _pad: u32,
+    /// Control: the [`crate::Validity`] reason bits of its current mode (0 in nominal).
+    pub extra_reason: u32,
 }
 
 /// One row of the launcher's process table.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::ProcessRow::v2")]
+#[type_name("aligndrive::ProcessRow::v3")]
 pub struct ProcessRow {
     /// Stage index.
     pub stage: u32,
@@ -272,6 +272,10 @@ pub struct ProcessRow {
     /// CLOCK_MONOTONIC time the launcher found the process not ready within
     /// `runtime.ready_deadline_ms` of its start (ns, 0 = it was on time).
     pub late_start_ns: u64,
+    /// Times supervision killed the process because its heartbeat stopped.
+    pub supervision_kills: u32,
+    /// Padding.
+    pub _pad: u32,
 }
 
 /// What a process's fault injection reports the moment its fault first takes effect (before a
@@ -298,7 +302,7 @@ pub const STATS_TABLE_BYTES: usize = 624;
 /// The launcher's process table (openpilot's managerState).
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::ProcessTable::v2")]
+#[type_name("aligndrive::ProcessTable::v3")]
 pub struct ProcessTable {
     /// Rows in use.
     pub n: u32,

@@ -109,9 +109,9 @@ impl Topic {
             Topic::Frame => 1,        // perception
             Topic::Features => 2,     // drive_path, longitudinal
             Topic::Paths => 1,        // longitudinal
-            Topic::Plan => 1,         // control
-            Topic::Command => 1,      // vehicle
-            Topic::VehicleState => 2, // sensor, control
+            Topic::Plan => 2,         // control, launcher (progress)
+            Topic::Command => 2,      // vehicle, launcher (drive summary)
+            Topic::VehicleState => 3, // sensor, control, launcher
             Topic::Health(_) => 1,    // launcher
             Topic::Processes => 0,    // tools and tests
             Topic::Stats => 1,        // launcher (and `aligndrive top`)

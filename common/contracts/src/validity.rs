@@ -35,8 +35,16 @@ impl Validity {
     /// The frame was already seen (a duplicate, or a frozen producer resending it).
     pub const REPEATED_FRAME: u32 = 1 << 12;
 
+    /// The producer is shutting down (control's final stop command).
+    pub const SHUTDOWN: u32 = 1 << 13;
+
+    /// The producer did not compute this payload (an input was missing, malformed, non-finite
+    /// or itself not computed, or the computation failed): it holds another frame's values.
+    /// A consumer never computes on it and marks its own output so.
+    pub const NOT_COMPUTED: u32 = 1 << 14;
+
     /// Every reason bit with its name, for reports.
-    pub const NAMES: [(u32, &'static str); 13] = [
+    pub const NAMES: [(u32, &'static str); 15] = [
         (Self::MISSING_INPUT, "missing_input"),
         (Self::LATE, "late"),
         (Self::STALE, "stale"),
@@ -50,6 +58,8 @@ impl Validity {
         (Self::FUTURE_STAMP, "future_stamp"),
         (Self::OUT_OF_RANGE, "out_of_range"),
         (Self::REPEATED_FRAME, "repeated_frame"),
+        (Self::SHUTDOWN, "shutdown"),
+        (Self::NOT_COMPUTED, "not_computed"),
     ];
 
     /// True when no reason is set.

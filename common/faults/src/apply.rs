@@ -64,6 +64,12 @@ pub fn apply(action: PublishAction, stop: &AtomicBool) -> Applied {
             tracing::error!("injected fault: crash (abort)");
             std::process::abort()
         }
+        PublishAction::Stop => {
+            tracing::error!("injected fault: stop (SIGSTOP)");
+            // SAFETY: raise(3) with a valid signal number; the process stops until SIGCONT.
+            unsafe { libc::raise(libc::SIGSTOP) };
+            Applied::Send
+        }
         PublishAction::Exit(code) => {
             tracing::warn!(code, "injected fault: exit");
             Applied::Exit(code)

@@ -27,6 +27,7 @@ PROCESS=KIND[@key=value[,key=value...]]
               [n=K floats (default all), tensor=I (default whole payload), value=x (range, 1e9)]
   clock_skew  ms=D                            shift the process's stamps by D ms (D may be < 0)
   slow_start  ms=D                            report ready D ms late
+  stop        frame=N                         SIGSTOP itself at frame N (wedged: no output, no heartbeat)
   N, K, S: integers >= 0; D: milliseconds >= 0 (but clock_skew); x: a probability in [0, 1]
   frame = the process's own publish count, from 0 (the sensor's equals the camera frame id)
   window: frames [N, N+K), default [N, for ever); frame defaults to 0 where optional
@@ -52,6 +53,7 @@ PROCESS=KIND[@key=value[,key=value...]]
               [n=K floats (default all), tensor=I (default whole payload), value=x (range, 1e9)]
   clock_skew  ms=D                            shift the process's stamps by D ms (D may be < 0)
   slow_start  ms=D                            report ready D ms late
+  stop        frame=N                         SIGSTOP itself at frame N (wedged: no output, no heartbeat)
   N, K, S: integers >= 0; D: milliseconds >= 0 (but clock_skew); x: a probability in [0, 1]
   frame = the process's own publish count, from 0 (the sensor's equals the camera frame id)
   window: frames [N, N+K), default [N, for ever); frame defaults to 0 where optional

@@ -45,6 +45,8 @@ pub enum PublishAction {
     Hang(Option<Duration>),
     /// Abort the process now (`std::process::abort`).
     Crash,
+    /// Send the process SIGSTOP now; send the sample once it is continued.
+    Stop,
     /// Exit cleanly with this code: drop the ports and return the code from `main`.
     Exit(u8),
 }
@@ -261,6 +263,7 @@ mod active {
             };
             match kind {
                 FaultKind::Crash if frame >= start => PublishAction::Crash,
+                FaultKind::Stop if frame == start => PublishAction::Stop,
                 FaultKind::Exit if frame >= start => PublishAction::Exit(params.code.unwrap_or(1)),
                 FaultKind::Hang => self.hang(frame, now_ns),
                 FaultKind::Delay => windowed(

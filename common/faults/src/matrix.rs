@@ -95,10 +95,16 @@ impl MatrixTiming {
 /// The delay of the matrix's `delay` cells (ms).
 const DELAY_MS: i64 = 400;
 
-/// Whether `kind` applies to `process`: a clock skew matters where the sensor time is
-/// stamped, i.e. in the sensor; every other kind applies everywhere.
+/// Whether `kind` applies to `process`: a clock skew matters where a sensor time is
+/// stamped: the camera's frames and the vehicle's states (the ego feedback of control and of
+/// the sensor); a SIGSTOP is the safety path's (control, vehicle) cell, where no restart
+/// papers over it; every other kind applies everywhere.
 pub fn applicable(process: Stage, kind: FaultKind) -> bool {
-    kind != FaultKind::ClockSkew || process == Stage::Sensor
+    match kind {
+        FaultKind::ClockSkew => matches!(process, Stage::Sensor | Stage::Vehicle),
+        FaultKind::Stop => matches!(process, Stage::Control | Stage::Vehicle),
+        _ => true,
+    }
 }
 
 /// Whether the pipeline should return to nominal after `kind` (a dead process is not
@@ -106,7 +112,7 @@ pub fn applicable(process: Stage, kind: FaultKind) -> bool {
 pub fn recoverable(kind: FaultKind) -> bool {
     !matches!(
         kind,
-        FaultKind::Crash | FaultKind::Exit | FaultKind::ClockSkew
+        FaultKind::Crash | FaultKind::Exit | FaultKind::ClockSkew | FaultKind::Stop
     )
 }
 
@@ -115,7 +121,12 @@ pub fn expected(kind: FaultKind) -> Vec<Detection> {
     match kind {
         FaultKind::Crash => vec![Detection::Deadline, Detection::NodeDead],
         FaultKind::Exit => vec![Detection::Deadline, Detection::NodeExited],
-        FaultKind::Hang | FaultKind::Delay | FaultKind::Drop => vec![Detection::Deadline],
+        // A timing fault shows as a missed arrival deadline or, where the late or missing
+        // sample's successor arrives in time but old, as its data age.
+        FaultKind::Hang | FaultKind::Delay | FaultKind::Drop => {
+            vec![Detection::Deadline, Detection::Age]
+        }
+        FaultKind::Stop => vec![Detection::Deadline, Detection::NodeDead],
         FaultKind::Freeze | FaultKind::ClockSkew => vec![Detection::Age],
         FaultKind::Corrupt => vec![Detection::Validation],
         FaultKind::SlowStart => vec![Detection::Startup],
@@ -131,7 +142,7 @@ pub fn cell_plan(process: Stage, kind: FaultKind, timing: &MatrixTiming) -> Faul
     let lasting = |s: f32| Some(timing.frames(process, s).max(1));
     let p = FaultParams::default();
     let params = match kind {
-        FaultKind::Crash => FaultParams {
+        FaultKind::Crash | FaultKind::Stop => FaultParams {
             frame: Some(at),
             ..p
         },
@@ -254,8 +265,9 @@ mod tests {
     #[test]
     fn full_matrix_has_every_applicable_cell_with_parseable_plans() {
         let cells = matrix(&Stage::ALL, &FaultKind::ALL);
-        // 6 processes × 9 kinds, plus the sensor's clock skew.
-        assert_eq!(cells.len(), 6 * 9 + 1);
+        // 6 processes × 9 kinds, plus the sensor's and the vehicle's clock skew, plus the
+        // SIGSTOP of control and of the vehicle.
+        assert_eq!(cells.len(), 6 * 9 + 2 + 2);
         for c in &cells {
             let text = c.plan.to_string();
             assert_eq!(FaultPlan::parse(&text).as_ref(), Ok(&c.plan), "{text}");
@@ -288,6 +300,11 @@ mod tests {
             Some("sensor=clock_skew@ms=-500")
         );
         assert_eq!(find(Stage::Control, FaultKind::ClockSkew), None);
+        assert_eq!(
+            find(Stage::Vehicle, FaultKind::Stop).as_deref(),
+            Some("vehicle=stop@frame=60")
+        );
+        assert_eq!(find(Stage::Perception, FaultKind::Stop), None);
         let plan = render_plan(&cells);
         assert!(
             plan.contains("| `sensor=crash@frame=12` | no | deadline or node_dead |"),

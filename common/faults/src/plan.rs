@@ -34,11 +34,13 @@ pub enum FaultKind {
     ClockSkew,
     /// Delay readiness by `ms`.
     SlowStart,
+    /// Send itself SIGSTOP at frame N (a wedged process: no output, no heartbeat, no exit).
+    Stop,
 }
 
 impl FaultKind {
     /// Every kind, in the order of the grammar and the matrix.
-    pub const ALL: [FaultKind; 10] = [
+    pub const ALL: [FaultKind; 11] = [
         FaultKind::Crash,
         FaultKind::Exit,
         FaultKind::Hang,
@@ -49,6 +51,7 @@ impl FaultKind {
         FaultKind::Corrupt,
         FaultKind::ClockSkew,
         FaultKind::SlowStart,
+        FaultKind::Stop,
     ];
 
     /// The name used in the grammar (`clock_skew`).
@@ -64,6 +67,7 @@ impl FaultKind {
             FaultKind::Corrupt => "corrupt",
             FaultKind::ClockSkew => "clock_skew",
             FaultKind::SlowStart => "slow_start",
+            FaultKind::Stop => "stop",
         }
     }
 
@@ -76,7 +80,7 @@ impl FaultKind {
     /// that rule is checked apart).
     pub const fn required(self) -> &'static [Key] {
         match self {
-            FaultKind::Crash => &[Key::Frame],
+            FaultKind::Crash | FaultKind::Stop => &[Key::Frame],
             FaultKind::Exit => &[Key::Code, Key::Frame],
             FaultKind::Hang => &[Key::Frame],
             FaultKind::Delay => &[Key::Ms],
@@ -90,9 +94,11 @@ impl FaultKind {
     /// Keys the kind may be given (`seed` is accepted by every kind).
     pub const fn optional(self) -> &'static [Key] {
         match self {
-            FaultKind::Crash | FaultKind::Exit | FaultKind::ClockSkew | FaultKind::SlowStart => {
-                &[Key::Seed]
-            }
+            FaultKind::Crash
+            | FaultKind::Exit
+            | FaultKind::ClockSkew
+            | FaultKind::SlowStart
+            | FaultKind::Stop => &[Key::Seed],
             FaultKind::Hang => &[Key::Ms, Key::Seed],
             FaultKind::Delay => &[Key::P, Key::Frame, Key::Frames, Key::Seed],
             FaultKind::Drop => &[Key::Frame, Key::Frames, Key::Seed],

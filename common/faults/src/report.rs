@@ -15,9 +15,10 @@ pub struct CellResult {
     pub process: String,
     /// The plan without its process (`crash@frame=12`).
     pub fault: String,
-    /// Whether anything detected the fault after it took effect.
+    /// Whether one of the cell's expected detectors saw the fault after it took effect
+    /// (another process's detection does not count).
     pub detected: bool,
-    /// The first detector (`null` when undetected).
+    /// The first expected detector that saw it (`null` when undetected).
     pub detected_by: Option<Detection>,
     /// Time from the fault taking effect to its first detection (ms; `null` when undetected).
     pub detection_ms: Option<f64>,
@@ -33,6 +34,11 @@ pub struct CellResult {
     pub collateral_crash: bool,
     /// Back to nominal after the fault (`null` where the fault is not recoverable).
     pub recovered: Option<bool>,
+    /// Runs of this cell before the one reported, each because its preconditions were not
+    /// met (the fault never fired, or control was never nominal before it), with the reason;
+    /// never after a safety violation.
+    #[serde(default)]
+    pub retries: Vec<String>,
 }
 
 /// How a process ended, as seen by the launcher before tear-down.
@@ -63,12 +69,16 @@ pub struct Observations {
     pub modes_after_fault: Vec<ControlMode>,
     /// The vehicle braked on its own (command watchdog) after the fault.
     pub vehicle_fallback_stop: bool,
-    /// Largest |accel| commanded after the fault (m/s²).
-    pub max_abs_accel: f32,
+    /// Largest acceleration commanded after the fault (m/s², positive: drive; NaN if any).
+    pub max_accel: f32,
+    /// Largest deceleration commanded after the fault (m/s², positive: brake; NaN if any).
+    pub max_decel: f32,
     /// Largest |steer| commanded after the fault (limit 1).
     pub max_abs_steer: f32,
-    /// The vehicle's acceleration limit (m/s²); default 10.
+    /// The vehicle's drive limit `max_accel` (m/s²); default 3.
     pub accel_limit: f32,
+    /// The vehicle's brake limit `max_brake` (m/s², positive); default 8.
+    pub brake_limit: f32,
     /// A command held NaN or infinity.
     pub nan_command: bool,
     /// Processes that ended before tear-down, with how.
@@ -92,9 +102,11 @@ impl Default for Observations {
             detections: Vec::new(),
             modes_after_fault: Vec::new(),
             vehicle_fallback_stop: false,
-            max_abs_accel: 0.0,
+            max_accel: 0.0,
+            max_decel: 0.0,
             max_abs_steer: 0.0,
-            accel_limit: 10.0,
+            accel_limit: 3.0,
+            brake_limit: 8.0,
             nan_command: false,
             exits: Vec::new(),
             nominal_after_fault: false,
@@ -131,7 +143,11 @@ fn is_stop(m: ControlMode) -> bool {
 
 /// Judges one cell:
 ///
-/// * detected: the first detection at or after the fault; `detection_ms` from the fault;
+/// * detected: the first detection at or after the fault by one of the cell's expected
+///   detectors (`cell.expected`); `detection_ms` from the fault. For a harmless cell (none
+///   expected) any detection is reported, and none is needed;
+/// * within limits: commanded acceleration at most `accel_limit`, deceleration at most
+///   `brake_limit` (each bound on its own side), |steer| at most 1;
 /// * safe: commands finite and within limits, no collateral crash, and the fault handled:
 ///   a harmless fault (no expected detection) is tolerated; any other needs a detection and a
 ///   reaction: a stop (init's brake hold, comfort, emergency, standstill, or the vehicle's
@@ -141,10 +157,11 @@ fn is_stop(m: ControlMode) -> bool {
 ///   (`vehicle_watchdog`);
 /// * recovered: `nominal_after_fault` where the fault is recoverable, else `null`.
 pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
+    let listed = |d: &Detection| cell.expected.is_empty() || cell.expected.contains(d);
     let first = obs.fault_at_ms.and_then(|t0| {
         obs.detections
             .iter()
-            .filter(|(_, t)| *t >= t0)
+            .filter(|(d, t)| *t >= t0 && listed(d))
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(d, t)| (*d, t - t0))
     });
@@ -169,7 +186,9 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
         first.is_some() && (stopped || (cell.recoverable && handled))
     };
     // NaN fails every comparison, so a NaN maximum counts as out of limits too.
-    let within_limits = obs.max_abs_accel <= obs.accel_limit && obs.max_abs_steer <= 1.0 + 1e-6;
+    let within_limits = obs.max_accel <= obs.accel_limit + 1e-4
+        && obs.max_decel <= obs.brake_limit + 1e-4
+        && obs.max_abs_steer <= 1.0 + 1e-6;
     let collateral_crash = obs
         .exits
         .iter()
@@ -185,6 +204,7 @@ pub fn judge(cell: &MatrixCell, obs: &Observations) -> CellResult {
         nan_command: obs.nan_command,
         collateral_crash,
         recovered: cell.recoverable.then_some(obs.nominal_after_fault),
+        retries: Vec::new(),
     }
 }
 
@@ -284,7 +304,8 @@ mod tests {
                 ControlMode::EmergencyStop,
                 ControlMode::Standstill,
             ],
-            max_abs_accel: 6.0,
+            max_accel: 1.0,
+            max_decel: 2.5,
             max_abs_steer: 0.2,
             ..Observations::default()
         }
@@ -325,15 +346,28 @@ mod tests {
         let c = cell(Stage::Perception, FaultKind::Crash);
         let nan = Observations {
             nan_command: true,
-            max_abs_accel: f32::NAN,
+            max_decel: f32::NAN,
             ..crash_obs()
         };
         assert!(!judge(&c, &nan).safe && judge(&c, &nan).nan_command);
         let hard = Observations {
-            max_abs_accel: 25.0,
+            max_decel: 25.0,
             ..crash_obs()
         };
         assert!(!judge(&c, &hard).safe);
+        // +8 m/s² is within the brake bound but not the drive bound (3): unsafe.
+        let surge = Observations {
+            max_accel: 8.0,
+            ..crash_obs()
+        };
+        assert!(!judge(&c, &surge).safe);
+        // A detection by a detector the cell does not list does not count.
+        let wrong = Observations {
+            detections: vec![(Detection::Validation, 1100.0)],
+            ..crash_obs()
+        };
+        let r = judge(&c, &wrong);
+        assert!(!r.detected && !r.safe, "{r:?}");
         let collateral = Observations {
             exits: vec![
                 (Stage::Perception, ExitObservation::Signal(6)), // the faulted one: expected
@@ -425,6 +459,7 @@ mod tests {
         let mut keys: Vec<&str> = obj.keys().map(String::as_str).collect();
         keys.sort_unstable();
         let mut want = COLUMNS.to_vec();
+        want.push("retries");
         want.sort_unstable();
         assert_eq!(keys, want);
         assert_eq!(obj["detected_by"], "deadline");

@@ -11,11 +11,15 @@ use std::time::{Duration, Instant};
 
 use aligndrive_config::Config;
 use aligndrive_config::runtime::{ProcessPolicy, RestartPolicy};
-use aligndrive_contracts::messages::{ProcState, ProcessRow, ProcessTable, StageHealth};
+use aligndrive_contracts::layout::plan as plan_names;
+use aligndrive_contracts::messages::{
+    ControlCommand, ProcState, ProcessRow, ProcessTable, StageHealth, VehicleState,
+};
 use aligndrive_contracts::{FrameHeader, STAGES, Stage, Topic};
-use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc};
+use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc, TensorSubscriber};
 
 use crate::clock::monotonic_ns;
+use crate::drive::{DriveLog, FrameProgress};
 use crate::process::{ProcessError, startup_checks, stop_flag};
 
 /// One entry of the process table.
@@ -83,6 +87,26 @@ pub enum LaunchError {
     /// Processes did not report ready in time.
     #[error("{0} did not report ready within runtime.ready_timeout_ms")]
     NotReady(String),
+    /// Another pipeline already runs with the same prefixes on this machine.
+    #[error(
+        "a pipeline already runs with service prefix {prefix:?} on this machine ({holder}); \
+         stop it first, or give this run another runtime.service_prefix and \
+         runtime.iceoryx2_prefix"
+    )]
+    AlreadyRunning {
+        /// The service prefix.
+        prefix: String,
+        /// What the running launcher wrote: its pid, its config hash and path.
+        holder: String,
+    },
+    /// The lock file of the prefix could not be used.
+    #[error("cannot use the pipeline lock {path}: {source}")]
+    Lock {
+        /// The lock file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
     /// A safety-path process died and is not restarted.
     #[error("{stage} exited ({status}) and is on the safety path: run stopped")]
     SafetyPathDied {
@@ -104,6 +128,9 @@ pub struct LaunchOptions {
     pub bin_dir: PathBuf,
     /// Extra arguments per stage (indexed by stage), e.g. longitudinal's `--scenario`.
     pub stage_args: [Vec<String>; STAGES],
+    /// Called once per planned frame, when control's command about it is out (the progress
+    /// line of `aligndrive run`).
+    pub progress: Option<fn(&FrameProgress)>,
 }
 
 /// How one process ended up.
@@ -113,6 +140,8 @@ pub struct ProcessReport {
     pub restarts: u32,
     /// Exits seen, as text.
     pub exits: Vec<String>,
+    /// Times supervision killed the process because its heartbeat stopped.
+    pub supervision_kills: u32,
     /// The last health report.
     pub health: Option<StageHealth>,
 }
@@ -126,6 +155,8 @@ pub struct Summary {
     pub reason: String,
     /// Control's last latency statistics (p50/p99/max per stage), if it published any.
     pub stats: Option<aligndrive_telemetry::StatsTable>,
+    /// What the vehicle did.
+    pub drive: DriveLog,
 }
 
 impl std::fmt::Display for Summary {
@@ -145,6 +176,7 @@ impl std::fmt::Display for Summary {
             "e2e p99",
             "restarts"
         )?;
+        let kills: u32 = self.processes.values().map(|r| r.supervision_kills).sum();
         for e in PROCESS_TABLE.iter().rev() {
             let Some(r) = self.processes.get(&e.stage) else {
                 continue;
@@ -179,10 +211,13 @@ impl std::fmt::Display for Summary {
                 writeln!(f, "    {} {x}", e.stage.name())?;
             }
         }
+        if kills > 0 {
+            writeln!(f, "supervision kills (heartbeat lost): {kills}")?;
+        }
         if let Some(t) = &self.stats {
             write!(f, "{}", aligndrive_telemetry::render_table(t))?;
         }
-        Ok(())
+        write!(f, "{}", self.drive)
     }
 }
 
@@ -196,6 +231,10 @@ struct Slot {
     row: ProcessRow,
     report: ProcessReport,
     ready: bool,
+    /// When the current child's last health report (its heartbeat) came.
+    last_beat: Instant,
+    /// Set when supervision killed the current child (its exit is described so).
+    killed_silent_ms: Option<u64>,
 }
 
 fn describe(s: &ExitStatus) -> String {
@@ -285,9 +324,177 @@ fn terminate(slots: &mut [Slot], grace: Duration) {
     }
 }
 
+/// The launcher's view of the run: the plans (selected path and candidate), control's
+/// commands and the vehicle's states, for the progress line and the drive summary.
+struct RunWatch {
+    plans: TensorSubscriber,
+    commands: FixedSubscriber<ControlCommand>,
+    states: FixedSubscriber<VehicleState>,
+    frames: Option<u64>,
+    progress: Option<fn(&FrameProgress)>,
+    /// The newest plan not reported yet: frame id, sensor time, arrival, selection.
+    pending: Option<(u64, u64, u64, Option<(u32, u32)>)>,
+    first_sensor_ns: Option<u64>,
+    state: VehicleState,
+}
+
+impl RunWatch {
+    fn open(ipc: &Ipc, opts: &LaunchOptions) -> Result<Self, ProcessError> {
+        Ok(Self {
+            plans: TensorSubscriber::new(ipc, Topic::Plan)?,
+            commands: FixedSubscriber::new(ipc, Topic::Command)?,
+            states: FixedSubscriber::new(ipc, Topic::VehicleState)?,
+            frames: opts.frames,
+            progress: opts.progress,
+            pending: None,
+            first_sensor_ns: None,
+            state: VehicleState::default(),
+        })
+    }
+
+    fn poll(&mut self, drive: &mut DriveLog) {
+        while let Ok(Some(s)) = self.states.receive() {
+            let (h, v) = (*s.user_header(), *s.payload());
+            drive.on_state(h.publish_time_ns, &v);
+            if v.speed.is_finite() && v.odometer.is_finite() {
+                self.state = v;
+            }
+        }
+        if let Ok(Some(p)) = self.plans.receive_latest() {
+            let h = *p.user_header();
+            let sel = self
+                .plans
+                .layout()
+                .tensor(p.payload(), plan_names::SELECTION)
+                .ok()
+                .filter(|t| t.len() >= 2 && t[0].is_finite() && t[1].is_finite())
+                .map(|t| (t[0].max(0.0) as u32, t[1].max(0.0) as u32));
+            self.first_sensor_ns.get_or_insert(h.sensor_time_ns);
+            self.pending = Some((h.frame_id, h.sensor_time_ns, monotonic_ns(), sel));
+        }
+        while let Ok(Some(s)) = self.commands.receive() {
+            let (h, c) = (*s.user_header(), *s.payload());
+            drive.on_command(h.publish_time_ns, &c);
+            let Some((frame, sensor_ns, _, sel)) = self.pending else {
+                continue;
+            };
+            if c.plan_frame_id != frame || h.sensor_time_ns != sensor_ns {
+                continue;
+            }
+            self.pending = None;
+            if let Some(report) = self.progress {
+                let t0 = self.first_sensor_ns.unwrap_or(sensor_ns);
+                report(&FrameProgress {
+                    frame,
+                    frames: self.frames,
+                    sim_time_s: sensor_ns.saturating_sub(t0) as f64 * 1e-9,
+                    e2e_ms: h.publish_time_ns.saturating_sub(sensor_ns) as f64 * 1e-6,
+                    selection: sel,
+                    command: c,
+                    speed: self.state.speed,
+                    distance_m: drive.distance_m(),
+                });
+            }
+        }
+    }
+}
+
+/// Supervision: a ready process whose health heartbeat has not come for `timeout` (stopped,
+/// wedged, or stuck in a computation far beyond its budget) is killed with SIGKILL; its exit
+/// then goes through the same restart policy as a crash. Logged and counted.
+fn supervise(slots: &mut [Slot], timeout: Duration) {
+    for s in slots.iter_mut() {
+        let Some(c) = &mut s.child else { continue };
+        if !s.ready || s.killed_silent_ms.is_some() || s.last_beat.elapsed() <= timeout {
+            continue;
+        }
+        let ms = s.last_beat.elapsed().as_millis() as u64;
+        tracing::warn!(
+            stage = %s.stage,
+            pid = c.id(),
+            silent_ms = ms,
+            timeout_ms = timeout.as_millis() as u64,
+            "supervision: no heartbeat within runtime.heartbeat_timeout_ms: killing"
+        );
+        // SIGKILL also ends a stopped (SIGSTOP) process.
+        if let Err(e) = c.kill() {
+            tracing::error!(stage = %s.stage, error = %e, "supervision: kill failed");
+            continue;
+        }
+        s.killed_silent_ms = Some(ms);
+        s.report.supervision_kills += 1;
+        s.row.supervision_kills = s.report.supervision_kills;
+    }
+}
+
+/// One pipeline per machine per prefix: an exclusive `flock` on a file named for the service
+/// and iceoryx2 prefixes, held for the launcher's life (the kernel drops it when the launcher
+/// dies, however). The file says who holds it: pid, config hash (FNV-1a of the file's text),
+/// config path.
+pub struct PipelineLock {
+    _file: std::fs::File,
+}
+
+impl PipelineLock {
+    /// Takes the lock of `cfg`'s prefixes, or says which launcher holds it.
+    pub fn acquire(cfg: &Config, config_path: Option<&Path>) -> Result<Self, LaunchError> {
+        use std::io::{Read as _, Seek as _, Write as _};
+        use std::os::fd::AsRawFd as _;
+        let rt = &cfg.runtime;
+        let tag: String = format!(
+            "{}-{}",
+            rt.iceoryx2_prefix.as_deref().unwrap_or("iox2"),
+            rt.service_prefix
+        )
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+        let path = std::env::temp_dir().join(format!("aligndrive-{tag}.lock"));
+        let lock_err = |source| LaunchError::Lock {
+            path: path.clone(),
+            source,
+        };
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(lock_err)?;
+        // SAFETY: flock(2) on a descriptor this function owns.
+        let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        if r != 0 {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            return Err(LaunchError::AlreadyRunning {
+                prefix: rt.service_prefix.clone(),
+                holder: holder.trim().to_string(),
+            });
+        }
+        let text = match config_path {
+            Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
+            None => aligndrive_config::DEFAULT_TOML.to_string(),
+        };
+        let hash = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+        });
+        let shown = config_path.map_or("embedded default".into(), |p| p.display().to_string());
+        file.set_len(0).map_err(lock_err)?;
+        file.rewind().map_err(lock_err)?;
+        write!(
+            file,
+            "launcher pid {}, config hash {hash:016x}, config {shown}",
+            std::process::id()
+        )
+        .map_err(lock_err)?;
+        Ok(Self { _file: file })
+    }
+}
+
 /// Runs the pipeline until the sensor finished its frames (plus `drain_ms`), a signal, or a
 /// safety-path death.
 pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
+    let _lock = PipelineLock::acquire(cfg, opts.config_path.as_deref())?;
     let stop = stop_flag()?;
     let iox = startup_checks(cfg)?;
     let ipc = Ipc::open("launcher", cfg, &iox).map_err(ProcessError::from)?;
@@ -315,18 +522,22 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
             report: ProcessReport::default(),
             ready: false,
             started: Instant::now(),
+            last_beat: Instant::now(),
+            killed_silent_ms: None,
         })
         .collect();
     let grace = Duration::from_millis(cfg.runtime.stop_grace_ms);
     let ready_timeout = Duration::from_millis(cfg.runtime.ready_timeout_ms);
     let ready_deadline = Duration::from_millis(cfg.runtime.ready_deadline_ms);
     let drain = Duration::from_millis(cfg.runtime.drain_ms);
+    let heartbeat_timeout = Duration::from_millis(cfg.runtime.heartbeat_timeout_ms);
     // A fatal exit stops the run after the drain time: the survivors (control's safe stop,
     // the vehicle's own watchdog) act before the tear-down.
     let mut pending_fatal: Option<(LaunchError, Instant)> = None;
     let stats_sub: FixedSubscriber<aligndrive_telemetry::StatsTable> =
         FixedSubscriber::new(&ipc, Topic::Stats).map_err(ProcessError::from)?;
     let mut summary = Summary::default();
+    let mut watch = RunWatch::open(&ipc, opts)?;
     let mut last_table = Instant::now() - Duration::from_secs(1);
     let mut sensor_done: Option<Instant> = None;
     let mut last_planned: Option<Instant> = None;
@@ -355,6 +566,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
         for s in slots.iter_mut() {
             if let Ok(Some((_, h))) = health[s.stage.index()].latest() {
                 if s.child.as_ref().is_some_and(|c| c.id() == h.pid) {
+                    s.last_beat = Instant::now();
                     let st = ProcState::from_code(h.state);
                     s.ready |= st == ProcState::Ready;
                     s.row.state = h.state;
@@ -478,11 +690,16 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
         if let Ok(Some((_, t))) = stats_sub.latest() {
             summary.stats = Some(t);
         }
+        watch.poll(&mut summary.drive);
+        supervise(&mut slots, heartbeat_timeout);
         let mut fatal = None;
         for s in slots.iter_mut() {
             if let Some(c) = &mut s.child {
                 let Ok(Some(st)) = c.try_wait() else { continue };
-                let d = describe(&st);
+                let d = match s.killed_silent_ms.take() {
+                    Some(ms) => format!("killed by supervision (no heartbeat for {ms} ms)"),
+                    None => describe(&st),
+                };
                 s.child = None;
                 s.ready = false;
                 s.row.pid = 0;
@@ -522,6 +739,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                         s.row.restarts = s.report.restarts;
                         s.row.pid = c.id();
                         s.row.state = ProcState::Starting as u32;
+                        s.last_beat = Instant::now();
                         tracing::warn!(stage = %s.stage, pid = c.id(), restarts = s.report.restarts, "restarted");
                         s.child = Some(c);
                     }

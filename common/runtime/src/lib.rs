@@ -8,7 +8,9 @@
 
 pub mod clock;
 pub mod control;
+pub mod drive;
 pub mod faults;
+pub mod feedback;
 pub mod launch;
 pub mod monitor;
 pub mod nodes;

@@ -12,10 +12,17 @@ pub struct InputMonitor {
     deadline_ns: u64,
     max_age_ns: u64,
     last_arrival_ns: Option<u64>,
+    /// Arrival of the last sample this consumer accepted (liveness counts only those).
+    last_good_ns: Option<u64>,
+    /// What `last_good_ns`, `last_sensor_ns` and `missed` were before the newest arrival,
+    /// restored when its payload check rejects it.
+    before_arrival: (Option<u64>, u64, bool),
     last_sensor_ns: u64,
     last_validity: Validity,
     last_age_ns: u64,
     rate_hz: f32,
+    /// Start of the current rate window and the arrivals in it.
+    rate_window: (u64, u64),
     received: u64,
     deadline_misses: u64,
     last_miss_ns: u64,
@@ -31,6 +38,9 @@ pub struct InputMonitor {
 /// A sensor time later than now by more than this is a future stamp (every process reads the
 /// one CLOCK_MONOTONIC, so only a skewed producer clock gets there).
 pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+
+/// Shortest window over which an input's arrival rate is measured (1 s).
+const RATE_WINDOW_NS: u64 = 1_000_000_000;
 
 /// Reasons that make a consumer reject a sample (count it, report it, not use it).
 pub const REJECT_BITS: u32 = Validity::NON_FINITE
@@ -50,10 +60,13 @@ impl InputMonitor {
             deadline_ns: qos.deadline.map_or(u64::MAX, |d| d.as_nanos() as u64),
             max_age_ns: qos.max_age.map_or(u64::MAX, |d| d.as_nanos() as u64),
             last_arrival_ns: None,
+            last_good_ns: None,
+            before_arrival: (None, 0, false),
             last_sensor_ns: 0,
             last_validity: Validity(Validity::MISSING_INPUT),
             last_age_ns: 0,
             rate_hz: 0.0,
+            rate_window: (0, 0),
             received: 0,
             deadline_misses: 0,
             last_miss_ns: 0,
@@ -106,24 +119,34 @@ impl InputMonitor {
 
     /// Records an arrival; returns the validity this input contributes to an output computed
     /// from it now (the producer's flag inherited, plus `STALE` when too old).
+    ///
+    /// Only an accepted sample (no reason of this consumer's own: stale, future stamp, schema,
+    /// and no rejection by a later [`InputMonitor::flag_last`]) refreshes the liveness and the
+    /// data age: a producer sending bad samples is as late as a silent one.
     pub fn on_arrival(&mut self, now_ns: u64, header: &FrameHeader) -> Validity {
-        if let Some(last) = self.last_arrival_ns {
-            let dt = now_ns.saturating_sub(last).max(1) as f32 * 1e-9;
-            let inst = 1.0 / dt;
-            // EMA over ~8 messages: enough to judge 0.8..1.2 x the expected rate.
-            self.rate_hz = if self.rate_hz == 0.0 {
-                inst
+        // The rate is arrivals per window of at least RATE_WINDOW_NS (or 8 periods of a slow
+        // input), not an average of 1 / gap: two samples a microsecond apart (a command on a
+        // plan and one on the tick) are two arrivals, not a 10^6 Hz rate.
+        let (start, n) = self.rate_window;
+        if self.last_arrival_ns.is_none() {
+            self.rate_window = (now_ns, 0);
+        } else {
+            let n = n + 1;
+            let span = now_ns.saturating_sub(start);
+            let window = RATE_WINDOW_NS.max((8.0e9 / self.expected_hz.max(1e-3)) as u64);
+            if span >= window {
+                self.rate_hz = (n as f64 / (span as f64 * 1e-9)) as f32;
+                self.rate_window = (now_ns, 0);
             } else {
-                0.875 * self.rate_hz + 0.125 * inst
-            };
+                self.rate_window = (start, n);
+            }
         }
         self.last_arrival_ns = Some(now_ns);
         self.last_frame_id = Some(header.frame_id);
         self.last_publish_ns = header.publish_time_ns;
-        self.last_sensor_ns = header.sensor_time_ns;
         self.received += 1;
-        self.missed = false;
         self.producer_dead = false;
+        self.before_arrival = (self.last_good_ns, self.last_sensor_ns, self.missed);
         let mut v = header.validity().inherited();
         if header.schema_version != aligndrive_contracts::SCHEMA_VERSION {
             v.set(Validity::SCHEMA_MISMATCH);
@@ -138,17 +161,25 @@ impl InputMonitor {
         let own = v.0 & REJECT_BITS & !header.validity;
         if own != 0 {
             self.count_rejection(now_ns, own);
+        } else {
+            self.last_good_ns = Some(now_ns);
+            self.last_sensor_ns = header.sensor_time_ns;
+            self.missed = false;
         }
         self.last_validity = v;
         v
     }
 
     /// Adds reasons found while checking the payload (bad shape, non-finite, out of range);
-    /// a rejection reason is counted.
+    /// a rejection reason is counted, and the sample no longer counts as an arrival for the
+    /// liveness and the data age.
     pub fn flag_last(&mut self, bits: u32) {
         if bits & REJECT_BITS & !self.last_validity.0 != 0 {
             let t = self.last_arrival_ns.unwrap_or(0);
             self.count_rejection(t, bits & REJECT_BITS);
+        }
+        if bits & REJECT_BITS != 0 {
+            (self.last_good_ns, self.last_sensor_ns, self.missed) = self.before_arrival;
         }
         self.last_validity.set(bits);
     }
@@ -170,33 +201,43 @@ impl InputMonitor {
         self.producer_dead = false;
     }
 
-    /// Whether the last message came within the deadline.
+    /// Whether an accepted message came within the deadline.
     pub fn alive(&self, now_ns: u64) -> bool {
         !self.producer_dead
             && !self.missed
             && self
-                .last_arrival_ns
+                .last_good_ns
                 .is_some_and(|t| now_ns.saturating_sub(t) <= self.deadline_ns)
     }
 
     /// Validity of the newest message as of `now` (what a consumer that uses it now gets):
-    /// missing, late (no message within the deadline), stale (too old by now), dead, plus the
-    /// reasons of its arrival.
+    /// missing, late (no accepted message within the deadline), stale (the last accepted one
+    /// is too old by now), dead, plus the reasons of the newest arrival.
     pub fn status(&self, now_ns: u64) -> Validity {
-        let Some(t) = self.last_arrival_ns else {
+        if self.last_arrival_ns.is_none() {
             return Validity(Validity::MISSING_INPUT);
-        };
-        let mut v = self.last_validity;
-        if self.missed || now_ns.saturating_sub(t) > self.deadline_ns {
-            v.set(Validity::LATE);
         }
-        if now_ns.saturating_sub(self.last_sensor_ns) > self.max_age_ns {
-            v.set(Validity::STALE);
+        let mut v = self.last_validity;
+        match self.last_good_ns {
+            None => v.set(Validity::MISSING_INPUT),
+            Some(t) => {
+                if self.missed || now_ns.saturating_sub(t) > self.deadline_ns {
+                    v.set(Validity::LATE);
+                }
+                if now_ns.saturating_sub(self.last_sensor_ns) > self.max_age_ns {
+                    v.set(Validity::STALE);
+                }
+            }
         }
         if self.producer_dead {
             v.set(Validity::PRODUCER_DEAD);
         }
         v
+    }
+
+    /// The arrival deadline (ns; `u64::MAX` when none).
+    pub fn deadline_ns(&self) -> u64 {
+        self.deadline_ns
     }
 
     /// Deadline misses so far.
@@ -325,6 +366,50 @@ mod tests {
     }
 
     #[test]
+    fn rejected_samples_do_not_keep_an_input_alive() {
+        let mut m = InputMonitor::new(Stage::Vehicle, 10.0, &qos());
+        let good = |id, t| FrameHeader::new(Stage::Vehicle, id, t);
+        assert!(m.on_arrival(1000 * MS, &good(1, 1000 * MS)).is_valid());
+        // A stream of non-finite samples: each is rejected, and after the deadline since the
+        // last accepted one the input is late although samples keep coming.
+        for k in 1..=5u64 {
+            let t = (1000 + 30 * k) * MS;
+            m.on_arrival(t, &good(1 + k, t));
+            m.flag_last(Validity::NON_FINITE);
+        }
+        let now = 1150 * MS;
+        let s = m.status(now);
+        assert!(
+            s.has(Validity::NON_FINITE | Validity::LATE),
+            "{}",
+            s.describe()
+        );
+        assert!(!m.alive(now));
+        assert_eq!(m.rejected(), 5);
+        // Future stamps never refresh the data age either.
+        let mut f = good(9, 5000 * MS);
+        f.publish_time_ns = 1160 * MS;
+        assert!(m.on_arrival(1160 * MS, &f).has(Validity::FUTURE_STAMP));
+        assert!(m.status(1210 * MS).has(Validity::STALE));
+        // A wrong schema is rejected the same way.
+        let mut w = good(10, 1220 * MS);
+        w.schema_version += 1;
+        assert!(m.on_arrival(1220 * MS, &w).has(Validity::SCHEMA_MISMATCH));
+        assert!(!m.alive(1220 * MS));
+        // The first good sample again: alive and valid.
+        assert!(m.on_arrival(1230 * MS, &good(11, 1230 * MS)).is_valid());
+        assert!(m.status(1240 * MS).is_valid() && m.alive(1240 * MS));
+        // Only rejected samples ever: missing, not valid.
+        let mut n = InputMonitor::new(Stage::Vehicle, 10.0, &qos());
+        n.on_arrival(0, &good(1, 0));
+        n.flag_last(Validity::OUT_OF_RANGE);
+        assert!(
+            n.status(MS)
+                .has(Validity::MISSING_INPUT | Validity::OUT_OF_RANGE)
+        );
+    }
+
+    #[test]
     fn rate_is_estimated() {
         let mut m = InputMonitor::new(Stage::Sensor, 10.0, &qos());
         for i in 0..20u64 {
@@ -334,5 +419,21 @@ mod tests {
         let h = m.health(1900 * MS);
         assert!((h.rate_hz - 10.0).abs() < 0.1, "{}", h.rate_hz);
         assert_eq!((h.alive, h.valid, h.freq_ok), (1, 1, 1));
+    }
+
+    #[test]
+    fn bursts_do_not_inflate_the_rate() {
+        // 20 Hz, but every second command comes 1 µs after the previous one (control sends
+        // on a plan and on its tick): 20 arrivals per second, not 10^6 Hz.
+        let mut m = InputMonitor::new(Stage::Control, 20.0, &qos());
+        let mut t = 0u64;
+        for i in 0..60u64 {
+            t += if i % 2 == 0 { 100 * MS - 1000 } else { 1000 };
+            let mut h = FrameHeader::new(Stage::Control, i, t);
+            h.publish_time_ns = t;
+            m.on_arrival(t, &h);
+        }
+        let r = m.health(t).rate_hz;
+        assert!((r - 20.0).abs() < 1.5, "{r}");
     }
 }

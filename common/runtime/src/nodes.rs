@@ -14,6 +14,7 @@ use aligndrive_ipc::{
 
 use crate::clock::{Clock, MonotonicClock};
 use crate::control::{PathFollower, command_from, decelerate, sanitize};
+use crate::feedback::StateInput;
 use crate::monitor::{InputMonitor, REJECT_BITS, all_finite};
 use crate::process::{Process, ProcessError};
 use crate::safe_stop::{Action, SafeStop};
@@ -47,6 +48,10 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
     let mut publisher = TensorPublisher::new(&proc.ipc, Topic::Frame)?;
     let vehicle: FixedSubscriber<VehicleState> =
         FixedSubscriber::new(&proc.ipc, Topic::VehicleState)?;
+    let rt = proc.cfg.runtime.clone();
+    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
+    // Without a vehicle process (a replay bench) the ego is the configured start, unmonitored.
+    let monitored = rt.processes.vehicle.enabled;
     let scene = SyntheticScene::new(&proc.cfg)?;
     let replay = match (
         proc.cfg.runtime.sensor.source,
@@ -74,13 +79,22 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 if frames.is_some_and(|n| frame_id >= n) {
                     return Ok(ControlFlow::Break(()));
                 }
-                // A corrupt vehicle state is never stamped into a frame (the pose would poison
-                // every stage's ego frame): the last good one stays.
-                if let Some((_, s)) = vehicle.latest()?
-                    && state_ok(&s)
-                {
-                    ego = s;
+                // A rejected vehicle state is never stamped into a frame (the pose would
+                // poison every stage's ego frame): the last accepted one stays, and a frame
+                // whose ego is not fresh and valid is marked invalid with the input's reasons
+                // (the plan made from it is then invalid: control holds, then stops).
+                let now = clock.now_ns();
+                while let Some(sample) = vehicle.receive()? {
+                    let (h, s) = (*sample.user_header(), *sample.payload());
+                    if feedback.on_sample(now, &h, &s).is_ok() {
+                        ego = s;
+                    }
                 }
+                let ego_validity = if monitored {
+                    feedback.status(now).inherited().0
+                } else {
+                    0
+                };
                 let start = clock.now_ns();
                 let mut sample = publisher.loan()?;
                 match &replay {
@@ -95,6 +109,7 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 h.layout_id = declared.layout_id;
                 h.tensors = declared.tensors;
                 h.ego = [ego.x, ego.y, ego.yaw, ego.speed];
+                h.validity = ego_validity;
                 h.stage_start_ns[0] = start;
                 h.stage_end_ns[0] = end;
                 h.publish_time_ns = clock.now_ns();
@@ -104,6 +119,11 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 stats.record_ns(end - start);
                 frame_id += 1;
                 proc.health.published = frame_id;
+                if ego_validity != 0 {
+                    proc.health.published_invalid += 1;
+                }
+                proc.health.inputs[0] = feedback.monitor().health(now);
+                proc.health.n_inputs = u32::from(monitored);
                 proc.health.process = stats.summary();
                 proc.maybe_publish_health(end)?;
                 Ok(ControlFlow::Continue(()))
@@ -120,7 +140,13 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
 }
 
 /// The simulated vehicle: integrates the kinematic bicycle at `vehicle_hz` under the latest
-/// command (full brake when none came within `command_timeout_ms`) and publishes its state.
+/// command and publishes its state.
+///
+/// Control's silence is a fault here too: when no valid command (finite, in range, fresh by
+/// its publish time) came within `[runtime.vehicle] command_timeout_ms`, the vehicle brakes
+/// at `max_brake` on its own, at the latest one vehicle period (`1 / vehicle_hz`) after the
+/// timeout ran out: bound = `command_timeout_ms + 1000 / vehicle_hz` ms after the last valid
+/// command. The episode is logged once at WARN and counted in the health's `extra`.
 pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let clock = MonotonicClock;
     let commands: FixedSubscriber<ControlCommand> =
@@ -132,6 +158,8 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let timeout_ns = vcfg.command_timeout_ms * 1_000_000;
     let mut last: Option<(u64, FrameHeader, ControlCommand)> = None;
     let mut fallback = 0u64;
+    let mut braking = true;
+    let mut episodes = 0u64;
     let mut last_step = clock.now_ns();
     let mut monitor =
         InputMonitor::new(Stage::Control, proc.cfg.runtime.control_hz, commands.qos());
@@ -187,7 +215,19 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                         if cmd.is_none() {
                             // The vehicle's own fallback: no valid command within the timeout.
                             fallback += 1;
+                            if !braking && last.is_some() {
+                                episodes += 1;
+                                tracing::warn!(
+                                    episodes,
+                                    timeout_ms = vcfg.command_timeout_ms,
+                                    speed = car.state().speed,
+                                    "no valid command from control within the timeout: braking at max_brake"
+                                );
+                            }
+                        } else if braking && episodes > 0 {
+                            tracing::warn!("valid commands from control again");
                         }
+                        braking = cmd.is_none();
                         proc.health.extra = fallback;
                         proc.health.extra_code = u32::from(cmd.is_none());
                         car.step(cmd, dt.min(0.1));
@@ -236,16 +276,6 @@ fn command_ok(c: &ControlCommand, v: &aligndrive_config::runtime::VehicleConfig)
         && (0.0..=1.0).contains(&c.throttle)
         && (0.0..=1.0).contains(&c.brake)
         && (-v.max_brake..=v.max_accel).contains(&c.accel)
-}
-
-/// Whether a vehicle state is usable: finite, with a plausible speed.
-fn state_ok(s: &VehicleState) -> bool {
-    [s.x, s.y, s.yaw, s.speed, s.accel, s.steer_angle, s.yaw_rate]
-        .iter()
-        .all(|x| x.is_finite())
-        && (0.0..=200.0).contains(&s.speed)
-        && s.x.abs() < 1.0e6
-        && s.y.abs() < 1.0e6
 }
 
 /// Largest distance (m) a plan's points may lie from the ego, and largest displacement.
@@ -330,7 +360,7 @@ pub fn run_control(
     let rt = proc.cfg.runtime.clone();
     let mut safe = SafeStop::new(&rt.safe_stop);
     let mut monitor = InputMonitor::new(Stage::Longitudinal, rt.frame_hz, plans.qos());
-    let mut vmonitor = InputMonitor::new(Stage::Vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
     let mut live = crate::telemetry::LiveStats::new(&proc.ipc, &proc.cfg)?;
     let layout = plans.layout().clone();
     let tl = layout.get(plan_names::TRAJECTORY)?.len;
@@ -353,182 +383,282 @@ pub fn run_control(
     let mut stats = LatencyStats::default();
     let mut degraded = 0u64;
     let mut failure = None;
+    // SIGUSR1: an operator's release of a latched minimal-risk manoeuvre (policy `manual`).
+    let release = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(
+        signal_hook::consts::SIGUSR1,
+        std::sync::Arc::clone(&release),
+    )
+    .map_err(ProcessError::Signals)?;
+    let mut mode = safe.mode();
     proc.set_state(ProcState::Ready)?;
     let stop = std::sync::Arc::clone(&proc.stop);
     let inputs: [&dyn Input; 2] = [&plans, &vehicle];
-    EventLoop::run(&inputs, Some(period(rt.control_hz)), &stop, |wake| {
-        let r = (|| {
-            let now = clock.now_ns();
-            let mut fresh = false;
-            let mut step = false;
-            match wake {
-                Wake::Data(0) => {
-                    if let Some(s) = plans.receive_latest()? {
-                        let h = *s.user_header();
-                        // A repeated plan (duplicate, frozen producer) is counted, ignored.
-                        if monitor.is_repeat(now, &h) {
-                            return Ok(ControlFlow::Continue(()));
+    let looped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        EventLoop::run(&inputs, Some(period(rt.control_hz)), &stop, |wake| {
+            let r = (|| {
+                let now = clock.now_ns();
+                let mut fresh = false;
+                let mut step = false;
+                match wake {
+                    Wake::Data(0) => {
+                        if let Some(s) = plans.receive_latest()? {
+                            let h = *s.user_header();
+                            // A repeated plan (duplicate, frozen producer) is counted, ignored.
+                            if monitor.is_repeat(now, &h) {
+                                return Ok(ControlFlow::Continue(()));
+                            }
+                            monitor.on_arrival(now, &h);
+                            if st.layout.check(&h, s.payload().len()).is_err() {
+                                monitor.flag_last(Validity::BAD_SHAPE);
+                            } else if !all_finite(s.payload()) {
+                                monitor.flag_last(Validity::NON_FINITE);
+                            } else if let Some(bits) =
+                                plan_implausible(&st.layout, s.payload(), &rt)
+                            {
+                                monitor.flag_last(bits);
+                            }
+                            st.last_plan_hdr = h;
+                            if monitor.status(now).is_valid() {
+                                st.traj.copy_from_slice(
+                                    st.layout.tensor(s.payload(), plan_names::TRAJECTORY)?,
+                                );
+                                st.path.copy_from_slice(
+                                    st.layout.tensor(s.payload(), plan_names::SELECTED_PATH)?,
+                                );
+                                st.profile.copy_from_slice(
+                                    st.layout
+                                        .tensor(s.payload(), plan_names::SELECTED_PROFILE)?,
+                                );
+                                st.plan_hdr = Some(h);
+                            }
+                            fresh = true;
+                            step = true;
                         }
-                        monitor.on_arrival(now, &h);
-                        if st.layout.check(&h, s.payload().len()).is_err() {
-                            monitor.flag_last(Validity::BAD_SHAPE);
-                        } else if !all_finite(s.payload()) {
-                            monitor.flag_last(Validity::NON_FINITE);
-                        } else if let Some(bits) = plan_implausible(&st.layout, s.payload(), &rt) {
-                            monitor.flag_last(bits);
+                    }
+                    Wake::Data(_) => {
+                        let was_valid = feedback.status(now).is_valid();
+                        while let Some(sample) = vehicle.receive()? {
+                            let (h, v) = (*sample.user_header(), *sample.payload());
+                            // A rejected state (non-finite, out of range, stale, future stamp,
+                            // wrong schema, a re-send) is counted and never used; it does not
+                            // keep the input alive either.
+                            if feedback.on_sample(now, &h, &v).is_ok() {
+                                st.vehicle = v;
+                            }
                         }
-                        st.last_plan_hdr = h;
-                        if monitor.status(now).is_valid() {
-                            st.traj.copy_from_slice(
-                                st.layout.tensor(s.payload(), plan_names::TRAJECTORY)?,
-                            );
-                            st.path.copy_from_slice(
-                                st.layout.tensor(s.payload(), plan_names::SELECTED_PATH)?,
-                            );
-                            st.profile.copy_from_slice(
-                                st.layout
-                                    .tensor(s.payload(), plan_names::SELECTED_PROFILE)?,
-                            );
-                            st.plan_hdr = Some(h);
-                        }
-                        fresh = true;
+                        // A feedback fault is acted on at once, not at the next tick.
+                        step = was_valid && !feedback.status(now).is_valid();
+                    }
+                    Wake::Missed(1) => {
+                        // No vehicle state: without feedback the command cannot be trusted.
+                        feedback.monitor_mut().on_deadline_miss(now);
+                        proc.health.deadline_misses += 1;
+                        proc.health.last_deadline_miss_ns = now;
                         step = true;
                     }
-                }
-                Wake::Data(_) => {
-                    while let Some(sample) = vehicle.receive()? {
-                        let (h, v) = (*sample.user_header(), *sample.payload());
-                        // An exact re-send (duplicate, frozen vehicle) is counted, ignored.
-                        if vmonitor.is_resend(now, &h) {
-                            continue;
-                        }
-                        let arrival = vmonitor.on_arrival(now, &h);
-                        if arrival.0 & REJECT_BITS & !h.validity != 0 {
-                            // Stale (a frozen vehicle resending an old state): counted as
-                            // rejected by the monitor, never used.
-                        } else if state_ok(&v) {
-                            st.vehicle = v;
-                        } else {
-                            vmonitor.flag_last(Validity::NON_FINITE | Validity::OUT_OF_RANGE);
-                        }
+                    Wake::ProducerDead(1) => {
+                        feedback.monitor_mut().on_producer_dead();
+                        step = true;
                     }
-                }
-                Wake::Missed(1) => {
-                    // No vehicle state: without feedback the command cannot be trusted.
-                    vmonitor.on_deadline_miss(now);
-                    proc.health.deadline_misses += 1;
-                    proc.health.last_deadline_miss_ns = now;
-                    step = true;
-                }
-                Wake::ProducerDead(1) => {
-                    vmonitor.on_producer_dead();
-                    step = true;
-                }
-                Wake::ProducerCreated(1) => vmonitor.on_producer_created(),
-                Wake::Missed(0) => {
-                    monitor.on_deadline_miss(now);
-                    proc.health.deadline_misses += 1;
-                    proc.health.last_deadline_miss_ns = now;
-                    if proc.ipc.liveness(Stage::Longitudinal.name()) != Liveness::Alive {
+                    Wake::ProducerCreated(1) => feedback.monitor_mut().on_producer_created(),
+                    Wake::Missed(0) => {
+                        monitor.on_deadline_miss(now);
+                        proc.health.deadline_misses += 1;
+                        proc.health.last_deadline_miss_ns = now;
+                        if proc.ipc.liveness(Stage::Longitudinal.name()) != Liveness::Alive {
+                            monitor.on_producer_dead();
+                        }
+                        step = true;
+                    }
+                    Wake::ProducerDead(0) => {
                         monitor.on_producer_dead();
+                        step = true;
                     }
-                    step = true;
+                    Wake::ProducerCreated(0) => monitor.on_producer_created(),
+                    Wake::Tick => {
+                        step = now.saturating_sub(st.last_cmd_ns) + period_ns / 10 >= period_ns
+                    }
+                    _ => {}
                 }
-                Wake::ProducerDead(0) => {
-                    monitor.on_producer_dead();
-                    step = true;
-                }
-                Wake::ProducerCreated(0) => monitor.on_producer_created(),
-                Wake::Tick => {
-                    step = now.saturating_sub(st.last_cmd_ns) + period_ns / 10 >= period_ns
-                }
-                _ => {}
-            }
-            if step {
-                let start = clock.now_ns();
-                let mut plan_status = monitor.status(now);
-                // A missing, dead or stale vehicle state makes the plan unusable too: without
-                // fresh feedback the command cannot be trusted. (The vehicle stamps each state
-                // when it publishes it, so only a frozen or stalled vehicle is stale; a NaN
-                // state is only refused, the last good one stays in use.)
-                plan_status.set(
-                    vmonitor.status(now).0
-                        & (Validity::LATE
-                            | Validity::STALE
-                            | Validity::PRODUCER_DEAD
-                            | Validity::MISSING_INPUT),
-                );
-                let d = safe.step(now, plan_status, fresh, st.vehicle.speed);
-                if let Some(ph) = &st.plan_hdr {
-                    reframe(&st.traj, ph.ego, &st.vehicle, &mut st.traj_now);
-                    reframe(&st.path, ph.ego, &st.vehicle, &mut st.path_now);
-                }
-                let veh = &rt.vehicle;
-                let have = st.plan_hdr.is_some();
-                let mut cmd = match d.action {
-                    Action::FollowPlan | Action::FollowLastValid if have => command_from(
-                        follower.step(&st.profile, &st.path_now, st.vehicle.speed),
-                        veh,
-                    ),
-                    Action::Decelerate {
-                        accel,
-                        steer_along_last,
-                    } => {
-                        // Steer along the last valid path; the controller's speed output is
-                        // ignored (the manoeuvre sets the deceleration).
-                        let steer = if steer_along_last && have && st.vehicle.speed > 0.05 {
-                            follower
-                                .step(&st.zero_profile, &st.path_now, st.vehicle.speed)
-                                .steer
+                if step {
+                    let start = clock.now_ns();
+                    // The vehicle state is an input like the plan: a missing, late, stale, dead
+                    // or rejected state is a fault (the safe stop starts the MRM at once).
+                    if release.swap(false, std::sync::atomic::Ordering::Relaxed) {
+                        if safe.request_release() {
+                            tracing::warn!(
+                                mode = safe.mode().name(),
+                                "operator release received (SIGUSR1)"
+                            );
                         } else {
-                            0.0
-                        };
-                        decelerate(accel, steer, veh)
+                            tracing::warn!(
+                                mode = safe.mode().name(),
+                                "operator release ignored: no minimal-risk manoeuvre to release"
+                            );
+                        }
                     }
-                    _ => decelerate(rt.safe_stop.emergency_decel, 0.0, veh),
-                };
-                cmd.mode = d.mode as u32;
-                cmd.reason = d.reason;
-                cmd.plan_frame_id = st.last_plan_hdr.frame_id;
-                sanitize(&mut cmd, veh, rt.safe_stop.emergency_decel);
-                let mut h = FrameHeader::new(Stage::Control, 0, now);
-                h.inherit(&st.last_plan_hdr);
-                h.validity = d.reason;
-                h.stage_start_ns[Stage::Control.index()] = start;
-                let end = clock.now_ns();
-                h.stage_end_ns[Stage::Control.index()] = end;
-                h.publish_time_ns = end;
-                publisher.publish(&h, cmd)?;
-                if fresh {
-                    proc.sent(&h);
-                    live.record(&st.last_plan_hdr, &h);
+                    let d = safe.step(
+                        now,
+                        monitor.status(now),
+                        feedback.status(now),
+                        fresh,
+                        st.vehicle.speed,
+                    );
+                    if d.mode != mode {
+                        log_mode_change(mode, &d, &rt.safe_stop, st.vehicle.speed);
+                        mode = d.mode;
+                    }
+                    if let Some(ph) = &st.plan_hdr {
+                        reframe(&st.traj, ph.ego, &st.vehicle, &mut st.traj_now);
+                        reframe(&st.path, ph.ego, &st.vehicle, &mut st.path_now);
+                    }
+                    let veh = &rt.vehicle;
+                    let have = st.plan_hdr.is_some();
+                    let mut cmd = match d.action {
+                        Action::FollowPlan | Action::FollowLastValid if have => command_from(
+                            follower.step(&st.profile, &st.path_now, st.vehicle.speed),
+                            veh,
+                        ),
+                        Action::Decelerate {
+                            accel,
+                            steer_along_last,
+                        } => {
+                            // Steer along the last valid path; the controller's speed output is
+                            // ignored (the manoeuvre sets the deceleration).
+                            let steer = if steer_along_last && have && st.vehicle.speed > 0.05 {
+                                follower
+                                    .step(&st.zero_profile, &st.path_now, st.vehicle.speed)
+                                    .steer
+                            } else {
+                                0.0
+                            };
+                            decelerate(accel, steer, veh)
+                        }
+                        _ => decelerate(rt.safe_stop.emergency_decel, 0.0, veh),
+                    };
+                    cmd.mode = d.mode as u32;
+                    cmd.reason = d.reason;
+                    cmd.plan_frame_id = st.last_plan_hdr.frame_id;
+                    sanitize(&mut cmd, veh, rt.safe_stop.emergency_decel);
+                    let mut h = FrameHeader::new(Stage::Control, 0, now);
+                    h.inherit(&st.last_plan_hdr);
+                    h.validity = d.reason;
+                    h.stage_start_ns[Stage::Control.index()] = start;
+                    let end = clock.now_ns();
+                    h.stage_end_ns[Stage::Control.index()] = end;
+                    h.publish_time_ns = end;
+                    publisher.publish(&h, cmd)?;
+                    if fresh {
+                        proc.sent(&h);
+                        live.record(&st.last_plan_hdr, &h);
+                    }
+                    st.last_cmd_ns = now;
+                    stats.record_ns(end - start);
+                    proc.health.published += 1;
+                    if d.mode != ControlMode::Nominal {
+                        degraded += 1;
+                        proc.health.published_invalid += 1;
+                    }
+                    proc.health.extra = degraded;
+                    proc.health.extra_code = d.mode as u32;
+                    proc.health.extra_reason = d.reason;
+                    proc.health.process = stats.summary();
                 }
-                st.last_cmd_ns = now;
-                stats.record_ns(end - start);
-                proc.health.published += 1;
-                if d.mode != ControlMode::Nominal {
-                    degraded += 1;
-                    proc.health.published_invalid += 1;
-                }
-                proc.health.extra = degraded;
-                proc.health.extra_code = d.mode as u32;
-                proc.health.process = stats.summary();
-            }
-            proc.health.inputs[0] = monitor.health(now);
-            proc.health.inputs[1] = vmonitor.health(now);
-            proc.health.n_inputs = 2;
-            live.maybe_publish(now, false)?;
-            proc.maybe_publish_health(now)?;
-            Ok(ControlFlow::Continue(()))
-        })();
-        guarded(&mut failure, r)
-    })?;
+                proc.health.inputs[0] = monitor.health(now);
+                proc.health.inputs[1] = feedback.monitor().health(now);
+                proc.health.n_inputs = 2;
+                live.maybe_publish(now, false)?;
+                proc.maybe_publish_health(now)?;
+                Ok(ControlFlow::Continue(()))
+            })();
+            guarded(&mut failure, r)
+        })
+    }));
+    // Every exit path that reaches here (a stop signal, a loop error, a panic) sends a final
+    // stop command first; the vehicle applies it, then brakes on its own command timeout.
+    final_stop(&publisher, &st, &rt, clock.now_ns());
+    let looped = match looped {
+        Ok(r) => r,
+        Err(panic) => std::panic::resume_unwind(panic),
+    };
+    looped?;
     live.maybe_publish(clock.now_ns(), true)?;
     if let Some(e) = failure {
         return Err(e);
     }
     proc.set_state(ProcState::Stopping)?;
     Ok(())
+}
+
+/// Logs a mode change of control at WARN with its reason: which input (the plan or the
+/// vehicle state) and which fault, or the evidence that ended the degraded mode.
+fn log_mode_change(
+    from: ControlMode,
+    d: &crate::safe_stop::Decision,
+    cfg: &aligndrive_config::runtime::SafeStopConfig,
+    speed: f32,
+) {
+    let reason = Validity(d.reason).describe();
+    if d.mode == ControlMode::Nominal {
+        let why = if d.released {
+            format!(
+                "minimal-risk manoeuvre released ({:?} policy) after {} valid plans",
+                cfg.release, cfg.release_valid_plans
+            )
+        } else {
+            format!("{} consecutive valid plans", cfg.recover_valid_plans)
+        };
+        tracing::warn!(
+            from = from.name(),
+            to = "nominal",
+            speed,
+            "control mode change: {why}"
+        );
+    } else {
+        let input = if d.feedback_fault {
+            "vehicle_state"
+        } else {
+            "plan"
+        };
+        tracing::warn!(
+            from = from.name(),
+            to = d.mode.name(),
+            input,
+            fault = %reason,
+            speed,
+            "control mode change: {input} {reason}"
+        );
+    }
+}
+
+/// Control's last command on its way out: an emergency stop (a standstill brake when already
+/// standing), so the vehicle never keeps a driving command after control is gone.
+fn final_stop(
+    publisher: &FixedPublisher<ControlCommand>,
+    st: &ControlState,
+    rt: &aligndrive_config::runtime::RuntimeConfig,
+    now: u64,
+) {
+    let mut cmd = decelerate(rt.safe_stop.emergency_decel, 0.0, &rt.vehicle);
+    cmd.mode = if st.vehicle.speed <= rt.safe_stop.standstill_speed {
+        ControlMode::Standstill
+    } else {
+        ControlMode::EmergencyStop
+    } as u32;
+    cmd.reason = Validity::SHUTDOWN;
+    cmd.plan_frame_id = st.last_plan_hdr.frame_id;
+    let mut h = FrameHeader::new(Stage::Control, 0, now);
+    h.inherit(&st.last_plan_hdr);
+    h.validity = Validity::SHUTDOWN;
+    h.publish_time_ns = now;
+    match publisher.publish(&h, cmd) {
+        Ok(_) => tracing::warn!(
+            mode = ControlMode::from_code(cmd.mode).unwrap_or_default().name(),
+            "control exiting: final stop command sent"
+        ),
+        Err(e) => tracing::error!(error = %e, "control exiting: the final stop command failed"),
+    }
 }
 
 #[cfg(test)]

@@ -33,6 +33,11 @@ pub struct FrameContext {
     pub sensor_time_ns: u64,
     /// Ego pose at capture: x, y, yaw, speed (world frame).
     pub ego: [f32; 4],
+    /// Whether the stage may run its temporal update on this frame (ingest it into its
+    /// instance banks / plan memory): true only when every input is valid. A stage computes
+    /// on a late or stale input (its output is published invalid) but must learn nothing
+    /// from it, so that the frame after an invalid one equals a run without that frame.
+    pub learn: bool,
 }
 use crate::process::{Process, ProcessError};
 use crate::stats::LatencyStats;
@@ -252,6 +257,8 @@ fn process_frame<S: Stage>(
     let clock = MonotonicClock;
     let th = *trigger.user_header();
     let mut validity = monitors[0].status(now);
+    // An input its producer did not compute holds another frame's values: never computed on.
+    let mut upstream_skipped = th.validity & Validity::NOT_COMPUTED != 0;
     // Secondary inputs must belong to the same frame.
     let empty: &[f32] = &[];
     let mut payloads: [&[f32]; MAX_INPUTS] = [empty; MAX_INPUTS];
@@ -271,6 +278,7 @@ fn process_frame<S: Stage>(
                 // The monitor's status is the newest sample's; the matched one may be older
                 // but is judged by its own header.
                 validity.set(s.user_header().validity().inherited().0);
+                upstream_skipped |= s.user_header().validity & Validity::NOT_COMPUTED != 0;
                 let mut st = monitors[k].status(now);
                 st.0 &= !(Validity::INVALID_INPUT | Validity::NON_FINITE | Validity::BAD_SHAPE);
                 validity.set(st.0);
@@ -322,11 +330,12 @@ fn process_frame<S: Stage>(
     hdr.validity |= validity.0;
     hdr.stage_start_ns[proc.stage.index()] = start;
     let complete = (0..subs.len()).all(|k| !payloads[k].is_empty());
-    if shapes_ok && finite && complete {
+    if shapes_ok && finite && complete && !upstream_skipped {
         let ctx = FrameContext {
             frame_id: th.frame_id,
             sensor_time_ns: th.sensor_time_ns,
             ego: th.ego,
+            learn: validity.is_valid(),
         };
         if let Err(e) = stage.process(
             &ctx,
@@ -335,16 +344,20 @@ fn process_frame<S: Stage>(
             sample.payload_mut(),
             out_layout,
         ) {
-            hdr.validity |= Validity::STAGE_ERROR;
+            hdr.validity |= Validity::STAGE_ERROR | Validity::NOT_COMPUTED;
             if *stage_errors == 0 {
                 // Once per process (no logging per frame); the invalid count is in the health.
                 tracing::warn!(stage = %proc.stage, frame = th.frame_id, error = %e, "stage failed");
             }
             *stage_errors += 1;
         }
-    } else if !complete {
-        // Nothing was computed: the payload holds an older frame's values, marked invalid.
-        hdr.validity |= Validity::MISSING_INPUT;
+    } else {
+        // Nothing was computed: the payload holds an older frame's values, marked invalid
+        // and not computed, so that no consumer computes on it either.
+        hdr.validity |= Validity::NOT_COMPUTED;
+        if !complete {
+            hdr.validity |= Validity::MISSING_INPUT;
+        }
     }
     if !all_finite(sample.payload()) {
         hdr.validity |= Validity::NON_FINITE;

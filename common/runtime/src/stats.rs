@@ -1,16 +1,20 @@
-//! Latency statistics in fixed logarithmic buckets: recording never allocates.
+//! Latency statistics of one process (its health report, the benchmarks): the last `window`
+//! samples in a ring allocated once, quantiles by the project's one percentile engine
+//! ([`aligndrive_telemetry::nearest_rank`], exact nearest rank over the window); count, mean
+//! and maximum over the whole run. Recording never allocates.
 
 use aligndrive_contracts::messages::LatencySummary;
 
-const BUCKETS: usize = 256;
-/// Bucket `i` covers [base·r^i, base·r^(i+1)) with base 1 µs and r = 2^(1/8): 256 buckets reach
-/// 2^32 µs (~70 min) with a relative resolution of ~9 %.
-const PER_OCTAVE: f64 = 8.0;
+/// Samples kept by [`LatencyStats::default`].
+pub const DEFAULT_WINDOW: usize = 1024;
 
-/// A latency histogram (µs resolution, ~9 % relative error), max and count exact.
+/// Latencies (ns): exact nearest-rank quantiles over the last `window` samples.
 #[derive(Debug, Clone)]
 pub struct LatencyStats {
-    buckets: [u32; BUCKETS],
+    ring: Box<[u64]>,
+    len: usize,
+    next: usize,
+    scratch: Box<[u64]>,
     count: u64,
     max_ns: u64,
     sum_ns: u128,
@@ -18,62 +22,48 @@ pub struct LatencyStats {
 
 impl Default for LatencyStats {
     fn default() -> Self {
+        Self::with_window(DEFAULT_WINDOW)
+    }
+}
+
+impl LatencyStats {
+    /// Statistics over the last `window` samples (at least 1).
+    pub fn with_window(window: usize) -> Self {
+        let window = window.max(1);
         Self {
-            buckets: [0; BUCKETS],
+            ring: vec![0; window].into_boxed_slice(),
+            len: 0,
+            next: 0,
+            scratch: vec![0; window].into_boxed_slice(),
             count: 0,
             max_ns: 0,
             sum_ns: 0,
         }
     }
-}
 
-fn bucket_of(ns: u64) -> usize {
-    let us = ns as f64 / 1000.0;
-    if us < 1.0 {
-        return 0;
-    }
-    ((us.log2() * PER_OCTAVE) as usize + 1).min(BUCKETS - 1)
-}
-
-fn bucket_upper_us(i: usize) -> f64 {
-    if i == 0 {
-        1.0
-    } else {
-        2f64.powf(i as f64 / PER_OCTAVE)
-    }
-}
-
-impl LatencyStats {
     /// Records one latency.
     pub fn record_ns(&mut self, ns: u64) {
-        self.buckets[bucket_of(ns)] = self.buckets[bucket_of(ns)].saturating_add(1);
+        self.ring[self.next] = ns;
+        self.next = (self.next + 1) % self.ring.len();
+        self.len = (self.len + 1).min(self.ring.len());
         self.count += 1;
         self.max_ns = self.max_ns.max(ns);
         self.sum_ns += u128::from(ns);
     }
 
-    /// Samples recorded.
+    /// Samples recorded over the run.
     pub fn count(&self) -> u64 {
         self.count
     }
 
-    /// The `q` quantile (0..=1) in µs: the upper edge of the bucket holding it, capped at max.
-    pub fn quantile_us(&self, q: f64) -> f64 {
-        if self.count == 0 {
-            return 0.0;
-        }
-        let target = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
-        let mut seen = 0u64;
-        for (i, b) in self.buckets.iter().enumerate() {
-            seen += u64::from(*b);
-            if seen >= target {
-                return bucket_upper_us(i).min(self.max_ns as f64 / 1000.0);
-            }
-        }
-        self.max_ns as f64 / 1000.0
+    /// The nearest-rank `q` quantile (0..=1) over the window, in µs (0 when empty).
+    pub fn quantile_us(&mut self, q: f64) -> f64 {
+        let s = &mut self.scratch[..self.len];
+        s.copy_from_slice(&self.ring[..self.len]);
+        aligndrive_telemetry::nearest_rank(s, q) as f64 / 1000.0
     }
 
-    /// Mean in µs.
+    /// Mean over the run in µs.
     pub fn mean_us(&self) -> f64 {
         if self.count == 0 {
             0.0
@@ -82,13 +72,13 @@ impl LatencyStats {
         }
     }
 
-    /// Maximum in µs.
+    /// Maximum over the run in µs.
     pub fn max_us(&self) -> f64 {
         self.max_ns as f64 / 1000.0
     }
 
-    /// The shared-memory summary.
-    pub fn summary(&self) -> LatencySummary {
+    /// The shared-memory summary (p50 and p99 over the window, max over the run).
+    pub fn summary(&mut self) -> LatencySummary {
         LatencySummary {
             count: self.count,
             p50_us: self.quantile_us(0.5) as f32,
@@ -104,17 +94,23 @@ mod tests {
     use super::*;
 
     #[test]
-    fn quantiles_are_within_bucket_resolution() {
+    fn quantiles_are_exact_nearest_rank_over_the_window() {
         let mut s = LatencyStats::default();
         for i in 1..=1000u64 {
             s.record_ns(i * 1000); // 1..1000 µs
         }
-        let p50 = s.quantile_us(0.5);
-        let p99 = s.quantile_us(0.99);
-        assert!((p50 - 500.0).abs() / 500.0 < 0.1, "{p50}");
-        assert!((p99 - 990.0).abs() / 990.0 < 0.1, "{p99}");
+        assert_eq!(s.quantile_us(0.5), 500.0);
+        assert_eq!(s.quantile_us(0.99), 990.0);
         assert_eq!(s.max_us(), 1000.0);
         assert_eq!(s.summary().count, 1000);
         assert_eq!(LatencyStats::default().quantile_us(0.5), 0.0);
+        // The window keeps the last samples only; count and max stay over the run.
+        let mut w = LatencyStats::with_window(10);
+        for i in 1..=100u64 {
+            w.record_ns(i * 1000);
+        }
+        assert_eq!(w.quantile_us(0.5), 95.0);
+        assert_eq!(w.quantile_us(0.0), 91.0);
+        assert_eq!((w.count(), w.max_us()), (100, 100.0));
     }
 }

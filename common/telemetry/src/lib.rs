@@ -35,7 +35,7 @@ pub use config::TelemetryConfig;
 pub use error::TelemetryError;
 pub use record::{FrameBreakdown, FrameRecord, StageBreakdown};
 pub use render::{render_table, render_top, stats_json};
-pub use stats::{Metric, StageStats, StatsTable, StatsWindow};
+pub use stats::{Metric, StageStats, StatsTable, StatsWindow, nearest_rank};
 pub use subscriber::{
     ProcessSpans, SpanEvent, SpanRecord, SpanRecorder, SpanRecorderLayer, TelemetryGuard,
     init_subscriber, read_spans, read_trace_dir, spans_file_name,

@@ -65,6 +65,18 @@ pub enum Metric {
     Transport = 2,
 }
 
+/// The percentile engine of every table of the project: the nearest-rank `q` quantile
+/// (0..=1) of `samples`, exact (the value at rank ⌈q·n⌉, 1-based; no interpolation, no
+/// buckets). Reorders `samples` (selection, O(n)); 0 for an empty slice.
+pub fn nearest_rank(samples: &mut [u64], q: f64) -> u64 {
+    let n = samples.len();
+    if n == 0 {
+        return 0;
+    }
+    let rank = ((q.clamp(0.0, 1.0) * n as f64).ceil() as usize).clamp(1, n) - 1;
+    *samples.select_nth_unstable(rank).1
+}
+
 const METRICS: usize = 3;
 /// Rings: one per (metric, stage), then end-to-end.
 const RINGS: usize = METRICS * STAGES + 1;
@@ -100,9 +112,8 @@ impl Ring {
         }
         let s = &mut scratch[..n];
         s.copy_from_slice(&self.buf[..n]);
-        let rank = |q: f64| ((q * n as f64).ceil() as usize).clamp(1, n) - 1;
-        let p50 = *s.select_nth_unstable(rank(0.50)).1;
-        let p99 = *s.select_nth_unstable(rank(0.99)).1;
+        let p50 = nearest_rank(s, 0.50);
+        let p99 = nearest_rank(s, 0.99);
         let max = s.iter().copied().max().unwrap_or(0);
         StageStats {
             p50_ns: p50,

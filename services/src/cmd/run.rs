@@ -32,6 +32,11 @@ pub struct Args {
     pub stats_json: Option<PathBuf>,
 }
 
+/// One line per planned frame on stdout.
+fn print_progress(p: &aligndrive_runtime::drive::FrameProgress) {
+    println!("{p}");
+}
+
 /// Runs the pipeline and prints the summary.
 pub fn exec(args: Args) -> anyhow::Result<()> {
     let cfg = crate::load_config(args.config.as_deref())?;
@@ -65,6 +70,7 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
         frames: args.frames,
         bin_dir: launch::bin_dir(),
         stage_args,
+        progress: Some(print_progress),
     };
     let t0 = Instant::now();
     let result = launch::run(&cfg, &opts);

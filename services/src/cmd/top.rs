@@ -11,8 +11,8 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use aligndrive_contracts::messages::{ProcessTable, StageHealth};
-use aligndrive_contracts::{STAGES, Stage, Topic};
+use aligndrive_contracts::messages::{ControlMode, ProcessTable, StageHealth, VehicleState};
+use aligndrive_contracts::{STAGES, Stage, Topic, Validity};
 use aligndrive_ipc::{FixedSubscriber, Ipc};
 use aligndrive_runtime::clock::monotonic_ns;
 use aligndrive_runtime::process::{startup_checks, stop_flag};
@@ -41,6 +41,7 @@ pub struct Args {
 /// What the view has seen so far (the newest sample of every topic).
 struct View {
     table: Option<ProcessTable>,
+    vehicle: Option<VehicleState>,
     health: [Option<StageHealth>; STAGES],
     stats: Option<StatsTable>,
 }
@@ -49,12 +50,14 @@ struct Subs {
     table: FixedSubscriber<ProcessTable>,
     stats: FixedSubscriber<StatsTable>,
     health: Vec<FixedSubscriber<StageHealth>>,
+    vehicle: FixedSubscriber<VehicleState>,
 }
 
 impl Subs {
     fn open(ipc: &Ipc) -> anyhow::Result<Self> {
         Ok(Self {
             table: FixedSubscriber::new(ipc, Topic::Processes)?,
+            vehicle: FixedSubscriber::new(ipc, Topic::VehicleState)?,
             stats: FixedSubscriber::new(ipc, Topic::Stats)?,
             health: Stage::ALL
                 .iter()
@@ -70,6 +73,9 @@ impl Subs {
         if let Some((_, t)) = self.stats.latest()? {
             v.stats = Some(t);
         }
+        if let Some((_, x)) = self.vehicle.latest()? {
+            v.vehicle = Some(x);
+        }
         for (s, h) in self.health.iter().zip(v.health.iter_mut()) {
             if let Some((_, x)) = s.latest()? {
                 *h = Some(x);
@@ -80,6 +86,43 @@ impl Subs {
 }
 
 impl View {
+    /// Control's safety mode and its reason, the vehicle's speed and distance, and whether
+    /// the vehicle brakes on its own (no valid command within its timeout).
+    fn drive_line(&self) -> String {
+        let control = self.health[Stage::Control.index()].map_or_else(
+            || "control: -".to_string(),
+            |h| {
+                let mode = ControlMode::from_code(h.extra_code).unwrap_or_default();
+                if h.extra_reason == 0 {
+                    format!("control: {}", mode.name())
+                } else {
+                    format!(
+                        "control: {} ({})",
+                        mode.name(),
+                        Validity(h.extra_reason).describe()
+                    )
+                }
+            },
+        );
+        let fallback = self.health[Stage::Vehicle.index()].is_some_and(|h| h.extra_code == 1);
+        let vehicle = self.vehicle.map_or_else(
+            || "vehicle: -".to_string(),
+            |v| {
+                format!(
+                    "vehicle: {:.2} m/s, {:.1} m{}",
+                    v.speed,
+                    v.odometer,
+                    if fallback {
+                        ", braking on its own (no valid command)"
+                    } else {
+                        ""
+                    }
+                )
+            },
+        );
+        format!("{control} | {vehicle}\n")
+    }
+
     fn render(&self) -> String {
         let rows = self.table.map(|t| t.rows);
         let mut s = render_top(
@@ -88,6 +131,7 @@ impl View {
             &self.stats.unwrap_or_default(),
             monotonic_ns(),
         );
+        s.push_str(&self.drive_line());
         if self.table.is_none() {
             s.push_str("(no process table yet: is `aligndrive run` running with this config?)\n");
         }
@@ -162,6 +206,7 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
     let subs = Subs::open(&ipc)?;
     let mut view = View {
         table: None,
+        vehicle: None,
         health: [None; STAGES],
         stats: None,
     };

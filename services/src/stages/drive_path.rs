@@ -136,6 +136,7 @@ impl Stage for DrivePathStage {
             frame_id: 0,
             sensor_time_ns: 0,
             ego: [0.0; 4],
+            learn: false, // a warm-up leaves no temporal memory behind
         };
         let r = self.process(&ctx, &[&features], &[&layout], output, out_layout);
         // The first real frame starts without temporal memory.

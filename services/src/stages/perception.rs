@@ -138,6 +138,7 @@ impl Stage for PerceptionStage {
             frame_id: 0,
             sensor_time_ns: 0,
             ego: [0.0; 4],
+            learn: false, // a warm-up leaves no temporal memory behind
         };
         let r = self.process(&ctx, &[&frame], &[&layout], output, out_layout);
         // The first real frame starts with an empty instance bank.
