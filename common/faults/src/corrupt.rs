@@ -138,7 +138,8 @@ pub fn skew_stamps(header: &mut FrameHeader, stage: Stage, offset_ns: i64) {
     let i = stage.index();
     header.stage_start_ns[i] = shift(header.stage_start_ns[i], offset_ns);
     header.stage_end_ns[i] = shift(header.stage_end_ns[i], offset_ns);
-    if stage == Stage::Sensor {
+    // The camera and the vehicle measure: their sensor time is their own clock's.
+    if matches!(stage, Stage::Sensor | Stage::Vehicle) {
         header.sensor_time_ns = shift(header.sensor_time_ns, offset_ns);
     }
 }

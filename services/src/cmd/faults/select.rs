@@ -141,11 +141,20 @@ pub fn timing_for(cfg: &Config, trigger_s: f32) -> MatrixTiming {
     }
 }
 
-/// Frames per cell: the trigger, the longest fault, recovery (`recover_valid_plans` frames)
-/// and two seconds of nominal driving after it.
+/// Highest speed the matrix's closed loop reaches before a fault (m/s; up to 7 measured at
+/// tiny): a latched minimal-risk manoeuvre from it at the comfort deceleration takes
+/// `DRIVING_SPEED_BOUND / |comfort_decel|` seconds to standstill.
+pub const DRIVING_SPEED_BOUND: f32 = 8.0;
+
+/// Frames per cell: the trigger, the longest fault, recovery (the latched manoeuvre to
+/// standstill from [`DRIVING_SPEED_BOUND`], then `release_valid_plans` frames) and two seconds
+/// of nominal driving after it.
 pub fn frames_for(cfg: &Config, trigger_s: f32) -> u64 {
     let r = &cfg.runtime;
-    let recovery_s = r.safe_stop.recover_valid_plans as f32 / r.frame_hz + 2.0;
+    let s = &r.safe_stop;
+    let stop_s = DRIVING_SPEED_BOUND / (-s.comfort_decel).max(0.1);
+    let plans = s.release_valid_plans.max(s.recover_valid_plans);
+    let recovery_s = stop_s + plans as f32 / r.frame_hz + 2.0;
     ((trigger_s + LONGEST_FAULT_S + recovery_s) * r.frame_hz).ceil() as u64
 }
 
@@ -251,6 +260,7 @@ mod tests {
             "vehicle=hang@ms=2000,frame=200"
         );
         // 4 s + 3 s of drop + 5 plans at 5 Hz + 2 s, at 5 Hz.
-        assert_eq!(frames_for(&cfg, 4.0), 50);
+        // (4 s trigger + 3 s fault + 8 s stop + 5 plans at 5 Hz + 2 s) at 5 Hz.
+        assert_eq!(frames_for(&cfg, 4.0), 90);
     }
 }
