@@ -129,7 +129,8 @@ impl Config {
         self.selection.validate(&mut problems);
         self.control.validate(&mut problems);
         self.input.validate(&self.model, &mut problems);
-        self.runtime.validate(&mut problems);
+        self.runtime
+            .validate(self.longitudinal.horizon_ms(), &mut problems);
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
             Ok(())

@@ -109,6 +109,12 @@ impl Default for LongitudinalConfig {
 }
 
 impl LongitudinalConfig {
+    /// Time the plan spans (ms): `path_points` steps of `step_dt` (3 s at the official 5 Hz;
+    /// the runtime bounds the plan's deadline and age by it).
+    pub fn horizon_ms(&self) -> f64 {
+        self.path_points as f64 * self.step_dt * 1000.0
+    }
+
     /// Constant speeds S (official `DrivePathBank`: `np.array(range).mean()` per range).
     pub fn speeds(&self) -> Vec<f64> {
         self.speed_range

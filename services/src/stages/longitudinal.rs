@@ -279,6 +279,7 @@ impl Stage for LongitudinalStage {
             frame_id: u64::MAX,
             sensor_time_ns: 0,
             ego: [0.0; 4],
+            learn: false, // a warm-up leaves no temporal memory behind
         };
         // Without the scenario: warm-up must not count as an injection.
         let scenario = self.scenario.take();
