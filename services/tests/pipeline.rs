@@ -531,3 +531,43 @@ fn a_second_launcher_on_the_same_prefixes_is_refused() {
     assert!(first.wait().unwrap().success());
     let _ = std::fs::remove_dir_all(&r.dir);
 }
+
+#[test]
+fn the_launchers_death_ends_every_child_after_a_final_stop() {
+    // SIGKILL of the launcher: no clean-up of its own. Every child has PR_SET_PDEATHSIG
+    // (SIGTERM): control sends its final stop command and every process exits.
+    let r = rig("ldie", &[]);
+    let mut obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    drive_nominal(&mut obs);
+    let pids = obs.pids();
+    assert_eq!(pids.len(), 6, "process table: {pids:?}");
+    signal(l.id(), libc::SIGKILL);
+    let _ = l.wait();
+    let mut final_stop = false;
+    obs.until(
+        Duration::from_secs(10),
+        "control's final stop command",
+        |_, c, _, _| {
+            final_stop |= c.reason & aligndrive_contracts::Validity::SHUTDOWN != 0;
+            final_stop
+        },
+    );
+    let t0 = Instant::now();
+    // Alive: its /proc entry exists and it is no zombie (orphans are reaped by init, if ever).
+    let alive = |p: &u32| {
+        std::fs::read_to_string(format!("/proc/{p}/stat"))
+            .ok()
+            .and_then(|s| s.rsplit(") ").next().map(|r| !r.starts_with('Z')))
+            .unwrap_or(false)
+    };
+    while pids.iter().any(alive) {
+        let grace = Duration::from_millis(r.cfg.runtime.stop_grace_ms) + Duration::from_secs(5);
+        assert!(
+            t0.elapsed() < grace,
+            "children outlived the launcher: {pids:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50)); // polling process existence, not data
+    }
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
