@@ -1,13 +1,13 @@
-//! The model stages as the processes run them, in one process: the contracts match the model,
-//! the three split stages compute exactly what the whole `Planner` computes, the weights
-//! commands validate the whole graph, and a virtual threat makes the planner slow down.
+//! The model stages as the processes run them, in one process: the contracts are the model's
+//! own layouts, perception preprocesses native frames, the three split stages chain into a
+//! valid plan with the temporal paths running, the weights commands validate the whole
+//! official graph, and a virtual threat reaches the rule-based selection.
 
 use aligndrive_config::Config;
 use aligndrive_contracts::TensorLayout;
 use aligndrive_contracts::layout::{features as f, paths as p, plan as q};
 use aligndrive_contracts::messages::VehicleState;
 use aligndrive_model::perception::OutputLayout;
-use aligndrive_model::planning::{HEAD_PREFIX, Planner, PlanningBuffers, PlanningInputs};
 use aligndrive_nn::WeightSource;
 use aligndrive_runtime::Stage as _;
 use aligndrive_runtime::scene::SyntheticScene;
@@ -51,34 +51,38 @@ fn buffers(cfg: &Config) -> Frames {
     }
 }
 
+/// Frame `i` of a 10 Hz camera (the official rate: the banks see 0.1 s steps).
 fn ctx(i: u64, speed: f32) -> FrameContext {
     FrameContext {
         frame_id: i,
-        sensor_time_ns: 1_000_000_000 + i * 200_000_000,
+        sensor_time_ns: 1_000_000_000 + i * 100_000_000,
         ego: [0.0, 0.0, 0.0, speed],
         learn: true,
     }
 }
 
 #[test]
-fn features_contract_is_the_models_output_layout() {
+fn contracts_are_the_models_own_layouts() {
     for cfg in [tiny(), Config::embedded_default()] {
-        let model = OutputLayout::new(&cfg.model, &weights::perception_options(&cfg));
+        let model = OutputLayout::new(&cfg.model);
         let contract = TensorLayout::features(&cfg).unwrap();
         perception::check_contract(&model, &contract).unwrap();
-        assert_eq!(
-            &f::MODEL_OUTPUTS[..],
-            &aligndrive_model::perception::OUTPUT_NAMES[..]
-        );
-        assert!(contract.specs().len() <= aligndrive_contracts::MAX_TENSORS);
+        for l in [
+            contract,
+            TensorLayout::frame(&cfg).unwrap(),
+            TensorLayout::paths(&cfg).unwrap(),
+            TensorLayout::plan(&cfg).unwrap(),
+        ] {
+            assert!(l.specs().len() <= aligndrive_contracts::MAX_TENSORS);
+        }
+        let plan = TensorLayout::plan(&cfg).unwrap();
+        for name in [q::MODE, q::CANDIDATE, q::WAYPOINTS, q::LIGHT_STATE, q::NAV_COMMAND] {
+            plan.get(name).unwrap();
+        }
     }
     assert_eq!(
         aligndrive_contracts::layout::BOX_DIM,
         aligndrive_model::perception::BOX_DIM
-    );
-    assert_eq!(
-        aligndrive_contracts::layout::DECODED_BOX_DIM,
-        aligndrive_model::perception::DECODED_BOX_DIM
     );
 }
 
@@ -89,7 +93,7 @@ fn perception_preprocesses_native_frames_and_writes_the_network_projection() {
     let src = WeightSource::generator(cfg.weights.seed);
     let mut per = PerceptionStage::new(&cfg, &src.root()).unwrap();
     let mut b = buffers(&cfg);
-    let scene = SyntheticScene::new(&cfg).unwrap();
+    let mut scene = SyntheticScene::new(&cfg).unwrap();
     scene
         .render(0, &VehicleState::default(), &mut b.fr)
         .unwrap();
@@ -115,93 +119,48 @@ fn perception_preprocesses_native_frames_and_writes_the_network_projection() {
 }
 
 #[test]
-fn split_stages_compute_what_the_whole_planner_computes() {
+fn split_stages_chain_into_a_valid_plan_with_temporal_memory() {
     let cfg = tiny();
     let src = WeightSource::generator(cfg.weights.seed);
     let root = src.root();
     let mut per = PerceptionStage::new(&cfg, &root).unwrap();
     let mut dp = DrivePathStage::new(&cfg, &root).unwrap();
-    let mut lo = LongitudinalStage::new(&cfg, &root, None).unwrap();
-    let mut planner = Planner::from_config(&cfg, &root.pp(HEAD_PREFIX)).unwrap();
-    weights::finish_stage(&src).unwrap();
+    let mut long = LongitudinalStage::new(&cfg, &root, None).unwrap();
+    // The three stages together load the whole official tree, nothing else.
+    assert!(weights::finish_stage(&src).unwrap().unexpected.is_empty());
     let mut b = buffers(&cfg);
-    let mut pb = PlanningBuffers::new(planner.dims());
-    let scene = SyntheticScene::new(&cfg).unwrap();
-    for i in 0..3u64 {
+    let mut scene = SyntheticScene::new(&cfg).unwrap();
+    for i in 0..2u64 {
         let ego = VehicleState {
-            x: 2.0 * i as f32,
-            speed: 4.0,
+            x: i as f32 * 0.5,
+            speed: 5.0,
             ..VehicleState::default()
         };
         scene.render(i, &ego, &mut b.fr).unwrap();
-        let c = ctx(i, 4.0);
+        let c = ctx(i, 5.0);
         per.process(&c, &[&b.fr], &[&b.lf], &mut b.fx, &b.lx)
             .unwrap();
-        assert!(b.fx.iter().all(|x| x.is_finite()));
         dp.process(&c, &[&b.fx], &[&b.lx], &mut b.fp, &b.lp)
             .unwrap();
-        lo.process(&c, &[&b.fp, &b.fx], &[&b.lp, &b.lx], &mut b.fq, &b.lq)
+        long.process(&c, &[&b.fp, &b.fx], &[&b.lp, &b.lx], &mut b.fq, &b.lq)
             .unwrap();
-        let t = |n: &str| b.lx.tensor(&b.fx, n).unwrap();
-        let tp = t(f::TARGET_POINT);
-        let r = planner
-            .forward(
-                &PlanningInputs {
-                    features: t(f::FPN),
-                    projection: t(f::PROJECTION),
-                    det_layer_feat: t(f::DET_LAYER_FEAT),
-                    det_layer_embed: t(f::DET_LAYER_EMBED),
-                    map_layer_feat: t(f::MAP_LAYER_FEAT),
-                    map_layer_embed: t(f::MAP_LAYER_EMBED),
-                    det_boxes: t(f::DET_BOXES),
-                    det_cls: t(f::DET_CLS),
-                    det_score: t(f::DET_SCORE),
-                    motion_traj_5hz: t(f::MOTION_TRAJ_5HZ),
-                    map_final_feat: t(f::MAP_FINAL_FEAT),
-                    map_final_embed: t(f::MAP_FINAL_EMBED),
-                    map_score: t(f::MAP_SCORE),
-                    command: t(f::COMMAND),
-                    target_point: [tp[0], tp[1]],
-                },
-                &mut pb.view(),
-            )
-            .unwrap();
-        let eq = |a: &[f32], b: &[f32], what: &str| {
-            assert_eq!(a.len(), b.len(), "{what}");
-            let d = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0f32, f32::max);
-            assert!(d <= 1e-5, "{what}: max diff {d} at frame {i}");
-        };
-        let pt = |n: &str| b.lp.tensor(&b.fp, n).unwrap();
-        let qt = |n: &str| b.lq.tensor(&b.fq, n).unwrap();
-        eq(pt(p::PATHS), &pb.paths, "paths");
-        eq(pt(p::PATH_SCORES), &pb.path_scores, "path scores");
-        eq(
-            pt(p::PATH_FEAT),
-            planner.drive_path().final_feat(),
-            "path feat",
-        );
-        eq(qt(q::DISPLACEMENTS), &pb.displacements, "displacements");
-        eq(qt(q::LONG_SCORES), &pb.long_scores, "long scores");
-        eq(qt(q::TRAJECTORY), &pb.trajectory, "trajectory");
-        eq(qt(q::SELECTED_PROFILE), &pb.displacement, "profile");
-        eq(qt(q::SELECTED_PATH), &pb.path, "path");
-        let sel = qt(q::SELECTION);
-        assert_eq!(
-            (sel[0] as usize, sel[1] as usize, sel[4]),
-            (r.path_index, r.anchor_index, 0.0)
-        );
-        eprintln!(
-            "frame {i}: path {} profile {} stopped {} s_T {:.2} m",
-            r.path_index,
-            r.anchor_index,
-            r.stopped,
-            qt(q::SELECTED_PROFILE).last().unwrap()
-        );
+        // Frame 1 sees frame 0 in the det bank (0.1 s later).
+        let temp = b.lx.tensor(&b.fx, f::FUSION_TEMP_VALID).unwrap()[0];
+        assert_eq!(temp, if i == 0 { 0.0 } else { 1.0 }, "frame {i}");
+        for l in [(&b.lx, &b.fx), (&b.lp, &b.fp), (&b.lq, &b.fq)] {
+            assert!(l.1.iter().all(|x| x.is_finite()));
+        }
+        let one = |n: &str| b.lq.tensor(&b.fq, n).unwrap()[0];
+        let (m, k) = (one(q::MODE), one(q::CANDIDATE));
+        assert!(m >= 0.0 && (m as usize) < cfg.longitudinal.modes && m.fract() == 0.0);
+        assert!(k >= 0.0 && (k as usize) < cfg.longitudinal.speed_range.len());
+        // The command and the ego status travel with the frame to control.
+        assert_eq!(one(q::NAV_COMMAND), cfg.runtime.sensor.command as f32);
+        assert_eq!(b.lq.tensor(&b.fq, q::EGO_STATUS).unwrap()[0], ego.x);
+        let s = long.last_selection().unwrap();
+        assert_eq!((s.mode, s.candidate), (m as usize, k as usize));
     }
+    assert_eq!(b.lp.tensor(&b.fp, p::PATH_LOGITS).unwrap().len(), 6);
 }
 
 #[test]
@@ -231,7 +190,7 @@ fn gen_weights_round_trips_through_check_weights_and_names_every_problem() {
 }
 
 #[test]
-fn a_threatening_virtual_agent_makes_the_planner_slow_down() {
+fn a_threatening_virtual_agent_reaches_the_selection() {
     let cfg = tiny();
     let src = WeightSource::generator(cfg.weights.seed);
     let root = src.root();
@@ -245,7 +204,7 @@ fn a_threatening_virtual_agent_makes_the_planner_slow_down() {
     let mut what_if = LongitudinalStage::new(&cfg, &root, Some(inj)).unwrap();
     weights::finish_stage(&src).unwrap();
     let mut b = buffers(&cfg);
-    let scene = SyntheticScene::new(&cfg).unwrap();
+    let mut scene = SyntheticScene::new(&cfg).unwrap();
     let speed = 6.0;
     let ego = VehicleState {
         speed,
@@ -257,54 +216,67 @@ fn a_threatening_virtual_agent_makes_the_planner_slow_down() {
         .unwrap();
     dp.process(&c, &[&b.fx], &[&b.lx], &mut b.fp, &b.lp)
         .unwrap();
-    // The same run on an empty road: generated weights hallucinate confident agents on the
-    // ego's own box (every profile collides, the plan stops), so the baseline drops them
-    // below the selection's confidence threshold and keeps everything else perception gave.
+    // An empty road as the baseline: generated weights hallucinate agents anywhere, so every
+    // class logit is pushed below the selection's confidence threshold.
     let empty_cls = vec![-10.0f32; b.lx.get(f::DET_CLS).unwrap().len];
     let t = |n: &str| b.lx.tensor(&b.fx, n).unwrap();
     let pt = |n: &str| b.lp.tensor(&b.fp, n).unwrap();
     let x = PlanInputs {
         frame: 0,
         ego_speed: speed,
-        paths: pt(p::PATHS),
-        path_scores: pt(p::PATH_SCORES),
-        path_feat: pt(p::PATH_FEAT),
-        path_embed: pt(p::PATH_EMBED),
+        path_step: pt(p::PATH_STEP),
+        path_abs: pt(p::PATH_ABS),
+        path_logits: pt(p::PATH_LOGITS),
+        mode_feat: pt(p::PATH_MODE_FEAT),
         agents: AgentSet {
-            boxes: t(f::DET_BOXES),
+            anchor: t(f::DET_ANCHOR),
             cls: &empty_cls,
-            score: t(f::DET_SCORE),
-            traj: t(f::MOTION_TRAJ_5HZ),
+            traj: t(f::DET_TRAJ),
         },
+        map_anchor: t(f::MAP_ANCHOR),
+        map_cls: t(f::MAP_CLS),
         map_feat: t(f::MAP_FINAL_FEAT),
         map_embed: t(f::MAP_FINAL_EMBED),
-        map_score: t(f::MAP_SCORE),
     };
     let mut out_base = b.fq.clone();
     let mut out_threat = b.fq.clone();
     let rb = base.plan(&x, &mut out_base, &b.lq).unwrap();
     let rt = what_if.plan(&x, &mut out_threat, &b.lq).unwrap();
-    let s_t = |o: &[f32]| *b.lq.tensor(o, q::SELECTED_PROFILE).unwrap().last().unwrap();
-    eprintln!(
-        "baseline: profile {} stopped {} s_T {:.2}; threat: profile {} stopped {} all_collide {} s_T {:.2}",
-        rb.anchor_index,
-        rb.stopped,
-        s_t(&out_base),
-        rt.anchor_index,
-        rt.stopped,
-        rt.all_collide,
-        s_t(&out_threat)
-    );
-    assert_eq!(b.lq.tensor(&out_threat, q::SELECTION).unwrap()[4], 1.0);
     assert_eq!(what_if.scenario().unwrap().injected(), 1);
-    assert!(!rb.all_collide, "the baseline must have a free profile");
-    assert!(
-        rt.stopped || s_t(&out_threat) < s_t(&out_base) - 0.5,
-        "the threat must slow the plan down"
+    let v = |o: &[f32], n: &str| b.lq.tensor(o, n).unwrap().to_vec();
+    // Travel of the final 5 Hz waypoints in 3 s.
+    let travel = |o: &[f32]| {
+        let w = v(o, q::WAYPOINTS);
+        w[w.len() - 1].hypot(w[w.len() - 2])
+    };
+    let conf = |o: &[f32]| {
+        v(o, "long.agent_confidence")
+            .into_iter()
+            .fold(0.0f32, f32::max)
+    };
+    eprintln!(
+        "baseline: candidate {} travel {:.2} m collides {:?}; threat: candidate {} travel {:.2} m \
+         collides {:?} fallback {:?}",
+        rb.candidate,
+        travel(&out_base),
+        v(&out_base, q::COLLIDES),
+        rt.candidate,
+        travel(&out_threat),
+        v(&out_threat, q::COLLIDES),
+        rt.fallback
     );
+    // The baseline sees no agent; the what-if's head selects the virtual one, confidently.
+    assert!(conf(&out_base) < 0.3 && conf(&out_threat) > 0.99);
+    assert!(v(&out_base, q::COLLIDES).iter().all(|&c| c == 0.0));
+    assert!(
+        v(&out_threat, q::COLLIDES).iter().any(|&c| c == 1.0),
+        "the threat must collide with some candidate"
+    );
+    assert!(travel(&out_threat) <= travel(&out_base) + 1e-3);
     // The next frame is not in the plan: no injection, the baseline again.
     let mut again = b.fq.clone();
     let x1 = PlanInputs { frame: 1, ..x };
     what_if.plan(&x1, &mut again, &b.lq).unwrap();
-    assert_eq!(b.lq.tensor(&again, q::SELECTION).unwrap()[4], 0.0);
+    assert_eq!(what_if.scenario().unwrap().injected(), 1);
+    assert!(conf(&again) < 0.3);
 }

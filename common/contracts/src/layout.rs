@@ -711,7 +711,12 @@ mod tests {
         let fpn = l.get(features::FPN).unwrap().len;
         assert_eq!(fpn, 6 * 256 * (88 * 160 + 44 * 80 + 22 * 40 + 11 * 20));
         assert_eq!(fpn, cfg.model.feature_len());
-        assert_eq!(l.specs().len(), 25);
+        // The official perception's 24 outputs, the network projection and 5 passed through.
+        assert_eq!(l.specs().len(), 30);
+        assert_eq!(
+            l.model_outputs_len(),
+            aligndrive_model::perception::OutputLayout::new(&cfg.model).total_len()
+        );
         assert!(l.model_outputs_len() < l.len());
         assert!(l.len() * 4 > 115_000_000);
     }
@@ -746,17 +751,16 @@ mod tests {
         let l = TensorLayout::paths(&cfg).unwrap();
         let mut data = vec![0.0f32; l.len()];
         let base = data.as_ptr() as usize;
-        let [p, s, q, e] = l.split_mut::<4>(&mut data).unwrap();
-        p.fill(2.0);
-        s.fill(3.0);
-        q.fill(1.0);
-        e.fill(4.0);
+        let [step, abs, logits, ..] = l.split_mut::<8>(&mut data).unwrap();
+        step.fill(2.0);
+        abs.fill(1.0);
+        logits.fill(3.0);
         assert_eq!(
-            p.as_ptr() as usize - base,
-            l.get(paths::PATHS).unwrap().offset * 4
+            abs.as_ptr() as usize - base,
+            l.get(paths::PATH_ABS).unwrap().offset * 4
         );
-        assert_eq!(l.tensor(&data, paths::PATH_SCORES).unwrap(), &[3.0; 18]);
-        assert!(l.split_mut::<3>(&mut data).is_err());
+        assert_eq!(l.tensor(&data, paths::PATH_LOGITS).unwrap(), &[3.0; 6]);
+        assert!(l.split_mut::<7>(&mut data).is_err());
     }
 
     #[test]
