@@ -210,11 +210,15 @@ mod tests {
         let mut img = vec![f32::NAN; p.input_len()];
         p.images(&f, &mut img).unwrap();
         assert!(img.iter().all(|x| x.is_finite() && x.abs() < 3.0));
-        assert_eq!(img.len(), cfg.model.cameras * 3 * 64 * 128);
+        assert_eq!(
+            img.len(),
+            cfg.model.cameras * 3 * cfg.model.image_height * cfg.model.image_width
+        );
         // Without the round trip the same frames give a (slightly) different input.
         let mut raw = cfg.input.clone();
         raw.jpeg_round_trip = false;
-        let mut q = Preprocessor::new(&raw, cfg.model.cameras, 128, 64).unwrap();
+        let (w, h) = (cfg.model.image_width, cfg.model.image_height);
+        let mut q = Preprocessor::new(&raw, cfg.model.cameras, w, h).unwrap();
         let mut img2 = vec![0.0; q.input_len()];
         q.images(&f, &mut img2).unwrap();
         assert_ne!(img, img2);
@@ -226,7 +230,8 @@ mod tests {
         let mut p = Preprocessor::from_config(&cfg).unwrap();
         let mut img = vec![0.0; p.input_len()];
         let e = p.images(&[0u8; 12], &mut img).unwrap_err().to_string();
-        assert!(e.contains("320x180x3") && e.contains("[input]"), "{e}");
+        let want = format!("{}x{}x3", cfg.input.native_width, cfg.input.native_height);
+        assert!(e.contains(&want) && e.contains("[input]"), "{e}");
         let f = frames(&cfg);
         assert!(matches!(
             p.images(&f, &mut img[1..]),

@@ -217,7 +217,7 @@ mod tests {
 
     #[test]
     fn upscaling_is_refused() {
-        let text = with("resize_width = 128", "resize_width = 400");
+        let text = with("resize_width = 64", "resize_width = 400");
         let e = Config::from_toml_str(&text, "t.toml")
             .unwrap_err()
             .to_string();

@@ -826,10 +826,11 @@ mod tests {
             TensorLayout::new(&[("x", &[2, 0])]),
             Err(LayoutError::BadShape { .. })
         ));
-        let many: Vec<(&'static str, &[usize])> = (0..33).map(|_| ("x", &[1usize][..])).collect();
+        let n = crate::MAX_TENSORS + 1;
+        let many: Vec<(&'static str, &[usize])> = (0..n).map(|_| ("x", &[1usize][..])).collect();
         assert!(matches!(
             TensorLayout::new(&many),
-            Err(LayoutError::TooManyTensors(33))
+            Err(LayoutError::TooManyTensors(k)) if k == n
         ));
     }
 }
