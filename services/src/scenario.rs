@@ -67,9 +67,12 @@ impl ScenarioInjector {
     /// trajectory's (6 steps of 0.5 s, the official `det.traj`).
     pub fn new(plan: ScenarioPlan, cfg: &Config) -> Result<Self, ScenarioError> {
         let m = &cfg.model;
+        // The paper's preset on the 2 Hz grid: a threat's waypoint step spans 0.5..3 s (the
+        // preset's 5 Hz range [3, 15] is 0.6..3 s).
         let aug = AugmentConfig {
             step_s: TRAJ_DT,
             horizon_s: TRAJ_STEPS as f32 * TRAJ_DT,
+            threat_step_range: [1, TRAJ_STEPS],
             ..AugmentConfig::paper()
         };
         aug.validate()
