@@ -42,10 +42,10 @@ fn rig(name: &str, overrides: &[(&str, &str)]) -> Rig {
         ("runtime.iceoryx2_prefix", iox_prefix.as_str()),
         ("runtime.iceoryx2_config", iox_path.as_str()),
         // Generated weights hallucinate confident agents on the ego's own box, so every
-        // profile collides and the planner plans a stop: these runtime tests keep the
-        // collision filter out of the loop so that the vehicle drives (the what-if test in
-        // tests/stages.rs exercises it).
-        ("planning.score_thresh", "2.0"),
+        // candidate collides and the selection falls back to the slowest: these runtime tests
+        // keep the collision rules out of the loop so that the vehicle drives (the what-if test
+        // in tests/stages.rs exercises them).
+        ("selection.agent_min_confidence", "1.0"),
     ];
     for (key, value) in common.iter().chain(overrides) {
         let v: toml::Value = format!("v = {value}").parse::<toml::Table>().unwrap()["v"].clone();
