@@ -76,7 +76,13 @@ fn contracts_are_the_models_own_layouts() {
             assert!(l.specs().len() <= aligndrive_contracts::MAX_TENSORS);
         }
         let plan = TensorLayout::plan(&cfg).unwrap();
-        for name in [q::MODE, q::CANDIDATE, q::WAYPOINTS, q::LIGHT_STATE, q::NAV_COMMAND] {
+        for name in [
+            q::MODE,
+            q::CANDIDATE,
+            q::WAYPOINTS,
+            q::LIGHT_STATE,
+            q::NAV_COMMAND,
+        ] {
             plan.get(name).unwrap();
         }
     }

@@ -496,7 +496,10 @@ impl TensorLayout {
             .iter()
             .map(|e| (e.name, e.shape.as_slice()))
             .collect();
-        t.extend([(paths::EGO_STATUS, &[8][..]), (paths::NAV_COMMAND, &[1][..])]);
+        t.extend([
+            (paths::EGO_STATUS, &[8][..]),
+            (paths::NAV_COMMAND, &[1][..]),
+        ]);
         Self::new(&t)
     }
 
