@@ -3,10 +3,9 @@
 //! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
 //! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
 
-use rayon::prelude::*;
-
 use crate::matmul::matmul_nn;
 use crate::norm::NORM_EPS;
+use crate::parallel::{self, SyncPtr};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
 
@@ -286,11 +285,19 @@ impl Conv2d {
             }
         };
         let p = oh * ow;
-        if col.len() >= 1 << 16 {
-            col.par_chunks_mut(p).enumerate().for_each(fill);
+        let rows = col.len() / p.max(1);
+        let threads = if col.len() >= 1 << 16 {
+            parallel::num_threads()
         } else {
-            col.chunks_mut(p).enumerate().for_each(fill);
-        }
+            1
+        };
+        let base = SyncPtr(col.as_mut_ptr());
+        parallel::parallel_for(rows, threads, &|r, _| {
+            let b = base;
+            // SAFETY: task `r` writes only row `r` of `col` (`rows · p <= col.len()`).
+            let row = unsafe { std::slice::from_raw_parts_mut(b.0.add(r * p), p) };
+            fill((r, row));
+        });
     }
 
     /// Direct (7-loop) reference twin of [`Conv2d::forward`].

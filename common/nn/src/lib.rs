@@ -23,6 +23,7 @@ pub mod ffn;
 pub mod linear;
 pub mod matmul;
 pub mod norm;
+pub mod parallel;
 pub mod pool;
 pub mod posenc;
 pub mod sampling;
