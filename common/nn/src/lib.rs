@@ -19,6 +19,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+mod conv_gemm;
 pub mod ffn;
 pub mod linear;
 pub mod matmul;

@@ -63,7 +63,9 @@ fn matmul_and_conv_allocate_nothing_on_two_threads_after_warm_up() {
         let (h, w) = (40, 72);
         let x = fill(16 * h * w, 1);
         let img = fill(3 * h * w, 2);
-        let mut out = vec![0.0; 32 * h * w];
+        let res = fill(2 * 32 * h * w, 3);
+        let x2 = fill(2 * 16 * h * w, 7);
+        let mut out = vec![0.0; 2 * 32 * h * w];
         let mut cs = ConvScratch::default();
         let (m, k, n) = (96, 200, 300);
         let a = fill(m * k, 4);
@@ -79,6 +81,9 @@ fn matmul_and_conv_allocate_nothing_on_two_threads_after_warm_up() {
             c1.forward(&x, h, w, &mut out, cs);
             c1s2.forward(&x, h, w, &mut out, cs);
             stem.forward(&img, h, w, &mut out, cs);
+            c3.forward_fused(&x2, 2, h, w, &mut out, Some(&res), true, cs);
+            c1s2.forward_fused(&x2, 2, h, w, &mut out, None, true, cs);
+            c3.forward_portable(&x, h, w, &mut out, cs);
         };
         for _ in 0..8 {
             frame(&mut cs);
