@@ -4,7 +4,11 @@
 //! - **old**: the portable path ([`Conv2d::forward_portable`]: bias fill, im2col, faer GEMM)
 //!   per camera, plus the separate ReLU / residual passes the backbone makes;
 //! - **new**: [`Conv2d::forward_fused`] on all 6 cameras at once (packed AVX-512 GEMM, bias +
-//!   residual + ReLU fused into the store; falls back to the old path without AVX-512F).
+//!   residual + ReLU fused into the store, Winograd F(2,3) for the 3x3 stride-1 convs; falls
+//!   back to the old path without AVX-512F);
+//! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`).
+//!
+//! GFLOP/s count the direct convolution's FLOPs (2·MACs), also for Winograd.
 //!
 //! `cargo run --release -p aligndrive-nn --example bench_conv -- --reps 5 --threads 2`
 //!
@@ -101,22 +105,19 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Medians (ms) of `old` and `new`, run alternately so both see the same load.
-fn time_pair(reps: usize, mut old: impl FnMut(), mut new: impl FnMut()) -> (f64, f64) {
+/// Medians (ms) of each kernel, run in turn within every repetition so all see the same load.
+fn time_all(reps: usize, kernels: &mut [&mut dyn FnMut()]) -> Vec<f64> {
     // warm-up: grows scratch, the pool's per-thread buffers
-    old();
-    new();
-    let ms = |f: &mut dyn FnMut()| {
-        let t = Instant::now();
-        f();
-        t.elapsed().as_secs_f64() * 1e3
-    };
-    let (mut a, mut b) = (Vec::new(), Vec::new());
+    kernels.iter_mut().for_each(|f| f());
+    let mut ms = vec![Vec::new(); kernels.len()];
     for _ in 0..reps.max(1) {
-        a.push(ms(&mut old));
-        b.push(ms(&mut new));
+        for (f, m) in kernels.iter_mut().zip(&mut ms) {
+            let t = Instant::now();
+            f();
+            m.push(t.elapsed().as_secs_f64() * 1e3);
+        }
     }
-    (median(a), median(b))
+    ms.into_iter().map(median).collect()
 }
 
 /// fp32 FMA peak of one thread (GFLOP/s): 12 independent 16-lane FMA chains in registers.
@@ -179,8 +180,8 @@ fn main() {
         args.nominal_peak
     );
     println!(
-        "{:<30} {:>3} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6}",
-        "shape", "x", "old ms", "new ms", "old/new", "new GF/s", "%meas", "%nom"
+        "{:<30} {:>3} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6}",
+        "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom"
     );
     let src = WeightSource::generator(1);
     let n = args.batch;
@@ -216,26 +217,46 @@ fn main() {
         let mut out_new = vec![0.0f32; n * ol];
         let mut cs_new = ConvScratch::default();
         let residual = s.residual.then_some(&res[..]);
-        let (old, new) = time_pair(
-            args.reps,
-            || {
-                for c in 0..n {
-                    let o = &mut out_old[c * ol..(c + 1) * ol];
-                    conv.forward_portable(&x[c * il..(c + 1) * il], s.h, s.w, o, &mut cs);
-                    if s.residual {
-                        o.iter_mut()
-                            .zip(&res[c * ol..(c + 1) * ol])
-                            .for_each(|(o, r)| *o += r);
-                    }
-                    if s.relu {
-                        relu_inplace(o);
-                    }
+        let direct = conv.clone().with_winograd(false);
+        let wino = s.k == 3 && s.stride == 1;
+        let mut out_direct = vec![0.0f32; if wino { n * ol } else { 0 }];
+        let mut cs_direct = ConvScratch::default();
+        let mut old_k = || {
+            for c in 0..n {
+                let o = &mut out_old[c * ol..(c + 1) * ol];
+                conv.forward_portable(&x[c * il..(c + 1) * il], s.h, s.w, o, &mut cs);
+                if s.residual {
+                    o.iter_mut()
+                        .zip(&res[c * ol..(c + 1) * ol])
+                        .for_each(|(o, r)| *o += r);
                 }
-            },
-            || {
-                conv.forward_fused(&x, n, s.h, s.w, &mut out_new, residual, s.relu, &mut cs_new);
-            },
-        );
+                if s.relu {
+                    relu_inplace(o);
+                }
+            }
+        };
+        let mut new_k = || {
+            conv.forward_fused(&x, n, s.h, s.w, &mut out_new, residual, s.relu, &mut cs_new);
+        };
+        let mut direct_k = || {
+            direct.forward_fused(
+                &x,
+                n,
+                s.h,
+                s.w,
+                &mut out_direct,
+                residual,
+                s.relu,
+                &mut cs_direct,
+            );
+        };
+        let t = if wino {
+            time_all(args.reps, &mut [&mut old_k, &mut new_k, &mut direct_k])
+        } else {
+            time_all(args.reps, &mut [&mut old_k, &mut new_k])
+        };
+        let (old, new) = (t[0], t[1]);
+        let direct_col = t.get(2).map_or(String::from("-"), |d| format!("{d:.1}"));
         let maxdiff = out_old
             .iter()
             .zip(&out_new)
@@ -245,11 +266,12 @@ fn main() {
         let gflop = 2.0 * (n * ol * s.cin * s.k * s.k) as f64 / 1e9;
         let gfs = gflop / (new / 1e3);
         println!(
-            "{:<30} {:>3} {:>9.1} {:>9.1} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}%",
+            "{:<30} {:>3} {:>9.1} {:>9.1} {:>9} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}%",
             s.name,
             s.count,
             old,
             new,
+            direct_col,
             old / new,
             gfs,
             100.0 * gfs / peak,
@@ -277,7 +299,7 @@ fn main() {
     }
     let (o, nw) = (tot_old[0] + tot_old[1], tot_new[0] + tot_new[1]);
     println!(
-        "trunk + FPN convs: old {o:.0} ms, new {nw:.0} ms, old/new {:.2}x; largest old-vs-new difference {worst:.1e} (relative to max(1,|old|)); load average at end {}",
+        "trunk + FPN convs: old {o:.0} ms, new {nw:.0} ms, old/new {:.2}x; largest old-vs-new difference {worst:.1e} (relative to max(1,|old|), Winograd included); load average at end {}",
         o / nw,
         loadavg()
     );

@@ -14,6 +14,7 @@ use crate::norm::NORM_EPS;
 use crate::parallel::{self, SyncPtr};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
+use crate::winograd::{self, WinogradWeights};
 
 /// A 2-D convolution with square stride/padding, optional bias (BN folded in when loaded with
 /// [`Conv2d::load_with_bn`]).
@@ -30,6 +31,11 @@ pub struct Conv2d {
     padding: usize,
     /// Weights packed for the AVX-512 kernel (None where it is not available).
     packed: Option<Packed>,
+    /// Winograd-domain weights of a 3×3/s1/p1 conv for the AVX-512 kernel (None otherwise or
+    /// when switched off with [`Conv2d::with_winograd`]).
+    winograd: Option<WinogradWeights>,
+    /// Whether [`Conv2d::with_winograd`] allows the Winograd path (default on).
+    winograd_on: bool,
 }
 
 /// Reusable im2col / packing buffers for [`Conv2d::forward`] (grown on demand, never shrunk).
@@ -131,6 +137,8 @@ impl Conv2d {
             stride,
             padding,
             packed: None,
+            winograd: None,
+            winograd_on: true,
         }
         .repacked()
     }
@@ -145,7 +153,20 @@ impl Conv2d {
                 self.in_ch * self.kh * self.kw,
             )
         });
+        let wino_shape = self.kh == 3 && self.kw == 3 && self.stride == 1 && self.padding == 1;
+        self.winograd = (self.winograd_on && wino_shape && self.packed.is_some()).then(|| {
+            WinogradWeights::new(&self.weight, self.bias.as_deref(), self.out_ch, self.in_ch)
+        });
         self
+    }
+
+    /// Allows (`true`, the default) or forbids Winograd F(2×2, 3×3) for this conv. It applies
+    /// to 3×3, stride-1, padding-1 convs where the packed AVX-512 kernel runs and cuts their
+    /// multiplies 2.25×; results differ from the direct sum by a few fp32 roundings (~1e-6
+    /// relative). Off gives the direct packed GEMM.
+    pub fn with_winograd(mut self, on: bool) -> Self {
+        self.winograd_on = on;
+        self.repacked()
     }
 
     /// Loads `weight [out, in, k, k]` (+ `bias [out]` if `bias`) relative to `vb`.
@@ -281,6 +302,17 @@ impl Conv2d {
                 "Conv2d: residual has {} values, needs {len}",
                 r.len()
             );
+        }
+        if let Some(wg) = &self.winograd {
+            let macs = len.saturating_mul(self.in_ch * 9);
+            let threads = if macs >= 1 << 20 {
+                crate::parallel::num_threads()
+            } else {
+                1
+            };
+            let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
+            winograd::conv(wg, x, n, h, w, out, residual, relu, buf, threads);
+            return (oh, ow);
         }
         match &self.packed {
             Some(packed) => {
@@ -531,6 +563,9 @@ mod tests {
             conv.forward_portable(&x, h, w, &mut c, &mut sc);
             assert_close(&a, &b, 1e-4);
             assert_close(&c, &b, 1e-4);
+            let direct = conv.clone().with_winograd(false);
+            direct.forward(&x, h, w, &mut c, &mut sc);
+            assert_close(&c, &b, 1e-4);
         }
     }
 
@@ -540,6 +575,8 @@ mod tests {
         let cases = [
             (16, 24, 1, 1, 0, 13, 17),
             (16, 20, 3, 1, 1, 13, 17),
+            (70, 9, 3, 1, 1, 14, 30),
+            (300, 16, 3, 1, 1, 7, 5),
             (9, 64, 3, 2, 1, 15, 22),
             (3, 8, 7, 2, 3, 23, 30),
         ];

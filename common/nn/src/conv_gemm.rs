@@ -245,6 +245,53 @@ pub(crate) fn conv(
     crate::matmul::clear_upper_simd_state();
 }
 
+/// `c[co·ldc + q] = Σ_r A[co][r] · b[r·NR + q]` for one packed `[k × NR]` panel `b` and every
+/// output channel of `wts` (no bias or epilogue); stores `cols` columns of each row.
+///
+/// # Panics
+/// If the kernel is not [`available`] or a buffer is too short.
+pub(crate) fn gemm_panel(
+    wts: &Packed,
+    b: &[f32],
+    k: usize,
+    c: &mut [f32],
+    ldc: usize,
+    cols: usize,
+) {
+    assert!(available(), "conv_gemm: AVX-512F not available");
+    let cout = wts.cout;
+    assert!(b.len() >= k * NR && cols <= NR && cols <= ldc && c.len() >= cout * ldc);
+    assert!(wts.a.len() >= cout.div_ceil(MR) * k * MR);
+    let zeros = [0.0f32; MR];
+    let mut kb = 0;
+    while kb < k {
+        let kc = KC.min(k - kb);
+        for mb in 0..cout.div_ceil(MR) {
+            let rows = MR.min(cout - mb * MR);
+            let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
+            // SAFETY: `rows` rows of `cols` floats at stride `ldc` from row `mb·MR` lie inside
+            // `c` (asserted); `a`/`b` hold `kc` steps; AVX-512F is present.
+            unsafe {
+                micro(
+                    kc,
+                    a.as_ptr(),
+                    b[kb * NR..].as_ptr(),
+                    c.as_mut_ptr().add(mb * MR * ldc),
+                    ldc,
+                    rows,
+                    cols,
+                    kb == 0,
+                    false,
+                    zeros.as_ptr(),
+                    std::ptr::null(),
+                    false,
+                );
+            }
+        }
+        kb += kc;
+    }
+}
+
 /// The 8×48 micro-kernel: `C (= | +=) A·B`, then on the last depth block `+ bias`,
 /// `+ residual`, ReLU; stores `rows × cols` of the tile.
 ///

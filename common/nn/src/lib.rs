@@ -30,6 +30,7 @@ pub mod posenc;
 pub mod sampling;
 pub mod seq;
 pub mod weights;
+mod winograd;
 
 #[cfg(test)]
 mod testutil;
