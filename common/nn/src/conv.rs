@@ -11,7 +11,7 @@
 use crate::conv_gemm::{self, Geom, Packed};
 use crate::matmul::matmul_nn;
 use crate::norm::NORM_EPS;
-use crate::parallel::{self, SyncPtr};
+use crate::parallel;
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
 use crate::winograd::{self, WinogradWeights};
@@ -442,19 +442,12 @@ impl Conv2d {
             }
         };
         let p = oh * ow;
-        let rows = col.len() / p.max(1);
         let threads = if col.len() >= 1 << 16 {
             parallel::num_threads()
         } else {
             1
         };
-        let base = SyncPtr(col.as_mut_ptr());
-        parallel::parallel_for(rows, threads, &|r, _| {
-            let b = base;
-            // SAFETY: task `r` writes only row `r` of `col` (`rows · p <= col.len()`).
-            let row = unsafe { std::slice::from_raw_parts_mut(b.0.add(r * p), p) };
-            fill((r, row));
-        });
+        parallel::for_each_chunk_mut(col, p.max(1), threads, &|r, row| fill((r, row)));
     }
 
     /// Direct (7-loop) reference twin of [`Conv2d::forward`].

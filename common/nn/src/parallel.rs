@@ -222,6 +222,70 @@ pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + 
     }
 }
 
+/// Calls `f(i, chunk)` for every `chunk`-sized piece `i` of `data` (the last may be shorter),
+/// in parallel on up to `threads` threads: the allocation-free replacement of rayon's
+/// `data.par_chunks_mut(chunk).enumerate().for_each(..)`.
+///
+/// # Panics
+/// If `chunk == 0` while `data` is non-empty, or if `f` panics.
+pub fn for_each_chunk_mut<T: Send>(
+    data: &mut [T],
+    chunk: usize,
+    threads: usize,
+    f: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    for_each_chunk_pair_mut(data, chunk, &mut [] as &mut [T], 0, threads, &|i, a, _| {
+        f(i, a)
+    });
+}
+
+/// As [`for_each_chunk_mut`] over two slices in lockstep: `f(i, a_chunk_i, b_chunk_i)` with
+/// chunks of `ca` and `cb` elements (`b` may be empty or `cb == 0`: then `b`'s chunks are
+/// empty); the number of tasks is that of `a`. The allocation-free replacement of
+/// `a.par_chunks_mut(ca).zip(b.par_chunks_mut(cb)).enumerate().for_each(..)`.
+///
+/// # Panics
+/// If `ca == 0` while `a` is non-empty, if `b` is shorter than its chunks need, or if `f`
+/// panics.
+pub fn for_each_chunk_pair_mut<T: Send, U: Send>(
+    a: &mut [T],
+    ca: usize,
+    b: &mut [U],
+    cb: usize,
+    threads: usize,
+    f: &(dyn Fn(usize, &mut [T], &mut [U]) + Sync),
+) {
+    if a.is_empty() {
+        return;
+    }
+    assert!(ca > 0, "for_each_chunk_mut: chunk size 0");
+    let n = a.len().div_ceil(ca);
+    assert!(
+        cb == 0 || b.len() >= (n - 1) * cb,
+        "for_each_chunk_pair_mut: second slice has {} elements, {n} chunks of {cb} need more",
+        b.len()
+    );
+    struct Ptrs<T, U>(*mut T, *mut U);
+    // SAFETY: the pointers are only used to hand out disjoint chunks, one per task.
+    unsafe impl<T: Send, U: Send> Sync for Ptrs<T, U> {}
+    let (alen, blen) = (a.len(), b.len());
+    let p = Ptrs(a.as_mut_ptr(), b.as_mut_ptr());
+    let p = &p;
+    parallel_for(n, threads, &|i, _| {
+        let (a0, a1) = (i * ca, ((i + 1) * ca).min(alen));
+        let (b0, b1) = ((i * cb).min(blen), ((i + 1) * cb).min(blen));
+        // SAFETY: task `i` alone gets elements `a0..a1` of `a` and `b0..b1` of `b` (chunks
+        // of distinct tasks do not overlap); both ranges lie inside their slices.
+        let (ca_, cb_) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(p.0.add(a0), a1 - a0),
+                std::slice::from_raw_parts_mut(p.1.add(b0), b1 - b0),
+            )
+        };
+        f(i, ca_, cb_);
+    });
+}
+
 /// A raw pointer that may cross threads; users guarantee disjoint access (documented per use).
 #[derive(Clone, Copy)]
 pub(crate) struct SyncPtr(pub *mut f32);
@@ -248,6 +312,21 @@ mod tests {
             assert!(!bad.load(Ordering::Relaxed));
             assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
         }
+    }
+
+    #[test]
+    fn chunked_helpers_cover_every_element_once() {
+        let mut a: Vec<u32> = vec![0; 1001];
+        let mut b: Vec<u32> = vec![0; 2 * 101];
+        for_each_chunk_pair_mut(&mut a, 10, &mut b, 2, 2, &|i, ca, cb| {
+            ca.iter_mut().for_each(|v| *v += 1 + i as u32);
+            cb.iter_mut().for_each(|v| *v += 1);
+        });
+        assert!(a.iter().enumerate().all(|(j, &v)| v == 1 + (j / 10) as u32));
+        assert!(b.iter().all(|&v| v == 1));
+        let mut c = vec![1.0f32; 37];
+        for_each_chunk_mut(&mut c, 8, 2, &|_, ch| ch.iter_mut().for_each(|v| *v *= 2.0));
+        assert!(c.iter().all(|&v| v == 2.0));
     }
 
     #[test]
