@@ -222,6 +222,9 @@ pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + 
     }
 }
 
+/// The task of [`for_each_chunk_pair_mut`]: `(index, chunk of a, chunk of b)`.
+pub type ChunkPairTask<'a, T, U> = dyn Fn(usize, &mut [T], &mut [U]) + Sync + 'a;
+
 /// Calls `f(i, chunk)` for every `chunk`-sized piece `i` of `data` (the last may be shorter),
 /// in parallel on up to `threads` threads: the allocation-free replacement of rayon's
 /// `data.par_chunks_mut(chunk).enumerate().for_each(..)`.
@@ -253,7 +256,7 @@ pub fn for_each_chunk_pair_mut<T: Send, U: Send>(
     b: &mut [U],
     cb: usize,
     threads: usize,
-    f: &(dyn Fn(usize, &mut [T], &mut [U]) + Sync),
+    f: &ChunkPairTask<'_, T, U>,
 ) {
     if a.is_empty() {
         return;
