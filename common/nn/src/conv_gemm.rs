@@ -24,6 +24,12 @@ const KC: usize = 128;
 /// Output positions of one task's packed block (4 micro-panels).
 const NB: usize = 4 * NR;
 
+/// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
+/// last block, e.g. the stem's 147 = 74 + 73 rather than 128 + 19).
+fn depth_step(k: usize) -> usize {
+    k.div_ceil(k.div_ceil(KC).max(1)).max(1)
+}
+
 /// Geometry of one convolution (one image).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -204,9 +210,10 @@ pub(crate) fn conv(
         let buf = unsafe { std::slice::from_raw_parts_mut(pk.0.add(thread * per), per) };
         let ximg = &x[img * in_len..(img + 1) * in_len];
         let panels = nb.div_ceil(NR);
+        let kstep = depth_step(k);
         let mut kb = 0;
         while kb < k {
-            let kc = KC.min(k - kb);
+            let kc = kstep.min(k - kb);
             pack_b(g, ximg, kb, kc, p0, nb, buf);
             for panel in 0..panels {
                 let cols = NR.min(nb - panel * NR);
@@ -263,9 +270,10 @@ pub(crate) fn gemm_panel(
     assert!(b.len() >= k * NR && cols <= NR && cols <= ldc && c.len() >= cout * ldc);
     assert!(wts.a.len() >= cout.div_ceil(MR) * k * MR);
     let zeros = [0.0f32; MR];
+    let kstep = depth_step(k);
     let mut kb = 0;
     while kb < k {
-        let kc = KC.min(k - kb);
+        let kc = kstep.min(k - kb);
         for mb in 0..cout.div_ceil(MR) {
             let rows = MR.min(cout - mb * MR);
             let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
