@@ -59,11 +59,11 @@ fn problems(o: &CellOutcome) -> Vec<String> {
 }
 
 #[test]
-#[ignore = "OUT OF THE DEFAULT RUN on the official graph: at config/tiny.toml the 6-camera \
-            perception leaves the 2-core machine no headroom at 5 Hz, so cells can start with \
-            plans too old for control to leave `init` (cell longitudinal=delay failed its \
-            preconditions twice, 2026-12-16). Run it with `cargo test --release -p \
-            aligndrive-services --test fault_matrix -- --ignored` or `aligndrive faults`."]
+#[ignore = "OUT OF THE DEFAULT RUN until it is re-run on the official graph: its one run on \
+            the merged graph (2026-12-16) judged 64 of 65 cells safe, with a thread pool (since \
+            reverted) that slowed tiny perception to about 1 s a frame, so cell \
+            longitudinal=delay never saw control leave `init`. Run it with `cargo test \
+            --release -p aligndrive-services --test fault_matrix -- --ignored` or `aligndrive faults`."]
 fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg_path = std::path::absolute(root.join("config/tiny.toml")).unwrap();
