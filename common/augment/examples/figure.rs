@@ -1,21 +1,31 @@
 //! Draws docs/figures/augmentation.svg on seeded synthetic frames. Top row: the official
 //! augmentation (default algorithm), one panel per geometry (rear-side, close crossing, far
-//! crossing). Bottom row: the paper's Algorithms 1 and 2 (a non-threatening insertion, a
-//! threatening one relabelled with the paper's β, one whose β had to be refined).
+//! crossing). Middle row: the official 2 Hz branch, one panel per geometry of its own car.
+//! Bottom row: the paper's Algorithms 1 and 2 (a non-threatening insertion, a threatening one
+//! relabelled with the paper's β, one whose β had to be refined).
 //!
 //! `cargo run -p aligndrive-augment --example figure [OUT_DIR]`
 
 use std::path::PathBuf;
 
-use aligndrive_augment::figure::{compose_grid, render_svg};
+use aligndrive_augment::figure::{compose_grid, render_2hz_svg, render_svg};
 use aligndrive_augment::synth::{SynthConfig, synth_frame};
 use aligndrive_augment::{AugmentConfig, Geometry, RelabelKind, Role, augment_frame};
 
-/// The first frame (from id 0) whose augmentation `pick` accepts.
+/// The first frame (from id 0) whose augmentation `pick` accepts, drawn by `render_svg`.
 fn find(
     synth: &SynthConfig,
     cfg: &AugmentConfig,
     pick: impl Fn(&aligndrive_augment::AugmentedFrame) -> bool,
+) -> Option<String> {
+    find_drawn(synth, cfg, |f, a| pick(a).then(|| render_svg(f, a)))
+}
+
+/// The first frame (from id 0) that `draw` draws.
+fn find_drawn(
+    synth: &SynthConfig,
+    cfg: &AugmentConfig,
+    draw: impl Fn(&aligndrive_augment::GtFrame, &aligndrive_augment::AugmentedFrame) -> Option<String>,
 ) -> Option<String> {
     (0..10_000).find_map(|id| {
         let f = synth_frame(synth, id);
@@ -24,7 +34,7 @@ fn find(
             return None;
         }
         let a = augment_frame(&f, cfg).expect("synthetic frames are valid");
-        pick(&a).then(|| render_svg(&f, &a))
+        draw(&f, &a)
     })
 }
 
@@ -61,6 +71,19 @@ fn main() -> std::io::Result<()> {
                     && o.plan.defensive.kept != stopped
                     && (!stopped || geometry == Geometry::RearSide || o.plan.safe.distance_m > 3.0)
             })
+        }));
+    }
+    // The 2 Hz branch: its own car, one panel per geometry, a stopping target where it has one.
+    for (geometry, stopped) in [
+        (Geometry::RearSide, true),
+        (Geometry::CloseCrossing, true),
+        (Geometry::FarCrossing, false),
+    ] {
+        panels.extend(find_drawn(&synth, &official, |f, a| {
+            let o = a.outcome.official()?;
+            (o.two_hz.car.geometry == geometry && o.two_hz.targets.defensive.kept != stopped)
+                .then(|| render_2hz_svg(f, a))
+                .flatten()
         }));
     }
     for (role, kind) in [

@@ -7,8 +7,8 @@ use tracing::trace;
 use crate::config::{Algorithm, AugmentConfig};
 use crate::error::FrameError;
 use crate::frame::{Agent, GtFrame, frame_rng};
-use crate::geometry::Vec2;
 use crate::insertion::{InsertedAgent, Role, lowest_confidence_slot, sample_plan, select_role};
+use crate::official::two_hz::TwoHzPlan;
 use crate::official::{OfficialPlan, Scene, replaced_slot};
 use crate::relabel::{Relabel, is_safe, relabel};
 
@@ -45,8 +45,11 @@ pub struct Insertion {
 /// A virtual car inserted by the official augmentation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OfficialInsertion {
-    /// The car, the distances, the safe distance and both targets.
+    /// The car, the distances, the safe distance and both targets (the 5 Hz branch, which
+    /// the SOTA training reads).
     pub plan: OfficialPlan,
+    /// The 2 Hz branch: its own car and 2 Hz targets (recorded, not inserted).
+    pub two_hz: TwoHzPlan,
     /// The slot it took.
     pub slot: usize,
     /// The agent it replaced (`None` for a padding slot).
@@ -54,21 +57,12 @@ pub struct OfficialInsertion {
 }
 
 impl OfficialInsertion {
-    /// The inserted agent at t = 0 with the given confidence: the box at the car's start,
-    /// its yaw and size, and the velocity of its 5 Hz track (the official box carries only a
-    /// scalar speed attribute, [`crate::official::virtual_car::VirtualCar::speed_attr_mps`]).
+    /// The inserted agent at t = 0 with the given confidence ([`VirtualCar::as_agent`] of the
+    /// 5 Hz car, steps of `step_s`).
+    ///
+    /// [`VirtualCar::as_agent`]: crate::official::virtual_car::VirtualCar::as_agent
     pub fn as_agent(&self, confidence: f32, step_s: f32) -> Agent {
-        let m = &self.plan.motion;
-        let velocity = match (m.first(), m.get(1)) {
-            (Some(a), Some(b)) => (*b - *a) * (1.0 / step_s),
-            _ => Vec2::ZERO,
-        };
-        Agent {
-            bbox: self.plan.car.box_at(self.plan.car.start),
-            velocity,
-            confidence,
-            valid: true,
-        }
+        self.plan.car.as_agent(confidence, step_s)
     }
 }
 
@@ -297,10 +291,12 @@ fn augment_official(frame: &GtFrame, cfg: &AugmentConfig) -> AugmentedFrame {
         return unchanged(Outcome::NoSlot);
     };
     let plan = crate::official::plan(&scene, &mut rng, cfg);
+    let two_hz = crate::official::two_hz::plan(&scene, &mut rng, cfg);
     let ins = OfficialInsertion {
         replaced: frame.agents[slot].valid.then_some(frame.agents[slot]),
         slot,
         plan,
+        two_hz,
     };
     let mut out = frame.clone();
     out.ego_traj = ins.plan.defensive.traj.clone();

@@ -137,6 +137,54 @@ fn bounds(original: &GtFrame, augmented: &AugmentedFrame) -> View {
 
 /// A standalone SVG of one frame: `original` is the ground truth before augmentation.
 pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
+    render_panel(original, augmented, "official")
+}
+
+/// A standalone SVG of the official 2 Hz branch of one frame
+/// ([`crate::official::two_hz`]): the 2 Hz ground truth (red), its 2 Hz car over the 2 Hz
+/// horizon and the defensive 2 Hz target (blue). `None` unless the official algorithm inserted
+/// a car.
+pub fn render_2hz_svg(original: &GtFrame, augmented: &AugmentedFrame) -> Option<String> {
+    let o = augmented.outcome.official()?;
+    let t = &o.two_hz;
+    let horizon = t.ego.len();
+    let motion: Vec<Vec2> = t.car.motion().into_iter().take(horizon).collect();
+    let frame_2hz = |ego_traj: Vec<Vec2>| GtFrame {
+        ego_disp: ego_traj.windows(2).map(|w| w[0].dist(w[1])).collect(),
+        ego_traj,
+        ..original.clone()
+    };
+    let plan = crate::official::OfficialPlan {
+        car: t.car.clone(),
+        motion_2hz: motion.clone(),
+        checked: motion.get(1..).unwrap_or(&[]).to_vec(),
+        motion,
+        proximity: t.targets.proximity.clone(),
+        safe: t.targets.safe,
+        stop: t.targets.stop.clone(),
+        defensive: t.targets.defensive.clone(),
+        aggressive: t.targets.aggressive.clone(),
+        valid: o.plan.valid,
+    };
+    let aug = AugmentedFrame {
+        frame: GtFrame {
+            agents: augmented.frame.agents.clone(),
+            ..frame_2hz(t.targets.defensive.traj.clone())
+        },
+        outcome: Outcome::Official(Box::new(crate::augment::OfficialInsertion {
+            plan,
+            ..o.clone()
+        })),
+    };
+    Some(render_panel(
+        &frame_2hz(t.ego.clone()),
+        &aug,
+        "official 2 Hz",
+    ))
+}
+
+/// [`render_svg`] with the algorithm's name in the title.
+fn render_panel(original: &GtFrame, augmented: &AugmentedFrame, algorithm: &str) -> String {
     let v = bounds(original, augmented);
     let w = (v.max.x - v.min.x) * SCALE;
     let h = TITLE_PX + (v.max.y - v.min.y) * SCALE + LEGEND_PX;
@@ -295,7 +343,7 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
         Outcome::Official(o) => (
             o.plan.car.geometry.name(),
             format!(
-                "official · {} · min corner distance {:.1} m · safe travel {:.1} m · car {:.1} m/s",
+                "{algorithm} · {} · min corner distance {:.1} m · safe travel {:.1} m · car {:.1} m/s",
                 augmented.outcome.name(),
                 o.plan.proximity.min_distance_m,
                 o.plan.safe.distance_m,
@@ -371,6 +419,25 @@ mod tests {
     use crate::config::AugmentConfig;
     use crate::synth::{SynthConfig, synth_frame};
 
+    /// The first synthetic frame (of 100, moving egos) whose augmentation under `cfg` passes
+    /// `pick`.
+    fn first(
+        cfg: &AugmentConfig,
+        pick: impl Fn(&AugmentedFrame) -> bool,
+    ) -> (GtFrame, AugmentedFrame) {
+        let synth = SynthConfig {
+            stationary_fraction: 0.0,
+            ..SynthConfig::default()
+        };
+        (0..100)
+            .map(|i| synth_frame(&synth, i))
+            .find_map(|f| {
+                let a = augment_frame(&f, cfg).unwrap();
+                pick(&a).then_some((f, a))
+            })
+            .expect("some frame passes")
+    }
+
     #[test]
     fn figure_shows_every_element() {
         let cfg = AugmentConfig {
@@ -378,17 +445,7 @@ mod tests {
             threat_probability: 1.0,
             ..AugmentConfig::paper()
         };
-        let synth = SynthConfig {
-            stationary_fraction: 0.0,
-            ..SynthConfig::default()
-        };
-        let (orig, aug) = (0..100)
-            .map(|i| synth_frame(&synth, i))
-            .find_map(|f| {
-                let a = augment_frame(&f, &cfg).unwrap();
-                a.outcome.insertion().is_some().then_some((f, a))
-            })
-            .expect("some frame takes an insertion");
+        let (orig, aug) = first(&cfg, |a| a.outcome.insertion().is_some());
         let svg = render_svg(&orig, &aug);
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         assert_eq!(svg.matches("class=\"original\"").count(), 16);
@@ -399,5 +456,24 @@ mod tests {
         assert!(!svg.contains("NaN"));
         let grid = compose_grid(&[svg.clone(), svg], 2);
         assert_eq!(grid.matches("<svg").count(), 3);
+        assert!(
+            render_2hz_svg(&orig, &aug).is_none(),
+            "the paper has no 2 Hz branch"
+        );
+    }
+
+    #[test]
+    fn the_2hz_panel_shows_the_2hz_branch() {
+        let cfg = AugmentConfig {
+            insert_probability: 1.0,
+            ..AugmentConfig::default()
+        };
+        let (orig, aug) = first(&cfg, |a| a.outcome.official().is_some());
+        let svg = render_2hz_svg(&orig, &aug).unwrap();
+        // Seven 2 Hz points, the car at t = 0, 3, 6.
+        assert_eq!(svg.matches("class=\"original\"").count(), 7);
+        assert_eq!(svg.matches("class=\"inserted\"").count(), 3);
+        assert!(svg.contains("official 2 Hz ·") && !svg.contains("NaN"));
+        assert_ne!(svg, render_svg(&orig, &aug));
     }
 }

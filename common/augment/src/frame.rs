@@ -20,6 +20,12 @@ pub struct Agent {
 }
 
 impl Agent {
+    /// The agent as a file row (`agents [F, A, 7]`): x, y, w, l, yaw, vx, vy.
+    pub fn to_row(&self) -> [f32; 7] {
+        let (b, v) = (self.bbox, self.velocity);
+        [b.center.x, b.center.y, b.width, b.length, b.yaw, v.x, v.y]
+    }
+
     /// Centre positions at t = 0..=steps under constant velocity.
     pub fn motion(&self, steps: usize, step_s: f32) -> Vec<Vec2> {
         constant_velocity(self.bbox.center, self.velocity, steps, step_s)
@@ -109,19 +115,9 @@ impl GtFrame {
         )?;
         finite(
             "agents",
-            self.agents.iter().flat_map(|a| {
-                let b = a.bbox;
-                [
-                    b.center.x,
-                    b.center.y,
-                    b.width,
-                    b.length,
-                    b.yaw,
-                    a.velocity.x,
-                    a.velocity.y,
-                    a.confidence,
-                ]
-            }),
+            self.agents
+                .iter()
+                .flat_map(|a| a.to_row().into_iter().chain([a.confidence])),
         )?;
         if let Some((step, &value)) = self.ego_disp.iter().enumerate().find(|(_, d)| **d < -0.05) {
             return Err(FrameError::NegativeDisplacement { step, value });

@@ -113,6 +113,18 @@ pub fn min_corner_distance(a: &AgentBox, b: &AgentBox) -> f32 {
         .fold(f32::INFINITY, f32::min)
 }
 
+/// `np.linspace(0, end, n)`: `n` evenly spaced values from 0 to `end` inclusive (just 0 when
+/// `n` is 1).
+pub fn linspace(end: f32, n: usize) -> impl Iterator<Item = f32> {
+    (0..n).map(move |i| {
+        if n > 1 {
+            end * i as f32 / (n - 1) as f32
+        } else {
+            0.0
+        }
+    })
+}
+
 /// Arc length reached at each vertex of a polyline: `[0, |p1-p0|, ...]` (same length as `path`).
 pub fn vertex_arc_lengths(path: &[Vec2]) -> Vec<f32> {
     let mut out = Vec::with_capacity(path.len());

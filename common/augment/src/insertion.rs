@@ -249,11 +249,12 @@ pub fn lowest_confidence_index(slots: impl IntoIterator<Item = (bool, f32)>) -> 
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::frame::frame_rng;
 
-    fn agent(conf: f32, valid: bool) -> Agent {
+    /// A 2 × 4 m agent at the origin, standing, with the given confidence and validity.
+    pub(crate) fn agent(conf: f32, valid: bool) -> Agent {
         Agent {
             bbox: AgentBox {
                 center: Vec2::ZERO,

@@ -307,20 +307,11 @@ fn ground_truth_tensors(frames: &[&GtFrame], steps: usize) -> Owned {
         "agents",
         Dtype::F32,
         vec![n, a, 7],
-        le_f32(frames.iter().flat_map(|f| {
-            f.agents.iter().flat_map(|g| {
-                let b = g.bbox;
-                [
-                    b.center.x,
-                    b.center.y,
-                    b.width,
-                    b.length,
-                    b.yaw,
-                    g.velocity.x,
-                    g.velocity.y,
-                ]
-            })
-        })),
+        le_f32(
+            frames
+                .iter()
+                .flat_map(|f| f.agents.iter().flat_map(Agent::to_row)),
+        ),
     );
     out.push(
         "agent_conf",
@@ -385,6 +376,99 @@ fn off(f: &AugmentedFrame) -> Option<&crate::OfficialInsertion> {
     f.outcome.official()
 }
 
+/// The 2 Hz branch's record (see [`encode_augmented`]).
+fn push_2hz(out: &mut Owned, frames: &[AugmentedFrame], steps_2hz: usize) {
+    let n = frames.len();
+    fn two(f: &AugmentedFrame) -> Option<&crate::official::two_hz::TwoHzPlan> {
+        off(f).map(|o| &o.two_hz)
+    }
+    let flags = |kept: fn(&crate::official::two_hz::TwoHzPlan) -> bool| -> Vec<u8> {
+        frames
+            .iter()
+            .map(|f| two(f).map_or(0, |t| u8::from(kept(t))))
+            .collect()
+    };
+    out.push(
+        "aug_2hz_geometry",
+        Dtype::U8,
+        vec![n],
+        frames
+            .iter()
+            .map(|f| two(f).map_or(0, |t| t.car.geometry.code()))
+            .collect(),
+    );
+    out.push(
+        "aug_2hz_agent",
+        Dtype::F32,
+        vec![n, 7],
+        le_f32(frames.iter().flat_map(|f| {
+            match two(f) {
+                Some(t) => t
+                    .car
+                    .as_agent(0.0, crate::official::two_hz::STEP_2HZ_S)
+                    .to_row(),
+                None => [0.0; 7],
+            }
+        })),
+    );
+    for (name, scalar) in [
+        (
+            "aug_2hz_safe_distance_m",
+            (|t| t.targets.safe.distance_m) as fn(&crate::official::two_hz::TwoHzPlan) -> f32,
+        ),
+        ("aug_2hz_min_distance_m", |t| {
+            t.targets.proximity.min_distance_m
+        }),
+    ] {
+        out.push(
+            name,
+            Dtype::F32,
+            vec![n],
+            le_f32(frames.iter().map(|f| two(f).map_or(0.0, scalar))),
+        );
+    }
+    out.push(
+        "aug_2hz_defensive_kept",
+        Dtype::U8,
+        vec![n],
+        flags(|t| t.targets.defensive.kept),
+    );
+    out.push(
+        "aug_2hz_aggressive_kept",
+        Dtype::U8,
+        vec![n],
+        flags(|t| t.targets.aggressive.kept),
+    );
+    type Track = fn(&crate::official::two_hz::TwoHzPlan) -> &[Vec2];
+    let tracks: [(&str, Track); 3] = [
+        ("aug_2hz_agent_traj", |t| &t.car.track),
+        ("aug_2hz_defensive_traj", |t| &t.targets.defensive.traj),
+        ("aug_2hz_aggressive_traj", |t| &t.targets.aggressive.traj),
+    ];
+    for (name, track) in tracks {
+        out.push(
+            name,
+            Dtype::F32,
+            vec![n, steps_2hz + 1, 2],
+            le_f32(frames.iter().flat_map(|f| {
+                let mut pts = vec![0.0f32; 2 * (steps_2hz + 1)];
+                let src: Vec<Vec2> = match two(f) {
+                    Some(t) => track(t).to_vec(),
+                    // Not official: the 2 Hz ego of the labels for the targets, zeros for the car.
+                    None if name != "aug_2hz_agent_traj" => {
+                        crate::official::resample_5hz_to_2hz(&f.frame.ego_traj)
+                    }
+                    None => Vec::new(),
+                };
+                for (q, p) in pts.chunks_exact_mut(2).zip(&src) {
+                    q.copy_from_slice(&[p.x, p.y]);
+                }
+                pts
+            })),
+        );
+    }
+}
+
 /// Encodes augmented frames: the ground-truth layout (with the new labels and agents), the
 /// extras, and the per-frame record:
 ///
@@ -413,6 +497,21 @@ fn off(f: &AugmentedFrame) -> Option<&crate::OfficialInsertion> {
 /// | `aug_aggressive_kept` | `[F]`            | U8    | the aggressive target kept the original    |
 /// | `aug_aggressive_traj` | `[F, T+1, 2]`    | F32   | the aggressive target (original if none)   |
 /// | `aug_agent_traj_2hz`  | `[F, 2T/5+1, 2]` | F32   | the car at 2 Hz, as the network receives it|
+///
+/// and the 2 Hz branch ([`crate::official::two_hz`], its own car; zeros, or the labels' 2 Hz
+/// trajectory for the targets, when not official):
+///
+/// | name                      | shape            | dtype | meaning                                  |
+/// |---------------------------|------------------|-------|------------------------------------------|
+/// | `aug_2hz_geometry`        | `[F]`            | U8    | 0 none, 1 rear-side, 2 close, 3 far      |
+/// | `aug_2hz_agent`           | `[F, 7]`         | F32   | its box x, y, w, l, yaw, vx, vy (`fake_bboxes_3d`) |
+/// | `aug_2hz_agent_traj`      | `[F, 2T/5+1, 2]` | F32   | its centres at 2 Hz over the 2 Hz horizon |
+/// | `aug_2hz_safe_distance_m` | `[F]`            | F32   | safe travel distance on the 2 Hz trajectory |
+/// | `aug_2hz_min_distance_m`  | `[F]`            | F32   | minimum same-step corner distance (m)    |
+/// | `aug_2hz_defensive_kept`  | `[F]`            | U8    | the defensive 2 Hz target kept the original |
+/// | `aug_2hz_aggressive_kept` | `[F]`            | U8    | the official `aggressive_valid`          |
+/// | `aug_2hz_defensive_traj`  | `[F, 2T/5+1, 2]` | F32   | `fake_defensive_ego_fut_trajs`           |
+/// | `aug_2hz_aggressive_traj` | `[F, 2T/5+1, 2]` | F32   | `fake_aggressive_ego_fut_trajs`          |
 pub fn encode_augmented(
     frames: &[AugmentedFrame],
     steps: usize,
@@ -461,24 +560,8 @@ pub fn encode_augmented(
         Dtype::F32,
         vec![n, 7],
         le_f32(frames.iter().flat_map(|f| match (ins(f), off(f)) {
-            (Some(i), _) => {
-                let b = i.agent.box_at(0);
-                let v = i.agent.velocity;
-                [b.center.x, b.center.y, b.width, b.length, b.yaw, v.x, v.y]
-            }
-            (None, Some(o)) => {
-                let a = f.frame.agents[o.slot];
-                let b = a.bbox;
-                [
-                    b.center.x,
-                    b.center.y,
-                    b.width,
-                    b.length,
-                    b.yaw,
-                    a.velocity.x,
-                    a.velocity.y,
-                ]
-            }
+            (Some(i), _) => i.agent.as_agent(0.0).to_row(),
+            (None, Some(o)) => f.frame.agents[o.slot].to_row(),
             _ => [0.0; 7],
         })),
     );
@@ -582,6 +665,7 @@ pub fn encode_augmented(
             }
         })),
     );
+    push_2hz(&mut out, frames, steps_2hz);
     out.push(
         "aug_attempts",
         Dtype::I32,

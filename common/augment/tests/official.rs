@@ -2,10 +2,13 @@
 //! loop like tests/properties.rs: failures are reproducible by frame id).
 
 use aligndrive_augment::geometry::{point_at, vertex_arc_lengths};
+use aligndrive_augment::official::proximity::Proximity;
 use aligndrive_augment::official::proximity::checked_car_positions;
-use aligndrive_augment::official::targets::DEFENSIVE;
-use aligndrive_augment::official::virtual_car::{Geometry, LONG_TABLE, sample_virtual_car};
-use aligndrive_augment::official::{Scene, replaced_slot};
+use aligndrive_augment::official::targets::{AGGRESSIVE, DEFENSIVE, SafeTravel, StyleTarget};
+use aligndrive_augment::official::virtual_car::{
+    Geometry, LONG_TABLE, TABLE_2HZ, sample_virtual_car,
+};
+use aligndrive_augment::official::{Scene, replaced_slot, resample_5hz_to_2hz};
 use aligndrive_augment::synth::{SynthConfig, synth_frame};
 use aligndrive_augment::{AgentTiming, AugmentConfig, GtFrame, Outcome, Vec2, augment_frame};
 
@@ -18,6 +21,9 @@ struct Tally {
     kept: usize,
     stopped: usize,
     no_stop_entry: usize,
+    cars_2hz: [usize; 3],
+    stopped_2hz: usize,
+    no_stop_entry_2hz: usize,
 }
 
 fn check(name: &str, cfg: &AugmentConfig, f: &GtFrame, tally: &mut Tally) {
@@ -69,73 +75,124 @@ fn check(name: &str, cfg: &AugmentConfig, f: &GtFrame, tally: &mut Tally) {
             checked_car_positions(p.car.start, &p.car.track, 15, AgentTiming::Official)
         );
     }
-    // The safe distance: a leading run of same-step distances above the threshold, up to the
-    // collision index, and the latest entry of it whose look-ahead is safe too.
     let thr = cfg.official.safety_threshold_m;
-    let cur = p.proximity.current();
-    let cum = vertex_arc_lengths(&f.ego_traj);
-    assert_eq!(
-        p.proximity.min_distance_m,
-        cur.iter().copied().fold(f32::INFINITY, f32::min)
-    );
-    match p.safe.last_safe_motion {
-        Some(last) => {
-            assert!(last <= p.car.collision_index);
-            assert!(cur[..=last].iter().all(|d| *d > thr), "{name} {id}");
-            if last < p.car.collision_index {
-                assert!(cur[last + 1] <= thr, "{name} {id}: the run stopped early");
-            }
-        }
-        None => assert!(cur[0] <= thr),
-    }
-    match p.safe.stop_entry {
-        Some(k) => {
-            let last = p
-                .safe
-                .last_safe_motion
-                .expect("a stop entry lies in the run");
-            assert!(k <= last);
-            assert!(p.proximity.distances[k][1..].iter().all(|d| *d > thr));
-            for i in k + 1..=last {
-                assert!(p.proximity.distances[i][1..].iter().any(|d| *d <= thr));
-            }
-            if !p.safe.too_slow {
-                assert_eq!(p.safe.distance_m, cum[k]);
-            }
-        }
-        None => {
-            tally.no_stop_entry += 1;
-            assert_eq!(p.safe.distance_m, 0.0);
-        }
-    }
+    let branch = Branch {
+        ego: &f.ego_traj,
+        collision_index: p.car.collision_index,
+        proximity: &p.proximity,
+        safe: &p.safe,
+        defensive: &p.defensive,
+        aggressive: &p.aggressive,
+    };
+    tally.no_stop_entry += usize::from(branch.check(&format!("{name} {id}"), thr));
     // The labels are the defensive target.
     assert_eq!(out.frame.ego_traj, p.defensive.traj);
-    assert_eq!(
-        p.defensive.kept,
-        DEFENSIVE.keeps(p.proximity.min_distance_m, p.proximity.trend())
-    );
     for (k, w) in out.frame.ego_traj.windows(2).enumerate() {
         assert!((out.frame.ego_disp[k] - w[0].dist(w[1])).abs() < 1e-5);
     }
     if p.defensive.kept {
         tally.kept += 1;
-        assert_eq!(out.frame.ego_traj, f.ego_traj);
     } else {
         tally.stopped += 1;
-        // Never beyond the safe distance (raised to 0.1 m, capped at the trajectory), uniform
-        // in distance and monotone along the original.
-        let total = cum[15];
-        let d = p.safe.distance_m.max(0.1).min(total);
-        for (i, q) in out.frame.ego_traj.iter().enumerate() {
-            let s = d * i as f32 / 15.0;
-            let want = point_at(&f.ego_traj, s).0;
-            assert!(
-                q.dist(want) < 2e-3,
-                "{name} {id} point {i}: {q:?} vs {want:?}"
-            );
+    }
+    // The 2 Hz branch: its own car from the 2 Hz table, against the 2 Hz trajectory (the 5 Hz
+    // one every 0.5 s), with the same rules at 2 Hz steps.
+    let t = &ins.two_hz;
+    assert_eq!(t.ego, resample_5hz_to_2hz(&f.ego_traj));
+    assert_eq!(t.ego.len(), 7);
+    let r = TABLE_2HZ.ranges(t.car.geometry);
+    assert!((r.collision_index[0]..r.collision_index[1]).contains(&t.car.collision_index));
+    assert!((r.arrival_step[0]..r.arrival_step[1]).contains(&t.car.arrival_step));
+    assert_eq!(t.car.collision_point, scene.path[t.car.collision_index]);
+    assert_eq!(t.car.track.len(), scene.path.len());
+    assert!((1.5..2.5).contains(&t.car.width) && (4.0..5.5).contains(&t.car.length));
+    assert_eq!(t.targets.proximity.distances.len(), 6);
+    let two = Branch {
+        ego: &t.ego,
+        collision_index: t.car.collision_index,
+        proximity: &t.targets.proximity,
+        safe: &t.targets.safe,
+        defensive: &t.targets.defensive,
+        aggressive: &t.targets.aggressive,
+    };
+    tally.no_stop_entry_2hz += usize::from(two.check(&format!("{name} {id} 2 Hz"), thr));
+    tally.cars_2hz[usize::from(t.car.geometry.code() - 1)] += 1;
+    tally.stopped_2hz += usize::from(!t.targets.defensive.kept);
+}
+
+/// One branch's distances, safe distance and targets.
+struct Branch<'a> {
+    ego: &'a [Vec2],
+    collision_index: usize,
+    proximity: &'a Proximity,
+    safe: &'a SafeTravel,
+    defensive: &'a StyleTarget,
+    aggressive: &'a StyleTarget,
+}
+
+impl Branch<'_> {
+    /// Checks the safe distance and both targets; true when there was no stop entry.
+    fn check(&self, tag: &str, thr: f32) -> bool {
+        let (p, cur) = (self.proximity, self.proximity.current());
+        let cum = vertex_arc_lengths(self.ego);
+        assert_eq!(
+            p.min_distance_m,
+            cur.iter().copied().fold(f32::INFINITY, f32::min)
+        );
+        // The safe distance: a leading run of same-step distances above the threshold, up to
+        // the collision index, and the latest entry of it whose look-ahead is safe too.
+        let last_entry = cur.len() - 1;
+        match self.safe.last_safe_motion {
+            Some(last) => {
+                assert!(last <= self.collision_index);
+                assert!(cur[..=last].iter().all(|d| *d > thr), "{tag}");
+                if last < self.collision_index.min(last_entry) {
+                    assert!(cur[last + 1] <= thr, "{tag}: the run stopped early");
+                }
+            }
+            None => assert!(cur[0] <= thr, "{tag}"),
         }
-        let travelled: f32 = out.frame.ego_disp.iter().sum();
-        assert!(travelled <= d + 2e-3, "{name} {id}: {travelled} > {d}");
+        match self.safe.stop_entry {
+            Some(k) => {
+                let last = self
+                    .safe
+                    .last_safe_motion
+                    .expect("a stop entry lies in the run");
+                assert!(k <= last);
+                assert!(p.distances[k][1..].iter().all(|d| *d > thr));
+                for i in k + 1..=last {
+                    assert!(p.distances[i][1..].iter().any(|d| *d <= thr));
+                }
+                if !self.safe.too_slow {
+                    assert_eq!(self.safe.distance_m, cum[k]);
+                }
+            }
+            None => assert_eq!(self.safe.distance_m, 0.0),
+        }
+        for (rule, target) in [(DEFENSIVE, self.defensive), (AGGRESSIVE, self.aggressive)] {
+            assert_eq!(
+                target.kept,
+                rule.keeps(p.min_distance_m, p.trend()),
+                "{tag}"
+            );
+            if target.kept {
+                assert_eq!(target.traj, self.ego, "{tag}");
+                continue;
+            }
+            // Never beyond the safe distance (raised to 0.1 m, capped at the trajectory),
+            // uniform in distance along the original.
+            let n = self.ego.len() - 1;
+            let d = self.safe.distance_m.max(0.1).min(cum[n]);
+            for (i, q) in target.traj.iter().enumerate() {
+                let want = point_at(self.ego, d * i as f32 / n as f32).0;
+                assert!(q.dist(want) < 2e-3, "{tag} point {i}: {q:?} vs {want:?}");
+            }
+            let travelled: f32 = target.traj.windows(2).map(|w| w[0].dist(w[1])).sum();
+            assert!(travelled <= d + 2e-3, "{tag}: {travelled} > {d}");
+        }
+        // The defensive rule is the stricter one.
+        assert!(!self.defensive.kept || self.aggressive.kept, "{tag}");
+        self.safe.stop_entry.is_none()
     }
 }
 
@@ -165,6 +222,13 @@ fn official_properties_over_thousands_of_scenes() {
         assert!(tally.cars.iter().all(|&n| n > 200), "{name}: {tally:?}");
         assert!(tally.kept > 100 && tally.stopped > 100, "{name}: {tally:?}");
         assert!(tally.no_stop_entry > 10, "{name}: {tally:?}");
+        assert!(tally.cars_2hz.iter().all(|&n| n > 200), "{name}: {tally:?}");
+        let cars: usize = tally.cars_2hz.iter().sum();
+        assert!(
+            tally.stopped_2hz > 100 && cars - tally.stopped_2hz > 100,
+            "{name}: {tally:?}"
+        );
+        assert!(tally.no_stop_entry_2hz > 10, "{name}: {tally:?}");
     }
 }
 
@@ -200,41 +264,4 @@ fn geometry_probabilities_in_both_lateral_cases() {
             );
         }
     }
-}
-
-#[test]
-fn official_results_are_deterministic_per_seed_and_order_free() {
-    let cfg = AugmentConfig {
-        insert_probability: 0.5,
-        ..AugmentConfig::default()
-    };
-    let frames: Vec<GtFrame> = (0..300)
-        .map(|i| synth_frame(&SynthConfig::default(), i))
-        .collect();
-    let forward: Vec<_> = frames
-        .iter()
-        .map(|f| augment_frame(f, &cfg).unwrap())
-        .collect();
-    let mut backward: Vec<_> = frames
-        .iter()
-        .rev()
-        .map(|f| augment_frame(f, &cfg).unwrap())
-        .collect();
-    backward.reverse();
-    assert_eq!(forward, backward);
-    let inserted = forward
-        .iter()
-        .filter(|a| a.outcome.official().is_some())
-        .count();
-    assert!(
-        (90..=170).contains(&inserted),
-        "α = 0.5 gave {inserted} of ~250 eligible"
-    );
-    let other = AugmentConfig { seed: 1, ..cfg };
-    let changed = frames
-        .iter()
-        .zip(&forward)
-        .filter(|(f, a)| augment_frame(f, &other).unwrap() != **a)
-        .count();
-    assert!(changed > 50, "{changed}");
 }

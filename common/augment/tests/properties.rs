@@ -212,33 +212,47 @@ fn agents_driving_down_the_path_into_the_ego() {
     );
 }
 
+/// Both algorithms: each frame's draws depend only on (seed, frame id).
 #[test]
 fn results_do_not_depend_on_frame_order() {
-    let cfg = AugmentConfig {
-        insert_probability: 0.5,
-        ..AugmentConfig::paper()
-    };
     let synth = SynthConfig::default();
     let frames: Vec<GtFrame> = (0..300).map(|i| synth_frame(&synth, i)).collect();
-    let forward: Vec<_> = frames
-        .iter()
-        .map(|f| augment_frame(f, &cfg).unwrap())
-        .collect();
-    let mut backward: Vec<_> = frames
-        .iter()
-        .rev()
-        .map(|f| augment_frame(f, &cfg).unwrap())
-        .collect();
-    backward.reverse();
-    assert_eq!(forward, backward);
-    // Another seed changes the draws.
-    let other = AugmentConfig { seed: 1, ..cfg };
-    let changed = frames
-        .iter()
-        .zip(&forward)
-        .filter(|(f, a)| augment_frame(f, &other).unwrap() != **a)
-        .count();
-    assert!(changed > 50, "{changed}");
+    for base in [AugmentConfig::paper(), AugmentConfig::default()] {
+        let cfg = AugmentConfig {
+            insert_probability: 0.5,
+            ..base
+        };
+        let name = format!("{:?}", cfg.algorithm);
+        let forward: Vec<_> = frames
+            .iter()
+            .map(|f| augment_frame(f, &cfg).unwrap())
+            .collect();
+        let mut backward: Vec<_> = frames
+            .iter()
+            .rev()
+            .map(|f| augment_frame(f, &cfg).unwrap())
+            .collect();
+        backward.reverse();
+        assert_eq!(forward, backward, "{name}");
+        if cfg.algorithm == Algorithm::Official {
+            let inserted = forward
+                .iter()
+                .filter(|a| a.outcome.official().is_some())
+                .count();
+            assert!(
+                (90..=170).contains(&inserted),
+                "α = 0.5 gave {inserted} of ~250 eligible"
+            );
+        }
+        // Another seed changes the draws.
+        let other = AugmentConfig { seed: 1, ..cfg };
+        let changed = frames
+            .iter()
+            .zip(&forward)
+            .filter(|(f, a)| augment_frame(f, &other).unwrap() != **a)
+            .count();
+        assert!(changed > 50, "{name}: {changed}");
+    }
 }
 
 #[test]

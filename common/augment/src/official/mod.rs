@@ -9,24 +9,22 @@
 //!
 //! Per frame ([`plan`]): a virtual car ([`virtual_car`]) placed on the 2 m drive path, its
 //! corner distances to the ego over the 5 Hz horizon ([`proximity`]), the safe travel distance
-//! and the defensive / aggressive targets ([`targets`]). docs/augmentation.md lists what is
+//! and the defensive / aggressive targets ([`targets`]); and the 2 Hz branch ([`two_hz`]), a
+//! second car against the 2 Hz trajectory with its own 2 Hz targets. docs/augmentation.md lists what is
 //! reproduced and where it differs from the comparison's §4.16.
 
 pub mod proximity;
 pub mod targets;
+pub mod two_hz;
 pub mod virtual_car;
 
 use rand::Rng;
 
 use crate::config::AugmentConfig;
 use crate::frame::{Agent, GtFrame};
-use crate::geometry::{Vec2, point_at};
-use proximity::{
-    LOOK_AHEAD_STEPS, Proximity, checked_car_positions, ego_boxes, heading_boxes, proximity,
-};
-use targets::{
-    AGGRESSIVE, DEFENSIVE, SafeTravel, StyleTarget, safe_travel, stop_trajectory, style_target,
-};
+use crate::geometry::{Vec2, linspace, point_at};
+use proximity::{Proximity, checked_car_positions, heading_boxes};
+use targets::{SafeTravel, StyleTarget, Targets, relabel};
 use virtual_car::{VirtualCar, sample_virtual_car};
 
 /// Step length the official algorithm works at (s): its target is the 5 Hz trajectory.
@@ -54,6 +52,12 @@ impl Scene {
                 .collect(),
             ego: frame.ego_traj.clone(),
         }
+    }
+
+    /// The ego's 2 Hz trajectory (the official `gt_ego_fut_trajs` with the origin): the 5 Hz
+    /// trajectory every 0.5 s ([`resample_5hz_to_2hz`], linear between 5 Hz points).
+    pub fn ego_2hz(&self) -> Vec<Vec2> {
+        resample_5hz_to_2hz(&self.ego)
     }
 
     /// Straight-line distance from the ego's start to its position at the horizon: the
@@ -105,13 +109,8 @@ pub fn resample_5hz_to_2hz(points: &[Vec2]) -> Vec<Vec2> {
     // duration = steps / 5 s; 2 Hz points = floor(duration * 2) + 1 = floor(2 steps / 5) + 1.
     let m = 2 * steps_5hz / 5 + 1;
     let duration = steps_5hz as f32 / 5.0;
-    (0..m)
-        .map(|i| {
-            let t = if m > 1 {
-                duration * i as f32 / (m - 1) as f32
-            } else {
-                0.0
-            };
+    linspace(duration, m)
+        .map(|t| {
             let x = t * 5.0;
             let j = (x.floor() as usize).min(n - 2);
             let r = x - j as f32;
@@ -133,16 +132,18 @@ pub fn plan_for_car(scene: &Scene, car: VirtualCar, cfg: &AugmentConfig) -> Offi
     let steps = scene.ego.len().saturating_sub(1);
     let checked = checked_car_positions(car.start, &car.track, steps, o.agent_timing);
     let car_boxes = heading_boxes(car.start, car.yaw, &checked, car.width, car.length);
-    let proximity = proximity(&ego_boxes(&scene.ego), &car_boxes, LOOK_AHEAD_STEPS);
-    let safe = safe_travel(
+    let Targets {
+        proximity,
+        safe,
+        stop,
+        defensive,
+        aggressive,
+    } = relabel(
         &scene.ego,
+        &car_boxes,
         car.collision_index,
         o.safety_threshold_m,
-        &proximity,
     );
-    let stop = stop_trajectory(&scene.ego, safe.distance_m);
-    let defensive = style_target(&DEFENSIVE, &proximity, &scene.ego, &stop);
-    let aggressive = style_target(&AGGRESSIVE, &proximity, &scene.ego, &stop);
     let rel: Vec<Vec2> = car.track.iter().map(|p| *p - car.start).collect();
     let motion_2hz = resample_5hz_to_2hz(&rel)
         .into_iter()
@@ -182,29 +183,15 @@ pub fn replaced_slot(agents: &[Agent], num_agents: usize) -> Option<usize> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
-    use crate::geometry::AgentBox;
-
-    fn agent(conf: f32, valid: bool) -> Agent {
-        Agent {
-            bbox: AgentBox {
-                center: Vec2::ZERO,
-                width: 2.0,
-                length: 4.0,
-                yaw: 0.0,
-            },
-            velocity: Vec2::ZERO,
-            confidence: conf,
-            valid,
-        }
-    }
+    use crate::insertion::tests::agent;
 
     use crate::config::AgentTiming;
     use virtual_car::{Geometry, straight_track};
 
     /// Ego straight ahead at `v` m/s for 3 s (5 Hz) on a straight 2 m path.
-    fn scene(v: f32) -> Scene {
+    pub(crate) fn scene(v: f32) -> Scene {
         Scene {
             path: (0..=15).map(|i| Vec2::new(0.0, 2.0 * i as f32)).collect(),
             ego: (0..=15)

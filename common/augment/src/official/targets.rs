@@ -6,8 +6,8 @@
 //! (safe travel distance), `generate_stop_trajs` (uniform re-sampling in distance along the
 //! original trajectory) and `generate_two_style_trajs` (the keep rules).
 
-use crate::geometry::{Vec2, vertex_arc_lengths};
-use crate::official::proximity::Proximity;
+use crate::geometry::{AgentBox, Vec2, linspace, vertex_arc_lengths};
+use crate::official::proximity::{LOOK_AHEAD_STEPS, Proximity, ego_boxes, proximity};
 
 /// Below this average speed up to the collision index (m per step) the ego is treated as
 /// standing and the safe distance is 0 (`min_speed=0.1`).
@@ -93,13 +93,8 @@ pub fn stop_trajectory(ego: &[Vec2], safe_m: f32) -> Vec<Vec2> {
     let total = cum[n - 1];
     let d = safe_m.max(MIN_STOP_TRAVEL_M).min(total);
     let mut seg = 0usize;
-    (0..n)
-        .map(|i| {
-            let target = if n > 1 {
-                d * i as f32 / (n - 1) as f32
-            } else {
-                0.0
-            };
+    linspace(d, n)
+        .map(|target| {
             while seg + 1 < n - 1 && cum[seg + 1] < target {
                 seg += 1;
             }
@@ -157,6 +152,45 @@ pub struct StyleTarget {
     pub kept: bool,
     /// The target positions, t = 0..=T.
     pub traj: Vec<Vec2>,
+}
+
+/// One branch's relabelling against its car: the corner distances, the safe distance, the
+/// stop trajectory and both targets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Targets {
+    /// Corner distances ego vs car.
+    pub proximity: Proximity,
+    /// The safe travel distance.
+    pub safe: SafeTravel,
+    /// The stop trajectory (re-sampled on `[0, safe]`).
+    pub stop: Vec<Vec2>,
+    /// The defensive target.
+    pub defensive: StyleTarget,
+    /// The aggressive target.
+    pub aggressive: StyleTarget,
+}
+
+/// The official chain of one branch (`calculate_safe_distance` with look-ahead 3,
+/// `generate_collision_positions`, `generate_stop_trajs`, `generate_two_style_trajs`): the ego
+/// trajectory `ego` (t = 0..=T) against the car's boxes after each step.
+pub fn relabel(
+    ego: &[Vec2],
+    car_boxes: &[AgentBox],
+    collision_index: usize,
+    threshold_m: f32,
+) -> Targets {
+    let proximity = proximity(&ego_boxes(ego), car_boxes, LOOK_AHEAD_STEPS);
+    let safe = safe_travel(ego, collision_index, threshold_m, &proximity);
+    let stop = stop_trajectory(ego, safe.distance_m);
+    let defensive = style_target(&DEFENSIVE, &proximity, ego, &stop);
+    let aggressive = style_target(&AGGRESSIVE, &proximity, ego, &stop);
+    Targets {
+        proximity,
+        safe,
+        stop,
+        defensive,
+        aggressive,
+    }
 }
 
 /// Applies `rule` to choose between `original` and `stop`.

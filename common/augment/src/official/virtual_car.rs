@@ -9,6 +9,7 @@
 
 use rand::{Rng, RngExt};
 
+use crate::frame::Agent;
 use crate::geometry::{AgentBox, Vec2};
 
 /// Fewest path points after the ego the tables can address (the "1.5 s" rear-side collision
@@ -179,6 +180,29 @@ pub const SHORT_TABLE: GeometryTable = GeometryTable {
     },
 };
 
+/// The 2 Hz table (`paramters_dict`, every path length): the car of the 2 Hz branch, whose
+/// arrival step counts 0.5 s steps.
+pub const TABLE_2HZ: GeometryTable = GeometryTable {
+    rear_side: GeometryRanges {
+        collision_index: [2, 6],
+        arrival_step: [2, 6],
+        distance_m: [3.0, 6.0],
+        rear_offset_m: [3.0, 6.0],
+    },
+    close: GeometryRanges {
+        collision_index: [1, 3],
+        arrival_step: [2, 6],
+        distance_m: [4.0, 8.0],
+        rear_offset_m: [0.0, 0.0],
+    },
+    far: GeometryRanges {
+        collision_index: [4, 6],
+        arrival_step: [2, 6],
+        distance_m: [8.0, 15.0],
+        rear_offset_m: [0.0, 0.0],
+    },
+};
+
 /// A sampled virtual car.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VirtualCar {
@@ -188,7 +212,8 @@ pub struct VirtualCar {
     pub collision_index: usize,
     /// The collision point.
     pub collision_point: Vec2,
-    /// 5 Hz step at which the generated track reaches the collision point.
+    /// Step of its branch (5 Hz, or 2 Hz for [`TABLE_2HZ`]) at which the generated track
+    /// reaches the collision point.
     pub arrival_step: usize,
     /// The box centre at t = 0 (`fake_init_pos`).
     pub start: Vec2,
@@ -200,7 +225,7 @@ pub struct VirtualCar {
     pub yaw: f32,
     /// The official scalar `velocity` attribute: track length over 3 s (m/s).
     pub speed_attr_mps: f32,
-    /// The generated track at the 5 Hz steps t = 0..=T. It starts at `start`, except when the
+    /// The generated track at its branch's steps t = 0..=T. It starts at `start`, except when the
     /// car arrives at step 0 (possible in the "1.5 s" table), where it starts at the collision
     /// point as in the official code.
     pub track: Vec<Vec2>,
@@ -219,6 +244,23 @@ impl VirtualCar {
             .iter()
             .map(|p| self.start + (*p - first))
             .collect()
+    }
+
+    /// The car as an agent at t = 0 with the given confidence: the box at its start, its yaw
+    /// and size, and the velocity of its first step of `step_s` seconds (the official box
+    /// carries only a scalar speed attribute, [`VirtualCar::speed_attr_mps`]).
+    pub fn as_agent(&self, confidence: f32, step_s: f32) -> Agent {
+        let m = self.motion();
+        let velocity = match (m.first(), m.get(1)) {
+            (Some(a), Some(b)) => (*b - *a) * (1.0 / step_s),
+            _ => Vec2::ZERO,
+        };
+        Agent {
+            bbox: self.box_at(self.start),
+            velocity,
+            confidence,
+            valid: true,
+        }
     }
 
     /// The box centred at `center` with the car's size and yaw.
@@ -266,11 +308,29 @@ pub fn straight_track(
 /// The lateral test uses the ego trajectory; the rear-side car's side uses the drive path's
 /// end (the official `generate_rear_side_bbox` receives the drive path as its `trajs`).
 pub fn sample_virtual_car(rng: &mut impl Rng, path: &[Vec2], ego: &[Vec2]) -> VirtualCar {
+    sample_car(
+        rng,
+        path,
+        ego,
+        GeometryTable::for_path(path.len()),
+        ego.len(),
+    )
+}
+
+/// `generate_bbox_attritube` with a given table: the geometry from the lateral movement of
+/// `ego` (either branch's trajectory), the collision point on `path`, and a track of `points`
+/// positions at that branch's steps.
+pub fn sample_car(
+    rng: &mut impl Rng,
+    path: &[Vec2],
+    ego: &[Vec2],
+    table: &GeometryTable,
+    points: usize,
+) -> VirtualCar {
     let origin = ego.first().copied().unwrap_or(Vec2::ZERO);
     let end = ego.last().copied().unwrap_or(origin);
     let lateral = (end.x - origin.x).abs() > LATERAL_THRESHOLD_M;
     let geometry = Geometry::sample(rng, lateral);
-    let table = GeometryTable::for_path(path.len());
     let r = table.ranges(geometry);
     let last_index = path.len().saturating_sub(1);
     let collision_index = rng
@@ -298,7 +358,7 @@ pub fn sample_virtual_car(rng: &mut impl Rng, path: &[Vec2], ego: &[Vec2]) -> Vi
             collision_point + Vec2::from_angle(angle) * d
         }
     };
-    let track = straight_track(start, collision_point, arrival_step, ego.len());
+    let track = straight_track(start, collision_point, arrival_step, points.max(1));
     let width = rng.random_range(WIDTH_M[0]..WIDTH_M[1]);
     let length = rng.random_range(LENGTH_M[0]..LENGTH_M[1]);
     let (t0, t1) = (track[0], track.get(1).copied().unwrap_or(track[0]));
