@@ -100,26 +100,14 @@ impl StateInput {
 
 #[cfg(test)]
 mod tests {
-    use std::time::Duration;
+    use aligndrive_testkit::qos::monitor_qos;
 
     use super::*;
 
     const MS: u64 = 1_000_000;
 
     fn input() -> StateInput {
-        let qos = TopicQos {
-            max_publishers: 1,
-            max_subscribers: 1,
-            buffer: 1,
-            borrowed: 1,
-            history: 0,
-            max_loaned: 1,
-            slice_len: 1,
-            chunk_bytes: 1,
-            deadline: Some(Duration::from_millis(100)),
-            max_age: Some(Duration::from_millis(100)),
-        };
-        StateInput::new(&VehicleConfig::default(), 50.0, &qos)
+        StateInput::new(&VehicleConfig::default(), 50.0, &monitor_qos(100, 100))
     }
 
     fn header(t: u64) -> FrameHeader {

@@ -304,21 +304,10 @@ pub fn all_finite(xs: &[f32]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Duration;
+    use aligndrive_testkit::qos::monitor_qos;
 
     fn qos() -> TopicQos {
-        TopicQos {
-            max_publishers: 1,
-            max_subscribers: 1,
-            buffer: 1,
-            borrowed: 1,
-            history: 0,
-            max_loaned: 1,
-            slice_len: 1,
-            chunk_bytes: 1,
-            deadline: Some(Duration::from_millis(100)),
-            max_age: Some(Duration::from_millis(200)),
-        }
+        monitor_qos(100, 200)
     }
     const MS: u64 = 1_000_000;
 
