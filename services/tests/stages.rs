@@ -286,3 +286,143 @@ fn a_threatening_virtual_agent_reaches_the_selection() {
     assert_eq!(what_if.scenario().unwrap().injected(), 1);
     assert!(conf(&again) < 0.3);
 }
+
+/// The scene shows a red light to the cameras and says so in `scene.light`; a perceived red
+/// light there (the official head reads the light state from perceived agents, and the
+/// generated weights detect nothing real, so the detection is written at the light's true
+/// place) makes the real longitudinal stage find `light_state` 1 and the selection boost its
+/// two slowest candidates; the same light perceived green does not.
+#[test]
+fn a_red_light_in_the_scene_boosts_the_slowest_candidates() {
+    use aligndrive_contracts::layout::{BOX_DIM, frame};
+    use aligndrive_runtime::traffic_light::{HEAD_HEIGHT_M, LightState, SIDE_OFFSET_M};
+    let cfg = tiny();
+    let src = WeightSource::generator(cfg.weights.seed);
+    let root = src.root();
+    let mut per = PerceptionStage::new(&cfg, &root).unwrap();
+    let mut dp = DrivePathStage::new(&cfg, &root).unwrap();
+    let mut red_stage = LongitudinalStage::new(&cfg, &root, None).unwrap();
+    let mut green_stage = LongitudinalStage::new(&cfg, &root, None).unwrap();
+    weights::finish_stage(&src).unwrap();
+    let mut b = buffers(&cfg);
+    let mut scene = SyntheticScene::new(&cfg).unwrap();
+    let lights = scene.lights().clone();
+    // The first light stands at 40 m: the ego 25 m before it, at the first red frame.
+    let ego = VehicleState {
+        x: cfg.runtime.sensor.lights.first_m - 25.0,
+        speed: 4.0,
+        ..VehicleState::default()
+    };
+    let red = (0..10_000u64)
+        .find(|&i| lights.state_at(lights.sim_time_s(i)) == LightState::Red)
+        .expect("a red phase");
+    scene.render(red, &ego, &mut b.fr).unwrap();
+    assert_eq!(
+        b.lf.tensor(&b.fr, frame::SCENE_LIGHT).unwrap(),
+        &[1.0, 25.0]
+    );
+    // The red lamp is in the front camera's image, the green one is dark.
+    let img = b.lf.tensor_u8(&b.fr, frame::IMAGES).unwrap();
+    let (w, h) = (cfg.input.native_width, cfg.input.native_height);
+    let front = &img[..w * h * 3];
+    let lit = |bgr: [u8; 3]| front.chunks_exact(3).filter(|p| *p == bgr).count();
+    assert!(lit([20, 20, 250]) > 0 && lit([60, 230, 40]) == 0);
+    let c = ctx(red, ego.speed);
+    per.process(&c, &[&b.fr], &[&b.lf], &mut b.fx, &b.lx)
+        .unwrap();
+    dp.process(&c, &[&b.fx], &[&b.lx], &mut b.fp, &b.lp)
+        .unwrap();
+    // The ground truth travels with the frame to the plan (record only).
+    assert_eq!(b.lx.tensor(&b.fx, f::SCENE_LIGHT).unwrap(), &[1.0, 25.0]);
+    assert_eq!(b.lp.tensor(&b.fp, p::SCENE_LIGHT).unwrap(), &[1.0, 25.0]);
+    // The red-light rule applies on a path that is not turning: every mode straight ahead.
+    let steps = b.lp.get(p::PATH_STEP).unwrap().len / 2 / cfg.longitudinal.modes;
+    let mut path_step = vec![0.0f32; steps * 2 * cfg.longitudinal.modes];
+    let mut path_abs = path_step.clone();
+    for (k, (s, a)) in path_step
+        .chunks_exact_mut(2)
+        .zip(path_abs.chunks_exact_mut(2))
+        .enumerate()
+    {
+        s[1] = 2.0;
+        a[1] = 2.0 * (k % steps + 1) as f32;
+    }
+    // One confident detection of class `light_classes[k]` where the light stands (lidar
+    // frame: right of the road, ahead, the head's height above the lidar); the rest of the
+    // road empty (every other class logit far below the confidence threshold).
+    let classes = cfg.model.det_classes;
+    let mut anchor = b.lx.tensor(&b.fx, f::DET_ANCHOR).unwrap().to_vec();
+    anchor[..BOX_DIM].copy_from_slice(&[
+        SIDE_OFFSET_M,
+        25.0,
+        HEAD_HEIGHT_M - 1.84,
+        0.5f32.ln(),
+        0.5f32.ln(),
+        1.5f32.ln(),
+        0.0,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+    ]);
+    let perceived = |state: usize| {
+        let mut cls = vec![-10.0f32; b.lx.get(f::DET_CLS).unwrap().len];
+        cls[cfg.longitudinal.light_classes[state - 1]] = 8.0;
+        assert_eq!(cls.len() % classes, 0);
+        cls
+    };
+    let (red_cls, green_cls) = (perceived(1), perceived(3));
+    let t = |n: &str| b.lx.tensor(&b.fx, n).unwrap();
+    let pt = |n: &str| b.lp.tensor(&b.fp, n).unwrap();
+    let inputs = |cls| PlanInputs {
+        frame: red,
+        ego_speed: ego.speed,
+        path_step: &path_step,
+        path_abs: &path_abs,
+        path_logits: pt(p::PATH_LOGITS),
+        mode_feat: pt(p::PATH_MODE_FEAT),
+        agents: AgentSet {
+            anchor: &anchor,
+            cls,
+            traj: t(f::DET_TRAJ),
+        },
+        map_anchor: t(f::MAP_ANCHOR),
+        map_cls: t(f::MAP_CLS),
+        map_feat: t(f::MAP_FINAL_FEAT),
+        map_embed: t(f::MAP_FINAL_EMBED),
+    };
+    let (mut out_red, mut out_green) = (b.fq.clone(), b.fq.clone());
+    red_stage
+        .plan(&inputs(&red_cls), &mut out_red, &b.lq)
+        .unwrap();
+    green_stage
+        .plan(&inputs(&green_cls), &mut out_green, &b.lq)
+        .unwrap();
+    let v = |o: &[f32], n: &str| b.lq.tensor(o, n).unwrap().to_vec();
+    assert_eq!(v(&out_red, q::LIGHT_STATE), [1.0]);
+    assert_eq!(v(&out_green, q::LIGHT_STATE), [3.0]);
+    assert_eq!(v(&out_red, "red_light_boost"), [1.0]);
+    assert_eq!(v(&out_green, "red_light_boost"), [0.0]);
+    assert_eq!(v(&out_red, "is_stuck"), [0.0]);
+    // Lights are not obstacles: no candidate collides with either. The reference scores are
+    // the head's logits of the selected path, +light_boost on exactly the
+    // `light_boost_candidates` slowest ones at red, unchanged at green.
+    assert!(v(&out_red, q::COLLIDES).iter().all(|&c| c == 0.0));
+    assert!(v(&out_green, q::COLLIDES).iter().all(|&c| c == 0.0));
+    let n = cfg.selection.light_boost_candidates;
+    let speeds = cfg.longitudinal.speed_range.len();
+    for (out, boost) in [(&out_red, cfg.selection.light_boost), (&out_green, 0.0)] {
+        let mode = v(out, q::MODE)[0] as usize;
+        let logits = v(out, "long.scores");
+        let rs = v(out, "reference_scores");
+        for (k, r) in rs.iter().enumerate() {
+            let want = logits[mode * speeds + k] + if k < n { boost } else { 0.0 };
+            assert!((r - want).abs() < 1e-5, "candidate {k}: {r} vs {want}");
+        }
+        eprintln!(
+            "light {}: candidate {} reference {rs:?}",
+            v(out, q::LIGHT_STATE)[0],
+            v(out, q::CANDIDATE)[0]
+        );
+    }
+}

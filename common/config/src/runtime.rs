@@ -358,6 +358,8 @@ pub struct SensorConfig {
     /// The synthetic route's command (official 0..6: LEFT, RIGHT, STRAIGHT, LANEFOLLOW,
     /// CHANGELANELEFT, CHANGELANERIGHT; the route's RoadOption is this + 1).
     pub command: u32,
+    /// The synthetic scene's traffic lights (`[runtime.sensor.lights]`).
+    pub lights: TrafficLightConfig,
 }
 
 impl Default for SensorConfig {
@@ -367,6 +369,43 @@ impl Default for SensorConfig {
             replay_file: None,
             seed: 1,
             command: 3,
+            lights: TrafficLightConfig::default(),
+        }
+    }
+}
+
+/// Traffic lights of the synthetic scene: one beside the road every `spacing_m` along the
+/// route from `first_m`, all on one cycle green → yellow → red in sim time (frame id /
+/// `frame_hz`), rendered into the camera images and reported as ground truth in the frame.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrafficLightConfig {
+    /// Whether the scene has traffic lights.
+    pub enabled: bool,
+    /// Route distance of the first light from the start (m).
+    pub first_m: f32,
+    /// Route distance between lights (m).
+    pub spacing_m: f32,
+    /// Green phase (s).
+    pub green_s: f32,
+    /// Yellow phase (s).
+    pub yellow_s: f32,
+    /// Red phase (s).
+    pub red_s: f32,
+    /// Sim time at which the cycle's green phase starts (s; may be negative to start mid-cycle).
+    pub offset_s: f32,
+}
+
+impl Default for TrafficLightConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            first_m: 40.0,
+            spacing_m: 120.0,
+            green_s: 8.0,
+            yellow_s: 2.0,
+            red_s: 8.0,
+            offset_s: 0.0,
         }
     }
 }
@@ -598,6 +637,30 @@ impl RuntimeConfig {
                 format!("must be 0..6, got {}", self.sensor.command),
             );
         }
+        let l = &self.sensor.lights;
+        for (key, v, min) in [
+            ("sensor.lights.first_m", l.first_m, 0.0),
+            ("sensor.lights.spacing_m", l.spacing_m, 1.0),
+            ("sensor.lights.green_s", l.green_s, 0.0),
+            ("sensor.lights.yellow_s", l.yellow_s, 0.0),
+            ("sensor.lights.red_s", l.red_s, 0.0),
+        ] {
+            if !(v.is_finite() && v >= min) {
+                bad(key, format!("must be a finite number >= {min}, got {v}"));
+            }
+        }
+        if !l.offset_s.is_finite() {
+            bad(
+                "sensor.lights.offset_s",
+                format!("must be finite, got {}", l.offset_s),
+            );
+        }
+        if l.green_s + l.yellow_s + l.red_s <= 0.0 {
+            bad(
+                "sensor.lights.red_s",
+                "the cycle green_s + yellow_s + red_s must be positive".into(),
+            );
+        }
         if self.sensor.source == FrameSource::Replay && self.sensor.replay_file.is_none() {
             bad(
                 "sensor.replay_file",
@@ -642,9 +705,16 @@ mod tests {
         r.safe_stop.comfort_decel = 1.0;
         r.frame_hz = 0.0;
         r.service_prefix = "a b".into();
+        r.sensor.lights.spacing_m = 0.5;
+        r.sensor.lights.offset_s = f32::NAN;
         let mut p = Vec::new();
         r.validate(3000.0, &mut p);
         let keys: Vec<_> = p.iter().map(|(k, _)| k.as_str()).collect();
+        assert!(
+            keys.contains(&"runtime.sensor.lights.spacing_m"),
+            "{keys:?}"
+        );
+        assert!(keys.contains(&"runtime.sensor.lights.offset_s"), "{keys:?}");
         assert!(
             keys.contains(&"runtime.safe_stop.comfort_decel"),
             "{keys:?}"

@@ -5,10 +5,10 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 5;
+pub const SCHEMA_VERSION: u32 = 6;
 
-/// Most named tensors one payload may declare (the plan topic has 33: the longitudinal head's
-/// 11 outputs, the selection's 20 and 2 tensors passed through).
+/// Most named tensors one payload may declare (the plan topic has 34: the longitudinal head's
+/// 11 outputs, the selection's 20 and 3 tensors passed through).
 pub const MAX_TENSORS: usize = 48;
 
 /// Offset, shape and element type of one named tensor inside a payload of 4-byte words

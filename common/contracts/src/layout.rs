@@ -241,6 +241,12 @@ pub mod frame {
     pub const NAV_TP_NEAR: &str = "nav.tp_near";
     /// The far route target point in the ego (lidar) frame `[2]`, metres.
     pub const NAV_TP_FAR: &str = "nav.tp_far";
+    /// The scene's ground truth of the nearest traffic light ahead on the route `[2]`:
+    /// `[state, distance_m]`, state coded as the longitudinal head's `light_state` (0 none,
+    /// 1 red, 2 yellow, 3 green), distance along the route from the ego (0 when none). Not a
+    /// model input (the official model perceives lights): carried for the record and the run
+    /// summary.
+    pub const SCENE_LIGHT: &str = "scene.light";
 }
 
 /// Tensor names of the perception output: the model's outputs
@@ -303,14 +309,17 @@ pub mod features {
     pub const NAV_TP_NEAR: &str = "nav.tp_near";
     /// Passed-through far target point `[2]`.
     pub const NAV_TP_FAR: &str = "nav.tp_far";
+    /// Passed-through ground-truth traffic light `[2]` (record only).
+    pub const SCENE_LIGHT: &str = "scene.light";
     /// Frame tensors copied unchanged behind the model's outputs `(features name, frame name)`
     /// (the projection is written by perception's preprocessing, not copied).
-    pub const PASS_THROUGH: [(&str, &str); 5] = [
+    pub const PASS_THROUGH: [(&str, &str); 6] = [
         (LIDAR2GLOBAL, super::frame::LIDAR2GLOBAL),
         (EGO_STATUS, super::frame::EGO_STATUS),
         (NAV_COMMAND, super::frame::NAV_COMMAND),
         (NAV_TP_NEAR, super::frame::NAV_TP_NEAR),
         (NAV_TP_FAR, super::frame::NAV_TP_FAR),
+        (SCENE_LIGHT, super::frame::SCENE_LIGHT),
     ];
 }
 
@@ -329,10 +338,13 @@ pub mod paths {
     pub const EGO_STATUS: &str = "frame.ego_status";
     /// Passed-through command `[1]`.
     pub const NAV_COMMAND: &str = "nav.command";
+    /// Passed-through ground-truth traffic light `[2]` (record only).
+    pub const SCENE_LIGHT: &str = "scene.light";
     /// Copied from the features payload `(paths name, features name)`.
-    pub const PASS_THROUGH: [(&str, &str); 2] = [
+    pub const PASS_THROUGH: [(&str, &str); 3] = [
         (EGO_STATUS, super::features::EGO_STATUS),
         (NAV_COMMAND, super::features::NAV_COMMAND),
+        (SCENE_LIGHT, super::features::SCENE_LIGHT),
     ];
 }
 
@@ -358,10 +370,14 @@ pub mod plan {
     pub const EGO_STATUS: &str = "frame.ego_status";
     /// Passed-through command `[1]`.
     pub const NAV_COMMAND: &str = "nav.command";
+    /// Passed-through ground-truth traffic light `[2]`: for the launcher's progress line and
+    /// run summary, beside the head's perceived [`LIGHT_STATE`]; control does not read it.
+    pub const SCENE_LIGHT: &str = "scene.light";
     /// Copied from the paths payload `(plan name, paths name)`.
-    pub const PASS_THROUGH: [(&str, &str); 2] = [
+    pub const PASS_THROUGH: [(&str, &str); 3] = [
         (EGO_STATUS, super::paths::EGO_STATUS),
         (NAV_COMMAND, super::paths::NAV_COMMAND),
+        (SCENE_LIGHT, super::paths::SCENE_LIGHT),
     ];
 }
 
@@ -437,7 +453,8 @@ impl TensorLayout {
     }
 
     /// The sensor frame: the native `u8` BGR camera frames (`[input]` size), their native
-    /// projections, the pose, the ego status and the navigation inputs.
+    /// projections, the pose, the ego status, the navigation inputs and the scene's traffic
+    /// light ground truth.
     pub fn frame(cfg: &Config) -> Result<Self, LayoutError> {
         let (m, i) = (&cfg.model, &cfg.input);
         Self::typed(&[
@@ -452,6 +469,7 @@ impl TensorLayout {
             (frame::NAV_COMMAND, Dtype::F32, &[1]),
             (frame::NAV_TP_NEAR, Dtype::F32, &[2]),
             (frame::NAV_TP_FAR, Dtype::F32, &[2]),
+            (frame::SCENE_LIGHT, Dtype::F32, &[2]),
         ])
     }
 
@@ -474,6 +492,7 @@ impl TensorLayout {
             (f::NAV_COMMAND, &[1][..]),
             (f::NAV_TP_NEAR, &[2][..]),
             (f::NAV_TP_FAR, &[2][..]),
+            (f::SCENE_LIGHT, &[2][..]),
         ]);
         Self::new(&t)
     }
@@ -499,6 +518,7 @@ impl TensorLayout {
         t.extend([
             (paths::EGO_STATUS, &[8][..]),
             (paths::NAV_COMMAND, &[1][..]),
+            (paths::SCENE_LIGHT, &[2][..]),
         ]);
         Self::new(&t)
     }
@@ -515,7 +535,11 @@ impl TensorLayout {
             .map(|e| (e.name, e.shape.as_slice()))
             .collect();
         t.extend(sel.entries().iter().map(|e| (e.name, e.shape.as_slice())));
-        t.extend([(plan::EGO_STATUS, &[8][..]), (plan::NAV_COMMAND, &[1][..])]);
+        t.extend([
+            (plan::EGO_STATUS, &[8][..]),
+            (plan::NAV_COMMAND, &[1][..]),
+            (plan::SCENE_LIGHT, &[2][..]),
+        ]);
         Self::new(&t)
     }
 
@@ -714,8 +738,8 @@ mod tests {
         let fpn = l.get(features::FPN).unwrap().len;
         assert_eq!(fpn, 6 * 256 * (88 * 160 + 44 * 80 + 22 * 40 + 11 * 20));
         assert_eq!(fpn, cfg.model.feature_len());
-        // The official perception's 24 outputs, the network projection and 5 passed through.
-        assert_eq!(l.specs().len(), 30);
+        // The official perception's 24 outputs, the network projection and 6 passed through.
+        assert_eq!(l.specs().len(), 31);
         assert_eq!(
             l.model_outputs_len(),
             aligndrive_model::perception::OutputLayout::new(&cfg.model).total_len()
@@ -754,7 +778,7 @@ mod tests {
         let l = TensorLayout::paths(&cfg).unwrap();
         let mut data = vec![0.0f32; l.len()];
         let base = data.as_ptr() as usize;
-        let [step, abs, logits, ..] = l.split_mut::<8>(&mut data).unwrap();
+        let [step, abs, logits, ..] = l.split_mut::<9>(&mut data).unwrap();
         step.fill(2.0);
         abs.fill(1.0);
         logits.fill(3.0);
@@ -763,7 +787,7 @@ mod tests {
             l.get(paths::PATH_ABS).unwrap().offset * 4
         );
         assert_eq!(l.tensor(&data, paths::PATH_LOGITS).unwrap(), &[3.0; 6]);
-        assert!(l.split_mut::<7>(&mut data).is_err());
+        assert!(l.split_mut::<8>(&mut data).is_err());
     }
 
     #[test]

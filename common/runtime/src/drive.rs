@@ -7,6 +7,8 @@ use std::fmt;
 use aligndrive_contracts::Validity;
 use aligndrive_contracts::messages::{ControlCommand, ControlMode, VehicleState};
 
+use crate::traffic_light::LightState;
+
 /// Most manoeuvres listed one by one in the summary (the rest are counted).
 const MAX_LISTED_MRMS: usize = 32;
 
@@ -29,6 +31,37 @@ pub struct FrameProgress {
     pub speed: f32,
     /// Distance driven since the start (m).
     pub distance_m: f64,
+    /// The traffic light of this frame's plan: the scene's ground truth and the state the
+    /// longitudinal head perceived (`None`: not in the plan).
+    pub light: Option<FrameLight>,
+}
+
+/// The traffic light of one frame: ground truth (`scene.light`) beside perception
+/// (`long.light_state`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameLight {
+    /// The scene's nearest light ahead.
+    pub truth: LightState,
+    /// Its distance ahead (m).
+    pub distance_m: f32,
+    /// What the longitudinal head found among the perceived agents.
+    pub perceived: LightState,
+}
+
+impl fmt::Display for FrameLight {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.truth == LightState::None {
+            write!(f, "light none/{}", self.perceived.name())
+        } else {
+            write!(
+                f,
+                "light {} {:.0} m/{}",
+                self.truth.name(),
+                self.distance_m,
+                self.perceived.name()
+            )
+        }
+    }
 }
 
 impl fmt::Display for FrameProgress {
@@ -38,10 +71,13 @@ impl fmt::Display for FrameProgress {
             .selection
             .map_or_else(|| "-/-".into(), |(p, c)| format!("{p}/{c}"));
         let c = &self.command;
+        let light = self
+            .light
+            .map_or_else(|| "light -".into(), |l| l.to_string());
         write!(
             f,
             "frame {:>5}/{of}  t {:>7.2} s  e2e {:>8.1} ms  path/cand {sel:>5}  {:<14} \
-             steer {:+.2} thr {:.2} brk {:.2} acc {:+.2}  v {:>5.2} m/s  d {:>7.1} m",
+             steer {:+.2} thr {:.2} brk {:.2} acc {:+.2}  v {:>5.2} m/s  d {:>7.1} m  {light}",
             self.frame,
             self.sim_time_s,
             self.e2e_ms,
@@ -81,6 +117,10 @@ pub struct DriveLog {
     mode_ns: [u64; 6],
     mrms: Vec<Mrm>,
     mrm_count: usize,
+    /// Planned frames per ground-truth light state (none, red, yellow, green).
+    light_frames: [u64; 4],
+    /// Of those with a light, the frames whose perceived state matched it.
+    light_matched: u64,
 }
 
 impl DriveLog {
@@ -127,6 +167,20 @@ impl DriveLog {
                 reason: Validity(reason).describe(),
             });
         }
+    }
+
+    /// Records the traffic light of one planned frame.
+    pub fn on_light(&mut self, l: &FrameLight) {
+        self.light_frames[l.truth as usize] += 1;
+        if l.truth != LightState::None && l.perceived == l.truth {
+            self.light_matched += 1;
+        }
+    }
+
+    /// Planned frames per ground-truth light state (none, red, yellow, green) and, of those
+    /// with a light, how many the head perceived as that state.
+    pub fn lights(&self) -> ([u64; 4], u64) {
+        (self.light_frames, self.light_matched)
     }
 
     /// Distance driven (m).
@@ -176,6 +230,15 @@ impl fmt::Display for DriveLog {
             .map(|m| format!("{} {:.1} s", m.name(), self.time_in(*m)))
             .collect();
         writeln!(f, "time per safety mode: {}", parts.join(", "))?;
+        let ([none, red, yellow, green], matched) = self.lights();
+        if none + red + yellow + green > 0 {
+            writeln!(
+                f,
+                "traffic light ahead (scene ground truth, planned frames): red {red}, yellow \
+                 {yellow}, green {green}, none {none}; perceived as that state in {matched} of {}",
+                red + yellow + green
+            )?;
+        }
         let (listed, n) = self.mrms();
         writeln!(f, "minimal-risk manoeuvres: {n}")?;
         for m in listed {
@@ -252,9 +315,27 @@ mod tests {
             (3.0, ControlMode::ComfortStop, "late")
         );
         assert_eq!(m[1].reason, "non_finite");
+        let light = |truth, perceived| FrameLight {
+            truth,
+            distance_m: 30.0,
+            perceived,
+        };
+        d.on_light(&light(LightState::Red, LightState::Red));
+        d.on_light(&light(LightState::Red, LightState::None));
+        d.on_light(&light(LightState::Green, LightState::Red));
+        d.on_light(&light(LightState::None, LightState::None));
+        assert_eq!(d.lights(), ([1, 2, 0, 1], 1));
+        assert_eq!(
+            light(LightState::Red, LightState::None).to_string(),
+            "light red 30 m/none"
+        );
         let text = d.to_string();
         assert!(
             text.contains("drive: 9.0 m") && text.contains("minimal-risk manoeuvres: 2"),
+            "{text}"
+        );
+        assert!(
+            text.contains("red 2, yellow 0, green 1, none 1; perceived as that state in 1 of 3"),
             "{text}"
         );
     }

@@ -19,8 +19,9 @@ use aligndrive_contracts::{FrameHeader, STAGES, Stage, Topic};
 use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc, TensorSubscriber};
 
 use crate::clock::monotonic_ns;
-use crate::drive::{DriveLog, FrameProgress};
+use crate::drive::{DriveLog, FrameLight, FrameProgress};
 use crate::process::{ProcessError, startup_checks, stop_flag};
+use crate::traffic_light::LightState;
 
 /// One entry of the process table.
 #[derive(Debug, Clone, Copy)]
@@ -324,7 +325,16 @@ fn terminate(slots: &mut [Slot], grace: Duration) {
     }
 }
 
-/// The launcher's view of the run: the plans (selected path and candidate), control's
+/// A plan the launcher has seen and not yet matched with control's command about it.
+#[derive(Debug, Clone, Copy)]
+struct PendingPlan {
+    frame: u64,
+    sensor_ns: u64,
+    selection: Option<(u32, u32)>,
+    light: Option<FrameLight>,
+}
+
+/// The launcher's view of the run: the plans (selected path and candidate, light), control's
 /// commands and the vehicle's states, for the progress line and the drive summary.
 struct RunWatch {
     plans: TensorSubscriber,
@@ -332,8 +342,8 @@ struct RunWatch {
     states: FixedSubscriber<VehicleState>,
     frames: Option<u64>,
     progress: Option<fn(&FrameProgress)>,
-    /// The newest plan not reported yet: frame id, sensor time, arrival, selection.
-    pending: Option<(u64, u64, u64, Option<(u32, u32)>)>,
+    /// The newest plan not reported yet: frame id, sensor time, arrival, selection, light.
+    pending: Option<PendingPlan>,
     first_sensor_ns: Option<u64>,
     state: VehicleState,
 }
@@ -372,19 +382,46 @@ impl RunWatch {
             let sel = one(plan_names::MODE)
                 .zip(one(plan_names::CANDIDATE))
                 .map(|(m, c)| (m.max(0.0) as u32, c.max(0.0) as u32));
+            let state = |x: f32| LightState::from_code(x as u8).filter(|_| x.fract() == 0.0);
+            let truth = l
+                .tensor(p.payload(), plan_names::SCENE_LIGHT)
+                .ok()
+                .and_then(|t| Some((state(*t.first()?)?, *t.get(1)?)))
+                .filter(|(_, d)| d.is_finite());
+            let light = truth.zip(one(plan_names::LIGHT_STATE).and_then(state)).map(
+                |((truth, distance_m), perceived)| FrameLight {
+                    truth,
+                    distance_m,
+                    perceived,
+                },
+            );
             self.first_sensor_ns.get_or_insert(h.sensor_time_ns);
-            self.pending = Some((h.frame_id, h.sensor_time_ns, monotonic_ns(), sel));
+            self.pending = Some(PendingPlan {
+                frame: h.frame_id,
+                sensor_ns: h.sensor_time_ns,
+                selection: sel,
+                light,
+            });
         }
         while let Ok(Some(s)) = self.commands.receive() {
             let (h, c) = (*s.user_header(), *s.payload());
             drive.on_command(h.publish_time_ns, &c);
-            let Some((frame, sensor_ns, _, sel)) = self.pending else {
+            let Some(PendingPlan {
+                frame,
+                sensor_ns,
+                selection: sel,
+                light,
+            }) = self.pending
+            else {
                 continue;
             };
             if c.plan_frame_id != frame || h.sensor_time_ns != sensor_ns {
                 continue;
             }
             self.pending = None;
+            if let Some(l) = &light {
+                drive.on_light(l);
+            }
             if let Some(report) = self.progress {
                 let t0 = self.first_sensor_ns.unwrap_or(sensor_ns);
                 report(&FrameProgress {
@@ -396,6 +433,7 @@ impl RunWatch {
                     command: c,
                     speed: self.state.speed,
                     distance_m: drive.distance_m(),
+                    light,
                 });
             }
         }

@@ -20,6 +20,7 @@ pub mod scene;
 pub mod stage;
 pub mod stats;
 pub mod telemetry;
+pub mod traffic_light;
 pub mod vehicle;
 
 pub use process::{Process, ProcessError};

@@ -283,7 +283,8 @@ const MAX_PLAN_M: f32 = 1.0e3;
 
 /// Range and index checks of a plan that is finite and well shaped: the selected and the
 /// fastest waypoints within [`MAX_PLAN_M`], the command, light state, mode and candidate
-/// non-negative integers (command 0..6, light 0..4).
+/// non-negative integers (command 0..6, light 0..4), the scene's light ground truth a state
+/// 0..4 at a distance in `[0, MAX_PLAN_M]`.
 fn plan_implausible(
     layout: &TensorLayout,
     payload: &[f32],
@@ -310,7 +311,11 @@ fn plan_implausible(
             _ => return bad,
         }
     }
-    None
+    // The scene's light ground truth (record only): a state 0..4 and a distance >= 0.
+    match layout.tensor(payload, plan_names::SCENE_LIGHT) {
+        Ok(&[state, d]) if index_ok(state, 4) && (0.0..=MAX_PLAN_M).contains(&d) => None,
+        _ => bad,
+    }
 }
 
 /// Transforms points `[x, y]` of the ego (lidar: x right, y forward) frame at pose `from`
@@ -689,5 +694,30 @@ mod tests {
         reframe(&src, [0.0, 0.0, 0.0, 0.0], &to, &mut dst);
         assert!((dst[0]).abs() < 1e-5 && (dst[1] - 8.0).abs() < 1e-5);
         assert!((dst[2] - 1.0).abs() < 1e-5 && (dst[3] - 3.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_plan_with_an_impossible_light_is_implausible() {
+        let cfg =
+            aligndrive_config::Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").unwrap();
+        let layout = TensorLayout::plan(&cfg).unwrap();
+        let mut p = vec![0.0f32; layout.len()];
+        assert_eq!(plan_implausible(&layout, &p, &cfg.runtime), None);
+        for bad in [[4.0, 10.0], [1.5, 10.0], [1.0, -1.0], [1.0, 2.0e3]] {
+            layout
+                .tensor_mut(&mut p, plan_names::SCENE_LIGHT)
+                .unwrap()
+                .copy_from_slice(&bad);
+            assert_eq!(
+                plan_implausible(&layout, &p, &cfg.runtime),
+                Some(Validity::OUT_OF_RANGE),
+                "{bad:?}"
+            );
+        }
+        layout
+            .tensor_mut(&mut p, plan_names::SCENE_LIGHT)
+            .unwrap()
+            .copy_from_slice(&[1.0, 35.0]);
+        assert_eq!(plan_implausible(&layout, &p, &cfg.runtime), None);
     }
 }

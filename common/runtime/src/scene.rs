@@ -14,6 +14,8 @@ use aligndrive_contracts::layout::frame;
 use aligndrive_contracts::messages::VehicleState;
 use aligndrive_contracts::{LayoutError, TensorLayout};
 
+use crate::traffic_light::TrafficLights;
+
 /// Height of the lidar origin above the ground (m; the official `LIDAR_TOP` mount).
 const LIDAR_HEIGHT: f32 = 1.84;
 
@@ -81,7 +83,9 @@ const ROUTE_SPACING_M: f64 = 2.0;
 /// horizon and seeded texture, seen by every camera of the rig at the native frame size
 /// (BGR bytes), and a route along the road centre line whose near and far target points and
 /// command come from the official agent's route planners (`aligndrive_model::control::
-/// navigation::Navigator`: the two planners, `force_two_tp`, `extend_cmd`, `refine_cmd`).
+/// navigation::Navigator`: the two planners, `force_two_tp`, `extend_cmd`, `refine_cmd`), and
+/// traffic lights beside the road on a cycle in sim time ([`TrafficLights`]), drawn into the
+/// images and reported as ground truth (`scene.light`).
 #[derive(Debug)]
 pub struct SyntheticScene {
     layout: TensorLayout,
@@ -91,6 +95,7 @@ pub struct SyntheticScene {
     height: usize,
     seed: u64,
     navigator: aligndrive_model::control::navigation::Navigator,
+    lights: TrafficLights,
 }
 
 /// The route of the synthetic scene: nodes every 2 m on the road centre line (world y = 0),
@@ -119,7 +124,17 @@ impl SyntheticScene {
                 &route(cfg.runtime.sensor.command),
                 &cfg.control,
             )?,
+            lights: TrafficLights::new(
+                &cfg.runtime.sensor.lights,
+                cfg.runtime.frame_hz,
+                ROUTE_LENGTH_M as f32,
+            ),
         })
+    }
+
+    /// The scene's traffic lights.
+    pub fn lights(&self) -> &TrafficLights {
+        &self.lights
     }
 
     /// Writes frame `frame_id` seen from `ego` into `out` (a frame payload) and advances the
@@ -130,8 +145,16 @@ impl SyntheticScene {
         ego: &VehicleState,
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        let [images, projection, l2g, status, command, tp_near, tp_far] =
-            self.layout.split_mut::<7>(out)?;
+        let [
+            images,
+            projection,
+            l2g,
+            status,
+            command,
+            tp_near,
+            tp_far,
+            light,
+        ] = self.layout.split_mut::<8>(out)?;
         let images = self.layout.get(frame::IMAGES)?.bytes_mut(images)?;
         let (w, h) = (self.width, self.height);
         // Lane markings flow with distance, 4 rows per metre of a 900-row frame.
@@ -167,6 +190,9 @@ impl SyntheticScene {
                 }
             }
         }
+        self.lights
+            .render(frame_id, ego, &self.projections, images, w, h);
+        light.copy_from_slice(&self.lights.truth(frame_id, ego).to_tensor());
         projection.copy_from_slice(&self.projections);
         l2g.copy_from_slice(&lidar2global(ego));
         status.copy_from_slice(&[
@@ -324,6 +350,8 @@ mod tests {
         assert!(far[0].abs() < 1e-4 && far[1] > near[1], "{near:?} {far:?}");
         let cmd = l.tensor(&out, frame::NAV_COMMAND).unwrap();
         assert_eq!(cmd[0], cfg.runtime.sensor.command as f32);
+        // The first light stands 40 m down the road, green at the start.
+        assert_eq!(l.tensor(&out, frame::SCENE_LIGHT).unwrap(), &[3.0, 40.0]);
         // Native frames: sky at the top (BGR: blue brightest), road lower in the front camera.
         let img = l.tensor_u8(&out, frame::IMAGES).unwrap();
         let (w, h) = (cfg.input.native_width, cfg.input.native_height);

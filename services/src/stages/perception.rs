@@ -5,7 +5,7 @@
 //! projections are updated to the network input's pixels. The model writes its twenty outputs
 //! (FPN features first) straight into the loaned sample; behind them go the network-input
 //! projection and the frame tensors planning needs (pose, ego status, command, target
-//! points), passed through.
+//! points) and the scene's traffic-light ground truth (for the record), passed through.
 
 use aligndrive_camera::Preprocessor;
 use aligndrive_config::Config;
@@ -19,7 +19,7 @@ use aligndrive_runtime::{Stage, StageError};
 use super::{BuildError, stage_err, tensor};
 
 const INPUTS: [Topic; 1] = [Topic::Frame];
-const READS: [&str; 7] = [
+const READS: [&str; 8] = [
     frame::IMAGES,
     frame::PROJECTION,
     frame::LIDAR2GLOBAL,
@@ -27,6 +27,7 @@ const READS: [&str; 7] = [
     frame::NAV_COMMAND,
     frame::NAV_TP_NEAR,
     frame::NAV_TP_FAR,
+    frame::SCENE_LIGHT,
 ];
 
 /// The perception stage.
