@@ -140,6 +140,16 @@ pub fn render_svg(original: &GtFrame, augmented: &AugmentedFrame) -> String {
     render_panel(original, augmented, "official")
 }
 
+/// The figure of one frame as `aligndrive augment --figures` writes it: [`render_svg`], and
+/// for an official insertion its 2 Hz branch ([`render_2hz_svg`]) beside it.
+pub fn render_frame(original: &GtFrame, augmented: &AugmentedFrame) -> String {
+    let main = render_svg(original, augmented);
+    match render_2hz_svg(original, augmented) {
+        Some(two) => compose_grid(&[main, two], 2),
+        None => main,
+    }
+}
+
 /// A standalone SVG of the official 2 Hz branch of one frame
 /// ([`crate::official::two_hz`]): the 2 Hz ground truth (red), its 2 Hz car over the 2 Hz
 /// horizon and the defensive 2 Hz target (blue). `None` unless the official algorithm inserted
@@ -475,5 +485,9 @@ mod tests {
         assert_eq!(svg.matches("class=\"inserted\"").count(), 3);
         assert!(svg.contains("official 2 Hz ·") && !svg.contains("NaN"));
         assert_ne!(svg, render_svg(&orig, &aug));
+        // The per-frame figure shows both branches side by side.
+        let both = render_frame(&orig, &aug);
+        assert_eq!(both.matches("<svg").count(), 3);
+        assert!(both.contains("official ·") && both.contains("official 2 Hz ·"));
     }
 }

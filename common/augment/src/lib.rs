@@ -220,7 +220,7 @@ pub fn run_augment(
         })?;
         for (orig, aug) in file.frames.iter().zip(&augmented) {
             let path = dir.join(figure_name(orig.frame_id));
-            std::fs::write(&path, figure::render_svg(orig, aug))
+            std::fs::write(&path, figure::render_frame(orig, aug))
                 .map_err(|source| AugmentError::Write { path, source })?;
             report.figures += 1;
         }
