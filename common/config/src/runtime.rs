@@ -345,6 +345,18 @@ pub enum FrameSource {
     Replay,
 }
 
+/// The stages' key names in `[runtime.stages]` and `[runtime.processes]`, in pipeline order
+/// (sensor .. vehicle): the order of [`RuntimeConfig::stage_budgets`] and
+/// [`RuntimeConfig::process_policies`].
+const STAGE_NAMES: [&str; 6] = [
+    "sensor",
+    "perception",
+    "drive_path",
+    "longitudinal",
+    "control",
+    "vehicle",
+];
+
 /// The sensor process.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -451,14 +463,6 @@ impl RuntimeConfig {
     /// must not follow a plan whose end it could reach: the plan's deadline and maximum age
     /// plus the hold after them stay within the plan's horizon.
     fn validate_deadlines(&self, plan_horizon_ms: f64, p: &mut Vec<(String, String)>) {
-        let names = [
-            "sensor",
-            "perception",
-            "drive_path",
-            "longitudinal",
-            "control",
-            "vehicle",
-        ];
         let rates = [
             "frame_hz",
             "frame_hz",
@@ -472,7 +476,7 @@ impl RuntimeConfig {
             let b = self.stage_budgets()[k];
             if b.deadline_ms > 0 && (b.deadline_ms as f64) < periods[k] {
                 p.push((
-                    format!("runtime.stages.{}.deadline_ms", names[k]),
+                    format!("runtime.stages.{}.deadline_ms", STAGE_NAMES[k]),
                     format!(
                         "= {} ms is shorter than the producer's period {:.1} ms (1 / runtime.{}): \
                          every output would be late; raise it to at least {:.0}",
@@ -546,15 +550,7 @@ impl RuntimeConfig {
         if q.max_publishers == 0 {
             bad("qos.max_publishers", "must be positive".into());
         }
-        let names = [
-            "sensor",
-            "perception",
-            "drive_path",
-            "longitudinal",
-            "control",
-            "vehicle",
-        ];
-        for (name, b) in names.iter().zip(self.stage_budgets()) {
+        for (name, b) in STAGE_NAMES.iter().zip(self.stage_budgets()) {
             if b.deadline_ms == 0 || b.max_age_ms == 0 || b.budget_ms == 0 {
                 bad(
                     &format!("stages.{name}"),
