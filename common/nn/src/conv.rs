@@ -1,14 +1,20 @@
-//! `Conv2d` (groups = 1) as im2col + faer matmul, with BatchNorm folding at load time.
+//! `Conv2d` (groups = 1) with BatchNorm folding at load time.
+//!
+//! On x86-64 CPUs with AVX-512F convolutions run as a packed GEMM with the bias, residual add
+//! and ReLU fused into the store ([`crate::conv_gemm`], see [`Conv2d::forward_fused`]); elsewhere
+//! (and in [`Conv2d::forward_portable`]) as im2col + faer matmul. [`Conv2d::forward_reference`]
+//! is the direct-loop twin both are tested against.
 //!
 //! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
 //! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
 
-use rayon::prelude::*;
-
+use crate::conv_gemm::{self, Geom, Packed};
 use crate::matmul::matmul_nn;
 use crate::norm::NORM_EPS;
+use crate::parallel;
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
+use crate::winograd::{self, WinogradWeights};
 
 /// A 2-D convolution with square stride/padding, optional bias (BN folded in when loaded with
 /// [`Conv2d::load_with_bn`]).
@@ -23,12 +29,20 @@ pub struct Conv2d {
     kw: usize,
     stride: usize,
     padding: usize,
+    /// Weights packed for the AVX-512 kernel (None where it is not available).
+    packed: Option<Packed>,
+    /// Winograd-domain weights of a 3×3/s1/p1 conv for the AVX-512 kernel (None otherwise or
+    /// when switched off with [`Conv2d::with_winograd`]).
+    winograd: Option<WinogradWeights>,
+    /// Whether [`Conv2d::with_winograd`] allows the Winograd path (default on).
+    winograd_on: bool,
 }
 
-/// Reusable im2col buffer for [`Conv2d::forward`] (grown on demand, never shrunk).
+/// Reusable im2col / packing buffers for [`Conv2d::forward`] (grown on demand, never shrunk).
 #[derive(Clone, Debug, Default)]
 pub struct ConvScratch {
     col: Vec<f32>,
+    pack: Vec<f32>,
 }
 
 /// Parameters of an mmdet BatchNorm2d (eval mode).
@@ -122,7 +136,37 @@ impl Conv2d {
             kw,
             stride,
             padding,
+            packed: None,
+            winograd: None,
+            winograd_on: true,
         }
+        .repacked()
+    }
+
+    /// Re-packs the weights for the fast kernel (after any change to `weight`/`bias`).
+    fn repacked(mut self) -> Self {
+        self.packed = conv_gemm::available().then(|| {
+            Packed::new(
+                &self.weight,
+                self.bias.as_deref(),
+                self.out_ch,
+                self.in_ch * self.kh * self.kw,
+            )
+        });
+        let wino_shape = self.kh == 3 && self.kw == 3 && self.stride == 1 && self.padding == 1;
+        self.winograd = (self.winograd_on && wino_shape && self.packed.is_some()).then(|| {
+            WinogradWeights::new(&self.weight, self.bias.as_deref(), self.out_ch, self.in_ch)
+        });
+        self
+    }
+
+    /// Allows (`true`, the default) or forbids Winograd F(2×2, 3×3) for this conv. It applies
+    /// to 3×3, stride-1, padding-1 convs where the packed AVX-512 kernel runs and cuts their
+    /// multiplies 2.25×; results differ from the direct sum by a few fp32 roundings (~1e-6
+    /// relative). Off gives the direct packed GEMM.
+    pub fn with_winograd(mut self, on: bool) -> Self {
+        self.winograd_on = on;
+        self.repacked()
     }
 
     /// Loads `weight [out, in, k, k]` (+ `bias [out]` if `bias`) relative to `vb`.
@@ -186,7 +230,7 @@ impl Conv2d {
             *b = bn.bias.data[o] + (cb - bn.running_mean.data[o]) * f;
         }
         self.bias = Some(bias);
-        self
+        self.repacked()
     }
 
     /// Input channels.
@@ -210,7 +254,7 @@ impl Conv2d {
     }
 
     /// `out[C_out, H_out, W_out] = conv(x[C_in, h, w])`; returns `(H_out, W_out)`.
-    /// A 1×1 stride-1 conv is a plain matmul; others go through im2col in `scratch`.
+    /// Same as [`Conv2d::forward_fused`] with one image, no residual and no ReLU.
     /// Allocates only while `scratch` grows (first call per size); steady state allocates nothing.
     ///
     /// # Panics
@@ -223,9 +267,103 @@ impl Conv2d {
         out: &mut [f32],
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
+        self.forward_fused(x, 1, h, w, out, None, false, scratch)
+    }
+
+    /// `out[n, C_out, H_out, W_out] = act(conv(x[n, C_in, h, w]) + residual)` for a batch of
+    /// `n` images stored back to back; `act` is ReLU when `relu`, `residual` (same shape as
+    /// `out`) is added after the bias and before the ReLU — a ResNet block's last conv with
+    /// its identity is `forward_fused(.., Some(identity), true, ..)`. Returns `(H_out, W_out)`.
+    ///
+    /// With AVX-512F this is one packed GEMM with the epilogue fused into the store (no im2col
+    /// buffer, one pass over `out`); batching the cameras gives the pool more, larger tasks.
+    /// Elsewhere it is [`Conv2d::forward_portable`] per image plus an add/ReLU pass. Allocates
+    /// only while `scratch` grows (first call per size and thread count).
+    ///
+    /// # Panics
+    /// If `x`, `out` or `residual` is too short, or the kernel exceeds the padded input.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_fused(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        relu: bool,
+        scratch: &mut ConvScratch,
+    ) -> (usize, usize) {
+        let (oh, ow) = self.check_dims(x, n, h, w, out);
+        let len = n * self.out_ch * oh * ow;
+        if let Some(r) = residual {
+            assert!(
+                r.len() >= len,
+                "Conv2d: residual has {} values, needs {len}",
+                r.len()
+            );
+        }
+        if let Some(wg) = &self.winograd {
+            let macs = len.saturating_mul(self.in_ch * 9);
+            let threads = if macs >= 1 << 20 {
+                crate::parallel::num_threads()
+            } else {
+                1
+            };
+            let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
+            winograd::conv(wg, x, n, h, w, out, residual, relu, buf, threads);
+            return (oh, ow);
+        }
+        match &self.packed {
+            Some(packed) => {
+                let g = Geom {
+                    cin: self.in_ch,
+                    h,
+                    w,
+                    kh: self.kh,
+                    kw: self.kw,
+                    stride: self.stride,
+                    pad: self.padding,
+                    oh,
+                    ow,
+                };
+                let macs = len.saturating_mul(self.in_ch * self.kh * self.kw);
+                let threads = if macs >= 1 << 20 {
+                    crate::parallel::num_threads()
+                } else {
+                    1
+                };
+                let pack = ensure(&mut scratch.pack, threads * Packed::scratch_per_thread());
+                conv_gemm::conv(&g, packed, x, n, out, residual, relu, pack, threads);
+            }
+            None => {
+                let (in_len, out_len) = (self.in_ch * h * w, self.out_ch * oh * ow);
+                for i in 0..n {
+                    self.forward_portable(
+                        &x[i * in_len..(i + 1) * in_len],
+                        h,
+                        w,
+                        &mut out[i * out_len..(i + 1) * out_len],
+                        scratch,
+                    );
+                }
+                let out = &mut out[..len];
+                if let Some(r) = residual {
+                    out.iter_mut().zip(&r[..len]).for_each(|(o, r)| *o += r);
+                }
+                if relu {
+                    crate::activation::relu_inplace(out);
+                }
+            }
+        }
+        (oh, ow)
+    }
+
+    /// Checks buffer sizes for `n` images of `h × w`; returns `(H_out, W_out)`.
+    fn check_dims(&self, x: &[f32], n: usize, h: usize, w: usize, out: &[f32]) -> (usize, usize) {
         assert!(
-            x.len() >= self.in_ch * h * w,
-            "Conv2d: input shorter than {}x{h}x{w}",
+            x.len() >= n * self.in_ch * h * w,
+            "Conv2d: input shorter than {n}x{}x{h}x{w}",
             self.in_ch
         );
         assert!(
@@ -233,13 +371,31 @@ impl Conv2d {
             "Conv2d: kernel larger than input"
         );
         let (oh, ow) = self.out_hw(h, w);
-        let p = oh * ow;
-        let k = self.in_ch * self.kh * self.kw;
         assert!(
-            out.len() >= self.out_ch * p,
-            "Conv2d: output shorter than {}x{oh}x{ow}",
+            out.len() >= n * self.out_ch * oh * ow,
+            "Conv2d: output shorter than {n}x{}x{oh}x{ow}",
             self.out_ch
         );
+        (oh, ow)
+    }
+
+    /// The portable path of [`Conv2d::forward`] (one image): bias fill, then a 1×1 stride-1
+    /// conv as a plain matmul and others through im2col in `scratch`, with faer's kernel split
+    /// over the pool. Used where AVX-512F is missing; public for side-by-side benchmarks.
+    ///
+    /// # Panics
+    /// If `x` or `out` is too short, or the kernel exceeds the padded input.
+    pub fn forward_portable(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+    ) -> (usize, usize) {
+        let (oh, ow) = self.check_dims(x, 1, h, w, out);
+        let p = oh * ow;
+        let k = self.in_ch * self.kh * self.kw;
         let out = &mut out[..self.out_ch * p];
         match &self.bias {
             Some(b) => {
@@ -286,11 +442,12 @@ impl Conv2d {
             }
         };
         let p = oh * ow;
-        if col.len() >= 1 << 16 {
-            col.par_chunks_mut(p).enumerate().for_each(fill);
+        let threads = if col.len() >= 1 << 16 {
+            parallel::num_threads()
         } else {
-            col.chunks_mut(p).enumerate().for_each(fill);
-        }
+            1
+        };
+        parallel::for_each_chunk_mut(col, p.max(1), threads, &|r, row| fill((r, row)));
     }
 
     /// Direct (7-loop) reference twin of [`Conv2d::forward`].
@@ -340,16 +497,51 @@ mod tests {
     use crate::testutil::{assert_close, randn};
     use crate::weights::WeightSource;
 
+    /// Reference for [`Conv2d::forward_fused`]: per image `forward_reference`, + residual, ReLU.
+    #[allow(clippy::too_many_arguments)]
+    fn fused_reference(
+        conv: &Conv2d,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+        residual: Option<&[f32]>,
+        relu: bool,
+    ) -> Vec<f32> {
+        let (oh, ow) = conv.out_hw(h, w);
+        let (il, ol) = (conv.in_channels() * h * w, conv.out_channels() * oh * ow);
+        let mut out = vec![0.0; n * ol];
+        for i in 0..n {
+            conv.forward_reference(
+                &x[i * il..(i + 1) * il],
+                h,
+                w,
+                &mut out[i * ol..(i + 1) * ol],
+            );
+        }
+        if let Some(r) = residual {
+            out.iter_mut().zip(r).for_each(|(o, r)| *o += r);
+        }
+        if relu {
+            crate::activation::relu_inplace(&mut out);
+        }
+        out
+    }
+
     #[test]
     fn matches_reference_for_all_used_shapes() {
         let src = WeightSource::generator(11);
-        // (in, out, k, stride, pad, h, w)
+        // (in, out, k, stride, pad, h, w): the ResNet/FPN kinds, odd channel counts, outputs
+        // wider than one task block (192) and a receptive field deeper than one block (256).
         let cases = [
             (3, 8, 7, 2, 3, 23, 30),
             (5, 6, 3, 1, 1, 9, 12),
             (5, 6, 3, 2, 1, 9, 12),
             (7, 4, 1, 1, 0, 6, 5),
             (7, 4, 1, 2, 0, 7, 5),
+            (40, 13, 3, 1, 1, 20, 25),
+            (300, 70, 1, 1, 0, 11, 20),
+            (33, 72, 3, 2, 1, 17, 26),
         ];
         for (n, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
             let conv = Conv2d::load(&src.root().pp(n), ci, co, k, s, p, n % 2 == 0);
@@ -357,10 +549,49 @@ mod tests {
             let (oh, ow) = conv.out_hw(h, w);
             let mut a = vec![0.0; co * oh * ow];
             let mut b = vec![0.0; co * oh * ow];
+            let mut c = vec![0.0; co * oh * ow];
             let mut sc = ConvScratch::default();
             assert_eq!(conv.forward(&x, h, w, &mut a, &mut sc), (oh, ow));
             conv.forward_reference(&x, h, w, &mut b);
+            conv.forward_portable(&x, h, w, &mut c, &mut sc);
             assert_close(&a, &b, 1e-4);
+            assert_close(&c, &b, 1e-4);
+            let direct = conv.clone().with_winograd(false);
+            direct.forward(&x, h, w, &mut c, &mut sc);
+            assert_close(&c, &b, 1e-4);
+        }
+    }
+
+    #[test]
+    fn fused_batch_residual_relu_matches_reference() {
+        let src = WeightSource::generator(12);
+        let cases = [
+            (16, 24, 1, 1, 0, 13, 17),
+            (16, 20, 3, 1, 1, 13, 17),
+            (70, 9, 3, 1, 1, 14, 30),
+            (300, 16, 3, 1, 1, 7, 5),
+            (9, 64, 3, 2, 1, 15, 22),
+            (3, 8, 7, 2, 3, 23, 30),
+        ];
+        for (t, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+            let conv = Conv2d::load(&src.root().pp(t), ci, co, k, s, p, true);
+            let n = 3;
+            let (oh, ow) = conv.out_hw(h, w);
+            let x = randn(n * ci * h * w, 10 + t as u64);
+            let mut res = randn(n * co * oh * ow, 20 + t as u64);
+            res[5] = f32::NAN; // NaN must survive the fused ReLU, as in torch
+            let mut sc = ConvScratch::default();
+            for (residual, relu) in [(None, false), (None, true), (Some(&res[..]), true)] {
+                let mut out = vec![7.0; n * co * oh * ow];
+                conv.forward_fused(&x, n, h, w, &mut out, residual, relu, &mut sc);
+                let mut expected = fused_reference(&conv, &x, n, h, w, residual, relu);
+                if residual.is_some() {
+                    assert!(out[5].is_nan() && expected[5].is_nan());
+                    (out[5], expected[5]) = (0.0, 0.0);
+                }
+                let (o, e) = (&out, &expected);
+                assert_close(o, e, 1e-4);
+            }
         }
     }
 

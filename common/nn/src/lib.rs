@@ -19,16 +19,19 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+mod conv_gemm;
 pub mod distance_attention;
 pub mod ffn;
 pub mod linear;
 pub mod matmul;
 pub mod norm;
+pub mod parallel;
 pub mod pool;
 pub mod posenc;
 pub mod sampling;
 pub mod seq;
 pub mod weights;
+mod winograd;
 
 #[cfg(test)]
 mod testutil;

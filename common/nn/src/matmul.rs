@@ -1,25 +1,26 @@
-//! Thin, allocation-free wrappers over faer's fp32 matmul for row-major slices.
+//! Allocation-free fp32 matmul for row-major slices: faer's sequential kernel, split over the
+//! crate's persistent thread pool for large products.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::parallel::{self, SyncPtr};
+
 /// Below this many multiply-adds a product runs single-threaded (thread fan-out costs more).
 const PAR_THRESHOLD: usize = 1 << 20;
 
-fn par_for(m: usize, n: usize, k: usize) -> Par {
-    if m.saturating_mul(n).saturating_mul(k) >= PAR_THRESHOLD && rayon::current_num_threads() > 1 {
-        Par::rayon(0)
-    } else {
-        Par::Seq
-    }
-}
+/// Tasks per thread of a split product (dynamic balancing when another process steals a core).
+const TASKS_PER_THREAD: usize = 3;
+
+/// Narrowest slice of the split dimension one task gets.
+const MIN_SPLIT: usize = 32;
 
 /// Clears the upper halves of the AVX registers (`vzeroupper`) after a faer kernel.
 ///
 /// faer's SIMD kernels can return with dirty upper YMM/ZMM state; every legacy-SSE instruction
 /// executed afterwards (libm `expf`, all non-AVX code in this and other crates) then pays a
 /// state-transition penalty — measured at ~60× on `f32::exp` loops. Call after every direct
-/// faer call (in each rayon task that made one).
+/// faer call (in each task that made one).
 #[inline]
 pub(crate) fn clear_upper_simd_state() {
     #[cfg(target_arch = "x86_64")]
@@ -35,13 +36,76 @@ pub(crate) fn clear_upper_simd_state() {
     }
 }
 
-/// [`clear_upper_simd_state`] on this thread and, after a parallel product, on every rayon
-/// worker (the workers ran faer kernels too).
-fn after_faer(par: Par) {
-    if matches!(par, Par::Rayon(_)) {
-        rayon::broadcast(|_| clear_upper_simd_state());
-    }
+/// `dst (=|+=) lhs · rhs` on one thread (faer `Par::Seq`, which reuses a per-thread packing
+/// buffer and so allocates nothing after a thread's first product of a size).
+pub(crate) fn gemm_seq(
+    dst: MatMut<'_, f32>,
+    beta: Accum,
+    lhs: MatRef<'_, f32>,
+    rhs: MatRef<'_, f32>,
+) {
+    matmul(dst, beta, lhs, rhs, 1.0f32, Par::Seq);
     clear_upper_simd_state();
+}
+
+/// Splits `[0, len)` into `parts` near-equal ranges aligned to 16; returns range `i`.
+pub(crate) fn split_range(len: usize, parts: usize, i: usize) -> (usize, usize) {
+    let step = len.div_ceil(parts).next_multiple_of(16).max(16);
+    let a = (i * step).min(len);
+    (a, ((i + 1) * step).min(len))
+}
+
+/// `dst[m, n] (=|+=) lhs[m, k] · rhs[k, n]`, `dst` row-major with row stride `ld`.
+///
+/// Large products are split along the longer of `m`/`n` into independent faer `Par::Seq`
+/// products on the crate's persistent pool ([`crate::parallel`]): no allocation per call.
+fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    let threads = if m.saturating_mul(n).saturating_mul(k) >= PAR_THRESHOLD {
+        parallel::num_threads()
+    } else {
+        1
+    };
+    let by_cols = n >= m;
+    let split = if by_cols { n } else { m };
+    let tasks = (threads * TASKS_PER_THREAD).min(split / MIN_SPLIT).max(1);
+    assert!(
+        n <= ld && dst.len() >= (m - 1) * ld + n,
+        "matmul: dst too short"
+    );
+    if threads <= 1 || tasks <= 1 {
+        // (faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view, so
+        // the strided view is made from raw parts here.)
+        // SAFETY: `m` rows of `n` values at stride `ld` lie inside `dst` (asserted above).
+        let d = unsafe { MatMut::from_raw_parts_mut(dst.as_mut_ptr(), m, n, ld as isize, 1) };
+        return gemm_seq(d, beta, lhs, rhs);
+    }
+    let base = SyncPtr(dst.as_mut_ptr());
+    parallel::parallel_for(tasks, threads, &|t, _| {
+        let (a, b) = split_range(split, tasks, t);
+        if a == b {
+            return;
+        }
+        let p = base;
+        if by_cols {
+            // SAFETY: columns a..b of every row: disjoint between tasks, inside `dst` (checked).
+            let d = unsafe { MatMut::from_raw_parts_mut(p.0.add(a), m, b - a, ld as isize, 1) };
+            gemm_seq(d, beta, lhs, rhs.subcols(a, b - a));
+        } else {
+            // SAFETY: rows a..b: disjoint between tasks, inside `dst` (checked).
+            let d =
+                unsafe { MatMut::from_raw_parts_mut(p.0.add(a * ld), b - a, n, ld as isize, 1) };
+            gemm_seq(d, beta, lhs.subrows(a, b - a), rhs);
+        }
+    });
+}
+
+fn accum(accumulate: bool) -> Accum {
+    if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    }
 }
 
 fn check(out: usize, a: usize, b: usize, m: usize, k: usize, n: usize) {
@@ -75,17 +139,9 @@ pub fn matmul_xwt(
         }
         return;
     }
-    let dst = MatMut::from_row_major_slice_mut(&mut out[..m * n], m, n);
     let lhs = MatRef::from_row_major_slice(&x[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
-    let beta = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
-    let par = par_for(m, n, k);
-    matmul(dst, beta, lhs, rhs, 1.0f32, par);
-    after_faer(par);
+    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
 }
 
 /// `out[m,n] (=|+=) a[m,k] · b[k,n]` for row-major operands. Allocates nothing.
@@ -111,17 +167,9 @@ pub fn matmul_nn(
         }
         return;
     }
-    let dst = MatMut::from_row_major_slice_mut(&mut out[..m * n], m, n);
     let lhs = MatRef::from_row_major_slice(&a[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&b[..k * n], k, n);
-    let beta = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
-    let par = par_for(m, n, k);
-    matmul(dst, beta, lhs, rhs, 1.0f32, par);
-    after_faer(par);
+    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
 }
 
 /// Naive reference for [`matmul_xwt`] (f64 accumulation), kept for tests and parity checks.
@@ -144,7 +192,14 @@ mod tests {
 
     #[test]
     fn xwt_matches_reference() {
-        for &(m, k, n) in &[(1, 1, 1), (3, 5, 7), (17, 64, 33), (130, 257, 129)] {
+        // The last two are above the parallel threshold: split by rows, then by columns.
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (3, 5, 7),
+            (17, 64, 33),
+            (130, 257, 129),
+            (37, 300, 1001),
+        ] {
             let x = randn(m * k, 1);
             let w = randn(n * k, 2);
             let mut a = vec![0.0; m * n];

@@ -1,0 +1,306 @@
+//! Old vs new convolution kernels on the ResNet-50 trunk's and the FPN's conv shapes at batch 6
+//! (6 cameras of 3 x 352 x 640), side by side in one run:
+//!
+//! - **old**: the portable path ([`Conv2d::forward_portable`]: bias fill, im2col, faer GEMM)
+//!   per camera, plus the separate ReLU / residual passes the backbone makes;
+//! - **new**: [`Conv2d::forward_fused`] on all 6 cameras at once (packed AVX-512 GEMM, bias +
+//!   residual + ReLU fused into the store, Winograd F(2,3) for the 3x3 stride-1 convs; falls
+//!   back to the old path without AVX-512F);
+//! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`).
+//!
+//! GFLOP/s count the direct convolution's FLOPs (2·MACs), also for Winograd.
+//!
+//! `cargo run --release -p aligndrive-nn --example bench_conv -- --reps 5 --threads 2`
+//!
+//! Prints the median over `--reps` runs of each shape, GFLOP/s, the share of the fp32 peak (the
+//! FMA peak measured in this run with all threads, and the nominal one given), the totals over
+//! the trunk and FPN weighted by how often each shape occurs, and the load average at start and
+//! end (the machine may be shared: read the ratios, not the absolute times, when it is loaded).
+//! Not a test: nothing is asserted.
+
+use std::time::Instant;
+
+use aligndrive_nn::{Conv2d, ConvScratch, WeightSource, parallel, relu_inplace};
+use clap::Parser;
+
+/// Command line.
+#[derive(Parser, Debug)]
+struct Args {
+    /// Timed repetitions per shape and kernel (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Threads (size of the rayon pool the kernels run in).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Cameras per batch.
+    #[arg(long, default_value_t = 6)]
+    batch: usize,
+    /// The fp32 peak to quote besides the measured one (GFLOP/s, all threads).
+    #[arg(long, default_value_t = 358.0)]
+    nominal_peak: f64,
+    /// Only shapes whose name contains this (totals then cover those only).
+    #[arg(long)]
+    only: Option<String>,
+}
+
+/// One conv shape of the trunk or the FPN and how often it occurs.
+struct Shape {
+    name: &'static str,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    h: usize,
+    w: usize,
+    count: usize,
+    /// The backbone adds a residual before the ReLU (a block's last conv).
+    residual: bool,
+    relu: bool,
+    fpn: bool,
+}
+
+#[rustfmt::skip]
+const SHAPES: &[Shape] = &[
+    Shape { name: "stem 7x7/2 3->64", cin: 3, cout: 64, k: 7, stride: 2, h: 352, w: 640, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L1 1x1 64->64", cin: 64, cout: 64, k: 1, stride: 1, h: 88, w: 160, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L1 1x1 256->64", cin: 256, cout: 64, k: 1, stride: 1, h: 88, w: 160, count: 2, residual: false, relu: true, fpn: false },
+    Shape { name: "L1 3x3 64->64", cin: 64, cout: 64, k: 3, stride: 1, h: 88, w: 160, count: 3, residual: false, relu: true, fpn: false },
+    Shape { name: "L1 1x1 64->256 (+res)", cin: 64, cout: 256, k: 1, stride: 1, h: 88, w: 160, count: 4, residual: true, relu: true, fpn: false },
+    Shape { name: "L2 1x1 256->128", cin: 256, cout: 128, k: 1, stride: 1, h: 88, w: 160, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L2 3x3/2 128->128", cin: 128, cout: 128, k: 3, stride: 2, h: 88, w: 160, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L2 1x1/2 256->512 ds", cin: 256, cout: 512, k: 1, stride: 2, h: 88, w: 160, count: 1, residual: false, relu: false, fpn: false },
+    Shape { name: "L2 1x1 512->128", cin: 512, cout: 128, k: 1, stride: 1, h: 44, w: 80, count: 3, residual: false, relu: true, fpn: false },
+    Shape { name: "L2 3x3 128->128", cin: 128, cout: 128, k: 3, stride: 1, h: 44, w: 80, count: 3, residual: false, relu: true, fpn: false },
+    Shape { name: "L2 1x1 128->512 (+res)", cin: 128, cout: 512, k: 1, stride: 1, h: 44, w: 80, count: 4, residual: true, relu: true, fpn: false },
+    Shape { name: "L3 1x1 512->256", cin: 512, cout: 256, k: 1, stride: 1, h: 44, w: 80, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L3 3x3/2 256->256", cin: 256, cout: 256, k: 3, stride: 2, h: 44, w: 80, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L3 1x1/2 512->1024 ds", cin: 512, cout: 1024, k: 1, stride: 2, h: 44, w: 80, count: 1, residual: false, relu: false, fpn: false },
+    Shape { name: "L3 1x1 1024->256", cin: 1024, cout: 256, k: 1, stride: 1, h: 22, w: 40, count: 5, residual: false, relu: true, fpn: false },
+    Shape { name: "L3 3x3 256->256", cin: 256, cout: 256, k: 3, stride: 1, h: 22, w: 40, count: 5, residual: false, relu: true, fpn: false },
+    Shape { name: "L3 1x1 256->1024 (+res)", cin: 256, cout: 1024, k: 1, stride: 1, h: 22, w: 40, count: 6, residual: true, relu: true, fpn: false },
+    Shape { name: "L4 1x1 1024->512", cin: 1024, cout: 512, k: 1, stride: 1, h: 22, w: 40, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L4 3x3/2 512->512", cin: 512, cout: 512, k: 3, stride: 2, h: 22, w: 40, count: 1, residual: false, relu: true, fpn: false },
+    Shape { name: "L4 1x1/2 1024->2048 ds", cin: 1024, cout: 2048, k: 1, stride: 2, h: 22, w: 40, count: 1, residual: false, relu: false, fpn: false },
+    Shape { name: "L4 1x1 2048->512", cin: 2048, cout: 512, k: 1, stride: 1, h: 11, w: 20, count: 2, residual: false, relu: true, fpn: false },
+    Shape { name: "L4 3x3 512->512", cin: 512, cout: 512, k: 3, stride: 1, h: 11, w: 20, count: 2, residual: false, relu: true, fpn: false },
+    Shape { name: "L4 1x1 512->2048 (+res)", cin: 512, cout: 2048, k: 1, stride: 1, h: 11, w: 20, count: 3, residual: true, relu: true, fpn: false },
+    Shape { name: "FPN lat 1x1 256->256", cin: 256, cout: 256, k: 1, stride: 1, h: 88, w: 160, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN lat 1x1 512->256", cin: 512, cout: 256, k: 1, stride: 1, h: 44, w: 80, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN lat 1x1 1024->256", cin: 1024, cout: 256, k: 1, stride: 1, h: 22, w: 40, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN lat 1x1 2048->256", cin: 2048, cout: 256, k: 1, stride: 1, h: 11, w: 20, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN out 3x3 256->256 @88x160", cin: 256, cout: 256, k: 3, stride: 1, h: 88, w: 160, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN out 3x3 256->256 @44x80", cin: 256, cout: 256, k: 3, stride: 1, h: 44, w: 80, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN out 3x3 256->256 @22x40", cin: 256, cout: 256, k: 3, stride: 1, h: 22, w: 40, count: 1, residual: false, relu: false, fpn: true },
+    Shape { name: "FPN out 3x3 256->256 @11x20", cin: 256, cout: 256, k: 3, stride: 1, h: 11, w: 20, count: 1, residual: false, relu: false, fpn: true },
+];
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unavailable".into())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Medians (ms) of each kernel, run in turn within every repetition so all see the same load.
+fn time_all(reps: usize, kernels: &mut [&mut dyn FnMut()]) -> Vec<f64> {
+    // warm-up: grows scratch, the pool's per-thread buffers
+    kernels.iter_mut().for_each(|f| f());
+    let mut ms = vec![Vec::new(); kernels.len()];
+    for _ in 0..reps.max(1) {
+        for (f, m) in kernels.iter_mut().zip(&mut ms) {
+            let t = Instant::now();
+            f();
+            m.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    ms.into_iter().map(median).collect()
+}
+
+/// fp32 FMA peak of one thread (GFLOP/s): 12 independent 16-lane FMA chains in registers.
+#[cfg(target_arch = "x86_64")]
+fn fma_peak_one_thread() -> f64 {
+    #[target_feature(enable = "avx512f")]
+    fn run(iters: usize) -> f32 {
+        use std::arch::x86_64::*;
+        let a = _mm512_set1_ps(0.999_999);
+        let b = _mm512_set1_ps(1e-7);
+        let mut acc = [_mm512_set1_ps(1.0); 12];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_ps(*x, a, b);
+            }
+        }
+        let mut s = _mm512_setzero_ps();
+        for x in acc {
+            s = _mm512_add_ps(s, x);
+        }
+        _mm512_reduce_add_ps(s)
+    }
+    if !std::arch::is_x86_feature_detected!("avx512f") {
+        return f64::NAN;
+    }
+    let iters = 20_000_000;
+    // SAFETY: AVX-512F was detected above.
+    let t = Instant::now();
+    let s = unsafe { run(iters) };
+    let dt = t.elapsed().as_secs_f64();
+    std::hint::black_box(s);
+    (iters * 12 * 16 * 2) as f64 / dt / 1e9
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn fma_peak_one_thread() -> f64 {
+    f64::NAN
+}
+
+fn main() {
+    let args = Args::parse();
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.max(1))
+        .build_global()
+    {
+        eprintln!("warning: rayon pool: {e}");
+    }
+    let load_start = loadavg();
+    let threads = parallel::num_threads();
+    let peak: f64 = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..threads).map(|_| s.spawn(fma_peak_one_thread)).collect();
+        hs.into_iter().map(|h| h.join().unwrap_or(f64::NAN)).sum()
+    });
+    println!(
+        "bench_conv: batch {} x 3 x 352 x 640, {threads} thread(s), {} reps (median), load average at start {load_start}",
+        args.batch, args.reps
+    );
+    println!(
+        "fp32 peak: {peak:.0} GFLOP/s measured now (AVX-512 FMA, {threads} threads, under the current load), {:.0} GFLOP/s nominal",
+        args.nominal_peak
+    );
+    println!(
+        "{:<30} {:>3} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6}",
+        "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom"
+    );
+    let src = WeightSource::generator(1);
+    let n = args.batch;
+    let (mut tot_old, mut tot_new, mut fl_trunk, mut fl_fpn) = ([0.0f64; 2], [0.0f64; 2], 0.0, 0.0);
+    let mut cs = ConvScratch::default();
+    let mut worst = 0.0f32;
+    for (i, s) in SHAPES.iter().enumerate() {
+        if args
+            .only
+            .as_ref()
+            .is_some_and(|f| !s.name.contains(f.as_str()))
+        {
+            continue;
+        }
+        let conv = Conv2d::load(
+            &src.root().pp(i),
+            s.cin,
+            s.cout,
+            s.k,
+            s.stride,
+            s.k / 2,
+            s.fpn,
+        );
+        let (oh, ow) = conv.out_hw(s.h, s.w);
+        let (il, ol) = (s.cin * s.h * s.w, s.cout * oh * ow);
+        let x: Vec<f32> = (0..n * il)
+            .map(|j| ((j * 7919) % 1000) as f32 / 1000.0 - 0.5)
+            .collect();
+        let res: Vec<f32> = (0..n * ol)
+            .map(|j| ((j * 104_729) % 1000) as f32 / 1000.0 - 0.5)
+            .collect();
+        let mut out_old = vec![0.0f32; n * ol];
+        let mut out_new = vec![0.0f32; n * ol];
+        let mut cs_new = ConvScratch::default();
+        let residual = s.residual.then_some(&res[..]);
+        let direct = conv.clone().with_winograd(false);
+        let wino = s.k == 3 && s.stride == 1;
+        let mut out_direct = vec![0.0f32; if wino { n * ol } else { 0 }];
+        let mut cs_direct = ConvScratch::default();
+        let mut old_k = || {
+            for c in 0..n {
+                let o = &mut out_old[c * ol..(c + 1) * ol];
+                conv.forward_portable(&x[c * il..(c + 1) * il], s.h, s.w, o, &mut cs);
+                if s.residual {
+                    o.iter_mut()
+                        .zip(&res[c * ol..(c + 1) * ol])
+                        .for_each(|(o, r)| *o += r);
+                }
+                if s.relu {
+                    relu_inplace(o);
+                }
+            }
+        };
+        let mut new_k = || {
+            conv.forward_fused(&x, n, s.h, s.w, &mut out_new, residual, s.relu, &mut cs_new);
+        };
+        let mut direct_k = || {
+            direct.forward_fused(
+                &x,
+                n,
+                s.h,
+                s.w,
+                &mut out_direct,
+                residual,
+                s.relu,
+                &mut cs_direct,
+            );
+        };
+        let t = if wino {
+            time_all(args.reps, &mut [&mut old_k, &mut new_k, &mut direct_k])
+        } else {
+            time_all(args.reps, &mut [&mut old_k, &mut new_k])
+        };
+        let (old, new) = (t[0], t[1]);
+        let direct_col = t.get(2).map_or(String::from("-"), |d| format!("{d:.1}"));
+        let maxdiff = out_old
+            .iter()
+            .zip(&out_new)
+            .map(|(a, b)| (a - b).abs() / a.abs().max(1.0))
+            .fold(0.0f32, f32::max);
+        worst = worst.max(maxdiff);
+        let gflop = 2.0 * (n * ol * s.cin * s.k * s.k) as f64 / 1e9;
+        let gfs = gflop / (new / 1e3);
+        println!(
+            "{:<30} {:>3} {:>9.1} {:>9.1} {:>9} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}%",
+            s.name,
+            s.count,
+            old,
+            new,
+            direct_col,
+            old / new,
+            gfs,
+            100.0 * gfs / peak,
+            100.0 * gfs / args.nominal_peak
+        );
+        let part = usize::from(s.fpn);
+        tot_old[part] += old * s.count as f64;
+        tot_new[part] += new * s.count as f64;
+        if s.fpn {
+            fl_fpn += gflop * s.count as f64;
+        } else {
+            fl_trunk += gflop * s.count as f64;
+        }
+    }
+    for (label, part, fl) in [("trunk convs", 0, fl_trunk), ("FPN convs", 1, fl_fpn)] {
+        let gfs = fl / (tot_new[part] / 1e3);
+        println!(
+            "{label:<30} total {fl:.0} GFLOP: old {:.0} ms, new {:.0} ms, old/new {:.2}x, new {gfs:.0} GFLOP/s = {:.0}% of measured peak, {:.0}% of nominal",
+            tot_old[part],
+            tot_new[part],
+            tot_old[part] / tot_new[part],
+            100.0 * gfs / peak,
+            100.0 * gfs / args.nominal_peak
+        );
+    }
+    let (o, nw) = (tot_old[0] + tot_old[1], tot_new[0] + tot_new[1]);
+    println!(
+        "trunk + FPN convs: old {o:.0} ms, new {nw:.0} ms, old/new {:.2}x; largest old-vs-new difference {worst:.1e} (relative to max(1,|old|), Winograd included); load average at end {}",
+        o / nw,
+        loadavg()
+    );
+}

@@ -1,0 +1,406 @@
+//! Convolution as a packed GEMM on AVX-512 with a fused epilogue.
+//!
+//! `out[img][co][p] = act(Σ_r W[co][r] · X̂[img][r][p] + bias[co] (+ residual[img][co][p]))`
+//! where `r = (ci, i, j)` runs over the receptive field and `p` over the output positions.
+//! The weights are packed once at load into 8-row micro-panels (`[co/8][K][8]`); the im2col
+//! matrix `X̂` is never materialised: each thread packs only a `KC × NB` block of it straight
+//! from the CHW input into 48-column micro-panels (L2-resident), and an 8×48 register-blocked
+//! micro-kernel (24 zmm accumulators) multiplies it. Bias, residual add and ReLU are applied to
+//! the accumulators before the single store. Work is split over (image, position block, channel
+//! block) tasks on the crate's persistent pool; nothing is allocated per call.
+//!
+//! The twin for tests is `Conv2d::forward_reference` (direct loops, f64 accumulation); on CPUs
+//! without AVX-512 `Conv2d` keeps its portable im2col + faer path.
+
+use crate::parallel::{self, SyncPtr};
+
+/// Rows (output channels) of a micro-tile.
+pub(crate) const MR: usize = 8;
+/// Columns (output positions) of a micro-tile: three 16-lane vectors.
+pub(crate) const NR: usize = 48;
+/// Depth of a packed block of the receptive field: one `KC × NR` micro-panel of the input
+/// (24 KiB) stays in L1 while every channel block's `MR × KC` weights stream from L2.
+const KC: usize = 128;
+/// Output positions of one task's packed block (4 micro-panels).
+const NB: usize = 4 * NR;
+
+/// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
+/// last block, e.g. the stem's 147 = 74 + 73 rather than 128 + 19).
+fn depth_step(k: usize) -> usize {
+    k.div_ceil(k.div_ceil(KC).max(1)).max(1)
+}
+
+/// Geometry of one convolution (one image).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geom {
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl Geom {
+    fn k(&self) -> usize {
+        self.cin * self.kh * self.kw
+    }
+    fn p(&self) -> usize {
+        self.oh * self.ow
+    }
+}
+
+/// Weights packed for the micro-kernel: `a[(mb·K + r)·MR + i] = W[mb·MR + i][r]` (0-padded rows)
+/// and the bias padded to whole micro-panels.
+#[derive(Clone, Debug)]
+pub(crate) struct Packed {
+    a: Vec<f32>,
+    bias: Vec<f32>,
+    cout: usize,
+}
+
+/// Whether this CPU runs the packed kernel (AVX-512F, detected once per call site by std).
+pub(crate) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl Packed {
+    /// Packs `weight [cout, k]` (row-major) and `bias [cout]` (none = 0).
+    pub(crate) fn new(weight: &[f32], bias: Option<&[f32]>, cout: usize, k: usize) -> Self {
+        let mblocks = cout.div_ceil(MR);
+        let mut a = vec![0.0; mblocks * k * MR];
+        for co in 0..cout {
+            let (mb, i) = (co / MR, co % MR);
+            for r in 0..k {
+                a[(mb * k + r) * MR + i] = weight[co * k + r];
+            }
+        }
+        let mut b = vec![0.0; mblocks * MR];
+        if let Some(bias) = bias {
+            b[..cout].copy_from_slice(&bias[..cout]);
+        }
+        Self { a, bias: b, cout }
+    }
+
+    /// Floats of per-thread packing scratch one call needs.
+    pub(crate) fn scratch_per_thread() -> usize {
+        KC * NB
+    }
+}
+
+/// Packs rows `kb..kb+kc` of image `x`'s im2col matrix for positions `p0..p0+nb` into
+/// micro-panels: `dst[(panel·kc + kk)·NR + q]` (positions past `nb` are 0).
+fn pack_b(g: &Geom, x: &[f32], kb: usize, kc: usize, p0: usize, nb: usize, dst: &mut [f32]) {
+    let (h, w, ow, s) = (g.h, g.w, g.ow, g.stride);
+    let pointwise = g.kh == 1 && g.kw == 1 && s == 1 && g.pad == 0;
+    let panels = nb.div_ceil(NR);
+    for kk in 0..kc {
+        let r = kb + kk;
+        let (ci, i, j) = (r / (g.kh * g.kw), (r / g.kw) % g.kh, r % g.kw);
+        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        for panel in 0..panels {
+            let row = &mut dst[(panel * kc + kk) * NR..(panel * kc + kk + 1) * NR];
+            let q0 = p0 + panel * NR;
+            let len = NR.min(p0 + nb - q0);
+            row[len..].fill(0.0);
+            if pointwise {
+                row[..len].copy_from_slice(&plane[q0..q0 + len]);
+                continue;
+            }
+            let mut p = q0;
+            while p < q0 + len {
+                let (oy, ox) = (p / ow, p % ow);
+                let run = (q0 + len - p).min(ow - ox);
+                let seg = &mut row[p - q0..p - q0 + run];
+                p += run;
+                let iy = (oy * s + i) as isize - g.pad as isize;
+                if iy < 0 || iy >= h as isize {
+                    seg.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                let ix0 = (ox * s + j) as isize - g.pad as isize;
+                if s == 1 {
+                    // valid t: 0 <= ix0 + t < w
+                    let lo = (-ix0).clamp(0, run as isize) as usize;
+                    let hi = (w as isize - ix0).clamp(lo as isize, run as isize) as usize;
+                    seg[..lo].fill(0.0);
+                    let a = (ix0 + lo as isize) as usize;
+                    seg[lo..hi].copy_from_slice(&src[a..a + (hi - lo)]);
+                    seg[hi..].fill(0.0);
+                } else {
+                    for (t, d) in seg.iter_mut().enumerate() {
+                        let ix = ix0 + (t * s) as isize;
+                        *d = if ix >= 0 && ix < w as isize {
+                            src[ix as usize]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One call of the packed convolution; see the module docs. `x [n, cin, h, w]`,
+/// `out [n, cout, oh, ow]`, `residual` like `out`. `pack` must hold
+/// `threads · Packed::scratch_per_thread()` floats for `threads = parallel::num_threads()`.
+///
+/// # Panics
+/// If the kernel is not [`available`] or a buffer is too short (callers check first).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv(
+    g: &Geom,
+    wts: &Packed,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    residual: Option<&[f32]>,
+    relu: bool,
+    pack: &mut [f32],
+    threads: usize,
+) {
+    assert!(available(), "conv_gemm: AVX-512F not available");
+    let (k, p, cout) = (g.k(), g.p(), wts.cout);
+    let in_len = g.cin * g.h * g.w;
+    assert!(x.len() >= n * in_len && out.len() >= n * cout * p);
+    if let Some(r) = residual {
+        assert!(r.len() >= n * cout * p);
+    }
+    assert!(pack.len() >= threads.max(1) * Packed::scratch_per_thread());
+    if n == 0 || p == 0 || cout == 0 {
+        return;
+    }
+    let mblocks = cout.div_ceil(MR);
+    let pblocks = p.div_ceil(NB);
+    let units = n * pblocks;
+    let want = 4 * threads;
+    let mchunks = if threads > 1 && units < want {
+        want.div_ceil(units).min(mblocks / 8).max(1)
+    } else {
+        1
+    };
+    let tasks = units * mchunks;
+    let outp = SyncPtr(out.as_mut_ptr());
+    let packp = SyncPtr(pack.as_mut_ptr());
+    let per = Packed::scratch_per_thread();
+    let task = |t: usize, thread: usize| {
+        let (unit, mc) = (t / mchunks, t % mchunks);
+        let (img, pb) = (unit / pblocks, unit % pblocks);
+        let p0 = pb * NB;
+        let nb = NB.min(p - p0);
+        let mstep = mblocks.div_ceil(mchunks);
+        let (m_lo, m_hi) = ((mc * mstep).min(mblocks), ((mc + 1) * mstep).min(mblocks));
+        if m_lo == m_hi {
+            return;
+        }
+        let (o, pk) = (outp, packp);
+        // SAFETY: each pool thread index owns its own `per`-float slice of `pack`.
+        let buf = unsafe { std::slice::from_raw_parts_mut(pk.0.add(thread * per), per) };
+        let ximg = &x[img * in_len..(img + 1) * in_len];
+        let panels = nb.div_ceil(NR);
+        let kstep = depth_step(k);
+        let mut kb = 0;
+        while kb < k {
+            let kc = kstep.min(k - kb);
+            pack_b(g, ximg, kb, kc, p0, nb, buf);
+            for panel in 0..panels {
+                let cols = NR.min(nb - panel * NR);
+                let b = &buf[panel * kc * NR..(panel + 1) * kc * NR];
+                for mb in m_lo..m_hi {
+                    let rows = MR.min(cout - mb * MR);
+                    let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
+                    let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+                    let c_off = (img * cout + mb * MR) * p + p0 + panel * NR;
+                    let res = residual.map(|r| &r[c_off..]);
+                    // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
+                    // `out` (asserted lengths) and belongs to this task alone (tasks cover
+                    // disjoint (image, positions, channel-block) ranges); AVX-512F is present.
+                    unsafe {
+                        micro(
+                            kc,
+                            a.as_ptr(),
+                            b.as_ptr(),
+                            o.0.add(c_off),
+                            p,
+                            rows,
+                            cols,
+                            kb == 0,
+                            kb + kc == k,
+                            bias.as_ptr(),
+                            res.map_or(std::ptr::null(), |r| r.as_ptr()),
+                            relu,
+                        );
+                    }
+                }
+            }
+            kb += kc;
+        }
+    };
+    parallel::parallel_for(tasks, threads, &task);
+    crate::matmul::clear_upper_simd_state();
+}
+
+/// `c[co·ldc + q] = Σ_r A[co][r] · b[r·NR + q]` for one packed `[k × NR]` panel `b` and every
+/// output channel of `wts` (no bias or epilogue); stores `cols` columns of each row.
+///
+/// # Panics
+/// If the kernel is not [`available`] or a buffer is too short.
+pub(crate) fn gemm_panel(
+    wts: &Packed,
+    b: &[f32],
+    k: usize,
+    c: &mut [f32],
+    ldc: usize,
+    cols: usize,
+) {
+    assert!(available(), "conv_gemm: AVX-512F not available");
+    let cout = wts.cout;
+    assert!(b.len() >= k * NR && cols <= NR && cols <= ldc && c.len() >= cout * ldc);
+    assert!(wts.a.len() >= cout.div_ceil(MR) * k * MR);
+    let zeros = [0.0f32; MR];
+    let kstep = depth_step(k);
+    let mut kb = 0;
+    while kb < k {
+        let kc = kstep.min(k - kb);
+        for mb in 0..cout.div_ceil(MR) {
+            let rows = MR.min(cout - mb * MR);
+            let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
+            // SAFETY: `rows` rows of `cols` floats at stride `ldc` from row `mb·MR` lie inside
+            // `c` (asserted); `a`/`b` hold `kc` steps; AVX-512F is present.
+            unsafe {
+                micro(
+                    kc,
+                    a.as_ptr(),
+                    b[kb * NR..].as_ptr(),
+                    c.as_mut_ptr().add(mb * MR * ldc),
+                    ldc,
+                    rows,
+                    cols,
+                    kb == 0,
+                    false,
+                    zeros.as_ptr(),
+                    std::ptr::null(),
+                    false,
+                );
+            }
+        }
+        kb += kc;
+    }
+}
+
+/// The 8×48 micro-kernel: `C (= | +=) A·B`, then on the last depth block `+ bias`,
+/// `+ residual`, ReLU; stores `rows × cols` of the tile.
+///
+/// # Safety
+/// AVX-512F must be available; `a` holds `kc·MR`, `b` `kc·NR` floats; `c` (and `res` unless
+/// null) address `rows` rows of `cols` floats at stride `ldc`; `bias` holds `MR` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    last: bool,
+    bias: *const f32,
+    res: *const f32,
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let mask = |v: usize| -> __mmask16 {
+        let valid = cols.saturating_sub(16 * v).min(16);
+        ((1u32 << valid) - 1) as __mmask16
+    };
+    let m = [mask(0), mask(1), mask(2)];
+    let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+    // SAFETY (whole body): pointers and extents as documented by the caller; masked loads and
+    // stores touch only the valid `cols` lanes, rows past `rows` are never addressed.
+    unsafe {
+        if !first {
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                if r < rows {
+                    let row = c.add(r * ldc);
+                    for (v, a_v) in acc_r.iter_mut().enumerate() {
+                        *a_v = _mm512_maskz_loadu_ps(m[v], row.add(16 * v));
+                    }
+                }
+            }
+        }
+        for kk in 0..kc {
+            let bp = b.add(kk * NR);
+            let b0 = _mm512_loadu_ps(bp);
+            let b1 = _mm512_loadu_ps(bp.add(16));
+            let b2 = _mm512_loadu_ps(bp.add(32));
+            let ap = a.add(kk * MR);
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ap.add(r));
+                acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
+                acc_r[1] = _mm512_fmadd_ps(av, b1, acc_r[1]);
+                acc_r[2] = _mm512_fmadd_ps(av, b2, acc_r[2]);
+            }
+        }
+        for (r, acc_r) in acc.iter_mut().enumerate() {
+            if r >= rows {
+                break;
+            }
+            let row = c.add(r * ldc);
+            if last {
+                let bv = _mm512_set1_ps(*bias.add(r));
+                for (v, a_v) in acc_r.iter_mut().enumerate() {
+                    let mut y = _mm512_add_ps(*a_v, bv);
+                    if !res.is_null() {
+                        y = _mm512_add_ps(
+                            y,
+                            _mm512_maskz_loadu_ps(m[v], res.add(r * ldc + 16 * v)),
+                        );
+                    }
+                    if relu {
+                        // (zero first: MAXPS returns its second operand on NaN, so NaN propagates as in torch)
+                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
+                    }
+                    *a_v = y;
+                }
+            }
+            for (v, a_v) in acc_r.iter().enumerate() {
+                _mm512_mask_storeu_ps(row.add(16 * v), m[v], *a_v);
+            }
+        }
+    }
+}
+
+/// Non-x86 builds never call the packed kernel ([`available`] is false there).
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro(
+    _kc: usize,
+    _a: *const f32,
+    _b: *const f32,
+    _c: *mut f32,
+    _ldc: usize,
+    _rows: usize,
+    _cols: usize,
+    _first: bool,
+    _last: bool,
+    _bias: *const f32,
+    _res: *const f32,
+    _relu: bool,
+) {
+    unreachable!("conv_gemm::micro without AVX-512")
+}

@@ -1,0 +1,359 @@
+//! A persistent, allocation-free fork-join pool for the GEMM and convolution kernels.
+//!
+//! rayon's `join`/`scope`/`broadcast` and faer's `Par::Rayon` allocate job boxes, queue blocks
+//! and temporary buffers on every call; a frame of the model makes thousands of such calls. This
+//! pool is created once (on first use, one worker per extra hardware thread) and then dispatches
+//! work through a mutex/condvar pair and an atomic task counter: no heap allocation per call.
+//!
+//! The degree of parallelism of a call is `min(rayon::current_num_threads(), 1 + workers)`, so
+//! the existing knob (the size of the rayon pool the caller runs in, e.g. `--threads` of the
+//! benchmarks or a 1-thread `ThreadPool::install` in tests) keeps governing every kernel.
+//!
+//! Nested or concurrent calls (a kernel called from inside another parallel region, or from two
+//! threads at once) never wait for the pool: whoever does not get it runs its tasks inline.
+
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Condvar, Mutex, MutexGuard, OnceLock, TryLockError};
+
+/// The work of one call: a type-erased `&dyn Fn(task, thread)` valid until the call returns.
+#[derive(Clone, Copy)]
+struct Job {
+    f: *const (dyn Fn(usize, usize) + Sync),
+    n_tasks: usize,
+    /// Workers `0..helpers` take part (worker `w` runs as thread `w + 1`).
+    helpers: usize,
+}
+
+// SAFETY: the pointee is `Sync` and outlives every use (the caller waits for all helpers before
+// returning, see `parallel_for`).
+unsafe impl Send for Job {}
+
+struct State {
+    generation: u64,
+    job: Option<Job>,
+    /// Helpers of the current generation that have not finished yet.
+    pending: usize,
+}
+
+struct Pool {
+    /// Worker threads running (`0..workers`).
+    workers: AtomicUsize,
+    /// Held by the one caller that currently owns the pool.
+    busy: Mutex<()>,
+    state: Mutex<State>,
+    start: Condvar,
+    done: Condvar,
+    /// Mirror of `State::generation` so idle workers can spin briefly without the lock.
+    hint: AtomicU64,
+    next_task: AtomicUsize,
+    panicked: AtomicBool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic inside a task is caught before it can poison these locks; recover regardless.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Pool {
+    fn global() -> &'static Pool {
+        static POOL: OnceLock<&'static Pool> = OnceLock::new();
+        POOL.get_or_init(|| {
+            let pool: &'static Pool = Box::leak(Box::new(Pool {
+                workers: AtomicUsize::new(0),
+                busy: Mutex::new(()),
+                state: Mutex::new(State {
+                    generation: 0,
+                    job: None,
+                    pending: 0,
+                }),
+                start: Condvar::new(),
+                done: Condvar::new(),
+                hint: AtomicU64::new(0),
+                next_task: AtomicUsize::new(0),
+                panicked: AtomicBool::new(false),
+            }));
+            let hw = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let mut started = 0;
+            for w in 0..hw.saturating_sub(1) {
+                let spawned = std::thread::Builder::new()
+                    .name(format!("aligndrive-nn-{w}"))
+                    .spawn(move || pool.worker(w));
+                if spawned.is_err() {
+                    tracing::warn!(
+                        "aligndrive-nn: could not start worker thread {w}; using {started}"
+                    );
+                    break;
+                }
+                started += 1;
+            }
+            // Only the workers that really started are ever asked to help.
+            pool.workers.store(started, Ordering::Release);
+            pool
+        })
+    }
+
+    fn worker(&'static self, w: usize) {
+        let mut seen = 0u64;
+        loop {
+            // Spin a little first: back-to-back kernels then start without a futex round trip.
+            for _ in 0..4000 {
+                if self.hint.load(Ordering::Acquire) != seen {
+                    break;
+                }
+                std::hint::spin_loop();
+            }
+            let job = {
+                let mut st = lock(&self.state);
+                while st.generation == seen {
+                    st = self.start.wait(st).unwrap_or_else(|e| e.into_inner());
+                }
+                seen = st.generation;
+                match st.job {
+                    Some(job) if w < job.helpers => job,
+                    _ => continue,
+                }
+            };
+            self.run_tasks(job, w + 1);
+            let mut st = lock(&self.state);
+            st.pending -= 1;
+            if st.pending == 0 {
+                self.done.notify_all();
+            }
+        }
+    }
+
+    /// Claims and runs tasks of `job` as thread `thread` until none are left.
+    fn run_tasks(&self, job: Job, thread: usize) {
+        // SAFETY: `job.f` stays valid until every helper has decremented `pending`.
+        let f = unsafe { &*job.f };
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            loop {
+                let t = self.next_task.fetch_add(1, Ordering::Relaxed);
+                if t >= job.n_tasks {
+                    break;
+                }
+                f(t, thread);
+            }
+        }));
+        if r.is_err() {
+            self.panicked.store(true, Ordering::Relaxed);
+            // Let the other threads stop early.
+            self.next_task.store(job.n_tasks, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Threads a parallel call made now would use (1 = inline): `min(rayon::current_num_threads(),
+/// 1 + pool workers)`. Size per-thread scratch with this before calling [`parallel_for`].
+pub fn num_threads() -> usize {
+    let want = rayon::current_num_threads().max(1);
+    if want == 1 {
+        return 1;
+    }
+    want.min(1 + Pool::global().workers.load(Ordering::Acquire))
+}
+
+/// Runs `f(task, thread)` for every `task in 0..n_tasks`, spread over up to `threads` threads
+/// (the caller is thread 0; `thread < threads` always), and returns when all tasks are done.
+///
+/// Tasks are claimed dynamically (a shared counter), so a thread slowed by other load does
+/// less. Allocates nothing (after the pool's one-time start). If the pool is in use (a nested or
+/// concurrent call), or `threads <= 1`, every task runs inline on the caller as thread 0.
+/// A panic in a task is re-raised on the caller after all threads have stopped.
+pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    if n_tasks == 0 {
+        return;
+    }
+    let inline = || (0..n_tasks).for_each(|t| f(t, 0));
+    if threads <= 1 || n_tasks == 1 {
+        return inline();
+    }
+    let pool = Pool::global();
+    let helpers = (threads - 1)
+        .min(pool.workers.load(Ordering::Acquire))
+        .min(n_tasks - 1);
+    if helpers == 0 {
+        return inline();
+    }
+    let _busy = match pool.busy.try_lock() {
+        Ok(g) => g,
+        Err(TryLockError::Poisoned(e)) => e.into_inner(),
+        Err(TryLockError::WouldBlock) => return inline(),
+    };
+    // SAFETY (lifetime erasure): `Finish` below waits for every helper before this frame ends,
+    // also when `f` panics on this thread.
+    let f_static: *const (dyn Fn(usize, usize) + Sync) = unsafe {
+        std::mem::transmute::<&(dyn Fn(usize, usize) + Sync), &'static (dyn Fn(usize, usize) + Sync)>(
+            f,
+        )
+    };
+    let job = Job {
+        f: f_static,
+        n_tasks,
+        helpers,
+    };
+    pool.next_task.store(0, Ordering::Relaxed);
+    pool.panicked.store(false, Ordering::Relaxed);
+    {
+        let mut st = lock(&pool.state);
+        st.generation += 1;
+        st.job = Some(job);
+        st.pending = helpers;
+        pool.hint.store(st.generation, Ordering::Release);
+        pool.start.notify_all();
+    }
+
+    struct Finish(&'static Pool);
+    impl Drop for Finish {
+        fn drop(&mut self) {
+            let mut st = lock(&self.0.state);
+            while st.pending > 0 {
+                st = self.0.done.wait(st).unwrap_or_else(|e| e.into_inner());
+            }
+            st.job = None;
+        }
+    }
+    let finish = Finish(pool);
+    pool.run_tasks(job, 0);
+    drop(finish);
+    if pool.panicked.load(Ordering::Relaxed) {
+        resume_unwind(Box::new("aligndrive-nn: a parallel task panicked"));
+    }
+}
+
+/// The task of [`for_each_chunk_pair_mut`]: `(index, chunk of a, chunk of b)`.
+pub type ChunkPairTask<'a, T, U> = dyn Fn(usize, &mut [T], &mut [U]) + Sync + 'a;
+
+/// Calls `f(i, chunk)` for every `chunk`-sized piece `i` of `data` (the last may be shorter),
+/// in parallel on up to `threads` threads: the allocation-free replacement of rayon's
+/// `data.par_chunks_mut(chunk).enumerate().for_each(..)`.
+///
+/// # Panics
+/// If `chunk == 0` while `data` is non-empty, or if `f` panics.
+pub fn for_each_chunk_mut<T: Send>(
+    data: &mut [T],
+    chunk: usize,
+    threads: usize,
+    f: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    for_each_chunk_pair_mut(data, chunk, &mut [] as &mut [T], 0, threads, &|i, a, _| {
+        f(i, a)
+    });
+}
+
+/// As [`for_each_chunk_mut`] over two slices in lockstep: `f(i, a_chunk_i, b_chunk_i)` with
+/// chunks of `ca` and `cb` elements (`b` may be empty or `cb == 0`: then `b`'s chunks are
+/// empty); the number of tasks is that of `a`. The allocation-free replacement of
+/// `a.par_chunks_mut(ca).zip(b.par_chunks_mut(cb)).enumerate().for_each(..)`.
+///
+/// # Panics
+/// If `ca == 0` while `a` is non-empty, if `b` is shorter than its chunks need, or if `f`
+/// panics.
+pub fn for_each_chunk_pair_mut<T: Send, U: Send>(
+    a: &mut [T],
+    ca: usize,
+    b: &mut [U],
+    cb: usize,
+    threads: usize,
+    f: &ChunkPairTask<'_, T, U>,
+) {
+    if a.is_empty() {
+        return;
+    }
+    assert!(ca > 0, "for_each_chunk_mut: chunk size 0");
+    let n = a.len().div_ceil(ca);
+    assert!(
+        cb == 0 || b.len() >= (n - 1) * cb,
+        "for_each_chunk_pair_mut: second slice has {} elements, {n} chunks of {cb} need more",
+        b.len()
+    );
+    struct Ptrs<T, U>(*mut T, *mut U);
+    // SAFETY: the pointers are only used to hand out disjoint chunks, one per task.
+    unsafe impl<T: Send, U: Send> Sync for Ptrs<T, U> {}
+    let (alen, blen) = (a.len(), b.len());
+    let p = Ptrs(a.as_mut_ptr(), b.as_mut_ptr());
+    let p = &p;
+    parallel_for(n, threads, &|i, _| {
+        let (a0, a1) = (i * ca, ((i + 1) * ca).min(alen));
+        let (b0, b1) = ((i * cb).min(blen), ((i + 1) * cb).min(blen));
+        // SAFETY: task `i` alone gets elements `a0..a1` of `a` and `b0..b1` of `b` (chunks
+        // of distinct tasks do not overlap); both ranges lie inside their slices.
+        let (ca_, cb_) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(p.0.add(a0), a1 - a0),
+                std::slice::from_raw_parts_mut(p.1.add(b0), b1 - b0),
+            )
+        };
+        f(i, ca_, cb_);
+    });
+}
+
+/// A raw pointer that may cross threads; users guarantee disjoint access (documented per use).
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr(pub *mut f32);
+// SAFETY: only used to hand disjoint regions of one buffer to the pool's threads.
+unsafe impl Send for SyncPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SyncPtr {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_task_runs_once_on_a_valid_thread() {
+        for threads in [1, 2, 3, 8] {
+            let hits: Vec<AtomicUsize> = (0..1000).map(|_| AtomicUsize::new(0)).collect();
+            let bad = AtomicBool::new(false);
+            parallel_for(hits.len(), threads, &|t, th| {
+                if th >= threads.max(1) {
+                    bad.store(true, Ordering::Relaxed);
+                }
+                hits[t].fetch_add(1, Ordering::Relaxed);
+            });
+            assert!(!bad.load(Ordering::Relaxed));
+            assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+        }
+    }
+
+    #[test]
+    fn chunked_helpers_cover_every_element_once() {
+        let mut a: Vec<u32> = vec![0; 1001];
+        let mut b: Vec<u32> = vec![0; 2 * 101];
+        for_each_chunk_pair_mut(&mut a, 10, &mut b, 2, 2, &|i, ca, cb| {
+            ca.iter_mut().for_each(|v| *v += 1 + i as u32);
+            cb.iter_mut().for_each(|v| *v += 1);
+        });
+        assert!(a.iter().enumerate().all(|(j, &v)| v == 1 + (j / 10) as u32));
+        assert!(b.iter().all(|&v| v == 1));
+        let mut c = vec![1.0f32; 37];
+        for_each_chunk_mut(&mut c, 8, 2, &|_, ch| ch.iter_mut().for_each(|v| *v *= 2.0));
+        assert!(c.iter().all(|&v| v == 2.0));
+    }
+
+    #[test]
+    fn nested_calls_run_inline() {
+        let total = AtomicUsize::new(0);
+        parallel_for(4, 2, &|_, _| {
+            parallel_for(5, 2, &|_, _| {
+                total.fetch_add(1, Ordering::Relaxed);
+            });
+        });
+        assert_eq!(total.load(Ordering::Relaxed), 20);
+    }
+
+    #[test]
+    fn a_panicking_task_reaches_the_caller() {
+        let r = std::panic::catch_unwind(|| {
+            parallel_for(64, 2, &|t, _| assert!(t != 17, "task 17"));
+        });
+        assert!(r.is_err());
+        // The pool still works afterwards.
+        let n = AtomicUsize::new(0);
+        parallel_for(64, 2, &|_, _| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 64);
+    }
+}
