@@ -1,9 +1,20 @@
-//! A persistent, allocation-free fork-join pool for the GEMM and convolution kernels.
+//! A persistent, allocation-free fork-join pool for the GEMM and convolution kernels, whose idle
+//! workers sleep.
 //!
 //! rayon's `join`/`scope`/`broadcast` and faer's `Par::Rayon` allocate job boxes, queue blocks
 //! and temporary buffers on every call; a frame of the model makes thousands of such calls. This
 //! pool is created once (on first use, one worker per extra hardware thread) and then dispatches
-//! work through a mutex/condvar pair and an atomic task counter: no heap allocation per call.
+//! work through a mutex/condvar pair and atomic counters: no heap allocation per call.
+//!
+//! Built for a machine shared by several model processes (the runtime runs six on one CPU):
+//! - an idle worker spins for at most [`SPIN_ROUNDS`] pause instructions (a few microseconds)
+//!   and then parks on a condvar (a futex): a process with nothing to do costs no CPU;
+//! - the caller never waits for a worker that has not started: a worker *joins* a call with one
+//!   compare-and-swap on a word holding the call's generation and a "closed" bit, and the caller
+//!   closes the call as soon as it has run out of tasks itself. It then waits only for the
+//!   workers that joined and are still running a task. A worker the OS has not scheduled yet
+//!   (its core busy with another process) simply misses the call; the caller has done its
+//!   share by then.
 //!
 //! The degree of parallelism of a call is `min(rayon::current_num_threads(), 1 + workers)`, so
 //! the existing knob (the size of the rayon pool the caller runs in, e.g. `--threads` of the
@@ -16,24 +27,38 @@ use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex, MutexGuard, OnceLock, TryLockError};
 
+/// Pause instructions an idle worker (or a caller waiting for a joined worker) spins before it
+/// parks on a condvar: bounded and short, a few microseconds.
+pub const SPIN_ROUNDS: u32 = 256;
+
+/// The "closed" bit of [`Pool::join`]: set by the caller once it has no tasks left to claim.
+const CLOSED: u64 = 1 << 31;
+/// The count of joined, still-running workers in [`Pool::join`].
+const COUNT: u64 = CLOSED - 1;
+/// The generation tag of [`Pool::join`] (its upper 32 bits).
+const GEN: u64 = !(CLOSED | COUNT);
+
+fn gen_tag(generation: u64) -> u64 {
+    (generation << 32) & GEN
+}
+
 /// The work of one call: a type-erased `&dyn Fn(task, thread)` valid until the call returns.
 #[derive(Clone, Copy)]
 struct Job {
     f: *const (dyn Fn(usize, usize) + Sync),
     n_tasks: usize,
-    /// Workers `0..helpers` take part (worker `w` runs as thread `w + 1`).
+    /// Workers `0..helpers` may take part (worker `w` runs as thread `w + 1`).
     helpers: usize,
 }
 
-// SAFETY: the pointee is `Sync` and outlives every use (the caller waits for all helpers before
-// returning, see `parallel_for`).
+// SAFETY: the pointee is `Sync` and outlives every use: a worker dereferences it only after
+// joining the call's generation (see `Pool::try_join`), and the caller waits for every joined
+// worker before returning (see `parallel_for`).
 unsafe impl Send for Job {}
 
 struct State {
     generation: u64,
     job: Option<Job>,
-    /// Helpers of the current generation that have not finished yet.
-    pending: usize,
 }
 
 struct Pool {
@@ -43,6 +68,10 @@ struct Pool {
     busy: Mutex<()>,
     state: Mutex<State>,
     start: Condvar,
+    /// `gen_tag(generation) | CLOSED? | joined workers still running`.
+    join: AtomicU64,
+    /// Paired with `done`: a caller waiting for joined workers to finish sleeps here.
+    done_lock: Mutex<()>,
     done: Condvar,
     /// Mirror of `State::generation` so idle workers can spin briefly without the lock.
     hint: AtomicU64,
@@ -65,9 +94,10 @@ impl Pool {
                 state: Mutex::new(State {
                     generation: 0,
                     job: None,
-                    pending: 0,
                 }),
                 start: Condvar::new(),
+                join: AtomicU64::new(CLOSED),
+                done_lock: Mutex::new(()),
                 done: Condvar::new(),
                 hint: AtomicU64::new(0),
                 next_task: AtomicUsize::new(0),
@@ -96,8 +126,9 @@ impl Pool {
     fn worker(&'static self, w: usize) {
         let mut seen = 0u64;
         loop {
-            // Spin a little first: back-to-back kernels then start without a futex round trip.
-            for _ in 0..4000 {
+            // A short, bounded spin: back-to-back kernels then start without a futex round
+            // trip, and an idle process parks within microseconds.
+            for _ in 0..SPIN_ROUNDS {
                 if self.hint.load(Ordering::Acquire) != seen {
                     break;
                 }
@@ -114,18 +145,61 @@ impl Pool {
                     _ => continue,
                 }
             };
-            self.run_tasks(job, w + 1);
-            let mut st = lock(&self.state);
-            st.pending -= 1;
-            if st.pending == 0 {
-                self.done.notify_all();
+            if !self.try_join(seen) {
+                // The caller finished this call without us (or a newer call began).
+                continue;
             }
+            self.run_tasks(job, w + 1);
+            let prev = self.join.fetch_sub(1, Ordering::AcqRel);
+            if prev & CLOSED != 0 && prev & COUNT == 1 {
+                // The last joined worker of a closed call: wake the caller.
+                let _g = lock(&self.done_lock);
+                self.done.notify_one();
+            }
+        }
+    }
+
+    /// Registers the calling worker in call `generation` unless that call is closed or over.
+    fn try_join(&self, generation: u64) -> bool {
+        let tag = gen_tag(generation);
+        let mut s = self.join.load(Ordering::Acquire);
+        loop {
+            if s & GEN != tag || s & CLOSED != 0 {
+                return false;
+            }
+            match self
+                .join
+                .compare_exchange_weak(s, s + 1, Ordering::AcqRel, Ordering::Acquire)
+            {
+                Ok(_) => return true,
+                Err(now) => s = now,
+            }
+        }
+    }
+
+    /// Closes the current call (no worker may join it any more) and waits until every worker
+    /// that joined it has finished: a short spin, then the `done` condvar.
+    fn close_and_wait(&self) {
+        let prev = self.join.fetch_or(CLOSED, Ordering::AcqRel);
+        if prev & COUNT == 0 {
+            return;
+        }
+        for _ in 0..SPIN_ROUNDS {
+            if self.join.load(Ordering::Acquire) & COUNT == 0 {
+                return;
+            }
+            std::hint::spin_loop();
+        }
+        let mut g = lock(&self.done_lock);
+        while self.join.load(Ordering::Acquire) & COUNT != 0 {
+            g = self.done.wait(g).unwrap_or_else(|e| e.into_inner());
         }
     }
 
     /// Claims and runs tasks of `job` as thread `thread` until none are left.
     fn run_tasks(&self, job: Job, thread: usize) {
-        // SAFETY: `job.f` stays valid until every helper has decremented `pending`.
+        // SAFETY: `job.f` stays valid until the caller has closed the call and every joined
+        // worker has left it (`close_and_wait`); only the caller and joined workers get here.
         let f = unsafe { &*job.f };
         let r = catch_unwind(AssertUnwindSafe(|| {
             loop {
@@ -158,9 +232,10 @@ pub fn num_threads() -> usize {
 /// (the caller is thread 0; `thread < threads` always), and returns when all tasks are done.
 ///
 /// Tasks are claimed dynamically (a shared counter), so a thread slowed by other load does
-/// less. Allocates nothing (after the pool's one-time start). If the pool is in use (a nested or
-/// concurrent call), or `threads <= 1`, every task runs inline on the caller as thread 0.
-/// A panic in a task is re-raised on the caller after all threads have stopped.
+/// less, and a worker that has not woken by the time the caller runs out of tasks is not
+/// waited for. Allocates nothing (after the pool's one-time start). If the pool is in use (a
+/// nested or concurrent call), or `threads <= 1`, every task runs inline on the caller as
+/// thread 0. A panic in a task is re-raised on the caller after all threads have stopped.
 pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     if n_tasks == 0 {
         return;
@@ -181,8 +256,8 @@ pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + 
         Err(TryLockError::Poisoned(e)) => e.into_inner(),
         Err(TryLockError::WouldBlock) => return inline(),
     };
-    // SAFETY (lifetime erasure): `Finish` below waits for every helper before this frame ends,
-    // also when `f` panics on this thread.
+    // SAFETY (lifetime erasure): `Finish` below closes the call and waits for every joined
+    // worker before this frame ends, also when `f` panics on this thread.
     let f_static: *const (dyn Fn(usize, usize) + Sync) = unsafe {
         std::mem::transmute::<&(dyn Fn(usize, usize) + Sync), &'static (dyn Fn(usize, usize) + Sync)>(
             f,
@@ -199,7 +274,8 @@ pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + 
         let mut st = lock(&pool.state);
         st.generation += 1;
         st.job = Some(job);
-        st.pending = helpers;
+        // Open the call for joining before any worker can see it.
+        pool.join.store(gen_tag(st.generation), Ordering::Release);
         pool.hint.store(st.generation, Ordering::Release);
         pool.start.notify_all();
     }
@@ -207,11 +283,8 @@ pub fn parallel_for(n_tasks: usize, threads: usize, f: &(dyn Fn(usize, usize) + 
     struct Finish(&'static Pool);
     impl Drop for Finish {
         fn drop(&mut self) {
-            let mut st = lock(&self.0.state);
-            while st.pending > 0 {
-                st = self.0.done.wait(st).unwrap_or_else(|e| e.into_inner());
-            }
-            st.job = None;
+            self.0.close_and_wait();
+            lock(&self.0.state).job = None;
         }
     }
     let finish = Finish(pool);
@@ -355,5 +428,54 @@ mod tests {
             n.fetch_add(1, Ordering::Relaxed);
         });
         assert_eq!(n.load(Ordering::Relaxed), 64);
+    }
+
+    /// CPU time (user + system, clock ticks) of this process's pool workers, from procfs.
+    #[cfg(target_os = "linux")]
+    fn worker_cpu_ticks() -> Option<u64> {
+        let mut total = None;
+        for task in std::fs::read_dir("/proc/self/task").ok()? {
+            let dir = task.ok()?.path();
+            let comm = std::fs::read_to_string(dir.join("comm")).ok()?;
+            if !comm.starts_with("aligndrive-nn-") {
+                continue;
+            }
+            let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+            // Fields after the parenthesised name: state is field 3, utime 14, stime 15.
+            let rest = &stat[stat.rfind(')')? + 2..];
+            let f: Vec<&str> = rest.split(' ').collect();
+            let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+            total = Some(total.unwrap_or(0) + ticks);
+        }
+        total
+    }
+
+    /// The regression that got the first version of this pool reverted: idle workers that
+    /// spin burn a core per process. After a burst of calls the workers must park and use no
+    /// CPU while the process is idle.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn idle_workers_park_and_use_no_cpu() {
+        let n = AtomicUsize::new(0);
+        for _ in 0..200 {
+            parallel_for(8, 2, &|_, _| {
+                n.fetch_add(1, Ordering::Relaxed);
+            });
+        }
+        assert_eq!(n.load(Ordering::Relaxed), 1600);
+        if Pool::global().workers.load(Ordering::Acquire) == 0 {
+            eprintln!("idle_workers_park_and_use_no_cpu: 1 hardware thread, no workers to check");
+            return;
+        }
+        let before = worker_cpu_ticks().expect("procfs: the pool's worker threads");
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        let after = worker_cpu_ticks().expect("procfs: the pool's worker threads");
+        // A spinning worker accrues ~50 ticks (at 100 Hz) in 0.5 s even on a loaded machine;
+        // a parked one accrues none. Allow one tick of accounting granularity.
+        assert!(
+            after - before <= 1,
+            "pool workers used {} clock ticks while idle for 0.5 s: they spin instead of parking",
+            after - before
+        );
     }
 }
