@@ -248,7 +248,9 @@ pub mod frame {
 /// them straight into the loaned sample), then the frame tensors the planning stages need,
 /// passed through (so planning never has to match frames to features).
 pub mod features {
-    /// FPN features of every camera and level: per camera, per level `[C, h_l, w_l]`, flat.
+    /// FPN features of every camera and level, channels-last and level-major: per level, per
+    /// camera `[h_l, w_l, C]`, flat (the deformable sampler's layout: planning samples the
+    /// sample in place).
     pub const FPN: &str = "features";
     /// Final box states `[N_a, 11]`.
     pub const DET_ANCHOR: &str = "det.anchor";

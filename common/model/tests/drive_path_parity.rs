@@ -24,7 +24,7 @@ use aligndrive_model::drive_path::{
     DrivePath, DrivePathInputs, DrivePathLayout, DrivePathShape, DrivePathTrace, FusionInputs,
     OUTPUT_NAMES,
 };
-use aligndrive_nn::{FeatureMaps, WeightSource};
+use aligndrive_nn::{FeatureGeometry, WeightSource};
 use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
@@ -53,7 +53,9 @@ fn read(path: &Path) -> HashMap<String, (Vec<usize>, Vec<f64>)> {
 
 /// The frame's inputs as owned f32 (and the f64 timestamp).
 struct Frame {
-    maps: FeatureMaps,
+    geometry: FeatureGeometry,
+    /// The features as the perception sample holds them (channels-last, level-major).
+    maps: Vec<f32>,
     t: HashMap<String, Vec<f32>>,
     timestamp: f64,
 }
@@ -61,15 +63,21 @@ struct Frame {
 fn frame(cfg: &Config, inputs: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize) -> Frame {
     let m = &cfg.model;
     let levels: Vec<(usize, usize)> = (0..FPN_LEVELS).map(|l| m.level_hw(l)).collect();
-    let mut maps = FeatureMaps::new(m.cameras, m.embed_dims, &levels);
+    let geometry = FeatureGeometry::new(m.cameras, m.embed_dims, &levels);
+    let mut maps = vec![0.0; geometry.len()];
     let f32v = |name: &str| -> Vec<f32> {
         let (_, v) = inputs
             .get(name)
             .unwrap_or_else(|| panic!("fixture lacks input {name}"));
         v.iter().map(|&x| x as f32).collect()
     };
-    for l in 0..FPN_LEVELS {
-        maps.set_level(l, &f32v(&format!("f{k}.features.l{l}")));
+    // The export holds each level as the official `[Ncam, C, H_l, W_l]`.
+    for (l, &(h, w)) in levels.iter().enumerate() {
+        let level = f32v(&format!("f{k}.features.l{l}"));
+        let n = m.embed_dims * h * w;
+        for cam in 0..m.cameras {
+            geometry.write_chw(&mut maps, cam, l, &level[cam * n..(cam + 1) * n]);
+        }
     }
     let names = [
         "projection",
@@ -93,13 +101,18 @@ fn frame(cfg: &Config, inputs: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usiz
         .chain(std::iter::once(("image_wh".to_string(), f32v("image_wh"))))
         .collect();
     let timestamp = inputs[&format!("f{k}.timestamp")].1[0];
-    Frame { maps, t, timestamp }
+    Frame {
+        geometry,
+        maps,
+        t,
+        timestamp,
+    }
 }
 
 fn model_inputs(fr: &Frame) -> DrivePathInputs<'_> {
     let t = |n: &str| fr.t[n].as_slice();
     DrivePathInputs {
-        features: &fr.maps,
+        features: fr.geometry.view(&fr.maps).expect("sized by the geometry"),
         projection: t("projection"),
         image_wh: (t("image_wh")[0], t("image_wh")[1]),
         fusion: FusionInputs {

@@ -51,13 +51,22 @@ fn main() {
     });
 
     let hw = [(88, 160), (44, 80), (22, 40), (11, 20)];
-    let mut fm = FeatureMaps::new(6, 256, &hw);
+    let geo = FeatureGeometry::new(6, 256, &hw);
+    let mut data = vec![0.0; geo.len()];
     let levels: Vec<Vec<f32>> = hw.iter().map(|&(h, w)| fill(6 * 256 * h * w)).collect();
-    time("FeatureMaps fill (6 cams, 4 levels, C=256)", 5, || {
-        for (l, m) in levels.iter().enumerate() {
-            fm.set_level(l, m);
-        }
-    });
+    // What a channels-first producer would pay (the FPN writes channels-last directly).
+    time(
+        "CHW -> channels-last transpose (6 cams, 4 levels, C=256)",
+        5,
+        || {
+            for (l, (m, &(h, w))) in levels.iter().zip(&hw).enumerate() {
+                for cam in 0..6 {
+                    geo.write_chw(&mut data, cam, l, &m[cam * 256 * h * w..]);
+                }
+            }
+        },
+    );
+    let fm = geo.view(&data).expect("sized by the geometry");
     let (n, p, g) = (900, 13, 8);
     let uv: Vec<f32> = fill(n * 6 * p * 2).iter().map(|v| v + 0.5).collect();
     let w = vec![1.0 / (6.0 * 4.0 * 13.0); n * 6 * 4 * p * g];

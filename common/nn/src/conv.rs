@@ -43,6 +43,8 @@ pub struct Conv2d {
 pub struct ConvScratch {
     col: Vec<f32>,
     pack: Vec<f32>,
+    /// The channels-first output of [`Conv2d::forward_channels_last`]'s portable path.
+    stage: Vec<f32>,
 }
 
 /// Parameters of an mmdet BatchNorm2d (eval mode).
@@ -311,7 +313,7 @@ impl Conv2d {
                 1
             };
             let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
-            winograd::conv(wg, x, n, h, w, out, residual, relu, buf, threads);
+            winograd::conv(wg, x, n, h, w, out, residual, relu, false, buf, threads);
             return (oh, ow);
         }
         match &self.packed {
@@ -356,6 +358,47 @@ impl Conv2d {
                 }
             }
         }
+        (oh, ow)
+    }
+
+    /// `out[H_out, W_out, C_out] = conv(x[C_in, h, w])`: one image, written channels-last (the
+    /// layout the deformable sampler reads, [`crate::FeatureMaps`]); returns `(H_out, W_out)`.
+    ///
+    /// On the Winograd path (3×3 stride-1 padding-1 with AVX-512F) the output transform stores
+    /// each value at its channels-last place directly: one write of `out`, no transpose. Other
+    /// convs, and every conv without AVX-512F, run [`Conv2d::forward`] into a channels-first
+    /// buffer of `scratch` and transpose it into `out`. Allocates only while `scratch` grows.
+    ///
+    /// # Panics
+    /// If `x` or `out` is too short, or the kernel exceeds the padded input.
+    pub fn forward_channels_last(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+    ) -> (usize, usize) {
+        let (oh, ow) = self.check_dims(x, 1, h, w, out);
+        if let Some(wg) = &self.winograd {
+            let macs = (self.out_ch * oh * ow).saturating_mul(self.in_ch * 9);
+            let threads = if macs >= 1 << 20 {
+                crate::parallel::num_threads()
+            } else {
+                1
+            };
+            let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
+            winograd::conv(wg, x, 1, h, w, out, None, false, true, buf, threads);
+            return (oh, ow);
+        }
+        let len = self.out_ch * oh * ow;
+        let mut stage = std::mem::take(&mut scratch.stage);
+        if stage.len() < len {
+            stage.resize(len, 0.0);
+        }
+        self.forward(x, h, w, &mut stage, scratch);
+        crate::sampling::chw_to_hwc(&stage[..len], self.out_ch, oh * ow, &mut out[..len]);
+        scratch.stage = stage;
         (oh, ow)
     }
 
@@ -591,6 +634,41 @@ mod tests {
                 }
                 let (o, e) = (&out, &expected);
                 assert_close(o, e, 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn channels_last_output_matches_the_transposed_reference() {
+        let src = WeightSource::generator(13);
+        // Winograd shapes (3x3 s1 p1, odd sizes, more channels than one register block) and
+        // the transposing fallback (a 1x1 and a strided conv, Winograd switched off).
+        let cases = [
+            (16, 20, 3, 1, 1, 13, 17),
+            (40, 33, 3, 1, 1, 9, 22),
+            (7, 4, 1, 1, 0, 6, 5),
+            (9, 12, 3, 2, 1, 15, 22),
+        ];
+        for (t, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+            let conv = Conv2d::load(&src.root().pp(t), ci, co, k, s, p, true);
+            let x = randn(ci * h * w, 30 + t as u64);
+            let (oh, ow) = conv.out_hw(h, w);
+            let mut chw = vec![0.0; co * oh * ow];
+            conv.forward_reference(&x, h, w, &mut chw);
+            let mut expected = vec![0.0; co * oh * ow];
+            for c in 0..co {
+                for px in 0..oh * ow {
+                    expected[px * co + c] = chw[c * oh * ow + px];
+                }
+            }
+            let mut sc = ConvScratch::default();
+            for conv in [conv.clone(), conv.with_winograd(false)] {
+                let mut out = vec![f32::NAN; co * oh * ow];
+                assert_eq!(
+                    conv.forward_channels_last(&x, h, w, &mut out, &mut sc),
+                    (oh, ow)
+                );
+                assert_close(&out, &expected, 1e-4);
             }
         }
     }

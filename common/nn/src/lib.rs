@@ -52,7 +52,9 @@ pub use posenc::{
     gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d, sincos_1d_table,
     sincos_1d_table_vec,
 };
-pub use sampling::{FeatureMaps, deformable_aggregation, deformable_aggregation_reference};
+pub use sampling::{
+    FeatureGeometry, FeatureMaps, deformable_aggregation, deformable_aggregation_reference,
+};
 pub use seq::{Layer, Seq, SeqBuilder, SeqScratch};
 pub use weights::{
     Checkpoint, CheckpointError, Init, LoadProblem, LoadReport, Tensor, Vb, WeightSource,

@@ -2,9 +2,10 @@
 //! (`ops/src/deformable_aggregation_cuda.cu`).
 //!
 //! Layouts (row-major):
-//! - feature maps: per level `l`, `[Ncam, C, H_l, W_l]` (CHW per camera, as the FPN produces
-//!   them). [`FeatureMaps`] keeps a channels-last copy `[level][cam][H_l, W_l, C]`, rebuilt once
-//!   per frame into its own preallocated buffer.
+//! - feature maps: channels-last, level-major: per level `l`, per camera, `[H_l, W_l, C]`
+//!   ([`FeatureGeometry`] says where each map sits; [`FeatureMaps`] is a borrowed view of a
+//!   slice in that layout — the perception sample itself, which the FPN writes in this layout
+//!   and every consumer samples in place).
 //! - `uv`: `[N, Ncam, P, 2]` normalised image coordinates `(u, v)` in (0, 1), shared by all levels.
 //! - `weights`: `[N, Ncam, L, P, G]` (already softmaxed), G fastest.
 //! - output: `[N, C]`; channel `c` belongs to group `c / (C/G)`.
@@ -13,24 +14,23 @@
 //! `w = u·W_l − 0.5`, bilinear with zeros for out-of-range corners (grid_sample
 //! `align_corners=False`, zero padding), `out[n, c] += weight[n, cam, l, p, g(c)] · sample`.
 
-use rayon::prelude::*;
-
-/// Channels-last, multi-level, multi-camera feature maps for [`deformable_aggregation`].
-#[derive(Clone, Debug)]
-pub struct FeatureMaps {
+/// Where the channels-last maps of every camera and level sit in one flat slice: level-major
+/// (all cameras of a level are contiguous), each map `[H_l, W_l, C]`. Built once per stage.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FeatureGeometry {
     num_cams: usize,
     channels: usize,
     levels: Vec<(usize, usize)>,
     /// Start of level `l` (its cameras follow each other, `H_l·W_l·C` values each).
     offsets: Vec<usize>,
-    data: Vec<f32>,
+    len: usize,
 }
 
 /// Tile size of the CHW → HWC transpose.
 const TILE: usize = 32;
 
 /// `dst[p·C + c] = src[c·HW + p]` (tiled for cache friendliness).
-fn chw_to_hwc(src: &[f32], c: usize, hw: usize, dst: &mut [f32]) {
+pub(crate) fn chw_to_hwc(src: &[f32], c: usize, hw: usize, dst: &mut [f32]) {
     for c0 in (0..c).step_by(TILE) {
         let c1 = (c0 + TILE).min(c);
         for p0 in (0..hw).step_by(TILE) {
@@ -45,11 +45,9 @@ fn chw_to_hwc(src: &[f32], c: usize, hw: usize, dst: &mut [f32]) {
     }
 }
 
-impl FeatureMaps {
-    /// Allocates the buffer for `num_cams` cameras, `channels` channels and levels of
-    /// `(H_l, W_l)`; contents start at zero. Allocate once and reuse every frame.
+impl FeatureGeometry {
+    /// The layout of `num_cams` cameras, `channels` channels and levels of `(H_l, W_l)`.
     pub fn new(num_cams: usize, channels: usize, level_hw: &[(usize, usize)]) -> Self {
-        // Level-major: all cameras of a level are contiguous (filled in parallel).
         let mut offsets = Vec::with_capacity(level_hw.len());
         let mut total = 0;
         for &(h, w) in level_hw {
@@ -61,8 +59,18 @@ impl FeatureMaps {
             channels,
             levels: level_hw.to_vec(),
             offsets,
-            data: vec![0.0; total],
+            len: total,
         }
+    }
+
+    /// Floats of the whole tensor.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the tensor is empty (no cameras, channels or levels).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
     }
 
     /// Number of cameras.
@@ -80,52 +88,98 @@ impl FeatureMaps {
         &self.levels
     }
 
-    /// Copies one camera's CHW map `[C, H_l, W_l]` of level `level` in. Allocates nothing.
+    /// The range of camera `cam`'s level-`level` map `[H_l, W_l, C]` in the flat tensor.
     ///
     /// # Panics
-    /// If `cam`/`level` is out of range or `chw` is shorter than `C·H_l·W_l`.
-    pub fn set_camera_level(&mut self, cam: usize, level: usize, chw: &[f32]) {
+    /// If `cam` or `level` is out of range.
+    pub fn range(&self, cam: usize, level: usize) -> std::ops::Range<usize> {
         assert!(
             cam < self.num_cams && level < self.levels.len(),
-            "FeatureMaps: cam/level out of range"
+            "FeatureGeometry: cam {cam} / level {level} out of range"
         );
         let (h, w) = self.levels[level];
         let n = h * w * self.channels;
-        assert!(
-            chw.len() >= n,
-            "FeatureMaps: map shorter than {}x{h}x{w}",
-            self.channels
-        );
         let off = self.offsets[level] + cam * n;
-        chw_to_hwc(chw, self.channels, h * w, &mut self.data[off..off + n]);
+        off..off + n
     }
 
-    /// Copies a whole level `[Ncam, C, H_l, W_l]` in (cameras in parallel). Allocates nothing.
+    /// Writes one camera's channels-first map `chw [C, H_l, W_l]` of `level` into `data` at
+    /// its channels-last place. For producers that compute channels-first (references, tests,
+    /// the portable conv path); allocates nothing.
     ///
     /// # Panics
-    /// If `level` is out of range or `maps` is too short.
-    pub fn set_level(&mut self, level: usize, maps: &[f32]) {
-        assert!(level < self.levels.len(), "FeatureMaps: level out of range");
+    /// If `cam`/`level` is out of range, or `chw` or `data` is too short.
+    pub fn write_chw(&self, data: &mut [f32], cam: usize, level: usize, chw: &[f32]) {
+        let r = self.range(cam, level);
         let (h, w) = self.levels[level];
-        let c = self.channels;
-        let n = h * w * c;
         assert!(
-            maps.len() >= self.num_cams * n,
-            "FeatureMaps: level {level} data too short"
+            chw.len() >= r.len() && data.len() >= r.end,
+            "FeatureGeometry: map shorter than {}x{h}x{w} or tensor shorter than {}",
+            self.channels,
+            self.len
         );
-        let off = self.offsets[level];
-        self.data[off..off + self.num_cams * n]
-            .par_chunks_mut(n)
-            .zip(maps.par_chunks(n))
-            .for_each(|(dst, src)| chw_to_hwc(src, c, h * w, dst));
+        chw_to_hwc(chw, self.channels, h * w, &mut data[r]);
+    }
+
+    /// Reads camera `cam`'s level-`level` map back out of `data` as channels-first
+    /// `chw [C, H_l, W_l]` (the inverse of [`Self::write_chw`]; for comparisons with a
+    /// channels-first reference).
+    ///
+    /// # Panics
+    /// If `cam`/`level` is out of range, or `data` or `chw` is too short.
+    pub fn read_chw(&self, data: &[f32], cam: usize, level: usize, chw: &mut [f32]) {
+        let r = self.range(cam, level);
+        let (h, w) = self.levels[level];
+        let (c, hw) = (self.channels, h * w);
+        assert!(
+            chw.len() >= r.len() && data.len() >= r.end,
+            "FeatureGeometry: map shorter than {c}x{h}x{w} or tensor shorter than {}",
+            self.len
+        );
+        let src = &data[r];
+        for p in 0..hw {
+            for ch in 0..c {
+                chw[ch * hw + p] = src[p * c + ch];
+            }
+        }
+    }
+
+    /// A view of `data` (at least [`Self::len`] floats) in this layout; `None` if too short.
+    pub fn view<'a>(&'a self, data: &'a [f32]) -> Option<FeatureMaps<'a>> {
+        (data.len() >= self.len).then(|| FeatureMaps {
+            geometry: self,
+            data: &data[..self.len],
+        })
+    }
+}
+
+/// Channels-last, multi-level, multi-camera feature maps for [`deformable_aggregation`]: a
+/// borrowed view (no copy) of a slice laid out by a [`FeatureGeometry`].
+#[derive(Clone, Copy, Debug)]
+pub struct FeatureMaps<'a> {
+    geometry: &'a FeatureGeometry,
+    data: &'a [f32],
+}
+
+impl<'a> FeatureMaps<'a> {
+    /// Number of cameras.
+    pub fn num_cams(&self) -> usize {
+        self.geometry.num_cams
+    }
+
+    /// Channels C.
+    pub fn channels(&self) -> usize {
+        self.geometry.channels
+    }
+
+    /// `(H_l, W_l)` of every level.
+    pub fn levels(&self) -> &'a [(usize, usize)] {
+        &self.geometry.levels
     }
 
     /// The HWC map of `(cam, level)`.
-    fn map(&self, cam: usize, level: usize) -> &[f32] {
-        let (h, w) = self.levels[level];
-        let n = h * w * self.channels;
-        let off = self.offsets[level] + cam * n;
-        &self.data[off..off + n]
+    fn map(&self, cam: usize, level: usize) -> &'a [f32] {
+        &self.data[self.geometry.range(cam, level)]
     }
 }
 
@@ -143,7 +197,7 @@ pub fn deformable_aggregation(
     groups: usize,
     out: &mut [f32],
 ) {
-    let (nc, c, nl) = (maps.num_cams, maps.channels, maps.levels.len());
+    let (nc, c, nl) = (maps.num_cams(), maps.channels(), maps.levels().len());
     assert!(
         groups > 0 && c % groups == 0,
         "DFA: C={c} not divisible by G={groups}"
@@ -158,66 +212,68 @@ pub fn deformable_aggregation(
     );
     assert!(out.len() >= n * c, "DFA: out must be [N, C]");
     let cg = c / groups;
-    out[..n * c]
-        .par_chunks_mut(c)
-        .enumerate()
-        .for_each(|(i, o)| {
-            o.fill(0.0);
-            for cam in 0..nc {
-                for (l, &(h, w)) in maps.levels.iter().enumerate() {
-                    let fm = maps.map(cam, l);
-                    for p in 0..num_pts {
-                        let ui = ((i * nc + cam) * num_pts + p) * 2;
-                        let (u, v) = (uv[ui], uv[ui + 1]);
-                        // NaN fails every comparison below and is skipped too.
-                        if !(u > 0.0 && u < 1.0 && v > 0.0 && v < 1.0) {
+    let threads = if n * nc * nl * num_pts * c >= 1 << 16 {
+        crate::parallel::num_threads()
+    } else {
+        1
+    };
+    crate::parallel::for_each_chunk_mut(&mut out[..n * c], c, threads, &|i, o| {
+        o.fill(0.0);
+        for cam in 0..nc {
+            for (l, &(h, w)) in maps.levels().iter().enumerate() {
+                let fm = maps.map(cam, l);
+                for p in 0..num_pts {
+                    let ui = ((i * nc + cam) * num_pts + p) * 2;
+                    let (u, v) = (uv[ui], uv[ui + 1]);
+                    // NaN fails every comparison below and is skipped too.
+                    if !(u > 0.0 && u < 1.0 && v > 0.0 && v < 1.0) {
+                        continue;
+                    }
+                    let wb = (((i * nc + cam) * nl + l) * num_pts + p) * groups;
+                    let wg = &weights[wb..wb + groups];
+                    let h_im = v * h as f32 - 0.5;
+                    let w_im = u * w as f32 - 0.5;
+                    let (hl, wl) = (h_im.floor(), w_im.floor());
+                    let (lh, lw) = (h_im - hl, w_im - wl);
+                    let (hh, hw) = (1.0 - lh, 1.0 - lw);
+                    let (hl, wl) = (hl as isize, wl as isize);
+                    // Corners (y, x, weight); invalid corners get weight 0 and a safe index 0.
+                    let corner = |y: isize, x: isize, bw: f32| -> (usize, f32) {
+                        if y >= 0 && x >= 0 && y < h as isize && x < w as isize {
+                            ((y as usize * w + x as usize) * c, bw)
+                        } else {
+                            (0, 0.0)
+                        }
+                    };
+                    let (i1, w1) = corner(hl, wl, hh * hw);
+                    let (i2, w2) = corner(hl, wl + 1, hh * lw);
+                    let (i3, w3) = corner(hl + 1, wl, lh * hw);
+                    let (i4, w4) = corner(hl + 1, wl + 1, lh * lw);
+                    let (f1, f2, f3, f4) = (
+                        &fm[i1..i1 + c],
+                        &fm[i2..i2 + c],
+                        &fm[i3..i3 + c],
+                        &fm[i4..i4 + c],
+                    );
+                    for (g, &wt) in wg.iter().enumerate() {
+                        if wt == 0.0 {
                             continue;
                         }
-                        let wb = (((i * nc + cam) * nl + l) * num_pts + p) * groups;
-                        let wg = &weights[wb..wb + groups];
-                        let h_im = v * h as f32 - 0.5;
-                        let w_im = u * w as f32 - 0.5;
-                        let (hl, wl) = (h_im.floor(), w_im.floor());
-                        let (lh, lw) = (h_im - hl, w_im - wl);
-                        let (hh, hw) = (1.0 - lh, 1.0 - lw);
-                        let (hl, wl) = (hl as isize, wl as isize);
-                        // Corners (y, x, weight); invalid corners get weight 0 and a safe index 0.
-                        let corner = |y: isize, x: isize, bw: f32| -> (usize, f32) {
-                            if y >= 0 && x >= 0 && y < h as isize && x < w as isize {
-                                ((y as usize * w + x as usize) * c, bw)
-                            } else {
-                                (0, 0.0)
-                            }
-                        };
-                        let (i1, w1) = corner(hl, wl, hh * hw);
-                        let (i2, w2) = corner(hl, wl + 1, hh * lw);
-                        let (i3, w3) = corner(hl + 1, wl, lh * hw);
-                        let (i4, w4) = corner(hl + 1, wl + 1, lh * lw);
-                        let (f1, f2, f3, f4) = (
-                            &fm[i1..i1 + c],
-                            &fm[i2..i2 + c],
-                            &fm[i3..i3 + c],
-                            &fm[i4..i4 + c],
-                        );
-                        for (g, &wt) in wg.iter().enumerate() {
-                            if wt == 0.0 {
-                                continue;
-                            }
-                            let r = g * cg..(g + 1) * cg;
-                            for ((((oc, a), b), cc), d) in o[r.clone()]
-                                .iter_mut()
-                                .zip(&f1[r.clone()])
-                                .zip(&f2[r.clone()])
-                                .zip(&f3[r.clone()])
-                                .zip(&f4[r])
-                            {
-                                *oc += wt * (w1 * a + w2 * b + w3 * cc + w4 * d);
-                            }
+                        let r = g * cg..(g + 1) * cg;
+                        for ((((oc, a), b), cc), d) in o[r.clone()]
+                            .iter_mut()
+                            .zip(&f1[r.clone()])
+                            .zip(&f2[r.clone()])
+                            .zip(&f3[r.clone()])
+                            .zip(&f4[r])
+                        {
+                            *oc += wt * (w1 * a + w2 * b + w3 * cc + w4 * d);
                         }
                     }
                 }
             }
-        });
+        }
+    });
 }
 
 /// Plain reference twin of [`deformable_aggregation`] reading the CHW maps directly:
@@ -290,10 +346,25 @@ mod tests {
             .enumerate()
             .map(|(i, &(h, w))| randn(nc * c * h * w, i as u64))
             .collect();
-        let mut fm = FeatureMaps::new(nc, c, &hw);
-        for (l, m) in lv.iter().enumerate() {
-            fm.set_level(l, m);
+        let geo = FeatureGeometry::new(nc, c, &hw);
+        let mut data = vec![f32::NAN; geo.len()];
+        for (l, (m, &(h, w))) in lv.iter().zip(&hw).enumerate() {
+            for cam in 0..nc {
+                geo.write_chw(&mut data, cam, l, &m[cam * c * h * w..]);
+            }
         }
+        assert!(
+            data.iter().all(|v| v.is_finite()),
+            "every value written once"
+        );
+        for (l, (m, &(h, w))) in lv.iter().zip(&hw).enumerate() {
+            let mut back = vec![0.0; c * h * w];
+            for cam in 0..nc {
+                geo.read_chw(&data, cam, l, &mut back);
+                assert_eq!(back[..], m[cam * c * h * w..(cam + 1) * c * h * w]);
+            }
+        }
+        let fm = geo.view(&data).unwrap();
         // include out-of-range and border coordinates
         let mut uv = rand_uniform(n * nc * p * 2, -0.1, 1.1, 9);
         uv[0] = 0.0;
@@ -305,15 +376,7 @@ mod tests {
         let refs: Vec<&[f32]> = lv.iter().map(Vec::as_slice).collect();
         deformable_aggregation_reference(&refs, &hw, nc, c, &uv, &w, n, p, g, &mut b);
         assert_close(&a, &b, 1e-5);
-
-        // per-camera fill gives the same buffer
-        let mut fm2 = FeatureMaps::new(nc, c, &hw);
-        for (l, &(h, w)) in hw.iter().enumerate() {
-            for cam in 0..nc {
-                fm2.set_camera_level(cam, l, &lv[l][cam * c * h * w..]);
-            }
-        }
-        assert_eq!(fm.data, fm2.data);
+        assert!(geo.view(&data[..geo.len() - 1]).is_none());
     }
 
     #[test]
@@ -321,8 +384,10 @@ mod tests {
         // 1 cam, 2 channels, one 2x4 level. Pixel (y=1, x=2) centre is u=(2+0.5)/4, v=(1+0.5)/2.
         let (h, w) = (2, 4);
         let chw: Vec<f32> = (0..2 * h * w).map(|v| v as f32).collect();
-        let mut fm = FeatureMaps::new(1, 2, &[(h, w)]);
-        fm.set_level(0, &chw);
+        let geo = FeatureGeometry::new(1, 2, &[(h, w)]);
+        let mut data = vec![0.0; geo.len()];
+        geo.write_chw(&mut data, 0, 0, &chw);
+        let fm = geo.view(&data).unwrap();
         let mut out = [0.0; 2];
         deformable_aggregation(&fm, &[0.625, 0.75], &[0.5, 2.0], 1, 1, 2, &mut out);
         assert_eq!(out, [0.5 * 6.0, 2.0 * 14.0]);

@@ -83,7 +83,8 @@ impl WinogradWeights {
 
 /// The Winograd convolution of `n` images `x [n, cin, h, w]` → `out [n, cout, h, w]` (3×3,
 /// stride 1, padding 1), `+ residual`, ReLU; `scratch` holds `threads ·
-/// scratch_per_thread()` floats.
+/// scratch_per_thread()` floats. With `channels_last` each image of `out` (and of `residual`)
+/// is `[h, w, cout]` instead: the output transform scatters into that layout directly.
 ///
 /// # Panics
 /// If a buffer is too short or the packed kernel is unavailable (callers check first).
@@ -97,6 +98,7 @@ pub(crate) fn conv(
     out: &mut [f32],
     residual: Option<&[f32]>,
     relu: bool,
+    channels_last: bool,
     scratch: &mut [f32],
     threads: usize,
 ) {
@@ -147,7 +149,7 @@ pub(crate) fn conv(
         // disjoint between tasks) inside `out` (length asserted above).
         let oimg = unsafe { std::slice::from_raw_parts_mut(o.0.add(img * out_len), out_len) };
         let rimg = residual.map(|r| &r[img * out_len..(img + 1) * out_len]);
-        output_transform(m, wts, h, w, tx, t0, nt, oimg, rimg, relu);
+        output_transform(m, wts, h, w, tx, t0, nt, oimg, rimg, relu, channels_last);
     };
     parallel::parallel_for(n * blocks, threads, &task);
     crate::matmul::clear_upper_simd_state();
@@ -223,7 +225,8 @@ fn input_transform(
     }
 }
 
-/// `out[co, 2ty+i, 2tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual))` for the block's tiles.
+/// `out[co, 2ty+i, 2tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual))` for the block's tiles
+/// (`out[2ty+i, 2tx+j, co]` with `channels_last`; `residual` in the same layout as `out`).
 #[allow(clippy::too_many_arguments)]
 fn output_transform(
     m: &[f32],
@@ -236,8 +239,11 @@ fn output_transform(
     out: &mut [f32],
     residual: Option<&[f32]>,
     relu: bool,
+    channels_last: bool,
 ) {
     let cout = wts.cout;
+    // (base, pixel stride) of channel `co`'s values in `out`.
+    let (plane_stride, pixel_stride) = if channels_last { (1, cout) } else { (h * w, 1) };
     for co in 0..cout {
         let mrow = |xi: usize| &m[(xi * cout + co) * TB..(xi * cout + co + 1) * TB];
         // s = Aᵀ M (2×4 per tile), then Y = s A (2×2)
@@ -250,8 +256,7 @@ fn output_transform(
             }
         }
         let bias = wts.bias[co];
-        let plane = &mut out[co * h * w..(co + 1) * h * w];
-        let rplane = residual.map(|r| &r[co * h * w..(co + 1) * h * w]);
+        let base = co * plane_stride;
         for i in 0..2 {
             let (s0, s1, s2, s3) = (&s[i * 4], &s[i * 4 + 1], &s[i * 4 + 2], &s[i * 4 + 3]);
             for q in 0..nt {
@@ -266,15 +271,15 @@ fn output_transform(
                     if ox >= w {
                         continue;
                     }
-                    let idx = oy * w + ox;
+                    let idx = base + (oy * w + ox) * pixel_stride;
                     let mut val = yv + bias;
-                    if let Some(r) = rplane {
+                    if let Some(r) = residual {
                         val += r[idx];
                     }
                     if relu && val < 0.0 {
                         val = 0.0;
                     }
-                    plane[idx] = val;
+                    out[idx] = val;
                 }
             }
         }

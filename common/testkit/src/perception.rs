@@ -28,6 +28,24 @@ pub struct Row {
     pub exact: bool,
 }
 
+/// The `features` output (channels-last, level-major) re-laid as the reference exports it: per
+/// camera, per level `[C, H_l, W_l]`, back to back.
+pub fn features_channels_first(
+    geometry: &aligndrive_nn::FeatureGeometry,
+    data: &[f32],
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; geometry.len()];
+    let mut off = 0;
+    for cam in 0..geometry.num_cams() {
+        for (l, &(h, w)) in geometry.levels().iter().enumerate() {
+            let n = geometry.channels() * h * w;
+            geometry.read_chw(data, cam, l, &mut out[off..off + n]);
+            off += n;
+        }
+    }
+    out
+}
+
 /// The row group of an output: the tensor whose rows define the order (`det.anchor` for the
 /// det queries, `map.anchor`, the fusion selections per layer) and whether it is per layer
 /// (`[L−1, rows, ..]`).
@@ -158,6 +176,7 @@ pub fn run_parity_dump(
     let inputs = read_safetensors(&dir.join("inputs.safetensors"))?;
     let expected = read_safetensors(&dir.join("expected.safetensors"))?;
     let layout = model.layout().clone();
+    let geometry = model.feature_geometry().clone();
     let mut buf = vec![0.0f32; layout.total_len()];
     let mut rows = Vec::new();
     let mut compared = std::collections::HashSet::new();
@@ -211,6 +230,16 @@ pub fn run_parity_dump(
             let key = format!("f{frame}.{name}");
             let want = want(name)?;
             let got = out.get(name).ok_or_else(|| format!("no output `{name}`"))?;
+            // The sample holds the features channels-last and level-major (the sampler's
+            // layout); the reference exports them as the official per camera, per level
+            // `[C, H_l, W_l]`: compare (and dump) them in the reference's layout.
+            let relaid;
+            let got = if name == "features" {
+                relaid = features_channels_first(&geometry, got);
+                &relaid[..]
+            } else {
+                got
+            };
             let entry = layout
                 .entry(name)
                 .ok_or_else(|| format!("no layout entry `{name}`"))?;

@@ -1,5 +1,6 @@
-//! Drive path: the features topic in (FPN features read into the sampling store, the `fusion.*`
-//! selections, the network projection and the navigation inputs perception passed through),
+//! Drive path: the features topic in (the FPN features sampled in place in the shared sample,
+//! which perception writes channels-last for the sampler; the `fusion.*` selections, the
+//! network projection and the navigation inputs perception passed through),
 //! the paths topic out: the official drive-path head (`head.motion_plan_head` with the plan
 //! side of `head.fusion_model`) writes its outputs straight into the loaned sample, then the
 //! ego status and command go behind them for control.
@@ -11,7 +12,7 @@ use aligndrive_contracts::{TensorLayout, Topic};
 use aligndrive_model::drive_path::{
     DrivePath, DrivePathInputs, DrivePathLayout, DrivePathShape, FusionInputs,
 };
-use aligndrive_nn::{FeatureMaps, Vb};
+use aligndrive_nn::{FeatureGeometry, Vb};
 use aligndrive_runtime::stage::FrameContext;
 use aligndrive_runtime::{Stage, StageError};
 
@@ -41,15 +42,11 @@ const READS: [&str; 15] = [
 pub struct DrivePathStage {
     model: DrivePath,
     layout: DrivePathLayout,
-    level_hw: [(usize, usize); FPN_LEVELS],
-    cameras: usize,
-    c: usize,
     image_wh: (f32, f32),
     /// Rows of the command codebook (`drive_path.commands`).
     commands: usize,
-    /// The channels-last sampling store the deformable aggregation reads (filled from the
-    /// shared sample once per frame).
-    maps: FeatureMaps,
+    /// Where each camera's and level's channels-last map sits in the sample's `features`.
+    geometry: FeatureGeometry,
     /// Neutral features for [`Stage::warm_up`] (dropped after it).
     warm: Option<(TensorLayout, Vec<f32>)>,
 }
@@ -80,10 +77,7 @@ impl DrivePathStage {
             warm: Some((features, neutral)),
             model,
             layout,
-            maps: FeatureMaps::new(m.cameras, m.embed_dims, &level_hw),
-            level_hw,
-            cameras: m.cameras,
-            c: m.embed_dims,
+            geometry: FeatureGeometry::new(m.cameras, m.embed_dims, &level_hw),
             image_wh: (m.image_width as f32, m.image_height as f32),
             commands: cfg.drive_path.commands,
         })
@@ -112,17 +106,16 @@ impl Stage for DrivePathStage {
         out_layout: &TensorLayout,
     ) -> Result<(), StageError> {
         let (fl, x) = (layouts[0], inputs[0]);
+        // Sampled in place: perception wrote them channels-last, the sampler's layout.
         let features = tensor(fl, x, f::FPN)?;
-        // per camera, per level [C, H, W] → the channels-last sampling store
-        let mut off = 0;
-        for cam in 0..self.cameras {
-            for (l, &(h, w)) in self.level_hw.iter().enumerate() {
-                let len = self.c * h * w;
-                self.maps
-                    .set_camera_level(cam, l, &features[off..off + len]);
-                off += len;
-            }
-        }
+        let maps = self.geometry.view(features).ok_or_else(|| {
+            StageError(format!(
+                "features hold {} floats, the FPN maps of [model] need {} (same config as \
+                 perception)",
+                features.len(),
+                self.geometry.len()
+            ))
+        })?;
         let t = |name| tensor(fl, x, name);
         let two = |name| -> Result<[f32; 2], StageError> {
             let v = tensor(fl, x, name)?;
@@ -130,7 +123,7 @@ impl Stage for DrivePathStage {
         };
         let command = command_index(t(f::NAV_COMMAND)?[0], self.commands)?;
         let inp = DrivePathInputs {
-            features: &self.maps,
+            features: maps,
             projection: t(f::PROJECTION)?,
             image_wh: self.image_wh,
             fusion: FusionInputs {

@@ -198,7 +198,7 @@ pub enum DrivePathError {
 #[derive(Clone, Copy, Debug)]
 pub struct DrivePathInputs<'a> {
     /// The FPN feature maps (`features`), sampled in place by the deformable aggregation.
-    pub features: &'a FeatureMaps,
+    pub features: FeatureMaps<'a>,
     /// Projection matrices `[Ncam, 4, 4]` (lidar → network-size image).
     pub projection: &'a [f32],
     /// Network input `(width, height)` in pixels (`image_wh`).
@@ -746,7 +746,7 @@ impl DrivePath {
                 &b.anchor_abs,
                 &b.e,
                 q,
-                inp.features,
+                &inp.features,
                 &cams,
                 &mut b.dfa_out,
                 &mut sc.dfa,
@@ -809,10 +809,11 @@ impl DrivePath {
 mod tests {
     use super::*;
     use aligndrive_config::{Config, TINY_TOML};
-    use aligndrive_nn::WeightSource;
+    use aligndrive_nn::{FeatureGeometry, WeightSource};
 
     struct Owned {
-        maps: FeatureMaps,
+        geometry: FeatureGeometry,
+        data: Vec<f32>,
         proj: Vec<f32>,
         fusion: Vec<Vec<f32>>,
     }
@@ -824,7 +825,8 @@ mod tests {
         let model = DrivePath::load(&src.root(), &shape);
         src.finish(false).expect("strict");
         let levels: Vec<_> = (0..FPN_LEVELS).map(|l| cfg.model.level_hw(l)).collect();
-        let maps = FeatureMaps::new(shape.cameras, shape.embed_dims, &levels);
+        let geometry = FeatureGeometry::new(shape.cameras, shape.embed_dims, &levels);
+        let data = vec![0.0; geometry.len()];
         let mut proj = vec![0.0; shape.cameras * 16];
         for cam in 0..shape.cameras {
             for d in 0..4 {
@@ -849,13 +851,22 @@ mod tests {
             vec![3.0; fa],
         ];
         let layout = DrivePathLayout::new(&shape);
-        (model, layout, Owned { maps, proj, fusion })
+        (
+            model,
+            layout,
+            Owned {
+                geometry,
+                data,
+                proj,
+                fusion,
+            },
+        )
     }
 
     fn inputs(o: &Owned, t: f64) -> DrivePathInputs<'_> {
         let f = &o.fusion;
         DrivePathInputs {
-            features: &o.maps,
+            features: o.geometry.view(&o.data).expect("sized by the geometry"),
             projection: &o.proj,
             image_wh: (128.0, 64.0),
             fusion: FusionInputs {

@@ -7,7 +7,7 @@
 //! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
 
 use aligndrive_nn::conv::BatchNorm;
-use aligndrive_nn::{Conv2d, ConvScratch, Vb, max_pool2d, relu_inplace};
+use aligndrive_nn::{Conv2d, ConvScratch, Vb, max_pool2d};
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
@@ -136,9 +136,9 @@ impl Backbone {
 
     /// One image `[3, h, w]` → `scratch.c[0..4]`. Allocates nothing after the first call.
     pub(crate) fn forward(&self, img: &[f32], h: usize, w: usize, s: &mut BackboneScratch) {
-        let (sh, sw) = self.stem.forward(img, h, w, &mut s.t1, &mut s.conv);
-        let n = 64 * sh * sw;
-        relu_inplace(&mut s.t1[..n]);
+        let (sh, sw) = self
+            .stem
+            .forward_fused(img, 1, h, w, &mut s.t1, None, true, &mut s.conv);
         let (mut ch, (mut ph, mut pw)) = (64, max_pool2d(&s.t1, 64, sh, sw, 3, 2, 1, &mut s.cur));
         for (si, stage) in self.stages.iter().enumerate() {
             for blk in stage {
@@ -164,7 +164,8 @@ impl Backbone {
 }
 
 impl ResBlock {
-    /// `out = relu(branch(x) + identity(x))`; returns `(h, w, channels)` of the output.
+    /// `out = relu(branch(x) + identity(x))` (the residual add and ReLU fused into the last
+    /// conv's store); returns `(h, w, channels)` of the output.
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -178,26 +179,24 @@ impl ResBlock {
         cs: &mut ConvScratch,
     ) -> (usize, usize, usize) {
         let last = self.convs.len() - 1;
-        // conv1 → t1 (relu) → [conv2 → t2 (relu)] → last conv → out.
-        let (oh, ow) = self.convs[0].forward(x, h, w, t1, cs);
-        relu_inplace(&mut t1[..self.convs[0].out_channels() * oh * ow]);
-        let (ch, cw) = if last == 2 {
-            let (h2, w2) = self.convs[1].forward(t1, oh, ow, t2, cs);
-            relu_inplace(&mut t2[..self.convs[1].out_channels() * h2 * w2]);
-            self.convs[2].forward(t2, h2, w2, out, cs)
-        } else {
-            self.convs[1].forward(t1, oh, ow, out, cs)
-        };
-        let oc = self.convs[last].out_channels();
-        let n = oc * ch * cw;
-        match &self.downsample {
+        // The identity first (x, or the downsample conv of x), then conv1 → t1 (ReLU fused) →
+        // [conv2 → t2 (ReLU fused)] → the last conv with the identity and the ReLU fused into
+        // its store → out.
+        let identity: &[f32] = match &self.downsample {
             Some(d) => {
                 d.forward(x, h, w, ds, cs);
-                out[..n].iter_mut().zip(&ds[..n]).for_each(|(o, i)| *o += i);
+                ds
             }
-            None => out[..n].iter_mut().zip(&x[..n]).for_each(|(o, i)| *o += i),
-        }
-        relu_inplace(&mut out[..n]);
+            None => x,
+        };
+        let (oh, ow) = self.convs[0].forward_fused(x, 1, h, w, t1, None, true, cs);
+        let (ch, cw) = if last == 2 {
+            let (h2, w2) = self.convs[1].forward_fused(t1, 1, oh, ow, t2, None, true, cs);
+            self.convs[2].forward_fused(t2, 1, h2, w2, out, Some(identity), true, cs)
+        } else {
+            self.convs[1].forward_fused(t1, 1, oh, ow, out, Some(identity), true, cs)
+        };
+        let oc = self.convs[last].out_channels();
         (ch, cw, oc)
     }
 }

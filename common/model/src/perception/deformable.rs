@@ -213,7 +213,7 @@ impl Dfa {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use aligndrive_nn::WeightSource;
+    use aligndrive_nn::{FeatureGeometry, WeightSource};
 
     #[test]
     fn add_residual_is_the_sum_of_the_cat_halves() {
@@ -225,13 +225,15 @@ mod tests {
         let add = Dfa::load(&vb, kps, c, g, Residual::Add);
         assert_eq!((cat.out_dim(), add.out_dim()), (2 * c, c));
         let hw = [(8, 16), (4, 8), (2, 4), (1, 2)];
-        let mut maps = FeatureMaps::new(1, c, &hw);
+        let geo = FeatureGeometry::new(1, c, &hw);
+        let mut data = vec![0.0; geo.len()];
         for (l, &(h, w)) in hw.iter().enumerate() {
             let v: Vec<f32> = (0..c * h * w)
                 .map(|i| ((i * 7 + l) % 13) as f32 / 6.0 - 1.0)
                 .collect();
-            maps.set_camera_level(0, l, &v);
+            geo.write_chw(&mut data, 0, l, &v);
         }
+        let maps = geo.view(&data).unwrap();
         // Pinhole looking along +y: u = 20x/y + 32, v = −20z/y + 16, depth y.
         let projection = [
             20.0, 32.0, 0.0, 0.0, 0.0, 16.0, -20.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,

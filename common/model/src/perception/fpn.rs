@@ -2,9 +2,11 @@
 //! bias, nearest top-down upsample + add, 3×3 output convs with bias (no BN). Keys under
 //! `img_neck.`: `lateral_convs.{i}.conv.{weight,bias}`, `fpn_convs.{i}.conv.{weight,bias}`.
 //!
-//! The output convs write straight into the caller's slice (the shared-memory sample).
+//! The output convs write straight into the caller's slice (the shared-memory sample),
+//! channels-last at each map's place in the [`FeatureGeometry`]: the layout the deformable
+//! sampler reads, so nobody copies or transposes the features afterwards.
 
-use aligndrive_nn::{Conv2d, ConvScratch, Vb, upsample_nearest_add};
+use aligndrive_nn::{Conv2d, ConvScratch, FeatureGeometry, Vb, upsample_nearest_add};
 
 use super::Dims;
 use super::backbone::BackboneScratch;
@@ -61,8 +63,16 @@ impl Fpn {
         Self { lateral, output, c }
     }
 
-    /// C2..C5 of one camera (`bb.c`) → `dst` = levels 0..4 `[C, H_l, W_l]` back to back.
-    pub(crate) fn forward(&self, bb: &BackboneScratch, s: &mut FpnScratch, dst: &mut [f32]) {
+    /// C2..C5 of camera `cam` (`bb.c`) → its maps `[H_l, W_l, C]` in `features`, laid out by
+    /// `geometry` (the output convs store channels-last directly).
+    pub(crate) fn forward(
+        &self,
+        bb: &BackboneScratch,
+        s: &mut FpnScratch,
+        geometry: &FeatureGeometry,
+        cam: usize,
+        features: &mut [f32],
+    ) {
         let n = self.lateral.len();
         for l in 0..n {
             let (h, w) = bb.hw[l];
@@ -74,12 +84,10 @@ impl Fpn {
             let (lo, hi) = s.lat.split_at_mut(l);
             upsample_nearest_add(&hi[0], self.c, sh, sw, &mut lo[l - 1], dh, dw);
         }
-        let mut off = 0;
         for l in 0..n {
             let (h, w) = bb.hw[l];
-            let len = self.c * h * w;
-            self.output[l].forward(&s.lat[l], h, w, &mut dst[off..off + len], &mut s.conv);
-            off += len;
+            let dst = &mut features[geometry.range(cam, l)];
+            self.output[l].forward_channels_last(&s.lat[l], h, w, dst, &mut s.conv);
         }
     }
 }

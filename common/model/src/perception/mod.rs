@@ -33,7 +33,7 @@ mod unified;
 
 use aligndrive_config::ModelConfig;
 use aligndrive_config::model::{DET_TRAJ_STEPS, FPN_LEVELS};
-use aligndrive_nn::{FeatureMaps, FfnScratch, Vb};
+use aligndrive_nn::{FeatureGeometry, FfnScratch, Vb};
 
 pub use anchors::{default_det_anchors, default_map_anchors};
 pub use outputs::{OUTPUT_NAMES, OutputEntry, OutputLayout, PerceptionOutputs};
@@ -256,11 +256,6 @@ impl Dims {
             default_dt: cfg.bank_default_time_interval,
         })
     }
-
-    /// Floats of one camera's FPN features (all levels).
-    pub(crate) fn features_per_camera(&self) -> usize {
-        self.level_hw.iter().map(|&(h, w)| h * w).sum::<usize>() * self.c
-    }
 }
 
 /// Kernel scratch shared by every op of both heads (grown once on the first frame).
@@ -283,7 +278,8 @@ pub struct Perception {
     heads: Heads,
     backbone_scratch: BackboneScratch,
     fpn_scratch: FpnScratch,
-    maps: FeatureMaps,
+    /// Where each camera's and level's channels-last map sits in the `features` output.
+    geometry: FeatureGeometry,
 }
 
 impl Perception {
@@ -308,7 +304,7 @@ impl Perception {
         );
         let backbone_scratch = BackboneScratch::new(&backbone, dims.img_h, dims.img_w);
         let fpn_scratch = FpnScratch::new(&dims);
-        let maps = FeatureMaps::new(dims.ncam, dims.c, &dims.level_hw);
+        let geometry = FeatureGeometry::new(dims.ncam, dims.c, &dims.level_hw);
         Ok(Self {
             layout: OutputLayout::new(cfg),
             dims,
@@ -317,8 +313,13 @@ impl Perception {
             heads,
             backbone_scratch,
             fpn_scratch,
-            maps,
+            geometry,
         })
+    }
+
+    /// Where each camera's and level's channels-last FPN map sits in the `features` output.
+    pub fn feature_geometry(&self) -> &FeatureGeometry {
+        &self.geometry
     }
 
     /// The output layout this graph writes.
@@ -386,7 +387,9 @@ impl Perception {
             instance_bank::Pose::from_slice(input.lidar2global).ok_or(PerceptionError::BadPose)?;
 
         let per_img = 3 * d.img_h * d.img_w;
-        let per_cam = d.features_per_camera();
+        // The FPN writes the sample's `features` once, channels-last (the sampler's layout);
+        // the heads then sample that memory in place.
+        let features = std::mem::take(&mut out.features);
         for cam in 0..d.ncam {
             {
                 let _s = tracing::info_span!("backbone", cam).entered();
@@ -395,18 +398,28 @@ impl Perception {
                     .forward(img, d.img_h, d.img_w, &mut self.backbone_scratch);
             }
             let _s = tracing::info_span!("fpn", cam).entered();
-            let dst = &mut out.features[cam * per_cam..(cam + 1) * per_cam];
-            self.fpn
-                .forward(&self.backbone_scratch, &mut self.fpn_scratch, dst);
-            let mut off = 0;
-            for (l, &(h, w)) in d.level_hw.iter().enumerate() {
-                let n = d.c * h * w;
-                self.maps.set_camera_level(cam, l, &dst[off..off + n]);
-                off += n;
-            }
+            self.fpn.forward(
+                &self.backbone_scratch,
+                &mut self.fpn_scratch,
+                &self.geometry,
+                cam,
+                features,
+            );
         }
-        self.heads.forward(&self.maps, input, &l2g, out, trace);
-        Ok(())
+        let r = match self.geometry.view(features) {
+            Some(maps) => {
+                self.heads.forward(&maps, input, &l2g, out, trace);
+                Ok(())
+            }
+            None => Err(PerceptionError::OutputSize {
+                name: "features",
+                got: features.len(),
+                expected: self.geometry.len(),
+                shape: vec![self.geometry.len()],
+            }),
+        };
+        out.features = features;
+        r
     }
 }
 

@@ -95,7 +95,9 @@ impl Sizes {
 
 outputs! {
     sizes = z;
-    /// FPN features of every camera and level: per camera, per level `[C, H_l, W_l]`.
+    /// FPN features of every camera and level, channels-last and level-major: per level `l`,
+    /// per camera, `[H_l, W_l, C]` (`aligndrive_nn::FeatureGeometry`; the layout the
+    /// deformable sampler reads in place).
     features = "features", vec![z.feat];
     /// Final box states `[Na, 11]` (the last refine's `prediction`).
     det_anchor = "det.anchor", vec![z.na, BOX_DIM];
