@@ -46,6 +46,12 @@ if [[ ! -x "$venv/bin/python" ]]; then
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet torch==2.15.0 torchvision==0.29.2 safetensors numpy
 fi
+# ONNX Runtime (and onnx, for torch.onnx.export) for bench_perception's trunk + FPN comparison;
+# topped up in venvs made before it was added.
+if ! "$venv/bin/python" -c "import onnxruntime, onnx" 2>/dev/null; then
+  echo "installing onnxruntime 1.31.1, onnx 1.23.2 into $venv" >&2
+  "$venv/bin/pip" install --quiet onnxruntime==1.31.1 onnx==1.23.2
+fi
 export OMP_NUM_THREADS="$threads"
 
 work="${keep:-$(mktemp -d)}"

@@ -17,6 +17,11 @@
 //! `decoder_layer{block}`; `deformable_aggregation`, the sampling kernel, summed over
 //! det and map and all blocks — it is part of the decoder rows). `other` = total − backbone −
 //! FPN − decoder layers per frame (instance-bank get/cache, anchor encoders, outputs).
+//!
+//! With torch, a second table per config puts the trunk and the FPN (all cameras as one batch on
+//! torch's side) beside PyTorch fp32 and bf16 channels-last and ONNX Runtime fp32 (the script's
+//! `--variants`), with GFLOP/s, the share of the fp32 peak (`--peak-gflops`) and ours/theirs; the
+//! load average at start and end closes the output. Not a test: nothing is asserted.
 
 mod bench;
 
@@ -42,6 +47,7 @@ struct Opts {
     warmup: usize,
     threads: usize,
     torch: bool,
+    peak: f64,
 }
 
 /// One frame's inputs.
@@ -156,6 +162,7 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
                     repeats: ("--frames", o.frames),
                     warmup: o.warmup,
                     threads: o.threads,
+                    extra: &["--variants"],
                 }
                 .run()?;
                 eprintln!(
@@ -163,12 +170,12 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
                     json["torch"].as_str().unwrap_or("?"),
                     json["threads"]
                 );
-                Ok((med, read_frames(&inputs, n)?))
+                Ok((med, json, read_frames(&inputs, n)?))
             };
             let r = run();
             let _ = std::fs::remove_dir_all(&dir);
             match r {
-                Ok((med, frames)) => (Some(med), frames),
+                Ok((med, json, frames)) => (Some((med, json)), frames),
                 Err(e) => {
                     eprintln!("torch: skipped ({e})");
                     (None, synthetic_frames(&cfg, n)?)
@@ -213,7 +220,74 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
             keys.push((key, format!("decoder layer {b}")));
         }
     }
-    Ok(Column { name, rust, torch })
+    let (torch, json) = match torch {
+        Some((med, json)) => (Some(med), Some(json)),
+        None => (None, None),
+    };
+    let batch = m.cameras;
+    let col = Column { name, rust, torch };
+    if let Some(j) = &json {
+        print_variants(&col, j, batch, o.peak);
+    }
+    Ok(col)
+}
+
+/// The trunk + FPN table of one configuration: ours fp32 beside torch fp32 (eager, NCHW), torch
+/// fp32 and bf16 channels-last and ONNX Runtime fp32 from the script's `--variants` run, with
+/// GFLOP/s (the convs' FLOPs as the script counted them) and the share of the fp32 peak.
+fn print_variants(col: &Column, j: &serde_json::Value, batch: usize, peak: f64) {
+    let flops = |k: &str| j["flops"][k].as_f64();
+    let (Some(fb), Some(ff)) = (flops("backbone"), flops("fpn")) else {
+        eprintln!("variants: the torch JSON has no `flops` (an old bench_perception.py?)");
+        return;
+    };
+    let mut rows: Vec<(String, Option<(f64, f64)>)> = Vec::new();
+    let pair =
+        |m: &std::collections::BTreeMap<String, f64>| Some((*m.get("backbone")?, *m.get("fpn")?));
+    rows.push(("ours fp32".into(), pair(&col.rust)));
+    rows.push((
+        "PyTorch fp32 (NCHW, eager)".into(),
+        col.torch.as_ref().and_then(pair),
+    ));
+    for (key, label) in [
+        ("torch_fp32_cl", "PyTorch fp32 channels-last"),
+        ("torch_bf16_cl", "PyTorch bf16 channels-last"),
+        ("ort_fp32", "ONNX Runtime fp32"),
+    ] {
+        let v = &j["variants"][key];
+        let r = v["backbone"].as_f64().zip(v["fpn"].as_f64());
+        if r.is_none() {
+            let why = j["skipped"][key].as_str().unwrap_or("not run");
+            eprintln!("variants: {label}: skipped ({why})");
+        }
+        rows.push((label.into(), r));
+    }
+    let ours = rows[0].1.map(|(b, f)| b + f);
+    println!(
+        "\nTrunk + FPN of `{}` at batch {batch}, median ms ({:.1} + {:.1} GFLOP; % of a {peak:.0} \
+         GFLOP/s fp32 peak):\n",
+        col.name,
+        fb / 1e9,
+        ff / 1e9
+    );
+    println!(
+        "| implementation | trunk ms | FPN ms | trunk+FPN ms | GFLOP/s | % of peak | ours/this |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for (label, r) in rows {
+        match r {
+            Some((b, f)) => {
+                let gflops = (fb + ff) / ((b + f) * 1e-3) / 1e9;
+                let ratio = ours.map_or("—".into(), |o| format!("{:.2}", o / (b + f)));
+                println!(
+                    "| {label} | {b:.1} | {f:.1} | {:.1} | {gflops:.1} | {:.1}% | {ratio} |",
+                    b + f,
+                    100.0 * gflops / peak
+                );
+            }
+            None => println!("| {label} | — | — | — | — | — | — |"),
+        }
+    }
 }
 
 impl From<bench::BenchArgs> for Opts {
@@ -224,6 +298,7 @@ impl From<bench::BenchArgs> for Opts {
             warmup: a.warmup.unwrap_or(1),
             threads: a.threads.max(1),
             torch: !a.no_torch,
+            peak: a.peak_gflops,
         }
     }
 }
@@ -238,6 +313,7 @@ fn main() -> ExitCode {
         ("backbone".into(), "backbone (all cameras)".into()),
         ("fpn".into(), "FPN".into()),
     ];
+    let load_start = bench::load_average();
     let mut cols = Vec::new();
     for c in &o.configs {
         match bench_config(c, &o, &mut keys) {
@@ -266,6 +342,10 @@ fn main() -> ExitCode {
         ),
         &keys,
         &cols,
+    );
+    println!(
+        "\nload average (1/5/15 min): {load_start} at start, {} at end",
+        bench::load_average()
     );
     ExitCode::SUCCESS
 }

@@ -38,6 +38,17 @@ pub struct BenchArgs {
     /// Skip the torch reference even where it is installed.
     #[arg(long)]
     pub no_torch: bool,
+    /// fp32 FMA peak of all `--threads` threads, GFLOP/s, for the "% of peak" columns
+    /// (358 = 2 cores x 2 AVX-512 FMA units x 16 lanes x 2 FLOP x 2.8 GHz).
+    #[arg(long, default_value_t = 358.0)]
+    pub peak_gflops: f64,
+}
+
+/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), or "?" where unreadable.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg").map_or("?".into(), |s| {
+        s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+    })
 }
 
 impl BenchArgs {
@@ -213,6 +224,8 @@ pub struct TorchRun<'a> {
     pub warmup: usize,
     /// Torch threads.
     pub threads: usize,
+    /// Further arguments of the script (e.g. `--variants`).
+    pub extra: &'a [&'a str],
 }
 
 impl TorchRun<'_> {
@@ -239,6 +252,10 @@ impl TorchRun<'_> {
             "--inputs-out".into(),
             inputs.display().to_string(),
         ];
+        let args: Vec<String> = args
+            .into_iter()
+            .chain(self.extra.iter().map(|a| a.to_string()))
+            .collect();
         let (med, json) = run_torch(
             self.python,
             self.script,
