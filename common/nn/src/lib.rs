@@ -19,16 +19,19 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+mod conv_gemm;
 pub mod distance_attention;
 pub mod ffn;
 pub mod linear;
 pub mod matmul;
 pub mod norm;
+pub mod parallel;
 pub mod pool;
 pub mod posenc;
 pub mod sampling;
 pub mod seq;
 pub mod weights;
+mod winograd;
 
 #[cfg(test)]
 mod testutil;
@@ -49,7 +52,9 @@ pub use posenc::{
     gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d, sincos_1d_table,
     sincos_1d_table_vec,
 };
-pub use sampling::{FeatureMaps, deformable_aggregation, deformable_aggregation_reference};
+pub use sampling::{
+    FeatureGeometry, FeatureMaps, deformable_aggregation, deformable_aggregation_reference,
+};
 pub use seq::{Layer, Seq, SeqBuilder, SeqScratch};
 pub use weights::{
     Checkpoint, CheckpointError, Init, LoadProblem, LoadReport, Tensor, Vb, WeightSource,
