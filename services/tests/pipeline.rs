@@ -200,15 +200,16 @@ fn drive_nominal(obs: &mut Observer) {
     );
 }
 
-/// Control must leave nominal within the plan's arrival deadline plus one control period of
-/// the fault, then bring the vehicle to a standstill with a minimal-risk manoeuvre.
+/// Control must leave nominal within the plan's arrival deadline (under lockstep: the loop's
+/// budgets) plus one control period of the fault, then bring the vehicle to a standstill with
+/// a minimal-risk manoeuvre.
 fn expect_safe_stop(obs: &mut Observer, cfg: &Config, t_fault: u64) {
-    let deadline_ms = cfg.runtime.stages.longitudinal.deadline_ms;
+    let (deadline_ms, _) = cfg.runtime.topic_limits_ms(Stage::Longitudinal.index());
     let period_ms = (1000.0 / cfg.runtime.control_hz) as u64;
     let bound_ns = (deadline_ms + period_ms + SLACK_MS) * 1_000_000;
     let mut first = None;
     obs.until(
-        Duration::from_secs(5),
+        Duration::from_nanos(bound_ns) + Duration::from_secs(5),
         "a degraded command",
         |h, c, _, _| {
             if c.mode().is_degraded() {
@@ -257,10 +258,12 @@ fn nominal_run_emits_a_command_for_every_frame() {
     obs.until(
         Duration::from_secs(60),
         "commands for every frame",
-        |_, c, _, _| {
+        |h, c, _, _| {
             if let Some(s) = seen.get_mut(c.plan_frame_id as usize) {
                 *s = true;
             }
+            // Realtime: the frame's time is its wall-clock capture.
+            assert_eq!(h.sim_time_ns, h.sensor_time_ns);
             nominal += usize::from(c.mode() == ControlMode::Nominal);
             assert!(c.accel.is_finite() && c.steer.is_finite() && c.steer.abs() <= 1.0);
             seen.iter().all(|s| *s)
@@ -312,6 +315,117 @@ fn sigstop_of_perception_safe_stops_and_sigcont_recovers() {
     let pid = obs.pid_of(Stage::Perception);
     let t = monotonic_ns();
     signal(pid, libc::SIGSTOP);
+    expect_safe_stop(&mut obs, &r.cfg, t);
+    signal(pid, libc::SIGCONT);
+    drive_nominal(&mut obs);
+    signal(l.id(), libc::SIGTERM);
+    assert!(l.wait().unwrap().success());
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+/// Lockstep on tiny at the official 10 Hz, with the budgets of a loaded 2-core machine that
+/// runs four pipelines at once (the loop's budget is then 5.51 s; a frame takes ~0.1-1 s).
+const LOCKSTEP: [(&str, &str); 7] = [
+    ("runtime.clock", "\"lockstep\""),
+    ("runtime.frame_hz", "10.0"),
+    ("runtime.heartbeat_timeout_ms", "120000"),
+    ("runtime.stages.sensor.budget_ms", "500"),
+    ("runtime.stages.perception.budget_ms", "3000"),
+    ("runtime.stages.drive_path.budget_ms", "1000"),
+    ("runtime.stages.longitudinal.budget_ms", "1000"),
+];
+
+#[test]
+fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
+    let r = rig("lock", &LOCKSTEP);
+    assert_eq!(r.cfg.runtime.loop_budget_ms(), 5510);
+    let iox = startup_checks(&r.cfg).unwrap();
+    let ipc = Ipc::open("observer", &r.cfg, &iox).unwrap();
+    let features = aligndrive_ipc::TensorSubscriber::new(&ipc, Topic::Features).unwrap();
+    let cmds: FixedSubscriber<ControlCommand> = FixedSubscriber::new(&ipc, Topic::Command).unwrap();
+    let states: FixedSubscriber<VehicleState> =
+        FixedSubscriber::new(&ipc, Topic::VehicleState).unwrap();
+    let frames = 12u64;
+    let l = launcher(&r, Some(frames));
+    // Per frame: the features' simulation time, validity and `fusion.temp_valid`, and the
+    // simulation time of control's first command on its plan.
+    let mut feat: Vec<Option<(u64, u32, f32)>> = vec![None; frames as usize];
+    let mut answer: Vec<Option<u64>> = vec![None; frames as usize];
+    let mut last_state: Option<(u64, VehicleState)> = None;
+    let stop = stop_flag().unwrap();
+    let t0 = Instant::now();
+    let inputs: [&dyn Input; 3] = [&features, &cmds, &states];
+    EventLoop::run(&inputs, Some(Duration::from_millis(100)), &stop, |w| {
+        match w {
+            Wake::Data(0) => {
+                while let Ok(Some(s)) = features.receive() {
+                    let h = *s.user_header();
+                    let valid = features
+                        .layout()
+                        .tensor(s.payload(), aligndrive_contracts::layout::features::FUSION_TEMP_VALID)
+                        .map_or(f32::NAN, |t| t[0]);
+                    if let Some(slot) = feat.get_mut(h.frame_id as usize) {
+                        *slot = Some((h.sim_time_ns, h.validity, valid));
+                    }
+                }
+            }
+            Wake::Data(1) => {
+                while let Ok(Some(s)) = cmds.receive() {
+                    let h = *s.user_header();
+                    let from_plan = h.stage_publish_ns[Stage::Longitudinal.index()] != 0;
+                    if let Some(slot) = answer.get_mut(s.payload().plan_frame_id as usize)
+                        && from_plan
+                        && slot.is_none()
+                    {
+                        *slot = Some(h.sim_time_ns);
+                    }
+                }
+            }
+            Wake::Data(2) => {
+                while let Ok(Some(s)) = states.receive() {
+                    last_state = Some((s.user_header().sim_time_ns, *s.payload()));
+                }
+            }
+            _ => {}
+        }
+        let done = answer.iter().all(Option::is_some)
+            && last_state.is_some_and(|(t, _)| t >= frames * 100_000_000);
+        if done || t0.elapsed() > Duration::from_secs(120) {
+            return ControlFlow::Break(());
+        }
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success(), "launcher failed: {out:?}");
+    for k in 0..frames as usize {
+        let t = k as u64 * 100_000_000;
+        // Every frame went through the whole pipeline, valid, exactly 0.1 s after the last.
+        let (sim, validity, temp) = feat[k].unwrap_or_else(|| panic!("no features for frame {k}"));
+        assert_eq!(sim, t, "frame {k}: features at {sim} ns");
+        assert_eq!(validity, 0, "frame {k}: features invalid: {validity:#x}");
+        assert_eq!(answer[k], Some(t), "frame {k}: control's command");
+        // The det bank merges from the second frame on (0.1 s is within its 2 s limit).
+        assert_eq!(temp, if k == 0 { 0.0 } else { 1.0 }, "frame {k}: fusion.temp_valid");
+    }
+    // The vehicle integrated the last frame's command over one camera period, and no more.
+    let (t, s) = last_state.unwrap();
+    assert_eq!(t, frames * 100_000_000, "vehicle at {t} ns");
+    assert!(s.odometer > 0.0, "the vehicle drove: {s:?}");
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn lockstep_sigstop_of_perception_safe_stops_and_sigcont_recovers() {
+    let r = rig("lstop", &LOCKSTEP);
+    let mut obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    drive_nominal(&mut obs);
+    let pid = obs.pid_of(Stage::Perception);
+    let t = monotonic_ns();
+    signal(pid, libc::SIGSTOP);
+    // Bound: the loop's budgets (the plan deadline) plus one control period; the simulation
+    // time then runs with the minimal-risk manoeuvre to a standstill.
     expect_safe_stop(&mut obs, &r.cfg, t);
     signal(pid, libc::SIGCONT);
     drive_nominal(&mut obs);
@@ -389,7 +503,7 @@ fn non_finite_vehicle_states_start_the_mrm_within_one_control_period() {
     let bound_ns = (period_ms + SLACK_MS) * 1_000_000;
     let mut first = None;
     obs.until(
-        Duration::from_secs(5),
+        Duration::from_nanos(bound_ns) + Duration::from_secs(5),
         "a degraded command",
         |h, c, _, _| {
             if c.mode().is_degraded() && h.publish_time_ns >= t_fault {

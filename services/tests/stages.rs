@@ -170,6 +170,55 @@ fn split_stages_chain_into_a_valid_plan_with_temporal_memory() {
 }
 
 #[test]
+fn an_invalid_frame_is_not_learned_from_by_any_stage() {
+    let cfg = tiny();
+    let mut b = buffers(&cfg);
+    // Four frames of a vehicle driving at 5 m/s, rendered once (the route planners are stateful).
+    let mut scene = SyntheticScene::new(&cfg).unwrap();
+    let frames: Vec<Vec<f32>> = (0..4u64)
+        .map(|i| {
+            let ego = VehicleState {
+                x: i as f32 * 0.5,
+                speed: 5.0,
+                ..VehicleState::default()
+            };
+            scene.render(i, &ego, &mut b.fr).unwrap();
+            b.fr.clone()
+        })
+        .collect();
+    // Runs fresh stages over `(frame, learn)` and returns the last frame's three outputs.
+    let mut run = |seq: &[(u64, bool)]| {
+        let src = WeightSource::generator(cfg.weights.seed);
+        let root = src.root();
+        let mut per = PerceptionStage::new(&cfg, &root).unwrap();
+        let mut dp = DrivePathStage::new(&cfg, &root).unwrap();
+        let mut long = LongitudinalStage::new(&cfg, &root, None).unwrap();
+        for &(i, learn) in seq {
+            let c = FrameContext {
+                learn,
+                ..ctx(i, 5.0)
+            };
+            per.process(&c, &[&frames[i as usize]], &[&b.lf], &mut b.fx, &b.lx)
+                .unwrap();
+            dp.process(&c, &[&b.fx], &[&b.lx], &mut b.fp, &b.lp)
+                .unwrap();
+            long.process(&c, &[&b.fp, &b.fx], &[&b.lp, &b.lx], &mut b.fq, &b.lq)
+                .unwrap();
+        }
+        (b.fx.clone(), b.fp.clone(), b.fq.clone())
+    };
+    // Frame 2 invalid (every stage computes on it, none learns): frame 3 is as if 2 was dropped.
+    let skipped = run(&[(0, true), (1, true), (2, false), (3, true)]);
+    let dropped = run(&[(0, true), (1, true), (3, true)]);
+    assert!(skipped.0 == dropped.0, "features differ");
+    assert!(skipped.1 == dropped.1, "drive paths differ");
+    assert!(skipped.2 == dropped.2, "plans differ");
+    // The check can fail: learning frame 2 changes frame 3 (the det bank and the history).
+    let learned = run(&[(0, true), (1, true), (2, true), (3, true)]);
+    assert!(learned.0 != dropped.0 && learned.1 != dropped.1);
+}
+
+#[test]
 fn gen_weights_round_trips_through_check_weights_and_names_every_problem() {
     let cfg = tiny();
     let dir = std::env::temp_dir().join(format!("aligndrive-w-{}", std::process::id()));
@@ -230,6 +279,7 @@ fn a_threatening_virtual_agent_reaches_the_selection() {
     let x = PlanInputs {
         frame: 0,
         ego_speed: speed,
+        learn: true,
         path_step: pt(p::PATH_STEP),
         path_abs: pt(p::PATH_ABS),
         path_logits: pt(p::PATH_LOGITS),

@@ -131,6 +131,19 @@ impl Config {
         self.input.validate(&self.model, &mut problems);
         self.runtime
             .validate(self.longitudinal.horizon_ms(), &mut problems);
+        self.runtime.validate_clock(
+            &[
+                (
+                    "model.bank_max_time_interval",
+                    f64::from(self.model.bank_max_time_interval),
+                ),
+                (
+                    "drive_path.max_time_interval",
+                    f64::from(self.drive_path.max_time_interval),
+                ),
+            ],
+            &mut problems,
+        );
         self.telemetry.validate(&mut problems);
         if problems.is_empty() {
             Ok(())
@@ -170,6 +183,32 @@ mod tests {
         assert_eq!((d.model.plan_num_det, d.model.plan_num_map), (50, 25));
         let s = Config::from_toml_str(SMALL_TOML, "small").unwrap();
         assert_eq!(s.model.decoder_layers, 4);
+    }
+
+    #[test]
+    fn the_clock_is_named_validated_and_lockstep_in_the_main_job() {
+        let d = Config::embedded_default();
+        assert_eq!(d.runtime.clock, runtime::ClockMode::Lockstep);
+        let t = Config::from_toml_str(TINY_TOML, "tiny").unwrap();
+        assert_eq!(t.runtime.clock, runtime::ClockMode::Realtime);
+        // An unknown clock: the key, the value and the choices.
+        let text = TINY_TOML.replacen("clock = \"realtime\"", "clock = \"sim\"", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("clock") && e.contains("sim"), "{e}");
+        assert!(e.contains("lockstep") && e.contains("realtime"), "{e}");
+        // Lockstep at 0.25 Hz: a 4 s camera period beyond the banks' 2 s memory.
+        let text = TINY_TOML
+            .replacen("clock = \"realtime\"", "clock = \"lockstep\"", 1)
+            .replacen("frame_hz = 5.0", "frame_hz = 0.25", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("runtime.frame_hz"), "{e}");
+        assert!(e.contains("0.25 Hz") && e.contains("4.000 s"), "{e}");
+        assert!(e.contains("model.bank_max_time_interval = 2 s"), "{e}");
+        assert!(e.contains("drive_path.max_time_interval"), "{e}");
     }
 
     #[test]

@@ -19,7 +19,11 @@ pub struct RuntimeConfig {
     /// Overrides iceoryx2's `[global] prefix` (file-name prefix in /dev/shm and the root path),
     /// so that parallel runs never see each other's resources. Default: iceoryx2's file value.
     pub iceoryx2_prefix: Option<String>,
-    /// Camera frame rate of the sensor.
+    /// The pipeline's clock: `lockstep` (simulation time, the default on a machine that
+    /// cannot keep up) or `realtime` (the wall clock, as on a vehicle).
+    pub clock: ClockMode,
+    /// Camera frame rate of the sensor. In lockstep, the simulation time advances one camera
+    /// period (`1 / frame_hz`) per frame.
     pub frame_hz: f32,
     /// Rate of the control loop when no plan arrives (a plan arrival also triggers a step).
     pub control_hz: f32,
@@ -61,6 +65,7 @@ impl Default for RuntimeConfig {
             service_prefix: "aligndrive".into(),
             iceoryx2_config: PathBuf::from("iceoryx2.toml"),
             iceoryx2_prefix: None,
+            clock: ClockMode::Lockstep,
             frame_hz: 10.0,
             control_hz: 20.0,
             vehicle_hz: 50.0,
@@ -76,6 +81,33 @@ impl Default for RuntimeConfig {
             safe_stop: SafeStopConfig::default(),
             vehicle: VehicleConfig::default(),
             sensor: SensorConfig::default(),
+        }
+    }
+}
+
+/// The clock the sensor and the vehicle share, and what deadlines mean under it.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockMode {
+    /// Simulation time: frame `n` is captured at `n / frame_hz`; the sensor renders frame
+    /// `n + 1` once the vehicle has integrated control's command of frame `n` over one camera
+    /// period, so every frame goes through the whole pipeline whatever the compute takes, and
+    /// temporal memory sees `1 / frame_hz` steps. Deadlines of the frame topics are the
+    /// stages' compute budgets (`budget_ms`) summed over the loop
+    /// ([`RuntimeConfig::loop_budget_ms`]), so a stalled or dead stage is still caught.
+    #[default]
+    Lockstep,
+    /// The wall clock: the camera runs at `frame_hz` whatever the pipeline does, and every
+    /// topic's `deadline_ms` and `max_age_ms` are in force (a vehicle).
+    Realtime,
+}
+
+impl ClockMode {
+    /// The configuration value (`lockstep`, `realtime`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ClockMode::Lockstep => "lockstep",
+            ClockMode::Realtime => "realtime",
         }
     }
 }
@@ -112,11 +144,14 @@ impl Default for QosConfig {
     }
 }
 
-/// Deadlines of one stage's output topic.
+/// Deadlines of one stage's output topic. Under `clock = "lockstep"`, the frame topics'
+/// `deadline_ms` and `max_age_ms` give way to the budgets (see [`ClockMode::Lockstep`]); the
+/// command and vehicle-state topics keep theirs (both are published on wall-clock ticks).
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct StageBudget {
-    /// Processing budget of the stage (start to end stamp); exceeding it marks the output late.
+    /// Processing budget of the stage (wall time from taking its input to its output);
+    /// exceeding it marks the output late. In lockstep it also sets the deadlines.
     pub budget_ms: u64,
     /// Arrival deadline: the longest gap between two outputs before consumers call it late.
     pub deadline_ms: u64,
@@ -383,6 +418,65 @@ impl RuntimeConfig {
             s.control,
             s.vehicle,
         ]
+    }
+
+    /// Under lockstep, the longest wall time one loop may take when every stage uses its whole
+    /// budget: the sum of the six stages' `budget_ms` (sensor render, perception, drive path,
+    /// longitudinal, control, the vehicle's integration). Two consecutive outputs of any frame
+    /// stage are at most this far apart.
+    pub fn loop_budget_ms(&self) -> u64 {
+        self.stage_budgets().iter().map(|b| b.budget_ms).sum()
+    }
+
+    /// Under lockstep, how long the sensor waits for the vehicle state that answers its last
+    /// frame before it reports the fault and renders the next frame on its own clock: twice
+    /// the loop budget plus `safe_stop.hold_ms`. A stalled stage is seen by control within one
+    /// loop budget, and its hold and minimal-risk manoeuvre keep the simulation time running
+    /// from then on, so only a stalled vehicle (the clock itself) gets there.
+    pub fn lockstep_wait_ms(&self) -> u64 {
+        2 * self.loop_budget_ms() + self.safe_stop.hold_ms
+    }
+
+    /// The arrival deadline and maximum data age (ms) consumers apply to the output of stage
+    /// `k` (pipeline order) under the configured clock. Realtime: the stage's `deadline_ms`
+    /// and `max_age_ms`. Lockstep, for the frame stages (sensor .. longitudinal): the loop
+    /// budget as the deadline, and the loop budget plus the budgets from the sensor to stage
+    /// `k` as the age (an output is as old as the compute that made it, and is used until
+    /// the next one, one loop later); control and the vehicle keep theirs.
+    pub fn topic_limits_ms(&self, k: usize) -> (u64, u64) {
+        let b = self.stage_budgets();
+        match (self.clock, k) {
+            (ClockMode::Lockstep, 0..=3) => {
+                let upto: u64 = b[..=k].iter().map(|s| s.budget_ms).sum();
+                (self.loop_budget_ms(), self.loop_budget_ms() + upto)
+            }
+            _ => b.get(k).map_or((0, 0), |s| (s.deadline_ms, s.max_age_ms)),
+        }
+    }
+
+    /// The lockstep rules that involve other sections: temporal memory must see one camera
+    /// period as a step it keeps (`memory`: each limit's key and its value in seconds), or
+    /// the banks would never merge across frames.
+    pub(crate) fn validate_clock(&self, memory: &[(&str, f64)], p: &mut Vec<(String, String)>) {
+        if self.clock != ClockMode::Lockstep || !(self.frame_hz > 0.0) {
+            return;
+        }
+        let period_s = 1.0 / f64::from(self.frame_hz);
+        for (key, limit_s) in memory {
+            if period_s > *limit_s {
+                p.push((
+                    "runtime.frame_hz".into(),
+                    format!(
+                        "= {} Hz gives a camera period of {period_s:.3} s under runtime.clock = \
+                         \"lockstep\", longer than {key} = {limit_s} s: temporal memory would be \
+                         cleared every frame; raise frame_hz to at least {:.3} (the official \
+                         camera runs at 10 Hz)",
+                        self.frame_hz,
+                        1.0 / limit_s
+                    ),
+                ));
+            }
+        }
     }
 
     /// The policy of every process, in pipeline order (sensor .. vehicle).
@@ -688,5 +782,23 @@ mod tests {
         let mut p = Vec::new();
         r.validate(3000.0, &mut p);
         assert!(p.is_empty(), "{p:?}");
+    }
+
+    #[test]
+    fn lockstep_deadlines_are_the_budgets_of_the_loop() {
+        let mut r = RuntimeConfig::default();
+        assert_eq!(r.clock, ClockMode::Lockstep);
+        // 20 + 80 + 20 + 30 + 5 + 5 ms.
+        assert_eq!(r.loop_budget_ms(), 160);
+        assert_eq!(r.lockstep_wait_ms(), 2 * 160 + 300);
+        // Frame stages: the loop as deadline; the loop plus the budgets up to the producer as age.
+        assert_eq!(r.topic_limits_ms(0), (160, 180));
+        assert_eq!(r.topic_limits_ms(3), (160, 160 + 150));
+        // Control and the vehicle publish on wall-clock ticks: their own limits.
+        assert_eq!(r.topic_limits_ms(4), (150, 150));
+        assert_eq!(r.topic_limits_ms(5), (100, 100));
+        r.clock = ClockMode::Realtime;
+        assert_eq!(r.topic_limits_ms(1), (300, 200));
+        assert_eq!(r.topic_limits_ms(3), (300, 300));
     }
 }

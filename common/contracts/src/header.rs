@@ -5,7 +5,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 5;
+pub const SCHEMA_VERSION: u32 = 6;
 
 /// Most named tensors one payload may declare (the plan topic has 33: the longitudinal head's
 /// 11 outputs, the selection's 20 and 2 tensors passed through).
@@ -38,7 +38,7 @@ pub struct TensorDesc {
 /// the declared tensor layout.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v5")]
+#[type_name("aligndrive::FrameHeader::v6")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -48,6 +48,11 @@ pub struct FrameHeader {
     pub frame_id: u64,
     /// CLOCK_MONOTONIC time (ns) the frame was captured; data age = now − this.
     pub sensor_time_ns: u64,
+    /// Time (ns) of the frame on the pipeline's clock (`[runtime] clock`), what temporal
+    /// memory and the vehicle's physics see: `sensor_time_ns` under `realtime`, the
+    /// simulation time under `lockstep` (frame `n` at `n / frame_hz`; a vehicle state at the
+    /// time it integrated to).
+    pub sim_time_ns: u64,
     /// CLOCK_MONOTONIC time (ns) of `send()`.
     pub publish_time_ns: u64,
     /// Start of each stage's work on this frame (0: not run), indexed by [`Stage`].
@@ -78,6 +83,7 @@ impl Default for FrameHeader {
             producer: 0,
             frame_id: 0,
             sensor_time_ns: 0,
+            sim_time_ns: 0,
             publish_time_ns: 0,
             stage_start_ns: [0; STAGES],
             stage_end_ns: [0; STAGES],
@@ -92,13 +98,15 @@ impl Default for FrameHeader {
 }
 
 impl FrameHeader {
-    /// A fresh header for a message of `producer` about `frame_id`.
+    /// A fresh header for a message of `producer` about `frame_id`, on the wall clock
+    /// (`sim_time_ns = sensor_time_ns`; a lockstep producer sets its simulation time).
     pub fn new(producer: Stage, frame_id: u64, sensor_time_ns: u64) -> Self {
         Self {
             schema_version: SCHEMA_VERSION,
             producer: producer as u32,
             frame_id,
             sensor_time_ns,
+            sim_time_ns: sensor_time_ns,
             ..Self::default()
         }
     }
@@ -113,12 +121,13 @@ impl FrameHeader {
         Stage::from_index(self.producer as usize)
     }
 
-    /// Copies the stamps, frame id, sensor time and ego pose of an upstream header (the trace
+    /// Copies the stamps, frame id, sensor and simulation time and ego pose of an upstream header (the trace
     /// of a frame travels with it), records the upstream producer's publish time in
     /// `stage_publish_ns`, and inherits its validity.
     pub fn inherit(&mut self, upstream: &FrameHeader) {
         self.frame_id = upstream.frame_id;
         self.sensor_time_ns = upstream.sensor_time_ns;
+        self.sim_time_ns = upstream.sim_time_ns;
         self.ego = upstream.ego;
         for i in 0..STAGES {
             if upstream.stage_end_ns[i] != 0 {
@@ -157,9 +166,12 @@ mod tests {
         up.stage_start_ns[0] = 90;
         up.stage_end_ns[0] = 100;
         up.validity = Validity::STALE;
+        assert_eq!(up.sim_time_ns, 100, "a fresh header is on the wall clock");
+        up.sim_time_ns = 700_000_000;
         let mut h = FrameHeader::new(Stage::Perception, 0, 0);
         h.inherit(&up);
         assert_eq!((h.frame_id, h.sensor_time_ns), (7, 100));
+        assert_eq!(h.sim_time_ns, 700_000_000);
         assert_eq!(h.stage_duration_ns(Stage::Sensor), Some(10));
         assert_eq!(h.stage_duration_ns(Stage::Perception), None);
         assert!(h.validity().has(Validity::STALE | Validity::INVALID_INPUT));

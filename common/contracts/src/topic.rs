@@ -202,10 +202,11 @@ impl TopicQos {
         let (deadline, max_age) = match topic {
             Topic::Health(_) | Topic::Processes | Topic::Stats | Topic::Fault(_) => (None, None),
             t => {
-                let b = r.stage_budgets()[t.producer().map_or(0, Stage::index)];
+                // The producer's deadline and age under the clock (lockstep: from the budgets).
+                let (deadline, age) = r.topic_limits_ms(t.producer().map_or(0, Stage::index));
                 (
-                    Some(Duration::from_millis(b.deadline_ms)),
-                    Some(Duration::from_millis(b.max_age_ms)),
+                    Some(Duration::from_millis(deadline)),
+                    Some(Duration::from_millis(age)),
                 )
             }
         };
@@ -254,13 +255,22 @@ mod tests {
         // 2 consumers + 2 spare, buffer 2 + borrowed 2, history 0, 1 loaned.
         assert_eq!(q.chunks(), 4 * 4 + 1);
         assert_eq!(q.segment_bytes(), 17 * q.chunk_bytes as u64);
-        // The features deadline is the perception stage's, from the config.
-        assert_eq!(
-            q.deadline,
-            Some(Duration::from_millis(
-                cfg.runtime.stages.perception.deadline_ms
-            ))
-        );
+        // The features deadline under the default's lockstep clock: the loop's budgets.
+        let loop_ms = cfg.runtime.loop_budget_ms();
+        assert_eq!(q.deadline, Some(Duration::from_millis(loop_ms)));
+        let upto = cfg.runtime.stages.sensor.budget_ms + cfg.runtime.stages.perception.budget_ms;
+        assert_eq!(q.max_age, Some(Duration::from_millis(loop_ms + upto)));
+        // Realtime: the perception stage's own deadline and age, from the config.
+        let mut rt = cfg.clone();
+        rt.runtime.clock = aligndrive_config::runtime::ClockMode::Realtime;
+        let q = TopicQos::new(Topic::Features, &rt).unwrap();
+        let p = rt.runtime.stages.perception;
+        assert_eq!(q.deadline, Some(Duration::from_millis(p.deadline_ms)));
+        assert_eq!(q.max_age, Some(Duration::from_millis(p.max_age_ms)));
+        // The vehicle state keeps its own deadline under lockstep (wall-clock ticks).
+        let v = TopicQos::new(Topic::VehicleState, &cfg).unwrap();
+        let vb = cfg.runtime.stages.vehicle;
+        assert_eq!(v.deadline, Some(Duration::from_millis(vb.deadline_ms)));
         let c = TopicQos::new(Topic::Command, &cfg).unwrap();
         assert_eq!(c.slice_len, 1);
     }

@@ -17,7 +17,7 @@ pub struct FrameProgress {
     pub frame: u64,
     /// Frames the sensor emits (`None`: until stopped).
     pub frames: Option<u64>,
-    /// Time since the first frame's capture (s).
+    /// Time since the first frame's capture on the pipeline clock (s; lockstep: simulation).
     pub sim_time_s: f64,
     /// Capture of the frame to control's command about it (ms).
     pub e2e_ms: f64,

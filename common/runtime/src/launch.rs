@@ -332,9 +332,10 @@ struct RunWatch {
     states: FixedSubscriber<VehicleState>,
     frames: Option<u64>,
     progress: Option<fn(&FrameProgress)>,
-    /// The newest plan not reported yet: frame id, sensor time, arrival, selection.
+    /// The newest plan not reported yet: frame id, sensor time, simulation time, selection.
     pending: Option<(u64, u64, u64, Option<(u32, u32)>)>,
-    first_sensor_ns: Option<u64>,
+    /// The first plan's time on the pipeline clock (the header's `sim_time_ns`).
+    first_sim_ns: Option<u64>,
     state: VehicleState,
 }
 
@@ -347,7 +348,7 @@ impl RunWatch {
             frames: opts.frames,
             progress: opts.progress,
             pending: None,
-            first_sensor_ns: None,
+            first_sim_ns: None,
             state: VehicleState::default(),
         })
     }
@@ -355,7 +356,8 @@ impl RunWatch {
     fn poll(&mut self, drive: &mut DriveLog) {
         while let Ok(Some(s)) = self.states.receive() {
             let (h, v) = (*s.user_header(), *s.payload());
-            drive.on_state(h.publish_time_ns, &v);
+            // The drive on the pipeline's clock: the simulation time under lockstep.
+            drive.on_state(h.sim_time_ns, &v);
             if v.speed.is_finite() && v.odometer.is_finite() {
                 self.state = v;
             }
@@ -372,13 +374,13 @@ impl RunWatch {
             let sel = one(plan_names::MODE)
                 .zip(one(plan_names::CANDIDATE))
                 .map(|(m, c)| (m.max(0.0) as u32, c.max(0.0) as u32));
-            self.first_sensor_ns.get_or_insert(h.sensor_time_ns);
-            self.pending = Some((h.frame_id, h.sensor_time_ns, monotonic_ns(), sel));
+            self.first_sim_ns.get_or_insert(h.sim_time_ns);
+            self.pending = Some((h.frame_id, h.sensor_time_ns, h.sim_time_ns, sel));
         }
         while let Ok(Some(s)) = self.commands.receive() {
             let (h, c) = (*s.user_header(), *s.payload());
             drive.on_command(h.publish_time_ns, &c);
-            let Some((frame, sensor_ns, _, sel)) = self.pending else {
+            let Some((frame, sensor_ns, sim_ns, sel)) = self.pending else {
                 continue;
             };
             if c.plan_frame_id != frame || h.sensor_time_ns != sensor_ns {
@@ -386,11 +388,11 @@ impl RunWatch {
             }
             self.pending = None;
             if let Some(report) = self.progress {
-                let t0 = self.first_sensor_ns.unwrap_or(sensor_ns);
+                let t0 = self.first_sim_ns.unwrap_or(sim_ns);
                 report(&FrameProgress {
                     frame,
                     frames: self.frames,
-                    sim_time_s: sensor_ns.saturating_sub(t0) as f64 * 1e-9,
+                    sim_time_s: sim_ns.saturating_sub(t0) as f64 * 1e-9,
                     e2e_ms: h.publish_time_ns.saturating_sub(sensor_ns) as f64 * 1e-6,
                     selection: sel,
                     command: c,

@@ -3,7 +3,7 @@
 use std::ops::ControlFlow;
 use std::time::Duration;
 
-use aligndrive_config::runtime::FrameSource;
+use aligndrive_config::runtime::{ClockMode, FrameSource};
 use aligndrive_contracts::layout::plan as plan_names;
 use aligndrive_contracts::messages::{ControlCommand, ControlMode, ProcState, VehicleState};
 use aligndrive_contracts::{FrameHeader, Stage, TensorLayout, Topic, Validity};
@@ -40,15 +40,30 @@ fn guarded(
     }
 }
 
-/// The sensor: publishes `frames` frames (unlimited when `None`) at `frame_hz`, rendered by
-/// the synthetic scene (or copied from a replay) straight into the loaned sample, with the
-/// vehicle's latest pose. Returns after the last frame.
+/// The sensor: publishes `frames` frames (unlimited when `None`), rendered by the synthetic
+/// scene (or copied from a replay) straight into the loaned sample, with the vehicle's pose.
+/// Returns after the last frame.
+///
+/// Under `clock = "realtime"` it runs at `frame_hz` on the wall clock with the vehicle's
+/// latest pose. Under `"lockstep"` frame `n + 1` is rendered from the vehicle state at the
+/// next frame boundary of the simulation time (the vehicle integrates there once control
+/// answered frame `n`; see [`run_vehicle`]), stamped with that time: one camera period after
+/// frame `n`. The sensor never waits forever: when that state has not come within
+/// [`aligndrive_config::runtime::RuntimeConfig::lockstep_wait_ms`] of the last frame (only a
+/// stalled vehicle gets there: control's minimal-risk manoeuvre keeps the simulation time
+/// running otherwise), it logs the fault at WARN, counts it in the health's `extra`, and
+/// renders the next frames on its own clock, one camera period apart in both times, from
+/// the last pose, marked `LATE` (the pose is not at the frame's time), until the vehicle
+/// catches up.
 pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), ProcessError> {
     let clock = MonotonicClock;
     let mut publisher = TensorPublisher::new(&proc.ipc, Topic::Frame)?;
     let vehicle: FixedSubscriber<VehicleState> =
         FixedSubscriber::new(&proc.ipc, Topic::VehicleState)?;
     let rt = proc.cfg.runtime.clone();
+    let lockstep = rt.clock == ClockMode::Lockstep;
+    let sim = SimPeriods::new(&rt);
+    let wait_ns = rt.lockstep_wait_ms() * 1_000_000;
     let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
     // Without a vehicle process (a replay bench) the ego is the configured start, unmonitored.
     let monitored = rt.processes.vehicle.enabled;
@@ -65,72 +80,128 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
         ..VehicleState::default()
     };
     let mut frame_id = 0u64;
+    // Lockstep: the simulation time of the next frame, the state captured at it, when the
+    // last frame went out (wall), and the stalled-vehicle episodes.
+    let mut next_sim_ns = 0u64;
+    let mut at_boundary: Option<(u64, VehicleState)> = None;
+    let mut last_frame_ns = clock.now_ns();
+    let (mut waiting_too_long, mut stalls) = (false, 0u64);
     let mut stats = LatencyStats::default();
     let mut failure = None;
     proc.set_state(ProcState::Ready)?;
-    tracing::info!(frames = ?frames, "sensor ready");
+    tracing::info!(frames = ?frames, clock = rt.clock.name(), "sensor ready");
     let stop = std::sync::Arc::clone(&proc.stop);
-    EventLoop::run(
-        &[],
-        Some(period(proc.cfg.runtime.frame_hz)),
-        &stop,
-        |_wake| {
-            let r = (|| {
-                if frames.is_some_and(|n| frame_id >= n) {
-                    return Ok(ControlFlow::Break(()));
-                }
-                // A rejected vehicle state is never stamped into a frame (the pose would
-                // poison every stage's ego frame): the last accepted one stays, and a frame
-                // whose ego is not fresh and valid is marked invalid with the input's reasons
-                // (the plan made from it is then invalid: control holds, then stops).
-                let now = clock.now_ns();
-                while let Some(sample) = vehicle.receive()? {
-                    let (h, s) = (*sample.user_header(), *sample.payload());
-                    if feedback.on_sample(now, &h, &s).is_ok() {
-                        ego = s;
+    // Lockstep polls the vehicle state at the vehicle's rate; realtime ticks at the camera's.
+    let tick = if lockstep {
+        period(rt.vehicle_hz)
+    } else {
+        period(rt.frame_hz)
+    };
+    EventLoop::run(&[], Some(tick), &stop, |_wake| {
+        let r = (|| {
+            if frames.is_some_and(|n| frame_id >= n) {
+                return Ok(ControlFlow::Break(()));
+            }
+            // A rejected vehicle state is never stamped into a frame (the pose would poison
+            // every stage's ego frame): the last accepted one stays, and a frame whose ego is
+            // not fresh and valid is marked invalid with the input's reasons (the plan made
+            // from it is then invalid: control holds, then stops).
+            let now = clock.now_ns();
+            while let Some(sample) = vehicle.receive()? {
+                let (h, s) = (*sample.user_header(), *sample.payload());
+                if feedback.on_sample(now, &h, &s).is_ok() {
+                    ego = s;
+                    if lockstep && at_boundary.is_none() && h.sim_time_ns >= next_sim_ns {
+                        at_boundary = Some((h.sim_time_ns, s));
                     }
                 }
-                let ego_validity = if monitored {
-                    feedback.status(now).inherited().0
-                } else {
-                    0
-                };
-                let start = clock.now_ns();
-                let mut sample = publisher.loan()?;
-                match &replay {
-                    Some(r) => r.frame_into(frame_id as usize, sample.payload_mut()),
-                    None => scene.render(frame_id, &ego, sample.payload_mut())?,
+            }
+            let mut ego_validity = if monitored {
+                feedback.status(now).inherited().0
+            } else {
+                0
+            };
+            let mut frame_ego = ego;
+            let mut sim_time_ns = now;
+            if lockstep && monitored {
+                match at_boundary.take() {
+                    Some((t, s)) => {
+                        if waiting_too_long {
+                            tracing::warn!(sim_s = t as f64 * 1e-9, "lockstep: the vehicle's clock caught up");
+                        }
+                        waiting_too_long = false;
+                        (frame_ego, sim_time_ns) = (s, t);
+                    }
+                    None => {
+                        let since = now.saturating_sub(last_frame_ns);
+                        // Waiting on its own clock: a frame per camera period.
+                        let due = if waiting_too_long { sim.frame_ns } else { wait_ns };
+                        if since < due {
+                            // Still alive while waiting (the launcher's supervision).
+                            proc.health.inputs[0] = feedback.monitor().health(now);
+                            proc.health.n_inputs = 1;
+                            proc.maybe_publish_health(now)?;
+                            return Ok(ControlFlow::Continue(()));
+                        }
+                        if !waiting_too_long {
+                            stalls += 1;
+                            tracing::warn!(
+                                frame = frame_id,
+                                wait_ms = rt.lockstep_wait_ms(),
+                                sim_s = next_sim_ns as f64 * 1e-9,
+                                "lockstep: no vehicle state at the next frame's simulation time \
+                                 within the wait bound: the vehicle (the clock) is stalled; frames \
+                                 go on at the camera rate from the last pose, marked late"
+                            );
+                        }
+                        waiting_too_long = true;
+                        sim_time_ns = next_sim_ns;
+                        ego_validity |= Validity::LATE;
+                    }
                 }
-                let end = clock.now_ns();
-                let h = sample.user_header_mut();
-                let declared = *h;
-                *h = FrameHeader::new(Stage::Sensor, frame_id, start);
-                h.n_tensors = declared.n_tensors;
-                h.layout_id = declared.layout_id;
-                h.tensors = declared.tensors;
-                h.ego = [ego.x, ego.y, ego.yaw, ego.speed];
-                h.validity = ego_validity;
-                h.stage_start_ns[0] = start;
-                h.stage_end_ns[0] = end;
-                h.publish_time_ns = clock.now_ns();
-                let sent = *h;
-                publisher.send(sample)?;
-                proc.sent(&sent);
-                stats.record_ns(end - start);
-                frame_id += 1;
-                proc.health.published = frame_id;
-                if ego_validity != 0 {
-                    proc.health.published_invalid += 1;
-                }
-                proc.health.inputs[0] = feedback.monitor().health(now);
-                proc.health.n_inputs = u32::from(monitored);
-                proc.health.process = stats.summary();
-                proc.maybe_publish_health(end)?;
-                Ok(ControlFlow::Continue(()))
-            })();
-            guarded(&mut failure, r)
-        },
-    )?;
+                next_sim_ns = sim.next_boundary(sim_time_ns);
+            } else if lockstep {
+                // No vehicle (a replay bench): the camera's own simulation clock.
+                sim_time_ns = frame_id * sim.frame_ns;
+            }
+            let start = clock.now_ns();
+            let mut sample = publisher.loan()?;
+            match &replay {
+                Some(r) => r.frame_into(frame_id as usize, sample.payload_mut()),
+                None => scene.render(frame_id, &frame_ego, sample.payload_mut())?,
+            }
+            let end = clock.now_ns();
+            let h = sample.user_header_mut();
+            let declared = *h;
+            *h = FrameHeader::new(Stage::Sensor, frame_id, start);
+            h.n_tensors = declared.n_tensors;
+            h.layout_id = declared.layout_id;
+            h.tensors = declared.tensors;
+            h.ego = [frame_ego.x, frame_ego.y, frame_ego.yaw, frame_ego.speed];
+            h.validity = ego_validity;
+            h.sim_time_ns = if lockstep { sim_time_ns } else { start };
+            h.stage_start_ns[0] = start;
+            h.stage_end_ns[0] = end;
+            h.publish_time_ns = clock.now_ns();
+            let sent = *h;
+            publisher.send(sample)?;
+            proc.sent(&sent);
+            last_frame_ns = end;
+            stats.record_ns(end - start);
+            frame_id += 1;
+            proc.health.published = frame_id;
+            if ego_validity != 0 {
+                proc.health.published_invalid += 1;
+            }
+            proc.health.extra = stalls;
+            proc.health.inputs[0] = feedback.monitor().health(now);
+            proc.health.n_inputs = u32::from(monitored);
+            proc.health.process = stats.summary();
+            proc.maybe_publish_health(end)?;
+            Ok(ControlFlow::Continue(()))
+        })();
+        guarded(&mut failure, r)
+    })?;
     if let Some(e) = failure {
         return Err(e);
     }
@@ -139,21 +210,34 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
     Ok(())
 }
 
-/// The simulated vehicle: integrates the kinematic bicycle at `vehicle_hz` under the latest
-/// command and publishes its state.
+/// The simulated vehicle: integrates the kinematic bicycle under the latest command and
+/// publishes its state on every tick (`vehicle_hz`, wall clock).
+///
+/// Under `clock = "realtime"` it integrates the wall time between ticks. Under `"lockstep"`
+/// it is the clock the sensor follows: it integrates simulation time only as far as it is
+/// granted ([`lockstep_grant`]): one camera period (to the next frame boundary) for
+/// control's first command on a new frame's plan, one control period for a command in a
+/// minimal-risk manoeuvre or in a hold on a late or dead plan (the world does not wait for a
+/// stalled pipeline), nothing otherwise (a start-up or nominal command between frames). A
+/// grant is integrated at once in steps of at most `1 / vehicle_hz` that stop at every frame
+/// boundary, where a state is published for the sensor's next frame.
 ///
 /// Control's silence is a fault here too: when no valid command (finite, in range, fresh by
 /// its publish time) came within `[runtime.vehicle] command_timeout_ms`, the vehicle brakes
 /// at `max_brake` on its own, at the latest one vehicle period (`1 / vehicle_hz`) after the
 /// timeout ran out: bound = `command_timeout_ms + 1000 / vehicle_hz` ms after the last valid
-/// command. The episode is logged once at WARN and counted in the health's `extra`.
+/// command (in lockstep the simulation time then runs with the wall clock while it brakes).
+/// The episode is logged once at WARN and counted in the health's `extra`.
 pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let clock = MonotonicClock;
     let commands: FixedSubscriber<ControlCommand> =
         FixedSubscriber::new(&proc.ipc, Topic::Command)?;
     let publisher: FixedPublisher<VehicleState> =
         FixedPublisher::new(&proc.ipc, Topic::VehicleState)?;
-    let vcfg = proc.cfg.runtime.vehicle.clone();
+    let rt = proc.cfg.runtime.clone();
+    let vcfg = rt.vehicle.clone();
+    let lockstep = rt.clock == ClockMode::Lockstep;
+    let sim = SimPeriods::new(&rt);
     let mut car = Bicycle::new(&vcfg);
     let timeout_ns = vcfg.command_timeout_ms * 1_000_000;
     let mut last: Option<(u64, FrameHeader, ControlCommand)> = None;
@@ -161,111 +245,227 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let mut braking = true;
     let mut episodes = 0u64;
     let mut last_step = clock.now_ns();
-    let mut monitor =
-        InputMonitor::new(Stage::Control, proc.cfg.runtime.control_hz, commands.qos());
+    // Lockstep: the simulation time reached, the time granted, the last frame answered.
+    let (mut sim_ns, mut granted_ns) = (0u64, 0u64);
+    let mut answered: Option<u64> = None;
+    let mut monitor = InputMonitor::new(Stage::Control, rt.control_hz, commands.qos());
     let mut failure = None;
     proc.set_state(ProcState::Ready)?;
     let stop = std::sync::Arc::clone(&proc.stop);
     let inputs: [&dyn Input; 1] = [&commands];
-    EventLoop::run(
-        &inputs,
-        Some(period(proc.cfg.runtime.vehicle_hz)),
-        &stop,
-        |wake| {
-            let r = (|| {
+    EventLoop::run(&inputs, Some(period(rt.vehicle_hz)), &stop, |wake| {
+        let r = (|| {
+            let now = clock.now_ns();
+            let publish = |proc: &mut Process,
+                           car: &Bicycle,
+                           last: &Option<(u64, FrameHeader, ControlCommand)>,
+                           sim_ns: u64|
+             -> Result<(), ProcessError> {
                 let now = clock.now_ns();
-                match wake {
-                    Wake::Data(_) => {
-                        while let Some(sample) = commands.receive()? {
-                            let (h, c) = (*sample.user_header(), *sample.payload());
-                            // An exact re-send (duplicate, frozen control) is counted, ignored.
-                            if monitor.is_resend(now, &h) {
-                                continue;
-                            }
-                            // A command is as old as control's decision (its publish time):
-                            // the sensor time it carries is the plan's, whose age control
-                            // judges itself and keeps deciding on in a hold or a safe stop.
-                            let mut own = h;
-                            own.sensor_time_ns = h.publish_time_ns;
-                            let v = monitor.on_arrival(now, &own);
-                            // A stale command (a frozen control resending an old one) or one
-                            // out of range or not finite is never applied: the command
-                            // watchdog brakes when no good one comes.
-                            if v.0 & REJECT_BITS & !h.validity != 0 {
-                                // Counted as rejected by the monitor.
-                            } else if command_ok(&c, &vcfg) {
-                                last = Some((now, h, c));
-                            } else {
-                                monitor.flag_last(Validity::NON_FINITE | Validity::OUT_OF_RANGE);
-                            }
-                        }
-                    }
-                    Wake::Missed(_) => {
-                        monitor.on_deadline_miss(now);
-                        proc.health.deadline_misses += 1;
-                        proc.health.last_deadline_miss_ns = now;
-                    }
-                    Wake::Tick => {
-                        let dt = (now - last_step) as f32 * 1e-9;
-                        last_step = now;
-                        let cmd = last
-                            .as_ref()
-                            .filter(|(t, _, _)| now - t <= timeout_ns)
-                            .map(|(_, _, c)| c);
-                        if cmd.is_none() {
-                            // The vehicle's own fallback: no valid command within the timeout.
-                            fallback += 1;
-                            if !braking && last.is_some() {
-                                episodes += 1;
-                                tracing::warn!(
-                                    episodes,
-                                    timeout_ms = vcfg.command_timeout_ms,
-                                    speed = car.state().speed,
-                                    "no valid command from control within the timeout: braking at max_brake"
-                                );
-                            }
-                        } else if braking && episodes > 0 {
-                            tracing::warn!("valid commands from control again");
-                        }
-                        braking = cmd.is_none();
-                        proc.health.extra = fallback;
-                        proc.health.extra_code = u32::from(cmd.is_none());
-                        car.step(cmd, dt.min(0.1));
-                        let mut h = FrameHeader::new(Stage::Vehicle, 0, now);
-                        if let Some((_, ch, _)) = &last {
-                            h.inherit(ch);
-                            h.sensor_time_ns = now;
-                            h.validity = 0;
-                        }
-                        let s = *car.state();
-                        h.ego = [s.x, s.y, s.yaw, s.speed];
-                        h.stage_start_ns[Stage::Vehicle.index()] = now;
-                        h.stage_end_ns[Stage::Vehicle.index()] = clock.now_ns();
-                        h.publish_time_ns = clock.now_ns();
-                        publisher.publish(&h, s)?;
-                        // The trace logs a step only once it follows a command about a camera
-                        // frame (not the start-up steps nor control's init commands, which
-                        // carry frame id 0 and would precede frame 0 in time).
-                        if h.stage_end_ns[Stage::Sensor.index()] != 0 {
-                            proc.sent(&h);
-                        }
-                        proc.health.published += 1;
-                    }
-                    _ => {}
+                let mut h = FrameHeader::new(Stage::Vehicle, 0, now);
+                if let Some((_, ch, _)) = last {
+                    h.inherit(ch);
+                    h.sensor_time_ns = now;
+                    h.validity = 0;
                 }
-                proc.health.inputs[0] = monitor.health(now);
-                proc.health.n_inputs = 1;
-                proc.maybe_publish_health(now)?;
-                Ok(ControlFlow::Continue(()))
-            })();
-            guarded(&mut failure, r)
-        },
-    )?;
+                h.sim_time_ns = if lockstep { sim_ns } else { now };
+                let s = *car.state();
+                h.ego = [s.x, s.y, s.yaw, s.speed];
+                h.stage_start_ns[Stage::Vehicle.index()] = now;
+                h.stage_end_ns[Stage::Vehicle.index()] = clock.now_ns();
+                h.publish_time_ns = clock.now_ns();
+                publisher.publish(&h, s)?;
+                // The trace logs a step only once it follows a command about a camera frame
+                // (not the start-up steps nor control's init commands, which carry frame id 0
+                // and would precede frame 0 in time).
+                if h.stage_end_ns[Stage::Sensor.index()] != 0 {
+                    proc.sent(&h);
+                }
+                proc.health.published += 1;
+                Ok(())
+            };
+            let valid_cmd = |last: &Option<(u64, FrameHeader, ControlCommand)>, now: u64| {
+                last.as_ref()
+                    .filter(|(t, _, _)| now - t <= timeout_ns)
+                    .map(|(_, _, c)| *c)
+            };
+            match wake {
+                Wake::Data(_) => {
+                    while let Some(sample) = commands.receive()? {
+                        let (h, c) = (*sample.user_header(), *sample.payload());
+                        // An exact re-send (duplicate, frozen control) is counted, ignored.
+                        if monitor.is_resend(now, &h) {
+                            continue;
+                        }
+                        // A command is as old as control's decision (its publish time):
+                        // the sensor time it carries is the plan's, whose age control
+                        // judges itself and keeps deciding on in a hold or a safe stop.
+                        let mut own = h;
+                        own.sensor_time_ns = h.publish_time_ns;
+                        let v = monitor.on_arrival(now, &own);
+                        // A stale command (a frozen control resending an old one) or one
+                        // out of range or not finite is never applied: the command
+                        // watchdog brakes when no good one comes.
+                        if v.0 & REJECT_BITS & !h.validity != 0 {
+                            // Counted as rejected by the monitor.
+                        } else if command_ok(&c, &vcfg) {
+                            last = Some((now, h, c));
+                            if lockstep {
+                                let g = lockstep_grant(&h, &c, answered);
+                                if g.new_frame {
+                                    answered = Some(c.plan_frame_id);
+                                }
+                                granted_ns = match g.until {
+                                    Grant::NextFrame => sim.next_boundary(granted_ns.max(sim_ns)),
+                                    Grant::ControlPeriod => granted_ns.max(sim_ns) + sim.control_ns,
+                                    Grant::None => granted_ns,
+                                };
+                            }
+                        } else {
+                            monitor.flag_last(Validity::NON_FINITE | Validity::OUT_OF_RANGE);
+                        }
+                    }
+                    if lockstep && sim_ns < granted_ns {
+                        // Integrate the grant at once, stopping (and publishing) at every
+                        // frame boundary: the sensor renders from the boundary's state.
+                        let cmd = valid_cmd(&last, now);
+                        while sim_ns < granted_ns {
+                            let dt = sim.step_ns.min(granted_ns - sim_ns).min(sim.next_boundary(sim_ns) - sim_ns);
+                            car.step(cmd.as_ref(), dt as f32 * 1e-9);
+                            sim_ns += dt;
+                            if sim_ns.is_multiple_of(sim.frame_ns) || sim_ns == granted_ns {
+                                publish(proc, &car, &last, sim_ns)?;
+                            }
+                        }
+                        last_step = now;
+                    }
+                }
+                Wake::Missed(_) => {
+                    monitor.on_deadline_miss(now);
+                    proc.health.deadline_misses += 1;
+                    proc.health.last_deadline_miss_ns = now;
+                }
+                Wake::Tick => {
+                    let dt_ns = now - last_step;
+                    last_step = now;
+                    let cmd = valid_cmd(&last, now);
+                    if cmd.is_none() {
+                        // The vehicle's own fallback: no valid command within the timeout.
+                        fallback += 1;
+                        if !braking && last.is_some() {
+                            episodes += 1;
+                            tracing::warn!(
+                                episodes,
+                                timeout_ms = vcfg.command_timeout_ms,
+                                speed = car.state().speed,
+                                "no valid command from control within the timeout: braking at max_brake"
+                            );
+                        }
+                    } else if braking && episodes > 0 {
+                        tracing::warn!("valid commands from control again");
+                    }
+                    braking = cmd.is_none();
+                    proc.health.extra = fallback;
+                    proc.health.extra_code = u32::from(cmd.is_none());
+                    if !lockstep {
+                        car.step(cmd.as_ref(), (dt_ns as f32 * 1e-9).min(0.1));
+                    } else if cmd.is_none() && last.is_some() {
+                        // Control is gone: the world does not wait, the fallback brakes in
+                        // simulation time running with the wall clock (up to each boundary).
+                        let dt = dt_ns.min(100_000_000).min(sim.next_boundary(sim_ns) - sim_ns);
+                        car.step(None, dt as f32 * 1e-9);
+                        sim_ns += dt;
+                        granted_ns = granted_ns.max(sim_ns);
+                    }
+                    publish(proc, &car, &last, sim_ns)?;
+                }
+                _ => {}
+            }
+            proc.health.inputs[0] = monitor.health(now);
+            proc.health.n_inputs = 1;
+            proc.maybe_publish_health(now)?;
+            Ok(ControlFlow::Continue(()))
+        })();
+        guarded(&mut failure, r)
+    })?;
     if let Some(e) = failure {
         return Err(e);
     }
     proc.set_state(ProcState::Stopping)?;
     Ok(())
+}
+
+/// The lockstep clock's periods (ns): a camera frame, a control period, a vehicle step.
+#[derive(Debug, Clone, Copy)]
+pub struct SimPeriods {
+    /// One camera period (`1 / frame_hz`).
+    pub frame_ns: u64,
+    /// One control period (`1 / control_hz`).
+    pub control_ns: u64,
+    /// One vehicle integration step (`1 / vehicle_hz`).
+    pub step_ns: u64,
+}
+
+impl SimPeriods {
+    /// The periods of the configuration's rates.
+    pub fn new(rt: &aligndrive_config::runtime::RuntimeConfig) -> Self {
+        let ns = |hz: f32| ((1e9 / f64::from(hz)).round() as u64).max(1);
+        Self {
+            frame_ns: ns(rt.frame_hz),
+            control_ns: ns(rt.control_hz),
+            step_ns: ns(rt.vehicle_hz),
+        }
+    }
+
+    /// The first frame boundary (a multiple of the camera period) after `t`.
+    pub fn next_boundary(&self, t: u64) -> u64 {
+        (t / self.frame_ns + 1) * self.frame_ns
+    }
+}
+
+/// How far one command lets the lockstep vehicle integrate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Grant {
+    /// Nothing: the vehicle waits (start-up, or a nominal command between frames).
+    None,
+    /// To the next frame boundary: control answered a new frame.
+    NextFrame,
+    /// One control period: control acts on its own (a minimal-risk manoeuvre, or a hold on a
+    /// late or dead plan), and the world goes on meanwhile.
+    ControlPeriod,
+}
+
+/// A command's grant, and whether it answers a new frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CommandGrant {
+    /// How far the vehicle may integrate.
+    pub until: Grant,
+    /// The command is control's first on a plan of a frame later than `answered`.
+    pub new_frame: bool,
+}
+
+/// The lockstep rule for one valid command (header `h`, command `c`) given the last frame
+/// already answered: control's first command on a new frame's plan grants the rest of the
+/// camera period; a command in a minimal-risk manoeuvre, or in a hold whose reason is a late,
+/// missing, stale or dead plan, grants one control period; anything else nothing.
+pub fn lockstep_grant(h: &FrameHeader, c: &ControlCommand, answered: Option<u64>) -> CommandGrant {
+    // A plan contributed: the longitudinal stage's publish time travels in the header.
+    let from_plan = h.stage_publish_ns[Stage::Longitudinal.index()] != 0;
+    let new_frame = from_plan && answered.is_none_or(|a| c.plan_frame_id > a);
+    let mode = ControlMode::from_code(c.mode).unwrap_or_default();
+    let waiting = Validity::LATE | Validity::MISSING_INPUT | Validity::STALE | Validity::PRODUCER_DEAD;
+    let acting = matches!(
+        mode,
+        ControlMode::ComfortStop | ControlMode::EmergencyStop | ControlMode::Standstill
+    ) || (mode == ControlMode::Hold && c.reason & waiting != 0);
+    let until = if new_frame {
+        Grant::NextFrame
+    } else if acting {
+        Grant::ControlPeriod
+    } else {
+        Grant::None
+    };
+    CommandGrant { until, new_frame }
 }
 
 /// Whether a command may be applied: finite and within the vehicle's range.
@@ -341,6 +541,8 @@ struct ControlState {
     plan_hdr: Option<FrameHeader>,
     last_plan_hdr: FrameHeader,
     vehicle: VehicleState,
+    /// The accepted vehicle state's time on the pipeline clock (lockstep: simulation time).
+    vehicle_sim_ns: u64,
     last_cmd_ns: u64,
 }
 
@@ -374,8 +576,14 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
         plan_hdr: None,
         last_plan_hdr: FrameHeader::default(),
         vehicle: VehicleState::default(),
+        vehicle_sim_ns: 0,
         last_cmd_ns: 0,
     };
+    // The safe stop's hold runs on the pipeline clock: under lockstep the simulation time
+    // (the vehicle's), which only advances as the vehicle integrates, so a hold lasts
+    // `hold_ms` of driving, not of waiting for a slow stage (late plans are caught by the
+    // plan deadline, in wall time).
+    let lockstep = rt.clock == ClockMode::Lockstep;
     let period_ns = (1e9 / f64::from(rt.control_hz)) as u64;
     let mut stats = LatencyStats::default();
     let mut degraded = 0u64;
@@ -440,6 +648,7 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
                             // keep the input alive either.
                             if feedback.on_sample(now, &h, &v).is_ok() {
                                 st.vehicle = v;
+                                st.vehicle_sim_ns = h.sim_time_ns;
                             }
                         }
                         // A feedback fault is acted on at once, not at the next tick.
@@ -494,7 +703,7 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
                         }
                     }
                     let d = safe.step(
-                        now,
+                        if lockstep { st.vehicle_sim_ns } else { now },
                         monitor.status(now),
                         feedback.status(now),
                         fresh,

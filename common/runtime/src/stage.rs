@@ -29,7 +29,8 @@ pub const MAX_ABS_INPUT: f32 = 1.0e6;
 pub struct FrameContext {
     /// Camera frame id.
     pub frame_id: u64,
-    /// CLOCK_MONOTONIC capture time (ns).
+    /// Capture time (ns) on the pipeline's clock (the header's `sim_time_ns`: CLOCK_MONOTONIC
+    /// under `realtime`, the simulation time under `lockstep`), what temporal memory sees.
     pub sensor_time_ns: u64,
     /// Ego pose at capture: x, y, yaw, speed (world frame).
     pub ego: [f32; 4],
@@ -342,7 +343,7 @@ fn process_frame<S: Stage>(
     if shapes_ok && finite && complete && !upstream_skipped {
         let ctx = FrameContext {
             frame_id: th.frame_id,
-            sensor_time_ns: th.sensor_time_ns,
+            sensor_time_ns: th.sim_time_ns,
             ego: th.ego,
             learn: validity.is_valid(),
         };

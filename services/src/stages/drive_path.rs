@@ -160,7 +160,10 @@ impl Stage for DrivePathStage {
             .layout
             .split(&mut output[..self.layout.len()])
             .map_err(stage_err)?;
-        self.model.forward(&inp, &mut outs).map_err(stage_err)?;
+        // An invalid input is computed on but leaves the plan history as it was.
+        self.model
+            .forward_learning(&inp, &mut outs, ctx.learn)
+            .map_err(stage_err)?;
         Ok(())
     }
 

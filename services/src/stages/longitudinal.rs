@@ -62,6 +62,10 @@ pub struct PlanInputs<'a> {
     pub frame: u64,
     /// Ego speed at capture (m/s).
     pub ego_speed: f32,
+    /// Whether this frame may update the temporal state (the creep tracker behind the
+    /// selection's `is_stuck`): false for an invalid input, so that the next frame is planned
+    /// as if this one had been dropped ([`aligndrive_runtime::stage::FrameContext::learn`]).
+    pub learn: bool,
     /// `path.step [M, 15, 2]`.
     pub path_step: &'a [f32],
     /// `path.abs [M, 15, 2]`.
@@ -209,10 +213,13 @@ impl LongitudinalStage {
                 &mut sel,
             )
             .map_err(stage_err)?;
-        // The agent's creep state after this frame feeds the next frame's selection.
-        self.is_stuck = self
-            .creep
-            .update(&self.control, f64::from(x.ego_speed), light_state);
+        // The agent's creep state after this frame feeds the next frame's selection; an
+        // invalid frame leaves it as it was.
+        if x.learn {
+            self.is_stuck = self
+                .creep
+                .update(&self.control, f64::from(x.ego_speed), light_state);
+        }
         self.last = Some(summary);
         Ok(summary)
     }
@@ -254,6 +261,7 @@ impl Stage for LongitudinalStage {
         let x = PlanInputs {
             frame: ctx.frame_id,
             ego_speed: ctx.ego[3],
+            learn: ctx.learn,
             path_step: tensor(pl, pa, p::PATH_STEP)?,
             path_abs: tensor(pl, pa, p::PATH_ABS)?,
             path_logits: tensor(pl, pa, p::PATH_LOGITS)?,

@@ -138,7 +138,7 @@ impl Stage for PerceptionStage {
             images: &self.images,
             projection: &self.projection,
             lidar2global: tensor(fl, fr, frame::LIDAR2GLOBAL)?,
-            // Seconds on CLOCK_MONOTONIC: the instance bank only uses differences.
+            // Seconds on the pipeline clock (simulation time in lockstep): the bank uses differences.
             timestamp: ctx.sensor_time_ns as f64 * 1e-9,
         };
         // Pass-through first (the model's views borrow the front of the sample).
@@ -155,7 +155,10 @@ impl Stage for PerceptionStage {
             .layout()
             .split(&mut output[..self.model_len])
             .map_err(stage_err)?;
-        self.model.forward(&input, &mut outs).map_err(stage_err)
+        // An invalid input is computed on but leaves the det bank as it was.
+        self.model
+            .forward_learning(&input, &mut outs, ctx.learn)
+            .map_err(stage_err)
     }
 
     fn warm_up(&mut self, output: &mut [f32], out_layout: &TensorLayout) -> Result<(), StageError> {

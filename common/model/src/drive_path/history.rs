@@ -40,6 +40,18 @@ pub(crate) struct PlanHistory {
     head: usize,
     /// Timestamp of the last cached frame.
     last: Option<f64>,
+    /// The entries as [`PlanHistory::save`] last copied them (preallocated).
+    saved: Saved,
+}
+
+/// A copy of the history's entries, slot pointer and last timestamp.
+#[derive(Debug)]
+struct Saved {
+    feature: Vec<f32>,
+    anchor: Vec<f32>,
+    embed: Vec<f32>,
+    head: usize,
+    last: Option<f64>,
 }
 
 impl PlanHistory {
@@ -67,6 +79,13 @@ impl PlanHistory {
             pe,
             head: 0,
             last: None,
+            saved: Saved {
+                feature: vec![0.0; h * q * c],
+                anchor: vec![0.0; h * q * anchor_dim],
+                embed: vec![0.0; h * q * c],
+                head: 0,
+                last: None,
+            },
         };
         me.clear();
         me
@@ -80,6 +99,26 @@ impl PlanHistory {
             slot.copy_from_slice(&self.zero_embed);
         }
         self.head = 0;
+    }
+
+    /// Copies the history aside (into preallocated buffers: no allocation), so that a frame
+    /// that must not be learned from can run `begin_frame` and `push` and be undone by
+    /// [`Self::restore`].
+    pub(crate) fn save(&mut self) {
+        let s = &mut self.saved;
+        s.feature.copy_from_slice(&self.feature);
+        s.anchor.copy_from_slice(&self.anchor);
+        s.embed.copy_from_slice(&self.embed);
+        (s.head, s.last) = (self.head, self.last);
+    }
+
+    /// Puts back what [`Self::save`] copied.
+    pub(crate) fn restore(&mut self) {
+        let s = &self.saved;
+        self.feature.copy_from_slice(&s.feature);
+        self.anchor.copy_from_slice(&s.anchor);
+        self.embed.copy_from_slice(&s.embed);
+        (self.head, self.last) = (s.head, s.last);
     }
 
     /// Forgets everything (as before the first frame).

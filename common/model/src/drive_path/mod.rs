@@ -529,6 +529,25 @@ impl DrivePath {
         self.run(inp, out, None)
     }
 
+    /// [`DrivePath::forward`] that, with `learn = false`, leaves the plan history exactly as
+    /// it was (neither the time check's clearing nor this frame's entry stays): the stage's
+    /// rule for an invalid input, so that the next frame equals a run without this one.
+    /// Allocates nothing after the first frame.
+    pub fn forward_learning(
+        &mut self,
+        inp: &DrivePathInputs<'_>,
+        out: &mut DrivePathOutputs<'_>,
+        learn: bool,
+    ) -> Result<FrameInfo, DrivePathError> {
+        if learn {
+            return self.run(inp, out, None);
+        }
+        self.history.save();
+        let r = self.run(inp, out, None);
+        self.history.restore();
+        r
+    }
+
     /// [`DrivePath::forward`] that also records the per-layer intermediates into `trace`
     /// (which allocates: for the parity test).
     pub fn forward_traced(
@@ -941,5 +960,31 @@ mod tests {
             assert_eq!(step[2 * k], pred[2 * k]);
         }
         assert!(b.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn a_frame_not_learned_from_leaves_the_history_as_if_dropped() {
+        let (mut model, layout, o) = setup();
+        let mut buf = vec![0.0; layout.len()];
+        let mut run = |model: &mut DrivePath, frames: &[(f64, bool)]| {
+            model.reset();
+            for &(t, learn) in frames {
+                let mut out = layout.split(&mut buf).expect("layout");
+                model
+                    .forward_learning(&inputs(&o, t), &mut out, learn)
+                    .expect("frame");
+            }
+            buf.clone()
+        };
+        // Frame 2 (0.2 s) invalid: not learned from, so frame 3 equals the run without it.
+        let skipped = run(&mut model, &[(0.0, true), (0.1, true), (0.2, false), (0.3, true)]);
+        let dropped = run(&mut model, &[(0.0, true), (0.1, true), (0.3, true)]);
+        assert_eq!(skipped, dropped);
+        // The check can fail: learning frame 2 gives another frame 3 (one more history entry).
+        let learned = run(&mut model, &[(0.0, true), (0.1, true), (0.2, true), (0.3, true)]);
+        assert_ne!(learned, dropped);
+        // A frame not learned from after a gap does not clear the history either.
+        let gap = run(&mut model, &[(0.0, true), (0.1, true), (9.0, false), (0.3, true)]);
+        assert_eq!(gap, dropped);
     }
 }

@@ -128,6 +128,22 @@ pub(crate) struct InstanceBank {
     conf: Vec<f32>,
     sel_f: Vec<f32>,
     sel_a: Vec<f32>,
+    /// The memory as [`InstanceBank::save`] last copied it (preallocated).
+    saved: Memory,
+}
+
+/// A copy of a bank's temporal memory: what `get`, `update` and `cache` change.
+#[derive(Debug)]
+struct Memory {
+    cached_feature: Vec<f32>,
+    cached_anchor: Vec<f32>,
+    cached_confidence: Vec<f32>,
+    confidence: Vec<f32>,
+    has_cache: bool,
+    has_confidence: bool,
+    mask: bool,
+    prev_ts: f64,
+    prev_pose: Pose,
 }
 
 /// Bank sizes and temporal parameters.
@@ -188,7 +204,41 @@ impl InstanceBank {
             conf: vec![0.0; n],
             sel_f: vec![0.0; n * spec.c],
             sel_a: vec![0.0; n * spec.dim],
+            saved: Memory {
+                cached_feature: vec![0.0; t * spec.c],
+                cached_anchor: vec![0.0; t * spec.dim],
+                cached_confidence: vec![0.0; t],
+                confidence: vec![0.0; t],
+                has_cache: false,
+                has_confidence: false,
+                mask: true,
+                prev_ts: 0.0,
+                prev_pose: Pose([0.0; 16]),
+            },
         }
+    }
+
+    /// Copies the temporal memory aside (into preallocated buffers: no allocation), so that a
+    /// frame that must not be learned from can be run and then undone by [`Self::restore`].
+    pub(crate) fn save(&mut self) {
+        let s = &mut self.saved;
+        s.cached_feature.copy_from_slice(&self.cached_feature);
+        s.cached_anchor.copy_from_slice(&self.cached_anchor);
+        s.cached_confidence.copy_from_slice(&self.cached_confidence);
+        s.confidence.copy_from_slice(&self.confidence);
+        (s.has_cache, s.has_confidence, s.mask) = (self.has_cache, self.has_confidence, self.mask);
+        (s.prev_ts, s.prev_pose) = (self.prev_ts, self.prev_pose);
+    }
+
+    /// Puts back the memory [`Self::save`] copied: the bank is as before the frames since.
+    pub(crate) fn restore(&mut self) {
+        let s = &self.saved;
+        self.cached_feature.copy_from_slice(&s.cached_feature);
+        self.cached_anchor.copy_from_slice(&s.cached_anchor);
+        self.cached_confidence.copy_from_slice(&s.cached_confidence);
+        self.confidence.copy_from_slice(&s.confidence);
+        (self.has_cache, self.has_confidence, self.mask) = (s.has_cache, s.has_confidence, s.mask);
+        (self.prev_ts, self.prev_pose) = (s.prev_ts, s.prev_pose);
     }
 
     /// Drops the temporal memory.

@@ -340,7 +340,20 @@ impl Perception {
         input: &PerceptionInput<'_>,
         out: &mut PerceptionOutputs<'_>,
     ) -> Result<(), PerceptionError> {
-        self.run(input, out, None)
+        self.run(input, out, None, true)
+    }
+
+    /// [`Self::forward`] that, with `learn = false`, leaves the temporal memory exactly as it
+    /// was (the frame is computed on the memory, then the memory is put back): the stage's
+    /// rule for an invalid input, so that the next frame equals a run without this one.
+    /// Allocates nothing.
+    pub fn forward_learning(
+        &mut self,
+        input: &PerceptionInput<'_>,
+        out: &mut PerceptionOutputs<'_>,
+        learn: bool,
+    ) -> Result<(), PerceptionError> {
+        self.run(input, out, None, learn)
     }
 
     /// [`Self::forward`] that also records the per-layer intermediates into `trace` (cleared
@@ -352,7 +365,7 @@ impl Perception {
         trace: &mut PerceptionTrace,
     ) -> Result<(), PerceptionError> {
         trace.clear();
-        self.run(input, out, Some(trace))
+        self.run(input, out, Some(trace), true)
     }
 
     fn run(
@@ -360,6 +373,7 @@ impl Perception {
         input: &PerceptionInput<'_>,
         out: &mut PerceptionOutputs<'_>,
         trace: Option<&mut PerceptionTrace>,
+        learn: bool,
     ) -> Result<(), PerceptionError> {
         let d = &self.dims;
         let checks: [(&'static str, usize, &[usize]); 3] = [
@@ -405,7 +419,13 @@ impl Perception {
                 off += n;
             }
         }
+        if !learn {
+            self.heads.save_memory();
+        }
         self.heads.forward(&self.maps, input, &l2g, out, trace);
+        if !learn {
+            self.heads.restore_memory();
+        }
         Ok(())
     }
 }
@@ -493,5 +513,64 @@ mod tests {
         }
         assert_eq!(report.tensors, names.len());
         assert_eq!(p.layout().entries().len(), OUTPUT_NAMES.len());
+    }
+
+    #[test]
+    fn a_frame_not_learned_from_leaves_the_det_bank_as_if_dropped() {
+        let m = tiny();
+        let src = aligndrive_nn::WeightSource::generator(3);
+        let mut p = Perception::load(&src.root(), &m).expect("load");
+        let layout = OutputLayout::new(&m);
+        let per_img = 3 * m.image_height * m.image_width;
+        // Seeded images per frame; one pinhole for every camera (lidar x right, y forward,
+        // z up); the ego drives 0.5 m forward per frame.
+        let images: Vec<Vec<f32>> = (0..4u32)
+            .map(|k| {
+                (0..m.cameras * per_img)
+                    .map(|i| ((i as u32).wrapping_mul(2_654_435_761) ^ k) as f32 / u32::MAX as f32)
+                    .collect()
+            })
+            .collect();
+        let (fx, cx, cy) = (32.0, m.image_width as f32 / 2.0, m.image_height as f32 / 2.0);
+        let cam = [
+            fx, cx, 0.0, 0.0, 0.0, cy, -fx, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let projection: Vec<f32> = (0..m.cameras).flat_map(|_| cam).collect();
+        let pose = |k: usize| {
+            let mut l2g = [0.0f32; 16];
+            for i in 0..4 {
+                l2g[i * 5] = 1.0;
+            }
+            l2g[3] = 0.5 * k as f32;
+            l2g
+        };
+        let poses: Vec<[f32; 16]> = (0..4).map(pose).collect();
+        let mut buf = vec![0.0; layout.total_len()];
+        let mut run = |p: &mut Perception, frames: &[(usize, bool)]| {
+            p.reset();
+            for &(k, learn) in frames {
+                let input = PerceptionInput {
+                    images: &images[k],
+                    projection: &projection,
+                    lidar2global: &poses[k],
+                    timestamp: 0.1 * k as f64,
+                };
+                let mut out = layout.split(&mut buf).expect("layout");
+                p.forward_learning(&input, &mut out, learn).expect("frame");
+            }
+            buf.clone()
+        };
+        let valid = layout.entry("fusion.temp_valid").expect("entry").offset;
+        // Frame 2 invalid: not learned from, so frame 3 equals the run without it.
+        let skipped = run(&mut p, &[(0, true), (1, true), (2, false), (3, true)]);
+        let dropped = run(&mut p, &[(0, true), (1, true), (3, true)]);
+        assert_eq!(skipped[valid], 1.0, "frame 3 merges the bank's memory");
+        assert_eq!(skipped, dropped);
+        // The check can fail: learning frame 2 gives another frame 3.
+        let learned = run(&mut p, &[(0, true), (1, true), (2, true), (3, true)]);
+        assert_ne!(learned, dropped);
+        // Frame 1 alone, not learned from: frame 3 starts from frame 0's memory only.
+        let only0 = run(&mut p, &[(0, true), (1, false), (3, true)]);
+        assert_eq!(only0, run(&mut p, &[(0, true), (3, true)]));
     }
 }

@@ -53,6 +53,17 @@ impl Heads {
         self.det.reset();
     }
 
+    /// Copies the temporal memory aside (the det bank: the map bank holds none, as the
+    /// official map head never caches) before a frame that must leave no trace.
+    pub(crate) fn save_memory(&mut self) {
+        self.det.bank.save();
+    }
+
+    /// Puts back the memory [`Self::save_memory`] copied.
+    pub(crate) fn restore_memory(&mut self) {
+        self.det.bank.restore();
+    }
+
     /// Runs every layer; writes the head outputs of `out` and caches the det queries.
     pub(crate) fn forward(
         &mut self,

@@ -102,6 +102,14 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("--trigger-s must be a positive number of seconds");
     }
     let cfg = crate::load_config(args.config.as_deref())?;
+    if cfg.runtime.clock != aligndrive_config::runtime::ClockMode::Realtime {
+        anyhow::bail!(
+            "runtime.clock = \"{}\": the matrix judges every cell against the realtime \
+             deadlines; run it on a configuration with runtime.clock = \"realtime\" \
+             (config/tiny.toml sets it)",
+            cfg.runtime.clock.name()
+        );
+    }
     if !cfg.faults.is_empty() {
         anyhow::bail!(
             "the configuration has [[faults]] entries: the matrix injects one fault per cell, \
