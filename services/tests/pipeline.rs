@@ -362,7 +362,10 @@ fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
                     let h = *s.user_header();
                     let valid = features
                         .layout()
-                        .tensor(s.payload(), aligndrive_contracts::layout::features::FUSION_TEMP_VALID)
+                        .tensor(
+                            s.payload(),
+                            aligndrive_contracts::layout::features::FUSION_TEMP_VALID,
+                        )
                         .map_or(f32::NAN, |t| t[0]);
                     if let Some(slot) = feat.get_mut(h.frame_id as usize) {
                         *slot = Some((h.sim_time_ns, h.validity, valid));
@@ -406,7 +409,11 @@ fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
         assert_eq!(validity, 0, "frame {k}: features invalid: {validity:#x}");
         assert_eq!(answer[k], Some(t), "frame {k}: control's command");
         // The det bank merges from the second frame on (0.1 s is within its 2 s limit).
-        assert_eq!(temp, if k == 0 { 0.0 } else { 1.0 }, "frame {k}: fusion.temp_valid");
+        assert_eq!(
+            temp,
+            if k == 0 { 0.0 } else { 1.0 },
+            "frame {k}: fusion.temp_valid"
+        );
     }
     // The vehicle integrated the last frame's command over one camera period, and no more.
     let (t, s) = last_state.unwrap();

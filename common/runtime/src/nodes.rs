@@ -49,9 +49,9 @@ fn guarded(
 /// next frame boundary of the simulation time (the vehicle integrates there once control
 /// answered frame `n`; see [`run_vehicle`]), stamped with that time: one camera period after
 /// frame `n`. The sensor never waits forever: when that state has not come within
-/// [`aligndrive_config::runtime::RuntimeConfig::lockstep_wait_ms`] of the last frame (only a
-/// stalled vehicle gets there: control's minimal-risk manoeuvre keeps the simulation time
-/// running otherwise), it logs the fault at WARN, counts it in the health's `extra`, and
+/// [`aligndrive_config::runtime::RuntimeConfig::lockstep_wait_ms`] of the last frame (a stalled
+/// vehicle, or a pipeline that never produced a first plan: once control has left `init`, its
+/// hold and minimal-risk manoeuvre keep the simulation time running), it logs the fault at WARN, counts it in the health's `extra`, and
 /// renders the next frames on its own clock, one camera period apart in both times, from
 /// the last pose, marked `LATE` (the pose is not at the frame's time), until the vehicle
 /// catches up.
@@ -127,7 +127,10 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                 match at_boundary.take() {
                     Some((t, s)) => {
                         if waiting_too_long {
-                            tracing::warn!(sim_s = t as f64 * 1e-9, "lockstep: the vehicle's clock caught up");
+                            tracing::warn!(
+                                sim_s = t as f64 * 1e-9,
+                                "lockstep: the vehicle's clock caught up"
+                            );
                         }
                         waiting_too_long = false;
                         (frame_ego, sim_time_ns) = (s, t);
@@ -135,7 +138,11 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                     None => {
                         let since = now.saturating_sub(last_frame_ns);
                         // Waiting on its own clock: a frame per camera period.
-                        let due = if waiting_too_long { sim.frame_ns } else { wait_ns };
+                        let due = if waiting_too_long {
+                            sim.frame_ns
+                        } else {
+                            wait_ns
+                        };
                         if since < due {
                             // Still alive while waiting (the launcher's supervision).
                             proc.health.inputs[0] = feedback.monitor().health(now);
@@ -149,9 +156,10 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
                                 frame = frame_id,
                                 wait_ms = rt.lockstep_wait_ms(),
                                 sim_s = next_sim_ns as f64 * 1e-9,
-                                "lockstep: no vehicle state at the next frame's simulation time \
-                                 within the wait bound: the vehicle (the clock) is stalled; frames \
-                                 go on at the camera rate from the last pose, marked late"
+                                "lockstep: frame not answered within the wait bound (no vehicle \
+                                 state at the next frame's simulation time: the vehicle is stalled, \
+                                 or control has not left init); frames go on at the camera rate \
+                                 from the last pose, marked late"
                             );
                         }
                         waiting_too_long = true;
@@ -330,7 +338,10 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                         // frame boundary: the sensor renders from the boundary's state.
                         let cmd = valid_cmd(&last, now);
                         while sim_ns < granted_ns {
-                            let dt = sim.step_ns.min(granted_ns - sim_ns).min(sim.next_boundary(sim_ns) - sim_ns);
+                            let dt = sim
+                                .step_ns
+                                .min(granted_ns - sim_ns)
+                                .min(sim.next_boundary(sim_ns) - sim_ns);
                             car.step(cmd.as_ref(), dt as f32 * 1e-9);
                             sim_ns += dt;
                             if sim_ns.is_multiple_of(sim.frame_ns) || sim_ns == granted_ns {
@@ -372,7 +383,9 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
                     } else if cmd.is_none() && last.is_some() {
                         // Control is gone: the world does not wait, the fallback brakes in
                         // simulation time running with the wall clock (up to each boundary).
-                        let dt = dt_ns.min(100_000_000).min(sim.next_boundary(sim_ns) - sim_ns);
+                        let dt = dt_ns
+                            .min(100_000_000)
+                            .min(sim.next_boundary(sim_ns) - sim_ns);
                         car.step(None, dt as f32 * 1e-9);
                         sim_ns += dt;
                         granted_ns = granted_ns.max(sim_ns);
@@ -453,7 +466,8 @@ pub fn lockstep_grant(h: &FrameHeader, c: &ControlCommand, answered: Option<u64>
     let from_plan = h.stage_publish_ns[Stage::Longitudinal.index()] != 0;
     let new_frame = from_plan && answered.is_none_or(|a| c.plan_frame_id > a);
     let mode = ControlMode::from_code(c.mode).unwrap_or_default();
-    let waiting = Validity::LATE | Validity::MISSING_INPUT | Validity::STALE | Validity::PRODUCER_DEAD;
+    let waiting =
+        Validity::LATE | Validity::MISSING_INPUT | Validity::STALE | Validity::PRODUCER_DEAD;
     let acting = matches!(
         mode,
         ControlMode::ComfortStop | ControlMode::EmergencyStop | ControlMode::Standstill

@@ -977,14 +977,23 @@ mod tests {
             buf.clone()
         };
         // Frame 2 (0.2 s) invalid: not learned from, so frame 3 equals the run without it.
-        let skipped = run(&mut model, &[(0.0, true), (0.1, true), (0.2, false), (0.3, true)]);
+        let skipped = run(
+            &mut model,
+            &[(0.0, true), (0.1, true), (0.2, false), (0.3, true)],
+        );
         let dropped = run(&mut model, &[(0.0, true), (0.1, true), (0.3, true)]);
         assert_eq!(skipped, dropped);
         // The check can fail: learning frame 2 gives another frame 3 (one more history entry).
-        let learned = run(&mut model, &[(0.0, true), (0.1, true), (0.2, true), (0.3, true)]);
+        let learned = run(
+            &mut model,
+            &[(0.0, true), (0.1, true), (0.2, true), (0.3, true)],
+        );
         assert_ne!(learned, dropped);
         // A frame not learned from after a gap does not clear the history either.
-        let gap = run(&mut model, &[(0.0, true), (0.1, true), (9.0, false), (0.3, true)]);
+        let gap = run(
+            &mut model,
+            &[(0.0, true), (0.1, true), (9.0, false), (0.3, true)],
+        );
         assert_eq!(gap, dropped);
     }
 }

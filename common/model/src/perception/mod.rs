@@ -531,7 +531,11 @@ mod tests {
                     .collect()
             })
             .collect();
-        let (fx, cx, cy) = (32.0, m.image_width as f32 / 2.0, m.image_height as f32 / 2.0);
+        let (fx, cx, cy) = (
+            32.0,
+            m.image_width as f32 / 2.0,
+            m.image_height as f32 / 2.0,
+        );
         let cam = [
             fx, cx, 0.0, 0.0, 0.0, cy, -fx, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
         ];
