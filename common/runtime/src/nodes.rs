@@ -51,7 +51,8 @@ fn guarded(
 /// frame `n`. The sensor never waits forever: when that state has not come within
 /// [`aligndrive_config::runtime::RuntimeConfig::lockstep_wait_ms`] of the last frame (a stalled
 /// vehicle, or a pipeline that never produced a first plan: once control has left `init`, its
-/// hold and minimal-risk manoeuvre keep the simulation time running), it logs the fault at WARN, counts it in the health's `extra`, and
+/// hold and minimal-risk manoeuvre keep the simulation time running), it logs the fault at
+/// WARN, counts it in the health's `extra`, and
 /// renders the next frames on its own clock, one camera period apart in both times, from
 /// the last pose, marked `LATE` (the pose is not at the frame's time), until the vehicle
 /// catches up.
