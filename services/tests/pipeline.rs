@@ -193,11 +193,13 @@ impl Observer {
 }
 
 fn drive_nominal(obs: &mut Observer) {
-    obs.until(
-        Duration::from_secs(30),
-        "nominal driving at > 1.5 m/s",
-        |_, c, v, _| c.mode() == ControlMode::Nominal && v > 1.5,
-    );
+    drive_nominal_within(obs, Duration::from_secs(30));
+}
+
+fn drive_nominal_within(obs: &mut Observer, watchdog: Duration) {
+    obs.until(watchdog, "nominal driving at > 1.5 m/s", |_, c, v, _| {
+        c.mode() == ControlMode::Nominal && v > 1.5
+    });
 }
 
 /// Control must leave nominal within the plan's arrival deadline (under lockstep: the loop's
@@ -323,22 +325,28 @@ fn sigstop_of_perception_safe_stops_and_sigcont_recovers() {
     let _ = std::fs::remove_dir_all(&r.dir);
 }
 
-/// Lockstep on tiny at the official 10 Hz, with the budgets of a loaded 2-core machine that
-/// runs four pipelines at once (the loop's budget is then 5.51 s; a frame takes ~0.1-1 s).
+/// Lockstep on tiny at the official 10 Hz, with budgets for a 2-core machine that runs four
+/// pipelines at once beside other builds (tiny perception takes 36 ms alone, seconds when
+/// starved; a budget overrun marks a frame invalid, and an invalid frame is not learned from):
+/// the loop's budget is then 17.01 s.
 const LOCKSTEP: [(&str, &str); 7] = [
     ("runtime.clock", "\"lockstep\""),
     ("runtime.frame_hz", "10.0"),
     ("runtime.heartbeat_timeout_ms", "120000"),
-    ("runtime.stages.sensor.budget_ms", "500"),
-    ("runtime.stages.perception.budget_ms", "3000"),
-    ("runtime.stages.drive_path.budget_ms", "1000"),
-    ("runtime.stages.longitudinal.budget_ms", "1000"),
+    ("runtime.stages.sensor.budget_ms", "1000"),
+    ("runtime.stages.perception.budget_ms", "10000"),
+    ("runtime.stages.drive_path.budget_ms", "3000"),
+    ("runtime.stages.longitudinal.budget_ms", "3000"),
 ];
+
+/// Lockstep drives 0.1 s of simulation per frame: reaching 1.5 m/s takes ~20 frames, each as
+/// long as the loop takes on a loaded machine.
+const LOCKSTEP_DRIVE: Duration = Duration::from_secs(120);
 
 #[test]
 fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
     let r = rig("lock", &LOCKSTEP);
-    assert_eq!(r.cfg.runtime.loop_budget_ms(), 5510);
+    assert_eq!(r.cfg.runtime.loop_budget_ms(), 17_010);
     let iox = startup_checks(&r.cfg).unwrap();
     let ipc = Ipc::open("observer", &r.cfg, &iox).unwrap();
     let features = aligndrive_ipc::TensorSubscriber::new(&ipc, Topic::Features).unwrap();
@@ -393,7 +401,7 @@ fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
         }
         let done = answer.iter().all(Option::is_some)
             && last_state.is_some_and(|(t, _)| t >= frames * 100_000_000);
-        if done || t0.elapsed() > Duration::from_secs(120) {
+        if done || t0.elapsed() > Duration::from_secs(300) {
             return ControlFlow::Break(());
         }
         ControlFlow::Continue(())
@@ -427,7 +435,7 @@ fn lockstep_sigstop_of_perception_safe_stops_and_sigcont_recovers() {
     let r = rig("lstop", &LOCKSTEP);
     let mut obs = Observer::new(&r);
     let mut l = launcher(&r, None);
-    drive_nominal(&mut obs);
+    drive_nominal_within(&mut obs, LOCKSTEP_DRIVE);
     let pid = obs.pid_of(Stage::Perception);
     let t = monotonic_ns();
     signal(pid, libc::SIGSTOP);
@@ -435,7 +443,7 @@ fn lockstep_sigstop_of_perception_safe_stops_and_sigcont_recovers() {
     // time then runs with the minimal-risk manoeuvre to a standstill.
     expect_safe_stop(&mut obs, &r.cfg, t);
     signal(pid, libc::SIGCONT);
-    drive_nominal(&mut obs);
+    drive_nominal_within(&mut obs, LOCKSTEP_DRIVE);
     signal(l.id(), libc::SIGTERM);
     assert!(l.wait().unwrap().success());
     let _ = std::fs::remove_dir_all(&r.dir);

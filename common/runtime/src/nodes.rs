@@ -902,6 +902,61 @@ mod tests {
     use super::*;
 
     #[test]
+    fn lockstep_grants_a_frame_per_answer_and_a_control_period_when_control_acts_alone() {
+        let mut rt = aligndrive_config::runtime::RuntimeConfig::default();
+        rt.frame_hz = 10.0;
+        rt.control_hz = 20.0;
+        let sim = SimPeriods::new(&rt);
+        assert_eq!((sim.frame_ns, sim.control_ns), (100_000_000, 50_000_000));
+        assert_eq!(sim.next_boundary(0), 100_000_000);
+        assert_eq!(sim.next_boundary(150_000_000), 200_000_000);
+        let mut plan_hdr = FrameHeader::new(Stage::Control, 0, 5);
+        plan_hdr.stage_publish_ns[Stage::Longitudinal.index()] = 4;
+        let cmd = |mode: ControlMode, frame: u64, reason: u32| ControlCommand {
+            mode: mode as u32,
+            plan_frame_id: frame,
+            reason,
+            ..ControlCommand::default()
+        };
+        let g = |h: &FrameHeader, c: ControlCommand, a| lockstep_grant(h, &c, a).until;
+        // The first command on a new frame's plan, in any mode: the rest of the camera period.
+        let first = lockstep_grant(&plan_hdr, &cmd(ControlMode::Init, 0, 0), None);
+        assert_eq!((first.until, first.new_frame), (Grant::NextFrame, true));
+        assert_eq!(
+            g(
+                &plan_hdr,
+                cmd(ControlMode::Hold, 3, Validity::NON_FINITE),
+                Some(2)
+            ),
+            Grant::NextFrame
+        );
+        // The same frame again (a tick): nothing while nominal or initialising ...
+        assert_eq!(
+            g(&plan_hdr, cmd(ControlMode::Nominal, 3, 0), Some(3)),
+            Grant::None
+        );
+        // ... and no plan at all (start-up): nothing.
+        let no_plan = FrameHeader::new(Stage::Control, 0, 5);
+        assert_eq!(g(&no_plan, cmd(ControlMode::Init, 0, 0), None), Grant::None);
+        // Control acting on its own: a hold on a late plan, any minimal-risk manoeuvre.
+        let late = cmd(ControlMode::Hold, 3, Validity::LATE);
+        assert_eq!(g(&plan_hdr, late, Some(3)), Grant::ControlPeriod);
+        let bad = cmd(ControlMode::Hold, 3, Validity::NON_FINITE);
+        assert_eq!(
+            g(&plan_hdr, bad, Some(3)),
+            Grant::None,
+            "an invalid frame waits"
+        );
+        for m in [
+            ControlMode::ComfortStop,
+            ControlMode::EmergencyStop,
+            ControlMode::Standstill,
+        ] {
+            assert_eq!(g(&no_plan, cmd(m, 0, 0), None), Grant::ControlPeriod);
+        }
+    }
+
+    #[test]
     fn reframe_moves_points_with_the_ego() {
         // Ego moved 2 m forward along world +x without turning: a point 10 m ahead is 8 m ahead.
         let src = [0.0, 10.0, 1.0, 5.0];
