@@ -330,6 +330,7 @@ fn terminate(slots: &mut [Slot], grace: Duration) {
 struct PendingPlan {
     frame: u64,
     sensor_ns: u64,
+    sim_ns: u64,
     selection: Option<(u32, u32)>,
     light: Option<FrameLight>,
 }
@@ -342,9 +343,10 @@ struct RunWatch {
     states: FixedSubscriber<VehicleState>,
     frames: Option<u64>,
     progress: Option<fn(&FrameProgress)>,
-    /// The newest plan not reported yet: frame id, sensor time, arrival, selection, light.
+    /// The newest plan not reported yet: frame id, sensor time, simulation time, selection, light.
     pending: Option<PendingPlan>,
-    first_sensor_ns: Option<u64>,
+    /// The first plan's time on the pipeline clock (the header's `sim_time_ns`).
+    first_sim_ns: Option<u64>,
     state: VehicleState,
 }
 
@@ -357,7 +359,7 @@ impl RunWatch {
             frames: opts.frames,
             progress: opts.progress,
             pending: None,
-            first_sensor_ns: None,
+            first_sim_ns: None,
             state: VehicleState::default(),
         })
     }
@@ -365,7 +367,8 @@ impl RunWatch {
     fn poll(&mut self, drive: &mut DriveLog) {
         while let Ok(Some(s)) = self.states.receive() {
             let (h, v) = (*s.user_header(), *s.payload());
-            drive.on_state(h.publish_time_ns, &v);
+            // The drive on the pipeline's clock: the simulation time under lockstep.
+            drive.on_state(h.sim_time_ns, &v);
             if v.speed.is_finite() && v.odometer.is_finite() {
                 self.state = v;
             }
@@ -395,10 +398,11 @@ impl RunWatch {
                     perceived,
                 },
             );
-            self.first_sensor_ns.get_or_insert(h.sensor_time_ns);
+            self.first_sim_ns.get_or_insert(h.sim_time_ns);
             self.pending = Some(PendingPlan {
                 frame: h.frame_id,
                 sensor_ns: h.sensor_time_ns,
+                sim_ns: h.sim_time_ns,
                 selection: sel,
                 light,
             });
@@ -409,6 +413,7 @@ impl RunWatch {
             let Some(PendingPlan {
                 frame,
                 sensor_ns,
+                sim_ns,
                 selection: sel,
                 light,
             }) = self.pending
@@ -423,11 +428,11 @@ impl RunWatch {
                 drive.on_light(l);
             }
             if let Some(report) = self.progress {
-                let t0 = self.first_sensor_ns.unwrap_or(sensor_ns);
+                let t0 = self.first_sim_ns.unwrap_or(sim_ns);
                 report(&FrameProgress {
                     frame,
                     frames: self.frames,
-                    sim_time_s: sensor_ns.saturating_sub(t0) as f64 * 1e-9,
+                    sim_time_s: sim_ns.saturating_sub(t0) as f64 * 1e-9,
                     e2e_ms: h.publish_time_ns.saturating_sub(sensor_ns) as f64 * 1e-6,
                     selection: sel,
                     command: c,
