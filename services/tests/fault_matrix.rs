@@ -1,11 +1,15 @@
-//! The whole fault matrix (every process × every fault kind) in closed loop at
-//! `config/tiny.toml`, two cells at a time, each an `aligndrive run --fault PLAN` with its own
-//! service and iceoryx2 prefixes, observed from this process (`aligndrive faults`' runner).
+//! The fault matrix in closed loop at `config/tiny.toml`, two cells at a time, each an
+//! `aligndrive run --fault PLAN` with its own service and iceoryx2 prefixes, observed from this
+//! process (`aligndrive faults`' runner).
+//!
+//! The default run takes the representative subset (`REPRESENTATIVE`: every fault kind, every
+//! process, every detector, 16 cells, a few minutes on 2 cores); the whole matrix (65 cells,
+//! about 12 minutes) is `--ignored` and `aligndrive faults`. Both judge every cell the same way.
 //!
 //! For every cell: the fault took effect during nominal driving (slow start, clock skew: from
-//! the first publish), something detected it, control stopped or degraded or a consumer
-//! rejected the bad sample (`judge`'s `safe`), no NaN or out-of-range command, no other process
-//! died, and nominal driving came back after a recoverable fault.
+//! the first publish), something listed for the cell detected it, control stopped or degraded
+//! or a consumer rejected the bad sample (`judge`'s `safe`), no NaN or out-of-range command, no
+//! other process died, and nominal driving came back after a recoverable fault.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -13,11 +17,11 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use aligndrive_contracts::Stage;
-use aligndrive_faults::{FaultKind, FaultPlan};
+use aligndrive_faults::{FaultKind, MatrixCell};
 use aligndrive_services::cmd::faults::{
-    CellOutcome, DEFAULT_TRIGGER_S, MAX_RETRIES, MatrixOptions, frames_for, parse_kinds,
-    parse_processes, precondition_failure, progress_line, report_json, run_with_retries,
-    select_cells, timing_for,
+    CellOutcome, DEFAULT_TRIGGER_S, MAX_RETRIES, MatrixOptions, REPRESENTATIVE, frames_for,
+    full_cells, precondition_failure, progress_line, report_json, representative_cells,
+    run_with_retries, timing_for,
 };
 
 fn problems(o: &CellOutcome) -> Vec<String> {
@@ -58,76 +62,30 @@ fn problems(o: &CellOutcome) -> Vec<String> {
     p
 }
 
-#[test]
-#[ignore = "OUT OF THE DEFAULT RUN until it is re-run on the official graph: its one run on \
-            the merged graph (2026-12-16) judged 64 of 65 cells safe, with a thread pool (since \
-            reverted) that slowed tiny perception to about 1 s a frame, so cell \
-            longitudinal=delay never saw control leave `init`. Run it with `cargo test \
-            --release -p aligndrive-services --test fault_matrix -- --ignored` or `aligndrive faults`."]
-fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
+fn tiny() -> (aligndrive_config::Config, std::path::PathBuf) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg_path = std::path::absolute(root.join("config/tiny.toml")).unwrap();
-    let cfg = aligndrive_services::load_config(Some(&cfg_path)).unwrap();
-    let timing = timing_for(&cfg, DEFAULT_TRIGGER_S);
-    let cells = select_cells(
-        &cfg,
-        &parse_processes(None).unwrap(),
-        &parse_kinds(None).unwrap(),
-        &timing,
+    (
+        aligndrive_services::load_config(Some(&cfg_path)).unwrap(),
+        cfg_path,
     )
-    .unwrap();
-    // 6 processes x 11 kinds, clock skew only where a sensor time is stamped (sensor,
-    // vehicle), SIGSTOP only on the safety path (control, vehicle).
-    assert_eq!(cells.len(), 58);
-    // Beyond NaN: a wrong declared shape and out-of-range values in what each frame stage
-    // publishes must be rejected by its consumer (counted in health), never crash it.
-    let mut cells = cells;
-    let extra: Vec<_> = cells
-        .iter()
-        .filter(|c| {
-            c.kind == FaultKind::Corrupt
-                && matches!(
-                    c.process,
-                    Stage::Perception | Stage::DrivePath | Stage::Longitudinal
-                )
-        })
-        .flat_map(|c| {
-            ["shape", "range"].into_iter().map(move |what| {
-                let label = c
-                    .plan
-                    .to_string()
-                    .replace("what=nan", &format!("what={what}"));
-                let mut cell = c.clone();
-                cell.plan = FaultPlan::parse(&label).unwrap_or_else(|e| panic!("{label}: {e}"));
-                cell
-            })
-        })
-        .collect();
-    assert_eq!(extra.len(), 6);
-    cells.extend(extra);
-    // The vehicle state (control's and the sensor's ego input) out of range, beyond NaN.
-    let vehicle_range = cells
-        .iter()
-        .find(|c| c.process == Stage::Vehicle && c.kind == FaultKind::Corrupt)
-        .map(|c| {
-            let label = c.plan.to_string().replace("what=nan", "what=range");
-            let mut cell = c.clone();
-            cell.plan = FaultPlan::parse(&label).unwrap_or_else(|e| panic!("{label}: {e}"));
-            cell
-        })
-        .expect("a vehicle corrupt cell");
-    cells.push(vehicle_range);
-    let log_dir = std::env::temp_dir().join(format!("aligndrive-fm-test-{}", std::process::id()));
+}
+
+/// Runs `cells` two at a time (retrying only a run whose preconditions were not met and that
+/// broke no safety rule, every retry listed), prints the table and asserts every cell.
+fn run_and_judge(cells: &[MatrixCell], cfg: aligndrive_config::Config, cfg_path: &Path, tag: &str) {
+    let log_dir =
+        std::env::temp_dir().join(format!("aligndrive-{tag}-test-{}", std::process::id()));
     std::fs::create_dir_all(&log_dir).unwrap();
     let opts = MatrixOptions {
         frames: frames_for(&cfg, DEFAULT_TRIGGER_S),
         trigger_s: DEFAULT_TRIGGER_S,
         cfg,
-        config_path: Some(cfg_path),
+        config_path: Some(cfg_path.to_path_buf()),
         launcher: env!("CARGO_BIN_EXE_aligndrive").into(),
         parallel: 2,
-        // Per test binary, not per run: iceoryx2 keeps one small file per prefix.
-        tag: "tfm".into(),
+        // Per test, not per run: iceoryx2 keeps one small file per prefix.
+        tag: tag.into(),
         log_dir: log_dir.clone(),
         stop: Arc::new(AtomicBool::new(false)),
     };
@@ -137,7 +95,7 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
     // never fired, no nominal phase before it) without testing anything: only such a run is
     // run again, alone, and never one with a safety violation (`run_with_retries`). Every
     // retry is listed here and in the results.
-    let outcomes = run_with_retries(&opts, &cells, MAX_RETRIES, &|i, o| {
+    let outcomes = run_with_retries(&opts, cells, MAX_RETRIES, &|i, o| {
         eprintln!("{}", progress_line(i, n, o))
     });
     assert_eq!(outcomes.len(), n);
@@ -182,4 +140,28 @@ fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
         failures.join("\n")
     );
     let _ = std::fs::remove_dir_all(&log_dir);
+}
+
+#[test]
+fn representative_cells_of_the_fault_matrix_are_detected_and_handled_safely() {
+    let (cfg, cfg_path) = tiny();
+    let timing = timing_for(&cfg, DEFAULT_TRIGGER_S);
+    let cells = representative_cells(&cfg, &timing).unwrap();
+    assert_eq!(cells.len(), REPRESENTATIVE.len());
+    run_and_judge(&cells, cfg, &cfg_path, "tfr");
+}
+
+#[test]
+#[ignore = "the whole matrix (65 cells, about 12 minutes on 2 cores); the default run takes its \
+            representative subset. Run it with `cargo test --release -p aligndrive-services \
+            --test fault_matrix -- --ignored` or `aligndrive faults --config config/tiny.toml`."]
+fn every_cell_of_the_fault_matrix_is_detected_and_handled_safely() {
+    let (cfg, cfg_path) = tiny();
+    let timing = timing_for(&cfg, DEFAULT_TRIGGER_S);
+    let cells = full_cells(&cfg, &Stage::ALL, &FaultKind::ALL, &timing).unwrap();
+    // 6 processes x 11 kinds, clock skew only where a sensor time is stamped (sensor,
+    // vehicle), SIGSTOP only on the safety path (control, vehicle), plus wrong-shape and
+    // out-of-range corruption of each frame stage and of the vehicle state.
+    assert_eq!(cells.len(), 58 + 7);
+    run_and_judge(&cells, cfg, &cfg_path, "tfm");
 }

@@ -5,7 +5,7 @@
 use aligndrive_config::Config;
 use aligndrive_config::runtime::RestartPolicy;
 use aligndrive_contracts::Stage;
-use aligndrive_faults::{FaultKind, MatrixCell, MatrixTiming, matrix_with};
+use aligndrive_faults::{Corruption, FaultKind, MatrixCell, MatrixTiming, matrix_with};
 
 use super::LONGEST_FAULT_S;
 
@@ -188,6 +188,109 @@ pub fn select_cells(
     Ok(cells)
 }
 
+/// The corruptions beyond NaN that every full run adds: a wrong declared shape and
+/// out-of-range values in what each frame stage publishes (its consumer must reject them,
+/// counted in health, never crash), and an out-of-range vehicle state (control's and the
+/// sensor's ego input). Each is the `corrupt` cell of that process with another `what`.
+pub const EXTRA_CORRUPTIONS: [(Stage, Corruption); 7] = [
+    (Stage::Perception, Corruption::Shape),
+    (Stage::Perception, Corruption::OutOfRange),
+    (Stage::DrivePath, Corruption::Shape),
+    (Stage::DrivePath, Corruption::OutOfRange),
+    (Stage::Longitudinal, Corruption::Shape),
+    (Stage::Longitudinal, Corruption::OutOfRange),
+    (Stage::Vehicle, Corruption::OutOfRange),
+];
+
+/// The full matrix of a selection: [`select_cells`] plus, for every selected `corrupt` cell,
+/// its [`EXTRA_CORRUPTIONS`] (what `aligndrive faults` and the full test run: 65 cells for
+/// every process and kind).
+pub fn full_cells(
+    cfg: &Config,
+    processes: &[Stage],
+    kinds: &[FaultKind],
+    timing: &MatrixTiming,
+) -> Result<Vec<MatrixCell>, SelectError> {
+    let mut cells = select_cells(cfg, processes, kinds, timing)?;
+    let mut extra = Vec::new();
+    for (process, what) in EXTRA_CORRUPTIONS {
+        let Some(c) = cells
+            .iter()
+            .find(|c| c.process == process && c.kind == FaultKind::Corrupt)
+        else {
+            continue;
+        };
+        extra.push(with_what(c, what));
+    }
+    cells.extend(extra);
+    Ok(cells)
+}
+
+/// `cell` (a `corrupt@what=nan` cell) corrupting `what` instead.
+fn with_what(cell: &MatrixCell, what: Corruption) -> MatrixCell {
+    let mut c = cell.clone();
+    c.plan.params.what = Some(what);
+    c
+}
+
+/// The cells of the default test run (`cargo test`, `aligndrive faults --representative`):
+/// every fault kind at least once, every process at least once as the faulted one, every
+/// detector the matrix expects (node_dead, node_exited, deadline, age, validation, startup)
+/// and the tolerated duplicate, both SIGSTOPs of the safety path, a restarted stage, each
+/// corruption (`nan`, `shape`, `range`, the vehicle state) and the cell that last failed
+/// (`longitudinal=delay`). Each is the full matrix's cell, with the same plan and judge:
+/// the subset only runs fewer of them, never a weaker check.
+pub const REPRESENTATIVE: [(Stage, FaultKind, Option<Corruption>); 16] = [
+    (Stage::Sensor, FaultKind::Exit, None),
+    (Stage::Sensor, FaultKind::Drop, None),
+    (Stage::Perception, FaultKind::Crash, None),
+    (
+        Stage::Perception,
+        FaultKind::Corrupt,
+        Some(Corruption::OutOfRange),
+    ),
+    (Stage::Perception, FaultKind::Duplicate, None),
+    (Stage::DrivePath, FaultKind::Hang, None),
+    (Stage::DrivePath, FaultKind::Corrupt, Some(Corruption::Nan)),
+    (Stage::Longitudinal, FaultKind::Delay, None),
+    (
+        Stage::Longitudinal,
+        FaultKind::Corrupt,
+        Some(Corruption::Shape),
+    ),
+    (Stage::Longitudinal, FaultKind::SlowStart, None),
+    (Stage::Control, FaultKind::Crash, None),
+    (Stage::Control, FaultKind::Freeze, None),
+    (Stage::Control, FaultKind::Stop, None),
+    (Stage::Vehicle, FaultKind::Stop, None),
+    (Stage::Vehicle, FaultKind::ClockSkew, None),
+    (
+        Stage::Vehicle,
+        FaultKind::Corrupt,
+        Some(Corruption::OutOfRange),
+    ),
+];
+
+/// The [`REPRESENTATIVE`] cells of `cfg`'s full matrix ([`full_cells`]), in that order.
+pub fn representative_cells(
+    cfg: &Config,
+    timing: &MatrixTiming,
+) -> Result<Vec<MatrixCell>, SelectError> {
+    let all = full_cells(cfg, &Stage::ALL, &FaultKind::ALL, timing)?;
+    Ok(REPRESENTATIVE
+        .iter()
+        .filter_map(|&(process, kind, what)| {
+            all.iter()
+                .find(|c| {
+                    c.process == process
+                        && c.kind == kind
+                        && (what.is_none() || c.plan.params.what == what)
+                })
+                .cloned()
+        })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -262,5 +365,54 @@ mod tests {
         // 4 s + 3 s of drop + 5 plans at 5 Hz + 2 s, at 5 Hz.
         // (4 s trigger + 3 s fault + 8 s stop + 5 plans at 5 Hz + 2 s) at 5 Hz.
         assert_eq!(frames_for(&cfg, 4.0), 90);
+    }
+
+    #[test]
+    fn the_full_matrix_adds_the_extra_corruptions() {
+        let cfg = tiny();
+        let timing = timing_for(&cfg, 4.0);
+        let cells = full_cells(&cfg, &Stage::ALL, &FaultKind::ALL, &timing).unwrap();
+        assert_eq!(cells.len(), 58 + 7);
+        let labels: Vec<String> = cells.iter().map(|c| c.plan.to_string()).collect();
+        assert!(labels.contains(&"drive_path=corrupt@what=shape,frame=20".to_string()));
+        assert!(labels.contains(&"vehicle=corrupt@what=range,frame=200".to_string()));
+        // A selection without `corrupt` has no extras; one process gets only its own.
+        let hangs = full_cells(&cfg, &Stage::ALL, &[FaultKind::Hang], &timing).unwrap();
+        assert_eq!(hangs.len(), 6);
+        let p = full_cells(&cfg, &[Stage::Perception], &FaultKind::ALL, &timing).unwrap();
+        assert_eq!(p.len(), 9 + 2);
+    }
+
+    #[test]
+    fn the_representative_subset_covers_every_kind_process_and_detector() {
+        use std::collections::HashSet;
+        let cfg = tiny();
+        let timing = timing_for(&cfg, 4.0);
+        let cells = representative_cells(&cfg, &timing).unwrap();
+        assert_eq!(
+            cells.len(),
+            REPRESENTATIVE.len(),
+            "every entry names a real cell"
+        );
+        let kinds: HashSet<_> = cells.iter().map(|c| c.kind).collect();
+        assert_eq!(kinds.len(), FaultKind::ALL.len());
+        let processes: HashSet<_> = cells.iter().map(|c| c.process).collect();
+        assert_eq!(processes.len(), Stage::ALL.len());
+        let detectors: HashSet<_> = cells.iter().flat_map(|c| c.expected.clone()).collect();
+        let all: HashSet<_> = full_cells(&cfg, &Stage::ALL, &FaultKind::ALL, &timing)
+            .unwrap()
+            .iter()
+            .flat_map(|c| c.expected.clone())
+            .collect();
+        assert_eq!(detectors, all);
+        let whats: HashSet<_> = cells.iter().filter_map(|c| c.plan.params.what).collect();
+        assert_eq!(whats.len(), 3, "nan, shape and range: {whats:?}");
+        assert!(
+            cells
+                .iter()
+                .any(|c| c.recoverable && c.kind == FaultKind::Crash)
+        );
+        let unique: HashSet<String> = cells.iter().map(|c| c.plan.to_string()).collect();
+        assert_eq!(unique.len(), cells.len());
     }
 }

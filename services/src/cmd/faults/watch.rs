@@ -17,6 +17,7 @@ pub fn classify(bits: u32) -> impl Iterator<Item = Detection> {
         | Validity::BAD_SHAPE
         | Validity::OUT_OF_RANGE
         | Validity::SCHEMA_MISMATCH
+        | Validity::FOREIGN_PIPELINE
         | Validity::STAGE_ERROR;
     const AGE: u32 = Validity::STALE | Validity::FUTURE_STAMP | Validity::REPEATED_FRAME;
     [
