@@ -81,7 +81,8 @@ impl Default for RuntimeConfig {
 }
 
 /// Queue sizes of every topic (segment size = chunk × (subscribers × (buffer + borrowed) +
-/// history + loaned)).
+/// history + loaned)). How many publishers, subscribers and nodes a service admits is not
+/// configurable: the topic table gives the exact numbers.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct QosConfig {
@@ -93,10 +94,6 @@ pub struct QosConfig {
     pub history: usize,
     /// Samples a publisher may loan at once.
     pub max_loaned: usize,
-    /// Publishers per topic (2: a restarted process may overlap a dead one until cleanup).
-    pub max_publishers: usize,
-    /// Subscriber slots beyond the known consumers (restart overlap, tools, tests).
-    pub spare_subscribers: usize,
 }
 
 impl Default for QosConfig {
@@ -106,8 +103,6 @@ impl Default for QosConfig {
             subscriber_borrowed: 2,
             history: 0,
             max_loaned: 1,
-            max_publishers: 2,
-            spare_subscribers: 2,
         }
     }
 }
@@ -503,9 +498,6 @@ impl RuntimeConfig {
                 "qos",
                 "subscriber_buffer, subscriber_borrowed and max_loaned must be positive".into(),
             );
-        }
-        if q.max_publishers == 0 {
-            bad("qos.max_publishers", "must be positive".into());
         }
         let names = [
             "sensor",

@@ -5,7 +5,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 5;
+pub const SCHEMA_VERSION: u32 = 6;
 
 /// Most named tensors one payload may declare (the plan topic has 33: the longitudinal head's
 /// 11 outputs, the selection's 20 and 2 tensors passed through).
@@ -38,7 +38,7 @@ pub struct TensorDesc {
 /// the declared tensor layout.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v5")]
+#[type_name("aligndrive::FrameHeader::v6")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -65,6 +65,11 @@ pub struct FrameHeader {
     pub n_tensors: u32,
     /// Hash of the layout's names and shapes ([`crate::TensorLayout::id`]).
     pub layout_id: u64,
+    /// [`crate::PipelineId::config`] of the sending process (stamped at send by the transport).
+    pub config_hash: u64,
+    /// [`crate::PipelineId::weights`] of the sending process (stamped at send by the
+    /// transport).
+    pub weights_hash: u64,
     /// Ego pose at sensor time: x (m), y (m), yaw (rad), speed (m/s), world frame.
     pub ego: [f32; 4],
     /// The declared layout.
@@ -85,6 +90,8 @@ impl Default for FrameHeader {
             validity: 0,
             n_tensors: 0,
             layout_id: 0,
+            config_hash: 0,
+            weights_hash: 0,
             ego: [0.0; 4],
             tensors: [TensorDesc::default(); MAX_TENSORS],
         }
@@ -100,6 +107,14 @@ impl FrameHeader {
             frame_id,
             sensor_time_ns,
             ..Self::default()
+        }
+    }
+
+    /// The identity of the pipeline the sender belongs to.
+    pub fn pipeline(&self) -> crate::PipelineId {
+        crate::PipelineId {
+            config: self.config_hash,
+            weights: self.weights_hash,
         }
     }
 

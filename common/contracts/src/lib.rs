@@ -9,10 +9,12 @@
 //!   derived from the configuration by producer and consumer alike.
 //! * [`Topic`] is the one topic table; [`TopicQos`] derives queue sizes, slice lengths and
 //!   deadlines from the configuration, so every process opens every service identically.
+//! * [`PipelineId`] is the configuration hash and weights hash every header carries.
 //! * [`messages`] holds the fixed-size payloads (control command, vehicle state, health).
 #![deny(missing_docs)]
 
 mod header;
+mod identity;
 pub mod layout;
 pub mod messages;
 mod stage;
@@ -20,6 +22,7 @@ mod topic;
 mod validity;
 
 pub use header::{FrameHeader, MAX_TENSORS, SCHEMA_VERSION, TensorDesc};
+pub use identity::{IdentityError, PipelineId, config_hash, weights_hash};
 pub use layout::{Dtype, LayoutError, TensorLayout, TensorSpec};
 pub use stage::{STAGES, Stage};
 pub use topic::{PayloadKind, Topic, TopicQos};

@@ -104,6 +104,19 @@ impl Topic {
         })
     }
 
+    /// Publishers of the topic: exactly one process ([`Topic::producer`], or the launcher).
+    /// A second sensor or control (a stray process, another pipeline on the same prefix)
+    /// cannot create a publisher. A restarted process takes the slot of its dead
+    /// predecessor, whose resources node creation cleans first.
+    pub const fn publishers(self) -> usize {
+        1
+    }
+
+    /// Subscriber slots for one observer beside the pipeline's consumers: `aligndrive top`,
+    /// `aligndrive faults`' observer or a test (one at a time per pipeline). An observer
+    /// never feeds the pipeline; the pipeline's own consumers are [`Topic::consumers`].
+    pub const OBSERVERS: usize = 1;
+
     /// Number of processes of the pipeline that subscribe.
     pub fn consumers(self) -> usize {
         match self {
@@ -155,15 +168,20 @@ impl Topic {
     }
 }
 
-/// Queue sizes, slice length and deadline of one topic, derived from the configuration. Every
-/// process opens a service with exactly these values (iceoryx2 refuses other deadlines or types
-/// and treats the sizes as minimums).
+/// Port counts, queue sizes, slice length and deadline of one topic, derived from the topic
+/// table and the configuration. Every process opens a service with exactly these values
+/// (iceoryx2 refuses other deadlines or types and treats the sizes as minimums); the service's
+/// creator fixes the port and node counts to the exact numbers the table gives, so once the
+/// pipeline runs no other process can add a publisher, and subscribers only up to the one
+/// observer slot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TopicQos {
-    /// Publishers allowed.
+    /// Publishers allowed ([`Topic::publishers`]: 1).
     pub max_publishers: usize,
-    /// Subscribers allowed.
+    /// Subscribers allowed: [`Topic::consumers`] + [`Topic::OBSERVERS`].
     pub max_subscribers: usize,
+    /// Nodes that may open the service: every publisher's and subscriber's.
+    pub max_nodes: usize,
     /// Subscriber queue length.
     pub buffer: usize,
     /// Samples a subscriber may hold.
@@ -210,8 +228,9 @@ impl TopicQos {
             }
         };
         Ok(Self {
-            max_publishers: q.max_publishers,
-            max_subscribers: topic.consumers() + q.spare_subscribers,
+            max_publishers: topic.publishers(),
+            max_subscribers: topic.consumers() + Topic::OBSERVERS,
+            max_nodes: topic.publishers() + topic.consumers() + Topic::OBSERVERS,
             buffer: q.subscriber_buffer,
             borrowed: q.subscriber_borrowed,
             history: q.history,
@@ -251,9 +270,13 @@ mod tests {
     fn segment_size_follows_the_formula() {
         let cfg = Config::embedded_default();
         let q = TopicQos::new(Topic::Features, &cfg).unwrap();
-        // 2 consumers + 2 spare, buffer 2 + borrowed 2, history 0, 1 loaned.
-        assert_eq!(q.chunks(), 4 * 4 + 1);
-        assert_eq!(q.segment_bytes(), 17 * q.chunk_bytes as u64);
+        // 2 consumers + 1 observer, buffer 2 + borrowed 2, history 0, 1 loaned.
+        assert_eq!(
+            (q.max_publishers, q.max_subscribers, q.max_nodes),
+            (1, 3, 4)
+        );
+        assert_eq!(q.chunks(), 3 * 4 + 1);
+        assert_eq!(q.segment_bytes(), 13 * q.chunk_bytes as u64);
         // The features deadline is the perception stage's, from the config.
         assert_eq!(
             q.deadline,

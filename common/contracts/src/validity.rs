@@ -43,8 +43,12 @@ impl Validity {
     /// A consumer never computes on it and marks its own output so.
     pub const NOT_COMPUTED: u32 = 1 << 14;
 
+    /// The sample comes from another pipeline: its configuration hash or weights hash
+    /// ([`crate::PipelineId`]) differs from the consumer's.
+    pub const FOREIGN_PIPELINE: u32 = 1 << 15;
+
     /// Every reason bit with its name, for reports.
-    pub const NAMES: [(u32, &'static str); 15] = [
+    pub const NAMES: [(u32, &'static str); 16] = [
         (Self::MISSING_INPUT, "missing_input"),
         (Self::LATE, "late"),
         (Self::STALE, "stale"),
@@ -60,6 +64,7 @@ impl Validity {
         (Self::REPEATED_FRAME, "repeated_frame"),
         (Self::SHUTDOWN, "shutdown"),
         (Self::NOT_COMPUTED, "not_computed"),
+        (Self::FOREIGN_PIPELINE, "foreign_pipeline"),
     ];
 
     /// True when no reason is set.

@@ -22,6 +22,9 @@ pub enum OpenError {
         /// Why.
         detail: String,
     },
+    /// The pipeline identity (the weights hash) could not be computed.
+    #[error(transparent)]
+    Identity(aligndrive_contracts::IdentityError),
     /// The node could not be created (another user's resources, exhausted limits).
     #[error("cannot create iceoryx2 node {name:?}: {detail}")]
     Node {
@@ -54,6 +57,24 @@ pub enum PortError {
     Service {
         /// The service.
         service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// Every slot of this port kind (or every node slot of the service) is taken: the topic
+    /// table admits exactly `limit`, and another process holds them.
+    #[error(
+        "cannot create {port} on {service}: the service admits exactly {limit} and every slot is \
+         taken ({detail}); another process holds it: a second process of this pipeline, a stray \
+         one, or another pipeline on the same prefix. Stop it, or give this run its own \
+         runtime.service_prefix and runtime.iceoryx2_prefix"
+    )]
+    Occupied {
+        /// Which kind of port (or `node` for the service's node slots).
+        port: &'static str,
+        /// The service.
+        service: String,
+        /// How many the topic table admits.
+        limit: usize,
         /// iceoryx2's reason.
         detail: String,
     },

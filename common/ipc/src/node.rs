@@ -1,7 +1,7 @@
 //! The process's iceoryx2 node.
 
 use aligndrive_config::Config;
-use aligndrive_contracts::{Topic, TopicQos};
+use aligndrive_contracts::{PipelineId, Topic, TopicQos};
 use iceoryx2::config::Config as IoxConfig;
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
@@ -28,6 +28,8 @@ pub struct Ipc {
     pub(crate) node: Node<ipc::Service>,
     pub(crate) iox: IoxConfig,
     pub(crate) app: Config,
+    /// The configuration and weights hashes stamped into every header sent.
+    pub(crate) identity: PipelineId,
     /// Fault injection for the process's output publisher, taken when it is created.
     faults: RefCell<Option<FaultHooks>>,
 }
@@ -44,7 +46,10 @@ impl std::fmt::Debug for Ipc {
 impl Ipc {
     /// Creates the node `name` with the explicitly loaded iceoryx2 configuration. iceoryx2's
     /// own signal handling is disabled: processes use signal-hook and leave their loops.
+    /// The pipeline identity (configuration hash, weights hash: [`PipelineId::of`]) is
+    /// computed here; every publisher stamps it into every header.
     pub fn open(name: &str, app: &Config, iox: &IoxConfig) -> Result<Self, OpenError> {
+        let identity = PipelineId::of(app).map_err(OpenError::Identity)?;
         let node_name: NodeName = name.try_into().map_err(|e| OpenError::Name {
             name: name.into(),
             detail: format!("{e:?}"),
@@ -62,6 +67,7 @@ impl Ipc {
             node,
             iox: iox.clone(),
             app: app.clone(),
+            identity,
             faults: RefCell::new(None),
         })
     }
@@ -85,6 +91,12 @@ impl Ipc {
     /// The application configuration.
     pub fn app(&self) -> &Config {
         &self.app
+    }
+
+    /// The configuration and weights hashes this process stamps into its headers and expects
+    /// in every header it receives.
+    pub fn identity(&self) -> PipelineId {
+        self.identity
     }
 
     /// The iceoryx2 configuration in use.

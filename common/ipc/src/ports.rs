@@ -5,7 +5,7 @@ use std::cell::RefCell;
 use std::fmt::Debug;
 use std::time::Duration;
 
-use aligndrive_contracts::{FrameHeader, TensorLayout, Topic, TopicQos};
+use aligndrive_contracts::{FrameHeader, PipelineId, TensorLayout, Topic, TopicQos};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::{Notifier, NotifierNotifyError};
 use iceoryx2::port::publisher::Publisher;
@@ -56,16 +56,31 @@ macro_rules! open_pubsub {
             .user_header::<FrameHeader>()
             .max_publishers($q.max_publishers)
             .max_subscribers($q.max_subscribers)
+            .max_nodes($q.max_nodes)
             .subscriber_max_buffer_size($q.buffer)
             .subscriber_max_borrowed_samples($q.borrowed)
             .history_size($q.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| PortError::Service {
-                service: $service.to_string(),
-                detail: format!("{e:?}"),
-            })
+            .map_err(|e| service_err($service, &$q, e))
     };
+}
+
+/// A service that could not be opened; a full node table is [`PortError::Occupied`].
+fn service_err(service: &str, q: &TopicQos, e: impl Debug) -> PortError {
+    let detail = format!("{e:?}");
+    if detail.contains("ExceedsMax") {
+        return PortError::Occupied {
+            port: "node",
+            service: service.into(),
+            limit: q.max_nodes,
+            detail,
+        };
+    }
+    PortError::Service {
+        service: service.into(),
+        detail,
+    }
 }
 
 fn open_event(
@@ -80,6 +95,7 @@ fn open_event(
         .event()
         .max_notifiers(q.max_publishers)
         .max_listeners(q.max_subscribers)
+        .max_nodes(q.max_nodes)
         .notifier_created_event(EventId::new(event_ids::CREATED))
         .notifier_dropped_event(EventId::new(event_ids::DROPPED))
         .notifier_dead_event(EventId::new(event_ids::DEAD));
@@ -87,18 +103,33 @@ fn open_event(
         Some(d) => b.deadline(d),
         None => b.disable_deadline(),
     };
-    b.open_or_create().map_err(|e| PortError::Service {
-        service: service.into(),
-        detail: format!("{e:?}"),
-    })
+    b.open_or_create().map_err(|e| service_err(service, q, e))
 }
 
-fn port_err(port: &'static str, service: &str, e: impl Debug) -> PortError {
+/// A port that could not be created; iceoryx2's `ExceedsMaxSupported…` (every slot the
+/// topic table admits is taken) is [`PortError::Occupied`] with that `limit`.
+fn port_err(port: &'static str, service: &str, limit: usize, e: impl Debug) -> PortError {
+    let detail = format!("{e:?}");
+    if detail.contains("ExceedsMax") {
+        return PortError::Occupied {
+            port,
+            service: service.into(),
+            limit,
+            detail,
+        };
+    }
     PortError::Port {
         port,
         service: service.into(),
-        detail: format!("{e:?}"),
+        detail,
     }
+}
+
+/// Stamps the sender's pipeline identity into a header (at send, so that whatever the stage
+/// or a fault plan wrote, the header names the pipeline that sent it).
+fn stamp(h: &mut FrameHeader, id: PipelineId) {
+    h.config_hash = id.config;
+    h.weights_hash = id.weights;
 }
 
 fn notify(notifier: &Notifier<Svc>, service: &str) -> Result<bool, SendError> {
@@ -118,6 +149,8 @@ pub struct TensorPublisher {
     notifier: Notifier<Svc>,
     layout: TensorLayout,
     service: String,
+    /// Stamped into every header sent.
+    identity: PipelineId,
     /// Addresses of chunks already zero-filled once (capacity fixed at creation).
     initialised: RefCell<Vec<usize>>,
     /// The process's fault injection, when this is its output publisher.
@@ -157,17 +190,18 @@ impl TensorPublisher {
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(q.max_loaned)
             .create()
-            .map_err(|e| port_err("publisher", &service, e))?;
+            .map_err(|e| port_err("publisher", &service, q.max_publishers, e))?;
         let notifier = ev
             .notifier_builder()
             .default_event_id(EventId::new(event_ids::DATA))
             .create()
-            .map_err(|e| port_err("notifier", &service, e))?;
+            .map_err(|e| port_err("notifier", &service, q.max_publishers, e))?;
         Ok(Self {
             publisher,
             notifier,
             layout,
             service,
+            identity: ipc.identity(),
             initialised: RefCell::new(Vec::with_capacity(q.chunks())),
             faults: RefCell::new(ipc.take_faults(topic).map(PublisherFaults::new)),
             scratch: RefCell::new(Vec::new()),
@@ -291,7 +325,8 @@ impl TensorPublisher {
         }
     }
 
-    fn send_raw(&self, sample: TensorSampleMut) -> Result<SendReport, SendError> {
+    fn send_raw(&self, mut sample: TensorSampleMut) -> Result<SendReport, SendError> {
+        stamp(sample.user_header_mut(), self.identity);
         let delivered = sample.send().map_err(|e| SendError::Send {
             service: self.service.clone(),
             detail: format!("{e:?}"),
@@ -341,11 +376,11 @@ impl TensorSubscriber {
             .subscriber_builder()
             .buffer_size(qos.buffer)
             .create()
-            .map_err(|e| port_err("subscriber", &service, e))?;
+            .map_err(|e| port_err("subscriber", &service, qos.max_subscribers, e))?;
         let listener = ev
             .listener_builder()
             .create()
-            .map_err(|e| port_err("listener", &service, e))?;
+            .map_err(|e| port_err("listener", &service, qos.max_subscribers, e))?;
         Ok(Self {
             subscriber,
             listener,
@@ -397,6 +432,8 @@ pub struct FixedPublisher<T: Debug + ZeroCopySend + Copy + 'static> {
     publisher: Publisher<Svc, T, FrameHeader>,
     notifier: Notifier<Svc>,
     service: String,
+    /// Stamped into every header sent.
+    identity: PipelineId,
     /// The process's fault injection, when this is its output publisher.
     faults: RefCell<Option<PublisherFaults<T>>>,
     _ps: publish_subscribe::PortFactory<Svc, T, FrameHeader>,
@@ -422,16 +459,17 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FixedPublisher<T> {
             .publisher_builder()
             .max_loaned_samples(q.max_loaned)
             .create()
-            .map_err(|e| port_err("publisher", &service, e))?;
+            .map_err(|e| port_err("publisher", &service, q.max_publishers, e))?;
         let notifier = ev
             .notifier_builder()
             .default_event_id(EventId::new(event_ids::DATA))
             .create()
-            .map_err(|e| port_err("notifier", &service, e))?;
+            .map_err(|e| port_err("notifier", &service, q.max_publishers, e))?;
         Ok(Self {
             publisher,
             notifier,
             service,
+            identity: ipc.identity(),
             faults: RefCell::new(ipc.take_faults(topic).map(PublisherFaults::new)),
             _ps: ps,
             _ev: ev,
@@ -488,6 +526,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FixedPublisher<T> {
             detail: format!("{e:?}"),
         })?;
         *s.user_header_mut() = *header;
+        stamp(s.user_header_mut(), self.identity);
         let s = s.write_payload(value);
         let delivered = s.send().map_err(|e| SendError::Send {
             service: self.service.clone(),
@@ -530,11 +569,11 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FixedSubscriber<T> {
             .subscriber_builder()
             .buffer_size(qos.buffer)
             .create()
-            .map_err(|e| port_err("subscriber", &service, e))?;
+            .map_err(|e| port_err("subscriber", &service, qos.max_subscribers, e))?;
         let listener = ev
             .listener_builder()
             .create()
-            .map_err(|e| port_err("listener", &service, e))?;
+            .map_err(|e| port_err("listener", &service, qos.max_subscribers, e))?;
         Ok(Self {
             subscriber,
             listener,

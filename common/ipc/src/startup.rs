@@ -168,7 +168,7 @@ mod tests {
         let app = Config::embedded_default();
         let (need, largest, _) = shm_needed(&app).unwrap();
         assert_eq!(largest, "perception/features");
-        assert!(need > 2 << 30, "{need}");
+        assert!(need > 1 << 30, "{need}");
         assert!(free_bytes(Path::new("/")).unwrap() > 0);
     }
 }

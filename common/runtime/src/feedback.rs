@@ -8,7 +8,7 @@
 
 use aligndrive_config::runtime::VehicleConfig;
 use aligndrive_contracts::messages::VehicleState;
-use aligndrive_contracts::{FrameHeader, Stage, TopicQos, Validity};
+use aligndrive_contracts::{FrameHeader, PipelineId, Stage, TopicQos, Validity};
 
 use crate::monitor::{InputMonitor, REJECT_BITS};
 
@@ -47,10 +47,15 @@ pub struct StateInput {
 
 impl StateInput {
     /// An input published by the vehicle at `vehicle_hz` with the topic's QoS (its deadline
-    /// and maximum age are `[runtime.stages.vehicle]`).
-    pub fn new(vehicle: &VehicleConfig, vehicle_hz: f32, qos: &TopicQos) -> Self {
+    /// and maximum age are `[runtime.stages.vehicle]`), in a consumer of pipeline `identity`.
+    pub fn new(
+        vehicle: &VehicleConfig,
+        vehicle_hz: f32,
+        qos: &TopicQos,
+        identity: PipelineId,
+    ) -> Self {
         Self {
-            monitor: InputMonitor::new(Stage::Vehicle, vehicle_hz, qos),
+            monitor: InputMonitor::new(Stage::Vehicle, vehicle_hz, qos, identity),
             vehicle: vehicle.clone(),
             state: None,
         }
@@ -110,6 +115,7 @@ mod tests {
         let qos = TopicQos {
             max_publishers: 1,
             max_subscribers: 1,
+            max_nodes: 2,
             buffer: 1,
             borrowed: 1,
             history: 0,
@@ -119,7 +125,7 @@ mod tests {
             deadline: Some(Duration::from_millis(100)),
             max_age: Some(Duration::from_millis(100)),
         };
-        StateInput::new(&VehicleConfig::default(), 50.0, &qos)
+        StateInput::new(&VehicleConfig::default(), 50.0, &qos, PipelineId::default())
     }
 
     fn header(t: u64) -> FrameHeader {

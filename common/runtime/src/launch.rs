@@ -15,11 +15,12 @@ use aligndrive_contracts::layout::plan as plan_names;
 use aligndrive_contracts::messages::{
     ControlCommand, ProcState, ProcessRow, ProcessTable, StageHealth, VehicleState,
 };
-use aligndrive_contracts::{FrameHeader, STAGES, Stage, Topic};
+use aligndrive_contracts::{FrameHeader, PipelineId, STAGES, Stage, Topic};
 use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc, TensorSubscriber};
 
 use crate::clock::monotonic_ns;
 use crate::drive::{DriveLog, FrameProgress};
+use crate::pipeline_lock::{PipelineLock, PipelineLockError};
 use crate::process::{ProcessError, startup_checks, stop_flag};
 
 /// One entry of the process table.
@@ -96,17 +97,12 @@ pub enum LaunchError {
     AlreadyRunning {
         /// The service prefix.
         prefix: String,
-        /// What the running launcher wrote: its pid, its config hash and path.
+        /// The running launcher: its pid, its config and weights hashes, its config path.
         holder: String,
     },
     /// The lock file of the prefix could not be used.
-    #[error("cannot use the pipeline lock {path}: {source}")]
-    Lock {
-        /// The lock file.
-        path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Lock(PipelineLockError),
     /// A safety-path process died and is not restarted.
     #[error("{stage} exited ({status}) and is on the safety path: run stopped")]
     SafetyPathDied {
@@ -430,74 +426,18 @@ fn supervise(slots: &mut [Slot], timeout: Duration) {
     }
 }
 
-/// One pipeline per machine per prefix: an exclusive `flock` on a file named for the service
-/// and iceoryx2 prefixes, held for the launcher's life (the kernel drops it when the launcher
-/// dies, however). The file says who holds it: pid, config hash (FNV-1a of the file's text),
-/// config path.
-pub struct PipelineLock {
-    _file: std::fs::File,
-}
-
-impl PipelineLock {
-    /// Takes the lock of `cfg`'s prefixes, or says which launcher holds it.
-    pub fn acquire(cfg: &Config, config_path: Option<&Path>) -> Result<Self, LaunchError> {
-        use std::io::{Read as _, Seek as _, Write as _};
-        use std::os::fd::AsRawFd as _;
-        let rt = &cfg.runtime;
-        let tag: String = format!(
-            "{}-{}",
-            rt.iceoryx2_prefix.as_deref().unwrap_or("iox2"),
-            rt.service_prefix
-        )
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
-        .collect();
-        let path = std::env::temp_dir().join(format!("aligndrive-{tag}.lock"));
-        let lock_err = |source| LaunchError::Lock {
-            path: path.clone(),
-            source,
-        };
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(lock_err)?;
-        // SAFETY: flock(2) on a descriptor this function owns.
-        let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-        if r != 0 {
-            let mut holder = String::new();
-            let _ = file.read_to_string(&mut holder);
-            return Err(LaunchError::AlreadyRunning {
-                prefix: rt.service_prefix.clone(),
-                holder: holder.trim().to_string(),
-            });
-        }
-        let text = match config_path {
-            Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
-            None => aligndrive_config::DEFAULT_TOML.to_string(),
-        };
-        let hash = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-        });
-        let shown = config_path.map_or("embedded default".into(), |p| p.display().to_string());
-        file.set_len(0).map_err(lock_err)?;
-        file.rewind().map_err(lock_err)?;
-        write!(
-            file,
-            "launcher pid {}, config hash {hash:016x}, config {shown}",
-            std::process::id()
-        )
-        .map_err(lock_err)?;
-        Ok(Self { _file: file })
-    }
-}
-
 /// Runs the pipeline until the sensor finished its frames (plus `drain_ms`), a signal, or a
 /// safety-path death.
 pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
-    let _lock = PipelineLock::acquire(cfg, opts.config_path.as_deref())?;
+    let identity = PipelineId::of(cfg)
+        .map_err(|e| ProcessError::Open(aligndrive_ipc::OpenError::Identity(e)))?;
+    let _lock =
+        PipelineLock::acquire(cfg, identity, opts.config_path.as_deref()).map_err(|e| match e {
+            PipelineLockError::Held { holder, prefix, .. } => {
+                LaunchError::AlreadyRunning { prefix, holder }
+            }
+            e => LaunchError::Lock(e),
+        })?;
     let stop = stop_flag()?;
     let iox = startup_checks(cfg)?;
     let ipc = Ipc::open("launcher", cfg, &iox).map_err(ProcessError::from)?;

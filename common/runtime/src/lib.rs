@@ -14,6 +14,7 @@ pub mod feedback;
 pub mod launch;
 pub mod monitor;
 pub mod nodes;
+pub mod pipeline_lock;
 pub mod process;
 pub mod safe_stop;
 pub mod scene;

@@ -2,12 +2,16 @@
 //! valid, stale, producer dead; and validity propagation.
 
 use aligndrive_contracts::messages::InputHealth;
-use aligndrive_contracts::{FrameHeader, Stage, TopicQos, Validity};
+use aligndrive_contracts::{FrameHeader, PipelineId, Stage, TopicQos, Validity};
 
 /// Monitors one input of a stage.
 #[derive(Debug, Clone)]
 pub struct InputMonitor {
     producer: Stage,
+    /// The consumer's own pipeline identity: a sample carrying another is rejected.
+    identity: PipelineId,
+    /// Whether the first foreign sample was logged (once per input, not per sample).
+    foreign_logged: bool,
     expected_hz: f32,
     deadline_ns: u64,
     max_age_ns: u64,
@@ -49,13 +53,18 @@ pub const REJECT_BITS: u32 = Validity::NON_FINITE
     | Validity::STALE
     | Validity::FUTURE_STAMP
     | Validity::SCHEMA_MISMATCH
+    | Validity::FOREIGN_PIPELINE
     | Validity::REPEATED_FRAME;
 
 impl InputMonitor {
-    /// A monitor for an input produced by `producer` at `expected_hz` with the topic's QoS.
-    pub fn new(producer: Stage, expected_hz: f32, qos: &TopicQos) -> Self {
+    /// A monitor for an input produced by `producer` at `expected_hz` with the topic's QoS,
+    /// in a consumer of pipeline `identity` (its `Ipc::identity`): samples whose header
+    /// carries another configuration or weights hash are rejected.
+    pub fn new(producer: Stage, expected_hz: f32, qos: &TopicQos, identity: PipelineId) -> Self {
         Self {
             producer,
+            identity,
+            foreign_logged: false,
             expected_hz,
             deadline_ns: qos.deadline.map_or(u64::MAX, |d| d.as_nanos() as u64),
             max_age_ns: qos.max_age.map_or(u64::MAX, |d| d.as_nanos() as u64),
@@ -150,6 +159,21 @@ impl InputMonitor {
         let mut v = header.validity().inherited();
         if header.schema_version != aligndrive_contracts::SCHEMA_VERSION {
             v.set(Validity::SCHEMA_MISMATCH);
+        } else if header.pipeline() != self.identity {
+            v.set(Validity::FOREIGN_PIPELINE);
+            if !self.foreign_logged {
+                self.foreign_logged = true;
+                tracing::error!(
+                    producer = %self.producer,
+                    sample = %header.pipeline(),
+                    own = %self.identity,
+                    "rejecting samples from another pipeline: the {} sample carries another \
+                     configuration or weights hash than this process; every process of a \
+                     pipeline must run the same configuration and weights (stop the stray \
+                     process, or give one of the pipelines its own runtime.service_prefix)",
+                    self.producer
+                );
+            }
         }
         self.last_age_ns = now_ns.saturating_sub(header.sensor_time_ns);
         if self.last_age_ns > self.max_age_ns {
@@ -310,6 +334,7 @@ mod tests {
         TopicQos {
             max_publishers: 1,
             max_subscribers: 1,
+            max_nodes: 2,
             buffer: 1,
             borrowed: 1,
             history: 0,
@@ -324,7 +349,7 @@ mod tests {
 
     #[test]
     fn missing_then_alive_then_late_then_stale_then_dead() {
-        let mut m = InputMonitor::new(Stage::Longitudinal, 10.0, &qos());
+        let mut m = InputMonitor::new(Stage::Longitudinal, 10.0, &qos(), PipelineId::default());
         assert!(m.status(0).has(Validity::MISSING_INPUT));
         let h = FrameHeader::new(Stage::Longitudinal, 1, 1000 * MS);
         assert!(m.on_arrival(1050 * MS, &h).is_valid());
@@ -344,7 +369,7 @@ mod tests {
 
     #[test]
     fn old_or_invalid_arrivals_are_flagged() {
-        let mut m = InputMonitor::new(Stage::Perception, 10.0, &qos());
+        let mut m = InputMonitor::new(Stage::Perception, 10.0, &qos(), PipelineId::default());
         let old = FrameHeader::new(Stage::Perception, 1, 0);
         assert!(m.on_arrival(500 * MS, &old).has(Validity::STALE));
         let mut bad = FrameHeader::new(Stage::Perception, 2, 500 * MS);
@@ -367,7 +392,7 @@ mod tests {
 
     #[test]
     fn rejected_samples_do_not_keep_an_input_alive() {
-        let mut m = InputMonitor::new(Stage::Vehicle, 10.0, &qos());
+        let mut m = InputMonitor::new(Stage::Vehicle, 10.0, &qos(), PipelineId::default());
         let good = |id, t| FrameHeader::new(Stage::Vehicle, id, t);
         assert!(m.on_arrival(1000 * MS, &good(1, 1000 * MS)).is_valid());
         // A stream of non-finite samples: each is rejected, and after the deadline since the
@@ -400,7 +425,7 @@ mod tests {
         assert!(m.on_arrival(1230 * MS, &good(11, 1230 * MS)).is_valid());
         assert!(m.status(1240 * MS).is_valid() && m.alive(1240 * MS));
         // Only rejected samples ever: missing, not valid.
-        let mut n = InputMonitor::new(Stage::Vehicle, 10.0, &qos());
+        let mut n = InputMonitor::new(Stage::Vehicle, 10.0, &qos(), PipelineId::default());
         n.on_arrival(0, &good(1, 0));
         n.flag_last(Validity::OUT_OF_RANGE);
         assert!(
@@ -410,8 +435,36 @@ mod tests {
     }
 
     #[test]
+    fn samples_of_another_pipeline_are_rejected() {
+        let own = PipelineId {
+            config: 0x11,
+            weights: 0x22,
+        };
+        let mut m = InputMonitor::new(Stage::Longitudinal, 10.0, &qos(), own);
+        let mut h = FrameHeader::new(Stage::Longitudinal, 1, 1000 * MS);
+        (h.config_hash, h.weights_hash) = (0x11, 0x22);
+        assert!(m.on_arrival(1000 * MS, &h).is_valid());
+        // Another configuration, then other weights: rejected, counted, not alive by them.
+        for (k, (c, w)) in [(0x12, 0x22), (0x11, 0x23)].into_iter().enumerate() {
+            let t = (1030 + 30 * k as u64) * MS;
+            let mut f = FrameHeader::new(Stage::Longitudinal, 2 + k as u64, t);
+            (f.config_hash, f.weights_hash) = (c, w);
+            assert!(m.on_arrival(t, &f).has(Validity::FOREIGN_PIPELINE));
+        }
+        assert_eq!(m.rejected(), 2);
+        assert!(
+            !m.alive(1150 * MS),
+            "foreign samples do not refresh the deadline"
+        );
+        assert_eq!(
+            Validity(Validity::FOREIGN_PIPELINE).describe(),
+            "foreign_pipeline"
+        );
+    }
+
+    #[test]
     fn rate_is_estimated() {
-        let mut m = InputMonitor::new(Stage::Sensor, 10.0, &qos());
+        let mut m = InputMonitor::new(Stage::Sensor, 10.0, &qos(), PipelineId::default());
         for i in 0..20u64 {
             let h = FrameHeader::new(Stage::Sensor, i, i * 100 * MS);
             m.on_arrival(i * 100 * MS, &h);
@@ -425,7 +478,7 @@ mod tests {
     fn bursts_do_not_inflate_the_rate() {
         // 20 Hz, but every second command comes 1 µs after the previous one (control sends
         // on a plan and on its tick): 20 arrivals per second, not 10^6 Hz.
-        let mut m = InputMonitor::new(Stage::Control, 20.0, &qos());
+        let mut m = InputMonitor::new(Stage::Control, 20.0, &qos(), PipelineId::default());
         let mut t = 0u64;
         for i in 0..60u64 {
             t += if i % 2 == 0 { 100 * MS - 1000 } else { 1000 };

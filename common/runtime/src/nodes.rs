@@ -49,7 +49,12 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
     let vehicle: FixedSubscriber<VehicleState> =
         FixedSubscriber::new(&proc.ipc, Topic::VehicleState)?;
     let rt = proc.cfg.runtime.clone();
-    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut feedback = StateInput::new(
+        &rt.vehicle,
+        rt.vehicle_hz,
+        vehicle.qos(),
+        proc.ipc.identity(),
+    );
     // Without a vehicle process (a replay bench) the ego is the configured start, unmonitored.
     let monitored = rt.processes.vehicle.enabled;
     let mut scene = SyntheticScene::new(&proc.cfg)?;
@@ -161,8 +166,12 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     let mut braking = true;
     let mut episodes = 0u64;
     let mut last_step = clock.now_ns();
-    let mut monitor =
-        InputMonitor::new(Stage::Control, proc.cfg.runtime.control_hz, commands.qos());
+    let mut monitor = InputMonitor::new(
+        Stage::Control,
+        proc.cfg.runtime.control_hz,
+        commands.qos(),
+        proc.ipc.identity(),
+    );
     let mut failure = None;
     proc.set_state(ProcState::Ready)?;
     let stop = std::sync::Arc::clone(&proc.stop);
@@ -357,8 +366,18 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
     let publisher: FixedPublisher<ControlCommand> = FixedPublisher::new(&proc.ipc, Topic::Command)?;
     let rt = proc.cfg.runtime.clone();
     let mut safe = SafeStop::new(&rt.safe_stop);
-    let mut monitor = InputMonitor::new(Stage::Longitudinal, rt.frame_hz, plans.qos());
-    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut monitor = InputMonitor::new(
+        Stage::Longitudinal,
+        rt.frame_hz,
+        plans.qos(),
+        proc.ipc.identity(),
+    );
+    let mut feedback = StateInput::new(
+        &rt.vehicle,
+        rt.vehicle_hz,
+        vehicle.qos(),
+        proc.ipc.identity(),
+    );
     let mut live = crate::telemetry::LiveStats::new(&proc.ipc, &proc.cfg)?;
     let layout = plans.layout().clone();
     let tl = layout.get(plan_names::WAYPOINTS)?.len;

@@ -95,7 +95,10 @@ pub fn run_tensor_stage<S: Stage>(proc: &mut Process, stage: &mut S) -> Result<(
     let mut monitors: Vec<InputMonitor> = topics
         .iter()
         .zip(&subs)
-        .map(|(t, s)| InputMonitor::new(t.producer().unwrap_or(proc.stage), frame_hz, s.qos()))
+        .map(|(t, s)| {
+            let producer = t.producer().unwrap_or(proc.stage);
+            InputMonitor::new(producer, frame_hz, s.qos(), proc.ipc.identity())
+        })
         .collect();
     let budget_ns = proc.cfg.runtime.stage_budgets()[proc.stage.index()].budget_ms * 1_000_000;
     // Secondary inputs: a ring of the newest samples, at most what a subscriber may borrow.
