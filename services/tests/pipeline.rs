@@ -571,3 +571,186 @@ fn the_launchers_death_ends_every_child_after_a_final_stop() {
     }
     let _ = std::fs::remove_dir_all(&r.dir);
 }
+
+#[test]
+fn a_stage_started_by_hand_into_a_running_pipeline_is_refused() {
+    let r = rig("hand", &[]);
+    let obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    let pid = obs.pid_of(Stage::Perception); // the pipeline is up
+    let perception = |cfg: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_aligndrive-perception"))
+            .arg("--config")
+            .arg(cfg)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap()
+    };
+    // Another configuration on the same prefixes (one planner value differs): refused at
+    // start-up, naming the running pipeline's launcher and hashes.
+    let text = std::fs::read_to_string(&r.cfg_path)
+        .unwrap()
+        .replace("max_accel = 3.75", "max_accel = 3.5");
+    assert!(text.contains("max_accel = 3.5"), "the override applies");
+    let other = r.dir.join("other.toml");
+    std::fs::write(&other, text).unwrap();
+    let out = perception(&other);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a foreign perception started: {err}");
+    assert!(
+        err.contains("refusing to join")
+            && err.contains(&format!("launcher pid {}", l.id()))
+            && err.contains("config hash")
+            && err.contains("weights hash"),
+        "{err}"
+    );
+    // The same configuration: the topic table admits exactly one publisher per topic, and
+    // the running perception holds it.
+    let out = perception(&r.cfg_path);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a second perception started: {err}");
+    assert!(
+        err.contains("admits exactly 1") && err.contains("/health/perception"),
+        "{err}"
+    );
+    // The pipeline is untouched.
+    assert_eq!(obs.pid_of(Stage::Perception), pid);
+    signal(l.id(), libc::SIGTERM);
+    assert!(l.wait().unwrap().success());
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+#[test]
+fn samples_of_another_pipeline_are_rejected_by_their_consumer() {
+    use aligndrive_contracts::Validity;
+    use aligndrive_contracts::messages::StageHealth;
+    use aligndrive_ipc::FixedPublisher;
+    let r = rig("foreign", &[]);
+    // The vehicle alone, started by hand (no launcher), and a stray control of another
+    // pipeline on the same prefixes: same configuration, other weights (another seed).
+    let vehicle = Command::new(env!("CARGO_BIN_EXE_aligndrive-vehicle"))
+        .arg("--config")
+        .arg(&r.cfg_path)
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stray = r.cfg.clone();
+    stray.weights.seed += 1;
+    let iox = startup_checks(&stray).unwrap();
+    let ipc = Ipc::open("stray_control", &stray, &iox).unwrap();
+    assert_ne!(
+        ipc.identity(),
+        aligndrive_contracts::PipelineId::of(&r.cfg).unwrap()
+    );
+    let cmds: FixedPublisher<ControlCommand> = FixedPublisher::new(&ipc, Topic::Command).unwrap();
+    let health: FixedSubscriber<StageHealth> =
+        FixedSubscriber::new(&ipc, Topic::Health(Stage::Vehicle)).unwrap();
+    let command = ControlCommand {
+        throttle: 0.5,
+        accel: 1.0,
+        mode: ControlMode::Nominal as u32,
+        ..ControlCommand::default()
+    };
+    let t0 = Instant::now();
+    let mut rejected = None;
+    while t0.elapsed() < Duration::from_secs(20) && rejected.is_none() {
+        let now = monotonic_ns();
+        let mut h = FrameHeader::new(Stage::Control, 1, now);
+        h.publish_time_ns = now;
+        cmds.publish(&h, command).unwrap();
+        if let Ok(Some((_, s))) = health.latest() {
+            let input = s.inputs[0];
+            if input.rejected > 0 {
+                rejected = Some(input);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50)); // the stray control's period
+    }
+    let input = rejected.expect("the vehicle never rejected the foreign commands");
+    assert!(
+        input.last_rejected_reason & Validity::FOREIGN_PIPELINE != 0,
+        "{}",
+        Validity(input.last_rejected_reason).describe()
+    );
+    assert_eq!(
+        input.alive, 0,
+        "foreign commands must not keep the input alive"
+    );
+    signal(vehicle.id(), libc::SIGTERM);
+    let out = vehicle.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let own = aligndrive_contracts::PipelineId::of(&r.cfg).unwrap();
+    assert!(
+        err.contains("another pipeline")
+            && err.contains(&format!("{:016x}", ipc.identity().weights))
+            && err.contains(&format!("{:016x}", own.weights)),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+/// Minor and major page faults of a process so far: fields 10 and 12 of `/proc/PID/stat`.
+fn page_faults(pid: u32) -> (u64, u64) {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // After the command name (in parentheses, may hold spaces): field 3 onwards.
+    let rest: Vec<&str> = stat.rsplit_once(") ").unwrap().1.split(' ').collect();
+    (rest[7].parse().unwrap(), rest[9].parse().unwrap())
+}
+
+#[test]
+fn no_process_of_the_tiny_pipeline_page_faults_after_warm_up() {
+    // Issue 12 point 6. Shared memory is populated before the first frame (every chunk of
+    // every publisher, the segments of every producer a process is connected to) and every
+    // stage warms its kernels up before it reports ready: once the pipeline drives, no
+    // process touches a page it has not touched before. Measured: minor and major faults of
+    // each of the six stage processes (`/proc/PID/stat`) between the 10th frame planned
+    // after nominal driving began and `FRAMES` frames later.
+    const FRAMES: u64 = 25;
+    let r = rig("pf", &[]);
+    let mut obs = Observer::new(&r);
+    let mut l = launcher(&r, None);
+    drive_nominal(&mut obs);
+    // The plan frame id of the command after `n` more frames have been planned.
+    let wait_frames = |obs: &mut Observer, n: u64, what: &str| {
+        let (mut first, mut last) = (None, 0);
+        obs.until(Duration::from_secs(60), what, |_, c, _, _| {
+            let f0 = *first.get_or_insert(c.plan_frame_id);
+            last = c.plan_frame_id;
+            c.plan_frame_id >= f0 + n
+        });
+        last
+    };
+    wait_frames(&mut obs, 10, "10 more frames of warm-up");
+    let pids: Vec<(Stage, u32)> = Stage::ALL.iter().map(|s| (*s, obs.pid_of(*s))).collect();
+    let before: Vec<(u64, u64)> = pids.iter().map(|(_, p)| page_faults(*p)).collect();
+    let from = wait_frames(&mut obs, 0, "the next command");
+    let to = wait_frames(&mut obs, FRAMES, "the measured frames");
+    let after: Vec<(u64, u64)> = pids.iter().map(|(_, p)| page_faults(*p)).collect();
+    // Still the same processes (a restart would measure another process).
+    for (s, p) in &pids {
+        assert_eq!(
+            obs.pid_of(*s),
+            *p,
+            "{s} was restarted during the measurement"
+        );
+    }
+    signal(l.id(), libc::SIGTERM);
+    assert!(l.wait().unwrap().success());
+    let report: Vec<String> = pids
+        .iter()
+        .zip(before.iter().zip(&after))
+        .map(|((s, _), (b, a))| format!("{s}: +{} minor, +{} major", a.0 - b.0, a.1 - b.1))
+        .collect();
+    eprintln!(
+        "page faults over frames {from}..{to}: {}",
+        report.join(", ")
+    );
+    assert!(to >= from + FRAMES);
+    assert!(
+        before.iter().zip(&after).all(|(b, a)| a == b),
+        "page faults after warm-up over frames {from}..{to}: {}",
+        report.join(", ")
+    );
+    let _ = std::fs::remove_dir_all(&r.dir);
+}

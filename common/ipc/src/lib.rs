@@ -5,6 +5,8 @@
 //! The process's output publisher carries its fault injection ([`faults`]): the hooks act at
 //! `send`, so every process gets them without code of its own.
 //!
+//! [`prefault`] populates every shared-memory segment the process maps before the first frame.
+//!
 //! Every service is opened with the [`TopicQos`] the contracts derive from the configuration,
 //! so all processes agree on queue sizes, slice lengths and deadlines.
 #![deny(missing_docs)]
@@ -13,6 +15,7 @@ mod error;
 pub mod faults;
 mod node;
 mod ports;
+pub mod prefault;
 pub mod startup;
 mod wait;
 

@@ -8,11 +8,13 @@ use std::time::Duration;
 use aligndrive_config::Config;
 use aligndrive_contracts::messages::{FaultNote, ProcState, StageHealth};
 use aligndrive_contracts::{FrameHeader, Stage, Topic};
+use aligndrive_ipc::prefault::SharedMemory;
 use aligndrive_ipc::startup::{self, StartupError};
 use aligndrive_ipc::{FixedPublisher, Ipc, OpenError, PortError, SendError};
 
 use crate::clock::{Clock, MonotonicClock};
 use crate::faults::{FaultArgs, FaultSetupError, injector_for};
+use crate::pipeline_lock::{PipelineLockError, check_join};
 use crate::telemetry::{FRAME_LOG_CAPACITY, FrameLog};
 
 /// Why a process could not start or had to stop.
@@ -52,6 +54,12 @@ pub enum ProcessError {
     /// The fault plan could not be set up.
     #[error(transparent)]
     Faults(#[from] FaultSetupError),
+    /// The process may not join the pipeline running on its prefixes.
+    #[error(transparent)]
+    Join(#[from] PipelineLockError),
+    /// Shared memory could not be prepared.
+    #[error(transparent)]
+    Prefault(#[from] aligndrive_ipc::prefault::PrefaultError),
     /// The stage could not be built.
     #[error("stage {stage}: {detail}")]
     Stage {
@@ -107,6 +115,9 @@ pub struct Process {
     fault_note: Option<std::rc::Rc<FixedPublisher<FaultNote>>>,
     /// The stamps of the frames sent, when tracing (`[telemetry] trace_dir`).
     frames: Option<FrameLog>,
+    /// The shared-memory segments this process maps, populated before the first frame and
+    /// whenever a new one appears (a producer connected or restarted).
+    shm: SharedMemory,
 }
 
 impl std::fmt::Debug for Process {
@@ -130,7 +141,13 @@ impl Process {
         let injector = injector_for(stage, &cfg, faults)?;
         let stop = stop_flag()?;
         let iox = startup_checks(&cfg)?;
+        let shm = SharedMemory::new(&iox);
         let ipc = Ipc::open(stage.name(), &cfg, &iox)?;
+        // Before any port: a process of another configuration or weights must not take a
+        // slot of a running pipeline (its headers would be rejected anyway).
+        if let Some(h) = check_join(&cfg, stage.name(), ipc.identity())? {
+            tracing::info!(launcher = h.pid, identity = %h.identity, "joining the pipeline");
+        }
         let health_pub = FixedPublisher::new(&ipc, Topic::Health(stage))?;
         let clock_offset_ns = injector.clock_offset_ns();
         let startup_delay = injector.startup_delay();
@@ -181,14 +198,27 @@ impl Process {
             startup_delay,
             fault_note,
             frames,
+            shm,
         };
         p.publish_health(MonotonicClock.now_ns())?;
         Ok(p)
     }
 
-    /// Reports a lifecycle state at once. The first `Ready` comes after an injected
-    /// `slow_start` (reported on the fault topic when it begins).
+    /// Reports a lifecycle state at once. Before `Ready` every shared-memory segment mapped
+    /// by now is populated ([`SharedMemory::refresh`]: every chunk of this process's
+    /// publishers, the segments of the producers it is connected to). The first `Ready`
+    /// comes after an injected `slow_start` (reported on the fault topic when it begins).
     pub fn set_state(&mut self, state: ProcState) -> Result<(), ProcessError> {
+        if state == ProcState::Ready {
+            let t = std::time::Instant::now();
+            let s = self.shm.refresh()?;
+            tracing::info!(
+                segments = s.segments,
+                mib = s.bytes.div_ceil(1 << 20),
+                ms = t.elapsed().as_millis() as u64,
+                "shared memory populated"
+            );
+        }
         if state == ProcState::Ready && !self.startup_delay.is_zero() {
             let d = std::mem::take(&mut self.startup_delay);
             if let Some(note) = &self.fault_note {
@@ -204,9 +234,19 @@ impl Process {
         self.publish_health(MonotonicClock.now_ns())
     }
 
-    /// Publishes the health report if its period passed.
+    /// Publishes the health report if its period passed; at the same rate, populates any
+    /// shared-memory segment mapped since the last time (a subscriber maps its producer's
+    /// segment when it connects, which may follow start-up or a restart of the producer).
     pub fn maybe_publish_health(&mut self, now_ns: u64) -> Result<(), ProcessError> {
         if now_ns.saturating_sub(self.last_health_ns) >= self.health_period_ns {
+            let s = self.shm.refresh()?;
+            if s.segments > 0 {
+                tracing::debug!(
+                    segments = s.segments,
+                    mib = s.bytes.div_ceil(1 << 20),
+                    "shared memory populated (new mappings)"
+                );
+            }
             self.publish_health(now_ns)?;
         }
         Ok(())
