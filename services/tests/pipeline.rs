@@ -702,15 +702,15 @@ fn page_faults(pid: u32) -> (u64, u64) {
 fn no_process_of_the_tiny_pipeline_page_faults_after_warm_up() {
     // Issue 12 point 6. Shared memory is populated before the first frame (every chunk of
     // every publisher, the segments of every producer a process is connected to) and every
-    // stage warms its kernels up before it reports ready: once the pipeline drives, no
-    // process touches a page it has not touched before. Measured: minor and major faults of
-    // each of the six stage processes (`/proc/PID/stat`) between the 10th frame planned
-    // after nominal driving began and `FRAMES` frames later.
+    // stage warms its kernels up before it reports ready: once frames flow, no process
+    // touches a page it has not touched before. Measured: minor and major faults of each of
+    // the six stage processes (`/proc/PID/stat`) between the 10th frame planned (control
+    // commands every plan, valid or not, so a loaded machine measures the same path) and
+    // `FRAMES` frames later.
     const FRAMES: u64 = 25;
     let r = rig("pf", &[]);
     let mut obs = Observer::new(&r);
     let mut l = launcher(&r, None);
-    drive_nominal(&mut obs);
     // The plan frame id of the command after `n` more frames have been planned.
     let wait_frames = |obs: &mut Observer, n: u64, what: &str| {
         let (mut first, mut last) = (None, 0);
