@@ -113,7 +113,8 @@ impl ClockMode {
 }
 
 /// Queue sizes of every topic (segment size = chunk × (subscribers × (buffer + borrowed) +
-/// history + loaned)).
+/// history + loaned)). How many publishers, subscribers and nodes a service admits is not
+/// configurable: the topic table gives the exact numbers.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct QosConfig {
@@ -125,10 +126,6 @@ pub struct QosConfig {
     pub history: usize,
     /// Samples a publisher may loan at once.
     pub max_loaned: usize,
-    /// Publishers per topic (2: a restarted process may overlap a dead one until cleanup).
-    pub max_publishers: usize,
-    /// Subscriber slots beyond the known consumers (restart overlap, tools, tests).
-    pub spare_subscribers: usize,
 }
 
 impl Default for QosConfig {
@@ -138,8 +135,6 @@ impl Default for QosConfig {
             subscriber_borrowed: 2,
             history: 0,
             max_loaned: 1,
-            max_publishers: 2,
-            spare_subscribers: 2,
         }
     }
 }
@@ -640,9 +635,6 @@ impl RuntimeConfig {
                 "qos",
                 "subscriber_buffer, subscriber_borrowed and max_loaned must be positive".into(),
             );
-        }
-        if q.max_publishers == 0 {
-            bad("qos.max_publishers", "must be positive".into());
         }
         for (name, b) in STAGE_NAMES.iter().zip(self.stage_budgets()) {
             if b.deadline_ms == 0 || b.max_age_ms == 0 || b.budget_ms == 0 {

@@ -70,6 +70,11 @@ pub struct FrameHeader {
     pub n_tensors: u32,
     /// Hash of the layout's names and shapes ([`crate::TensorLayout::id`]).
     pub layout_id: u64,
+    /// [`crate::PipelineId::config`] of the sending process (stamped at send by the transport).
+    pub config_hash: u64,
+    /// [`crate::PipelineId::weights`] of the sending process (stamped at send by the
+    /// transport).
+    pub weights_hash: u64,
     /// Ego pose at sensor time: x (m), y (m), yaw (rad), speed (m/s), world frame.
     pub ego: [f32; 4],
     /// The declared layout.
@@ -91,6 +96,8 @@ impl Default for FrameHeader {
             validity: 0,
             n_tensors: 0,
             layout_id: 0,
+            config_hash: 0,
+            weights_hash: 0,
             ego: [0.0; 4],
             tensors: [TensorDesc::default(); MAX_TENSORS],
         }
@@ -108,6 +115,14 @@ impl FrameHeader {
             sensor_time_ns,
             sim_time_ns: sensor_time_ns,
             ..Self::default()
+        }
+    }
+
+    /// The identity of the pipeline the sender belongs to.
+    pub fn pipeline(&self) -> crate::PipelineId {
+        crate::PipelineId {
+            config: self.config_hash,
+            weights: self.weights_hash,
         }
     }
 

@@ -8,7 +8,7 @@
 
 use aligndrive_config::runtime::VehicleConfig;
 use aligndrive_contracts::messages::VehicleState;
-use aligndrive_contracts::{FrameHeader, Stage, TopicQos, Validity};
+use aligndrive_contracts::{FrameHeader, PipelineId, Stage, TopicQos, Validity};
 
 use crate::monitor::{InputMonitor, REJECT_BITS};
 
@@ -47,10 +47,15 @@ pub struct StateInput {
 
 impl StateInput {
     /// An input published by the vehicle at `vehicle_hz` with the topic's QoS (its deadline
-    /// and maximum age are `[runtime.stages.vehicle]`).
-    pub fn new(vehicle: &VehicleConfig, vehicle_hz: f32, qos: &TopicQos) -> Self {
+    /// and maximum age are `[runtime.stages.vehicle]`), in a consumer of pipeline `identity`.
+    pub fn new(
+        vehicle: &VehicleConfig,
+        vehicle_hz: f32,
+        qos: &TopicQos,
+        identity: PipelineId,
+    ) -> Self {
         Self {
-            monitor: InputMonitor::new(Stage::Vehicle, vehicle_hz, qos),
+            monitor: InputMonitor::new(Stage::Vehicle, vehicle_hz, qos, identity),
             vehicle: vehicle.clone(),
             state: None,
         }
@@ -107,7 +112,12 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn input() -> StateInput {
-        StateInput::new(&VehicleConfig::default(), 50.0, &monitor_qos(100, 100))
+        StateInput::new(
+            &VehicleConfig::default(),
+            50.0,
+            &monitor_qos(100, 100),
+            PipelineId::default(),
+        )
     }
 
     fn header(t: u64) -> FrameHeader {

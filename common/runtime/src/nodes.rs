@@ -65,7 +65,12 @@ pub fn run_sensor(proc: &mut Process, frames: Option<u64>) -> Result<(), Process
     let lockstep = rt.clock == ClockMode::Lockstep;
     let sim = SimPeriods::new(&rt);
     let wait_ns = rt.lockstep_wait_ms() * 1_000_000;
-    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut feedback = StateInput::new(
+        &rt.vehicle,
+        rt.vehicle_hz,
+        vehicle.qos(),
+        proc.ipc.identity(),
+    );
     // Without a vehicle process (a replay bench) the ego is the configured start, unmonitored.
     let monitored = rt.processes.vehicle.enabled;
     let mut scene = SyntheticScene::new(&proc.cfg)?;
@@ -257,7 +262,12 @@ pub fn run_vehicle(proc: &mut Process) -> Result<(), ProcessError> {
     // Lockstep: the simulation time reached, the time granted, the last frame answered.
     let (mut sim_ns, mut granted_ns) = (0u64, 0u64);
     let mut answered: Option<u64> = None;
-    let mut monitor = InputMonitor::new(Stage::Control, rt.control_hz, commands.qos());
+    let mut monitor = InputMonitor::new(
+        Stage::Control,
+        rt.control_hz,
+        commands.qos(),
+        proc.ipc.identity(),
+    );
     let mut failure = None;
     proc.set_state(ProcState::Ready)?;
     let stop = std::sync::Arc::clone(&proc.stop);
@@ -579,8 +589,18 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
     let publisher: FixedPublisher<ControlCommand> = FixedPublisher::new(&proc.ipc, Topic::Command)?;
     let rt = proc.cfg.runtime.clone();
     let mut safe = SafeStop::new(&rt.safe_stop);
-    let mut monitor = InputMonitor::new(Stage::Longitudinal, rt.frame_hz, plans.qos());
-    let mut feedback = StateInput::new(&rt.vehicle, rt.vehicle_hz, vehicle.qos());
+    let mut monitor = InputMonitor::new(
+        Stage::Longitudinal,
+        rt.frame_hz,
+        plans.qos(),
+        proc.ipc.identity(),
+    );
+    let mut feedback = StateInput::new(
+        &rt.vehicle,
+        rt.vehicle_hz,
+        vehicle.qos(),
+        proc.ipc.identity(),
+    );
     let mut live = crate::telemetry::LiveStats::new(&proc.ipc, &proc.cfg)?;
     let layout = plans.layout().clone();
     let tl = layout.get(plan_names::WAYPOINTS)?.len;

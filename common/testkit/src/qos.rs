@@ -11,6 +11,7 @@ pub fn monitor_qos(deadline_ms: u64, max_age_ms: u64) -> TopicQos {
     TopicQos {
         max_publishers: 1,
         max_subscribers: 1,
+        max_nodes: 2,
         buffer: 1,
         borrowed: 1,
         history: 0,
