@@ -1,4 +1,5 @@
-//! `LayerNorm` over the last dim (torch semantics: biased variance, eps inside the sqrt).
+//! `LayerNorm` over the last dim (torch semantics: biased variance, eps inside the sqrt;
+//! statistics accumulated in f64).
 
 use crate::weights::{Init, Tensor, Vb};
 
@@ -82,17 +83,29 @@ impl LayerNorm {
         }
     }
 
+    /// One row: mean and biased variance accumulated in f64 (two passes), `(x − mean)·rstd` in
+    /// f64, rounded once to f32, then the affine part in f32. Summing 256–1024 f32 values one by
+    /// one drifts a few ulp per statistic (torch's CPU kernel uses a cascaded Welford); in the
+    /// longitudinal head's refine loop that drift alone made Rust 2.5× further from float64
+    /// than torch (`docs/parity-and-benchmarks.md` §2).
     fn norm_row(&self, row: &mut [f32]) {
-        let d = row.len() as f32;
-        let mean = row.iter().sum::<f32>() / d;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
-        let inv = 1.0 / (var + self.eps).sqrt();
+        let d = row.len() as f64;
+        let mean = row.iter().map(|&v| f64::from(v)).sum::<f64>() / d;
+        let var = row
+            .iter()
+            .map(|&v| {
+                let c = f64::from(v) - mean;
+                c * c
+            })
+            .sum::<f64>()
+            / d;
+        let inv = 1.0 / (var + f64::from(self.eps)).sqrt();
         for ((v, g), b) in row
             .iter_mut()
             .zip(self.weight.data.iter())
             .zip(self.bias.data.iter())
         {
-            *v = (*v - mean) * inv * g + b;
+            *v = ((f64::from(*v) - mean) * inv) as f32 * g + b;
         }
     }
 

@@ -82,6 +82,22 @@ impl SeqBuilder {
         self
     }
 
+    /// Appends `Linear(dim → out)` (with bias) whose generator init is torch's default scaled
+    /// by `gain`: weight and bias `U(±gain/√dim)`. For a regression output that a trained model
+    /// keeps small (a refinement residual): with torch's default a random network moves its
+    /// refined quantity by a large step per layer and the refinement loop turns fp32 rounding
+    /// into chaos (`docs/parity-and-benchmarks.md` §2). A loaded checkpoint is unaffected.
+    pub fn linear_damped(mut self, out: usize, gain: f32) -> Self {
+        let vb = self.vb.pp(self.idx);
+        let bound = gain / (self.dim as f32).sqrt();
+        let w = vb.get(&[out, self.dim], "weight", Init::Uniform { bound });
+        let b = vb.get(&[out], "bias", Init::Uniform { bound });
+        self.layers.push(Layer::Linear(Linear::new(w, Some(b))));
+        self.dim = out;
+        self.idx += 1;
+        self
+    }
+
     /// Appends a bias-free `Linear(dim → out)`.
     pub fn linear_no_bias(mut self, out: usize) -> Self {
         self.layers.push(Layer::Linear(Linear::load(

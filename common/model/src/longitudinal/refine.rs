@@ -12,6 +12,14 @@
 
 use aligndrive_nn::{Seq, SeqScratch, Vb};
 
+/// Generator gain of the distance-residual Linear (`regress_layers.10`): `U(±0.1/√E)` instead
+/// of torch's `U(±1/√E)`, as the perception refines do. With torch's default a random head
+/// moves each step by up to a metre per layer, and the refine → projection → anchor encoder loop
+/// amplifies fp32 rounding about 3× per layer (torch-f32 alone lands 3.6e-4 from float64 at
+/// default); damped, the residuals are decimetres, as a trained refine on the speed anchors
+/// emits (`docs/parity-and-benchmarks.md` §2). A loaded checkpoint is unaffected.
+const REGRESSION_GAIN: f32 = 0.1;
+
 /// `regress_layers` and `score_layer` of one refine op.
 #[derive(Clone, Debug)]
 pub struct SpeedAwareRefine {
@@ -25,7 +33,7 @@ impl SpeedAwareRefine {
         Self {
             regress: Seq::builder(&vb.pp("regress_layers"), e)
                 .linear_relu_ln(e, 2, 2)
-                .linear(1)
+                .linear_damped(1, REGRESSION_GAIN)
                 .scale()
                 .build(),
             score: Seq::builder(&vb.pp("score_layer"), e)

@@ -14,26 +14,21 @@
 //! `U(±1/√C)`, so that random refinements move boxes by decimetres, not metres, per block.
 
 use aligndrive_config::model::DET_TRAJ_STEPS;
-use aligndrive_nn::{Init, Layer, Linear, Seq, SeqScratch, Vb};
+use aligndrive_nn::{Seq, SeqScratch, Vb};
 
 use super::BOX_DIM;
 use super::anchor_encoder::grow;
 
+/// Generator gain of the regression Linear (`layers.10`): `U(±0.1/√C)` (module docs).
+const REGRESSION_GAIN: f32 = 0.1;
+
 /// `lrl(C,2,2) + Linear(out) + Scale(out)` with a damped generator init of the Linear.
 fn regression_layers(vb: &Vb, c: usize, out: usize) -> Seq {
-    let lvb = vb.pp("layers");
-    let base = Seq::builder(&lvb, c).linear_relu_ln(c, 2, 2).build();
-    let mut layers = base.layers().to_vec();
-    let bound = 0.1 / (c as f32).sqrt();
-    let w = lvb.pp(10).get(&[out, c], "weight", Init::Uniform { bound });
-    let b = lvb.pp(10).get(&[out], "bias", Init::Uniform { bound });
-    layers.push(Layer::Linear(Linear::new(w, Some(b))));
-    layers.push(Layer::Scale(lvb.pp(11).get(
-        &[out],
-        "scale",
-        Init::Constant(1.0),
-    )));
-    Seq::new(layers, c)
+    Seq::builder(&vb.pp("layers"), c)
+        .linear_relu_ln(c, 2, 2)
+        .linear_damped(out, REGRESSION_GAIN)
+        .scale()
+        .build()
 }
 
 fn cls_layers(vb: &Vb, c: usize, out: usize) -> Seq {
