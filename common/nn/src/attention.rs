@@ -8,13 +8,9 @@
 //! positional-encoding adds (`query + query_pos`, `key + key_pos`) are the caller's job. Head `h`
 //! uses columns `h·d..(h+1)·d` of the projected q/k/v, as torch does.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
-use rayon::prelude::*;
-
-use crate::activation::softmax_inplace;
 use crate::linear::Linear;
-use crate::matmul::{clear_upper_simd_state, matmul_xwt};
+use crate::matmul::matmul_xwt;
+use crate::sdpa::{Heads, SdpaScratch, attend, attend_reference};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
 
@@ -42,8 +38,7 @@ pub struct AttnScratch {
     q: Vec<f32>,
     k: Vec<f32>,
     v: Vec<f32>,
-    scores: Vec<f32>,
-    heads: Vec<f32>,
+    core: SdpaScratch,
 }
 
 /// torch `nn.MultiheadAttention` (batch of independent sequences, kdim = vdim = E).
@@ -52,8 +47,7 @@ pub struct MultiheadAttention {
     in_proj_weight: Tensor,
     in_proj_bias: Tensor,
     out_proj: Linear,
-    embed_dims: usize,
-    num_heads: usize,
+    heads: Heads,
 }
 
 impl MultiheadAttention {
@@ -83,8 +77,10 @@ impl MultiheadAttention {
             in_proj_weight,
             in_proj_bias,
             out_proj,
-            embed_dims: e,
-            num_heads,
+            heads: Heads {
+                embed_dims: e,
+                num_heads,
+            },
         }
     }
 
@@ -103,12 +99,12 @@ impl MultiheadAttention {
 
     /// Embedding width E.
     pub fn embed_dims(&self) -> usize {
-        self.embed_dims
+        self.heads.embed_dims
     }
 
     /// Number of heads.
     pub fn num_heads(&self) -> usize {
-        self.num_heads
+        self.heads.num_heads
     }
 
     /// One sequence: `out[nq, E] = MHA(query[nq, E], key[nk, E], value[nk, E])` (no residual).
@@ -150,15 +146,11 @@ impl MultiheadAttention {
         out: &mut [f32],
         scratch: &mut AttnScratch,
     ) {
-        let (e, nh) = (self.embed_dims, self.num_heads);
+        let (e, nh) = (self.heads.embed_dims, self.heads.num_heads);
         let d = e / nh;
         let (mq, mk) = (batch * nq, batch * nk);
-        assert!(query.len() >= mq * e, "MHA: query shorter than {mq}x{e}");
-        assert!(
-            key.len() >= mk * e && value.len() >= mk * e,
-            "MHA: key/value shorter than {mk}x{e}"
-        );
-        assert!(out.len() >= mq * e, "MHA: out shorter than {mq}x{e}");
+        let dims = self.heads.dims(batch, nq, nk);
+        dims.check("MHA", query, key, value, out);
         match mask {
             AttnMask::Dense(m) => assert_eq!(m.len(), nq * nk, "MHA: dense mask must be [nq, nk]"),
             AttnMask::KeyPadding(m) => assert_eq!(
@@ -181,88 +173,36 @@ impl MultiheadAttention {
         project(key, &w[e * e..2 * e * e], &b[e..2 * e], mk, e, k);
         let v = ensure(&mut scratch.v, mk * e);
         project(value, &w[2 * e * e..], &b[2 * e..], mk, e, v);
-        let scores = ensure(&mut scratch.scores, batch * nh * nq * nk.max(1));
-        let heads = ensure(&mut scratch.heads, mq * e);
-        let (q, k, v) = (&*q, &*k, &*v);
-
-        let task = |(idx, (sc, hd)): (usize, (&mut [f32], &mut [f32]))| {
-            let (bi, h) = (idx / nh, idx % nh);
-            let qh = &q[bi * nq * e + h * d..];
-            let kh = &k[bi * nk * e + h * d..];
-            let vh = &v[bi * nk * e + h * d..];
-            if nk == 0 {
-                hd.fill(0.0);
-                return;
-            }
-            // scores[nq, nk] = q_h · k_hᵀ
-            matmul(
-                MatMut::from_row_major_slice_mut(sc, nq, nk),
-                Accum::Replace,
-                MatRef::from_row_major_slice_with_stride(qh, nq, d, e),
-                MatRef::from_row_major_slice_with_stride(kh, nk, d, e).transpose(),
-                1.0f32,
-                Par::Seq,
-            );
-            clear_upper_simd_state();
-            for (i, row) in sc.chunks_exact_mut(nk).enumerate() {
-                match mask {
-                    AttnMask::None => {}
-                    AttnMask::Causal => row
-                        .iter_mut()
-                        .skip(i + 1)
-                        .for_each(|s| *s = f32::NEG_INFINITY),
-                    AttnMask::Dense(m) => {
-                        for (s, &blk) in row.iter_mut().zip(&m[i * nk..(i + 1) * nk]) {
-                            if blk {
-                                *s = f32::NEG_INFINITY;
-                            }
-                        }
-                    }
-                    AttnMask::KeyPadding(m) => {
-                        for (s, &blk) in row.iter_mut().zip(&m[bi * nk..(bi + 1) * nk]) {
-                            if blk {
-                                *s = f32::NEG_INFINITY;
-                            }
+        let (k, v) = (&*k, &*v);
+        attend(
+            dims,
+            q,
+            k,
+            v,
+            &mut scratch.core,
+            |bi, _, i, row| match mask {
+                AttnMask::None => {}
+                AttnMask::Causal => row
+                    .iter_mut()
+                    .skip(i + 1)
+                    .for_each(|s| *s = f32::NEG_INFINITY),
+                AttnMask::Dense(m) => {
+                    for (s, &blk) in row.iter_mut().zip(&m[i * nk..(i + 1) * nk]) {
+                        if blk {
+                            *s = f32::NEG_INFINITY;
                         }
                     }
                 }
-                softmax_inplace(row);
-            }
-            // heads[nq, d] = P · v_h
-            matmul(
-                MatMut::from_row_major_slice_mut(hd, nq, d),
-                Accum::Replace,
-                MatRef::from_row_major_slice(sc, nq, nk),
-                MatRef::from_row_major_slice_with_stride(vh, nk, d, e),
-                1.0f32,
-                Par::Seq,
-            );
-            clear_upper_simd_state();
-        };
-        let tasks = scores
-            .chunks_mut(nq * nk.max(1))
-            .zip(heads.chunks_mut(nq * d))
-            .enumerate();
-        if batch * nh * nq * nk.max(1) * d >= 1 << 16 {
-            scores
-                .par_chunks_mut(nq * nk.max(1))
-                .zip(heads.par_chunks_mut(nq * d))
-                .enumerate()
-                .for_each(task);
-        } else {
-            tasks.for_each(task);
-        }
-        // heads [batch, H, nq, d] → context [batch·nq, E] (reusing the q buffer).
-        let ctx = &mut scratch.q[..mq * e];
-        for bi in 0..batch {
-            for h in 0..nh {
-                let src = &scratch.heads[(bi * nh + h) * nq * d..(bi * nh + h + 1) * nq * d];
-                for i in 0..nq {
-                    let row = (bi * nq + i) * e + h * d;
-                    ctx[row..row + d].copy_from_slice(&src[i * d..(i + 1) * d]);
+                AttnMask::KeyPadding(m) => {
+                    for (s, &blk) in row.iter_mut().zip(&m[bi * nk..(bi + 1) * nk]) {
+                        if blk {
+                            *s = f32::NEG_INFINITY;
+                        }
+                    }
                 }
-            }
-        }
+            },
+        );
+        let ctx = &scratch.q[..mq * e];
         self.out_proj.forward(ctx, mq, out);
     }
 
@@ -279,8 +219,7 @@ impl MultiheadAttention {
         mask: AttnMask<'_>,
         out: &mut [f32],
     ) {
-        let (e, nh) = (self.embed_dims, self.num_heads);
-        let d = e / nh;
+        let e = self.heads.embed_dims;
         let w = &self.in_proj_weight.data;
         let b = &self.in_proj_bias.data;
         let proj = |x: &[f32], r: usize, part: usize| -> Vec<f64> {
@@ -302,44 +241,16 @@ impl MultiheadAttention {
             proj(value, batch * nk, 2),
         );
         let mut ctx = vec![0.0f32; batch * nq * e];
-        for bi in 0..batch {
-            for h in 0..nh {
-                for i in 0..nq {
-                    let blocked = |j: usize| match mask {
-                        AttnMask::None => false,
-                        AttnMask::Causal => j > i,
-                        AttnMask::Dense(m) => m[i * nk + j],
-                        AttnMask::KeyPadding(m) => m[bi * nk + j],
-                    };
-                    let s: Vec<f64> = (0..nk)
-                        .map(|j| {
-                            if blocked(j) {
-                                return f64::NEG_INFINITY;
-                            }
-                            (0..d)
-                                .map(|t| {
-                                    q[(bi * nq + i) * e + h * d + t]
-                                        * k[(bi * nk + j) * e + h * d + t]
-                                })
-                                .sum::<f64>()
-                                / (d as f64).sqrt()
-                        })
-                        .collect();
-                    let mx = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                    if mx == f64::NEG_INFINITY {
-                        continue;
-                    }
-                    let ex: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
-                    let z: f64 = ex.iter().sum();
-                    for t in 0..d {
-                        let acc: f64 = (0..nk)
-                            .map(|j| ex[j] / z * v[(bi * nk + j) * e + h * d + t])
-                            .sum();
-                        ctx[(bi * nq + i) * e + h * d + t] = acc as f32;
-                    }
-                }
-            }
-        }
+        let dims = self.heads.dims(batch, nq, nk);
+        attend_reference(dims, &q, &k, &v, &mut ctx, |bi, _, i, j, s| {
+            let blocked = match mask {
+                AttnMask::None => false,
+                AttnMask::Causal => j > i,
+                AttnMask::Dense(m) => m[i * nk + j],
+                AttnMask::KeyPadding(m) => m[bi * nk + j],
+            };
+            if blocked { f64::NEG_INFINITY } else { s }
+        });
         self.out_proj.forward_reference(&ctx, batch * nq, out);
     }
 }

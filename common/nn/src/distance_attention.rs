@@ -36,13 +36,9 @@
 //! - The official `key_padding_mask` is accepted and ignored by `DistanceAttention`, and the
 //!   wrapper asserts `attn_mask is None`: there is no mask here.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
-use rayon::prelude::*;
-
-use crate::activation::{relu_inplace, softmax_inplace};
+use crate::activation::relu_inplace;
 use crate::linear::Linear;
-use crate::matmul::clear_upper_simd_state;
+use crate::sdpa::{Heads, SdpaScratch, attend, attend_reference};
 use crate::seq::ensure;
 use crate::weights::Vb;
 
@@ -55,8 +51,7 @@ pub struct DistanceAttnScratch {
     v: Vec<f32>,
     hidden: Vec<f32>,
     tau: Vec<f32>,
-    scores: Vec<f32>,
-    heads: Vec<f32>,
+    core: SdpaScratch,
 }
 
 /// The official `DistanceAttention` (see the module docs for the exact formula and the caller's
@@ -69,8 +64,7 @@ pub struct DistanceAttention {
     proj: Linear,
     dist_fc: Linear,
     dist_out: Linear,
-    embed_dims: usize,
-    num_heads: usize,
+    heads: Heads,
 }
 
 impl DistanceAttention {
@@ -119,8 +113,10 @@ impl DistanceAttention {
             proj,
             dist_fc,
             dist_out,
-            embed_dims: e,
-            num_heads: h,
+            heads: Heads {
+                embed_dims: e,
+                num_heads: h,
+            },
         }
     }
 
@@ -144,12 +140,12 @@ impl DistanceAttention {
 
     /// Embedding width E.
     pub fn embed_dims(&self) -> usize {
-        self.embed_dims
+        self.heads.embed_dims
     }
 
     /// Number of heads H.
     pub fn num_heads(&self) -> usize {
-        self.num_heads
+        self.heads.num_heads
     }
 
     /// One sequence: `out[nq, E] = DistanceAttention(query[nq, E], key[nk, E], value[nk, E],
@@ -193,21 +189,11 @@ impl DistanceAttention {
         out: &mut [f32],
         scratch: &mut DistanceAttnScratch,
     ) {
-        let (e, nh) = (self.embed_dims, self.num_heads);
+        let (e, nh) = (self.heads.embed_dims, self.heads.num_heads);
         let d = e / nh;
         let (mq, mk) = (batch * nq, batch * nk);
-        assert!(
-            query.len() >= mq * e,
-            "DistanceAttention: query shorter than {mq}x{e}"
-        );
-        assert!(
-            key.len() >= mk * e && value.len() >= mk * e,
-            "DistanceAttention: key/value shorter than {mk}x{e}"
-        );
-        assert!(
-            out.len() >= mq * e,
-            "DistanceAttention: out shorter than {mq}x{e}"
-        );
+        let dims = self.heads.dims(batch, nq, nk);
+        dims.check("DistanceAttention", query, key, value, out);
         if let Some(dist) = distances {
             assert_eq!(
                 dist.len(),
@@ -226,6 +212,7 @@ impl DistanceAttention {
         self.k_attn.forward(key, mk, k);
         let v = ensure(&mut scratch.v, mk * e);
         self.v_attn.forward(value, mk, v);
+        let (k, v) = (&*k, &*v);
         // bias[j, h] = τ[j, h] · d_j (the official double negation cancels).
         let bias = ensure(&mut scratch.tau, mk * nh);
         match distances {
@@ -240,68 +227,13 @@ impl DistanceAttention {
             }
             _ => bias.fill(0.0),
         }
-        let scores = ensure(&mut scratch.scores, batch * nh * nq * nk.max(1));
-        let heads = ensure(&mut scratch.heads, mq * e);
-        let (q, k, v, bias) = (&*q, &*k, &*v, &*bias);
-
-        let task = |(idx, (sc, hd)): (usize, (&mut [f32], &mut [f32]))| {
-            let (bi, h) = (idx / nh, idx % nh);
-            if nk == 0 {
-                hd.fill(0.0);
-                return;
+        let bias = &*bias;
+        attend(dims, q, k, v, &mut scratch.core, |bi, h, _, row| {
+            for (j, s) in row.iter_mut().enumerate() {
+                *s += bias[(bi * nk + j) * nh + h];
             }
-            let qh = &q[bi * nq * e + h * d..];
-            let kh = &k[bi * nk * e + h * d..];
-            let vh = &v[bi * nk * e + h * d..];
-            matmul(
-                MatMut::from_row_major_slice_mut(sc, nq, nk),
-                Accum::Replace,
-                MatRef::from_row_major_slice_with_stride(qh, nq, d, e),
-                MatRef::from_row_major_slice_with_stride(kh, nk, d, e).transpose(),
-                1.0f32,
-                Par::Seq,
-            );
-            clear_upper_simd_state();
-            for row in sc.chunks_exact_mut(nk) {
-                for (j, s) in row.iter_mut().enumerate() {
-                    *s += bias[(bi * nk + j) * nh + h];
-                }
-                softmax_inplace(row);
-            }
-            matmul(
-                MatMut::from_row_major_slice_mut(hd, nq, d),
-                Accum::Replace,
-                MatRef::from_row_major_slice(sc, nq, nk),
-                MatRef::from_row_major_slice_with_stride(vh, nk, d, e),
-                1.0f32,
-                Par::Seq,
-            );
-            clear_upper_simd_state();
-        };
-        if batch * nh * nq * nk.max(1) * d >= 1 << 16 {
-            scores
-                .par_chunks_mut(nq * nk.max(1))
-                .zip(heads.par_chunks_mut(nq * d))
-                .enumerate()
-                .for_each(task);
-        } else {
-            scores
-                .chunks_mut(nq * nk.max(1))
-                .zip(heads.chunks_mut(nq * d))
-                .enumerate()
-                .for_each(task);
-        }
-        // heads [batch, H, nq, d] → context [batch·nq, E] (reusing the q buffer).
-        let ctx = &mut scratch.q[..mq * e];
-        for bi in 0..batch {
-            for h in 0..nh {
-                let src = &scratch.heads[(bi * nh + h) * nq * d..(bi * nh + h + 1) * nq * d];
-                for i in 0..nq {
-                    let row = (bi * nq + i) * e + h * d;
-                    ctx[row..row + d].copy_from_slice(&src[i * d..(i + 1) * d]);
-                }
-            }
-        }
+        });
+        let ctx = &scratch.q[..mq * e];
         self.proj.forward(ctx, mq, out);
     }
 
@@ -319,8 +251,7 @@ impl DistanceAttention {
         distances: Option<&[f32]>,
         out: &mut [f32],
     ) {
-        let (e, nh) = (self.embed_dims, self.num_heads);
-        let d = e / nh;
+        let (e, nh) = (self.heads.embed_dims, self.heads.num_heads);
         let lin = |l: &Linear, x: &[f32], r: usize| -> Vec<f32> {
             let mut o = vec![0.0f32; r * l.out_dim()];
             l.forward_reference(x, r, &mut o);
@@ -335,40 +266,22 @@ impl DistanceAttention {
             lin(&self.dist_out, &hidden, batch * nk)
         });
         let mut ctx = vec![0.0f32; batch * nq * e];
-        for bi in 0..batch {
-            for h in 0..nh {
-                for i in 0..nq {
-                    let s: Vec<f64> = (0..nk)
-                        .map(|j| {
-                            let dot: f64 = (0..d)
-                                .map(|t| {
-                                    f64::from(q[(bi * nq + i) * e + h * d + t])
-                                        * f64::from(k[(bi * nk + j) * e + h * d + t])
-                                })
-                                .sum();
-                            let mut s = dot / (d as f64).sqrt();
-                            if let (Some(dist), Some(tau)) = (distances, &tau) {
-                                let neg = -f64::from(dist[bi * nk + j]);
-                                s -= f64::from(tau[(bi * nk + j) * nh + h]) * neg;
-                            }
-                            s
-                        })
-                        .collect();
-                    if s.is_empty() {
-                        continue;
-                    }
-                    let mx = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                    let ex: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
-                    let z: f64 = ex.iter().sum();
-                    for t in 0..d {
-                        let acc: f64 = (0..nk)
-                            .map(|j| ex[j] / z * f64::from(v[(bi * nk + j) * e + h * d + t]))
-                            .sum();
-                        ctx[(bi * nq + i) * e + h * d + t] = acc as f32;
-                    }
+        let f64s = |x: &[f32]| x.iter().map(|&a| f64::from(a)).collect::<Vec<f64>>();
+        let (q, k, v) = (f64s(&q), f64s(&k), f64s(&v));
+        attend_reference(
+            self.heads.dims(batch, nq, nk),
+            &q,
+            &k,
+            &v,
+            &mut ctx,
+            |bi, h, _, j, s| match (distances, &tau) {
+                (Some(dist), Some(tau)) => {
+                    let neg = -f64::from(dist[bi * nk + j]);
+                    s - f64::from(tau[(bi * nk + j) * nh + h]) * neg
                 }
-            }
-        }
+                _ => s,
+            },
+        );
         self.proj.forward_reference(&ctx, batch * nq, out);
     }
 }

@@ -27,6 +27,7 @@ pub mod norm;
 pub mod pool;
 pub mod posenc;
 pub mod sampling;
+mod sdpa;
 pub mod seq;
 pub mod weights;
 
