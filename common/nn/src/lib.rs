@@ -29,6 +29,7 @@ pub mod parallel;
 pub mod pool;
 pub mod posenc;
 pub mod sampling;
+mod sdpa;
 pub mod seq;
 pub mod weights;
 mod winograd;
