@@ -81,7 +81,8 @@ pub fn exit_code_of(e: &anyhow::Error) -> u8 {
 }
 
 /// The `main` of a pipeline binary: parses the arguments, loads the configuration, installs
-/// the telemetry subscriber (`[telemetry]`), runs `body`, and finishes the telemetry on every
+/// the telemetry subscriber (`[telemetry]`), applies the process table's OS settings
+/// ([`aligndrive_runtime::os`]; a required one that fails refuses the start), runs `body`, and finishes the telemetry on every
 /// exit path (the span dump); an injected `exit` fault becomes the process's exit code.
 pub fn stage_main(
     stage: aligndrive_contracts::Stage,
@@ -104,7 +105,12 @@ pub fn stage_main(
         }
     };
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let r = body(&args, cfg);
+    // The process table's OS settings, before any other thread starts (they inherit them).
+    let policy = cfg.runtime.process_policies()[stage.index()];
+    let r = match aligndrive_runtime::os::apply(stage, &policy) {
+        Ok(_) => body(&args, cfg),
+        Err(e) => Err(e.into()),
+    };
     if let Err(e) = guard.finish() {
         tracing::warn!(error = %e, "span dump failed");
     }

@@ -77,6 +77,15 @@ pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
 pub const SMALL_TOML: &str = include_str!("../../../config/small.toml");
 /// The test configuration, embedded.
 pub const TINY_TOML: &str = include_str!("../../../config/tiny.toml");
+/// The vehicle profile (`config/vehicle.toml`: the official model at the camera's rate,
+/// real-time scheduling required, manual safe-stop release), embedded for `aligndrive install`.
+pub const VEHICLE_TOML: &str = include_str!("../../../config/vehicle.toml");
+/// The shipped iceoryx2 configuration (`config/iceoryx2.toml`), embedded: the one every process
+/// uses when `runtime.iceoryx2_config` is not set.
+pub const ICEORYX2_TOML: &str = include_str!("../../../config/iceoryx2.toml");
+/// The vehicle's iceoryx2 configuration (`config/iceoryx2-vehicle.toml`: its root path in the
+/// unit's runtime directory), embedded for `aligndrive install`.
+pub const ICEORYX2_VEHICLE_TOML: &str = include_str!("../../../config/iceoryx2-vehicle.toml");
 
 impl Config {
     /// Parses and validates a configuration from TOML text; `origin` names it in errors.
@@ -159,6 +168,7 @@ mod tests {
             ("default", DEFAULT_TOML),
             ("small", SMALL_TOML),
             ("tiny", TINY_TOML),
+            ("vehicle", VEHICLE_TOML),
         ] {
             if let Err(e) = Config::from_toml_str(text, name) {
                 panic!("{name}: {e}");

@@ -13,9 +13,10 @@ use serde::Deserialize;
 pub struct RuntimeConfig {
     /// Prefix of every service name (`<prefix>/perception/features`); tests use a unique one.
     pub service_prefix: String,
-    /// iceoryx2 configuration file, loaded explicitly (relative paths resolve against the
-    /// directory of this configuration file).
-    pub iceoryx2_config: PathBuf,
+    /// iceoryx2 configuration file, loaded explicitly (a relative path resolves against the
+    /// directory of this configuration file, never the working directory or the executable's).
+    /// Absent: the shipped `config/iceoryx2.toml`, embedded in every binary.
+    pub iceoryx2_config: Option<PathBuf>,
     /// Overrides iceoryx2's `[global] prefix` (file-name prefix in /dev/shm and the root path),
     /// so that parallel runs never see each other's resources. Default: iceoryx2's file value.
     pub iceoryx2_prefix: Option<String>,
@@ -59,7 +60,7 @@ impl Default for RuntimeConfig {
     fn default() -> Self {
         Self {
             service_prefix: "aligndrive".into(),
-            iceoryx2_config: PathBuf::from("iceoryx2.toml"),
+            iceoryx2_config: None,
             iceoryx2_prefix: None,
             frame_hz: 10.0,
             control_hz: 20.0,
@@ -175,7 +176,92 @@ pub enum RestartPolicy {
     OnFailure,
 }
 
-/// Restart policy of one process.
+/// The Linux scheduling policy a process runs under (`sched(7)`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SchedPolicy {
+    /// `SCHED_OTHER` (the normal time-sharing policy), weighted by `nice`.
+    #[default]
+    Other,
+    /// `SCHED_FIFO` real-time at `priority` (runs until it blocks; control, the vehicle).
+    Fifo,
+    /// `SCHED_RR` real-time at `priority` (round-robin among equal priorities).
+    Rr,
+}
+
+impl SchedPolicy {
+    /// Whether this is a real-time policy (needs a `priority`, CAP_SYS_NICE or RLIMIT_RTPRIO).
+    pub fn is_realtime(self) -> bool {
+        matches!(self, Self::Fifo | Self::Rr)
+    }
+
+    /// The kernel's name of the policy.
+    pub fn kernel_name(self) -> &'static str {
+        match self {
+            Self::Other => "SCHED_OTHER",
+            Self::Fifo => "SCHED_FIFO",
+            Self::Rr => "SCHED_RR",
+        }
+    }
+}
+
+/// A set of CPUs (`cpus = [2, 3]` in the file): CPU numbers 0..128 as a bit set, so that the
+/// process table stays a plain `Copy` value.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(try_from = "Vec<u32>")]
+pub struct CpuSet(u128);
+
+impl CpuSet {
+    /// The most CPUs a set can name (numbers `0..MAX_CPUS`).
+    pub const MAX_CPUS: u32 = 128;
+
+    /// The set of `cpus`; a number beyond [`CpuSet::MAX_CPUS`] is refused.
+    pub fn from_cpus(cpus: &[u32]) -> Result<Self, String> {
+        let mut bits = 0u128;
+        for &c in cpus {
+            if c >= Self::MAX_CPUS {
+                return Err(format!(
+                    "CPU {c} is beyond the {} CPUs a process entry can name",
+                    Self::MAX_CPUS
+                ));
+            }
+            bits |= 1 << c;
+        }
+        Ok(Self(bits))
+    }
+
+    /// Whether the set is empty (the process is not pinned: it runs where its parent may).
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// The CPU numbers, ascending.
+    pub fn cpus(self) -> impl Iterator<Item = u32> {
+        (0..Self::MAX_CPUS).filter(move |c| self.0 & (1 << c) != 0)
+    }
+
+    /// How many CPUs the set holds.
+    pub fn len(self) -> usize {
+        self.0.count_ones() as usize
+    }
+}
+
+impl TryFrom<Vec<u32>> for CpuSet {
+    type Error = String;
+    fn try_from(v: Vec<u32>) -> Result<Self, String> {
+        Self::from_cpus(&v)
+    }
+}
+
+impl std::fmt::Display for CpuSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let list: Vec<String> = self.cpus().map(|c| c.to_string()).collect();
+        write!(f, "[{}]", list.join(","))
+    }
+}
+
+/// One process of the table: its restart policy and the OS settings it applies to itself at
+/// start-up (`aligndrive_runtime::os`, docs/deployment.md).
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ProcessPolicy {
@@ -190,6 +276,32 @@ pub struct ProcessPolicy {
     /// Start the process at all (a replay bench may leave the vehicle out).
     #[serde(default = "default_true")]
     pub enabled: bool,
+    /// Scheduling policy: `other` (default), `fifo` or `rr`.
+    #[serde(default)]
+    pub scheduling: SchedPolicy,
+    /// Real-time priority 1..=99 under `fifo` / `rr` (higher runs first); 0 under `other`.
+    #[serde(default)]
+    pub priority: u8,
+    /// Niceness -20..=19 under `other`. Absent: the process's default (perception 10, the
+    /// two planners 5, the others 0: the model stages yield the CPU to the safety path and the
+    /// camera); [`RuntimeConfig::process_policies`] fills it in.
+    #[serde(default)]
+    pub nice: Option<i32>,
+    /// CPUs the process (and every thread it starts) may run on; empty: not pinned.
+    #[serde(default)]
+    pub cpus: CpuSet,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)` at start-up: no page of the process is ever
+    /// paged out or faulted in late (needs RLIMIT_MEMLOCK = infinity or CAP_IPC_LOCK).
+    #[serde(default)]
+    pub lock_memory: bool,
+    /// Threads of the model stage's pool (rayon, used by faer's products); absent: one per CPU
+    /// the process may run on. Model stages only.
+    #[serde(default)]
+    pub threads: Option<usize>,
+    /// Refuse to start when any of these OS settings cannot be applied (else: a warning that
+    /// names the limit and the fix, and the process runs without it).
+    #[serde(default)]
+    pub required: bool,
 }
 
 fn default_max_restarts() -> u32 {
@@ -202,6 +314,9 @@ fn default_true() -> bool {
     true
 }
 
+/// Niceness of each process when its entry sets none, in pipeline order (sensor .. vehicle).
+pub const DEFAULT_NICE: [i32; 6] = [0, 10, 5, 5, 0, 0];
+
 impl ProcessPolicy {
     const fn never() -> Self {
         Self {
@@ -209,23 +324,85 @@ impl ProcessPolicy {
             max_restarts: 0,
             backoff_ms: 500,
             enabled: true,
+            scheduling: SchedPolicy::Other,
+            priority: 0,
+            nice: None,
+            cpus: CpuSet(0),
+            lock_memory: false,
+            threads: None,
+            required: false,
         }
     }
     const fn on_failure() -> Self {
         Self {
             restart: RestartPolicy::OnFailure,
             max_restarts: 3,
-            backoff_ms: 500,
-            enabled: true,
+            ..Self::never()
+        }
+    }
+
+    /// Checks the OS settings of the entry `runtime.processes.<name>`.
+    fn validate(&self, name: &str, model_stage: bool, p: &mut Vec<(String, String)>) {
+        let key = |k: &str| format!("runtime.processes.{name}.{k}");
+        if self.scheduling.is_realtime() {
+            if !(1..=99).contains(&self.priority) {
+                p.push((
+                    key("priority"),
+                    format!(
+                        "= {} must be a real-time priority in 1..=99 under scheduling = \"{}\"",
+                        self.priority,
+                        if self.scheduling == SchedPolicy::Fifo {
+                            "fifo"
+                        } else {
+                            "rr"
+                        }
+                    ),
+                ));
+            }
+            if self.nice.is_some() {
+                p.push((
+                    key("nice"),
+                    "has no effect under a real-time policy: remove it, or use scheduling = \"other\""
+                        .into(),
+                ));
+            }
+        } else if self.priority != 0 {
+            p.push((
+                key("priority"),
+                format!(
+                    "= {} applies to scheduling = \"fifo\" or \"rr\" only: set scheduling, or use nice",
+                    self.priority
+                ),
+            ));
+        }
+        if let Some(n) = self.nice.filter(|n| !(-20..=19).contains(n)) {
+            p.push((key("nice"), format!("= {n} must lie in -20..=19")));
+        }
+        match self.threads {
+            Some(_) if !model_stage => p.push((
+                key("threads"),
+                "applies to the model stages (perception, drive_path, longitudinal) only".into(),
+            )),
+            Some(0) => p.push((
+                key("threads"),
+                "must be at least 1 (absent: one per CPU)".into(),
+            )),
+            _ => {}
         }
     }
 }
 
-/// Restart policy per process. The safety path (control, vehicle) is never restarted by
-/// default: a crash there is a finding, not something to paper over.
+/// The process table: a policy per process, and how children are started.
+/// The safety path (control, vehicle) is never restarted by default: a crash there is a
+/// finding, not something to paper over.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ProcessesConfig {
+    /// A command every child is started through, like cargo's target runner: the launcher
+    /// runs `runner[0] runner[1..] <binary> <args>` (e.g. `["qemu-aarch64", "-L",
+    /// "/usr/aarch64-linux-gnu"]` for an aarch64 build on an x86 host). Empty: the binaries
+    /// are executed directly.
+    pub runner: Vec<String>,
     /// Frame source.
     pub sensor: ProcessPolicy,
     /// Perception graph.
@@ -243,6 +420,7 @@ pub struct ProcessesConfig {
 impl Default for ProcessesConfig {
     fn default() -> Self {
         Self {
+            runner: Vec::new(),
             sensor: ProcessPolicy::never(),
             perception: ProcessPolicy::on_failure(),
             drive_path: ProcessPolicy::on_failure(),
@@ -385,17 +563,24 @@ impl RuntimeConfig {
         ]
     }
 
-    /// The policy of every process, in pipeline order (sensor .. vehicle).
+    /// The policy of every process, in pipeline order (sensor .. vehicle), with an absent
+    /// `nice` filled in from [`DEFAULT_NICE`] (real-time entries keep `None`).
     pub fn process_policies(&self) -> [ProcessPolicy; 6] {
         let p = &self.processes;
-        [
+        let mut all = [
             p.sensor,
             p.perception,
             p.drive_path,
             p.longitudinal,
             p.control,
             p.vehicle,
-        ]
+        ];
+        for (policy, nice) in all.iter_mut().zip(DEFAULT_NICE) {
+            if !policy.scheduling.is_realtime() {
+                policy.nice.get_or_insert(nice);
+            }
+        }
+        all
     }
 
     /// Publish period (ms) of the process producing each stage's topic, in pipeline order:
@@ -462,8 +647,31 @@ impl RuntimeConfig {
         }
     }
 
+    /// The OS settings of every process entry, and the runner.
+    fn validate_processes(&self, p: &mut Vec<(String, String)>) {
+        let pr = &self.processes;
+        let entries = [
+            ("sensor", pr.sensor, false),
+            ("perception", pr.perception, true),
+            ("drive_path", pr.drive_path, true),
+            ("longitudinal", pr.longitudinal, true),
+            ("control", pr.control, false),
+            ("vehicle", pr.vehicle, false),
+        ];
+        for (name, policy, model_stage) in entries {
+            policy.validate(name, model_stage, p);
+        }
+        if pr.runner.first().is_some_and(|r| r.trim().is_empty()) {
+            p.push((
+                "runtime.processes.runner".into(),
+                "the runner's first element (the program) must not be empty".into(),
+            ));
+        }
+    }
+
     pub(crate) fn validate(&self, plan_horizon_ms: f64, p: &mut Vec<(String, String)>) {
         self.validate_deadlines(plan_horizon_ms, p);
+        self.validate_processes(p);
         let mut bad = |k: &str, m: String| p.push((format!("runtime.{k}"), m));
         if self.service_prefix.is_empty()
             || !self

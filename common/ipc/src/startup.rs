@@ -72,29 +72,36 @@ pub fn load_iceoryx2_config(path: &Path, app: &Config) -> Result<IoxConfig, Star
         .ok_or_else(|| err("path is not UTF-8".into()))?;
     let fp = FilePath::new(s.as_bytes()).map_err(|e| err(format!("{e:?}")))?;
     let mut cfg = IoxConfig::from_file(&fp).map_err(|e| err(format!("{e:?}")))?;
-    if let Some(px) = &app.runtime.iceoryx2_prefix {
-        cfg.global.prefix = FileName::new(px.as_bytes()).map_err(|e| err(format!("{e:?}")))?;
-    }
+    apply_prefix(&mut cfg, app).map_err(err)?;
     Ok(cfg)
 }
 
-/// The iceoryx2 configuration file to use: `runtime.iceoryx2_config` resolved against the
-/// configuration file's directory; for the embedded configuration, `config/iceoryx2.toml`
-/// next to an ancestor of the executable (a build tree) is tried as well.
-pub fn locate_iceoryx2_config(app: &Config) -> PathBuf {
-    let p = app.resolve(&app.runtime.iceoryx2_config);
-    if p.exists() {
-        return p;
-    }
-    if let Ok(exe) = std::env::current_exe() {
-        for dir in exe.ancestors().skip(1) {
-            let c = dir.join("config").join("iceoryx2.toml");
-            if c.exists() {
-                return c;
-            }
+/// The iceoryx2 configuration of `app`: the file `runtime.iceoryx2_config` (resolved against
+/// the configuration file's directory) when set, else the shipped `config/iceoryx2.toml`
+/// embedded in the binary ([`aligndrive_config::ICEORYX2_TOML`]). Never looked up relative to
+/// the executable or the working directory, so an installed binary behaves as a built one.
+pub fn iceoryx2_config(app: &Config) -> Result<IoxConfig, StartupError> {
+    match &app.runtime.iceoryx2_config {
+        Some(p) => load_iceoryx2_config(&app.resolve(p), app),
+        None => {
+            let origin = Path::new("config/iceoryx2.toml (embedded)");
+            let err = |detail: String| StartupError::IceoryxConfig {
+                path: origin.to_path_buf(),
+                detail,
+            };
+            let mut cfg: IoxConfig =
+                toml::from_str(aligndrive_config::ICEORYX2_TOML).map_err(|e| err(e.to_string()))?;
+            apply_prefix(&mut cfg, app).map_err(err)?;
+            Ok(cfg)
         }
     }
-    p
+}
+
+fn apply_prefix(cfg: &mut IoxConfig, app: &Config) -> Result<(), String> {
+    if let Some(px) = &app.runtime.iceoryx2_prefix {
+        cfg.global.prefix = FileName::new(px.as_bytes()).map_err(|e| format!("{e:?}"))?;
+    }
+    Ok(())
 }
 
 /// Bytes of shared memory the whole pipeline needs: one data segment per publisher of
@@ -197,5 +204,20 @@ mod shipped_config {
         let c = load_iceoryx2_config(&shipped(), &app).unwrap();
         assert_eq!(c.global.prefix.as_bytes(), b"iox2_t1_");
         assert!(load_iceoryx2_config(Path::new("/nonexistent.toml"), &app).is_err());
+    }
+
+    #[test]
+    fn embedded_config_equals_the_shipped_file_and_a_set_path_is_used() {
+        let mut app = Config::embedded_default();
+        assert_eq!(app.runtime.iceoryx2_config, None);
+        app.runtime.iceoryx2_prefix = Some("iox2_emb_".into());
+        let embedded = iceoryx2_config(&app).unwrap();
+        let file = load_iceoryx2_config(&shipped(), &app).unwrap();
+        assert_eq!(embedded, file);
+        assert_eq!(embedded.global.prefix.as_bytes(), b"iox2_emb_");
+        // A set path is loaded (and a missing one is an error naming it), whatever the cwd.
+        app.runtime.iceoryx2_config = Some(PathBuf::from("/nonexistent/iceoryx2.toml"));
+        let e = iceoryx2_config(&app).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/iceoryx2.toml"), "{e}");
     }
 }

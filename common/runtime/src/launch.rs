@@ -29,43 +29,37 @@ pub struct ProcessEntry {
     pub stage: Stage,
     /// Started only after every earlier entry reported ready.
     pub starts_last: bool,
-    /// Niceness the child runs at: the model stages yield the CPU to the safety path
-    /// (control, vehicle) and to the camera, which keep their periods on a loaded machine.
-    pub nice: i32,
 }
 
 /// The process table, in start order: consumers first, the frame source last (openpilot's
-/// `process_config.py` habit: the table is data, the policy lives in the supervisor).
+/// `process_config.py` habit: the table is data, the policy lives in the supervisor). Each
+/// process's restart policy and OS settings (scheduling, niceness, CPUs, locked memory,
+/// threads) come from `[runtime.processes]`; the child applies the latter itself
+/// ([`crate::os`]).
 pub const PROCESS_TABLE: [ProcessEntry; STAGES] = [
     ProcessEntry {
         stage: Stage::Vehicle,
         starts_last: false,
-        nice: 0,
     },
     ProcessEntry {
         stage: Stage::Control,
         starts_last: false,
-        nice: 0,
     },
     ProcessEntry {
         stage: Stage::Longitudinal,
         starts_last: false,
-        nice: 5,
     },
     ProcessEntry {
         stage: Stage::DrivePath,
         starts_last: false,
-        nice: 5,
     },
     ProcessEntry {
         stage: Stage::Perception,
         starts_last: false,
-        nice: 10,
     },
     ProcessEntry {
         stage: Stage::Sensor,
         starts_last: true,
-        nice: 0,
     },
 ];
 
@@ -245,11 +239,24 @@ fn describe(s: &ExitStatus) -> String {
     }
 }
 
-/// Starts `stage`'s binary; a restart gets `--no-faults`, so an injected fault happens on the
-/// first start only (its `--fault`, the environment and the file are all ignored).
-fn spawn(opts: &LaunchOptions, stage: Stage, restart: bool) -> Result<Child, LaunchError> {
+/// Starts `stage`'s binary, through `[runtime.processes] runner` when one is set (e.g.
+/// `qemu-aarch64`); a restart gets `--no-faults`, so an injected fault happens on the first
+/// start only (its `--fault`, the environment and the file are all ignored).
+fn spawn(
+    opts: &LaunchOptions,
+    runner: &[String],
+    stage: Stage,
+    restart: bool,
+) -> Result<Child, LaunchError> {
     let bin = opts.bin_dir.join(stage.binary());
-    let mut cmd = Command::new(&bin);
+    let mut cmd = match runner.split_first() {
+        Some((program, args)) => {
+            let mut c = Command::new(program);
+            c.args(args).arg(&bin);
+            c
+        }
+        None => Command::new(&bin),
+    };
     if restart {
         cmd.arg("--no-faults");
     }
@@ -260,24 +267,19 @@ fn spawn(opts: &LaunchOptions, stage: Stage, restart: bool) -> Result<Child, Lau
         cmd.arg("--frames").arg(n.to_string());
     }
     cmd.args(&opts.stage_args[stage.index()]);
-    let nice = PROCESS_TABLE
-        .iter()
-        .find(|e| e.stage == stage)
-        .map_or(0, |e| e.nice);
-    // SAFETY: prctl and setpriority are async-signal-safe; prctl only asks the kernel to
-    // SIGTERM the child when the launcher dies (no child outlives a killed launcher), and
-    // setpriority lowers the child's own scheduling priority.
+    for v in crate::notify::SYSTEMD_ENV {
+        cmd.env_remove(v);
+    }
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when
+    // the launcher dies (no child outlives a killed launcher).
     unsafe {
-        cmd.pre_exec(move || {
+        cmd.pre_exec(|| {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            if nice > 0 {
-                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
-            }
             Ok(())
         });
     }
     cmd.spawn().map_err(|source| LaunchError::Spawn {
-        binary: bin,
+        binary: runner.first().map_or(bin, PathBuf::from),
         source,
     })
 }
@@ -499,6 +501,7 @@ impl PipelineLock {
 pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
     let _lock = PipelineLock::acquire(cfg, opts.config_path.as_deref())?;
     let stop = stop_flag()?;
+    let mut systemd = crate::notify::Notifier::from_env();
     let iox = startup_checks(cfg)?;
     let ipc = Ipc::open("launcher", cfg, &iox).map_err(ProcessError::from)?;
     let health: Vec<FixedSubscriber<StageHealth>> = Stage::ALL
@@ -509,6 +512,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
     let table_pub: FixedPublisher<ProcessTable> =
         FixedPublisher::new(&ipc, Topic::Processes).map_err(ProcessError::from)?;
     let policies = cfg.runtime.process_policies();
+    let runner = &cfg.runtime.processes.runner;
     let mut slots: Vec<Slot> = PROCESS_TABLE
         .iter()
         .filter(|e| policies[e.stage.index()].enabled)
@@ -588,7 +592,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 .iter()
                 .any(|e| e.stage == s.stage && e.starts_last == phase)
         }) {
-            let c = spawn(opts, s.stage, false)?;
+            let c = spawn(opts, runner, s.stage, false)?;
             s.started = Instant::now();
             tracing::info!(stage = %s.stage, pid = c.id(), "started");
             s.row.pid = c.id();
@@ -648,11 +652,17 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
                 publish_table(&slots);
                 last_table = Instant::now();
             }
+            systemd.pet();
             std::thread::sleep(Duration::from_millis(10));
         }
     }
     publish_table(&slots);
     tracing::info!(ms = t0.elapsed().as_millis() as u64, "all processes ready");
+    systemd.ready(&format!(
+        "{} processes ready in {} ms",
+        slots.len(),
+        t0.elapsed().as_millis()
+    ));
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -695,6 +705,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
         }
         watch.poll(&mut summary.drive);
         supervise(&mut slots, heartbeat_timeout);
+        systemd.pet();
         let mut fatal = None;
         for s in slots.iter_mut() {
             if let Some(c) = &mut s.child {
@@ -736,7 +747,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
             } else if s.restart_at.is_some_and(|t| Instant::now() >= t) {
                 s.restart_at = None;
                 s.started = Instant::now();
-                match spawn(opts, s.stage, true) {
+                match spawn(opts, runner, s.stage, true) {
                     Ok(c) => {
                         s.report.restarts += 1;
                         s.row.restarts = s.report.restarts;
@@ -766,6 +777,7 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
     if let Ok(Some((_, t))) = stats_sub.latest() {
         summary.stats = Some(t);
     }
+    systemd.stopping(&summary.reason);
     terminate(&mut slots, grace);
     // Every child publishes its final health (state `stopping`, full statistics) on exit.
     poll_health(&mut slots);

@@ -14,6 +14,8 @@ pub mod feedback;
 pub mod launch;
 pub mod monitor;
 pub mod nodes;
+pub mod notify;
+pub mod os;
 pub mod process;
 pub mod safe_stop;
 pub mod scene;

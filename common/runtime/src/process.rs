@@ -71,11 +71,10 @@ pub fn stop_flag() -> Result<Arc<AtomicBool>, ProcessError> {
     Ok(stop)
 }
 
-/// Loads the iceoryx2 configuration by path, checks /dev/shm, cleans a crashed run's stale
+/// Loads the iceoryx2 configuration (by path, or the embedded one), checks /dev/shm, cleans a crashed run's stale
 /// resources; returns the iceoryx2 configuration.
 pub fn startup_checks(cfg: &Config) -> Result<iceoryx2::config::Config, ProcessError> {
-    let path = startup::locate_iceoryx2_config(cfg);
-    let iox = startup::load_iceoryx2_config(&path, cfg)?;
+    let iox = startup::iceoryx2_config(cfg)?;
     startup::check_shm(cfg, std::path::Path::new("/dev/shm"))?;
     let n = startup::clean_stale(&iox);
     if n > 0 {

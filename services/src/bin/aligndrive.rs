@@ -31,6 +31,8 @@ enum Cmd {
     Top(cmd::top::Args),
     /// Run the fault matrix (every process × every fault kind) in closed loop and judge it.
     Faults(cmd::faults::Args),
+    /// Install the binaries, configurations, systemd unit and user on a target (deploy/).
+    Install(cmd::install::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -44,6 +46,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Bench(a) => cmd::bench::exec(a),
         Cmd::Top(a) => cmd::top::exec(a),
         Cmd::Faults(a) => cmd::faults::exec(a),
+        Cmd::Install(a) => cmd::install::exec(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

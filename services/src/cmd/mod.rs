@@ -8,5 +8,6 @@ pub mod check_weights;
 pub mod convert;
 pub mod faults;
 pub mod gen_weights;
+pub mod install;
 pub mod run;
 pub mod top;
