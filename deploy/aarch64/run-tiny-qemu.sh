@@ -67,5 +67,5 @@ echo "== aarch64 pipeline: all six processes ran, frames through, clean stop"
 if [ "${1:-}" = "--parity" ]; then
     echo "== tiny parity fixtures under qemu-aarch64"
     cargo test --release --target $T -p aligndrive-model --test perception_parity \
-        --test drive_path_parity --test longitudinal_parity
+        --test drive_path_parity --test longitudinal_parity --test selection_control_parity
 fi

@@ -252,6 +252,7 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
     }
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } == 0 {
+        let mut refused = 0;
         for s in &segments {
             let out = Command::new("setpriv")
                 .args([
@@ -266,13 +267,25 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
                 .output()
                 .expect("setpriv (util-linux)");
             let err = String::from_utf8_lossy(&out.stderr);
+            // A connection of a stage restarted meanwhile may be gone: not an open either.
+            if !s.exists() {
+                continue;
+            }
             assert!(
                 !out.status.success() && err.contains("Permission denied"),
                 "uid 65534 opened {}: {err}",
                 s.display()
             );
+            refused += 1;
         }
-        eprintln!("uid 65534 refused on all {} segments", segments.len());
+        assert!(
+            refused > 6,
+            "only {refused} segments left to try: {segments:?}"
+        );
+        eprintln!(
+            "uid 65534 refused on {refused} of {} segments",
+            segments.len()
+        );
     } else {
         eprintln!(
             "SKIPPED CHECK: opening the segments as another uid needs root to become one; the \

@@ -897,4 +897,57 @@ mod tests {
         r.validate(3000.0, &mut p);
         assert!(p.is_empty(), "{p:?}");
     }
+
+    #[test]
+    fn os_settings_parse_and_bad_ones_are_named() {
+        let r: RuntimeConfig = toml::from_str(
+            "[processes]\nrunner = [\"qemu-aarch64\", \"-L\", \"/usr/aarch64-linux-gnu\"]\n\
+             [processes.control]\nrestart = \"never\"\nscheduling = \"fifo\"\npriority = 60\n\
+             cpus = [1, 3]\nlock_memory = true\nrequired = true\n\
+             [processes.perception]\nrestart = \"on_failure\"\nthreads = 4\n",
+        )
+        .unwrap();
+        let c = r.processes.control;
+        assert_eq!((c.scheduling, c.priority), (SchedPolicy::Fifo, 60));
+        assert_eq!(c.cpus.cpus().collect::<Vec<_>>(), vec![1, 3]);
+        assert_eq!(c.cpus.to_string(), "[1,3]");
+        assert!(c.lock_memory && c.required);
+        assert_eq!(r.processes.runner.len(), 3);
+        // `nice` absent: the process's default; real-time entries keep none.
+        let p = r.process_policies();
+        assert_eq!(p[1].nice, Some(10));
+        assert_eq!(p[1].threads, Some(4));
+        assert_eq!(p[4].nice, None);
+        let mut problems = Vec::new();
+        r.validate(3000.0, &mut problems);
+        assert!(problems.is_empty(), "{problems:?}");
+
+        let mut bad = RuntimeConfig::default();
+        bad.processes.control.scheduling = SchedPolicy::Rr;
+        bad.processes.control.nice = Some(-3);
+        bad.processes.vehicle.priority = 5;
+        bad.processes.sensor.threads = Some(2);
+        bad.processes.perception.threads = Some(0);
+        bad.processes.drive_path.nice = Some(25);
+        let mut p = Vec::new();
+        bad.validate(3000.0, &mut p);
+        let keys: Vec<_> = p.iter().map(|(k, _)| k.as_str()).collect();
+        for k in [
+            "runtime.processes.control.priority",
+            "runtime.processes.control.nice",
+            "runtime.processes.vehicle.priority",
+            "runtime.processes.sensor.threads",
+            "runtime.processes.perception.threads",
+            "runtime.processes.drive_path.nice",
+        ] {
+            assert!(keys.contains(&k), "{k} not refused: {p:?}");
+        }
+        assert_eq!(p.len(), 6, "{p:?}");
+        let e = toml::from_str::<RuntimeConfig>(
+            "[processes.control]\nrestart = \"never\"\ncpus = [128]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("CPU 128"), "{e}");
+    }
 }
