@@ -3,13 +3,15 @@
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
-//! `qos` — topic settings for the runtime's monitor tests.
+//! `pipeline` — test configurations for multi-process runs; `qos` — topic settings for the
+//! runtime's monitor tests.
 #![deny(missing_docs)]
 
 pub mod alloc_count;
 pub mod fixtures;
 pub mod graph;
 pub mod perception;
+pub mod pipeline;
 pub mod qos;
 
 pub use fixtures::{F64Tensors, FixtureTensor, read_f64, read_safetensors};
