@@ -7,6 +7,7 @@
 
 pub mod bench;
 pub mod cmd;
+pub mod replay;
 pub mod scenario;
 pub mod stages;
 pub mod trace;

@@ -14,7 +14,9 @@ pub const MAX_TENSORS: usize = 48;
 /// Offset, shape and element type of one named tensor inside a payload of 4-byte words
 /// (`[f32]`), as declared by the producer. A `u8` tensor packs four elements per word and is
 /// padded to a whole word.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(
+    Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("aligndrive::TensorDesc::v3")]
 pub struct TensorDesc {
@@ -36,7 +38,7 @@ pub struct TensorDesc {
 
 /// Header of every message: frame id, sensor time, per-stage stamps, validity, producer and
 /// the declared tensor layout.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("aligndrive::FrameHeader::v5")]
 pub struct FrameHeader {

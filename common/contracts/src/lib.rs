@@ -9,9 +9,12 @@
 //!   derived from the configuration by producer and consumer alike.
 //! * [`Topic`] is the one topic table; [`TopicQos`] derives queue sizes, slice lengths and
 //!   deadlines from the configuration, so every process opens every service identically.
+//! * [`fields`] lists every field of the header and of the fixed payloads (name, offset, type)
+//!   for tools that read them generically.
 //! * [`messages`] holds the fixed-size payloads (control command, vehicle state, health).
 #![deny(missing_docs)]
 
+pub mod fields;
 mod header;
 pub mod layout;
 pub mod messages;

@@ -54,9 +54,11 @@ impl ControlMode {
 }
 
 /// What control sends to the vehicle. Every field is finite and within the vehicle limits.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(
+    Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
-#[type_name("aligndrive::ControlCommand::v1")]
+#[type_name("aligndrive::ControlCommand::v2")]
 pub struct ControlCommand {
     /// Steering in [-1, 1] (CARLA convention: positive steers right).
     pub steer: f32,
@@ -72,11 +74,26 @@ pub struct ControlCommand {
     pub mode: u32,
     /// Why the mode is degraded: [`crate::Validity`] bits of the plan input.
     pub reason: u32,
+    /// Whether the controller stepped for this command ([`ControlCommand::LAW_IDLE`],
+    /// [`ControlCommand::LAW_STEPPED`], [`ControlCommand::LAW_REFUSED`]): with `vehicle` it
+    /// makes the command reproducible from the plan (process replay).
+    pub law_step: u32,
     /// Frame id of the plan this command follows.
     pub plan_frame_id: u64,
+    /// The vehicle state control used: world x (m), y (m), yaw (rad), speed (m/s).
+    pub vehicle: [f32; 4],
+    /// Frame id of the plan the controller stepped on (`law_step` ≠ idle; 0 otherwise).
+    pub law_plan_frame_id: u64,
 }
 
 impl ControlCommand {
+    /// `law_step`: the controller did not step (its output was held, or a safe stop acted).
+    pub const LAW_IDLE: u32 = 0;
+    /// `law_step`: the controller stepped on the current plan and gave this command's output.
+    pub const LAW_STEPPED: u32 = 1;
+    /// `law_step`: the controller stepped on the current plan and refused it (control braked).
+    pub const LAW_REFUSED: u32 = 2;
+
     /// The mode, `Init` for an unknown code.
     pub fn mode(&self) -> ControlMode {
         ControlMode::from_code(self.mode).unwrap_or_default()
@@ -84,7 +101,9 @@ impl ControlCommand {
 }
 
 /// What the simulated vehicle publishes.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(
+    Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("aligndrive::VehicleState::v1")]
 pub struct VehicleState {

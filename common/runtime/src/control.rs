@@ -89,9 +89,7 @@ pub fn sanitize(cmd: &mut ControlCommand, veh: &VehicleConfig, fallback_decel: f
             brake: (-fallback_decel / veh.max_brake).clamp(0.0, 1.0),
             accel: fallback_decel,
             target_speed: 0.0,
-            mode: cmd.mode,
-            reason: cmd.reason,
-            plan_frame_id: cmd.plan_frame_id,
+            ..*cmd
         };
         fixed = true;
     }

@@ -314,8 +314,9 @@ fn plan_implausible(
 }
 
 /// Transforms points `[x, y]` of the ego (lidar: x right, y forward) frame at pose `from`
-/// into the ego frame at pose `to` (poses `[x, y, yaw, _]` in the world).
-fn reframe(src: &[f32], from: [f32; 4], to: &VehicleState, dst: &mut [f32]) {
+/// into the ego frame at pose `to` (poses `[x, y, yaw, _]` in the world). Public for process
+/// replay, which re-runs the controller on the plan as control saw it.
+pub fn reframe(src: &[f32], from: [f32; 4], to: &VehicleState, dst: &mut [f32]) {
     let (s0, c0) = from[2].sin_cos();
     let (s1, c1) = to.yaw.sin_cos();
     for (p, q) in src.chunks_exact(2).zip(dst.chunks_exact_mut(2)) {
@@ -512,6 +513,7 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
                     let have = st.plan_hdr.is_some();
                     let following =
                         matches!(d.action, Action::FollowPlan | Action::FollowLastValid);
+                    let mut law_step = ControlCommand::LAW_IDLE;
                     if following && have && st.last_out.is_none() {
                         let view = PlanView {
                             waypoints: &st.traj_now,
@@ -519,9 +521,11 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
                             command: st.command,
                             light_state: st.light_state,
                         };
+                        law_step = ControlCommand::LAW_STEPPED;
                         match law.step(&view, st.vehicle.speed) {
                             Ok(out) => st.last_out = Some(out),
                             Err(e) => {
+                                law_step = ControlCommand::LAW_REFUSED;
                                 // Never a command from a refused input: brake (counted).
                                 tracing::warn!(error = %e, "controller refused the plan; braking");
                                 proc.health.published_invalid += 1;
@@ -552,6 +556,12 @@ pub fn run_control(proc: &mut Process, law: &mut dyn ControlLaw) -> Result<(), P
                     cmd.mode = d.mode as u32;
                     cmd.reason = d.reason;
                     cmd.plan_frame_id = st.last_plan_hdr.frame_id;
+                    // What the controller saw, for process replay.
+                    cmd.law_step = law_step;
+                    cmd.vehicle = [st.vehicle.x, st.vehicle.y, st.vehicle.yaw, st.vehicle.speed];
+                    if law_step != ControlCommand::LAW_IDLE {
+                        cmd.law_plan_frame_id = st.plan_hdr.map_or(0, |h| h.frame_id);
+                    }
                     sanitize(&mut cmd, veh, rt.safe_stop.emergency_decel);
                     let mut h = FrameHeader::new(Stage::Control, 0, now);
                     h.inherit(&st.last_plan_hdr);

@@ -2,13 +2,15 @@
 //! `alloc_count` — a counting global allocator for the steady-state allocation checks;
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
-//! load report; `perception` — the perception parity comparison of every exported key.
+//! load report; `perception` — the perception parity comparison of every exported key;
+//! `rig` — a tiny pipeline configuration with a test's own prefixes.
 #![deny(missing_docs)]
 
 pub mod alloc_count;
 pub mod fixtures;
 pub mod graph;
 pub mod perception;
+pub mod rig;
 
 pub use fixtures::{F64Tensors, FixtureTensor, read_f64, read_safetensors};
 pub use graph::{Graph, load_graph};

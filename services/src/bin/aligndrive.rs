@@ -31,6 +31,10 @@ enum Cmd {
     Top(cmd::top::Args),
     /// Run the fault matrix (every process × every fault kind) in closed loop and judge it.
     Faults(cmd::faults::Args),
+    /// Record every data topic of a running pipeline to MCAP (until SIGINT / SIGTERM).
+    Record(cmd::record::Args),
+    /// Re-run one stage on a recording and compare its outputs with the recorded ones.
+    Replay(cmd::replay::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -44,6 +48,8 @@ fn main() -> std::process::ExitCode {
         Cmd::Bench(a) => cmd::bench::exec(a),
         Cmd::Top(a) => cmd::top::exec(a),
         Cmd::Faults(a) => cmd::faults::exec(a),
+        Cmd::Record(a) => cmd::record::exec(a),
+        Cmd::Replay(a) => cmd::replay::exec(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -8,5 +8,7 @@ pub mod check_weights;
 pub mod convert;
 pub mod faults;
 pub mod gen_weights;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod top;

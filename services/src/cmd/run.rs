@@ -30,6 +30,13 @@ pub struct Args {
     /// (`aligndrive_telemetry::stats_json`; `null` if control published none).
     #[arg(long, value_name = "FILE")]
     pub stats_json: Option<PathBuf>,
+    /// Record every data topic into this MCAP file (a `record` process beside the pipeline;
+    /// `aligndrive replay` and `aligndrive view` read it).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// How `--record` records.
+    #[command(flatten)]
+    pub record_opts: super::record::RecordArgs,
 }
 
 /// One line per planned frame on stdout.
@@ -66,14 +73,25 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
         }
     }
     let opts = LaunchOptions {
-        config_path: args.config.map(std::path::absolute).transpose()?,
+        config_path: args.config.as_ref().map(std::path::absolute).transpose()?,
         frames: args.frames,
         bin_dir: launch::bin_dir(),
         stage_args,
         progress: Some(print_progress),
     };
+    let recorder = match &args.record {
+        Some(out) => Some(Recorder::start(
+            args.config.as_deref(),
+            out,
+            &args.record_opts,
+        )?),
+        None => None,
+    };
     let t0 = Instant::now();
     let result = launch::run(&cfg, &opts);
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
     if let (Some(t), Some(d)) = (&args.trace, &trace_dir) {
         let s = crate::trace::write(t, d)?;
         println!(
@@ -97,4 +115,76 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
     println!("{summary}");
     println!("run took {:.1} s", t0.elapsed().as_secs_f64());
     Ok(())
+}
+
+/// The `aligndrive record` child of `run --record`.
+struct Recorder {
+    child: std::process::Child,
+    output: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Recorder {
+    /// Starts the recorder and waits until it is subscribed (before any stage starts, so the
+    /// recording begins with the first frame).
+    fn start(
+        config: Option<&std::path::Path>,
+        out: &std::path::Path,
+        opts: &super::record::RecordArgs,
+    ) -> anyhow::Result<Self> {
+        use std::io::BufRead;
+        let mut c = std::process::Command::new(std::env::current_exe()?);
+        c.arg("record").arg("--output").arg(out);
+        if let Some(p) = config {
+            c.arg("--config").arg(p);
+        }
+        c.args(opts.to_flags()).stdout(std::process::Stdio::piped());
+        let mut child = c
+            .spawn()
+            .map_err(|e| anyhow::anyhow!("cannot start the recorder: {e}"))?;
+        let Some(stdout) = child.stdout.take() else {
+            anyhow::bail!("the recorder's output is not readable");
+        };
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        loop {
+            match lines.next() {
+                Some(Ok(l)) if l.starts_with(super::record::READY_LINE) => {
+                    println!("{l}");
+                    break;
+                }
+                Some(Ok(l)) => println!("{l}"),
+                Some(Err(e)) => anyhow::bail!("the recorder's output: {e}"),
+                None => {
+                    let st = child.wait()?;
+                    anyhow::bail!(
+                        "the recorder exited before subscribing ({st}); see its log above"
+                    )
+                }
+            }
+        }
+        // The rest of its output (the counters at the end) goes to ours.
+        let output = std::thread::spawn(move || {
+            for l in lines.map_while(Result::ok) {
+                println!("{l}");
+            }
+        });
+        Ok(Self {
+            child,
+            output: Some(output),
+        })
+    }
+
+    /// Stops the recorder (SIGTERM: it drains, closes the file and prints its counters).
+    fn finish(mut self) -> anyhow::Result<()> {
+        // SAFETY: kill(2) on the child this process started and has not reaped.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let st = self.child.wait()?;
+        if let Some(h) = self.output.take() {
+            let _ = h.join();
+        }
+        anyhow::ensure!(
+            st.success(),
+            "the recorder failed ({st}); see its log above"
+        );
+        Ok(())
+    }
 }
