@@ -27,9 +27,22 @@ fn text(o: &Output) -> String {
 }
 
 fn rig(name: &str, overrides: &[(&str, &str)]) -> TinyRig {
-    // Half the tiny camera rate: every frame through every stage on a shared 2-core machine.
+    // A fifth of the tiny camera rate and budgets, deadlines and ages up to the plan horizon:
+    // valid plans (so that control steps its controller) on a shared, loaded 2-core machine.
+    // These tests are about what is recorded, not about latency.
     let mut o = vec![
-        ("runtime.frame_hz", "2.5"),
+        ("runtime.frame_hz", "1.0"),
+        ("runtime.stages.sensor.max_age_ms", "2400"),
+        ("runtime.stages.sensor.deadline_ms", "2400"),
+        ("runtime.stages.perception.budget_ms", "2400"),
+        ("runtime.stages.perception.deadline_ms", "2400"),
+        ("runtime.stages.perception.max_age_ms", "2400"),
+        ("runtime.stages.drive_path.budget_ms", "2400"),
+        ("runtime.stages.drive_path.deadline_ms", "2400"),
+        ("runtime.stages.drive_path.max_age_ms", "2400"),
+        ("runtime.stages.longitudinal.budget_ms", "2400"),
+        ("runtime.stages.longitudinal.deadline_ms", "2400"),
+        ("runtime.stages.longitudinal.max_age_ms", "2400"),
         // As in tests/pipeline.rs: generated weights see confident agents on the ego, keep the
         // collision rules out so that the vehicle drives and the controller steps.
         ("selection.agent_min_confidence", "1.0"),
@@ -109,7 +122,7 @@ fn perturbed_weights(r: &TinyRig, prefix: &str, name: &str) -> std::path::PathBu
 fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
     let r = rig("rec", &[]);
     let mcap = r.dir.join("run.mcap");
-    let o = run_recorded(&r, 12, &mcap, &["--record-features"]);
+    let o = run_recorded(&r, 10, &mcap, &["--record-features"]);
     assert!(o.status.success(), "{}", text(&o));
     let rec = Recording::open(&mcap).unwrap();
     let (counts, part, complete) = rec.counts().unwrap();
@@ -180,13 +193,13 @@ fn a_slow_disk_drops_recorded_samples_and_the_pipeline_runs_every_frame() {
     let r = rig("slow", &[]);
     let mcap = r.dir.join("slow.mcap");
     let frames = 10u64;
-    // 20 kB/s and a 64 kB queue: the tiny frames (~190 kB each at 6 x 160x180x3) cannot all
-    // be written, so the recorder must drop them.
+    // 200 kB/s and a queue of two frames: a tiny frame (6 x 160x180 BGR, ~520 kB) takes
+    // 2.6 s to write and comes every second, so the recorder must drop some.
     let o = run_recorded(
         &r,
         frames,
         &mcap,
-        &["--write-rate", "20000", "--queue-bytes", "400000"],
+        &["--write-rate", "200000", "--queue-bytes", "1100000"],
     );
     assert!(o.status.success(), "{}", text(&o));
     let rec = Recording::open(&mcap).unwrap();
@@ -194,6 +207,7 @@ fn a_slow_disk_drops_recorded_samples_and_the_pipeline_runs_every_frame() {
     assert!(complete);
     let frame = &counts["sensor/frame"];
     assert!(frame["dropped_queue"] > 0, "nothing dropped: {frame:?}");
+    assert!(frame["written"] > 0, "nothing written: {frame:?}");
     assert_eq!(frame["received"], frame["written"] + frame["dropped_queue"]);
     // The pipeline did not wait for the recorder: every frame was planned (one progress line
     // per planned frame), and the recorder received every frame the sensor sent.
