@@ -118,6 +118,37 @@ fn perturbed_weights(r: &TinyRig, prefix: &str, name: &str) -> std::path::PathBu
     cfg_path
 }
 
+/// Opens the recording with the PyPI `mcap` reader (`tests/reference/check_mcap.py`) in the
+/// reference venv (`ALIGNDRIVE_REF_VENV` or `tests/reference/.venv`; `.ci/run` installs
+/// `mcap` into it). Without the venv or the package the test fails, saying so.
+fn python_check(mcap: &Path) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let venv = std::env::var_os("ALIGNDRIVE_REF_VENV")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root.join("tests/reference/.venv"));
+    let py = venv.join("bin/python");
+    let probe = Command::new(&py)
+        .args(["-c", "import mcap, numpy"])
+        .output();
+    match probe {
+        Ok(o) if o.status.success() => {}
+        other => panic!(
+            "CANNOT RUN the Python MCAP check: {} lacks the PyPI `mcap` reader or numpy ({other:?}); \
+             install it with `{} -m pip install mcap==1.6.0 numpy` (.ci/run does)",
+            py.display(),
+            py.display()
+        ),
+    }
+    let o = Command::new(&py)
+        .arg(root.join("tests/reference/check_mcap.py"))
+        .arg(mcap)
+        .arg("--expect-features")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "check_mcap.py: {}", text(&o));
+    println!("{}", String::from_utf8_lossy(&o.stdout));
+}
+
 #[test]
 fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
     let r = rig("rec", &[]);
@@ -149,6 +180,10 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
             .check(&m.header, m.payload.len() / 4)
             .unwrap();
     }
+    // The frame scene and the Foxglove scene: one per plan.
+    assert_eq!(counts["frame_scene"]["written"], plans as u64, "{counts:?}");
+    assert_eq!(counts["scene"]["written"], plans as u64, "{counts:?}");
+    python_check(&mcap);
     let input = mcap.display().to_string();
     for stage in ["drive_path", "longitudinal", "control"] {
         let o = aligndrive(&["replay", "--input", &input, "--stage", stage]);
@@ -245,7 +280,11 @@ fn the_size_limit_rotates_into_parts_below_the_limit() {
     }
     let rec = Recording::open(parts.last().unwrap()).unwrap();
     let (counts, _, _) = rec.counts().unwrap();
-    let total: u64 = counts.values().map(|c| c["written"]).sum();
+    let total: u64 = Topic::DATA
+        .iter()
+        .filter_map(|t| counts.get(t.key()))
+        .map(|c| c["written"])
+        .sum();
     assert_eq!(written as u64, total);
     // A later part cannot be replayed on its own.
     let o = aligndrive(&[

@@ -44,7 +44,7 @@ venv="${ALIGNDRIVE_REF_VENV:-$here/.venv}"
 if [[ ! -x "$venv/bin/python" ]]; then
   echo "creating $venv (torch 2.15.0, torchvision 0.29.2)" >&2
   python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet torch==2.15.0 torchvision==0.29.2 safetensors numpy
+  "$venv/bin/pip" install --quiet torch==2.15.0 torchvision==0.29.2 safetensors numpy mcap==1.6.0
 fi
 export OMP_NUM_THREADS="$threads"
 

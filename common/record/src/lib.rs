@@ -11,6 +11,7 @@ pub mod compare;
 pub mod queue;
 pub mod reader;
 pub mod recorder;
+pub mod scene;
 pub mod schema;
 pub mod writer;
 

@@ -9,13 +9,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use aligndrive_config::Config;
 use aligndrive_contracts::messages::{ControlCommand, VehicleState};
-use aligndrive_contracts::{FrameHeader, Topic};
+use aligndrive_contracts::{FrameHeader, TensorLayout, Topic};
 use aligndrive_ipc::{EventLoop, FixedSubscriber, Input, Ipc, TensorSubscriber, Wake};
 
 use crate::RecordError;
 use crate::queue::{QueueTx, TopicCounters, bounded};
-use crate::schema::{recorded_topics, schema_json};
-use crate::writer::{LimitAction, McapSink, SinkOptions};
+use crate::scene::{
+    Agent, FOXGLOVE_SCHEMA, FOXGLOVE_TOPIC, FRAME_SCENE_TOPIC, FrameScene, MapLine,
+    foxglove_schema, frame_scene_schema,
+};
+use crate::schema::{
+    MESSAGE_ENCODING, SCHEMA_ENCODING, channel_topic, recorded_topics, schema_json, schema_name,
+};
+use crate::writer::{ChannelSpec, LimitAction, McapSink, SinkOptions};
 
 /// How a recording is made.
 #[derive(Debug, Clone)]
@@ -42,8 +48,8 @@ pub struct RecordOptions {
 /// Counters of one recorded topic at the end.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TopicSummary {
-    /// The topic.
-    pub topic: Topic,
+    /// The channel's key (a topic's, or `frame_scene`, `scene`).
+    pub name: String,
     /// Samples received.
     pub received: u64,
     /// Samples written.
@@ -73,12 +79,7 @@ impl std::fmt::Display for RecordSummary {
             writeln!(
                 f,
                 "  {:<22} received {:>6}  written {:>6}  dropped (writer behind) {:>4}  dropped (size limit) {:>4}  frame gaps {:>4}",
-                t.topic.key(),
-                t.received,
-                t.written,
-                t.dropped_queue,
-                t.dropped_limit,
-                t.frame_gaps
+                t.name, t.received, t.written, t.dropped_queue, t.dropped_limit, t.frame_gaps
             )?;
         }
         Ok(())
@@ -90,6 +91,14 @@ enum Sub {
     Tensor(TensorSubscriber),
     Command(FixedSubscriber<ControlCommand>),
     Vehicle(FixedSubscriber<VehicleState>),
+}
+
+/// One received sample, borrowed from shared memory.
+struct Received<'a> {
+    header: FrameHeader,
+    bytes: &'a [u8],
+    words: Option<&'a [f32]>,
+    command: Option<ControlCommand>,
 }
 
 impl Sub {
@@ -113,65 +122,171 @@ impl Sub {
         }
     }
 
-    /// Queues every waiting sample; counts what was received and dropped.
-    fn drain(
-        &self,
-        k: usize,
-        q: &mut QueueTx,
-        c: &TopicCounters,
-        last_frame: &mut Option<u64>,
-        frame_topic: bool,
-    ) -> Result<(), RecordError> {
+    /// Hands every waiting sample to `f`, in order.
+    fn drain(&self, mut f: impl FnMut(Received<'_>)) -> Result<(), RecordError> {
         let e = |e: aligndrive_ipc::ReceiveError| RecordError::Ipc(e.to_string());
         loop {
-            let (h, ok) = match self {
+            match self {
                 Sub::Tensor(s) => match s.receive().map_err(e)? {
-                    Some(smp) => {
-                        let h = *smp.user_header();
-                        let payload: &[u8] = bytemuck::cast_slice(smp.payload());
-                        (h, push(q, k, &h, payload))
-                    }
+                    Some(smp) => f(Received {
+                        header: *smp.user_header(),
+                        bytes: bytemuck::cast_slice(smp.payload()),
+                        words: Some(smp.payload()),
+                        command: None,
+                    }),
                     None => return Ok(()),
                 },
                 Sub::Command(s) => match s.receive().map_err(e)? {
-                    Some(smp) => {
-                        let h = *smp.user_header();
-                        (h, push(q, k, &h, bytemuck::bytes_of(smp.payload())))
-                    }
+                    Some(smp) => f(Received {
+                        header: *smp.user_header(),
+                        bytes: bytemuck::bytes_of(smp.payload()),
+                        words: None,
+                        command: Some(*smp.payload()),
+                    }),
                     None => return Ok(()),
                 },
                 Sub::Vehicle(s) => match s.receive().map_err(e)? {
-                    Some(smp) => {
-                        let h = *smp.user_header();
-                        (h, push(q, k, &h, bytemuck::bytes_of(smp.payload())))
-                    }
+                    Some(smp) => f(Received {
+                        header: *smp.user_header(),
+                        bytes: bytemuck::bytes_of(smp.payload()),
+                        words: None,
+                        command: None,
+                    }),
                     None => return Ok(()),
                 },
-            };
-            c.received.fetch_add(1, Ordering::Relaxed);
-            if !ok {
-                c.dropped_queue.fetch_add(1, Ordering::Relaxed);
-            }
-            if frame_topic {
-                if let Some(prev) = *last_frame
-                    && h.frame_id > prev + 1
-                {
-                    c.frame_gaps
-                        .fetch_add(h.frame_id - prev - 1, Ordering::Relaxed);
-                }
-                *last_frame = Some(h.frame_id);
             }
         }
     }
 }
 
-fn push(q: &mut QueueTx, k: usize, h: &FrameHeader, payload: &[u8]) -> bool {
-    q.push(
-        k,
-        h.publish_time_ns,
-        h.publish_time_ns,
-        &[bytemuck::bytes_of(h), payload],
-    )
+/// Where the recorder puts what it receives: the raw channels, and the scene of every plan
+/// once the command that followed it arrived.
+struct Router {
+    topics: Vec<Topic>,
+    /// Channel of each topic's raw messages (`None`: received for the scene only).
+    raw: Vec<Option<usize>>,
+    /// Channels of the frame scene and the Foxglove scene.
+    scene: [usize; 2],
+    last_frame: Vec<Option<u64>>,
+    scenes: SceneState,
+}
+
+/// The parts of the current frame's scene, as they arrive.
+struct SceneState {
+    features: TensorLayout,
+    paths: TensorLayout,
+    plan: TensorLayout,
+    step_s: f32,
+    perceived: Option<(u64, Vec<Agent>, Vec<MapLine>)>,
+    paths_words: Option<(u64, Vec<f32>)>,
+    pending: Option<FrameScene>,
+}
+
+impl Router {
+    fn on_sample(
+        &mut self,
+        k: usize,
+        r: &Received<'_>,
+        q: &mut QueueTx,
+        counters: &[TopicCounters],
+    ) {
+        let topic = self.topics[k];
+        let h = &r.header;
+        if let Some(c) = self.raw[k] {
+            let ok = q.push(
+                c,
+                h.publish_time_ns,
+                h.publish_time_ns,
+                &[bytemuck::bytes_of(h), r.bytes],
+            );
+            let ctr = &counters[c];
+            ctr.received.fetch_add(1, Ordering::Relaxed);
+            if !ok {
+                ctr.dropped_queue.fetch_add(1, Ordering::Relaxed);
+            }
+            if r.words.is_some() {
+                if let Some(prev) = self.last_frame[k]
+                    && h.frame_id > prev + 1
+                {
+                    ctr.frame_gaps
+                        .fetch_add(h.frame_id - prev - 1, Ordering::Relaxed);
+                }
+                self.last_frame[k] = Some(h.frame_id);
+            }
+        }
+        let channels = self.scene;
+        let s = &mut self.scenes;
+        match (topic, r.words, r.command) {
+            (Topic::Features, Some(w), _) => {
+                if let Ok((a, m)) = crate::scene::perceived(&s.features, w) {
+                    s.perceived = Some((h.frame_id, a, m));
+                }
+            }
+            (Topic::Paths, Some(w), _) => s.paths_words = Some((h.frame_id, w.to_vec())),
+            (Topic::Plan, Some(w), _) => {
+                // A plan whose command never came is written without one.
+                if let Some(prev) = s.pending.take() {
+                    emit(channels, prev, q, counters);
+                }
+                let Some((_, pw)) = s.paths_words.as_ref().filter(|(f, _)| *f == h.frame_id) else {
+                    return;
+                };
+                let perceived = s
+                    .perceived
+                    .as_ref()
+                    .filter(|(f, _, _)| *f == h.frame_id)
+                    .map(|(_, a, m)| (a.clone(), m.clone()));
+                match FrameScene::build(
+                    h.frame_id,
+                    h.publish_time_ns,
+                    h.ego,
+                    perceived,
+                    (&s.paths, pw),
+                    (&s.plan, w),
+                    s.step_s,
+                    None,
+                ) {
+                    Ok(scene) => s.pending = Some(scene),
+                    Err(e) => {
+                        tracing::warn!(frame = h.frame_id, error = %e, "no scene for this plan")
+                    }
+                }
+            }
+            (Topic::Command, _, Some(c)) => {
+                if let Some(mut scene) = s.pending.take() {
+                    if c.plan_frame_id >= scene.frame_id {
+                        scene.set_command(&c);
+                        emit(channels, scene, q, counters);
+                    } else {
+                        s.pending = Some(scene);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn flush(&mut self, q: &mut QueueTx, counters: &[TopicCounters]) {
+        if let Some(s) = self.scenes.pending.take() {
+            emit(self.scene, s, q, counters);
+        }
+    }
+}
+
+/// Queues a scene on the frame-scene and the Foxglove channels.
+fn emit(channels: [usize; 2], scene: FrameScene, q: &mut QueueTx, counters: &[TopicCounters]) {
+    let t = scene.time_ns;
+    let docs = [
+        serde_json::to_vec(&scene).unwrap_or_default(),
+        serde_json::to_vec(&scene.to_foxglove()).unwrap_or_default(),
+    ];
+    for (c, d) in channels.iter().zip(docs) {
+        let ctr = &counters[*c];
+        ctr.received.fetch_add(1, Ordering::Relaxed);
+        if !q.push(*c, t, t, &[&d]) {
+            ctr.dropped_queue.fetch_add(1, Ordering::Relaxed);
+        }
+    }
 }
 
 /// Records until `stop` is set: opens the subscribers (then calls `ready`), receives, writes,
@@ -184,13 +299,69 @@ pub fn record(
     stop: &AtomicBool,
     ready: impl FnOnce(),
 ) -> Result<RecordSummary, RecordError> {
-    let topics = recorded_topics(opts.features);
-    let schemas = topics
-        .iter()
-        .map(|t| Ok((*t, schema_json(*t, cfg)?.to_string())))
-        .collect::<Result<Vec<_>, RecordError>>()?;
+    // Every data topic is received (the scene needs the features' agents and map); the
+    // features are written only when asked.
+    let topics = recorded_topics(true);
+    let mut channels = Vec::new();
+    let mut raw = Vec::new();
+    for t in &topics {
+        if opts.features || *t != Topic::Features {
+            raw.push(Some(channels.len()));
+            channels.push(ChannelSpec {
+                key: t.key().to_string(),
+                topic: channel_topic(*t),
+                schema_name: schema_name(*t),
+                schema_encoding: SCHEMA_ENCODING.into(),
+                schema: schema_json(*t, cfg)?.to_string(),
+                message_encoding: MESSAGE_ENCODING.into(),
+            });
+        } else {
+            raw.push(None);
+        }
+    }
+    let scene = [channels.len(), channels.len() + 1];
+    channels.push(ChannelSpec {
+        key: "frame_scene".into(),
+        topic: FRAME_SCENE_TOPIC.into(),
+        schema_name: "aligndrive.FrameScene".into(),
+        schema_encoding: "jsonschema".into(),
+        schema: frame_scene_schema().to_string(),
+        message_encoding: "json".into(),
+    });
+    channels.push(ChannelSpec {
+        key: "scene".into(),
+        topic: FOXGLOVE_TOPIC.into(),
+        schema_name: FOXGLOVE_SCHEMA.into(),
+        schema_encoding: "jsonschema".into(),
+        schema: foxglove_schema().to_string(),
+        message_encoding: "json".into(),
+    });
+    let layout = |t: Topic| {
+        t.layout(cfg)
+            .and_then(Result::ok)
+            .ok_or(RecordError::Layout {
+                topic: t.key(),
+                detail: "the configuration gives no layout".into(),
+            })
+    };
+    let mut router = Router {
+        topics: topics.clone(),
+        raw,
+        scene,
+        last_frame: vec![None; topics.len()],
+        scenes: SceneState {
+            features: layout(Topic::Features)?,
+            paths: layout(Topic::Paths)?,
+            plan: layout(Topic::Plan)?,
+            step_s: cfg.longitudinal.step_dt as f32,
+            perceived: None,
+            paths_words: None,
+            pending: None,
+        },
+    };
+    let names: Vec<String> = channels.iter().map(|c| c.key.clone()).collect();
     let counters: Arc<Vec<TopicCounters>> =
-        Arc::new(topics.iter().map(|_| TopicCounters::default()).collect());
+        Arc::new(channels.iter().map(|_| TopicCounters::default()).collect());
     let sink = McapSink::create(
         SinkOptions {
             path: opts.output.clone(),
@@ -200,7 +371,7 @@ pub fn record(
             config_toml: opts.config_toml.clone(),
             config_path: opts.config_path.clone(),
         },
-        schemas,
+        channels,
         Arc::clone(&counters),
     )?;
     let ipc = Ipc::open("record", cfg, iox).map_err(|e| RecordError::Ipc(e.to_string()))?;
@@ -244,17 +415,11 @@ pub fn record(
             detail: format!("cannot start the writer thread: {e}"),
         })?;
     ready();
-    let frame_topic: Vec<bool> = topics
-        .iter()
-        .map(|t| !matches!(t, Topic::Command | Topic::VehicleState))
-        .collect();
-    let mut last_frame: Vec<Option<u64>> = vec![None; topics.len()];
     let inputs: Vec<&dyn Input> = subs.iter().map(Sub::input).collect();
     let mut failure = None;
     let looped = EventLoop::run(&inputs, None, stop, |wake| {
         if let Wake::Data(k) = wake
-            && let Err(e) =
-                subs[k].drain(k, &mut tx, &counters[k], &mut last_frame[k], frame_topic[k])
+            && let Err(e) = subs[k].drain(|r| router.on_sample(k, &r, &mut tx, &counters))
         {
             failure = Some(e);
             return ControlFlow::Break(());
@@ -263,8 +428,9 @@ pub fn record(
     });
     // What the subscribers still hold is recorded too.
     for (k, s) in subs.iter().enumerate() {
-        s.drain(k, &mut tx, &counters[k], &mut last_frame[k], frame_topic[k])?;
+        s.drain(|r| router.on_sample(k, &r, &mut tx, &counters))?;
     }
+    router.flush(&mut tx, &counters);
     drop(tx);
     let files = writer
         .join()
@@ -275,13 +441,13 @@ pub fn record(
     }
     Ok(RecordSummary {
         files,
-        topics: topics
-            .iter()
+        topics: names
+            .into_iter()
             .zip(counters.iter())
-            .map(|(t, c)| {
+            .map(|(name, c)| {
                 let [received, written, dropped_queue, dropped_limit, frame_gaps] = c.snapshot();
                 TopicSummary {
-                    topic: *t,
+                    name,
                     received,
                     written,
                     dropped_queue,

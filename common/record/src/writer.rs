@@ -10,11 +10,25 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use aligndrive_contracts::Topic;
-
 use crate::queue::TopicCounters;
-use crate::schema::{MESSAGE_ENCODING, SCHEMA_ENCODING, channel_topic, schema_name};
 use crate::{RecordError, metadata};
+
+/// One channel of a recording.
+#[derive(Debug, Clone)]
+pub struct ChannelSpec {
+    /// The key the counters use (`longitudinal/plan`, `scene`).
+    pub key: String,
+    /// MCAP topic.
+    pub topic: String,
+    /// Schema name.
+    pub schema_name: String,
+    /// Schema encoding.
+    pub schema_encoding: String,
+    /// Schema data.
+    pub schema: String,
+    /// Message encoding.
+    pub message_encoding: String,
+}
 
 /// What the recorder does when a file reaches the size limit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -98,7 +112,7 @@ pub struct SinkOptions {
 /// The MCAP files of one recording.
 pub struct McapSink {
     opts: SinkOptions,
-    topics: Vec<(Topic, String)>,
+    topics: Vec<ChannelSpec>,
     counters: Arc<Vec<TopicCounters>>,
     writer: Option<Mcap>,
     channel_ids: Vec<u16>,
@@ -136,11 +150,11 @@ impl McapSink {
     /// Opens the first file; `topics` are the recorded topics with their schema documents.
     pub fn create(
         opts: SinkOptions,
-        topics: Vec<(Topic, String)>,
+        topics: Vec<ChannelSpec>,
         counters: Arc<Vec<TopicCounters>>,
     ) -> Result<Self, RecordError> {
         if let Some(m) = opts.max_bytes {
-            let schemas: u64 = topics.iter().map(|(_, s)| s.len() as u64).sum();
+            let schemas: u64 = topics.iter().map(|c| c.schema.len() as u64).sum();
             if m < 2 * FIXED_RESERVE + schemas {
                 return Err(RecordError::Limit(format!(
                     "--max-bytes {m} is too small: a file needs at least {} bytes for its \
@@ -183,16 +197,16 @@ impl McapSink {
             .create(w)
             .map_err(|e| Self::io(&path, e))?;
         let mut bytes = 0u64;
-        for (k, (topic, schema)) in self.topics.iter().enumerate() {
+        for (k, c) in self.topics.iter().enumerate() {
             let sid = m
-                .add_schema(&schema_name(*topic), SCHEMA_ENCODING, schema.as_bytes())
+                .add_schema(&c.schema_name, &c.schema_encoding, c.schema.as_bytes())
                 .map_err(|e| Self::io(&path, e))?;
             let mut meta = BTreeMap::new();
-            meta.insert("aligndrive.topic".to_string(), topic.key().to_string());
+            meta.insert("aligndrive.topic".to_string(), c.key.clone());
             self.channel_ids[k] = m
-                .add_channel(sid, &channel_topic(*topic), MESSAGE_ENCODING, &meta)
+                .add_channel(sid, &c.topic, &c.message_encoding, &meta)
                 .map_err(|e| Self::io(&path, e))?;
-            bytes += schema.len() as u64;
+            bytes += c.schema.len() as u64;
         }
         let mut cfg = BTreeMap::new();
         cfg.insert("toml".to_string(), self.opts.config_toml.clone());
@@ -224,10 +238,10 @@ impl McapSink {
         };
         let path = self.files.last().cloned().unwrap_or_default();
         let mut counts = BTreeMap::new();
-        for ((topic, _), c) in self.topics.iter().zip(self.counters.iter()) {
+        for (spec, c) in self.topics.iter().zip(self.counters.iter()) {
             let [received, written, dq, dl, gaps] = c.snapshot();
             counts.insert(
-                topic.key().to_string(),
+                spec.key.clone(),
                 format!(
                     "received={received} written={written} dropped_queue={dq} \
                      dropped_limit={dl} frame_gaps={gaps}"
@@ -269,7 +283,7 @@ impl McapSink {
                         return Err(RecordError::Limit(format!(
                             "a {}-byte message of {} does not fit in a {max}-byte file",
                             data.len(),
-                            self.topics[k].0.key()
+                            self.topics[k].key
                         )));
                     }
                 }
