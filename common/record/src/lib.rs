@@ -1,12 +1,14 @@
 //! Record, replay and look: every topic of a running pipeline into MCAP ([`recorder`]),
 //! the files read back ([`reader`]), a replayed stage's outputs compared with the recorded
-//! ones ([`compare`]), the contract schemas the channels carry ([`schema`]).
+//! ones ([`compare`]), the contract schemas the channels carry ([`schema`]), the scene of
+//! each plan ([`scene`]: Foxglove's SceneUpdate) and its bird's-eye picture ([`bev`]).
 //!
 //! The recorder subscribes like any consumer and never slows a stage: samples are copied into
 //! a bounded queue ([`queue`]) and written by a thread of their own ([`writer`]); a slow disk
 //! drops recorded samples and counts them.
 #![deny(missing_docs)]
 
+pub mod bev;
 pub mod compare;
 pub mod queue;
 pub mod reader;
@@ -57,6 +59,9 @@ pub enum RecordError {
     /// The size limit cannot be kept.
     #[error("size limit: {0}")]
     Limit(String),
+    /// A picture could not be rendered.
+    #[error("rendering: {0}")]
+    Render(String),
     /// The file is not a recording this build can read.
     #[error("{}: {detail}", path.display())]
     Format {

@@ -149,6 +149,23 @@ impl Recording {
         Ok((topics, part, complete))
     }
 
+    /// The frame scenes (one per plan), in recorded order.
+    pub fn frame_scenes(&self) -> Result<Vec<crate::scene::FrameScene>, RecordError> {
+        let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.format(e))?;
+        let mut out = Vec::new();
+        for m in stream {
+            let m = m.map_err(|e| self.format(e))?;
+            if m.channel.topic == crate::scene::FRAME_SCENE_TOPIC {
+                out.push(serde_json::from_slice(&m.data).map_err(|e| {
+                    self.format(format!(
+                        "a frame scene does not parse ({e}): recorded by another build?"
+                    ))
+                })?);
+            }
+        }
+        Ok(out)
+    }
+
     /// The raw messages in recorded order (other channels, such as the scene, are skipped).
     pub fn messages(&self) -> Result<Vec<RecordedMessage<'_>>, RecordError> {
         let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.format(e))?;

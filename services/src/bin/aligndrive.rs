@@ -35,6 +35,8 @@ enum Cmd {
     Record(cmd::record::Args),
     /// Re-run one stage on a recording and compare its outputs with the recorded ones.
     Replay(cmd::replay::Args),
+    /// Draw the bird's-eye picture of one recorded frame (SVG, or PNG with --png).
+    View(cmd::view::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -50,6 +52,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Faults(a) => cmd::faults::exec(a),
         Cmd::Record(a) => cmd::record::exec(a),
         Cmd::Replay(a) => cmd::replay::exec(a),
+        Cmd::View(a) => cmd::view::exec(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -12,3 +12,4 @@ pub mod record;
 pub mod replay;
 pub mod run;
 pub mod top;
+pub mod view;
