@@ -10,9 +10,12 @@
 //! * [`Topic`] is the one topic table; [`TopicQos`] derives queue sizes, slice lengths and
 //!   deadlines from the configuration, so every process opens every service identically.
 //! * [`PipelineId`] is the configuration hash and weights hash every header carries.
+//! * [`fields`] lists every field of the header and of the fixed payloads (name, offset, type)
+//!   for tools that read them generically.
 //! * [`messages`] holds the fixed-size payloads (control command, vehicle state, health).
 #![deny(missing_docs)]
 
+pub mod fields;
 mod header;
 mod identity;
 pub mod layout;

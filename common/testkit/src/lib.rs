@@ -4,7 +4,7 @@
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
 //! `pipeline` — test configurations for multi-process runs; `qos` — topic settings for the
-//! runtime's monitor tests.
+//! runtime's monitor tests; `rig` — a tiny pipeline configuration with a test's own prefixes.
 #![deny(missing_docs)]
 
 pub mod alloc_count;
@@ -13,6 +13,7 @@ pub mod graph;
 pub mod perception;
 pub mod pipeline;
 pub mod qos;
+pub mod rig;
 
 pub use fixtures::{F64Tensors, FixtureTensor, read_f64, read_safetensors};
 pub use graph::{Graph, load_graph};

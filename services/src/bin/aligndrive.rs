@@ -33,6 +33,12 @@ enum Cmd {
     Faults(cmd::faults::Args),
     /// Install the binaries, configurations, systemd unit and user on a target (deploy/).
     Install(cmd::install::Args),
+    /// Record every data topic of a running pipeline to MCAP (until SIGINT / SIGTERM).
+    Record(cmd::record::Args),
+    /// Re-run one stage on a recording and compare its outputs with the recorded ones.
+    Replay(cmd::replay::Args),
+    /// Draw the bird's-eye picture of one recorded frame (SVG, or PNG with --png).
+    View(cmd::view::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -47,6 +53,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Top(a) => cmd::top::exec(a),
         Cmd::Faults(a) => cmd::faults::exec(a),
         Cmd::Install(a) => cmd::install::exec(a),
+        Cmd::Record(a) => cmd::record::exec(a),
+        Cmd::Replay(a) => cmd::replay::exec(a),
+        Cmd::View(a) => cmd::view::exec(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

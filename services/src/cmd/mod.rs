@@ -9,5 +9,8 @@ pub mod convert;
 pub mod faults;
 pub mod gen_weights;
 pub mod install;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod top;
+pub mod view;
