@@ -1,5 +1,6 @@
 //! A tiny pipeline configuration of its own for a multi-process test: `config/tiny.toml` with
-//! unique service and iceoryx2 prefixes (so tests run in parallel) and the test's overrides.
+//! unique service and iceoryx2 prefixes (so tests run in parallel) and the test's overrides
+//! (set with [`crate::pipeline::set_key`]), loaded back as a [`Config`].
 
 use std::path::{Path, PathBuf};
 
@@ -40,20 +41,7 @@ pub fn tiny_rig(name: &str, overrides: &[(&str, &str)]) -> Result<TinyRig, Strin
         .map(|(k, v)| (*k, v.as_str()))
         .chain(overrides.iter().copied());
     for (key, value) in all {
-        let v = format!("v = {value}")
-            .parse::<toml::Table>()
-            .map_err(|e| format!("{key} = {value}: {e}"))?["v"]
-            .clone();
-        let parts: Vec<&str> = key.split('.').collect();
-        let mut t = &mut doc;
-        for part in &parts[..parts.len() - 1] {
-            t = t
-                .entry(part.to_string())
-                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-                .as_table_mut()
-                .ok_or_else(|| format!("{key}: {part} is not a table"))?;
-        }
-        t.insert(parts[parts.len() - 1].to_string(), v);
+        crate::pipeline::set_key(&mut doc, key, value);
     }
     let cfg_path = dir.join("test.toml");
     std::fs::write(&cfg_path, doc.to_string())
