@@ -440,6 +440,7 @@ fn a_red_light_in_the_scene_boosts_the_slowest_candidates() {
         map_cls: t(f::MAP_CLS),
         map_feat: t(f::MAP_FINAL_FEAT),
         map_embed: t(f::MAP_FINAL_EMBED),
+        learn: true,
     };
     let (mut out_red, mut out_green) = (b.fq.clone(), b.fq.clone());
     red_stage

@@ -162,6 +162,14 @@ impl Conv2d {
         self
     }
 
+    /// Whether the packed / Winograd kernels pay for an output of `oh x ow` pixels: they tile
+    /// the pixels by [`conv_gemm::NR`], so a smaller map (the last ResNet stages of the tiny
+    /// config, 4x4 and 2x2) would compute mostly padding; those run the portable im2col + faer
+    /// path instead (measured: tiny perception 180 ms with every conv packed).
+    fn fast_pays(oh: usize, ow: usize) -> bool {
+        oh * ow >= conv_gemm::NR
+    }
+
     /// Allows (`true`, the default) or forbids Winograd F(2×2, 3×3) for this conv. It applies
     /// to 3×3, stride-1, padding-1 convs where the packed AVX-512 kernel runs and cuts their
     /// multiplies 2.25×; results differ from the direct sum by a few fp32 roundings (~1e-6
@@ -305,7 +313,7 @@ impl Conv2d {
                 r.len()
             );
         }
-        if let Some(wg) = &self.winograd {
+        if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let macs = len.saturating_mul(self.in_ch * 9);
             let threads = if macs >= 1 << 20 {
                 crate::parallel::num_threads()
@@ -316,7 +324,7 @@ impl Conv2d {
             winograd::conv(wg, x, n, h, w, out, residual, relu, false, buf, threads);
             return (oh, ow);
         }
-        match &self.packed {
+        match self.packed.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             Some(packed) => {
                 let g = Geom {
                     cin: self.in_ch,
@@ -380,7 +388,7 @@ impl Conv2d {
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
         let (oh, ow) = self.check_dims(x, 1, h, w, out);
-        if let Some(wg) = &self.winograd {
+        if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let macs = (self.out_ch * oh * ow).saturating_mul(self.in_ch * 9);
             let threads = if macs >= 1 << 20 {
                 crate::parallel::num_threads()
