@@ -186,20 +186,55 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
     python_check(&mcap);
     let input = mcap.display().to_string();
     // The picture of a planned frame, as SVG and as PNG.
-    let first_plan = msgs.iter().find(|m| m.topic == Topic::Plan).unwrap().header.frame_id;
+    let first_plan = msgs
+        .iter()
+        .find(|m| m.topic == Topic::Plan)
+        .unwrap()
+        .header
+        .frame_id;
     let svg = r.dir.join("bev.svg");
     let png = r.dir.join("bev.png");
     let frame = first_plan.to_string();
-    let o = aligndrive(&["view", "--input", &input, "--frame", &frame, "--out", &svg.display().to_string()]);
+    let o = aligndrive(&[
+        "view",
+        "--input",
+        &input,
+        "--frame",
+        &frame,
+        "--out",
+        &svg.display().to_string(),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     let doc = std::fs::read_to_string(&svg).unwrap();
-    assert!(doc.starts_with("<svg") && doc.contains("selected") && doc.contains("command:"), "{doc}");
-    let o = aligndrive(&["view", "--input", &input, "--out", &png.display().to_string(), "--png"]);
+    assert!(
+        doc.starts_with("<svg") && doc.contains("selected") && doc.contains("command:"),
+        "{doc}"
+    );
+    let o = aligndrive(&[
+        "view",
+        "--input",
+        &input,
+        "--out",
+        &png.display().to_string(),
+        "--png",
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
-    let o = aligndrive(&["view", "--input", &input, "--frame", "100000", "--out", &svg.display().to_string()]);
+    let o = aligndrive(&[
+        "view",
+        "--input",
+        &input,
+        "--frame",
+        "100000",
+        "--out",
+        &svg.display().to_string(),
+    ]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("planned frames"), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("planned frames"),
+        "{}",
+        text(&o)
+    );
     for stage in ["drive_path", "longitudinal", "control"] {
         let o = aligndrive(&["replay", "--input", &input, "--stage", stage]);
         assert!(o.status.success(), "replay {stage}: {}", text(&o));
