@@ -151,18 +151,6 @@ fn effective_caps() -> u64 {
         .unwrap_or(0)
 }
 
-/// The name of `stage`'s entry in `[runtime.processes]`.
-pub fn entry_name(stage: Stage) -> &'static str {
-    match stage {
-        Stage::Sensor => "sensor",
-        Stage::Perception => "perception",
-        Stage::DrivePath => "drive_path",
-        Stage::Longitudinal => "longitudinal",
-        Stage::Control => "control",
-        Stage::Vehicle => "vehicle",
-    }
-}
-
 fn os_error(what: &str) -> String {
     let e = std::io::Error::last_os_error();
     format!("{what} failed: {e}")
@@ -288,7 +276,7 @@ fn thread_pool(name: &str, threads: Option<usize>) -> Result<String, Problem> {
 /// policy or the niceness, memory locking, and for a model stage the thread pool (whose
 /// threads inherit all of it). Call on the main thread before starting any other thread.
 pub fn apply(stage: Stage, policy: &ProcessPolicy) -> Result<Applied, OsError> {
-    let name = entry_name(stage);
+    let name = stage.name();
     let limits = Limits::current();
     let mut out = Applied::default();
     let mut record = |r: Result<String, Problem>| match r {
