@@ -354,7 +354,7 @@ fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
     let states: FixedSubscriber<VehicleState> =
         FixedSubscriber::new(&ipc, Topic::VehicleState).unwrap();
     let frames = 12u64;
-    let l = launcher(&r, Some(frames));
+    let l = launcher_with(&r, Some(frames), &[], true);
     // Per frame: the features' simulation time, validity and `fusion.temp_valid`, and the
     // simulation time of control's first command on its plan.
     let mut feat: Vec<Option<(u64, u32, f32)>> = vec![None; frames as usize];
@@ -427,6 +427,25 @@ fn lockstep_frames_advance_one_camera_period_and_the_banks_merge() {
     let (t, s) = last_state.unwrap();
     assert_eq!(t, frames * 100_000_000, "vehicle at {t} ns");
     assert!(s.odometer > 0.0, "the vehicle drove: {s:?}");
+    // The summary's time per safety mode is simulation time: it sums to at most the 1.2 s
+    // driven (the wall clock took many times that).
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("time per safety mode: "))
+        .unwrap_or_else(|| panic!("no time per safety mode in the summary:\n{stdout}"));
+    let total: f64 = line
+        .split(", ")
+        .map(|part| {
+            let secs = part.rsplit(' ').nth(1).and_then(|v| v.parse::<f64>().ok());
+            secs.unwrap_or_else(|| panic!("unreadable mode time {part:?} in {line:?}"))
+        })
+        .sum();
+    let sim_s = frames as f64 * 0.1;
+    assert!(
+        total > 0.0 && total <= sim_s + 0.05,
+        "time per safety mode sums to {total} s over {sim_s} s of simulation: {line}"
+    );
     let _ = std::fs::remove_dir_all(&r.dir);
 }
 

@@ -329,20 +329,14 @@ unsafe fn micro(
         ((1u32 << valid) - 1) as __mmask16
     };
     let m = [mask(0), mask(1), mask(2)];
+    // Each depth block sums from zero and is then added to the blocks before it (blocked
+    // summation, as BLAS does): the rounding grows with `k/kc + kc`, not with `k` as one long
+    // chain through every block would. Default parity's worst key (`f1.det.final_embed`,
+    // docs/parity-and-benchmarks.md): direct 9.8e-5 as a chain, 8.5e-5 blocked.
     let mut acc = [[_mm512_setzero_ps(); 3]; MR];
     // SAFETY (whole body): pointers and extents as documented by the caller; masked loads and
     // stores touch only the valid `cols` lanes, rows past `rows` are never addressed.
     unsafe {
-        if !first {
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                if r < rows {
-                    let row = c.add(r * ldc);
-                    for (v, a_v) in acc_r.iter_mut().enumerate() {
-                        *a_v = _mm512_maskz_loadu_ps(m[v], row.add(16 * v));
-                    }
-                }
-            }
-        }
         for kk in 0..kc {
             let bp = b.add(kk * NR);
             let b0 = _mm512_loadu_ps(bp);
@@ -361,6 +355,11 @@ unsafe fn micro(
                 break;
             }
             let row = c.add(r * ldc);
+            if !first {
+                for (v, a_v) in acc_r.iter_mut().enumerate() {
+                    *a_v = _mm512_add_ps(_mm512_maskz_loadu_ps(m[v], row.add(16 * v)), *a_v);
+                }
+            }
             if last {
                 let bv = _mm512_set1_ps(*bias.add(r));
                 for (v, a_v) in acc_r.iter_mut().enumerate() {

@@ -36,8 +36,11 @@ impl WinogradWeights {
         for o in 0..cout {
             for i in 0..cin {
                 let g = &weight[(o * cin + i) * 9..(o * cin + i + 1) * 9];
+                let g: [f64; 9] = std::array::from_fn(|j| f64::from(g[j]));
+                // In f64, rounded once: each `U` entry sums up to nine weights, and doing
+                // that in f32 would add up to three roundings to every product below.
                 // t = G g  (4×3)
-                let mut t = [[0.0f32; 3]; 4];
+                let mut t = [[0.0f64; 3]; 4];
                 for c in 0..3 {
                     let (g0, g1, g2) = (g[c], g[3 + c], g[6 + c]);
                     t[0][c] = g0;
@@ -54,7 +57,7 @@ impl WinogradWeights {
                         tr[2],
                     ];
                     for (c, &v) in u.iter().enumerate() {
-                        planes[r * 4 + c][o * cin + i] = v;
+                        planes[r * 4 + c][o * cin + i] = v as f32;
                     }
                 }
             }

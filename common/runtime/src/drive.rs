@@ -95,7 +95,7 @@ impl fmt::Display for FrameProgress {
 /// One minimal-risk manoeuvre of the run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mrm {
-    /// When it started (s since the first command).
+    /// When it started (s since the first command, on the drive's clock).
     pub at_s: f64,
     /// Comfort or emergency stop.
     pub mode: ControlMode,
@@ -140,7 +140,8 @@ impl DriveLog {
         self.max_speed = self.max_speed.max(s.speed);
     }
 
-    /// Records a command published at `t_ns`: the time in each mode, and a manoeuvre when
+    /// Records a command at `t_ns` on the drive's clock (the wall clock, or the simulation
+    /// time under lockstep): the time in each mode, and a manoeuvre when
     /// control enters a comfort or emergency stop from any other mode but the other stop.
     pub fn on_command(&mut self, t_ns: u64, c: &ControlCommand) {
         let t0 = *self.first_cmd_ns.get_or_insert(t_ns);

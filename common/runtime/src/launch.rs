@@ -346,10 +346,15 @@ struct RunWatch {
     /// The first plan's time on the pipeline clock (the header's `sim_time_ns`).
     first_sim_ns: Option<u64>,
     state: VehicleState,
+    /// Whether the pipeline runs in lockstep: the drive's clock is then the vehicle's
+    /// simulation time, not the wall clock the commands are published on.
+    lockstep: bool,
+    /// The newest vehicle state's time on the pipeline clock (`sim_time_ns`).
+    vehicle_ns: Option<u64>,
 }
 
 impl RunWatch {
-    fn open(ipc: &Ipc, opts: &LaunchOptions) -> Result<Self, ProcessError> {
+    fn open(ipc: &Ipc, opts: &LaunchOptions, lockstep: bool) -> Result<Self, ProcessError> {
         Ok(Self {
             plans: TensorSubscriber::new(ipc, Topic::Plan)?,
             commands: FixedSubscriber::new(ipc, Topic::Command)?,
@@ -359,6 +364,8 @@ impl RunWatch {
             pending: None,
             first_sim_ns: None,
             state: VehicleState::default(),
+            lockstep,
+            vehicle_ns: None,
         })
     }
 
@@ -367,6 +374,7 @@ impl RunWatch {
             let (h, v) = (*s.user_header(), *s.payload());
             // The drive on the pipeline's clock: the simulation time under lockstep.
             drive.on_state(h.sim_time_ns, &v);
+            self.vehicle_ns = Some(h.sim_time_ns);
             if v.speed.is_finite() && v.odometer.is_finite() {
                 self.state = v;
             }
@@ -407,7 +415,14 @@ impl RunWatch {
         }
         while let Ok(Some(s)) = self.commands.receive() {
             let (h, c) = (*s.user_header(), *s.payload());
-            drive.on_command(h.publish_time_ns, &c);
+            // Time in each mode and the manoeuvres' times on the drive's clock: under lockstep
+            // the simulation time of the vehicle state the command answers (the wall clock
+            // there runs at the compute's pace, not the vehicle's).
+            let at_ns = match (self.lockstep, self.vehicle_ns) {
+                (true, Some(t)) => t,
+                _ => h.publish_time_ns,
+            };
+            drive.on_command(at_ns, &c);
             let Some(PendingPlan {
                 frame,
                 sensor_ns,
@@ -476,13 +491,15 @@ fn supervise(slots: &mut [Slot], timeout: Duration) {
 pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
     let identity = PipelineId::of(cfg)
         .map_err(|e| ProcessError::Open(aligndrive_ipc::OpenError::Identity(e)))?;
-    let _lock =
-        PipelineLock::acquire(cfg, identity, opts.config_path.as_deref()).map_err(|e| match e {
+    let iox = aligndrive_ipc::startup::iceoryx2_config(cfg).map_err(ProcessError::from)?;
+    let _lock = PipelineLock::acquire(cfg, &iox, identity, opts.config_path.as_deref()).map_err(
+        |e| match e {
             PipelineLockError::Held { holder, prefix, .. } => {
                 LaunchError::AlreadyRunning { prefix, holder }
             }
             e => LaunchError::Lock(e),
-        })?;
+        },
+    )?;
     let stop = stop_flag()?;
     let mut systemd = crate::notify::Notifier::from_env();
     let iox = startup_checks(cfg)?;
@@ -527,7 +544,8 @@ pub fn run(cfg: &Config, opts: &LaunchOptions) -> Result<Summary, LaunchError> {
     let stats_sub: FixedSubscriber<aligndrive_telemetry::StatsTable> =
         FixedSubscriber::new(&ipc, Topic::Stats).map_err(ProcessError::from)?;
     let mut summary = Summary::default();
-    let mut watch = RunWatch::open(&ipc, opts)?;
+    let lockstep = cfg.runtime.clock == aligndrive_config::runtime::ClockMode::Lockstep;
+    let mut watch = RunWatch::open(&ipc, opts, lockstep)?;
     let mut last_table = Instant::now() - Duration::from_secs(1);
     let mut sensor_done: Option<Instant> = None;
     let mut last_planned: Option<Instant> = None;

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use aligndrive_config::Config;
 use aligndrive_contracts::PipelineId;
+use iceoryx2::config::Config as IoxConfig;
 
 /// Why the lock could not be taken or a stage may not join.
 #[derive(Debug, thiserror::Error)]
@@ -52,8 +53,12 @@ pub enum PipelineLockError {
     },
 }
 
-/// The lock file of `cfg`'s prefixes (in the temp directory).
-pub fn lock_path(cfg: &Config) -> PathBuf {
+/// The lock file of `cfg`'s prefixes, in iceoryx2's root directory (`[global] root-path` of
+/// `iox`, where iceoryx2 keeps the pipeline's service and node files): whoever can see the
+/// pipeline's services sees its lock. Under the systemd unit that is `/run/aligndrive/iceoryx2`,
+/// so a launcher started by hand beside the unit finds the unit's lock (a lock in the temp
+/// directory would sit in the unit's private /tmp, invisible to it).
+pub fn lock_path(cfg: &Config, iox: &IoxConfig) -> PathBuf {
     let rt = &cfg.runtime;
     let tag: String = format!(
         "{}-{}",
@@ -63,7 +68,7 @@ pub fn lock_path(cfg: &Config) -> PathBuf {
     .chars()
     .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
     .collect();
-    std::env::temp_dir().join(format!("aligndrive-{tag}.lock"))
+    PathBuf::from(iox.global.root_path().to_string()).join(format!("aligndrive-{tag}.lock"))
 }
 
 /// The lock of one running pipeline, held by its launcher.
@@ -116,14 +121,19 @@ impl PipelineLock {
     /// launcher holds it ([`PipelineLockError::Held`]).
     pub fn acquire(
         cfg: &Config,
+        iox: &IoxConfig,
         identity: PipelineId,
         config_path: Option<&Path>,
     ) -> Result<Self, PipelineLockError> {
-        let path = lock_path(cfg);
+        let path = lock_path(cfg, iox);
         let io = |source| PipelineLockError::Io {
             path: path.clone(),
             source,
         };
+        // The launcher is the first of its pipeline here: iceoryx2 has not made its root yet.
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -156,10 +166,11 @@ impl PipelineLock {
 /// ([`PipelineLockError::Foreign`], naming the launcher's pid, hashes and configuration).
 pub fn check_join(
     cfg: &Config,
+    iox: &IoxConfig,
     who: &str,
     own: PipelineId,
 ) -> Result<Option<Holder>, PipelineLockError> {
-    let path = lock_path(cfg);
+    let path = lock_path(cfg, iox);
     let io = |source| PipelineLockError::Io {
         path: path.clone(),
         source,
@@ -227,27 +238,32 @@ mod tests {
     #[test]
     fn a_second_holder_is_refused_and_a_foreign_joiner_named() {
         let c = cfg("a");
+        let iox = aligndrive_ipc::startup::iceoryx2_config(&c).unwrap();
         let id = PipelineId {
             config: 1,
             weights: 2,
         };
-        assert_eq!(check_join(&c, "sensor", id).unwrap(), None);
-        let lock = PipelineLock::acquire(&c, id, Some(Path::new("/cfg/a.toml"))).unwrap();
+        assert_eq!(check_join(&c, &iox, "sensor", id).unwrap(), None);
+        let lock = PipelineLock::acquire(&c, &iox, id, Some(Path::new("/cfg/a.toml"))).unwrap();
         // flock is per open file description: a second acquire in this process is refused
         // like a second launcher.
-        let e = PipelineLock::acquire(&c, id, None).unwrap_err().to_string();
+        let e = PipelineLock::acquire(&c, &iox, id, None)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("already runs")
                 && e.contains(&format!("launcher pid {}", std::process::id())),
             "{e}"
         );
-        let same = check_join(&c, "sensor", id).unwrap().unwrap();
+        let same = check_join(&c, &iox, "sensor", id).unwrap().unwrap();
         assert_eq!(same.identity, id);
         let other = PipelineId {
             config: 1,
             weights: 3,
         };
-        let e = check_join(&c, "perception", other).unwrap_err().to_string();
+        let e = check_join(&c, &iox, "perception", other)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("perception: refusing to join")
                 && e.contains("config hash 0000000000000001, weights hash 0000000000000002")
@@ -257,7 +273,35 @@ mod tests {
         );
         drop(lock);
         // The launcher gone: a stage may start alone.
-        assert_eq!(check_join(&c, "perception", other).unwrap(), None);
-        let _ = std::fs::remove_file(lock_path(&c));
+        assert_eq!(check_join(&c, &iox, "perception", other).unwrap(), None);
+        let _ = std::fs::remove_file(lock_path(&c, &iox));
+    }
+
+    #[test]
+    fn the_lock_sits_in_iceoryx2_s_root_directory() {
+        let c = cfg("root");
+        let dir = std::env::temp_dir().join(format!("lock-root-{}", std::process::id()));
+        let toml = std::env::temp_dir().join(format!("lock-root-{}.toml", std::process::id()));
+        let text = aligndrive_config::ICEORYX2_TOML
+            .replace("\"/tmp/iceoryx2/\"", &format!("\"{}/\"", dir.display()));
+        assert_ne!(
+            text,
+            aligndrive_config::ICEORYX2_TOML,
+            "the shipped root-path moved"
+        );
+        std::fs::write(&toml, text).unwrap();
+        let iox = aligndrive_ipc::startup::load_iceoryx2_config(&toml, &c).unwrap();
+        let path = lock_path(&c, &iox);
+        assert_eq!(path.parent(), Some(dir.as_path()), "{}", path.display());
+        // The launcher creates the directory when iceoryx2 has not yet.
+        let id = PipelineId {
+            config: 7,
+            weights: 8,
+        };
+        let lock = PipelineLock::acquire(&c, &iox, id, None).unwrap();
+        assert!(path.is_file());
+        drop(lock);
+        let _ = std::fs::remove_dir_all(&dir);
+        let _ = std::fs::remove_file(&toml);
     }
 }

@@ -144,7 +144,7 @@ impl Process {
         let ipc = Ipc::open(stage.name(), &cfg, &iox)?;
         // Before any port: a process of another configuration or weights must not take a
         // slot of a running pipeline (its headers would be rejected anyway).
-        if let Some(h) = check_join(&cfg, stage.name(), ipc.identity())? {
+        if let Some(h) = check_join(&cfg, &iox, stage.name(), ipc.identity())? {
             tracing::info!(launcher = h.pid, identity = %h.identity, "joining the pipeline");
         }
         let health_pub = FixedPublisher::new(&ipc, Topic::Health(stage))?;
