@@ -5,6 +5,9 @@
 //! The process's output publisher carries its fault injection ([`faults`]): the hooks act at
 //! `send`, so every process gets them without code of its own.
 //!
+//! [`types`] gives the iceoryx2 type details each data topic is opened with (for clients in
+//! other languages).
+//!
 //! [`prefault`] populates every shared-memory segment the process maps before the first frame.
 //!
 //! Every service is opened with the [`TopicQos`] the contracts derive from the configuration,
@@ -17,6 +20,7 @@ mod node;
 mod ports;
 pub mod prefault;
 pub mod startup;
+pub mod types;
 mod wait;
 
 pub use error::{LoanError, OpenError, PortError, ReceiveError, SendError, WaitError};
