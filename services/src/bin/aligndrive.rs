@@ -39,6 +39,9 @@ enum Cmd {
     Replay(cmd::replay::Args),
     /// Draw the bird's-eye picture of one recorded frame (SVG, or PNG with --png).
     View(cmd::view::Args),
+    /// Every data topic's contract (service, iceoryx2 types, header, tensor layout); --json
+    /// for the document the Python client reads.
+    Contracts(cmd::contracts::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -56,6 +59,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Record(a) => cmd::record::exec(a),
         Cmd::Replay(a) => cmd::replay::exec(a),
         Cmd::View(a) => cmd::view::exec(a),
+        Cmd::Contracts(a) => cmd::contracts::exec(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,6 +5,7 @@ pub mod augment;
 pub mod bench;
 pub mod bench_tracing;
 pub mod check_weights;
+pub mod contracts;
 pub mod convert;
 pub mod faults;
 pub mod gen_weights;
