@@ -81,9 +81,14 @@ def main():
     last = time.monotonic()
     while done < a.plans and time.monotonic() - last < a.timeout:
         got = False
-        while (m := plans.receive()) is not None:
-            pending[m.frame_id] = plan_record(m, contract)
+        # Wake on the plan's data event (5 ms at most: commands come at 20 Hz into a queue of
+        # two); read the plans in place (zero copy) and give each sample back at once.
+        m = plans.wait(0.005, copy=False)
+        while m is not None:
+            with m:
+                pending[m.frame_id] = plan_record(m, contract)
             got = True
+            m = plans.receive(copy=False)
         while (m := commands.receive()) is not None:
             c = command_record(m)
             first_cmd.setdefault((c["plan_frame_id"], c["sensor_time_ns"]), c)
@@ -109,7 +114,6 @@ def main():
                 break
         if got:
             last = time.monotonic()
-        time.sleep(0.002)
     if done < a.plans:
         print(f"read {done} of {a.plans} plans with their commands before the {a.timeout} s timeout", file=sys.stderr)
         return 1
