@@ -8,10 +8,10 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
-use rayon::prelude::*;
 
 use crate::activation::softmax_inplace;
 use crate::matmul::clear_upper_simd_state;
+use crate::parallel;
 use crate::seq::ensure;
 
 /// The width `embed_dims` of an attention and the `num_heads` heads it is split into.
@@ -94,7 +94,7 @@ pub(crate) fn attend<F>(
     let scores = ensure(&mut scratch.scores, batch * nh * nq * nk.max(1));
     let heads = ensure(&mut scratch.heads, mq * e);
     let qr = &*q;
-    let task = |(idx, (sc, hd)): (usize, (&mut [f32], &mut [f32]))| {
+    let task = |idx: usize, sc: &mut [f32], hd: &mut [f32]| {
         let (bi, h) = (idx / nh, idx % nh);
         if nk == 0 {
             hd.fill(0.0);
@@ -129,19 +129,14 @@ pub(crate) fn attend<F>(
         clear_upper_simd_state();
     };
     let chunk = nq * nk.max(1);
-    if batch * nh * chunk * d >= PAR_WORK {
-        scores
-            .par_chunks_mut(chunk)
-            .zip(heads.par_chunks_mut(nq * d))
-            .enumerate()
-            .for_each(task);
+    // Every (sequence, head) task writes its own chunks and computes the same thing on any
+    // thread: the split changes no bit of the result.
+    let threads = if batch * nh * chunk * d >= PAR_WORK {
+        parallel::num_threads()
     } else {
-        scores
-            .chunks_mut(chunk)
-            .zip(heads.chunks_mut(nq * d))
-            .enumerate()
-            .for_each(task);
-    }
+        1
+    };
+    parallel::for_each_chunk_pair_mut(scores, chunk, heads, nq * d, threads, &task);
     // heads [batch, H, nq, d] → context [batch·nq, E], over the spent q.
     let ctx = &mut q[..mq * e];
     for bi in 0..batch {

@@ -1,37 +1,16 @@
-//! Steady-state heap allocations of the parallel kernels: after warm-up, `matmul_*` and
-//! `Conv2d::forward*` on 2 threads allocate nothing (the persistent pool replaces rayon/faer's
-//! allocating parallel paths). The counting allocator is local to this test binary.
+//! Steady-state heap allocations of the parallel kernels: after warm-up, `matmul_*`,
+//! `Conv2d::forward*` and the attentions (`MultiheadAttention`, `DistanceAttention`, at sizes
+//! that split their (sequence, head) tasks) on 2 threads allocate nothing (the persistent pool replaces rayon/faer's
+//! allocating parallel paths), with the counting allocator of `aligndrive-testkit`.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-use aligndrive_nn::{Conv2d, ConvScratch, WeightSource, matmul_nn, matmul_xwt, parallel};
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-/// Forwards to the system allocator and counts `alloc` and `realloc` calls (all threads).
-struct Counting;
-
-// SAFETY: forwards to the system allocator unchanged; only counts calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
+use aligndrive_nn::{
+    AttnMask, AttnScratch, Conv2d, ConvScratch, DistanceAttention, DistanceAttnScratch,
+    MultiheadAttention, WeightSource, matmul_nn, matmul_xwt, parallel,
+};
+use aligndrive_testkit::alloc_count;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
 fn fill(n: usize, seed: usize) -> Vec<f32> {
     (0..n)
@@ -73,6 +52,19 @@ fn matmul_and_conv_allocate_nothing_on_two_threads_after_warm_up() {
         let bt = fill(n * k, 6);
         let mut y = vec![0.0; m * n];
         let mut yt = vec![0.0; n * m];
+        // Attentions above the split threshold (sdpa's PAR_WORK).
+        let mha = MultiheadAttention::load(&vb.pp("mha"), 64, 8);
+        let da = DistanceAttention::load(&vb.pp("da"), 256, 8);
+        let tq = fill(40 * 16 * 64, 8);
+        let (dq, dk) = (fill(24 * 256, 9), fill(50 * 256, 10));
+        let dist: Vec<f32> = (0..50).map(|j| j as f32).collect();
+        let mut mo = vec![0.0; tq.len()];
+        let mut dout = vec![0.0; dq.len()];
+        let (mut ms, mut ds) = (AttnScratch::default(), DistanceAttnScratch::default());
+        let mut attend = |mo: &mut [f32], dout: &mut [f32]| {
+            mha.forward_batched(40, 16, 16, &tq, &tq, &tq, AttnMask::Causal, mo, &mut ms);
+            da.forward(&dq, 24, &dk, &dk, 50, Some(&dist), dout, &mut ds);
+        };
         let mut frame = |cs: &mut ConvScratch| {
             matmul_nn(&mut y, &a, &b, m, k, n, false);
             matmul_xwt(&mut yt, &bt, &a, n, k, m, true);
@@ -87,17 +79,37 @@ fn matmul_and_conv_allocate_nothing_on_two_threads_after_warm_up() {
         };
         for _ in 0..8 {
             frame(&mut cs);
+            attend(&mut mo, &mut dout);
         }
-        let before = ALLOCS.load(Ordering::SeqCst);
+        let before = alloc_count::allocations();
         for _ in 0..20 {
             frame(&mut cs);
+            attend(&mut mo, &mut dout);
         }
-        let made = ALLOCS.load(Ordering::SeqCst) - before;
+        let made = alloc_count::allocations() - before;
         assert_eq!(
             made, 0,
             "20 steady-state frames made {made} heap allocations"
         );
         // The product really was split: this size is above the parallel threshold.
         assert!(m * n * k >= 1 << 20 || threads < 2);
+        // The split attentions give the very bits of the one-thread run.
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("rayon pool");
+        let (mut m1, mut d1) = (vec![0.0; mo.len()], vec![0.0; dout.len()]);
+        one.install(|| attend(&mut m1, &mut d1));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&mo),
+            bits(&m1),
+            "MultiheadAttention: 2 threads differ from 1"
+        );
+        assert_eq!(
+            bits(&dout),
+            bits(&d1),
+            "DistanceAttention: 2 threads differ from 1"
+        );
     });
 }

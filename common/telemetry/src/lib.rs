@@ -13,6 +13,8 @@
 //! * [`write_chrome_trace`] writes a Chrome trace-event JSON file that Perfetto loads: one
 //!   process per pipeline stage, one slice per stage per frame, in-process spans nested inside,
 //!   flows linking each frame across processes.
+//! * [`heap`]: the counting global allocator every process installs (its count goes into the
+//!   health report).
 //!
 //! Every timestamp is CLOCK_MONOTONIC in nanoseconds ([`monotonic_ns`]), the time base of the
 //! header stamps, so spans and stamps of all processes on one machine share one time axis.
@@ -22,6 +24,7 @@ mod chrome;
 mod clock;
 mod config;
 mod error;
+pub mod heap;
 #[cfg(feature = "perfetto")]
 pub mod perfetto;
 mod record;
