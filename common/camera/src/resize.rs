@@ -3,21 +3,26 @@
 //!
 //! Pillow (`libImaging/Resample.c`) convolves with the cubic kernel of `a = −0.5` (support
 //! 2), widened by the scale factor when it shrinks (antialiasing: support 2 x 2.5 = 5 input
-//! pixels each side for 1600 -> 640), normalises each output pixel's weights, works in fixed
-//! point and rounds to u8 after the horizontal pass, then runs the vertical pass on that u8
-//! image. `fast_image_resize`'s `Convolution(CatmullRom)` is the same kernel with the same
-//! adaptive support and normalisation; two differences remain, and this module removes the
-//! first:
-//! * order of the passes: for u8 images the crate runs the vertical pass first (faster);
-//!   this resizer makes two single-axis calls, horizontal then vertical, with the u8
-//!   intermediate in its own buffer, exactly Pillow's order and intermediate rounding;
-//! * precision: the crate's coefficients are 16-bit fixed point (17 fractional bits at this
-//!   scale), Pillow's 22 bits, so a sum that lands within ~1e-2 of a rounding boundary can
-//!   round the other way: at most 1 (u8) apart (tests/pillow_resize.rs measures it on a
-//!   Pillow 10.4 fixture).
+//! pixels each side for 1600 -> 640), normalises each output pixel's weights over the taps
+//! inside the image, rounds to u8 after the horizontal pass, then runs the vertical pass on
+//! that u8 image. The `resize` crate's `Type::Catrom` is the same kernel (Catmull-Rom, B = 0,
+//! C = 0.5) with the same centre `(o + 0.5)·scale − 0.5`, widened support and per-pixel
+//! normalisation over the clamped taps; it computes its coefficients once, when the resizer is
+//! made, and keeps its row buffer, so a resize allocates nothing (fast_image_resize, used
+//! before, recomputes its coefficient tables on every call: 71 allocations per pass at tiny).
+//! Two differences to Pillow remain, and this module removes the first:
+//! * order of the passes and the intermediate rounding: the crate runs both axes in one call
+//!   on f32 accumulators; this resizer makes two single-axis resizers, horizontal then
+//!   vertical, with the u8 intermediate in its own buffer, exactly Pillow's order and rounding
+//!   (round half up, clamp, as Pillow's `clip8`). The unchanged axis of each resizer has the
+//!   weights `[0, 0, 1, 0, 0]` (the kernel is exactly 0 at ±1 and ±2), an exact identity;
+//! * precision: the crate's coefficients and sums are f32, Pillow's coefficients 22-bit fixed
+//!   point, so a sum that lands within ~1e-3 of a rounding boundary can round the other way:
+//!   at most 1 (u8) apart (tests/pillow_resize.rs measures it on a Pillow 10.4 fixture).
 
-use fast_image_resize::images::{Image, ImageRef};
-use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+use resize::formats::Rgb;
+use resize::{Pixel, Resizer, Type};
+use rgb::FromSlice;
 
 /// Why a resize failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -60,14 +65,18 @@ pub enum ResizeError {
     Resizer(String),
 }
 
+/// One single-axis pass of [`PillowBicubic`] (`None` where that axis keeps its size: Pillow
+/// skips the pass then).
+type Pass = Option<Resizer<Rgb<u8, u8>>>;
+
 /// Resizes 3-channel u8 images of one size to another, as Pillow's BICUBIC does.
 pub struct PillowBicubic {
-    resizer: Resizer,
-    options: ResizeOptions,
+    horizontal: Pass,
+    vertical: Pass,
     src: (usize, usize),
     dst: (usize, usize),
     /// The horizontal pass's output `[src_h, dst_w, 3]`, allocated once.
-    horizontal: Vec<u8>,
+    mid: Vec<u8>,
 }
 
 impl std::fmt::Debug for PillowBicubic {
@@ -80,7 +89,8 @@ impl std::fmt::Debug for PillowBicubic {
 }
 
 impl PillowBicubic {
-    /// A resizer from `src_w` x `src_h` to `dst_w` x `dst_h`.
+    /// A resizer from `src_w` x `src_h` to `dst_w` x `dst_h` (its coefficient tables and
+    /// buffers are made here, once).
     pub fn new(
         src_w: usize,
         src_h: usize,
@@ -96,18 +106,25 @@ impl PillowBicubic {
                 dst_h,
             });
         }
+        let pass = |w1, h1, w2, h2, needed: bool| -> Result<Pass, ResizeError> {
+            if !needed {
+                return Ok(None);
+            }
+            resize::new(w1, h1, w2, h2, Pixel::RGB8, Type::Catrom)
+                .map(Some)
+                .map_err(|e| ResizeError::Resizer(format!("{e:?}")))
+        };
         Ok(Self {
-            resizer: Resizer::new(),
-            options: ResizeOptions::new()
-                .resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom))
-                .use_alpha(false),
+            horizontal: pass(src_w, src_h, dst_w, src_h, src_w != dst_w)?,
+            vertical: pass(dst_w, src_h, dst_w, dst_h, src_h != dst_h)?,
             src: (src_w, src_h),
             dst: (dst_w, dst_h),
-            horizontal: vec![0; dst_w * src_h * 3],
+            mid: vec![0; dst_w * src_h * 3],
         })
     }
 
-    /// Resizes `src` (`[src_h, src_w, 3]`) into `dst` (`[dst_h, dst_w, 3]`).
+    /// Resizes `src` (`[src_h, src_w, 3]`) into `dst` (`[dst_h, dst_w, 3]`). Allocates
+    /// nothing.
     pub fn run(&mut self, src: &[u8], dst: &mut [u8]) -> Result<(), ResizeError> {
         let ((sw, sh), (dw, dh)) = (self.src, self.dst);
         let err = |what, got, want| ResizeError::Buffer {
@@ -125,20 +142,21 @@ impl PillowBicubic {
         if dst.len() != dw * dh * 3 {
             return Err(err("destination", dst.len(), dw * dh * 3));
         }
-        let fail = |e: &dyn std::fmt::Display| ResizeError::Resizer(e.to_string());
-        // Sizes were checked at construction (≤ 65535).
-        let (sw, sh, dw, dh) = (sw as u32, sh as u32, dw as u32, dh as u32);
-        let src_img = ImageRef::new(sw, sh, src, PixelType::U8x3).map_err(|e| fail(&e))?;
-        let mut mid = Image::from_slice_u8(dw, sh, &mut self.horizontal, PixelType::U8x3)
-            .map_err(|e| fail(&e))?;
-        self.resizer
-            .resize(&src_img, &mut mid, &self.options)
-            .map_err(|e| fail(&e))?;
-        let mid = ImageRef::new(dw, sh, &self.horizontal, PixelType::U8x3).map_err(|e| fail(&e))?;
-        let mut out = Image::from_slice_u8(dw, dh, dst, PixelType::U8x3).map_err(|e| fail(&e))?;
-        self.resizer
-            .resize(&mid, &mut out, &self.options)
-            .map_err(|e| fail(&e))
+        let fail = |e: resize::Error| ResizeError::Resizer(format!("{e:?}"));
+        match (&mut self.horizontal, &mut self.vertical) {
+            (Some(h), Some(v)) => {
+                h.resize(src.as_rgb(), self.mid.as_rgb_mut())
+                    .map_err(fail)?;
+                v.resize(self.mid.as_rgb(), dst.as_rgb_mut()).map_err(fail)
+            }
+            (Some(p), None) | (None, Some(p)) => {
+                p.resize(src.as_rgb(), dst.as_rgb_mut()).map_err(fail)
+            }
+            (None, None) => {
+                dst.copy_from_slice(src);
+                Ok(())
+            }
+        }
     }
 }
 
@@ -234,6 +252,22 @@ mod tests {
         let first = dst.clone();
         r.run(&src, &mut dst).unwrap();
         assert_eq!(first, dst);
+    }
+
+    #[test]
+    fn single_axis_and_identity_resizes_match_the_reference() {
+        let (sw, sh) = (30, 20);
+        let src: Vec<u8> = (0..sw * sh * 3).map(|i| ((i * 37) % 251) as u8).collect();
+        for (dw, dh) in [(12, 20), (30, 8), (30, 20)] {
+            let mut dst = vec![0u8; dw * dh * 3];
+            PillowBicubic::new(sw, sh, dw, dh)
+                .unwrap()
+                .run(&src, &mut dst)
+                .unwrap();
+            let want = reference(&src, sw, sh, dw, dh);
+            let max = dst.iter().zip(&want).map(|(a, b)| a.abs_diff(*b)).max();
+            assert!(max <= Some(1), "{dw}x{dh}: max difference {max:?}");
+        }
     }
 
     #[test]
