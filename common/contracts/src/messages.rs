@@ -233,7 +233,7 @@ pub struct LatencySummary {
 /// Health report of one stage process.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("aligndrive::StageHealth::v2")]
+#[type_name("aligndrive::StageHealth::v3")]
 pub struct StageHealth {
     /// Stage index.
     pub stage: u32,
@@ -267,6 +267,10 @@ pub struct StageHealth {
     pub extra_code: u32,
     /// Control: the [`crate::Validity`] reason bits of its current mode (0 in nominal).
     pub extra_reason: u32,
+    /// Heap allocations of the process since it started (all threads), counted by its
+    /// allocator (`aligndrive_telemetry::heap`); 0 from a process that does not count. Flat
+    /// from one report to the next while frames flow: no allocation per frame.
+    pub heap_allocations: u64,
 }
 
 /// One row of the launcher's process table.

@@ -255,6 +255,7 @@ impl Process {
         self.last_health_ns = now_ns;
         let mut h = FrameHeader::new(self.stage, 0, now_ns);
         h.publish_time_ns = now_ns;
+        self.health.heap_allocations = aligndrive_telemetry::heap::allocations() as u64;
         self.health_pub.publish(&h, self.health)?;
         Ok(())
     }

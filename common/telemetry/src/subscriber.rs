@@ -33,7 +33,7 @@ use tracing::Subscriber;
 use tracing::field::{Field, Visit};
 use tracing::span::{Attributes, Id};
 use tracing_subscriber::EnvFilter;
-use tracing_subscriber::filter::Targets;
+use tracing_subscriber::filter::{FilterExt, Targets};
 use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
 use tracing_subscriber::registry::LookupSpan;
 
@@ -613,9 +613,13 @@ pub fn init_subscriber(
         Ok(s) if !s.trim().is_empty() => parse_filter("RUST_LOG", &s)?,
         _ => parse_filter("log", &cfg.log_filter)?,
     };
+    // Events only: the log lines never showed span context (every per-frame span is a model
+    // kernel's), and the fmt layer formats each new span's fields into a heap-allocated
+    // extension, an allocation per span per frame. The span recorder keeps the spans.
+    let events_only = tracing_subscriber::filter::filter_fn(|m| m.is_event());
     let fmt = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_filter(log_filter);
+        .with_filter(log_filter.and(events_only));
     let recorder = cfg
         .record_spans
         .then(|| SpanRecorder::new(cfg.span_capacity));

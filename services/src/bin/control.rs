@@ -2,6 +2,10 @@
 //! the vehicle.
 use aligndrive_contracts::Stage;
 
+/// Counts heap allocations for the health report (`heap_allocations`: flat while frames flow).
+#[global_allocator]
+static HEAP: aligndrive_telemetry::heap::Counting = aligndrive_telemetry::heap::Counting;
+
 fn main() -> std::process::ExitCode {
     aligndrive_services::stage_main(Stage::Control, |args, cfg| {
         let mut law = aligndrive_services::OfficialController::new(&cfg.control)?;
