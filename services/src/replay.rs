@@ -20,7 +20,7 @@ use std::collections::{BTreeMap, HashMap};
 use aligndrive_config::Config;
 use aligndrive_contracts::layout::plan as plan_names;
 use aligndrive_contracts::messages::{ControlCommand, VehicleState};
-use aligndrive_contracts::{FrameHeader, TensorLayout, Topic, Validity};
+use aligndrive_contracts::{FrameHeader, SCHEMA_VERSION, TensorLayout, Topic, Validity};
 use aligndrive_record::{Comparison, RecordedMessage, Recording, Tolerance};
 use aligndrive_runtime::Stage as _;
 use aligndrive_runtime::control::{ControlLaw, PlanView, command_from, sanitize};
@@ -62,22 +62,33 @@ pub struct ReplayReport {
     pub idle: u64,
 }
 
-/// Bits a stage sets on its output after computing (its own budget, the output's
-/// finiteness, its own failure): not part of the input validity that decides `learn`.
-const OUTPUT_BITS: u32 =
-    Validity::LATE | Validity::NON_FINITE | Validity::STAGE_ERROR | Validity::NOT_COMPUTED;
-
-/// The stage's `FrameContext` of a frame, from the trigger input's header and the recorded
-/// output's validity (an input-derived reason means the stage learnt nothing from it; a
-/// `LATE` of the stage's own budget is indistinguishable from a late input and is taken as
-/// the former).
-fn context(trigger: &FrameHeader, output: &FrameHeader) -> FrameContext {
-    FrameContext {
+/// The stage's `FrameContext` of a frame: frame id, time and ego pose from the trigger
+/// input's header, `learn` from the recorded output's header (whether the stage ran its
+/// temporal update on it in the run). A header of another schema, or a `learn` other than
+/// 0 / 1, is refused.
+fn context(trigger: &FrameHeader, output: &FrameHeader) -> anyhow::Result<FrameContext> {
+    for h in [trigger, output] {
+        anyhow::ensure!(
+            h.schema_version == SCHEMA_VERSION,
+            "frame {}: a recorded header of schema {}, this build reads {SCHEMA_VERSION}: \
+             replay with the build that recorded it",
+            h.frame_id,
+            h.schema_version
+        );
+    }
+    anyhow::ensure!(
+        output.learn <= 1,
+        "frame {}: the recorded output's header has learn = {} (0 or 1 expected): a corrupt \
+         recording",
+        output.frame_id,
+        output.learn
+    );
+    Ok(FrameContext {
         frame_id: trigger.frame_id,
         sensor_time_ns: trigger.sensor_time_ns,
         ego: trigger.ego,
-        learn: output.validity & !OUTPUT_BITS == 0,
-    }
+        learn: output.learned(),
+    })
 }
 
 /// Refuses a recording the replay cannot trust: a later part of a rotated recording, a
@@ -263,7 +274,7 @@ fn replay_drive_path(
                 let (fh, fx) = features.get(Topic::Features, m.header.frame_id)?;
                 check_layout(&fl, fh, fx.len(), "features")?;
                 check_layout(&pl, &m.header, m.payload.len() / 4, "paths")?;
-                let ctx = context(fh, &m.header);
+                let ctx = context(fh, &m.header)?;
                 step_tensor_stage(
                     &mut st,
                     &ctx,
@@ -312,7 +323,7 @@ fn replay_longitudinal(
                 check_layout(&pl, ph, px.len(), "paths")?;
                 check_layout(&fl, fh, fx.len(), "features")?;
                 check_layout(&ol, &m.header, m.payload.len() / 4, "plan")?;
-                let ctx = context(ph, &m.header);
+                let ctx = context(ph, &m.header)?;
                 step_tensor_stage(
                     &mut st,
                     &ctx,
@@ -445,4 +456,36 @@ fn replay_control(
         not_computed: 0,
         idle,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aligndrive_contracts::Stage;
+
+    #[test]
+    fn the_context_takes_learn_from_the_recorded_output_header() {
+        let mut trigger = FrameHeader::new(Stage::Perception, 4, 1_000);
+        trigger.ego = [1.0, 2.0, 0.5, 3.0];
+        let mut out = FrameHeader::new(Stage::DrivePath, 4, 1_000);
+        // An output marked invalid by its own budget was still learnt from: the header says so.
+        out.validity = Validity::LATE;
+        out.learn = 1;
+        let c = context(&trigger, &out).unwrap();
+        assert_eq!(
+            (c.frame_id, c.sensor_time_ns, c.ego),
+            (4, 1_000, trigger.ego)
+        );
+        assert!(c.learn);
+        out.learn = 0;
+        out.validity = 0;
+        assert!(!context(&trigger, &out).unwrap().learn);
+        out.learn = 2;
+        let e = context(&trigger, &out).unwrap_err().to_string();
+        assert!(e.contains("learn = 2"), "{e}");
+        out.learn = 1;
+        trigger.schema_version -= 1;
+        let e = context(&trigger, &out).unwrap_err().to_string();
+        assert!(e.contains("schema"), "{e}");
+    }
 }

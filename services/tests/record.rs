@@ -180,6 +180,39 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
             .check(&m.header, m.payload.len() / 4)
             .unwrap();
     }
+    // The header says whether the stage learnt from the frame: every tensor stage's valid
+    // output was learnt from, an output not computed was not; the sensor has no temporal
+    // memory.
+    for m in &msgs {
+        match m.topic {
+            Topic::Features | Topic::Paths | Topic::Plan => {
+                if m.header.validity == 0 {
+                    assert_eq!(
+                        m.header.learn,
+                        1,
+                        "{} frame {}",
+                        m.topic.key(),
+                        m.header.frame_id
+                    );
+                }
+                if m.header.validity & aligndrive_contracts::Validity::NOT_COMPUTED != 0 {
+                    assert_eq!(
+                        m.header.learn,
+                        0,
+                        "{} frame {}",
+                        m.topic.key(),
+                        m.header.frame_id
+                    );
+                }
+            }
+            Topic::Frame => assert_eq!(m.header.learn, 0),
+            _ => {}
+        }
+    }
+    assert!(
+        msgs.iter()
+            .any(|m| m.topic == Topic::Plan && m.header.learned())
+    );
     // The frame scene and the Foxglove scene: one per plan.
     assert_eq!(counts["frame_scene"]["written"], plans as u64, "{counts:?}");
     assert_eq!(counts["scene"]["written"], plans as u64, "{counts:?}");

@@ -73,6 +73,9 @@ def main():
                 pub = int(header_field(hdr["fields"], buf, "publish_time_ns")[0])
                 if message.log_time != pub:
                     fail(f"{channel.topic}: log time {message.log_time} is not the header's publish time {pub}")
+                learn = int(header_field(hdr["fields"], buf, "learn")[0])
+                if learn not in (0, 1):
+                    fail(f"{channel.topic}: header learn {learn} is neither 0 nor 1")
                 payload = buf[hb:]
                 p = doc["payload"]
                 if p["kind"] == "tensors":

@@ -110,7 +110,7 @@ macro_rules! field {
 }
 
 /// The fields of [`FrameHeader`].
-pub const HEADER_FIELDS: [Field; 16] = [
+pub const HEADER_FIELDS: [Field; 18] = [
     field!(FrameHeader, schema_version, U32, 1),
     field!(FrameHeader, producer, U32, 1),
     field!(FrameHeader, frame_id, U64, 1),
@@ -126,6 +126,8 @@ pub const HEADER_FIELDS: [Field; 16] = [
     field!(FrameHeader, config_hash, U64, 1),
     field!(FrameHeader, weights_hash, U64, 1),
     field!(FrameHeader, ego, F32, 4),
+    field!(FrameHeader, learn, U32, 1),
+    field!(FrameHeader, reserved, U32, 1),
     field!(FrameHeader, tensors, TensorDesc, crate::MAX_TENSORS),
 ];
 
@@ -207,11 +209,13 @@ mod tests {
         let mut h = FrameHeader::new(crate::Stage::Longitudinal, 42, 7);
         h.ego = [1.0, 2.0, 0.5, 3.0];
         h.stage_end_ns[2] = 99;
+        h.learn = 1;
         let b = bytemuck::bytes_of(&h);
         let f = |n| find(&HEADER_FIELDS, n).unwrap();
         assert_eq!(f("frame_id").read_u64(b, 0), Some(42));
         assert_eq!(f("stage_end_ns").read_u64(b, 2), Some(99));
         assert_eq!(f("producer").read_u64(b, 0), Some(3));
+        assert_eq!(f("learn").read_u64(b, 0), Some(1));
         let mut v = Vec::new();
         f("ego").read_f64(b, &mut v).unwrap();
         assert_eq!(v, [1.0, 2.0, 0.5, 3.0]);

@@ -5,7 +5,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::{STAGES, Stage, Validity};
 
 /// Version of the header and payload schema; bump on any layout change.
-pub const SCHEMA_VERSION: u32 = 6;
+pub const SCHEMA_VERSION: u32 = 7;
 
 /// Most named tensors one payload may declare (the plan topic has 34: the longitudinal head's
 /// 11 outputs, the selection's 20 and 3 tensors passed through).
@@ -40,7 +40,7 @@ pub struct TensorDesc {
 /// the declared tensor layout.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
-#[type_name("aligndrive::FrameHeader::v6")]
+#[type_name("aligndrive::FrameHeader::v7")]
 pub struct FrameHeader {
     /// [`SCHEMA_VERSION`] of the producer.
     pub schema_version: u32,
@@ -79,6 +79,14 @@ pub struct FrameHeader {
     pub weights_hash: u64,
     /// Ego pose at sensor time: x (m), y (m), yaw (rad), speed (m/s), world frame.
     pub ego: [f32; 4],
+    /// 1 when the producer ran its temporal update on this frame (ingested it into its
+    /// instance banks / plan memory: it computed the frame with every input valid,
+    /// `FrameContext::learn`), 0 otherwise (not computed, an invalid input, or a producer
+    /// without temporal memory). Never inherited: each producer states its own; replay reads
+    /// it to drive the stage exactly as the run did.
+    pub learn: u32,
+    /// Zero; keeps `tensors` 8-byte aligned.
+    pub reserved: u32,
     /// The declared layout.
     pub tensors: [TensorDesc; MAX_TENSORS],
 }
@@ -101,6 +109,8 @@ impl Default for FrameHeader {
             config_hash: 0,
             weights_hash: 0,
             ego: [0.0; 4],
+            learn: 0,
+            reserved: 0,
             tensors: [TensorDesc::default(); MAX_TENSORS],
         }
     }
@@ -131,6 +141,11 @@ impl FrameHeader {
     /// The validity flag.
     pub fn validity(&self) -> Validity {
         Validity(self.validity)
+    }
+
+    /// Whether the producer ran its temporal update on this frame (`learn == 1`).
+    pub fn learned(&self) -> bool {
+        self.learn == 1
     }
 
     /// The producing stage, if the index is known.
@@ -193,6 +208,11 @@ mod tests {
         assert_eq!(h.stage_duration_ns(Stage::Perception), None);
         assert!(h.validity().has(Validity::STALE | Validity::INVALID_INPUT));
         assert_eq!(h.producer(), Some(Stage::Perception));
+        // `learn` is the producer's own statement, never inherited.
+        up.learn = 1;
+        let mut d = FrameHeader::new(Stage::DrivePath, 0, 0);
+        d.inherit(&up);
+        assert!(up.learned() && !d.learned());
     }
 
     #[test]

@@ -350,6 +350,8 @@ fn process_frame<S: Stage>(
             ego: th.ego,
             learn: validity.is_valid(),
         };
+        // The header says whether the stage ran its temporal update (replay reads it).
+        hdr.learn = u32::from(ctx.learn);
         if let Err(e) = stage.process(
             &ctx,
             &payloads[..subs.len()],
