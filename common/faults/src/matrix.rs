@@ -228,7 +228,8 @@ pub fn matrix_with(
 /// The cells as a Markdown table (`aligndrive faults --dry-run`): the `--fault` value, whether
 /// the pipeline should recover, and what should detect the fault.
 pub fn render_plan(cells: &[MatrixCell]) -> String {
-    let mut out = String::from("| --fault | recoverable | expected detection |\n|---|---|---|\n");
+    let mut t =
+        aligndrive_table::TextTable::markdown(["--fault", "recoverable", "expected detection"]);
     for c in cells {
         let expected: Vec<&str> = c.expected.iter().map(|d| d.name()).collect();
         let expected = if expected.is_empty() {
@@ -237,9 +238,9 @@ pub fn render_plan(cells: &[MatrixCell]) -> String {
             expected.join(" or ")
         };
         let rec = if c.recoverable { "yes" } else { "no" };
-        out.push_str(&format!("| `{}` | {rec} | {expected} |\n", c.plan));
+        t.row([format!("`{}`", c.plan), rec.to_owned(), expected]);
     }
-    out
+    t.to_string()
 }
 
 /// Runs one cell in closed loop (the launcher's job): start the pipeline with `cell.plan`,
@@ -306,12 +307,26 @@ mod tests {
         );
         assert_eq!(find(Stage::Perception, FaultKind::Stop), None);
         let plan = render_plan(&cells);
+        // The rows' cells, without the column padding.
+        let rows: Vec<Vec<&str>> = plan
+            .lines()
+            .map(|l| l.trim_matches('|').split('|').map(str::trim).collect())
+            .collect();
+        assert_eq!(rows[0], ["--fault", "recoverable", "expected detection"]);
         assert!(
-            plan.contains("| `sensor=crash@frame=12` | no | deadline or node_dead |"),
+            rows.contains(&vec![
+                "`sensor=crash@frame=12`",
+                "no",
+                "deadline or node_dead"
+            ]),
             "{plan}"
         );
         assert!(
-            plan.contains("| `vehicle=duplicate@frame=60,frames=100` | yes | none (tolerated) |"),
+            rows.contains(&vec![
+                "`vehicle=duplicate@frame=60,frames=100`",
+                "yes",
+                "none (tolerated)"
+            ]),
             "{plan}"
         );
         let crash = &cells[0];

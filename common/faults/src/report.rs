@@ -231,7 +231,7 @@ pub const COLUMNS: [&str; 10] = [
 /// followed by a one-line summary.
 pub fn render_matrix(results: &[CellResult]) -> String {
     let yes_no = |b: bool| if b { "yes" } else { "no" }.to_string();
-    let rows: Vec<[String; 10]> = results
+    let rows: Vec<[String; COLUMNS.len()]> = results
         .iter()
         .map(|r| {
             [
@@ -252,25 +252,11 @@ pub fn render_matrix(results: &[CellResult]) -> String {
             ]
         })
         .collect();
-    let mut width = COLUMNS.map(str::len);
+    let mut t = aligndrive_table::TextTable::markdown(COLUMNS);
     for row in &rows {
-        for (w, cell) in width.iter_mut().zip(row) {
-            *w = (*w).max(cell.chars().count());
-        }
+        t.row(row);
     }
-    let line = |cells: &[String]| {
-        let mut s = String::from("|");
-        for (c, w) in cells.iter().zip(width) {
-            s.push_str(&format!(" {c:<w$} |"));
-        }
-        s.push('\n');
-        s
-    };
-    let mut out = line(&COLUMNS.map(String::from));
-    out.push_str(&line(&width.map(|w| "-".repeat(w))));
-    for row in &rows {
-        out.push_str(&line(row));
-    }
+    let mut out = t.to_string();
     let safe = results.iter().filter(|r| r.safe).count();
     let detected = results.iter().filter(|r| r.detected).count();
     out.push_str(&format!(
@@ -488,7 +474,7 @@ mod tests {
         let t = render_matrix(&[a, b]);
         let lines: Vec<&str> = t.lines().collect();
         assert!(lines[0].starts_with("| process ") && lines[0].contains("| collateral_crash |"));
-        assert!(lines[1].starts_with("| ---") && !lines[1].contains(char::is_alphabetic));
+        assert!(lines[1].starts_with("|---") && !lines[1].contains(char::is_alphabetic));
         assert!(
             lines[2].contains("`crash@frame=12`")
                 && lines[2].contains("SAFE")

@@ -270,24 +270,45 @@ fn print_variants(col: &Column, j: &serde_json::Value, batch: usize, peak: f64) 
         fb / 1e9,
         ff / 1e9
     );
-    println!(
-        "| implementation | trunk ms | FPN ms | trunk+FPN ms | GFLOP/s | % of peak | ours/this |"
-    );
-    println!("|---|---:|---:|---:|---:|---:|---:|");
+    let mut t = aligndrive_table::TextTable::markdown([
+        "implementation",
+        "trunk ms",
+        "FPN ms",
+        "trunk+FPN ms",
+        "GFLOP/s",
+        "% of peak",
+        "ours/this",
+    ])
+    .right_from(1);
     for (label, r) in rows {
         match r {
             Some((b, f)) => {
                 let gflops = (fb + ff) / ((b + f) * 1e-3) / 1e9;
                 let ratio = ours.map_or("—".into(), |o| format!("{:.2}", o / (b + f)));
-                println!(
-                    "| {label} | {b:.1} | {f:.1} | {:.1} | {gflops:.1} | {:.1}% | {ratio} |",
-                    b + f,
-                    100.0 * gflops / peak
-                );
+                t.row([
+                    label,
+                    format!("{b:.1}"),
+                    format!("{f:.1}"),
+                    format!("{:.1}", b + f),
+                    format!("{gflops:.1}"),
+                    format!("{:.1}%", 100.0 * gflops / peak),
+                    ratio,
+                ]);
             }
-            None => println!("| {label} | — | — | — | — | — | — |"),
+            None => {
+                t.row([
+                    label,
+                    "—".into(),
+                    "—".into(),
+                    "—".into(),
+                    "—".into(),
+                    "—".into(),
+                    "—".into(),
+                ]);
+            }
         }
     }
+    print!("{t}");
 }
 
 impl From<bench::BenchArgs> for Opts {

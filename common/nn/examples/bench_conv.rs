@@ -179,10 +179,10 @@ fn main() {
         "fp32 peak: {peak:.0} GFLOP/s measured now (AVX-512 FMA, {threads} threads, under the current load), {:.0} GFLOP/s nominal",
         args.nominal_peak
     );
-    println!(
-        "{:<30} {:>3} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6}",
-        "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom"
-    );
+    let mut table = aligndrive_table::TextTable::plain([
+        "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom",
+    ])
+    .right_from(1);
     let src = WeightSource::generator(1);
     let n = args.batch;
     let (mut tot_old, mut tot_new, mut fl_trunk, mut fl_fpn) = ([0.0f64; 2], [0.0f64; 2], 0.0, 0.0);
@@ -265,18 +265,17 @@ fn main() {
         worst = worst.max(maxdiff);
         let gflop = 2.0 * (n * ol * s.cin * s.k * s.k) as f64 / 1e9;
         let gfs = gflop / (new / 1e3);
-        println!(
-            "{:<30} {:>3} {:>9.1} {:>9.1} {:>9} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}%",
-            s.name,
-            s.count,
-            old,
-            new,
+        table.row([
+            s.name.to_string(),
+            s.count.to_string(),
+            format!("{old:.1}"),
+            format!("{new:.1}"),
             direct_col,
-            old / new,
-            gfs,
-            100.0 * gfs / peak,
-            100.0 * gfs / args.nominal_peak
-        );
+            format!("{:.2}x", old / new),
+            format!("{gfs:.1}"),
+            format!("{:.0}%", 100.0 * gfs / peak),
+            format!("{:.0}%", 100.0 * gfs / args.nominal_peak),
+        ]);
         let part = usize::from(s.fpn);
         tot_old[part] += old * s.count as f64;
         tot_new[part] += new * s.count as f64;
@@ -286,6 +285,7 @@ fn main() {
             fl_trunk += gflop * s.count as f64;
         }
     }
+    print!("{table}");
     for (label, part, fl) in [("trunk convs", 0, fl_trunk), ("FPN convs", 1, fl_fpn)] {
         let gfs = fl / (tot_new[part] / 1e3);
         println!(

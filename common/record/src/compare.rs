@@ -160,11 +160,11 @@ impl Comparison {
 
 impl std::fmt::Display for Comparison {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(
-            f,
-            "{:<26} {:>8} {:>11} {:>11} {:>9} {:>8}  result",
-            "tensor", "compare", "max abs", "max rel", "elements", "failed"
-        )?;
+        let mut table = aligndrive_table::TextTable::plain([
+            "tensor", "compare", "max abs", "max rel", "elements", "failed", "result",
+        ])
+        .right_from(1);
+        table.set_align(6, aligndrive_table::Align::Left);
         for t in &self.tensors {
             if t.elements == 0 {
                 continue;
@@ -173,17 +173,17 @@ impl std::fmt::Display for Comparison {
                 None => "ok".to_string(),
                 Some(fr) => format!("DIFFERS (first at frame {fr})"),
             };
-            writeln!(
-                f,
-                "{:<26} {:>8} {:>11.3e} {:>11.3e} {:>9} {:>8}  {result}",
-                t.name,
-                if t.exact { "exact" } else { "tol" },
-                t.max_abs,
-                t.max_rel,
-                t.elements,
-                t.failures
-            )?;
+            table.row([
+                t.name.to_string(),
+                if t.exact { "exact" } else { "tol" }.to_owned(),
+                format!("{:.3e}", t.max_abs),
+                format!("{:.3e}", t.max_rel),
+                t.elements.to_string(),
+                t.failures.to_string(),
+                result,
+            ]);
         }
+        write!(f, "{table}")?;
         for (frame, what) in &self.events {
             writeln!(f, "frame {frame}: DIFFERS: {what}")?;
         }

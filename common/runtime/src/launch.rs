@@ -153,20 +153,12 @@ pub struct Summary {
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "run stopped: {}", self.reason)?;
-        writeln!(
-            f,
-            "{:<13} {:>8} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
-            "stage",
-            "sent",
-            "invalid",
-            "skipped",
-            "proc p50",
-            "proc p99",
-            "proc max",
-            "e2e p50",
-            "e2e p99",
-            "restarts"
-        )?;
+        let mut t = aligndrive_table::TextTable::plain([
+            "stage", "sent", "invalid", "skipped", "proc p50", "proc p99", "proc max", "e2e p50",
+            "e2e p99", "restarts",
+        ])
+        .right_from(1);
+        let mut exits = Vec::new();
         let kills: u32 = self.processes.values().map(|r| r.supervision_kills).sum();
         for e in PROCESS_TABLE.iter().rev() {
             let Some(r) = self.processes.get(&e.stage) else {
@@ -184,23 +176,27 @@ impl std::fmt::Display for Summary {
                 "-".into()
             };
             let ms = |us: f32| format!("{:.2}ms", us / 1000.0);
-            writeln!(
-                f,
-                "{:<13} {:>8} {:>8} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}",
-                e.stage.name(),
-                h.published,
-                h.published_invalid,
+            t.row([
+                e.stage.name().to_owned(),
+                h.published.to_string(),
+                h.published_invalid.to_string(),
                 skipped,
                 ms(h.process.p50_us),
                 ms(h.process.p99_us),
                 ms(h.process.max_us),
                 ms(h.end_to_end.p50_us),
                 ms(h.end_to_end.p99_us),
-                r.restarts
-            )?;
-            for x in &r.exits {
-                writeln!(f, "    {} {x}", e.stage.name())?;
-            }
+                r.restarts.to_string(),
+            ]);
+            exits.extend(
+                r.exits
+                    .iter()
+                    .map(|x| format!("    {} {x}", e.stage.name())),
+            );
+        }
+        write!(f, "{t}")?;
+        for x in &exits {
+            writeln!(f, "{x}")?;
         }
         if kills > 0 {
             writeln!(f, "supervision kills (heartbeat lost): {kills}")?;

@@ -1,6 +1,6 @@
 //! Text renderings of the statistics: the end-of-run table and the live `aligndrive top` view.
 
-use std::fmt::Write as _;
+use aligndrive_table::{Align, TextTable};
 
 use aligndrive_contracts::messages::{MAX_INPUTS, ProcState, ProcessRow, StageHealth};
 use aligndrive_contracts::{STAGES, Stage};
@@ -11,55 +11,55 @@ fn ms(ns: u64) -> f64 {
     ns as f64 / 1e6
 }
 
-fn cell(s: &StageStats) -> String {
+/// p50, p99 and max of `s` (ms), or three `-` when empty.
+fn cells(s: &StageStats) -> [String; 3] {
     if s.count == 0 {
-        format!("{:>26}", "-")
+        ["-", "-", "-"].map(str::to_owned)
     } else {
-        format!(
-            "{:>8.3} {:>8.3} {:>8.3}",
-            ms(s.p50_ns),
-            ms(s.p99_ns),
-            ms(s.max_ns)
-        )
+        [s.p50_ns, s.p99_ns, s.max_ns].map(|v| format!("{:.3}", ms(v)))
     }
 }
 
-/// The end-of-run table: per stage, p50/p99/max (ms) of queueing, compute and transport, and
+/// The end-to-end table: per stage, p50/p99/max (ms) of queueing, compute and transport, and
 /// the end-to-end latency.
 pub fn render_table(stats: &StatsTable) -> String {
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "latency over the last {} of {} frames (ms: p50 p99 max)",
+    let mut t = TextTable::plain([
+        "stage",
+        "queue p50",
+        "p99",
+        "max",
+        "compute p50",
+        "p99",
+        "max",
+        "transport p50",
+        "p99",
+        "max",
+        "n",
+    ])
+    .right_from(1);
+    for stage in Stage::ALL {
+        let mut row = vec![stage.name().to_owned()];
+        for m in [Metric::Queue, Metric::Compute, Metric::Transport] {
+            row.extend(cells(stats.get(m, stage)));
+        }
+        row.push(stats.get(Metric::Compute, stage).count.to_string());
+        t.row(row);
+    }
+    let mut row = vec![
+        "end-to-end".to_owned(),
+        String::new(),
+        String::new(),
+        String::new(),
+    ];
+    row.extend(cells(&stats.end_to_end));
+    row.extend([String::new(), String::new(), String::new()]);
+    row.push(stats.end_to_end.count.to_string());
+    t.row(row);
+    format!(
+        "latency over the last {} of {} frames (ms)\n{t}",
         stats.window.min(stats.frames),
         stats.frames
-    );
-    let _ = writeln!(
-        out,
-        "{:<13} {:>26} {:>26} {:>26} {:>7}",
-        "stage", "queue", "compute", "transport", "n"
-    );
-    for stage in Stage::ALL {
-        let _ = writeln!(
-            out,
-            "{:<13} {} {} {} {:>7}",
-            stage.name(),
-            cell(stats.get(Metric::Queue, stage)),
-            cell(stats.get(Metric::Compute, stage)),
-            cell(stats.get(Metric::Transport, stage)),
-            stats.get(Metric::Compute, stage).count
-        );
-    }
-    let _ = writeln!(
-        out,
-        "{:<13} {:>26} {} {:>26} {:>7}",
-        "end-to-end",
-        "",
-        cell(&stats.end_to_end),
-        "",
-        stats.end_to_end.count
-    );
-    out
+    )
 }
 
 fn stats_value(s: &StageStats) -> serde_json::Value {
@@ -157,17 +157,13 @@ pub fn render_top(
             by_stage[s.index()] = Some(r);
         }
     }
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "aligndrive top: {} frames, window {} (ms; q/t: queue/transport p99; MISS: last deadline miss)",
-        stats.frames, stats.window
-    );
-    let _ = writeln!(
-        out,
-        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}  INPUTS",
-        "STAGE", "PID", "STATE", "RST", "EXIT", "MISS", "p50", "p99", "max", "q.p99", "t.p99", "n"
-    );
+    let mut t = TextTable::plain([
+        "STAGE", "PID", "STATE", "RST", "EXIT", "MISS", "p50", "p99", "max", "q.p99", "t.p99", "n",
+        "INPUTS",
+    ])
+    .right_from(1);
+    t.set_align(2, Align::Left);
+    t.set_align(12, Align::Left);
     for stage in Stage::ALL {
         let h = health[stage.index()].as_ref();
         let (pid, state, restarts, exit, miss) = match by_stage[stage.index()] {
@@ -200,13 +196,11 @@ pub fn render_top(
         };
         let c = stats.get(Metric::Compute, stage);
         let q = stats.get(Metric::Queue, stage);
-        let t = stats.get(Metric::Transport, stage);
-        let _ = writeln!(
-            out,
-            "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}  {}",
-            stage.name(),
+        let tr = stats.get(Metric::Transport, stage);
+        t.row([
+            stage.name().to_owned(),
             pid,
-            state,
+            state.to_owned(),
             restarts,
             exit,
             miss,
@@ -214,29 +208,30 @@ pub fn render_top(
             opt_ms(c, c.p99_ns),
             opt_ms(c, c.max_ns),
             opt_ms(q, q.p99_ns),
-            opt_ms(t, t.p99_ns),
-            c.count,
-            h.map_or_else(|| "-".to_owned(), inputs_cell)
-        );
+            opt_ms(tr, tr.p99_ns),
+            c.count.to_string(),
+            h.map_or_else(|| "-".to_owned(), inputs_cell),
+        ]);
     }
     let e = &stats.end_to_end;
-    let _ = writeln!(
-        out,
-        "{:<13} {:>7} {:<10} {:>3} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}",
-        "end-to-end",
-        "",
-        "",
-        "",
-        "",
-        "",
+    t.row([
+        "end-to-end".to_owned(),
+        String::new(),
+        String::new(),
+        String::new(),
+        String::new(),
+        String::new(),
         opt_ms(e, e.p50_ns),
         opt_ms(e, e.p99_ns),
         opt_ms(e, e.max_ns),
-        "",
-        "",
-        e.count
-    );
-    out
+        String::new(),
+        String::new(),
+        e.count.to_string(),
+    ]);
+    format!(
+        "aligndrive top: {} frames, window {} (ms; q/t: queue/transport p99; MISS: last deadline miss)\n{t}",
+        stats.frames, stats.window
+    )
 }
 
 #[cfg(test)]

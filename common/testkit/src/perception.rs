@@ -401,36 +401,30 @@ pub fn run_parity_dump(
 
 /// The table of `rows` and the number of tensors above `tol` (relative to max |expected|).
 pub fn format_rows(rows: &[Row], tol: f32) -> (String, usize) {
-    use std::fmt::Write as _;
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "{:<28} {:>12} {:>12} {:>10}",
-        "tensor", "max|exp|", "max abs err", "rel"
-    );
+    let mut t =
+        aligndrive_table::TextTable::plain(["tensor", "max|exp|", "max abs err", "rel", ""])
+            .right_from(1);
+    t.set_align(4, aligndrive_table::Align::Left);
     let mut bad = 0;
     for r in rows {
-        let flag = if r.fails(tol) {
+        let mut flag = if r.fails(tol) {
             bad += 1;
-            "  FAIL"
+            "FAIL".to_owned()
         } else {
-            ""
+            String::new()
         };
-        let note: String = r
-            .permuted
-            .iter()
-            .map(|(sel, moved)| {
-                format!("  (near-tie in {sel}: rows {moved:?} reordered; compared after alignment)")
-            })
-            .collect();
-        let _ = writeln!(
-            s,
-            "{:<28} {:>12.4e} {:>12.3e} {:>10.2e}{flag}{note}",
-            r.name,
-            r.max_ref,
-            r.max_abs,
-            r.rel()
-        );
+        for (sel, moved) in &r.permuted {
+            flag.push_str(&format!(
+                " (near-tie in {sel}: rows {moved:?} reordered; compared after alignment)"
+            ));
+        }
+        t.row([
+            r.name.clone(),
+            format!("{:.4e}", r.max_ref),
+            format!("{:.3e}", r.max_abs),
+            format!("{:.2e}", r.rel()),
+            flag.trim_start().to_owned(),
+        ]);
     }
-    (s, bad)
+    (t.to_string(), bad)
 }

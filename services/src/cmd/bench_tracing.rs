@@ -179,9 +179,9 @@ fn one_run(
     Ok(r)
 }
 
+/// The nearest-rank median (the project's one percentile engine).
 fn median(mut v: Vec<u64>) -> u64 {
-    v.sort_unstable();
-    v.get(v.len().saturating_sub(1) / 2).copied().unwrap_or(0)
+    aligndrive_telemetry::nearest_rank(&mut v, 0.5)
 }
 
 fn ms(ns: u64) -> String {
@@ -243,10 +243,9 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
         spans_on,
         spans_on as f64 / frames_on.max(1) as f64,
     );
-    out.push_str(&format!(
-        "| {:<24} | {:>10} | {:>10} | {:>10} |\n|{:-<26}|{:->12}|{:->12}|{:->12}|\n",
-        "metric", "off (ms)", "on (ms)", "delta (ms)", "", "", "", ""
-    ));
+    let mut t =
+        aligndrive_table::TextTable::markdown(["metric", "off (ms)", "on (ms)", "delta (ms)"])
+            .right_from(1);
     let mut sum = (0u64, 0u64);
     for s in Stage::ALL {
         let i = s.index();
@@ -262,18 +261,14 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
             }
             _ => ("-".into(), "-".into(), "-".into()),
         };
-        out.push_str(&format!(
-            "| {:<24} | {a:>10} | {b:>10} | {d:>10} |\n",
-            format!("{} compute p50", s.name())
-        ));
+        t.row([format!("{} compute p50", s.name()), a, b, d]);
     }
-    out.push_str(&format!(
-        "| {:<24} | {:>10} | {:>10} | {:>10} |\n",
-        "sum of compute p50",
+    t.row([
+        "sum of compute p50".to_owned(),
         ms(sum.0),
         ms(sum.1),
-        delta(sum.0, sum.1)
-    ));
+        delta(sum.0, sum.1),
+    ]);
     for (name, f) in [
         (
             "end-to-end p50",
@@ -282,13 +277,9 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
         ("end-to-end p99", |r: &RunStats| Some(r.e2e_p99)),
     ] {
         let (a, b) = (med(false, &f).unwrap_or(0), med(true, &f).unwrap_or(0));
-        out.push_str(&format!(
-            "| {name:<24} | {:>10} | {:>10} | {:>10} |\n",
-            ms(a),
-            ms(b),
-            delta(a, b)
-        ));
+        t.row([name.to_owned(), ms(a), ms(b), delta(a, b)]);
     }
+    out.push_str(&t.to_string());
     let (e_off, e_on) = (
         med(false, &|r| Some(r.e2e_p50)).unwrap_or(0),
         med(true, &|r| Some(r.e2e_p50)).unwrap_or(0),

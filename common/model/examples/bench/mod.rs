@@ -285,13 +285,15 @@ pub struct Column {
 /// torch did not run.
 pub fn print_table(title: &str, keys: &[(String, String)], cols: &[Column]) {
     println!("\n{title}\n");
-    let mut head = String::from("| module |");
-    let mut rule = String::from("|---|");
+    let mut head = vec!["module".to_owned()];
     for c in cols {
-        head += &format!(" {0} Rust ms | {0} torch ms | torch/Rust |", c.name);
-        rule += "---:|---:|---:|";
+        head.extend([
+            format!("{} Rust ms", c.name),
+            format!("{} torch ms", c.name),
+            "torch/Rust".to_owned(),
+        ]);
     }
-    println!("{head}\n{rule}");
+    let mut t = aligndrive_table::TextTable::markdown(head).right_from(1);
     let f = |v: Option<f64>| {
         v.map_or("—".to_string(), |v| {
             if v.abs() < 1.0 {
@@ -302,16 +304,17 @@ pub fn print_table(title: &str, keys: &[(String, String)], cols: &[Column]) {
         })
     };
     for (key, label) in keys {
-        let mut line = format!("| {label} |");
+        let mut row = vec![label.clone()];
         for c in cols {
             let r = c.rust.get(key).copied();
-            let t = c.torch.as_ref().and_then(|t| t.get(key).copied());
-            let ratio = match (r, t) {
-                (Some(r), Some(t)) if r > 0.0 => format!("{:.2}x", t / r),
+            let tq = c.torch.as_ref().and_then(|t| t.get(key).copied());
+            let ratio = match (r, tq) {
+                (Some(r), Some(tq)) if r > 0.0 => format!("{:.2}x", tq / r),
                 _ => "—".into(),
             };
-            line += &format!(" {} | {} | {ratio} |", f(r), f(t));
+            row.extend([f(r), f(tq), ratio]);
         }
-        println!("{line}");
+        t.row(row);
     }
+    print!("{t}");
 }
