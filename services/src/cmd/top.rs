@@ -2,11 +2,14 @@
 //! service prefix): the launcher's process table (pid, state, restarts, last exit, last
 //! deadline miss), each stage's inputs (alive, measured rate, valid) from its health topic, and
 //! control's p50/p99/max per stage from `telemetry/stats`, rendered by
-//! [`aligndrive_telemetry::render_top`] about twice a second. `q` or Ctrl-C quits; `--once`
-//! prints one screen (once the process table and statistics over `--min-frames` frames
-//! arrived, or at `--wait-ms`) and exits.
+//! [`aligndrive_telemetry::render_top`] about twice a second, with control's safety mode and
+//! reason and the vehicle's speed. On a terminal it is a full-screen view (ratatui on
+//! crossterm: alternate screen, raw mode, restored on exit); `q`, Esc or Ctrl-C quits.
+//! `--once` prints one screen as plain text (once the process table and statistics over
+//! `--min-frames` frames arrived, or at `--wait-ms`) and exits; without a terminal on stdout
+//! the view prints a plain-text screen every interval.
 
-use std::io::Write as _;
+use std::io::IsTerminal as _;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -24,7 +27,7 @@ pub struct Args {
     /// Configuration file of the pipeline to watch (default: the embedded paper configuration).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Print one screen and exit (no terminal control).
+    /// Print one screen as plain text and exit (no terminal control).
     #[arg(long)]
     pub once: bool,
     /// Refresh period (ms).
@@ -142,59 +145,67 @@ impl View {
     }
 }
 
-/// Puts the terminal in non-canonical, no-echo mode (single keys, Ctrl-C still a signal) and
-/// restores it when dropped.
-struct RawTerminal {
-    saved: libc::termios,
-}
+/// Draws one screen of the full-screen view: the view's text in a titled frame.
+fn draw(frame: &mut ratatui::Frame<'_>, text: &str) {
+    use ratatui::style::{Modifier, Style};
+    use ratatui::text::{Line, Text};
+    use ratatui::widgets::{Block, Paragraph};
 
-impl RawTerminal {
-    fn new() -> Option<Self> {
-        // SAFETY: isatty, tcgetattr and tcsetattr on fd 0 with a valid termios buffer.
-        unsafe {
-            if libc::isatty(0) != 1 {
-                return None;
+    let lines: Vec<Line<'_>> = text
+        .lines()
+        .enumerate()
+        .map(|(k, l)| {
+            // The column header and control's line stand out.
+            if k == 1 || l.starts_with("control:") {
+                Line::styled(l, Style::new().add_modifier(Modifier::BOLD))
+            } else {
+                Line::raw(l)
             }
-            let mut t: libc::termios = std::mem::zeroed();
-            if libc::tcgetattr(0, &mut t) != 0 {
-                return None;
+        })
+        .collect();
+    let block = Block::bordered().title(" aligndrive top (q: quit) ");
+    frame.render_widget(Paragraph::new(Text::from(lines)).block(block), frame.area());
+}
+
+/// Waits up to `timeout` for a key; true if it asks to quit (`q`, Esc, Ctrl-C: raw mode turns
+/// Ctrl-C into a key).
+fn quit_key(timeout: Duration) -> anyhow::Result<bool> {
+    use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+
+    if !event::poll(timeout)? {
+        return Ok(false);
+    }
+    Ok(match event::read()? {
+        Event::Key(k) if k.kind == KeyEventKind::Press => {
+            matches!(k.code, KeyCode::Char('q' | 'Q') | KeyCode::Esc)
+                || (k.code == KeyCode::Char('c') && k.modifiers.contains(KeyModifiers::CONTROL))
+        }
+        _ => false,
+    })
+}
+
+/// The full-screen view until a quit key or the stop signal; the terminal is restored on
+/// every exit path (ratatui's hook restores it on a panic too).
+fn run_terminal(
+    subs: &Subs,
+    view: &mut View,
+    interval: Duration,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<()> {
+    let mut terminal = ratatui::try_init()?;
+    let result = (|| -> anyhow::Result<()> {
+        while !stop.load(Ordering::Relaxed) {
+            subs.poll(view)?;
+            let text = view.render();
+            terminal.draw(|f| draw(f, &text))?;
+            if quit_key(interval)? {
+                break;
             }
-            let saved = t;
-            t.c_lflag &= !(libc::ICANON | libc::ECHO);
-            t.c_cc[libc::VMIN] = 0;
-            t.c_cc[libc::VTIME] = 0;
-            (libc::tcsetattr(0, libc::TCSANOW, &t) == 0).then_some(Self { saved })
         }
-    }
-}
-
-impl Drop for RawTerminal {
-    fn drop(&mut self) {
-        // SAFETY: restores the attributes read in `new` on fd 0.
-        unsafe {
-            libc::tcsetattr(0, libc::TCSANOW, &self.saved);
-        }
-    }
-}
-
-/// Waits up to `timeout` for a key on the terminal; true if it was `q`.
-fn quit_key(timeout: Duration) -> bool {
-    let mut fds = libc::pollfd {
-        fd: 0,
-        events: libc::POLLIN,
-        revents: 0,
-    };
-    // SAFETY: poll on one valid pollfd; read into a local buffer of its length.
-    unsafe {
-        if libc::poll(&mut fds, 1, timeout.as_millis() as i32) > 0
-            && fds.revents & libc::POLLIN != 0
-        {
-            let mut b = [0u8; 16];
-            let n = libc::read(0, b.as_mut_ptr().cast(), b.len());
-            return n > 0 && b[..n as usize].iter().any(|c| *c == b'q' || *c == b'Q');
-        }
-    }
-    false
+        Ok(())
+    })();
+    ratatui::try_restore()?;
+    result
 }
 
 /// Runs the view.
@@ -228,21 +239,84 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
         print!("{}", view.render());
         return Ok(());
     }
-    let raw = RawTerminal::new();
-    let mut out = std::io::stdout();
+    if std::io::stdout().is_terminal() {
+        return run_terminal(&subs, &mut view, interval, &stop);
+    }
+    // No terminal (a pipe, a log): a plain screen every interval.
     while !stop.load(Ordering::Relaxed) {
         subs.poll(&mut view)?;
-        // Home, clear, draw.
-        writeln!(out, "\x1b[H\x1b[2J{}(q: quit)", view.render())?;
-        out.flush()?;
-        if raw.is_some() {
-            if quit_key(interval) {
-                break;
-            }
-        } else {
-            std::thread::sleep(interval);
+        println!("{}", view.render());
+        std::thread::sleep(interval);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aligndrive_contracts::messages::StageHealth;
+
+    fn view() -> View {
+        let mut health: [Option<StageHealth>; STAGES] = [None; STAGES];
+        health[Stage::Control.index()] = Some(StageHealth {
+            extra_code: ControlMode::ComfortStop as u32,
+            extra_reason: Validity::STALE,
+            ..StageHealth::default()
+        });
+        let mut h = StageHealth {
+            n_inputs: 1,
+            ..StageHealth::default()
+        };
+        h.inputs[0].producer = Stage::Sensor as u32;
+        h.inputs[0].alive = 1;
+        h.inputs[0].valid = 1;
+        h.inputs[0].rate_hz = 9.5;
+        health[Stage::Perception.index()] = Some(h);
+        View {
+            table: None,
+            vehicle: Some(VehicleState {
+                speed: 1.5,
+                odometer: 12.25,
+                ..VehicleState::default()
+            }),
+            health,
+            stats: None,
         }
     }
-    drop(raw);
-    Ok(())
+
+    #[test]
+    fn the_text_screen_shows_the_safety_mode_speed_and_input_rates() {
+        let text = view().render();
+        let drive = text.lines().find(|l| l.starts_with("control:")).unwrap();
+        assert!(drive.contains(ControlMode::ComfortStop.name()), "{drive}");
+        assert!(
+            drive.contains(&Validity(Validity::STALE).describe()),
+            "{drive}"
+        );
+        assert!(drive.contains("vehicle: 1.50 m/s, 12.2 m"), "{drive}");
+        let perception = text.lines().find(|l| l.starts_with("perception")).unwrap();
+        assert!(perception.contains("sensor:up 9.5Hz ok"), "{perception}");
+        assert!(text.contains("no process table yet") && text.contains("no statistics yet"));
+    }
+
+    #[test]
+    fn the_terminal_screen_draws_the_same_content() {
+        let text = view().render();
+        let backend = ratatui::backend::TestBackend::new(160, 16);
+        let mut terminal = ratatui::Terminal::new(backend).unwrap();
+        terminal.draw(|f| draw(f, &text)).unwrap();
+        let buf = terminal.backend().buffer();
+        let rows: Vec<String> = (0..buf.area.height)
+            .map(|y| (0..buf.area.width).map(|x| buf[(x, y)].symbol()).collect())
+            .collect();
+        assert!(rows[0].contains("aligndrive top (q: quit)"), "{rows:#?}");
+        assert!(
+            rows.iter().any(|r| r.contains("sensor:up 9.5Hz ok")),
+            "{rows:#?}"
+        );
+        assert!(
+            rows.iter().any(|r| r.contains("vehicle: 1.50 m/s")),
+            "{rows:#?}"
+        );
+    }
 }
