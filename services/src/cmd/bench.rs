@@ -11,7 +11,8 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 enum What {
-    /// Feature-tensor latency through iceoryx2 (event wake-up) vs one memcpy.
+    /// The feature tensor through iceoryx2 (event wake-up, two processes): the hand-off of a
+    /// loaned sample, and a consumer that reads every byte (latency, GB/s).
     Transport {
         /// Configuration file (default: the embedded paper configuration).
         #[arg(long)]
@@ -41,6 +42,8 @@ enum What {
         iters: u64,
         #[arg(long)]
         tag: String,
+        #[arg(long, value_enum)]
+        consumer: crate::bench::Consumer,
     },
 }
 
@@ -60,10 +63,15 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
             println!("{}", crate::bench::run_stages(&cfg, iters)?);
         }
         What::Tracing(a) => println!("{}", super::bench_tracing::run(&a)?),
-        What::TransportSub { config, iters, tag } => {
+        What::TransportSub {
+            config,
+            iters,
+            tag,
+            consumer,
+        } => {
             let mut cfg = crate::load_config(config.as_deref())?;
             crate::bench::isolate(&mut cfg, &tag);
-            crate::bench::run_subscriber(&cfg, iters)?;
+            crate::bench::run_subscriber(&cfg, iters, consumer)?;
         }
     }
     Ok(())
