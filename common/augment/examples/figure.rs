@@ -38,10 +38,17 @@ fn find_drawn(
     })
 }
 
+/// Draws docs/figures/augmentation.svg on seeded synthetic frames.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Output directory (default: the repository's `docs/figures`).
+    out_dir: Option<PathBuf>,
+}
+
 fn main() -> std::io::Result<()> {
-    let out = std::env::args()
-        .nth(1)
-        .map(PathBuf::from)
+    let args: Args = clap::Parser::parse();
+    let out = args
+        .out_dir
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/figures"));
     let synth = SynthConfig {
         seed: 5,

@@ -17,23 +17,19 @@ use std::process::ExitCode;
 
 use aligndrive_config::Config;
 
+/// Writes the generated checkpoint of the whole graph.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Configuration (its `[weights].seed` and model sizes).
+    #[arg(long)]
+    config: PathBuf,
+    /// The safetensors file to write.
+    #[arg(long)]
+    out: PathBuf,
+}
+
 fn main() -> ExitCode {
-    let mut args = std::env::args().skip(1);
-    let (mut config, mut out) = (None, None);
-    while let Some(a) = args.next() {
-        match (a.as_str(), args.next()) {
-            ("--config", Some(v)) => config = Some(PathBuf::from(v)),
-            ("--out", Some(v)) => out = Some(PathBuf::from(v)),
-            _ => {
-                eprintln!("usage: gen_weights --config CFG.toml --out W.safetensors");
-                return ExitCode::from(2);
-            }
-        }
-    }
-    let (Some(config), Some(out)) = (config, out) else {
-        eprintln!("usage: gen_weights --config CFG.toml --out W.safetensors");
-        return ExitCode::from(2);
-    };
+    let Args { config, out } = clap::Parser::parse();
     let run = || -> Result<(), String> {
         let cfg = Config::from_file(&config).map_err(|e| e.to_string())?;
         let g = aligndrive_testkit::load_graph(&cfg, None)?;

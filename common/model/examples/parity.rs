@@ -17,11 +17,24 @@ use std::process::ExitCode;
 use aligndrive_config::Config;
 use aligndrive_testkit::perception::{self, Row};
 
-fn usage(e: &str) -> ExitCode {
-    eprintln!(
-        "error: {e}\nusage: parity --config CFG --fixtures DIR [--weights W] [--tol T] [--dump F]"
-    );
-    ExitCode::from(2)
+/// Rust vs torch parity of the perception graph on exported fixtures.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Configuration of the exported graph.
+    #[arg(long)]
+    config: PathBuf,
+    /// Fixture directory (`inputs.safetensors`, `expected.safetensors`).
+    #[arg(long)]
+    fixtures: PathBuf,
+    /// Weights (a `gen_weights` file); default: generated from the configuration's seed.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Writes every Rust output to this safetensors file.
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    /// Tolerance, relative to max |expected| of each output.
+    #[arg(long, default_value_t = 1e-4)]
+    tol: f32,
 }
 
 fn summary(rows: &[Row], tol: f32, n: usize) {
@@ -51,33 +64,19 @@ fn summary(rows: &[Row], tol: f32, n: usize) {
 }
 
 fn main() -> ExitCode {
-    let mut args = std::env::args().skip(1);
-    let (mut config, mut fixtures, mut weights, mut dump, mut tol) =
-        (None, None, None, None, 1e-4f32);
-    while let Some(a) = args.next() {
-        let mut val = || args.next().ok_or_else(|| format!("{a} needs a value"));
-        let r: Result<(), String> = match a.as_str() {
-            "--config" => val().map(|v| config = Some(PathBuf::from(v))),
-            "--fixtures" => val().map(|v| fixtures = Some(PathBuf::from(v))),
-            "--weights" => val().map(|v| weights = Some(PathBuf::from(v))),
-            "--dump" => val().map(|v| dump = Some(PathBuf::from(v))),
-            "--tol" => val().and_then(|v| {
-                v.parse()
-                    .map(|t| tol = t)
-                    .map_err(|e| format!("--tol: {e}"))
-            }),
-            other => Err(format!("unknown argument `{other}`")),
-        };
-        if let Err(e) = r {
-            return usage(&e);
-        }
-    }
-    let (Some(config), Some(fixtures)) = (config, fixtures) else {
-        return usage("--config and --fixtures are required");
-    };
+    let Args {
+        config,
+        fixtures,
+        weights,
+        dump,
+        tol,
+    } = clap::Parser::parse();
     let cfg = match Config::from_file(&config) {
         Ok(c) => c,
-        Err(e) => return usage(&e.to_string()),
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
     };
     let run = || -> Result<usize, String> {
         let t0 = std::time::Instant::now();

@@ -15,7 +15,12 @@ fn time(label: &str, iters: usize, mut f: impl FnMut()) {
     eprintln!("{label:<48} {ms:9.3} ms");
 }
 
+/// Rough timings of the hot kernels at AlignDrive sizes (no options besides `--help`).
+#[derive(Debug, clap::Parser)]
+struct Args {}
+
 fn main() {
+    let _: Args = clap::Parser::parse();
     let src = WeightSource::generator(0);
     let vb = src.root();
     let fill = |n: usize| -> Vec<f32> {

@@ -8,7 +8,7 @@
 //!
 //! each in its own process with the subscriber installed globally (as `init_subscriber` does),
 //! and prints ns per span. Run: `cargo run --release -p aligndrive-telemetry --example overhead
-//! [-- N]`.
+//! [-- SPANS]`.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -82,16 +82,24 @@ fn child(mode: &str, spans: u64) {
     println!("{} {} {}", run(frames), rec.len(), rec.dropped());
 }
 
+/// Cost of the span recorder, in ns per span.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Spans recorded per configuration.
+    #[arg(default_value_t = 1_500_000)]
+    spans: u64,
+    /// Runs one configuration in this process (the example starts itself with it).
+    #[arg(long, hide = true, value_parser = ["none", "off", "on"])]
+    child: Option<String>,
+}
+
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let first = args.next();
-    if first.as_deref() == Some("--child") {
-        let mode = args.next().unwrap_or_default();
-        let spans = args.next().and_then(|a| a.parse().ok()).unwrap_or(1);
-        child(&mode, spans);
+    let args: Args = clap::Parser::parse();
+    let spans = args.spans;
+    if let Some(mode) = &args.child {
+        child(mode, spans);
         return;
     }
-    let spans: u64 = first.and_then(|a| a.parse().ok()).unwrap_or(1_500_000);
     let exe = std::env::current_exe().expect("own path");
     let measure = |mode: &str| -> (f64, String) {
         let out = std::process::Command::new(&exe)
