@@ -75,14 +75,26 @@ impl std::fmt::Display for RecordSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let files: Vec<String> = self.files.iter().map(|p| p.display().to_string()).collect();
         writeln!(f, "recorded {}", files.join(", "))?;
+        let mut table = aligndrive_table::TextTable::plain([
+            "topic",
+            "received",
+            "written",
+            "dropped (writer behind)",
+            "dropped (size limit)",
+            "frame gaps",
+        ])
+        .right_from(1);
         for t in &self.topics {
-            writeln!(
-                f,
-                "  {:<22} received {:>6}  written {:>6}  dropped (writer behind) {:>4}  dropped (size limit) {:>4}  frame gaps {:>4}",
-                t.name, t.received, t.written, t.dropped_queue, t.dropped_limit, t.frame_gaps
-            )?;
+            table.row([
+                t.name.to_string(),
+                t.received.to_string(),
+                t.written.to_string(),
+                t.dropped_queue.to_string(),
+                t.dropped_limit.to_string(),
+                t.frame_gaps.to_string(),
+            ]);
         }
-        Ok(())
+        write!(f, "{table}")
     }
 }
 
