@@ -18,65 +18,49 @@
 //! `anchor_handler.fix_scale [1, 3]` (the default `SparseBox3DKeyPointsGenerator()` handler's
 //! frozen parameter: loaded and checked, never read by `anchor_projection`).
 
+use nalgebra::Matrix4;
+
 use aligndrive_nn::{Init, Tensor, Vb, sigmoid, topk_indices_into};
 
 use super::BOX_DIM;
 
-/// A rigid 4×4 pose in f64 (row-major).
+/// A rigid 4×4 pose in f64 (nalgebra).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) struct Pose(pub [f64; 16]);
+pub(crate) struct Pose(pub Matrix4<f64>);
 
 impl Pose {
+    /// The all-zero matrix: no pose yet.
+    pub(crate) fn zero() -> Self {
+        Self(Matrix4::zeros())
+    }
+
     /// From a row-major `[4, 4]` f32 slice; `None` if not 16 finite values or not invertible.
     pub(crate) fn from_slice(v: &[f32]) -> Option<Self> {
         if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
             return None;
         }
-        let p = Self(std::array::from_fn(|i| f64::from(v[i])));
+        let p = Self(Matrix4::from_fn(|r, c| f64::from(v[r * 4 + c])));
         p.inverse().map(|_| p)
     }
 
-    /// Gauss–Jordan inverse with partial pivoting; `None` if singular.
+    /// The inverse by LU with partial pivoting (as `np.linalg.inv`); `None` if a pivot is
+    /// below 1e-12 (singular).
     pub(crate) fn inverse(&self) -> Option<Self> {
-        let mut a = self.0;
-        let mut inv = [0.0f64; 16];
-        for i in 0..4 {
-            inv[i * 4 + i] = 1.0;
+        let lu = self.0.lu();
+        if lu.u().diagonal().iter().any(|d| d.abs() < 1e-12) {
+            return None;
         }
-        for col in 0..4 {
-            let piv =
-                (col..4).max_by(|&x, &y| a[x * 4 + col].abs().total_cmp(&a[y * 4 + col].abs()))?;
-            if a[piv * 4 + col].abs() < 1e-12 {
-                return None;
-            }
-            for k in 0..4 {
-                a.swap(col * 4 + k, piv * 4 + k);
-                inv.swap(col * 4 + k, piv * 4 + k);
-            }
-            let d = a[col * 4 + col];
-            for k in 0..4 {
-                a[col * 4 + k] /= d;
-                inv[col * 4 + k] /= d;
-            }
-            for r in 0..4 {
-                if r != col {
-                    let f = a[r * 4 + col];
-                    for k in 0..4 {
-                        a[r * 4 + k] -= f * a[col * 4 + k];
-                        inv[r * 4 + k] -= f * inv[col * 4 + k];
-                    }
-                }
-            }
-        }
-        Some(Self(inv))
+        lu.try_inverse().map(Self)
     }
 
     /// `self · rhs`.
     pub(crate) fn mul(&self, rhs: &Self) -> Self {
-        Self(std::array::from_fn(|i| {
-            let (r, c) = (i / 4, i % 4);
-            (0..4).map(|k| self.0[r * 4 + k] * rhs.0[k * 4 + c]).sum()
-        }))
+        Self(self.0 * rhs.0)
+    }
+
+    /// Row-major f32 values.
+    pub(crate) fn to_f32(self) -> [f32; 16] {
+        std::array::from_fn(|i| self.0[(i / 4, i % 4)] as f32)
     }
 }
 
@@ -199,7 +183,7 @@ impl InstanceBank {
             has_confidence: false,
             mask: true,
             prev_ts: 0.0,
-            prev_pose: Pose([0.0; 16]),
+            prev_pose: Pose::zero(),
             idx: Vec::with_capacity(n),
             conf: vec![0.0; n],
             sel_f: vec![0.0; n * spec.c],
@@ -213,7 +197,7 @@ impl InstanceBank {
                 has_confidence: false,
                 mask: true,
                 prev_ts: 0.0,
-                prev_pose: Pose([0.0; 16]),
+                prev_pose: Pose::zero(),
             },
         }
     }
@@ -270,8 +254,8 @@ impl InstanceBank {
         // `pose` was checked invertible when the input was validated.
         let t = pose
             .inverse()
-            .map_or(Pose([0.0; 16]), |inv| inv.mul(&self.prev_pose));
-        let m: [f32; 16] = std::array::from_fn(|i| t.0[i] as f32);
+            .map_or(Pose::zero(), |inv| inv.mul(&self.prev_pose));
+        let m: [f32; 16] = t.to_f32();
         let rot =
             |i: usize, v: [f32; 3]| m[i * 4] * v[0] + m[i * 4 + 1] * v[1] + m[i * 4 + 2] * v[2];
         match self.kind {
@@ -383,9 +367,9 @@ mod tests {
 
     fn pose(x: f64, y: f64, yaw: f64) -> Pose {
         let (c, s) = (yaw.cos(), yaw.sin());
-        Pose([
+        Pose(Matrix4::new(
             c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, 1.84, 0.0, 0.0, 0.0, 1.0,
-        ])
+        ))
     }
 
     #[test]
@@ -396,7 +380,7 @@ mod tests {
         for r in 0..4 {
             for c in 0..4 {
                 let want = if r == c { 1.0 } else { 0.0 };
-                assert!((e.0[r * 4 + c] - want).abs() < 1e-9);
+                assert!((e.0[(r, c)] - want).abs() < 1e-9);
             }
         }
         assert!(Pose::from_slice(&[0.0; 16]).is_none());
