@@ -7,7 +7,7 @@
 //! is never modified.
 
 use aligndrive_augment::{
-    AgentBox, AgentTrack, AugmentConfig, InjectOutcome, ScenarioContext, ScenarioPlan, Vec2,
+    AgentBox, AgentTrack, AugmentConfig, InjectOutcome, Plane, ScenarioContext, ScenarioPlan, Vec2,
 };
 use aligndrive_config::Config;
 use aligndrive_contracts::layout::BOX_DIM;

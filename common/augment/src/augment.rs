@@ -7,6 +7,7 @@ use tracing::trace;
 use crate::config::{Algorithm, AugmentConfig};
 use crate::error::FrameError;
 use crate::frame::{Agent, GtFrame, frame_rng};
+use crate::geometry::Plane;
 use crate::insertion::{InsertedAgent, Role, lowest_confidence_slot, sample_plan, select_role};
 use crate::official::two_hz::TwoHzPlan;
 use crate::official::{OfficialPlan, Scene, replaced_slot};
@@ -311,7 +312,7 @@ fn augment_official(frame: &GtFrame, cfg: &AugmentConfig) -> AugmentedFrame {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{AgentBox, Vec2};
+    use crate::geometry::{AgentBox, Plane, Vec2};
 
     fn frame(step_m: f32) -> GtFrame {
         let agent = |x: f32, conf: f32| Agent {

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 
 use crate::augment::{AugmentedFrame, Outcome};
 use crate::frame::{Agent, GtFrame};
-use crate::geometry::{AgentBox, Vec2};
+use crate::geometry::{AgentBox, Plane, Vec2};
 use crate::insertion::Role;
 use crate::official::virtual_car::Geometry;
 

@@ -4,7 +4,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::FrameError;
-use crate::geometry::{AgentBox, Vec2, constant_velocity, cumulative};
+use crate::geometry::{AgentBox, Plane, Vec2, constant_velocity, cumulative};
 
 /// One agent of a frame: box, constant velocity, detection confidence, validity.
 #[derive(Debug, Clone, Copy, PartialEq)]

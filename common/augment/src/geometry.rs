@@ -5,70 +5,49 @@
 //! between the ego and an agent are **centre distances**: the paper measures "the distance
 //! between the ego's predicted positions and the agent" and never mentions box overlap.
 
-use std::ops::{Add, Mul, Sub};
+use nalgebra::Vector2;
 
-/// A point or vector in the lidar frame (metres).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Vec2 {
-    /// Right (m).
-    pub x: f32,
-    /// Forward (m).
-    pub y: f32,
-}
+/// A point or vector in the lidar frame (metres): nalgebra's `Vector2<f32>` (`x` right, `y`
+/// forward), with the plane operations of [`Plane`].
+pub type Vec2 = Vector2<f32>;
 
-impl Vec2 {
+/// The plane operations the augmentation uses on a [`Vec2`], beside nalgebra's own (`norm`,
+/// arithmetic).
+pub trait Plane: Sized {
     /// The origin, which is the ego position at t = 0 in every frame.
-    pub const ZERO: Vec2 = Vec2 { x: 0.0, y: 0.0 };
+    const ZERO: Self;
 
-    /// A point from its coordinates.
-    pub const fn new(x: f32, y: f32) -> Self {
-        Self { x, y }
-    }
-
-    /// Euclidean length.
-    pub fn norm(self) -> f32 {
-        self.x.hypot(self.y)
-    }
+    /// The unit vector at angle `yaw` from +x.
+    fn from_angle(yaw: f32) -> Self;
 
     /// Euclidean distance to `other`.
-    pub fn dist(self, other: Vec2) -> f32 {
+    fn dist(self, other: Self) -> f32;
+
+    /// The vector turned 90° counter-clockwise (the left normal of a heading).
+    fn left_normal(self) -> Self;
+
+    /// Whether both coordinates are finite.
+    fn is_finite(self) -> bool;
+}
+
+impl Plane for Vec2 {
+    const ZERO: Vec2 = Vec2::new(0.0, 0.0);
+
+    fn from_angle(yaw: f32) -> Vec2 {
+        let (s, c) = yaw.sin_cos();
+        Vec2::new(c, s)
+    }
+
+    fn dist(self, other: Vec2) -> f32 {
         (self - other).norm()
     }
 
-    /// The vector turned 90° counter-clockwise (the left normal of a heading).
-    pub fn perp(self) -> Vec2 {
+    fn left_normal(self) -> Vec2 {
         Vec2::new(-self.y, self.x)
     }
 
-    /// The unit vector at angle `yaw` from +x.
-    pub fn from_angle(yaw: f32) -> Vec2 {
-        Vec2::new(yaw.cos(), yaw.sin())
-    }
-
-    /// Whether both coordinates are finite.
-    pub fn is_finite(self) -> bool {
+    fn is_finite(self) -> bool {
         self.x.is_finite() && self.y.is_finite()
-    }
-}
-
-impl Add for Vec2 {
-    type Output = Vec2;
-    fn add(self, o: Vec2) -> Vec2 {
-        Vec2::new(self.x + o.x, self.y + o.y)
-    }
-}
-
-impl Sub for Vec2 {
-    type Output = Vec2;
-    fn sub(self, o: Vec2) -> Vec2 {
-        Vec2::new(self.x - o.x, self.y - o.y)
-    }
-}
-
-impl Mul<f32> for Vec2 {
-    type Output = Vec2;
-    fn mul(self, k: f32) -> Vec2 {
-        Vec2::new(self.x * k, self.y * k)
     }
 }
 
@@ -89,7 +68,7 @@ impl AgentBox {
     /// The four corners, counter-clockwise starting front-left.
     pub fn corners(&self) -> [Vec2; 4] {
         let f = Vec2::from_angle(self.yaw) * (0.5 * self.length);
-        let l = Vec2::from_angle(self.yaw).perp() * (0.5 * self.width);
+        let l = Vec2::from_angle(self.yaw).left_normal() * (0.5 * self.width);
         let c = self.center;
         [c + f + l, c - f + l, c - f - l, c + f - l]
     }

@@ -6,7 +6,9 @@ use rand::{Rng, RngExt};
 
 use crate::config::AugmentConfig;
 use crate::frame::{Agent, GtFrame};
-use crate::geometry::{AgentBox, Vec2, constant_velocity, cumulative, point_at, polyline_length};
+use crate::geometry::{
+    AgentBox, Plane, Vec2, constant_velocity, cumulative, point_at, polyline_length,
+};
 
 /// What the inserted agent is meant to do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -154,7 +156,7 @@ pub fn sample_near_position(
     let r = rng.random_range(cfg.near_range_m[0]..=cfg.near_range_m[1]);
     let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     let along = rng.random_range(-0.5..=0.5f32) * r;
-    w + tangent.perp() * (side * r) + tangent * along
+    w + tangent.left_normal() * (side * r) + tangent * along
 }
 
 /// SampleFarPosition: a point `r ∈ far_range_m` from `origin` (the ego) in any direction.

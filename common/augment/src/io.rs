@@ -24,7 +24,7 @@ use safetensors::{Dtype, SafeTensorError, SafeTensors};
 use crate::augment::AugmentedFrame;
 use crate::error::{AugmentError, EncodeError};
 use crate::frame::{Agent, GtFrame};
-use crate::geometry::{AgentBox, Vec2};
+use crate::geometry::{AgentBox, Plane, Vec2};
 
 /// Names of the tensors this crate reads or writes; anything else is passed through.
 pub const KNOWN_TENSORS: [&str; 7] = [

@@ -46,7 +46,7 @@ pub use augment::{
 pub use config::{AgentTiming, Algorithm, AugmentConfig, OfficialConfig, Preset};
 pub use error::{AugmentError, ConfigError, EncodeError, FrameError, ScenarioParseError};
 pub use frame::{Agent, GtFrame};
-pub use geometry::{AgentBox, Vec2};
+pub use geometry::{AgentBox, Plane, Vec2};
 pub use insertion::{InsertedAgent, Role, StartKind};
 pub use official::virtual_car::Geometry;
 pub use scenario::{AgentTrack, InjectOutcome, Injection, ScenarioContext, ScenarioPlan};

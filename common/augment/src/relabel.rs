@@ -18,7 +18,7 @@
 
 use crate::config::AugmentConfig;
 use crate::frame::GtFrame;
-use crate::geometry::{Vec2, cumulative};
+use crate::geometry::{Plane, Vec2, cumulative};
 
 /// The first step at which `ego` and `agent` centres are closer than `d_safe`.
 pub fn first_unsafe_step(ego: &[Vec2], agent: &[Vec2], d_safe: f32) -> Option<usize> {

@@ -10,7 +10,7 @@ use rand::RngExt;
 use crate::config::AugmentConfig;
 use crate::error::ScenarioParseError;
 use crate::frame::frame_rng;
-use crate::geometry::{AgentBox, Vec2, point_at};
+use crate::geometry::{AgentBox, Plane, Vec2, point_at};
 use crate::insertion::{
     InsertedAgent, InsertionPlan, Role, StartKind, lowest_confidence_index, sample_far_position,
 };
@@ -316,10 +316,10 @@ impl ScenarioPlan {
             None => -1.0,
         };
         let start = match (start_kind, self.speed_mps) {
-            (StartKind::Near, Some(v)) => waypoint + tangent.perp() * (side * v * arrival_s),
+            (StartKind::Near, Some(v)) => waypoint + tangent.left_normal() * (side * v * arrival_s),
             (StartKind::Near, None) => {
                 let r = rng.random_range(cfg.near_range_m[0]..=cfg.near_range_m[1]);
-                waypoint + tangent.perp() * (side * r)
+                waypoint + tangent.left_normal() * (side * r)
             }
             (StartKind::Far, Some(v)) => {
                 let theta = rng.random_range(0.0..std::f32::consts::TAU);

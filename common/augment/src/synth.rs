@@ -7,7 +7,7 @@
 use rand::RngExt;
 
 use crate::frame::{Agent, GtFrame, frame_rng};
-use crate::geometry::{AgentBox, Vec2, cumulative, point_at};
+use crate::geometry::{AgentBox, Plane, Vec2, cumulative, point_at};
 
 /// Parameters of the generator.
 #[derive(Debug, Clone, PartialEq)]

@@ -10,7 +10,9 @@ use aligndrive_augment::official::virtual_car::{
 };
 use aligndrive_augment::official::{Scene, replaced_slot, resample_5hz_to_2hz};
 use aligndrive_augment::synth::{SynthConfig, synth_frame};
-use aligndrive_augment::{AgentTiming, AugmentConfig, GtFrame, Outcome, Vec2, augment_frame};
+use aligndrive_augment::{
+    AgentTiming, AugmentConfig, GtFrame, Outcome, Plane, Vec2, augment_frame,
+};
 
 const SCENES: u64 = 3000;
 

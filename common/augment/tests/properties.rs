@@ -1,7 +1,7 @@
 //! Properties over thousands of seeded random scenes (a seeded loop rather than proptest: the
 //! scenes are already random, and a fixed seed keeps failures reproducible by frame id).
 
-use aligndrive_augment::geometry::cumulative;
+use aligndrive_augment::geometry::{Plane, cumulative};
 use aligndrive_augment::relabel::{Relabel, relabel};
 use aligndrive_augment::synth::{SynthConfig, synth_frame};
 use aligndrive_augment::{

@@ -22,7 +22,7 @@ use rand::Rng;
 
 use crate::config::AugmentConfig;
 use crate::frame::{Agent, GtFrame};
-use crate::geometry::{Vec2, linspace, point_at};
+use crate::geometry::{Plane, Vec2, linspace, point_at};
 use proximity::{Proximity, checked_car_positions, heading_boxes};
 use targets::{SafeTravel, StyleTarget, Targets, relabel};
 use virtual_car::{VirtualCar, sample_virtual_car};

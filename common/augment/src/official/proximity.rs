@@ -10,7 +10,7 @@
 //! is the ego after step `t + 1` against the car after steps `t + 1 ..= t + 1 + look-ahead`.
 
 use crate::config::AgentTiming;
-use crate::geometry::{AgentBox, Vec2, min_corner_distance};
+use crate::geometry::{AgentBox, Plane, Vec2, min_corner_distance};
 
 /// Half the ego's length (m): the `compute_corners_torch` default.
 pub const EGO_HALF_LENGTH_M: f32 = 2.042;

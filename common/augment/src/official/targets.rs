@@ -214,6 +214,7 @@ pub fn style_target(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Plane;
 
     fn close(a: f32, b: f32) -> bool {
         (a - b).abs() < 1e-4

@@ -66,6 +66,7 @@ pub fn plan_for_car(ego: Vec<Vec2>, car: VirtualCar, cfg: &AugmentConfig) -> Two
 mod tests {
     use super::*;
     use crate::frame::frame_rng;
+    use crate::geometry::Plane;
     use crate::official::tests::scene;
     use crate::official::virtual_car::{Geometry, straight_track};
 

@@ -10,7 +10,7 @@
 use rand::{Rng, RngExt};
 
 use crate::frame::Agent;
-use crate::geometry::{AgentBox, Vec2};
+use crate::geometry::{AgentBox, Plane, Vec2};
 
 /// Fewest path points after the ego the tables can address (the "1.5 s" rear-side collision
 /// point is path point 4).
