@@ -27,7 +27,7 @@ pub trait Plane: Sized {
     fn left_normal(self) -> Self;
 
     /// Whether both coordinates are finite.
-    fn is_finite(self) -> bool;
+    fn is_finite(&self) -> bool;
 }
 
 impl Plane for Vec2 {
@@ -46,7 +46,7 @@ impl Plane for Vec2 {
         Vec2::new(-self.y, self.x)
     }
 
-    fn is_finite(self) -> bool {
+    fn is_finite(&self) -> bool {
         self.x.is_finite() && self.y.is_finite()
     }
 }

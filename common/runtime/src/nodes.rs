@@ -11,6 +11,8 @@ use aligndrive_ipc::{
     EventLoop, FixedPublisher, FixedSubscriber, Input, Liveness, TensorPublisher, TensorSubscriber,
     Wake,
 };
+use aligndrive_model::selection::geometry::EgoFrame;
+use nalgebra::Point2;
 
 use crate::clock::{Clock, MonotonicClock};
 use crate::control::{ControlLaw, PidOutput, PlanView, command_from, decelerate, sanitize};
@@ -547,15 +549,11 @@ fn plan_implausible(
 /// into the ego frame at pose `to` (poses `[x, y, yaw, _]` in the world). Public for process
 /// replay, which re-runs the controller on the plan as control saw it.
 pub fn reframe(src: &[f32], from: [f32; 4], to: &VehicleState, dst: &mut [f32]) {
-    let (s0, c0) = from[2].sin_cos();
-    let (s1, c1) = to.yaw.sin_cos();
+    let m = EgoFrame::at(from[0], from[1], from[2]).into_frame(&EgoFrame::at(to.x, to.y, to.yaw));
     for (p, q) in src.chunks_exact(2).zip(dst.chunks_exact_mut(2)) {
-        // world = origin + x·right + y·forward, right = (sin, −cos), forward = (cos, sin)
-        let wx = from[0] + p[0] * s0 + p[1] * c0;
-        let wy = from[1] - p[0] * c0 + p[1] * s0;
-        let (dx, dy) = (wx - to.x, wy - to.y);
-        q[0] = dx * s1 - dy * c1;
-        q[1] = dx * c1 + dy * s1;
+        let r = m * Point2::new(p[0], p[1]);
+        q[0] = r.x;
+        q[1] = r.y;
     }
 }
 

@@ -13,6 +13,7 @@ use aligndrive_config::Config;
 use aligndrive_contracts::layout::frame;
 use aligndrive_contracts::messages::VehicleState;
 use aligndrive_contracts::{LayoutError, TensorLayout};
+use aligndrive_model::selection::geometry::EgoFrame;
 
 use crate::traffic_light::TrafficLights;
 
@@ -53,8 +54,7 @@ pub enum SceneError {
 /// `lidar2global` (row-major 4×4) of the ego pose: the lidar's y axis is the vehicle's heading
 /// (`yaw`, 0 = world +x), its x axis points right, its origin [`LIDAR_HEIGHT`] above the road.
 pub fn lidar2global(ego: &VehicleState) -> [f32; 16] {
-    let th = ego.yaw - std::f32::consts::FRAC_PI_2;
-    let (s, c) = th.sin_cos();
+    let (c, s) = EgoFrame::at(ego.x, ego.y, ego.yaw).cos_sin();
     [
         c,
         -s,

@@ -16,6 +16,8 @@
 
 use aligndrive_config::runtime::TrafficLightConfig;
 use aligndrive_contracts::messages::VehicleState;
+use aligndrive_model::selection::geometry::EgoFrame;
+use nalgebra::Point2;
 
 /// Lateral offset of the lights from the road's centre line (m, to the right).
 pub const SIDE_OFFSET_M: f32 = 4.5;
@@ -236,9 +238,8 @@ impl TrafficLights {
 
 /// A world point `(x, y)` in the ego's lidar frame (x right, y forward).
 fn to_lidar(ego: &VehicleState, x: f32, y: f32) -> [f32; 2] {
-    let (s, c) = ego.yaw.sin_cos();
-    let (dx, dy) = (x - ego.x, y - ego.y);
-    [dx * s - dy * c, dx * c + dy * s]
+    let p = EgoFrame::at(ego.x, ego.y, ego.yaw).to_ego(Point2::new(x, y));
+    [p.x, p.y]
 }
 
 /// Pixel bounds `[u0, v0, u1, v1]` of the box spanned by two lidar points, or `None` when a

@@ -102,7 +102,7 @@ pub fn checked_car_positions(
             let mut sums = Vec::with_capacity(track.len());
             let mut acc = Vec2::ZERO;
             for p in track {
-                acc = acc + (*p - start);
+                acc += *p - start;
                 sums.push(acc);
             }
             let n = sums.len();

@@ -1,7 +1,8 @@
 //! THE rectangle geometry of the graph (nalgebra): oriented rectangles from a pose, corners of a
 //! box moving along per-step displacements, separating-axis overlap and the exact distance
-//! between two rectangles, point-to-segment distance, and piecewise-linear placement of arc
-//! lengths on a polyline.
+//! between two rectangles, point-to-segment distance, piecewise-linear placement of arc
+//! lengths on a polyline, and the ego (lidar) frame at a world pose ([`EgoFrame`], what the
+//! runtime's scene, traffic lights and controller re-framing use).
 //!
 //! Official sources: `official:projects_sp/mmdet3d_plugin/models/longitudinal_planning/
 //! score_module/compute_b2d_score_wyh.py` (`compute_corners_torch`, `batch_exact_rect_distance`,
@@ -9,7 +10,7 @@
 //! (`batch_linear_interp`, `project_stepwise_waypoints_to_drivepath`). Frame: the lidar/ego
 //! frame, x right, y forward; yaw measured from +x.
 
-use nalgebra::{Point2, Rotation2, Vector2};
+use nalgebra::{Isometry2, Point2, Rotation2, Translation2, UnitComplex, Vector2};
 
 /// A rectangle given by its four corners in perimeter order: front-left, front-right,
 /// rear-right, rear-left of a box whose local x axis is its heading (the official corner order).
@@ -261,9 +262,61 @@ pub fn rotate(v: Vector2<f64>, angle: f64) -> Vector2<f64> {
     Rotation2::new(angle) * v
 }
 
+/// The ego (lidar) frame at a world pose: lidar x points right, y forward along the heading
+/// `yaw` (rad, from world +x), so the frame is the world rotated by `yaw − π/2`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoFrame(Isometry2<f32>);
+
+impl EgoFrame {
+    /// The frame of an ego at world `(x, y)` heading `yaw`.
+    pub fn at(x: f32, y: f32, yaw: f32) -> Self {
+        Self(Isometry2::from_parts(
+            Translation2::new(x, y),
+            UnitComplex::new(yaw - std::f32::consts::FRAC_PI_2),
+        ))
+    }
+
+    /// A point of this frame in the world.
+    pub fn to_world(&self, p: Point2<f32>) -> Point2<f32> {
+        self.0 * p
+    }
+
+    /// A world point in this frame.
+    pub fn to_ego(&self, w: Point2<f32>) -> Point2<f32> {
+        self.0.inverse_transform_point(&w)
+    }
+
+    /// The transform taking points of `self` into `other` (`other⁻¹ · self`).
+    pub fn into_frame(&self, other: &EgoFrame) -> Isometry2<f32> {
+        other.0.inverse() * self.0
+    }
+
+    /// `(cos, sin)` of the frame's rotation (`yaw − π/2`).
+    pub fn cos_sin(&self) -> (f32, f32) {
+        (self.0.rotation.cos_angle(), self.0.rotation.sin_angle())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_ego_frame_has_y_along_the_heading() {
+        // Heading world +x: a point 10 m ahead (lidar y) is 10 m along world x.
+        let f = EgoFrame::at(2.0, 1.0, 0.0);
+        let w = f.to_world(Point2::new(0.0, 10.0));
+        assert!((w.x - 12.0).abs() < 1e-5 && (w.y - 1.0).abs() < 1e-5, "{w}");
+        // Right of the ego (lidar x) is world −y at this heading.
+        let r = f.to_world(Point2::new(1.0, 0.0));
+        assert!((r.x - 2.0).abs() < 1e-5 && (r.y - 0.0).abs() < 1e-5, "{r}");
+        let back = f.to_ego(w);
+        assert!((back.x).abs() < 1e-5 && (back.y - 10.0).abs() < 1e-5);
+        // Re-framing into a frame 2 m further ahead.
+        let g = EgoFrame::at(4.0, 1.0, 0.0);
+        let q = f.into_frame(&g) * Point2::new(0.0, 10.0);
+        assert!((q.x).abs() < 1e-5 && (q.y - 8.0).abs() < 1e-5, "{q}");
+    }
 
     fn rect(x: f32, y: f32, yaw: f32, hl: f32, hw: f32) -> Rect {
         Rect::from_pose(Point2::new(x, y), yaw, hl, hw)
