@@ -214,10 +214,10 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
     );
     let mut bad = 0;
     let mut worst = (0.0f64, String::new());
-    println!(
-        "{:<34} {:>12} {:>12} {:>8}",
-        "tensor", "max|diff|", "max|exp|", "rel"
-    );
+    let mut table =
+        aligndrive_table::TextTable::plain(["tensor", "max|diff|", "max|exp|", "rel", ""])
+            .right_from(1);
+    table.set_align(4, aligndrive_table::Align::Left);
     for (name, (shape, want)) in &expected {
         let have = &got[name];
         assert_eq!(
@@ -239,10 +239,13 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
             diff <= 1e-4 * scale.max(f64::MIN_POSITIVE)
         };
         let rel = diff / scale.max(f64::MIN_POSITIVE);
-        println!(
-            "{name:<34} {diff:>12.3e} {scale:>12.3e} {rel:>8.1e}{}",
-            if ok { "" } else { "  FAIL" }
-        );
+        table.row([
+            name.clone(),
+            format!("{diff:.3e}"),
+            format!("{scale:.3e}"),
+            format!("{rel:.1e}"),
+            if ok { "" } else { "FAIL" }.to_owned(),
+        ]);
         if !ok {
             bad += 1;
         }
@@ -250,6 +253,7 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
             worst = (rel, name.clone());
         }
     }
+    print!("{table}");
     println!(
         "{} tensors compared, worst relative error {:.3e} ({})",
         expected.len(),
