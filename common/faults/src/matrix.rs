@@ -134,8 +134,19 @@ pub fn expected(kind: FaultKind) -> Vec<Detection> {
     }
 }
 
+/// The drop probability of a `drop` cell: 0.7, but 0.95 for the vehicle. Its states come at
+/// 50 Hz and control's deadline spans 15 of them (tiny, default): at 0.7 the seeded pattern's
+/// longest gap over the 3 s window is 9 periods (180 ms), a degradation control rightly
+/// tolerates, and the cell's detection depended on scheduling jitter (seen: detected under
+/// load, undetected on a quiet machine). At 0.95 the longest gap is 78 periods (1.56 s), so
+/// the deadline must fire (`drop_cells_outlast_their_consumer_deadline` in the services'
+/// matrix selection checks it against the configuration).
+pub fn drop_p(process: Stage) -> f64 {
+    if process == Stage::Vehicle { 0.95 } else { 0.7 }
+}
+
 /// The concrete plan of a matrix cell: crash / exit (code 3) / hang 2 s / delay 400 ms for
-/// 1 s (counted in delayed frames) / drop p = 0.7 for 3 s / duplicate 2 s / freeze 2 s / corrupt NaN once at the trigger
+/// 1 s (counted in delayed frames) / drop p = [`drop_p`] for 3 s / duplicate 2 s / freeze 2 s / corrupt NaN once at the trigger
 /// frame; clock skew −500 ms; slow start 3 s.
 pub fn cell_plan(process: Stage, kind: FaultKind, timing: &MatrixTiming) -> FaultPlan {
     let at = timing.frames(process, timing.trigger_s);
@@ -165,7 +176,7 @@ pub fn cell_plan(process: Stage, kind: FaultKind, timing: &MatrixTiming) -> Faul
             ..p
         },
         FaultKind::Drop => FaultParams {
-            p: Some(0.7),
+            p: Some(drop_p(process)),
             frame: Some(at),
             frames: lasting(3.0),
             seed: Some(7),

@@ -299,6 +299,35 @@ mod tests {
         Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").unwrap()
     }
 
+    /// The vehicle's drop cell must be detectable by construction: its seeded pattern (the
+    /// injector decides each frame from seed, process and frame only) holds a gap of at least
+    /// twice control's vehicle-state deadline, so the verdict never hangs on scheduling jitter.
+    #[cfg(feature = "fault-injection")]
+    #[test]
+    fn drop_cells_outlast_their_consumer_deadline() {
+        use aligndrive_faults::{FaultInjector, PublishAction};
+        let cfg = tiny();
+        let timing = timing_for(&cfg, crate::cmd::faults::DEFAULT_TRIGGER_S);
+        let cells = full_cells(&cfg, &[Stage::Vehicle], &[FaultKind::Drop], &timing).unwrap();
+        assert_eq!(cells.len(), 1);
+        let k = Stage::Vehicle.index();
+        let period_ms = cfg.runtime.producer_periods_ms()[k];
+        let deadline_ms = cfg.runtime.stage_budgets()[k].deadline_ms as f64;
+        let mut inj = FaultInjector::new(Some(cells[0].plan.clone())).unwrap();
+        let (mut longest, mut run) = (0u64, 0u64);
+        for f in 0..2_000u64 {
+            let skip = inj.before_publish(f, f * (period_ms * 1e6) as u64) == PublishAction::Skip;
+            run = if skip { run + 1 } else { 0 };
+            longest = longest.max(run);
+        }
+        let gap_ms = (longest + 1) as f64 * period_ms;
+        assert!(
+            gap_ms >= 2.0 * deadline_ms,
+            "{}: longest gap {gap_ms} ms against a {deadline_ms} ms deadline",
+            cells[0].plan
+        );
+    }
+
     #[test]
     fn selections_are_parsed_and_malformed_ones_refused() {
         assert_eq!(parse_processes(None).unwrap(), Stage::ALL.to_vec());
