@@ -8,10 +8,12 @@
 //! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
 //! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
 
+use crate::conv_bf16::{self, PackedBf16};
 use crate::conv_gemm::{self, Geom, Packed};
 use crate::matmul::matmul_nn;
 use crate::norm::NORM_EPS;
 use crate::parallel;
+use crate::precision::{Bf16Kernel, Precision, bf16_kernel, round_bf16};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
 use crate::winograd::{self, WinogradWeights};
@@ -36,6 +38,11 @@ pub struct Conv2d {
     winograd: Option<WinogradWeights>,
     /// Whether [`Conv2d::with_winograd`] allows the Winograd path (default on).
     winograd_on: bool,
+    /// The bf16 kernel when [`Conv2d::with_precision`] switched this conv to bf16 (then
+    /// `weight` holds the bf16-rounded weights); None for fp32.
+    bf16: Option<Bf16Kernel>,
+    /// bf16-pair weights for the AVX512-BF16 kernel (bf16 mode on such a CPU only).
+    packed_bf16: Option<PackedBf16>,
 }
 
 /// Reusable im2col / packing buffers for [`Conv2d::forward`] (grown on demand, never shrunk).
@@ -141,12 +148,23 @@ impl Conv2d {
             packed: None,
             winograd: None,
             winograd_on: true,
+            bf16: None,
+            packed_bf16: None,
         }
         .repacked()
     }
 
     /// Re-packs the weights for the fast kernel (after any change to `weight`/`bias`).
     fn repacked(mut self) -> Self {
+        let k = self.in_ch * self.kh * self.kw;
+        if let Some(kernel) = self.bf16 {
+            self.weight.iter_mut().for_each(|w| *w = round_bf16(*w));
+            self.packed = None;
+            self.winograd = None;
+            self.packed_bf16 = (kernel == Bf16Kernel::Avx512Bf16)
+                .then(|| PackedBf16::new(&self.weight, self.bias.as_deref(), self.out_ch, k));
+            return self;
+        }
         self.packed = conv_gemm::available().then(|| {
             Packed::new(
                 &self.weight,
@@ -168,6 +186,35 @@ impl Conv2d {
     /// path instead (measured: tiny perception 180 ms with every conv packed).
     fn fast_pays(oh: usize, ow: usize) -> bool {
         oh * ow >= conv_gemm::NR
+    }
+
+    /// Runs this conv at `precision`. `Bf16` rounds the weights to bf16 once, here, and each
+    /// call rounds its input to bf16 and accumulates in fp32 on this CPU's bf16 kernel
+    /// ([`crate::precision`]: AVX512-BF16, or the portable im2col + faer path on non-x86
+    /// targets; Winograd is not used in bf16). Where the CPU has no bf16 kernel (x86-64
+    /// without AVX512-BF16) the conv stays fp32: resolve the precision once per model with
+    /// [`crate::precision::resolve`], which logs that fallback. The bias and every epilogue
+    /// stay fp32. `Fp32` after `Bf16` does not restore the rounded weights.
+    pub fn with_precision(self, precision: Precision) -> Self {
+        match (precision, bf16_kernel()) {
+            (Precision::Bf16, Some(kernel)) => self.with_bf16_kernel(kernel),
+            _ => self,
+        }
+    }
+
+    /// bf16 on a given kernel (tests run the portable one on x86 as the AVX512-BF16 twin).
+    pub(crate) fn with_bf16_kernel(mut self, kernel: Bf16Kernel) -> Self {
+        self.bf16 = Some(kernel);
+        self.repacked()
+    }
+
+    /// The precision this conv runs at.
+    pub fn precision(&self) -> Precision {
+        if self.bf16.is_some() {
+            Precision::Bf16
+        } else {
+            Precision::Fp32
+        }
     }
 
     /// Allows (`true`, the default) or forbids Winograd F(2×2, 3×3) for this conv. It applies
@@ -313,6 +360,20 @@ impl Conv2d {
                 r.len()
             );
         }
+        if let Some(packed) = self
+            .packed_bf16
+            .as_ref()
+            .filter(|_| Self::fast_pays(oh, ow))
+        {
+            let g = self.geom(h, w, oh, ow);
+            let threads = Self::threads_for(len.saturating_mul(g.k()));
+            let pack = ensure(
+                &mut scratch.pack,
+                threads * PackedBf16::scratch_per_thread(),
+            );
+            conv_bf16::conv(&g, packed, x, n, out, residual, relu, pack, threads);
+            return (oh, ow);
+        }
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let macs = len.saturating_mul(self.in_ch * 9);
             let threads = if macs >= 1 << 20 {
@@ -326,35 +387,21 @@ impl Conv2d {
         }
         match self.packed.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             Some(packed) => {
-                let g = Geom {
-                    cin: self.in_ch,
-                    h,
-                    w,
-                    kh: self.kh,
-                    kw: self.kw,
-                    stride: self.stride,
-                    pad: self.padding,
-                    oh,
-                    ow,
-                };
-                let macs = len.saturating_mul(self.in_ch * self.kh * self.kw);
-                let threads = if macs >= 1 << 20 {
-                    crate::parallel::num_threads()
-                } else {
-                    1
-                };
+                let g = self.geom(h, w, oh, ow);
+                let threads = Self::threads_for(len.saturating_mul(g.k()));
                 let pack = ensure(&mut scratch.pack, threads * Packed::scratch_per_thread());
                 conv_gemm::conv(&g, packed, x, n, out, residual, relu, pack, threads);
             }
             None => {
                 let (in_len, out_len) = (self.in_ch * h * w, self.out_ch * oh * ow);
                 for i in 0..n {
-                    self.forward_portable(
+                    self.portable(
                         &x[i * in_len..(i + 1) * in_len],
                         h,
                         w,
                         &mut out[i * out_len..(i + 1) * out_len],
                         scratch,
+                        self.bf16.is_some(),
                     );
                 }
                 let out = &mut out[..len];
@@ -410,6 +457,30 @@ impl Conv2d {
         (oh, ow)
     }
 
+    /// The packed kernels' geometry of one `h × w → oh × ow` image.
+    fn geom(&self, h: usize, w: usize, oh: usize, ow: usize) -> Geom {
+        Geom {
+            cin: self.in_ch,
+            h,
+            w,
+            kh: self.kh,
+            kw: self.kw,
+            stride: self.stride,
+            pad: self.padding,
+            oh,
+            ow,
+        }
+    }
+
+    /// Pool threads for a packed call of `macs` multiply-adds (small convs stay on one).
+    fn threads_for(macs: usize) -> usize {
+        if macs >= 1 << 20 {
+            crate::parallel::num_threads()
+        } else {
+            1
+        }
+    }
+
     /// Checks buffer sizes for `n` images of `h × w`; returns `(H_out, W_out)`.
     fn check_dims(&self, x: &[f32], n: usize, h: usize, w: usize, out: &[f32]) -> (usize, usize) {
         assert!(
@@ -432,7 +503,9 @@ impl Conv2d {
 
     /// The portable path of [`Conv2d::forward`] (one image): bias fill, then a 1×1 stride-1
     /// conv as a plain matmul and others through im2col in `scratch`, with faer's kernel split
-    /// over the pool. Used where AVX-512F is missing; public for side-by-side benchmarks.
+    /// over the pool. Used where AVX-512F is missing; public for side-by-side benchmarks. In
+    /// bf16 mode ([`Conv2d::with_precision`]) the input is rounded to bf16 on its way into the
+    /// im2col buffer: the portable bf16 path.
     ///
     /// # Panics
     /// If `x` or `out` is too short, or the kernel exceeds the padded input.
@@ -443,6 +516,19 @@ impl Conv2d {
         w: usize,
         out: &mut [f32],
         scratch: &mut ConvScratch,
+    ) -> (usize, usize) {
+        self.portable(x, h, w, out, scratch, self.bf16.is_some())
+    }
+
+    /// [`Conv2d::forward_portable`], rounding the input to bf16 when `round`.
+    fn portable(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+        round: bool,
     ) -> (usize, usize) {
         let (oh, ow) = self.check_dims(x, 1, h, w, out);
         let p = oh * ow;
@@ -456,12 +542,19 @@ impl Conv2d {
             }
             None => out.fill(0.0),
         }
-        if self.is_pointwise() {
+        if self.is_pointwise() && !round {
             matmul_nn(out, &self.weight, &x[..k * p], self.out_ch, k, p, true);
             return (oh, ow);
         }
         let col = ensure(&mut scratch.col, k * p);
-        self.im2col(x, h, w, oh, ow, col);
+        if self.is_pointwise() {
+            col.copy_from_slice(&x[..k * p]);
+        } else {
+            self.im2col(x, h, w, oh, ow, col);
+        }
+        if round {
+            col.iter_mut().for_each(|v| *v = round_bf16(*v));
+        }
         matmul_nn(out, &self.weight, col, self.out_ch, k, p, true);
         (oh, ow)
     }
@@ -501,7 +594,9 @@ impl Conv2d {
         parallel::for_each_chunk_mut(col, p.max(1), threads, &|r, row| fill((r, row)));
     }
 
-    /// Direct (7-loop) reference twin of [`Conv2d::forward`].
+    /// Direct (7-loop) reference twin of [`Conv2d::forward`] (f64 sums). In bf16 mode its
+    /// weights are the bf16-rounded ones and the input is rounded to bf16 as it is read: the
+    /// exact bf16 products the bf16 kernels sum in fp32.
     pub fn forward_reference(
         &self,
         x: &[f32],
@@ -509,6 +604,11 @@ impl Conv2d {
         w: usize,
         out: &mut [f32],
     ) -> (usize, usize) {
+        let read: fn(f32) -> f32 = if self.bf16.is_some() {
+            round_bf16
+        } else {
+            std::convert::identity
+        };
         let (oh, ow) = self.out_hw(h, w);
         let (kh, kw, s, pad) = (
             self.kh,
@@ -529,7 +629,7 @@ impl Conv2d {
                                     continue;
                                 }
                                 let wv = self.weight[((o * self.in_ch + ci) * kh + i) * kw + j];
-                                let xv = x[(ci * h + iy as usize) * w + ix as usize];
+                                let xv = read(x[(ci * h + iy as usize) * w + ix as usize]);
                                 acc += f64::from(wv) * f64::from(xv);
                             }
                         }
@@ -677,6 +777,75 @@ mod tests {
                     (oh, ow)
                 );
                 assert_close(&out, &expected, 1e-4);
+            }
+        }
+    }
+
+    /// `‖a − b‖₂ / ‖b‖₂`.
+    fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+        let (mut d, mut n) = (0.0f64, 0.0f64);
+        for (x, y) in a.iter().zip(b) {
+            d += f64::from(x - y).powi(2);
+            n += f64::from(*y).powi(2);
+        }
+        (d / n.max(f64::MIN_POSITIVE)).sqrt()
+    }
+
+    #[test]
+    fn bf16_kernels_match_the_bf16_reference_and_stay_near_fp32() {
+        let src = WeightSource::generator(14);
+        // The ResNet/FPN kinds: the 7x7/2 stem (odd depth 147), 3x3 s1 and s2, 1x1 s1 and s2,
+        // a deep 1x1 (several depth blocks), odd channel counts, maps below one pixel tile.
+        let cases = [
+            (3, 16, 7, 2, 3, 23, 30),
+            (40, 13, 3, 1, 1, 20, 25),
+            (33, 72, 3, 2, 1, 17, 26),
+            (300, 70, 1, 1, 0, 11, 20),
+            (9, 24, 1, 2, 0, 15, 22),
+            (64, 32, 3, 1, 1, 4, 4),
+        ];
+        let native = bf16_kernel();
+        if native.is_none() {
+            eprintln!("bf16: this CPU has no bf16 kernel; only the portable path is tested");
+        }
+        for (t, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+            let fp32 = Conv2d::load(&src.root().pp(t), ci, co, k, s, p, true);
+            let n = 2;
+            let (oh, ow) = fp32.out_hw(h, w);
+            let x = randn(n * ci * h * w, 40 + t as u64);
+            let res = randn(n * co * oh * ow, 50 + t as u64);
+            let mut convs = vec![fp32.clone().with_bf16_kernel(Bf16Kernel::Portable)];
+            if native.is_some() {
+                let c = fp32.clone().with_precision(Precision::Bf16);
+                assert_eq!(c.precision(), Precision::Bf16);
+                convs.push(c);
+            }
+            let mut sc = ConvScratch::default();
+            for conv in &convs {
+                for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
+                    let mut out = vec![f32::NAN; n * co * oh * ow];
+                    conv.forward_fused(&x, n, h, w, &mut out, residual, relu, &mut sc);
+                    // Same bf16 products, summed in fp32 here and in f64 by the twin.
+                    let twin = fused_reference(conv, &x, n, h, w, residual, relu);
+                    assert_close(&out, &twin, 1e-4);
+                    let exact = fused_reference(&fp32, &x, n, h, w, residual, relu);
+                    let err = rel_l2(&out, &exact);
+                    eprintln!(
+                        "bf16 conv case {t} ({:?}): rel. L2 error vs fp32 {err:.2e}",
+                        conv.bf16
+                    );
+                    assert!(err < 8e-3, "case {t}: bf16 rel. error {err}");
+                }
+            }
+            let mut cl = vec![0.0; co * oh * ow];
+            let mut chw = vec![0.0; co * oh * ow];
+            let conv = convs.last().expect("one conv at least");
+            conv.forward_channels_last(&x, h, w, &mut cl, &mut sc);
+            conv.forward(&x, h, w, &mut chw, &mut sc);
+            for c in 0..co {
+                for px in 0..oh * ow {
+                    assert_eq!(cl[px * co + c], chw[c * oh * ow + px]);
+                }
             }
         }
     }

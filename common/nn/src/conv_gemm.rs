@@ -20,13 +20,13 @@ pub(crate) const MR: usize = 8;
 pub(crate) const NR: usize = 48;
 /// Depth of a packed block of the receptive field: one `KC × NR` micro-panel of the input
 /// (24 KiB) stays in L1 while every channel block's `MR × KC` weights stream from L2.
-const KC: usize = 128;
+pub(crate) const KC: usize = 128;
 /// Output positions of one task's packed block (4 micro-panels).
-const NB: usize = 4 * NR;
+pub(crate) const NB: usize = 4 * NR;
 
 /// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
 /// last block, e.g. the stem's 147 = 74 + 73 rather than 128 + 19).
-fn depth_step(k: usize) -> usize {
+pub(crate) fn depth_step(k: usize) -> usize {
     k.div_ceil(k.div_ceil(KC).max(1)).max(1)
 }
 
@@ -45,10 +45,10 @@ pub(crate) struct Geom {
 }
 
 impl Geom {
-    fn k(&self) -> usize {
+    pub(crate) fn k(&self) -> usize {
         self.cin * self.kh * self.kw
     }
-    fn p(&self) -> usize {
+    pub(crate) fn p(&self) -> usize {
         self.oh * self.ow
     }
 }
@@ -100,7 +100,15 @@ impl Packed {
 
 /// Packs rows `kb..kb+kc` of image `x`'s im2col matrix for positions `p0..p0+nb` into
 /// micro-panels: `dst[(panel·kc + kk)·NR + q]` (positions past `nb` are 0).
-fn pack_b(g: &Geom, x: &[f32], kb: usize, kc: usize, p0: usize, nb: usize, dst: &mut [f32]) {
+pub(crate) fn pack_b(
+    g: &Geom,
+    x: &[f32],
+    kb: usize,
+    kc: usize,
+    p0: usize,
+    nb: usize,
+    dst: &mut [f32],
+) {
     let (h, w, ow, s) = (g.h, g.w, g.ow, g.stride);
     let pointwise = g.kh == 1 && g.kw == 1 && s == 1 && g.pad == 0;
     let panels = nb.div_ceil(NR);

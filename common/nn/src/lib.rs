@@ -1,5 +1,5 @@
-//! fp32 neural-network kernels for AlignDrive-RT (faer matmul) and the strict safetensors
-//! checkpoint loader with a seeded weight generator.
+//! fp32 neural-network kernels for AlignDrive-RT (faer matmul; bf16 convolutions on request,
+//! [`precision`]) and the strict safetensors checkpoint loader with a seeded weight generator.
 //!
 //! # Conventions
 //! - Data are plain row-major `&[f32]` slices with dims passed explicitly. Tokens are rows: an
@@ -19,6 +19,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+mod conv_bf16;
 mod conv_gemm;
 pub mod distance_attention;
 pub mod ffn;
@@ -28,6 +29,7 @@ pub mod norm;
 pub mod parallel;
 pub mod pool;
 pub mod posenc;
+pub mod precision;
 pub mod sampling;
 mod sdpa;
 pub mod seq;
@@ -53,6 +55,7 @@ pub use posenc::{
     gen_sineembed_for_position, nerf_positional_encoding, pos2posemb1d, sincos_1d_table,
     sincos_1d_table_vec,
 };
+pub use precision::Precision;
 pub use sampling::{
     FeatureGeometry, FeatureMaps, deformable_aggregation, deformable_aggregation_reference,
 };

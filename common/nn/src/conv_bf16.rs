@@ -1,0 +1,370 @@
+//! Convolution as a packed bf16 GEMM on AVX512-BF16 (`vdpbf16ps`), fp32 accumulation, with
+//! the fp32 kernel's fused epilogue (bias, residual add, ReLU).
+//!
+//! Same blocking as [`crate::conv_gemm`] (8 output channels × 48 positions per micro-tile,
+//! 24 zmm accumulators, tasks over image × position block × channel block on the crate's
+//! pool), with the receptive field taken in pairs: `vdpbf16ps` adds `a₀b₀ + a₁b₁` of two bf16
+//! pairs into each fp32 lane. So the weights are packed once at load as bf16 pairs
+//! `a[(mb·K₂ + r₂)·MR + i] = (W[mb·MR+i][2r₂+1] << 16) | W[..][2r₂]` (`K₂ = ⌈K/2⌉`, zero
+//! padded), and each task packs its `KC × NB` block of the im2col matrix in fp32 (the fp32
+//! kernel's packer) and converts it (`vcvtne2ps2bf16`, nearest-even) into pair panels
+//! `b[(panel·kc₂ + r₂)·NR + q] = (X̂[2r₂+1][q] << 16) | X̂[2r₂][q]`. Nothing is allocated
+//! per call. The twin is the portable bf16 path of [`crate::Conv2d`] (bf16-rounded inputs on
+//! im2col + faer): both multiply the same bf16 values exactly and differ only in the order of
+//! the fp32 sums.
+
+use crate::conv_gemm::{Geom, KC, MR, NB, NR, depth_step, pack_b};
+use crate::parallel::{self, SyncPtr};
+use crate::precision::bf16_bits;
+
+/// A conv's weights as bf16 pairs for the micro-kernel, and the bias padded to whole panels.
+#[derive(Clone, Debug)]
+pub(crate) struct PackedBf16 {
+    a: Vec<u32>,
+    bias: Vec<f32>,
+    cout: usize,
+    /// Pairs of the receptive field, `⌈K/2⌉`.
+    k2: usize,
+}
+
+/// Depth of a packed block: the fp32 kernel's, rounded up to an even count so that blocks
+/// start on a pair (only the last block of an odd `k` is odd; its missing half-pair is 0).
+fn depth_step_even(k: usize) -> usize {
+    let s = depth_step(k);
+    (s + (s & 1)).min(KC)
+}
+
+/// A pair of bf16 bit patterns in one lane: `lo` in the low half (the even `k`).
+fn pair(lo: f32, hi: f32) -> u32 {
+    u32::from(bf16_bits(lo)) | (u32::from(bf16_bits(hi)) << 16)
+}
+
+impl PackedBf16 {
+    /// Rounds `weight [cout, k]` (row-major) to bf16 pairs and keeps `bias [cout]` (none = 0).
+    pub(crate) fn new(weight: &[f32], bias: Option<&[f32]>, cout: usize, k: usize) -> Self {
+        let (mblocks, k2) = (cout.div_ceil(MR), k.div_ceil(2));
+        let mut a = vec![0u32; mblocks * k2 * MR];
+        for co in 0..cout {
+            let (mb, i) = (co / MR, co % MR);
+            let row = &weight[co * k..(co + 1) * k];
+            for r2 in 0..k2 {
+                let hi = row.get(2 * r2 + 1).copied().unwrap_or(0.0);
+                a[(mb * k2 + r2) * MR + i] = pair(row[2 * r2], hi);
+            }
+        }
+        let mut b = vec![0.0; mblocks * MR];
+        if let Some(bias) = bias {
+            b[..cout].copy_from_slice(&bias[..cout]);
+        }
+        Self {
+            a,
+            bias: b,
+            cout,
+            k2,
+        }
+    }
+
+    /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block and its
+    /// bf16-pair panels.
+    pub(crate) fn scratch_per_thread() -> usize {
+        KC * NB + KC.div_ceil(2) * NB
+    }
+}
+
+/// One call of the bf16 convolution: `x [n, cin, h, w]` → `out [n, cout, oh, ow]`
+/// (`residual` like `out`), as [`crate::conv_gemm::conv`]. `pack` must hold
+/// `threads · PackedBf16::scratch_per_thread()` floats.
+///
+/// # Panics
+/// If AVX512-BF16 is not available or a buffer is too short (callers check first).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv(
+    g: &Geom,
+    wts: &PackedBf16,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    residual: Option<&[f32]>,
+    relu: bool,
+    pack: &mut [f32],
+    threads: usize,
+) {
+    assert!(
+        crate::precision::bf16_kernel() == Some(crate::precision::Bf16Kernel::Avx512Bf16),
+        "conv_bf16: AVX512-BF16 not available"
+    );
+    let (k, p, cout) = (g.k(), g.p(), wts.cout);
+    assert_eq!(
+        wts.k2,
+        k.div_ceil(2),
+        "conv_bf16: weights packed for another depth"
+    );
+    let in_len = g.cin * g.h * g.w;
+    assert!(x.len() >= n * in_len && out.len() >= n * cout * p);
+    if let Some(r) = residual {
+        assert!(r.len() >= n * cout * p);
+    }
+    let per = PackedBf16::scratch_per_thread();
+    assert!(pack.len() >= threads.max(1) * per);
+    if n == 0 || p == 0 || cout == 0 {
+        return;
+    }
+    let mblocks = cout.div_ceil(MR);
+    let pblocks = p.div_ceil(NB);
+    let units = n * pblocks;
+    let want = 4 * threads;
+    let mchunks = if threads > 1 && units < want {
+        want.div_ceil(units).min(mblocks / 8).max(1)
+    } else {
+        1
+    };
+    let tasks = units * mchunks;
+    let outp = SyncPtr(out.as_mut_ptr());
+    let packp = SyncPtr(pack.as_mut_ptr());
+    let k2 = wts.k2;
+    let task = |t: usize, thread: usize| {
+        let (unit, mc) = (t / mchunks, t % mchunks);
+        let (img, pb) = (unit / pblocks, unit % pblocks);
+        let p0 = pb * NB;
+        let nb = NB.min(p - p0);
+        let mstep = mblocks.div_ceil(mchunks);
+        let (m_lo, m_hi) = ((mc * mstep).min(mblocks), ((mc + 1) * mstep).min(mblocks));
+        if m_lo == m_hi {
+            return;
+        }
+        let (o, pk) = (outp, packp);
+        // SAFETY: each pool thread index owns its own `per`-float slice of `pack`; its tail is
+        // viewed as u32 words (same size and alignment, every bit pattern valid).
+        let (f, bh) = unsafe {
+            let base = pk.0.add(thread * per);
+            (
+                std::slice::from_raw_parts_mut(base, KC * NB),
+                std::slice::from_raw_parts_mut(
+                    base.add(KC * NB).cast::<u32>(),
+                    KC.div_ceil(2) * NB,
+                ),
+            )
+        };
+        let ximg = &x[img * in_len..(img + 1) * in_len];
+        let panels = nb.div_ceil(NR);
+        let kstep = depth_step_even(k);
+        let mut kb = 0;
+        while kb < k {
+            let kc = kstep.min(k - kb);
+            let kc2 = kc.div_ceil(2);
+            pack_b(g, ximg, kb, kc, p0, nb, f);
+            // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
+            // panels of `kc2 × NR`; AVX512-BF16 is present (asserted above).
+            unsafe { to_pairs(f, bh, panels, kc) };
+            for panel in 0..panels {
+                let cols = NR.min(nb - panel * NR);
+                let b = &bh[panel * kc2 * NR..(panel + 1) * kc2 * NR];
+                for mb in m_lo..m_hi {
+                    let rows = MR.min(cout - mb * MR);
+                    let a = &wts.a[(mb * k2 + kb / 2) * MR..(mb * k2 + kb / 2 + kc2) * MR];
+                    let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+                    let c_off = (img * cout + mb * MR) * p + p0 + panel * NR;
+                    let res = residual.map(|r| &r[c_off..]);
+                    // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
+                    // `out` (asserted lengths) and belongs to this task alone (tasks cover
+                    // disjoint (image, positions, channel-block) ranges); AVX512-BF16 is present.
+                    unsafe {
+                        micro(
+                            kc2,
+                            a.as_ptr(),
+                            b.as_ptr(),
+                            o.0.add(c_off),
+                            p,
+                            rows,
+                            cols,
+                            kb == 0,
+                            kb + kc == k,
+                            bias.as_ptr(),
+                            res.map_or(std::ptr::null(), |r| r.as_ptr()),
+                            relu,
+                        );
+                    }
+                }
+            }
+            kb += kc;
+        }
+    };
+    parallel::parallel_for(tasks, threads, &task);
+    crate::matmul::clear_upper_simd_state();
+}
+
+/// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair panels
+/// `bh[(panel·kc₂ + r₂)·NR + q]` (nearest-even; an odd `kc`'s last pair has a 0 high half).
+///
+/// # Safety
+/// AVX512-BF16 (with AVX512-BW) must be available; `f` holds `panels·kc·NR` floats and `bh`
+/// `panels·⌈kc/2⌉·NR` words.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize) {
+    use std::arch::x86_64::*;
+    let kc2 = kc.div_ceil(2);
+    assert!(f.len() >= panels * kc * NR && bh.len() >= panels * kc2 * NR);
+    // Lane 2q takes element q (the low row), lane 2q+1 element 16 + q (the high row).
+    let mut idx = [0i16; 32];
+    for (i, v) in idx.iter_mut().enumerate() {
+        *v = ((i / 2) + 16 * (i % 2)) as i16;
+    }
+    // SAFETY: `idx` is 64 bytes; loads and stores stay within the asserted extents.
+    unsafe {
+        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
+        let zero = _mm512_setzero_ps();
+        for panel in 0..panels {
+            for r2 in 0..kc2 {
+                let lo = f.as_ptr().add((panel * kc + 2 * r2) * NR);
+                let has_hi = 2 * r2 + 1 < kc;
+                let dst = bh.as_mut_ptr().add((panel * kc2 + r2) * NR);
+                for v in 0..NR / 16 {
+                    let l = _mm512_loadu_ps(lo.add(16 * v));
+                    let h = if has_hi {
+                        _mm512_loadu_ps(lo.add(NR + 16 * v))
+                    } else {
+                        zero
+                    };
+                    let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(h, l));
+                    let inter = _mm512_permutexvar_epi16(idx, both);
+                    _mm512_storeu_si512(dst.add(16 * v).cast(), inter);
+                }
+            }
+        }
+    }
+}
+
+/// The 8×48 bf16 micro-kernel: `C (= | +=) A·B` over `kc2` pairs, then on the last depth
+/// block `+ bias`, `+ residual`, ReLU; stores `rows × cols` of the tile.
+///
+/// # Safety
+/// AVX512-BF16 (with AVX512-BW) must be available; `a` holds `kc2·MR`, `b` `kc2·NR` words;
+/// `c` (and `res` unless null) address `rows` rows of `cols` floats at stride `ldc`; `bias`
+/// holds `MR` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro(
+    kc2: usize,
+    a: *const u32,
+    b: *const u32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    last: bool,
+    bias: *const f32,
+    res: *const f32,
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let mask = |v: usize| -> __mmask16 {
+        let valid = cols.saturating_sub(16 * v).min(16);
+        ((1u32 << valid) - 1) as __mmask16
+    };
+    let m = [mask(0), mask(1), mask(2)];
+    let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+    // SAFETY (whole body): pointers and extents as documented by the caller; masked loads and
+    // stores touch only the valid `cols` lanes, rows past `rows` are never addressed; the
+    // transmutes reinterpret 64-byte vectors of bf16 pairs.
+    unsafe {
+        if !first {
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                if r < rows {
+                    let row = c.add(r * ldc);
+                    for (v, a_v) in acc_r.iter_mut().enumerate() {
+                        *a_v = _mm512_maskz_loadu_ps(m[v], row.add(16 * v));
+                    }
+                }
+            }
+        }
+        for kk in 0..kc2 {
+            let bp = b.add(kk * NR);
+            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.cast()));
+            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.add(16).cast()));
+            let b2: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.add(32).cast()));
+            let ap = a.add(kk * MR);
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ap.add(r) as i32));
+                acc_r[0] = _mm512_dpbf16_ps(acc_r[0], av, b0);
+                acc_r[1] = _mm512_dpbf16_ps(acc_r[1], av, b1);
+                acc_r[2] = _mm512_dpbf16_ps(acc_r[2], av, b2);
+            }
+        }
+        for (r, acc_r) in acc.iter_mut().enumerate() {
+            if r >= rows {
+                break;
+            }
+            let row = c.add(r * ldc);
+            if last {
+                let bv = _mm512_set1_ps(*bias.add(r));
+                for (v, a_v) in acc_r.iter_mut().enumerate() {
+                    let mut y = _mm512_add_ps(*a_v, bv);
+                    if !res.is_null() {
+                        y = _mm512_add_ps(
+                            y,
+                            _mm512_maskz_loadu_ps(m[v], res.add(r * ldc + 16 * v)),
+                        );
+                    }
+                    if relu {
+                        // (zero first: MAXPS returns its second operand on NaN, so NaN propagates as in torch)
+                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
+                    }
+                    *a_v = y;
+                }
+            }
+            for (v, a_v) in acc_r.iter().enumerate() {
+                _mm512_mask_storeu_ps(row.add(16 * v), m[v], *a_v);
+            }
+        }
+    }
+}
+
+/// Non-x86 builds never call the AVX512-BF16 kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn to_pairs(_f: &[f32], _bh: &mut [u32], _panels: usize, _kc: usize) {
+    unreachable!("conv_bf16::to_pairs without AVX512-BF16")
+}
+
+/// Non-x86 builds never call the AVX512-BF16 kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro(
+    _kc2: usize,
+    _a: *const u32,
+    _b: *const u32,
+    _c: *mut f32,
+    _ldc: usize,
+    _rows: usize,
+    _cols: usize,
+    _first: bool,
+    _last: bool,
+    _bias: *const f32,
+    _res: *const f32,
+    _relu: bool,
+) {
+    unreachable!("conv_bf16::micro without AVX512-BF16")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weight_pairs_put_the_even_index_low_and_pad_odd_depths() {
+        // cout 2, k 3: row 0 = [1, 2, 3], row 1 = [-1, 0.5, 4].
+        let w = [1.0, 2.0, 3.0, -1.0, 0.5, 4.0];
+        let p = PackedBf16::new(&w, None, 2, 3);
+        assert_eq!(p.k2, 2);
+        assert_eq!(p.a[0], 0x4000_3F80); // (2, 1)
+        assert_eq!(p.a[1], 0x3F00_BF80); // (0.5, -1)
+        assert_eq!(p.a[MR], 0x0000_4040); // (0, 3)
+        assert_eq!(p.a[MR + 1], 0x0000_4080); // (0, 4)
+        assert!(p.a[2..MR].iter().all(|&v| v == 0));
+        assert_eq!(depth_step_even(147), 74);
+        assert_eq!(depth_step_even(9), 10.min(KC));
+        assert_eq!(depth_step_even(2304) % 2, 0);
+    }
+}
