@@ -27,7 +27,7 @@ pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use input::InputConfig;
 pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
-pub use model::{ModelConfig, WeightsConfig};
+pub use model::{ModelConfig, Precision, WeightsConfig};
 pub use runtime::RuntimeConfig;
 pub use selection::SelectionConfig;
 pub use telemetry::TelemetryConfig;
@@ -239,6 +239,27 @@ mod tests {
             .to_string();
         assert!(e.contains("cameras") || e.contains("line 1"), "{e}");
         assert!(e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn precision_defaults_to_fp32_and_an_unknown_value_names_key_and_choices() {
+        let cfg = Config::from_toml_str(TINY_TOML, "tiny").expect("tiny");
+        assert_eq!(cfg.model.precision, Precision::Fp32);
+        let text = TINY_TOML.replacen("precision = \"fp32\"", "precision = \"bf16\"", 1);
+        let cfg = Config::from_toml_str(&text, "t.toml").expect("bf16");
+        assert_eq!(cfg.model.precision, Precision::Bf16);
+        let text = TINY_TOML.replacen("precision = \"fp32\"", "precision = \"fp16\"", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("precision") && e.contains("fp16"), "{e}");
+        assert!(e.contains("fp32") && e.contains("bf16"), "{e}");
+        let line = TINY_TOML
+            .lines()
+            .position(|l| l.starts_with("precision"))
+            .unwrap()
+            + 1;
+        assert!(e.contains(&format!("line {line}")), "{e}");
     }
 
     #[test]

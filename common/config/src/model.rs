@@ -68,6 +68,22 @@ pub struct ModelConfig {
     /// (`default_time_interval`).
     #[serde(default = "default_bank_default_time_interval")]
     pub bank_default_time_interval: f32,
+    /// Arithmetic of the trunk and FPN convolutions: `"fp32"` (default, the reference) or
+    /// `"bf16"` (bf16 inputs, fp32 accumulation; not an official key). Any other value is
+    /// refused naming the key and both allowed values.
+    #[serde(default)]
+    pub precision: Precision,
+}
+
+/// `model.precision`: the arithmetic of the convolutions.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// fp32 inputs and sums: the reference.
+    #[default]
+    Fp32,
+    /// bf16 inputs (weights rounded once at load), fp32 sums.
+    Bf16,
 }
 
 fn default_det_learnable_points() -> usize {

@@ -3,7 +3,8 @@
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
-//! `pipeline` — test configurations for multi-process runs; `qos` — topic settings for the
+//! `pipeline` — test configurations for multi-process runs; `precision` — the bf16-vs-fp32
+//! accuracy of the whole graph and seeded synthetic perception frames; `qos` — topic settings for the
 //! runtime's monitor tests; `rig` — a tiny pipeline configuration with a test's own prefixes.
 #![deny(missing_docs)]
 
@@ -12,6 +13,7 @@ pub mod fixtures;
 pub mod graph;
 pub mod perception;
 pub mod pipeline;
+pub mod precision;
 pub mod qos;
 pub mod rig;
 

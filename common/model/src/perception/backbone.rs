@@ -7,7 +7,7 @@
 //! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
 
 use aligndrive_nn::conv::BatchNorm;
-use aligndrive_nn::{Conv2d, ConvScratch, Vb, max_pool2d};
+use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, max_pool2d};
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
@@ -52,6 +52,7 @@ fn conv_bn(
     k: usize,
     stride: usize,
     last: bool,
+    precision: Precision,
 ) -> Conv2d {
     let conv = Conv2d::load(
         &vb.pp(format!("conv{i}")),
@@ -68,19 +69,20 @@ fn conv_bn(
     } else {
         BatchNorm::load(&bnvb, cout)
     };
-    conv.fold_bn(&bn)
+    conv.fold_bn(&bn).with_precision(precision)
 }
 
 impl Backbone {
     /// Loads ResNet-`depth` (18, 34 or 50; other values are rejected by config validation and
-    /// fall back to 50 here).
-    pub(crate) fn load(vb: &Vb, depth: usize) -> Self {
+    /// fall back to 50 here), every conv at `precision` (BN folded first, then rounded).
+    pub(crate) fn load(vb: &Vb, depth: usize, precision: Precision) -> Self {
         let (bottleneck, blocks) = match depth {
             18 => (false, [2, 2, 2, 2]),
             34 => (false, [3, 4, 6, 3]),
             _ => (true, [3, 4, 6, 3]),
         };
-        let stem = Conv2d::load_with_bn(&vb.pp("conv1"), &vb.pp("bn1"), 3, 64, 7, 2, 3, false);
+        let stem = Conv2d::load_with_bn(&vb.pp("conv1"), &vb.pp("bn1"), 3, 64, 7, 2, 3, false)
+            .with_precision(precision);
         let expansion = if bottleneck { 4 } else { 1 };
         let mut inplanes = 64;
         let mut stages = Vec::new();
@@ -93,14 +95,14 @@ impl Backbone {
                 let stride = if b == 0 && s > 0 { 2 } else { 1 };
                 let convs = if bottleneck {
                     vec![
-                        conv_bn(&bvb, 1, inplanes, planes, 1, 1, false),
-                        conv_bn(&bvb, 2, planes, planes, 3, stride, false),
-                        conv_bn(&bvb, 3, planes, planes * 4, 1, 1, true),
+                        conv_bn(&bvb, 1, inplanes, planes, 1, 1, false, precision),
+                        conv_bn(&bvb, 2, planes, planes, 3, stride, false, precision),
+                        conv_bn(&bvb, 3, planes, planes * 4, 1, 1, true, precision),
                     ]
                 } else {
                     vec![
-                        conv_bn(&bvb, 1, inplanes, planes, 3, stride, false),
-                        conv_bn(&bvb, 2, planes, planes, 3, 1, true),
+                        conv_bn(&bvb, 1, inplanes, planes, 3, stride, false, precision),
+                        conv_bn(&bvb, 2, planes, planes, 3, 1, true, precision),
                     ]
                 };
                 let downsample = (stride != 1 || inplanes != planes * expansion).then(|| {
@@ -115,6 +117,7 @@ impl Backbone {
                         false,
                     );
                     conv.fold_bn(&BatchNorm::load(&dvb.pp(1), planes * expansion))
+                        .with_precision(precision)
                 });
                 stage.push(ResBlock { convs, downsample });
                 inplanes = planes * expansion;

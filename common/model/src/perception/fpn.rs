@@ -6,7 +6,7 @@
 //! channels-last at each map's place in the [`FeatureGeometry`]: the layout the deformable
 //! sampler reads, so nobody copies or transposes the features afterwards.
 
-use aligndrive_nn::{Conv2d, ConvScratch, FeatureGeometry, Vb, upsample_nearest_add};
+use aligndrive_nn::{Conv2d, ConvScratch, FeatureGeometry, Precision, Vb, upsample_nearest_add};
 
 use super::Dims;
 use super::backbone::BackboneScratch;
@@ -41,7 +41,8 @@ impl FpnScratch {
 }
 
 impl Fpn {
-    pub(crate) fn load(vb: &Vb, in_ch: &[usize; 4], c: usize) -> Self {
+    /// Loads the lateral and output convs, each at `precision`.
+    pub(crate) fn load(vb: &Vb, in_ch: &[usize; 4], c: usize, precision: Precision) -> Self {
         let lateral = in_ch
             .iter()
             .enumerate()
@@ -55,10 +56,14 @@ impl Fpn {
                     0,
                     true,
                 )
+                .with_precision(precision)
             })
             .collect();
         let output = (0..in_ch.len())
-            .map(|i| Conv2d::load(&vb.pp("fpn_convs").pp(i).pp("conv"), c, c, 3, 1, 1, true))
+            .map(|i| {
+                Conv2d::load(&vb.pp("fpn_convs").pp(i).pp("conv"), c, c, 3, 1, 1, true)
+                    .with_precision(precision)
+            })
             .collect();
         Self { lateral, output, c }
     }

@@ -33,7 +33,7 @@ mod unified;
 
 use aligndrive_config::ModelConfig;
 use aligndrive_config::model::{DET_TRAJ_STEPS, FPN_LEVELS};
-use aligndrive_nn::{FeatureGeometry, FfnScratch, Vb};
+use aligndrive_nn::{FeatureGeometry, FfnScratch, Precision, Vb};
 
 pub use anchors::{default_det_anchors, default_map_anchors};
 pub use outputs::{OUTPUT_NAMES, OutputEntry, OutputLayout, PerceptionOutputs};
@@ -292,8 +292,17 @@ impl Perception {
     /// must check before running the graph; an `Err` here means sizes the graph cannot run with.
     pub fn load(vb: &Vb, cfg: &ModelConfig) -> Result<Self, PerceptionError> {
         let dims = Dims::new(cfg)?;
-        let backbone = Backbone::load(&vb.pp("img_backbone"), cfg.backbone_depth);
-        let fpn = Fpn::load(&vb.pp("img_neck"), &backbone.out_channels(), dims.c);
+        let precision = aligndrive_nn::precision::resolve(match cfg.precision {
+            aligndrive_config::Precision::Fp32 => Precision::Fp32,
+            aligndrive_config::Precision::Bf16 => Precision::Bf16,
+        });
+        let backbone = Backbone::load(&vb.pp("img_backbone"), cfg.backbone_depth, precision);
+        let fpn = Fpn::load(
+            &vb.pp("img_neck"),
+            &backbone.out_channels(),
+            dims.c,
+            precision,
+        );
         let heads = Heads::load(vb, &dims);
         let (tensors, parameters) = vb.source().resolved_count(is_perception_tensor);
         tracing::info!(
