@@ -19,7 +19,9 @@
 //! FPN − decoder layers per frame (instance-bank get/cache, anchor encoders, outputs).
 //!
 //! With torch, a second table per config puts the trunk and the FPN (all cameras as one batch on
-//! torch's side) beside PyTorch fp32 and bf16 channels-last and ONNX Runtime fp32 (the script's
+//! torch's side; ours fp32 and, where the CPU has a bf16 kernel, ours bf16 — the same graph built
+//! with `model.precision = "bf16"`, run on the same frames after the fp32 one) beside PyTorch
+//! fp32 and bf16 channels-last and ONNX Runtime fp32 (the script's
 //! `--variants`), with GFLOP/s, the share of the fp32 peak (`--peak-gflops`) and ours/theirs; the
 //! load average at start and end closes the output. Not a test: nothing is asserted.
 
@@ -29,9 +31,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use aligndrive_config::Config;
-use aligndrive_model::perception::{Perception, PerceptionInput};
+use aligndrive_config::{Config, Precision};
+use aligndrive_model::perception::Perception;
 use aligndrive_nn::WeightSource;
+use aligndrive_testkit::precision::{Frame, fixture_frames, synthetic_frames};
 use bench::{Column, Samples, SpanTimer};
 
 const SPANS: &[(&str, &str)] = &[
@@ -48,72 +51,6 @@ struct Opts {
     threads: usize,
     torch: bool,
     peak: f64,
-}
-
-/// One frame's inputs.
-struct Frame {
-    images: Vec<f32>,
-    projection: Vec<f32>,
-    lidar2global: Vec<f32>,
-    timestamp: f64,
-}
-
-/// Fallback inputs when torch is absent: seeded noise images, the official rig, a pose moving
-/// 2 m per frame (timing only; the torch run supplies `make_inputs`' frames instead).
-fn synthetic_frames(cfg: &Config, n: usize) -> Result<Vec<Frame>, String> {
-    let m = &cfg.model;
-    let mut s = 0x5eed_u64;
-    let mut next = move || {
-        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
-    };
-    // The official rig, projected to the network input's pixels.
-    let native = aligndrive_camera::CameraRig::from_config(cfg)
-        .map_err(|e| e.to_string())?
-        .projections();
-    let mut projection = vec![0.0f32; native.len()];
-    aligndrive_camera::ImageTransform::from_config(&cfg.input)
-        .apply(&native, &mut projection)
-        .map_err(|e| e.to_string())?;
-    Ok((0..n)
-        .map(|k| {
-            let images = (0..m.cameras * 3 * m.image_height * m.image_width)
-                .map(|_| next())
-                .collect();
-            let mut l2g = vec![0.0f32; 16];
-            for i in 0..4 {
-                l2g[i * 5] = 1.0;
-            }
-            l2g[7] = 2.0 * k as f32;
-            Frame {
-                images,
-                projection: projection.clone(),
-                lidar2global: l2g,
-                timestamp: 0.5 * k as f64,
-            }
-        })
-        .collect())
-}
-
-fn read_frames(path: &Path, n: usize) -> Result<Vec<Frame>, String> {
-    let t = aligndrive_testkit::read_safetensors(path)?;
-    let get = |k: String| {
-        t.get(&k)
-            .ok_or_else(|| format!("{}: no `{k}`", path.display()))
-    };
-    (0..n)
-        .map(|k| {
-            Ok(Frame {
-                images: get(format!("f{k}.images"))?.f32.clone(),
-                projection: get(format!("f{k}.projection"))?.f32.clone(),
-                lidar2global: get(format!("f{k}.lidar2global"))?.f32.clone(),
-                timestamp: get(format!("f{k}.timestamp"))?.f64[0],
-            })
-        })
-        .collect()
 }
 
 /// backbone + FPN + decoder layers of one frame (`other` = total − this).
@@ -170,7 +107,12 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
                     json["torch"].as_str().unwrap_or("?"),
                     json["threads"]
                 );
-                Ok((med, json, read_frames(&inputs, n)?))
+                let mut frames = fixture_frames(&inputs)?;
+                if frames.len() < n {
+                    return Err(format!("torch wrote {} frames, {n} needed", frames.len()));
+                }
+                frames.truncate(n);
+                Ok((med, json, frames))
             };
             let r = run();
             let _ = std::fs::remove_dir_all(&dir);
@@ -187,33 +129,21 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
             (None, synthetic_frames(&cfg, n)?)
         }
     };
-    let layout = model.layout().clone();
-    let mut buf = vec![0.0f32; layout.total_len()];
-    let mut samples = Samples::default();
-    for (k, f) in frames.iter().enumerate() {
-        let input = PerceptionInput {
-            images: &f.images,
-            projection: &f.projection,
-            lidar2global: &f.lidar2global,
-            timestamp: f.timestamp,
-        };
-        let mut out = layout.split(&mut buf).map_err(|e| e.to_string())?;
-        bench::take();
-        let t0 = Instant::now();
-        model.forward(&input, &mut out).map_err(|e| e.to_string())?;
-        let total = t0.elapsed().as_secs_f64() * 1e3;
-        let spans = bench::take();
-        eprintln!("rust frame {k}: {total:.1} ms");
-        if k < o.warmup {
-            continue;
-        }
-        for (key, v) in &spans {
-            samples.push(key, *v);
-        }
-        samples.push("total", total);
-        samples.push("other", total - other_parts(&spans));
-    }
-    let rust = samples.medians();
+    let rust = time_frames(&mut model, &frames, o.warmup, "rust")?;
+    // The same frames through the graph built with `model.precision = "bf16"` (trunk + FPN).
+    let bf16 = if aligndrive_nn::precision::resolve(aligndrive_nn::Precision::Bf16)
+        == aligndrive_nn::Precision::Bf16
+    {
+        let mut bcfg = m.clone();
+        bcfg.precision = Precision::Bf16;
+        let bsrc = WeightSource::generator(cfg.weights.seed);
+        let mut bmodel = Perception::load(&bsrc.root(), &bcfg).map_err(|e| e.to_string())?;
+        bsrc.finish(false).map_err(|e| e.to_string())?;
+        Some(time_frames(&mut bmodel, &frames, o.warmup, "rust bf16")?)
+    } else {
+        eprintln!("ours bf16: skipped (no bf16 kernel on this CPU)");
+        None
+    };
     for b in 0..m.decoder_layers {
         let key = format!("decoder.b{b}");
         if !keys.iter().any(|(k, _)| *k == key) {
@@ -227,15 +157,54 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
     let batch = m.cameras;
     let col = Column { name, rust, torch };
     if let Some(j) = &json {
-        print_variants(&col, j, batch, o.peak);
+        print_variants(&col, bf16.as_ref(), j, batch, o.peak);
     }
     Ok(col)
 }
 
-/// The trunk + FPN table of one configuration: ours fp32 beside torch fp32 (eager, NCHW), torch
-/// fp32 and bf16 channels-last and ONNX Runtime fp32 from the script's `--variants` run, with
-/// GFLOP/s (the convs' FLOPs as the script counted them) and the share of the fp32 peak.
-fn print_variants(col: &Column, j: &serde_json::Value, batch: usize, peak: f64) {
+/// Median spans (ms) of `frames` through `model` after `warmup` frames (`label` in the log).
+fn time_frames(
+    model: &mut Perception,
+    frames: &[Frame],
+    warmup: usize,
+    label: &str,
+) -> Result<std::collections::BTreeMap<String, f64>, String> {
+    let layout = model.layout().clone();
+    let mut buf = vec![0.0f32; layout.total_len()];
+    let mut samples = Samples::default();
+    for (k, f) in frames.iter().enumerate() {
+        let mut out = layout.split(&mut buf).map_err(|e| e.to_string())?;
+        bench::take();
+        let t0 = Instant::now();
+        model
+            .forward(&f.input(), &mut out)
+            .map_err(|e| e.to_string())?;
+        let total = t0.elapsed().as_secs_f64() * 1e3;
+        let spans = bench::take();
+        eprintln!("{label} frame {k}: {total:.1} ms");
+        if k < warmup {
+            continue;
+        }
+        for (key, v) in &spans {
+            samples.push(key, *v);
+        }
+        samples.push("total", total);
+        samples.push("other", total - other_parts(&spans));
+    }
+    Ok(samples.medians())
+}
+
+/// The trunk + FPN table of one configuration: ours fp32 and ours bf16 (`model.precision =
+/// "bf16"`, same frames, same run) beside torch fp32 (eager, NCHW), torch fp32 and bf16
+/// channels-last and ONNX Runtime fp32 from the script's `--variants` run, with GFLOP/s (the
+/// convs' FLOPs as the script counted them) and the share of the fp32 peak.
+fn print_variants(
+    col: &Column,
+    bf16: Option<&std::collections::BTreeMap<String, f64>>,
+    j: &serde_json::Value,
+    batch: usize,
+    peak: f64,
+) {
     let flops = |k: &str| j["flops"][k].as_f64();
     let (Some(fb), Some(ff)) = (flops("backbone"), flops("fpn")) else {
         eprintln!("variants: the torch JSON has no `flops` (an old bench_perception.py?)");
@@ -245,6 +214,7 @@ fn print_variants(col: &Column, j: &serde_json::Value, batch: usize, peak: f64) 
     let pair =
         |m: &std::collections::BTreeMap<String, f64>| Some((*m.get("backbone")?, *m.get("fpn")?));
     rows.push(("ours fp32".into(), pair(&col.rust)));
+    rows.push(("ours bf16".into(), bf16.and_then(pair)));
     rows.push((
         "PyTorch fp32 (NCHW, eager)".into(),
         col.torch.as_ref().and_then(pair),

@@ -6,7 +6,9 @@
 //! - **new**: [`Conv2d::forward_fused`] on all 6 cameras at once (packed AVX-512 GEMM, bias +
 //!   residual + ReLU fused into the store, Winograd F(2,3) for the 3x3 stride-1 convs; falls
 //!   back to the old path without AVX-512F);
-//! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`).
+//! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`);
+//! - **bf16**: the same conv with `with_precision(Precision::Bf16)` (bf16 inputs, fp32 sums, on
+//!   AVX512-BF16; `-` where the CPU has no bf16 kernel), and `new/bf16`.
 //!
 //! GFLOP/s count the direct convolution's FLOPs (2·MACs), also for Winograd.
 //!
@@ -20,7 +22,7 @@
 
 use std::time::Instant;
 
-use aligndrive_nn::{Conv2d, ConvScratch, WeightSource, parallel, relu_inplace};
+use aligndrive_nn::{Conv2d, ConvScratch, Precision, WeightSource, parallel, relu_inplace};
 use clap::Parser;
 
 /// Command line.
@@ -180,12 +182,23 @@ fn main() {
         args.nominal_peak
     );
     println!(
-        "{:<30} {:>3} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6}",
-        "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom"
+        "{:<30} {:>3} {:>9} {:>9} {:>9} {:>6} {:>8} {:>8} {:>6} {:>9} {:>8}",
+        "shape",
+        "x",
+        "old ms",
+        "new ms",
+        "direct",
+        "old/new",
+        "new GF/s",
+        "%meas",
+        "%nom",
+        "bf16 ms",
+        "new/bf16"
     );
     let src = WeightSource::generator(1);
     let n = args.batch;
     let (mut tot_old, mut tot_new, mut fl_trunk, mut fl_fpn) = ([0.0f64; 2], [0.0f64; 2], 0.0, 0.0);
+    let mut tot_bf16 = [0.0f64; 2];
     let mut cs = ConvScratch::default();
     let mut worst = 0.0f32;
     for (i, s) in SHAPES.iter().enumerate() {
@@ -221,6 +234,10 @@ fn main() {
         let wino = s.k == 3 && s.stride == 1;
         let mut out_direct = vec![0.0f32; if wino { n * ol } else { 0 }];
         let mut cs_direct = ConvScratch::default();
+        let bf16 = conv.clone().with_precision(Precision::Bf16);
+        let bf16_on = bf16.precision() == Precision::Bf16;
+        let mut out_bf16 = vec![0.0f32; n * ol];
+        let mut cs_bf16 = ConvScratch::default();
         let mut old_k = || {
             for c in 0..n {
                 let o = &mut out_old[c * ol..(c + 1) * ol];
@@ -250,13 +267,34 @@ fn main() {
                 &mut cs_direct,
             );
         };
-        let t = if wino {
-            time_all(args.reps, &mut [&mut old_k, &mut new_k, &mut direct_k])
-        } else {
-            time_all(args.reps, &mut [&mut old_k, &mut new_k])
+        let mut bf16_k = || {
+            bf16.forward_fused(
+                &x,
+                n,
+                s.h,
+                s.w,
+                &mut out_bf16,
+                residual,
+                s.relu,
+                &mut cs_bf16,
+            );
         };
+        let mut kernels: Vec<&mut dyn FnMut()> = vec![&mut old_k, &mut new_k];
+        if bf16_on {
+            kernels.push(&mut bf16_k);
+        }
+        if wino {
+            kernels.push(&mut direct_k);
+        }
+        let t = time_all(args.reps, &mut kernels);
         let (old, new) = (t[0], t[1]);
-        let direct_col = t.get(2).map_or(String::from("-"), |d| format!("{d:.1}"));
+        let bf16_t = bf16_on.then(|| t[2]);
+        let direct_col = wino
+            .then(|| t[t.len() - 1])
+            .map_or(String::from("-"), |d| format!("{d:.1}"));
+        let (bf16_col, bf16_ratio) = bf16_t.map_or(("-".into(), "-".into()), |b| {
+            (format!("{b:.1}"), format!("{:.2}x", new / b))
+        });
         let maxdiff = out_old
             .iter()
             .zip(&out_new)
@@ -266,7 +304,7 @@ fn main() {
         let gflop = 2.0 * (n * ol * s.cin * s.k * s.k) as f64 / 1e9;
         let gfs = gflop / (new / 1e3);
         println!(
-            "{:<30} {:>3} {:>9.1} {:>9.1} {:>9} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}%",
+            "{:<30} {:>3} {:>9.1} {:>9.1} {:>9} {:>6.2}x {:>8.1} {:>7.0}% {:>5.0}% {:>9} {:>8}",
             s.name,
             s.count,
             old,
@@ -275,9 +313,12 @@ fn main() {
             old / new,
             gfs,
             100.0 * gfs / peak,
-            100.0 * gfs / args.nominal_peak
+            100.0 * gfs / args.nominal_peak,
+            bf16_col,
+            bf16_ratio
         );
         let part = usize::from(s.fpn);
+        tot_bf16[part] += bf16_t.unwrap_or(f64::NAN) * s.count as f64;
         tot_old[part] += old * s.count as f64;
         tot_new[part] += new * s.count as f64;
         if s.fpn {
@@ -295,6 +336,13 @@ fn main() {
             tot_old[part] / tot_new[part],
             100.0 * gfs / peak,
             100.0 * gfs / args.nominal_peak
+        );
+    }
+    for (label, part) in [("trunk convs", 0), ("FPN convs", 1)] {
+        println!(
+            "{label:<30} bf16 {:.0} ms, new/bf16 {:.2}x",
+            tot_bf16[part],
+            tot_new[part] / tot_bf16[part]
         );
     }
     let (o, nw) = (tot_old[0] + tot_old[1], tot_new[0] + tot_new[1]);

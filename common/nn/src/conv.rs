@@ -161,8 +161,9 @@ impl Conv2d {
             self.weight.iter_mut().for_each(|w| *w = round_bf16(*w));
             self.packed = None;
             self.winograd = None;
-            self.packed_bf16 = (kernel == Bf16Kernel::Avx512Bf16)
-                .then(|| PackedBf16::new(&self.weight, self.bias.as_deref(), self.out_ch, k));
+            self.packed_bf16 = (kernel != Bf16Kernel::Portable).then(|| {
+                PackedBf16::new(&self.weight, self.bias.as_deref(), self.out_ch, k, kernel)
+            });
             return self;
         }
         self.packed = conv_gemm::available().then(|| {
@@ -815,9 +816,13 @@ mod tests {
             let x = randn(n * ci * h * w, 40 + t as u64);
             let res = randn(n * co * oh * ow, 50 + t as u64);
             let mut convs = vec![fp32.clone().with_bf16_kernel(Bf16Kernel::Portable)];
+            if crate::precision::avx512_bf16() {
+                convs.push(fp32.clone().with_bf16_kernel(Bf16Kernel::Avx512Bf16));
+            }
             if native.is_some() {
                 let c = fp32.clone().with_precision(Precision::Bf16);
                 assert_eq!(c.precision(), Precision::Bf16);
+                assert_eq!(c.bf16, native);
                 convs.push(c);
             }
             let mut sc = ConvScratch::default();

@@ -1,6 +1,15 @@
-//! Convolution as a packed bf16 GEMM on AVX512-BF16 (`vdpbf16ps`), fp32 accumulation, with
-//! the fp32 kernel's fused epilogue (bias, residual add, ReLU).
+//! Convolution as a packed bf16 GEMM on AMX tiles (`tdpbf16ps`) or AVX512-BF16 (`vdpbf16ps`),
+//! fp32 accumulation, with the fp32 kernel's fused epilogue (bias, residual add, ReLU).
 //!
+//! **AMX**: the same pair panels, read as three 16-pair × 16-position B tiles side by side
+//! (row stride 192 bytes); the weights row-major as pairs (`[⌈cout/16⌉·16][⌈K/2⌉ + 16]`, zero
+//! padded) read as 16-channel × 16-pair A tiles; per 32 receptive-field rows one A load,
+//! three B loads and three `tdpbf16ps` into three 16×16 fp32 C tiles (16 channels × 48
+//! positions). The pair panels are zero padded to whole 16-pair groups. The C tiles go through
+//! a per-thread buffer into the AVX-512 epilogue. Each task loads the tile configuration and
+//! releases the tile state when done.
+//!
+//! **AVX512-BF16**:
 //! Same blocking as [`crate::conv_gemm`] (8 output channels × 48 positions per micro-tile,
 //! 24 zmm accumulators, tasks over image × position block × channel block on the crate's
 //! pool), with the receptive field taken in pairs: `vdpbf16ps` adds `a₀b₀ + a₁b₁` of two bf16
@@ -15,16 +24,24 @@
 
 use crate::conv_gemm::{Geom, KC, MR, NB, NR, depth_step, pack_b};
 use crate::parallel::{self, SyncPtr};
-use crate::precision::bf16_bits;
+use crate::precision::{Bf16Kernel, bf16_bits};
 
-/// A conv's weights as bf16 pairs for the micro-kernel, and the bias padded to whole panels.
+/// Output channels of one AMX tile row block.
+const MT: usize = 16;
+/// Pairs of one AMX tile step (32 receptive-field rows).
+const KT: usize = 16;
+
+/// A conv's weights as bf16 pairs for one kernel, and the bias padded to whole panels.
 #[derive(Clone, Debug)]
 pub(crate) struct PackedBf16 {
+    /// AVX512-BF16: `[cout/MR][k2][MR]`; AMX: `[cout/MT·MT][k2 + KT]` row-major.
     a: Vec<u32>,
     bias: Vec<f32>,
     cout: usize,
     /// Pairs of the receptive field, `⌈K/2⌉`.
     k2: usize,
+    /// The kernel the layout is for (AMX or AVX512-BF16).
+    amx: bool,
 }
 
 /// Depth of a packed block: the fp32 kernel's, rounded up to an even count so that blocks
@@ -40,19 +57,41 @@ fn pair(lo: f32, hi: f32) -> u32 {
 }
 
 impl PackedBf16 {
-    /// Rounds `weight [cout, k]` (row-major) to bf16 pairs and keeps `bias [cout]` (none = 0).
-    pub(crate) fn new(weight: &[f32], bias: Option<&[f32]>, cout: usize, k: usize) -> Self {
-        let (mblocks, k2) = (cout.div_ceil(MR), k.div_ceil(2));
-        let mut a = vec![0u32; mblocks * k2 * MR];
+    /// Rounds `weight [cout, k]` (row-major) to bf16 pairs for `kernel` (AMX or AVX512-BF16;
+    /// the portable kernel has no packed form) and keeps `bias [cout]` (none = 0).
+    pub(crate) fn new(
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        cout: usize,
+        k: usize,
+        kernel: Bf16Kernel,
+    ) -> Self {
+        let amx = kernel == Bf16Kernel::Amx;
+        let mr = if amx { MT } else { MR };
+        let (mblocks, k2) = (cout.div_ceil(mr), k.div_ceil(2));
+        let stride = k2 + KT;
+        let mut a = vec![
+            0u32;
+            if amx {
+                mblocks * MT * stride
+            } else {
+                mblocks * k2 * MR
+            }
+        ];
         for co in 0..cout {
             let (mb, i) = (co / MR, co % MR);
             let row = &weight[co * k..(co + 1) * k];
             for r2 in 0..k2 {
                 let hi = row.get(2 * r2 + 1).copied().unwrap_or(0.0);
-                a[(mb * k2 + r2) * MR + i] = pair(row[2 * r2], hi);
+                let at = if amx {
+                    co * stride + r2
+                } else {
+                    (mb * k2 + r2) * MR + i
+                };
+                a[at] = pair(row[2 * r2], hi);
             }
         }
-        let mut b = vec![0.0; mblocks * MR];
+        let mut b = vec![0.0; mblocks * mr];
         if let Some(bias) = bias {
             b[..cout].copy_from_slice(&bias[..cout]);
         }
@@ -61,13 +100,14 @@ impl PackedBf16 {
             bias: b,
             cout,
             k2,
+            amx,
         }
     }
 
-    /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block and its
-    /// bf16-pair panels.
+    /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block, its
+    /// bf16-pair panels and the AMX kernel's C tiles.
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB + KC.div_ceil(2) * NB
+        KC * NB + KC.div_ceil(2) * NB + MT * NR
     }
 }
 
@@ -89,10 +129,14 @@ pub(crate) fn conv(
     pack: &mut [f32],
     threads: usize,
 ) {
-    assert!(
-        crate::precision::bf16_kernel() == Some(crate::precision::Bf16Kernel::Avx512Bf16),
-        "conv_bf16: AVX512-BF16 not available"
-    );
+    if wts.amx {
+        assert!(crate::precision::amx(), "conv_bf16: AMX not available");
+    } else {
+        assert!(
+            crate::precision::avx512_bf16(),
+            "conv_bf16: AVX512-BF16 not available"
+        );
+    }
     let (k, p, cout) = (g.k(), g.p(), wts.cout);
     assert_eq!(
         wts.k2,
@@ -109,12 +153,15 @@ pub(crate) fn conv(
     if n == 0 || p == 0 || cout == 0 {
         return;
     }
-    let mblocks = cout.div_ceil(MR);
+    let amx = wts.amx;
+    let mr = if amx { MT } else { MR };
+    let mblocks = cout.div_ceil(mr);
     let pblocks = p.div_ceil(NB);
     let units = n * pblocks;
     let want = 4 * threads;
     let mchunks = if threads > 1 && units < want {
-        want.div_ceil(units).min(mblocks / 8).max(1)
+        // (chunks of at least 64 channels)
+        want.div_ceil(units).min(mblocks * mr / 64).max(1)
     } else {
         1
     };
@@ -135,16 +182,19 @@ pub(crate) fn conv(
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`; its tail is
         // viewed as u32 words (same size and alignment, every bit pattern valid).
-        let (f, bh) = unsafe {
+        let (f, bh, ctile) = unsafe {
             let base = pk.0.add(thread * per);
+            let half = KC.div_ceil(2) * NB;
             (
                 std::slice::from_raw_parts_mut(base, KC * NB),
-                std::slice::from_raw_parts_mut(
-                    base.add(KC * NB).cast::<u32>(),
-                    KC.div_ceil(2) * NB,
-                ),
+                std::slice::from_raw_parts_mut(base.add(KC * NB).cast::<u32>(), half),
+                std::slice::from_raw_parts_mut(base.add(KC * NB + half), MT * NR),
             )
         };
+        if amx {
+            // SAFETY: AMX is available and permitted (asserted above).
+            unsafe { amx_begin() };
+        }
         let ximg = &x[img * in_len..(img + 1) * in_len];
         let panels = nb.div_ceil(NR);
         let kstep = depth_step_even(k);
@@ -152,13 +202,43 @@ pub(crate) fn conv(
         while kb < k {
             let kc = kstep.min(k - kb);
             let kc2 = kc.div_ceil(2);
+            // AMX reads whole 16-pair tiles: the panels are zero padded to them.
+            let kc2p = if amx { kc2.next_multiple_of(KT) } else { kc2 };
             pack_b(g, ximg, kb, kc, p0, nb, f);
             // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
-            // panels of `kc2 × NR`; AVX512-BF16 is present (asserted above).
-            unsafe { to_pairs(f, bh, panels, kc) };
+            // panels of `kc2p ≤ KC/2` rows; AVX512-BF16 is present (asserted above).
+            unsafe { to_pairs(f, bh, panels, kc, kc2p) };
             for panel in 0..panels {
                 let cols = NR.min(nb - panel * NR);
-                let b = &bh[panel * kc2 * NR..(panel + 1) * kc2 * NR];
+                let b = &bh[panel * kc2p * NR..(panel + 1) * kc2p * NR];
+                if amx {
+                    for mb in m_lo..m_hi {
+                        let rows = MT.min(cout - mb * MT);
+                        let stride = k2 + KT;
+                        let a = &wts.a[mb * MT * stride + kb / 2..];
+                        let c_off = (img * cout + mb * MT) * p + p0 + panel * NR;
+                        let res = residual.map(|r| &r[c_off..]);
+                        // SAFETY: `a` has 16 rows of `stride ≥ kb/2 + kc2p` words from here
+                        // (the packing pads by KT), `b` `kc2p` rows of NR words, `ctile`
+                        // MT·NR floats; the out tile is this task's alone (as below).
+                        unsafe {
+                            amx_tiles(kc2p / KT, a.as_ptr(), stride, b.as_ptr(), ctile);
+                            store_tile(
+                                ctile.as_ptr(),
+                                o.0.add(c_off),
+                                p,
+                                rows,
+                                cols,
+                                kb == 0,
+                                kb + kc == k,
+                                wts.bias[mb * MT..].as_ptr(),
+                                res.map_or(std::ptr::null(), |r| r.as_ptr()),
+                                relu,
+                            );
+                        }
+                    }
+                    continue;
+                }
                 for mb in m_lo..m_hi {
                     let rows = MR.min(cout - mb * MR);
                     let a = &wts.a[(mb * k2 + kb / 2) * MR..(mb * k2 + kb / 2 + kc2) * MR];
@@ -188,23 +268,28 @@ pub(crate) fn conv(
             }
             kb += kc;
         }
+        if amx {
+            // SAFETY: AMX is available (asserted above).
+            unsafe { amx_end() };
+        }
     };
     parallel::parallel_for(tasks, threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 
 /// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair panels
-/// `bh[(panel·kc₂ + r₂)·NR + q]` (nearest-even; an odd `kc`'s last pair has a 0 high half).
+/// `bh[(panel·kc2p + r₂)·NR + q]` (nearest-even; an odd `kc`'s last pair has a 0 high half;
+/// pairs `⌈kc/2⌉..kc2p` are 0).
 ///
 /// # Safety
 /// AVX512-BF16 (with AVX512-BW) must be available; `f` holds `panels·kc·NR` floats and `bh`
-/// `panels·⌈kc/2⌉·NR` words.
+/// `panels·kc2p·NR` words, `kc2p ≥ ⌈kc/2⌉`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize) {
+unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize, kc2p: usize) {
     use std::arch::x86_64::*;
     let kc2 = kc.div_ceil(2);
-    assert!(f.len() >= panels * kc * NR && bh.len() >= panels * kc2 * NR);
+    assert!(kc2p >= kc2 && f.len() >= panels * kc * NR && bh.len() >= panels * kc2p * NR);
     // Lane 2q takes element q (the low row), lane 2q+1 element 16 + q (the high row).
     let mut idx = [0i16; 32];
     for (i, v) in idx.iter_mut().enumerate() {
@@ -215,10 +300,12 @@ unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize) {
         let idx = _mm512_loadu_si512(idx.as_ptr().cast());
         let zero = _mm512_setzero_ps();
         for panel in 0..panels {
+            let pad = (panel * kc2p + kc2) * NR..(panel + 1) * kc2p * NR;
+            bh[pad].fill(0);
             for r2 in 0..kc2 {
                 let lo = f.as_ptr().add((panel * kc + 2 * r2) * NR);
                 let has_hi = 2 * r2 + 1 < kc;
-                let dst = bh.as_mut_ptr().add((panel * kc2 + r2) * NR);
+                let dst = bh.as_mut_ptr().add((panel * kc2p + r2) * NR);
                 for v in 0..NR / 16 {
                     let l = _mm512_loadu_ps(lo.add(16 * v));
                     let h = if has_hi {
@@ -322,9 +409,188 @@ unsafe fn micro(
     }
 }
 
+/// The 64-byte AMX tile configuration: palette 1, tiles 0..7 of 16 rows × 64 bytes (C: three
+/// 16×16 fp32 tiles, A: 16 channels × 16 pairs, B: three 16 pairs × 16 positions).
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+const TILE_CONFIG: TileConfig = {
+    let mut c = [0u8; 64];
+    c[0] = 1;
+    let mut t = 0;
+    while t < 7 {
+        c[16 + 2 * t] = 64; // bytes per row (u16, little-endian)
+        c[48 + t] = 16; // rows
+        t += 1;
+    }
+    TileConfig(c)
+};
+
+/// Loads [`TILE_CONFIG`] on this thread.
+///
+/// # Safety
+/// AMX must be available and this process permitted the tile state.
+#[cfg(target_arch = "x86_64")]
+unsafe fn amx_begin() {
+    // SAFETY: a valid 64-byte-aligned palette-1 configuration (caller: AMX present).
+    unsafe {
+        std::arch::asm!("ldtilecfg [{0}]", in(reg) TILE_CONFIG.0.as_ptr(), options(nostack));
+    }
+}
+
+/// Releases this thread's tile state.
+///
+/// # Safety
+/// AMX must be available.
+#[cfg(target_arch = "x86_64")]
+unsafe fn amx_end() {
+    // SAFETY: TILERELEASE only returns the tiles to their init state.
+    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// `ctile[16][48] = A · B` on the tile unit: `steps` × (one A tile of 16 rows at `a` with row
+/// stride `lda` words, three B tiles of 16 rows at `b` + 0/16/32 words with row stride NR,
+/// three `tdpbf16ps`), the three C tiles stored side by side (row stride NR floats).
+///
+/// # Safety
+/// [`amx_begin`] ran on this thread; `a` addresses 16 rows of `16·steps` words at stride
+/// `lda`, `b` `16·steps` rows of NR words, `ctile` MT·NR floats.
+#[cfg(target_arch = "x86_64")]
+unsafe fn amx_tiles(steps: usize, a: *const u32, lda: usize, b: *const u32, ctile: &mut [f32]) {
+    assert!(ctile.len() >= MT * NR);
+    let (sa, sb) = (lda * 4, NR * 4);
+    // SAFETY: extents as documented by the caller; tiles 0..6 are configured 16 × 64 bytes.
+    unsafe {
+        std::arch::asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            options(nostack, nomem)
+        );
+        for s in 0..steps {
+            let (ap, bp) = (a.add(s * KT), b.add(s * KT * NR));
+            std::arch::asm!(
+                "tileloadd tmm3, [{a} + {sa}*1]",
+                "tileloadd tmm4, [{b0} + {sb}*1]",
+                "tileloadd tmm5, [{b1} + {sb}*1]",
+                "tileloadd tmm6, [{b2} + {sb}*1]",
+                "tdpbf16ps tmm0, tmm3, tmm4",
+                "tdpbf16ps tmm1, tmm3, tmm5",
+                "tdpbf16ps tmm2, tmm3, tmm6",
+                a = in(reg) ap,
+                sa = in(reg) sa,
+                b0 = in(reg) bp,
+                b1 = in(reg) bp.add(16),
+                b2 = in(reg) bp.add(32),
+                sb = in(reg) sb,
+                options(nostack, readonly)
+            );
+        }
+        let c = ctile.as_mut_ptr();
+        std::arch::asm!(
+            "tilestored [{c0} + {sb}*1], tmm0",
+            "tilestored [{c1} + {sb}*1], tmm1",
+            "tilestored [{c2} + {sb}*1], tmm2",
+            c0 = in(reg) c,
+            c1 = in(reg) c.add(16),
+            c2 = in(reg) c.add(32),
+            sb = in(reg) sb,
+            options(nostack)
+        );
+    }
+}
+
+/// The AMX kernel's epilogue: `out (= | +=) ctile`, then on the last depth block `+ bias`,
+/// `+ residual`, ReLU; stores `rows × cols`.
+///
+/// # Safety
+/// AVX-512F must be available; `ctile` holds MT·NR floats; `c` (and `res` unless null)
+/// address `rows` rows of `cols` floats at stride `ldc`; `bias` holds `rows` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn store_tile(
+    ctile: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    last: bool,
+    bias: *const f32,
+    res: *const f32,
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let mask = |v: usize| -> __mmask16 {
+        let valid = cols.saturating_sub(16 * v).min(16);
+        ((1u32 << valid) - 1) as __mmask16
+    };
+    // SAFETY: extents as documented; masked loads and stores touch only the valid lanes.
+    unsafe {
+        for r in 0..rows {
+            let row = c.add(r * ldc);
+            for v in 0..NR / 16 {
+                let m = mask(v);
+                let mut y = _mm512_loadu_ps(ctile.add(r * NR + 16 * v));
+                if !first {
+                    y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m, row.add(16 * v)));
+                }
+                if last {
+                    y = _mm512_add_ps(y, _mm512_set1_ps(*bias.add(r)));
+                    if !res.is_null() {
+                        y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m, res.add(r * ldc + 16 * v)));
+                    }
+                    if relu {
+                        // (zero first: NaN propagates, as in torch)
+                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
+                    }
+                }
+                _mm512_mask_storeu_ps(row.add(16 * v), m, y);
+            }
+        }
+    }
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn amx_begin() {
+    unreachable!("conv_bf16::amx_begin without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn amx_end() {
+    unreachable!("conv_bf16::amx_end without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn amx_tiles(_steps: usize, _a: *const u32, _lda: usize, _b: *const u32, _c: &mut [f32]) {
+    unreachable!("conv_bf16::amx_tiles without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn store_tile(
+    _ctile: *const f32,
+    _c: *mut f32,
+    _ldc: usize,
+    _rows: usize,
+    _cols: usize,
+    _first: bool,
+    _last: bool,
+    _bias: *const f32,
+    _res: *const f32,
+    _relu: bool,
+) {
+    unreachable!("conv_bf16::store_tile without AMX")
+}
+
 /// Non-x86 builds never call the AVX512-BF16 kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn to_pairs(_f: &[f32], _bh: &mut [u32], _panels: usize, _kc: usize) {
+unsafe fn to_pairs(_f: &[f32], _bh: &mut [u32], _panels: usize, _kc: usize, _kc2p: usize) {
     unreachable!("conv_bf16::to_pairs without AVX512-BF16")
 }
 
@@ -356,7 +622,7 @@ mod tests {
     fn weight_pairs_put_the_even_index_low_and_pad_odd_depths() {
         // cout 2, k 3: row 0 = [1, 2, 3], row 1 = [-1, 0.5, 4].
         let w = [1.0, 2.0, 3.0, -1.0, 0.5, 4.0];
-        let p = PackedBf16::new(&w, None, 2, 3);
+        let p = PackedBf16::new(&w, None, 2, 3, Bf16Kernel::Avx512Bf16);
         assert_eq!(p.k2, 2);
         assert_eq!(p.a[0], 0x4000_3F80); // (2, 1)
         assert_eq!(p.a[1], 0x3F00_BF80); // (0.5, -1)
@@ -366,5 +632,12 @@ mod tests {
         assert_eq!(depth_step_even(147), 74);
         assert_eq!(depth_step_even(9), 10.min(KC));
         assert_eq!(depth_step_even(2304) % 2, 0);
+        // AMX: row-major pairs, rows padded by one tile step.
+        let p = PackedBf16::new(&w, Some(&[0.5, 1.5]), 2, 3, Bf16Kernel::Amx);
+        assert_eq!(p.a.len(), MT * (2 + KT));
+        assert_eq!(&p.a[..3], &[0x4000_3F80, 0x0000_4040, 0]);
+        assert_eq!(&p.a[2 + KT..2 + KT + 2], &[0x3F00_BF80, 0x0000_4080]);
+        assert_eq!(p.bias.len(), MT);
+        assert_eq!(&p.bias[..3], &[0.5, 1.5, 0.0]);
     }
 }

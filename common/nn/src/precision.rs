@@ -6,17 +6,22 @@
 //! separates a bf16 convolution from the fp32 one. Weights are rounded once at load, the
 //! activations per call (round to nearest, ties to even, as PyTorch's `.to(torch.bfloat16)`).
 //!
-//! Kernels ([`Bf16Kernel`], detected at run time):
+//! Kernels ([`Bf16Kernel`], detected at run time, the first that applies):
+//! - **AMX** (`tdpbf16ps` on the tile unit; CPUID `amx-tile` + `amx-bf16` and, on Linux, the
+//!   process's permission for the tile state, requested once with
+//!   `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`): 16 output channels × 48 positions
+//!   per step as three 16×16 fp32 tiles, 16 × 16 × 32 multiply-adds per instruction. A refused
+//!   permission (an old kernel, a seccomp filter) is logged and the next kernel runs.
 //! - **AVX512-BF16** (`vdpbf16ps`, x86-64 with `avx512bf16` + `avx512bw`): the packed GEMM of
 //!   [`crate::conv_gemm`] with its panels holding bf16 pairs; 32 multiply-adds per instruction
-//!   where fp32 FMA does 16.
+//!   where fp32 FMA does 16 (on the Sapphire Rapids class CPUs measured, one such instruction
+//!   per cycle against two FMAs: no faster than fp32, see docs/parity-and-benchmarks.md).
 //! - **Portable** (aarch64 and every other non-x86 target): im2col of the bf16-rounded
 //!   activations times the bf16-rounded weights on faer, accumulating in fp32. It is also the
 //!   twin the AVX512-BF16 kernel is tested against.
 //! - x86-64 **without** AVX512-BF16: bf16 is refused with a warning and the convolutions stay
 //!   fp32 (emulating bf16 there would only lose accuracy, at no gain in speed).
 //!
-//! AMX tiles are not used (see docs/parity-and-benchmarks.md, "bf16").
 
 use std::sync::OnceLock;
 
@@ -33,20 +38,88 @@ pub enum Precision {
 /// The bf16 kernel a CPU runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Bf16Kernel {
+    /// `tdpbf16ps` on AMX tiles (x86-64 Linux with AMX-BF16 and the tile-state permission).
+    Amx,
     /// `vdpbf16ps` on AVX-512 (x86-64 with `avx512bf16` and `avx512bw`).
     Avx512Bf16,
     /// bf16-rounded inputs on the fp32 im2col + faer path (non-x86 targets).
     Portable,
 }
 
+/// Whether this CPU runs the AVX512-BF16 kernel (also what the AMX kernel's packing needs).
+pub(crate) fn avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the AMX kernel may run: CPUID reports AMX-TILE and AMX-BF16 and the kernel granted
+/// this process the tile state (asked once; the answer is kept).
+pub(crate) fn amx() -> bool {
+    static GRANTED: OnceLock<bool> = OnceLock::new();
+    *GRANTED.get_or_init(|| avx512_bf16() && amx_cpuid() && amx_permission())
+}
+
+/// CPUID.(EAX=7, ECX=0):EDX bit 24 (AMX-TILE) and bit 22 (AMX-BF16).
+fn amx_cpuid() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: CPUID leaf 7 exists on every CPU with AVX-512 (checked by the caller first).
+        let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
+        edx & (1 << 24) != 0 && edx & (1 << 22) != 0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Asks Linux for the AMX tile data state (`arch_prctl(ARCH_REQ_XCOMP_PERM, 18)`); a refusal
+/// is logged with its errno. Other systems: no AMX.
+fn amx_permission() -> bool {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: a plain system call with integer arguments; it only changes which XSAVE
+        // states this process may use.
+        let r = unsafe {
+            libc::syscall(
+                libc::SYS_arch_prctl,
+                ARCH_REQ_XCOMP_PERM,
+                XFEATURE_XTILEDATA,
+            )
+        };
+        if r != 0 {
+            tracing::warn!(
+                error = %std::io::Error::last_os_error(),
+                "the CPU has AMX but Linux refused the tile state                  (arch_prctl ARCH_REQ_XCOMP_PERM): bf16 runs on AVX512-BF16 instead"
+            );
+        }
+        r == 0
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    {
+        false
+    }
+}
+
 /// The bf16 kernel of this CPU, or `None` (x86-64 without AVX512-BF16: bf16 falls back to fp32).
 pub fn bf16_kernel() -> Option<Bf16Kernel> {
     #[cfg(target_arch = "x86_64")]
     {
-        (std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512bf16"))
-        .then_some(Bf16Kernel::Avx512Bf16)
+        if amx() {
+            Some(Bf16Kernel::Amx)
+        } else {
+            avx512_bf16().then_some(Bf16Kernel::Avx512Bf16)
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
