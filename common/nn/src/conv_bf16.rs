@@ -411,9 +411,11 @@ unsafe fn micro(
 
 /// The 64-byte AMX tile configuration: palette 1, tiles 0..7 of 16 rows × 64 bytes (C: three
 /// 16×16 fp32 tiles, A: 16 channels × 16 pairs, B: three 16 pairs × 16 positions).
+#[cfg(target_arch = "x86_64")]
 #[repr(C, align(64))]
 struct TileConfig([u8; 64]);
 
+#[cfg(target_arch = "x86_64")]
 const TILE_CONFIG: TileConfig = {
     let mut c = [0u8; 64];
     c[0] = 1;

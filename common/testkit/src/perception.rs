@@ -49,7 +49,7 @@ pub fn features_channels_first(
 /// The row group of an output: the tensor whose rows define the order (`det.anchor` for the
 /// det queries, `map.anchor`, the fusion selections per layer) and whether it is per layer
 /// (`[L−1, rows, ..]`).
-fn row_group(name: &str) -> Option<(&'static str, bool)> {
+pub(crate) fn row_group(name: &str) -> Option<(&'static str, bool)> {
     match name {
         "features" | "fusion.temp_valid" => None,
         n if n.starts_with("det.") => Some(("det.anchor", false)),
@@ -81,7 +81,7 @@ fn dbg_group(name: &str) -> Option<(&'static str, bool)> {
 }
 
 /// `p` with `got[i] ≈ want[p[i]]` (nearest row), if it is a bijection other than the identity.
-fn row_perm(want: &[f32], got: &[f32], rows: usize) -> Option<Vec<usize>> {
+pub(crate) fn row_perm(want: &[f32], got: &[f32], rows: usize) -> Option<Vec<usize>> {
     let w = want.len() / rows.max(1);
     let mut p = Vec::with_capacity(rows);
     let mut used = vec![false; rows];

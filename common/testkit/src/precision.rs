@@ -15,6 +15,7 @@ use aligndrive_nn::FeatureGeometry;
 
 use crate::fixtures::read_safetensors;
 use crate::graph::{Graph, load_graph};
+use crate::perception::{row_group, row_perm};
 
 /// One frame's perception inputs, owned.
 #[derive(Clone, Debug)]
@@ -112,17 +113,31 @@ pub struct ErrorRow {
     /// Whether the output holds integers (indices, classes, a state): any difference there is a
     /// different selection rather than a rounding.
     pub discrete: bool,
+    /// For instance outputs (det, map and fusion rows): the largest error after matching each
+    /// bf16 row to its nearest fp32 row of the group's defining tensor (`det.anchor`, ...; as
+    /// the parity comparison does), where that reorders rows in some frame: a near-tie of
+    /// the instance bank's or the fusion's top-k broken the other way moves whole rows.
+    pub aligned_abs: Option<f32>,
 }
 
 impl ErrorRow {
     /// `max_abs / max_ref` (`max_abs` for an all-zero reference; NaN → ∞).
     pub fn rel(&self) -> f32 {
-        if self.max_abs.is_nan() {
+        self.relative(self.max_abs)
+    }
+
+    /// The row-aligned error relative to `max_ref` where rows were reordered, else [`Self::rel`].
+    pub fn rel_aligned(&self) -> f32 {
+        self.aligned_abs.map_or(self.rel(), |a| self.relative(a))
+    }
+
+    fn relative(&self, abs: f32) -> f32 {
+        if abs.is_nan() {
             f32::INFINITY
         } else if self.max_ref > 0.0 {
-            self.max_abs / self.max_ref
+            abs / self.max_ref
         } else {
-            self.max_abs
+            abs
         }
     }
 }
@@ -225,10 +240,10 @@ impl Run {
         Ok(())
     }
 
-    /// Every output of the last frame by name, with its values.
-    fn outputs(&self) -> Vec<(&'static str, &[f32])> {
-        fn view<'b>(e: &TensorEntry, buf: &'b [f32]) -> (&'static str, &'b [f32]) {
-            (e.name, &buf[e.offset..e.offset + e.len])
+    /// Every output of the last frame with its entry (name, shape) and values.
+    fn outputs(&self) -> Vec<(&TensorEntry, &[f32])> {
+        fn view<'b>(e: &'b TensorEntry, buf: &'b [f32]) -> (&'b TensorEntry, &'b [f32]) {
+            (e, &buf[e.offset..e.offset + e.len])
         }
         let p = self.g.perception.layout().entries().iter();
         let p = p.map(|e| view(e, &self.perception));
@@ -263,40 +278,105 @@ pub fn compare_precisions(cfg: &Config, frames: &[Frame]) -> Result<Vec<ErrorRow
     for f in frames {
         a.frame(f, image_wh)?;
         b.frame(f, image_wh)?;
-        for ((name, want), (_, got)) in a.outputs().into_iter().zip(b.outputs()) {
+        let (want_all, got_all) = (a.outputs(), b.outputs());
+        // Per row group and layer: the nearest-row matching of the group's defining tensor.
+        let mut perms: HashMap<&str, Vec<Option<Vec<usize>>>> = HashMap::new();
+        for ((e, want), (_, got)) in want_all.iter().zip(&got_all) {
+            let Some((group, layered)) = row_group(e.name).filter(|(g, _)| *g == e.name) else {
+                continue;
+            };
+            let (layers, n) = if layered {
+                (e.shape[0], e.shape[1])
+            } else {
+                (1, e.shape[0])
+            };
+            let per = e.len / layers.max(1);
+            let p = (0..layers)
+                .map(|l| {
+                    row_perm(
+                        &want[l * per..(l + 1) * per],
+                        &got[l * per..(l + 1) * per],
+                        n,
+                    )
+                })
+                .collect();
+            perms.insert(group, p);
+        }
+        for ((e, want), (_, got)) in want_all.iter().zip(&got_all) {
+            let name = e.name;
             let i = *index.entry(name).or_insert_with(|| {
                 rows.push(ErrorRow {
                     name: name.to_string(),
                     max_abs: 0.0,
                     max_ref: 0.0,
                     discrete: DISCRETE.contains(&name),
+                    aligned_abs: None,
                 });
                 rows.len() - 1
             });
             let r = &mut rows[i];
-            for (w, g) in want.iter().zip(got) {
-                let e = (w - g).abs();
-                r.max_abs = if e.is_nan() || r.max_abs.is_nan() {
-                    f32::NAN
-                } else {
-                    r.max_abs.max(e)
-                };
-                r.max_ref = r.max_ref.max(w.abs());
-            }
+            let plain = max_err(want, got);
+            let before = r.max_abs;
+            r.max_abs = nan_max(r.max_abs, plain);
+            r.max_ref = want.iter().fold(r.max_ref, |m, w| m.max(w.abs()));
+            let layer_perms = row_group(name).and_then(|(g, _)| perms.get(g));
+            let aligned = match layer_perms {
+                Some(lp) if lp.iter().any(Option::is_some) => {
+                    let per = e.len / lp.len().max(1);
+                    let mut aligned = want.to_vec();
+                    for (l, p) in lp.iter().enumerate() {
+                        let Some(p) = p else { continue };
+                        let w = per / p.len().max(1);
+                        for (i, &j) in p.iter().enumerate() {
+                            let (dst, src) = (l * per + i * w, l * per + j * w);
+                            aligned[dst..dst + w].copy_from_slice(&want[src..src + w]);
+                        }
+                    }
+                    Some(max_err(&aligned, got))
+                }
+                _ => None,
+            };
+            // The aligned error over frames: a frame without reordering counts as it is.
+            r.aligned_abs = match (r.aligned_abs, aligned) {
+                (None, None) => None,
+                (None, Some(al)) => Some(nan_max(before, al)),
+                (Some(prev), al) => Some(nan_max(prev, al.unwrap_or(plain))),
+            };
         }
     }
     Ok(rows)
 }
 
-/// A markdown table of `rows` (output, max |fp32|, max |bf16 − fp32|, relative).
+/// Largest `|w − g|` (NaN if any difference is NaN).
+fn max_err(want: &[f32], got: &[f32]) -> f32 {
+    want.iter()
+        .zip(got)
+        .fold(0.0f32, |m, (w, g)| nan_max(m, (w - g).abs()))
+}
+
+/// `max(a, b)` that keeps a NaN.
+fn nan_max(a: f32, b: f32) -> f32 {
+    if a.is_nan() || b.is_nan() {
+        f32::NAN
+    } else {
+        a.max(b)
+    }
+}
+
+/// A markdown table of `rows` (output, max |fp32|, max |bf16 − fp32|, relative, relative
+/// after row alignment where rows moved).
 pub fn format_error_rows(rows: &[ErrorRow]) -> String {
     let mut s = String::from(
-        "| output | max abs fp32 | max abs error | relative |\n|---|---:|---:|---:|\n",
+        "| output | max abs fp32 | max abs error | relative | relative, rows aligned |\n\
+         |---|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let kind = if r.discrete { " (integer)" } else { "" };
+        let aligned = r
+            .aligned_abs
+            .map_or("—".into(), |_| format!("{:.2e}", r.rel_aligned()));
         s.push_str(&format!(
-            "| {}{kind} | {:.3e} | {:.3e} | {:.2e} |\n",
+            "| {}{kind} | {:.3e} | {:.3e} | {:.2e} | {aligned} |\n",
             r.name,
             r.max_ref,
             r.max_abs,

@@ -44,6 +44,7 @@ fn damped_bn(vb: &Vb, c: usize) -> BatchNorm {
     BatchNorm::load_with_gain(vb, c, 0.2)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn conv_bn(
     vb: &Vb,
     i: usize,
