@@ -23,6 +23,8 @@
 //! the fp32 sums.
 
 use crate::conv_gemm::{Geom, KC, MR, NB, NR, depth_step, pack_b};
+#[cfg(target_arch = "x86_64")]
+use crate::conv_gemm::{store_row, tail_masks};
 use crate::parallel::{self, SyncPtr};
 use crate::precision::{Bf16Kernel, bf16_bits};
 
@@ -347,26 +349,13 @@ unsafe fn micro(
     relu: bool,
 ) {
     use std::arch::x86_64::*;
-    let mask = |v: usize| -> __mmask16 {
-        let valid = cols.saturating_sub(16 * v).min(16);
-        ((1u32 << valid) - 1) as __mmask16
-    };
-    let m = [mask(0), mask(1), mask(2)];
+    let m = tail_masks(cols);
+    // Blocked summation, as the fp32 kernel (`conv_gemm::store_row` adds the earlier blocks).
     let mut acc = [[_mm512_setzero_ps(); 3]; MR];
     // SAFETY (whole body): pointers and extents as documented by the caller; masked loads and
     // stores touch only the valid `cols` lanes, rows past `rows` are never addressed; the
     // transmutes reinterpret 64-byte vectors of bf16 pairs.
     unsafe {
-        if !first {
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                if r < rows {
-                    let row = c.add(r * ldc);
-                    for (v, a_v) in acc_r.iter_mut().enumerate() {
-                        *a_v = _mm512_maskz_loadu_ps(m[v], row.add(16 * v));
-                    }
-                }
-            }
-        }
         for kk in 0..kc2 {
             let bp = b.add(kk * NR);
             let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.cast()));
@@ -380,31 +369,18 @@ unsafe fn micro(
                 acc_r[2] = _mm512_dpbf16_ps(acc_r[2], av, b2);
             }
         }
-        for (r, acc_r) in acc.iter_mut().enumerate() {
-            if r >= rows {
-                break;
-            }
-            let row = c.add(r * ldc);
-            if last {
-                let bv = _mm512_set1_ps(*bias.add(r));
-                for (v, a_v) in acc_r.iter_mut().enumerate() {
-                    let mut y = _mm512_add_ps(*a_v, bv);
-                    if !res.is_null() {
-                        y = _mm512_add_ps(
-                            y,
-                            _mm512_maskz_loadu_ps(m[v], res.add(r * ldc + 16 * v)),
-                        );
-                    }
-                    if relu {
-                        // (zero first: MAXPS returns its second operand on NaN, so NaN propagates as in torch)
-                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
-                    }
-                    *a_v = y;
-                }
-            }
-            for (v, a_v) in acc_r.iter().enumerate() {
-                _mm512_mask_storeu_ps(row.add(16 * v), m[v], *a_v);
-            }
+        for (r, acc_r) in acc.iter().enumerate().take(rows) {
+            let res_r = if res.is_null() { res } else { res.add(r * ldc) };
+            store_row(
+                *acc_r,
+                c.add(r * ldc),
+                &m,
+                first,
+                last,
+                *bias.add(r),
+                res_r,
+                relu,
+            );
         }
     }
 }
@@ -524,32 +500,27 @@ unsafe fn store_tile(
     relu: bool,
 ) {
     use std::arch::x86_64::*;
-    let mask = |v: usize| -> __mmask16 {
-        let valid = cols.saturating_sub(16 * v).min(16);
-        ((1u32 << valid) - 1) as __mmask16
-    };
-    // SAFETY: extents as documented; masked loads and stores touch only the valid lanes.
+    let m = tail_masks(cols);
+    // SAFETY: extents as documented; `ctile` holds full NR-float rows.
     unsafe {
         for r in 0..rows {
-            let row = c.add(r * ldc);
-            for v in 0..NR / 16 {
-                let m = mask(v);
-                let mut y = _mm512_loadu_ps(ctile.add(r * NR + 16 * v));
-                if !first {
-                    y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m, row.add(16 * v)));
-                }
-                if last {
-                    y = _mm512_add_ps(y, _mm512_set1_ps(*bias.add(r)));
-                    if !res.is_null() {
-                        y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m, res.add(r * ldc + 16 * v)));
-                    }
-                    if relu {
-                        // (zero first: NaN propagates, as in torch)
-                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
-                    }
-                }
-                _mm512_mask_storeu_ps(row.add(16 * v), m, y);
-            }
+            let t = ctile.add(r * NR);
+            let acc = [
+                _mm512_loadu_ps(t),
+                _mm512_loadu_ps(t.add(16)),
+                _mm512_loadu_ps(t.add(32)),
+            ];
+            let res_r = if res.is_null() { res } else { res.add(r * ldc) };
+            store_row(
+                acc,
+                c.add(r * ldc),
+                &m,
+                first,
+                last,
+                *bias.add(r),
+                res_r,
+                relu,
+            );
         }
     }
 }

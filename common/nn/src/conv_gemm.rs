@@ -332,11 +332,7 @@ unsafe fn micro(
     relu: bool,
 ) {
     use std::arch::x86_64::*;
-    let mask = |v: usize| -> __mmask16 {
-        let valid = cols.saturating_sub(16 * v).min(16);
-        ((1u32 << valid) - 1) as __mmask16
-    };
-    let m = [mask(0), mask(1), mask(2)];
+    let m = tail_masks(cols);
     // Each depth block sums from zero and is then added to the blocks before it (blocked
     // summation, as BLAS does): the rounding grows with `k/kc + kc`, not with `k` as one long
     // chain through every block would. Default parity's worst key (`f1.det.final_embed`,
@@ -358,36 +354,75 @@ unsafe fn micro(
                 acc_r[2] = _mm512_fmadd_ps(av, b2, acc_r[2]);
             }
         }
-        for (r, acc_r) in acc.iter_mut().enumerate() {
-            if r >= rows {
-                break;
-            }
-            let row = c.add(r * ldc);
+        for (r, acc_r) in acc.iter().enumerate().take(rows) {
+            let res_r = if res.is_null() { res } else { res.add(r * ldc) };
+            store_row(
+                *acc_r,
+                c.add(r * ldc),
+                &m,
+                first,
+                last,
+                *bias.add(r),
+                res_r,
+                relu,
+            );
+        }
+    }
+}
+
+/// Lane masks of a micro-tile row's three 16-float vectors when `cols` of its [`NR`] columns
+/// are valid.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn tail_masks(cols: usize) -> [std::arch::x86_64::__mmask16; 3] {
+    std::array::from_fn(|v| {
+        let valid = cols.saturating_sub(16 * v).min(16);
+        ((1u32 << valid) - 1) as std::arch::x86_64::__mmask16
+    })
+}
+
+/// The epilogue every micro-kernel (fp32, AVX512-BF16, AMX) shares for one output row: the
+/// row's depth-block sum `acc` plus the earlier blocks already in `row` (unless `first`:
+/// blocked summation), then on the last depth block `+ bias`, `+ res_row` (unless null) and
+/// ReLU; stored under the masks `m`.
+///
+/// # Safety
+/// AVX-512F must be available; `row` (and `res_row` unless null) address the valid lanes of
+/// `m`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn store_row(
+    acc: [std::arch::x86_64::__m512; 3],
+    row: *mut f32,
+    m: &[std::arch::x86_64::__mmask16; 3],
+    first: bool,
+    last: bool,
+    bias: f32,
+    res_row: *const f32,
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: extents as documented by the caller; masked loads and stores touch only the
+    // valid lanes.
+    unsafe {
+        for (v, &a) in acc.iter().enumerate() {
+            let mut y = a;
             if !first {
-                for (v, a_v) in acc_r.iter_mut().enumerate() {
-                    *a_v = _mm512_add_ps(_mm512_maskz_loadu_ps(m[v], row.add(16 * v)), *a_v);
-                }
+                y = _mm512_add_ps(_mm512_maskz_loadu_ps(m[v], row.add(16 * v)), y);
             }
             if last {
-                let bv = _mm512_set1_ps(*bias.add(r));
-                for (v, a_v) in acc_r.iter_mut().enumerate() {
-                    let mut y = _mm512_add_ps(*a_v, bv);
-                    if !res.is_null() {
-                        y = _mm512_add_ps(
-                            y,
-                            _mm512_maskz_loadu_ps(m[v], res.add(r * ldc + 16 * v)),
-                        );
-                    }
-                    if relu {
-                        // (zero first: MAXPS returns its second operand on NaN, so NaN propagates as in torch)
-                        y = _mm512_max_ps(_mm512_setzero_ps(), y);
-                    }
-                    *a_v = y;
+                y = _mm512_add_ps(y, _mm512_set1_ps(bias));
+                if !res_row.is_null() {
+                    y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(m[v], res_row.add(16 * v)));
+                }
+                if relu {
+                    // (zero first: MAXPS returns its second operand on NaN, so NaN propagates
+                    // as in torch)
+                    y = _mm512_max_ps(_mm512_setzero_ps(), y);
                 }
             }
-            for (v, a_v) in acc_r.iter().enumerate() {
-                _mm512_mask_storeu_ps(row.add(16 * v), m[v], *a_v);
-            }
+            _mm512_mask_storeu_ps(row.add(16 * v), m[v], y);
         }
     }
 }
