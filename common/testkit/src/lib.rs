@@ -1,5 +1,6 @@
 //! Test support for the model's parity tests and tools (a dev-dependency only):
 //! `alloc_count` — a counting global allocator for the steady-state allocation checks;
+//! `memory_writes` — bytes a frame changes in the process's writable memory;
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
@@ -11,6 +12,7 @@
 pub mod alloc_count;
 pub mod fixtures;
 pub mod graph;
+pub mod memory_writes;
 pub mod perception;
 pub mod pipeline;
 pub mod precision;
