@@ -52,6 +52,7 @@ use aligndrive_runtime::vehicle::Bicycle;
 use aligndrive_services::OfficialController;
 use aligndrive_services::stages::{DrivePathStage, LongitudinalStage, PerceptionStage};
 use aligndrive_testkit::alloc_count;
+use aligndrive_testkit::pipeline::Launched;
 use aligndrive_testkit::rig::tiny_rig;
 
 #[global_allocator]
@@ -368,13 +369,15 @@ fn every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up() {
         .iter()
         .map(|s| FixedSubscriber::new(&ipc, Topic::Health(*s)).expect("health subscriber"))
         .collect();
-    let mut launcher = Command::new(env!("CARGO_BIN_EXE_aligndrive"))
-        .arg("run")
-        .arg("--config")
-        .arg(&rig.cfg_path)
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("launcher");
+    let mut launcher = Launched(
+        Command::new(env!("CARGO_BIN_EXE_aligndrive"))
+            .arg("run")
+            .arg("--config")
+            .arg(&rig.cfg_path)
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("launcher"),
+    );
     let wait = Duration::from_secs(90);
     let report = |label: &str| -> Vec<StageHealth> {
         Stage::ALL

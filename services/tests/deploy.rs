@@ -13,7 +13,7 @@ use aligndrive_contracts::{Stage, Topic};
 use aligndrive_ipc::{FixedSubscriber, Ipc};
 use aligndrive_runtime::os::Limits;
 use aligndrive_runtime::process::startup_checks;
-use aligndrive_testkit::pipeline::{self, TestConfig};
+use aligndrive_testkit::pipeline::{self, Launched, TestConfig};
 
 /// Fields of /proc/PID/sched (`policy`, `prio`, ...).
 fn sched_field(path: &Path, field: &str) -> i64 {
@@ -91,29 +91,6 @@ fn ready_pids(t: &TestConfig, launcher: &mut std::process::Child) -> [u32; 6] {
     panic!("watchdog: not every process ready within 90 s");
 }
 
-/// The launcher of a test: stopped with SIGTERM when the test ends, also on a failed assertion
-/// (no pipeline outlives its test).
-struct Launcher(std::process::Child);
-
-impl Launcher {
-    fn stop(mut self) {
-        // SAFETY: kill(2) on the launcher this test started.
-        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
-        let st = self.0.wait().unwrap();
-        assert!(st.success(), "launcher: {st}");
-    }
-}
-
-impl Drop for Launcher {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            // SAFETY: as above.
-            unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
-            let _ = self.0.wait();
-        }
-    }
-}
-
 #[test]
 fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_uids() {
     let cpus = affinity(0);
@@ -161,7 +138,7 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
     if !lock_ok {
         eprintln!("SKIPPED CHECK: mlockall needs RLIMIT_MEMLOCK = unlimited or CAP_IPC_LOCK");
     }
-    let mut l = Launcher(
+    let mut l = Launched(
         Command::new(env!("CARGO_BIN_EXE_aligndrive"))
             .args(["run", "--config"])
             .arg(&t.path)
@@ -169,7 +146,7 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
             .spawn()
             .unwrap(),
     );
-    let pids = ready_pids(&t, &mut l.0);
+    let pids = ready_pids(&t, &mut l);
     // (stage, policy, kernel prio, cpus, pool threads, locked)
     let expect: [(Stage, i64, i64, Vec<usize>, Option<usize>, bool); 6] = [
         (Stage::Sensor, 0, 123, cpus.clone(), None, false),
@@ -292,7 +269,8 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
              modes were checked"
         );
     }
-    l.stop();
+    let st = l.stop().unwrap();
+    assert!(st.success(), "launcher: {st}");
     t.cleanup();
 }
 

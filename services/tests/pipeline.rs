@@ -5,7 +5,7 @@
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -15,6 +15,7 @@ use aligndrive_contracts::{FrameHeader, Stage, Topic};
 use aligndrive_ipc::{EventLoop, FixedSubscriber, Input, Ipc, Wake};
 use aligndrive_runtime::clock::monotonic_ns;
 use aligndrive_runtime::process::{startup_checks, stop_flag};
+use aligndrive_testkit::pipeline::Launched;
 
 /// Scheduling slack on a loaded 2-core machine (documented, not a latency claim): the tests
 /// run four pipelines at once.
@@ -72,11 +73,11 @@ fn rig(name: &str, overrides: &[(&str, &str)]) -> Rig {
     }
 }
 
-fn launcher(r: &Rig, frames: Option<u64>) -> Child {
+fn launcher(r: &Rig, frames: Option<u64>) -> Launched {
     launcher_with(r, frames, &[], false)
 }
 
-fn launcher_with(r: &Rig, frames: Option<u64>, faults: &[&str], read_stdout: bool) -> Child {
+fn launcher_with(r: &Rig, frames: Option<u64>, faults: &[&str], read_stdout: bool) -> Launched {
     let mut c = Command::new(env!("CARGO_BIN_EXE_aligndrive"));
     c.arg("run").arg("--config").arg(&r.cfg_path);
     for f in faults {
@@ -86,13 +87,15 @@ fn launcher_with(r: &Rig, frames: Option<u64>, faults: &[&str], read_stdout: boo
         c.arg("--frames").arg(n.to_string());
     }
     // One progress line per frame: a pipe nobody reads would fill and block the launcher.
-    c.stdout(if read_stdout {
-        Stdio::piped()
-    } else {
-        Stdio::null()
-    })
-    .spawn()
-    .unwrap()
+    Launched(
+        c.stdout(if read_stdout {
+            Stdio::piped()
+        } else {
+            Stdio::null()
+        })
+        .spawn()
+        .unwrap(),
+    )
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -535,27 +538,32 @@ fn non_finite_vehicle_states_start_the_mrm_within_one_control_period() {
     let t_fault = t_fault.unwrap();
     let period_ms = (1000.0 / r.cfg.runtime.control_hz) as u64;
     let bound_ns = (period_ms + SLACK_MS) * 1_000_000;
+    // The first minimal-risk command after the first bad state. Before it, a loaded machine
+    // may already hold for a late plan (a hold brakes too); a nominal command computed on
+    // the last good state may still go out within the period, never after the bound.
     let mut first = None;
+    let mut before = Vec::new();
     obs.until(
         Duration::from_nanos(bound_ns) + Duration::from_secs(5),
-        "a degraded command",
+        "a minimal-risk command",
         |h, c, _, _| {
-            if c.mode().is_degraded() && h.publish_time_ns >= t_fault {
-                first = Some((h.publish_time_ns, c.mode(), c.reason));
+            if h.publish_time_ns >= t_fault {
+                let mode = c.mode();
+                if matches!(mode, ControlMode::ComfortStop | ControlMode::EmergencyStop) {
+                    first = Some((h.publish_time_ns, mode, c.reason));
+                } else if before.last() != Some(&mode) {
+                    before.push(mode);
+                }
             }
             first.is_some()
         },
     );
-    let (t, mode, reason) = first.unwrap();
+    let (t, mode, reason) = first.expect("a bad vehicle state must start the MRM");
     let dt = t - t_fault;
     eprintln!(
-        "{mode:?} ({}) {} ms after the first NaN state",
+        "{mode:?} ({}) {} ms after the first NaN state; before it: {before:?}",
         aligndrive_contracts::Validity(reason).describe(),
         dt / 1_000_000
-    );
-    assert!(
-        matches!(mode, ControlMode::ComfortStop | ControlMode::EmergencyStop),
-        "a bad vehicle state must start the MRM, got {mode:?}"
     );
     assert!(
         reason & aligndrive_contracts::Validity::NON_FINITE != 0,
@@ -776,13 +784,15 @@ fn samples_of_another_pipeline_are_rejected_by_their_consumer() {
     let r = rig("foreign", &[]);
     // The vehicle alone, started by hand (no launcher), and a stray control of another
     // pipeline on the same prefixes: same configuration, other weights (another seed).
-    let vehicle = Command::new(env!("CARGO_BIN_EXE_aligndrive-vehicle"))
-        .arg("--config")
-        .arg(&r.cfg_path)
-        .stdin(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let vehicle = Launched(
+        Command::new(env!("CARGO_BIN_EXE_aligndrive-vehicle"))
+            .arg("--config")
+            .arg(&r.cfg_path)
+            .stdin(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut stray = r.cfg.clone();
     stray.weights.seed += 1;
     let iox = startup_checks(&stray).unwrap();

@@ -12,7 +12,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::mpsc;
 
 use aligndrive_contracts::messages::{ControlCommand, ControlMode};
@@ -20,6 +20,7 @@ use aligndrive_contracts::{TensorLayout, Topic};
 use aligndrive_record::Recording;
 use aligndrive_runtime::drive::FrameLight;
 use aligndrive_runtime::traffic_light::LightState;
+use aligndrive_testkit::pipeline::Launched;
 use aligndrive_testkit::rig::{TinyRig, tiny_rig};
 use serde_json::Value;
 
@@ -125,14 +126,16 @@ fn read_plans(contract: &Path, plans: usize) -> Output {
 }
 
 /// Starts `aligndrive run` with its stdout lines sent to a channel.
-fn start_run(r: &TinyRig, frames: u64) -> (Child, mpsc::Receiver<String>) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_aligndrive"))
-        .args(["run", "--config", &r.cfg_path.display().to_string()])
-        .args(["--frames", &frames.to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("aligndrive run starts");
+fn start_run(r: &TinyRig, frames: u64) -> (Launched, mpsc::Receiver<String>) {
+    let mut child = Launched(
+        Command::new(env!("CARGO_BIN_EXE_aligndrive"))
+            .args(["run", "--config", &r.cfg_path.display().to_string()])
+            .args(["--frames", &frames.to_string()])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("aligndrive run starts"),
+    );
     let (tx, rx) = mpsc::channel();
     let out = child.stdout.take().unwrap();
     std::thread::spawn(move || {

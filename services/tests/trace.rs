@@ -17,6 +17,7 @@ use aligndrive_contracts::{FrameHeader, STAGES, Stage, Topic};
 use aligndrive_ipc::{EventLoop, FixedSubscriber, Input, Ipc, TensorSubscriber, Wake};
 use aligndrive_runtime::process::startup_checks;
 use aligndrive_telemetry::perfetto::{self, Expected, Row, int, text};
+use aligndrive_testkit::pipeline::Launched;
 use serde_json::Value;
 
 struct Rig {
@@ -152,19 +153,21 @@ fn traced_run_matches_the_headers_and_the_end_of_run_table() {
     let trace = r.dir.join("run.trace.json");
     let stats_file = r.dir.join("stats.json");
     let t0 = Instant::now();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_aligndrive"))
-        .arg("run")
-        .arg("--config")
-        .arg(&r.cfg_path)
-        .arg("--frames")
-        .arg(frames.to_string())
-        .arg("--trace")
-        .arg(&trace)
-        .arg("--stats-json")
-        .arg(&stats_file)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = Launched(
+        Command::new(env!("CARGO_BIN_EXE_aligndrive"))
+            .arg("run")
+            .arg("--config")
+            .arg(&r.cfg_path)
+            .arg("--frames")
+            .arg(frames.to_string())
+            .arg("--trace")
+            .arg(&trace)
+            .arg("--stats-json")
+            .arg(&stats_file)
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let seen = observe(&r, &mut child, Duration::from_secs(120));
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -82,3 +82,78 @@ impl TestConfig {
         let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
+
+/// A launcher (or any pipeline process) a test started: stopped when dropped, so a test that
+/// fails half-way leaves no pipeline running behind it (SIGTERM, the launcher stops its
+/// children; SIGKILL after 10 s). Derefs to the [`std::process::Child`].
+#[derive(Debug)]
+pub struct Launched(pub std::process::Child);
+
+impl std::ops::Deref for Launched {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Launched {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
+impl Launched {
+    /// Stops it as an operator would (SIGTERM) and waits for its exit status.
+    pub fn stop(mut self) -> std::io::Result<std::process::ExitStatus> {
+        // SAFETY: kill(2) on the pid of a child this test started and has not reaped.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        self.0.wait()
+    }
+
+    /// [`std::process::Child::wait_with_output`]: reads its piped stdout and stderr to the end
+    /// (stderr on a second thread, so neither pipe can fill and block the child) and waits.
+    pub fn wait_with_output(mut self) -> std::io::Result<std::process::Output> {
+        use std::io::Read;
+        let err = self.0.stderr.take().map(|mut e| {
+            std::thread::spawn(move || {
+                let mut v = Vec::new();
+                e.read_to_end(&mut v).map(|_| v)
+            })
+        });
+        let mut stdout = Vec::new();
+        if let Some(mut o) = self.0.stdout.take() {
+            o.read_to_end(&mut stdout)?;
+        }
+        let stderr = match err {
+            Some(h) => h
+                .join()
+                .map_err(|_| std::io::Error::other("the stderr reader panicked"))??,
+            None => Vec::new(),
+        };
+        let status = self.0.wait()?;
+        Ok(std::process::Output {
+            status,
+            stdout,
+            stderr,
+        })
+    }
+}
+
+impl Drop for Launched {
+    fn drop(&mut self) {
+        if !matches!(self.0.try_wait(), Ok(None)) {
+            return; // already reaped, or not ours to wait for
+        }
+        // SAFETY: kill(2) on the pid of a child this test started and has not reaped.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < std::time::Duration::from_secs(10) {
+            if !matches!(self.0.try_wait(), Ok(None)) {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
