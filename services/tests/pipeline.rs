@@ -865,8 +865,44 @@ fn no_process_of_the_tiny_pipeline_page_faults_after_warm_up() {
     // the six stage processes (`/proc/PID/stat`) between the 10th frame planned (control
     // commands every plan, valid or not, so a loaded machine measures the same path) and
     // `FRAMES` frames later.
+    //
+    // Every process locks its memory (`lock_memory`, as `config/vehicle.toml` deploys them):
+    // without it a rarely taken path (a first hold, a first warning) faults in text pages of
+    // its binary on first use, which says nothing about the hot path and made the check
+    // depend on the machine's load. With it, every page mapped later is populated at once
+    // (MCL_FUTURE), so a heap or mapping that grows per frame still shows as faults.
     const FRAMES: u64 = 25;
-    let r = rig("pf", &[]);
+    // (An entry names its restart policy: the defaults, safety path never.)
+    let entries: Vec<(String, String)> = Stage::ALL
+        .iter()
+        .flat_map(|s| {
+            let restart = match s {
+                Stage::Perception | Stage::DrivePath | Stage::Longitudinal => "\"on_failure\"",
+                _ => "\"never\"",
+            };
+            let key = |k: &str| format!("runtime.processes.{}.{k}", s.name());
+            [
+                (key("restart"), restart.to_string()),
+                (key("lock_memory"), "true".to_string()),
+            ]
+        })
+        .collect();
+    let lock = aligndrive_runtime::os::Limits::current().memlock_problem("control");
+    if let Some(p) = &lock {
+        eprintln!(
+            "SKIPPED LOCK: {p}. The processes run unlocked: a rarely taken path may fault in a \
+             text page and fail this check"
+        );
+    }
+    let overrides: Vec<(&str, &str)> = if lock.is_none() {
+        entries
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_str()))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let r = rig("pf", &overrides);
     let mut obs = Observer::new(&r);
     let mut l = launcher(&r, None);
     // The plan frame id of the command after `n` more frames have been planned.
