@@ -52,6 +52,7 @@ use aligndrive_runtime::vehicle::Bicycle;
 use aligndrive_services::OfficialController;
 use aligndrive_services::stages::{DrivePathStage, LongitudinalStage, PerceptionStage};
 use aligndrive_testkit::alloc_count;
+use aligndrive_testkit::payloads::Payloads;
 use aligndrive_testkit::pipeline::Launched;
 use aligndrive_testkit::rig::tiny_rig;
 
@@ -89,18 +90,16 @@ fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
     let mut per = PerceptionStage::new(&cfg, &root).unwrap();
     let mut drive = DrivePathStage::new(&cfg, &root).unwrap();
     let mut long = LongitudinalStage::new(&cfg, &root, None).unwrap();
-    let (lf, lx, lp, lq) = (
-        TensorLayout::frame(&cfg).unwrap(),
-        TensorLayout::features(&cfg).unwrap(),
-        TensorLayout::paths(&cfg).unwrap(),
-        TensorLayout::plan(&cfg).unwrap(),
-    );
-    let (mut fr, mut fx, mut fp, mut fq) = (
-        vec![0.0f32; lf.len()],
-        vec![0.0f32; lx.len()],
-        vec![0.0f32; lp.len()],
-        vec![0.0f32; lq.len()],
-    );
+    let Payloads {
+        lf,
+        lx,
+        lp,
+        lq,
+        mut fr,
+        mut fx,
+        mut fp,
+        mut fq,
+    } = Payloads::new(&cfg).unwrap();
     // The same preprocessing on its own, step by step, to attribute the crates' allocations.
     let mut pre = Preprocessor::from_config(&cfg).unwrap();
     let i = &cfg.input;

@@ -21,6 +21,7 @@ use aligndrive_runtime::scene::SyntheticScene;
 use aligndrive_runtime::stage::FrameContext;
 use aligndrive_services::stages::{DrivePathStage, LongitudinalStage, PerceptionStage};
 use aligndrive_testkit::memory_writes::{Snapshot, range_of};
+use aligndrive_testkit::payloads::Payloads;
 
 fn ctx(i: u64) -> FrameContext {
     FrameContext {
@@ -39,15 +40,18 @@ fn planning_stages_change_far_fewer_bytes_than_the_features_hold() {
     let mut per = PerceptionStage::new(&cfg, &root).unwrap();
     let mut dp = DrivePathStage::new(&cfg, &root).unwrap();
     let mut long = LongitudinalStage::new(&cfg, &root, None).unwrap();
-    let (lf, lx, lp, lq) = (
-        TensorLayout::frame(&cfg).unwrap(),
-        TensorLayout::features(&cfg).unwrap(),
-        TensorLayout::paths(&cfg).unwrap(),
-        TensorLayout::plan(&cfg).unwrap(),
-    );
+    let Payloads {
+        lf,
+        lx,
+        lp,
+        lq,
+        fr: mut frame,
+        mut fp,
+        mut fq,
+        ..
+    } = Payloads::new(&cfg).unwrap();
     // Four frames of a moving ego, through perception (the features of real frames).
     let mut scene = SyntheticScene::new(&cfg).unwrap();
-    let mut frame = vec![0.0; lf.len()];
     let features: Vec<Vec<f32>> = (0..4u64)
         .map(|i| {
             let ego = VehicleState {
@@ -75,7 +79,6 @@ fn planning_stages_change_far_fewer_bytes_than_the_features_hold() {
         differ * 4 > fpn_bytes / 2,
         "the features of frames 2 and 3 must differ for the check to mean anything"
     );
-    let (mut fp, mut fq) = (vec![0.0; lp.len()], vec![0.0; lq.len()]);
     // Frames 0..2 warm the stages up (scratch grown, the plan history and the banks filled).
     for (i, fx) in features.iter().enumerate().take(3) {
         let c = ctx(i as u64);

@@ -16,39 +16,10 @@ use aligndrive_services::scenario::{AgentSet, ScenarioInjector};
 use aligndrive_services::stages::longitudinal::PlanInputs;
 use aligndrive_services::stages::{DrivePathStage, LongitudinalStage, PerceptionStage, perception};
 use aligndrive_services::weights;
+use aligndrive_testkit::payloads::Payloads;
 
 fn tiny() -> Config {
     Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").unwrap()
-}
-
-struct Frames {
-    lf: TensorLayout,
-    lx: TensorLayout,
-    lp: TensorLayout,
-    lq: TensorLayout,
-    fr: Vec<f32>,
-    fx: Vec<f32>,
-    fp: Vec<f32>,
-    fq: Vec<f32>,
-}
-
-fn buffers(cfg: &Config) -> Frames {
-    let (lf, lx, lp, lq) = (
-        TensorLayout::frame(cfg).unwrap(),
-        TensorLayout::features(cfg).unwrap(),
-        TensorLayout::paths(cfg).unwrap(),
-        TensorLayout::plan(cfg).unwrap(),
-    );
-    Frames {
-        fr: vec![0.0; lf.len()],
-        fx: vec![0.0; lx.len()],
-        fp: vec![0.0; lp.len()],
-        fq: vec![0.0; lq.len()],
-        lf,
-        lx,
-        lp,
-        lq,
-    }
 }
 
 /// Frame `i` of a 10 Hz camera (the official rate: the banks see 0.1 s steps).
@@ -98,7 +69,7 @@ fn perception_preprocesses_native_frames_and_writes_the_network_projection() {
     let cfg = tiny();
     let src = WeightSource::generator(cfg.weights.seed);
     let mut per = PerceptionStage::new(&cfg, &src.root()).unwrap();
-    let mut b = buffers(&cfg);
+    let mut b = Payloads::new(&cfg).unwrap();
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     scene
         .render(0, &VehicleState::default(), &mut b.fr)
@@ -134,7 +105,7 @@ fn split_stages_chain_into_a_valid_plan_with_temporal_memory() {
     let mut long = LongitudinalStage::new(&cfg, &root, None).unwrap();
     // The three stages together load the whole official tree, nothing else.
     assert!(weights::finish_stage(&src).unwrap().unexpected.is_empty());
-    let mut b = buffers(&cfg);
+    let mut b = Payloads::new(&cfg).unwrap();
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     for i in 0..2u64 {
         let ego = VehicleState {
@@ -172,7 +143,7 @@ fn split_stages_chain_into_a_valid_plan_with_temporal_memory() {
 #[test]
 fn an_invalid_frame_is_not_learned_from_by_any_stage() {
     let cfg = tiny();
-    let mut b = buffers(&cfg);
+    let mut b = Payloads::new(&cfg).unwrap();
     // Four frames of a vehicle driving at 5 m/s, rendered once (the route planners are stateful).
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     let frames: Vec<Vec<f32>> = (0..4u64)
@@ -258,7 +229,7 @@ fn a_threatening_virtual_agent_reaches_the_selection() {
     let mut base = LongitudinalStage::new(&cfg, &root, None).unwrap();
     let mut what_if = LongitudinalStage::new(&cfg, &root, Some(inj)).unwrap();
     weights::finish_stage(&src).unwrap();
-    let mut b = buffers(&cfg);
+    let mut b = Payloads::new(&cfg).unwrap();
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     let speed = 6.0;
     let ego = VehicleState {
@@ -354,7 +325,7 @@ fn a_red_light_in_the_scene_boosts_the_slowest_candidates() {
     let mut red_stage = LongitudinalStage::new(&cfg, &root, None).unwrap();
     let mut green_stage = LongitudinalStage::new(&cfg, &root, None).unwrap();
     weights::finish_stage(&src).unwrap();
-    let mut b = buffers(&cfg);
+    let mut b = Payloads::new(&cfg).unwrap();
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     let lights = scene.lights().clone();
     // The first light stands at 40 m: the ego 25 m before it, at the first red frame.

@@ -1,6 +1,7 @@
 //! Test support for the model's parity tests and tools (a dev-dependency only):
 //! `alloc_count` — a counting global allocator for the steady-state allocation checks;
-//! `memory_writes` — bytes a frame changes in the process's writable memory;
+//! `memory_writes` — bytes a frame changes in the process's writable memory; `payloads` — the
+//! stages' four topic payloads as zeroed buffers;
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
@@ -13,6 +14,7 @@ pub mod alloc_count;
 pub mod fixtures;
 pub mod graph;
 pub mod memory_writes;
+pub mod payloads;
 pub mod perception;
 pub mod pipeline;
 pub mod precision;
