@@ -23,6 +23,7 @@ mod conv_bf16;
 mod conv_gemm;
 pub mod distance_attention;
 pub mod ffn;
+pub mod gemm_portable;
 pub mod linear;
 pub mod matmul;
 pub mod norm;

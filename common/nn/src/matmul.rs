@@ -1,8 +1,9 @@
-//! Allocation-free fp32 matmul for row-major slices: faer's sequential kernel, split over the
-//! crate's persistent thread pool for large products.
+//! Allocation-free fp32 matmul for row-major slices, split over the crate's persistent thread
+//! pool for large products. Every fp32 product of the crate goes through [`gemm_seq`]: faer's
+//! sequential kernel on x86_64, the crate's portable packed GEMM ([`crate::gemm_portable`])
+//! elsewhere (faer's fallback kernel there allocates a packing buffer per product).
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, MatMut, MatRef};
 
 use crate::parallel::{self, SyncPtr};
 
@@ -36,16 +37,23 @@ pub(crate) fn clear_upper_simd_state() {
     }
 }
 
-/// `dst (=|+=) lhs · rhs` on one thread (faer `Par::Seq`, which reuses a per-thread packing
-/// buffer and so allocates nothing after a thread's first product of a size).
+/// `dst (=|+=) lhs · rhs` on one thread, any strides: the one entry point of every fp32 product
+/// in the crate. On x86_64 faer `Par::Seq` (its x86 kernel reuses a per-thread packing buffer);
+/// elsewhere [`crate::gemm_portable::gemm`] (per-thread packing buffers that only grow). Either
+/// allocates nothing after a thread's first product of a size.
 pub(crate) fn gemm_seq(
     dst: MatMut<'_, f32>,
     beta: Accum,
     lhs: MatRef<'_, f32>,
     rhs: MatRef<'_, f32>,
 ) {
-    matmul(dst, beta, lhs, rhs, 1.0f32, Par::Seq);
-    clear_upper_simd_state();
+    #[cfg(target_arch = "x86_64")]
+    {
+        faer::linalg::matmul::matmul(dst, beta, lhs, rhs, 1.0f32, faer::Par::Seq);
+        clear_upper_simd_state();
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    crate::gemm_portable::gemm(dst, beta, lhs, rhs);
 }
 
 /// Splits `[0, len)` into `parts` near-equal ranges aligned to 16; returns range `i`.
@@ -57,7 +65,7 @@ pub(crate) fn split_range(len: usize, parts: usize, i: usize) -> (usize, usize) 
 
 /// `dst[m, n] (=|+=) lhs[m, k] · rhs[k, n]`, `dst` row-major with row stride `ld`.
 ///
-/// Large products are split along the longer of `m`/`n` into independent faer `Par::Seq`
+/// Large products are split along the longer of `m`/`n` into independent [`gemm_seq`]
 /// products on the crate's persistent pool ([`crate::parallel`]): no allocation per call.
 fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());

@@ -6,11 +6,10 @@
 //!
 //! [`attend_reference`] is the naive f64 twin both reference paths use.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, MatMut, MatRef};
 
 use crate::activation::softmax_inplace;
-use crate::matmul::clear_upper_simd_state;
+use crate::matmul::gemm_seq;
 use crate::parallel;
 use crate::seq::ensure;
 
@@ -104,29 +103,23 @@ pub(crate) fn attend<F>(
         let kh = &k[bi * nk * e + h * d..];
         let vh = &v[bi * nk * e + h * d..];
         // scores[nq, nk] = q_h · k_hᵀ
-        matmul(
+        gemm_seq(
             MatMut::from_row_major_slice_mut(sc, nq, nk),
             Accum::Replace,
             MatRef::from_row_major_slice_with_stride(qh, nq, d, e),
             MatRef::from_row_major_slice_with_stride(kh, nk, d, e).transpose(),
-            1.0f32,
-            Par::Seq,
         );
-        clear_upper_simd_state();
         for (i, row) in sc.chunks_exact_mut(nk).enumerate() {
             adjust(bi, h, i, row);
             softmax_inplace(row);
         }
         // heads[nq, d] = P · v_h
-        matmul(
+        gemm_seq(
             MatMut::from_row_major_slice_mut(hd, nq, d),
             Accum::Replace,
             MatRef::from_row_major_slice(sc, nq, nk),
             MatRef::from_row_major_slice_with_stride(vh, nk, d, e),
-            1.0f32,
-            Par::Seq,
         );
-        clear_upper_simd_state();
     };
     let chunk = nq * nk.max(1);
     // Every (sequence, head) task writes its own chunks and computes the same thing on any
