@@ -2,7 +2,8 @@
 //!
 //! On x86-64 CPUs with AVX-512F convolutions run as a packed GEMM with the bias, residual add
 //! and ReLU fused into the store ([`crate::conv_gemm`], see [`Conv2d::forward_fused`]); elsewhere
-//! (and in [`Conv2d::forward_portable`]) as im2col + faer matmul. [`Conv2d::forward_reference`]
+//! (and in [`Conv2d::forward_portable`]) as im2col + the crate's GEMM ([`crate::matmul`]: faer
+//! on x86_64, [`crate::gemm_portable`] elsewhere). [`Conv2d::forward_reference`]
 //! is the direct-loop twin both are tested against.
 //!
 //! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
@@ -183,7 +184,7 @@ impl Conv2d {
 
     /// Whether the packed / Winograd kernels pay for an output of `oh x ow` pixels: they tile
     /// the pixels by [`conv_gemm::NR`], so a smaller map (the last ResNet stages of the tiny
-    /// config, 4x4 and 2x2) would compute mostly padding; those run the portable im2col + faer
+    /// config, 4x4 and 2x2) would compute mostly padding; those run the portable im2col + GEMM
     /// path instead (measured: tiny perception 180 ms with every conv packed).
     fn fast_pays(oh: usize, ow: usize) -> bool {
         oh * ow >= conv_gemm::NR
@@ -191,7 +192,7 @@ impl Conv2d {
 
     /// Runs this conv at `precision`. `Bf16` rounds the weights to bf16 once, here, and each
     /// call rounds its input to bf16 and accumulates in fp32 on this CPU's bf16 kernel
-    /// ([`crate::precision`]: AVX512-BF16, or the portable im2col + faer path on non-x86
+    /// ([`crate::precision`]: AVX512-BF16, or the portable im2col + GEMM path on non-x86
     /// targets; Winograd is not used in bf16). Where the CPU has no bf16 kernel (x86-64
     /// without AVX512-BF16) the conv stays fp32: resolve the precision once per model with
     /// [`crate::precision::resolve`], which logs that fallback. The bias and every epilogue
@@ -503,10 +504,10 @@ impl Conv2d {
     }
 
     /// The portable path of [`Conv2d::forward`] (one image): bias fill, then a 1×1 stride-1
-    /// conv as a plain matmul and others through im2col in `scratch`, with faer's kernel split
-    /// over the pool. Used where AVX-512F is missing; public for side-by-side benchmarks. In
-    /// bf16 mode ([`Conv2d::with_precision`]) the input is rounded to bf16 on its way into the
-    /// im2col buffer: the portable bf16 path.
+    /// conv as a plain matmul and others through im2col in `scratch`, with the crate's GEMM
+    /// ([`crate::matmul`]) split over the pool. Used where AVX-512F is missing; public for
+    /// side-by-side benchmarks. In bf16 mode ([`Conv2d::with_precision`]) the input is rounded
+    /// to bf16 on its way into the im2col buffer: the portable bf16 path.
     ///
     /// # Panics
     /// If `x` or `out` is too short, or the kernel exceeds the padded input.

@@ -19,7 +19,7 @@
 //! kernel's packer) and converts it (`vcvtne2ps2bf16`, nearest-even) into pair panels
 //! `b[(panel·kc₂ + r₂)·NR + q] = (X̂[2r₂+1][q] << 16) | X̂[2r₂][q]`. Nothing is allocated
 //! per call. The twin is the portable bf16 path of [`crate::Conv2d`] (bf16-rounded inputs on
-//! im2col + faer): both multiply the same bf16 values exactly and differ only in the order of
+//! im2col + the fp32 GEMM): both multiply the same bf16 values exactly and differ only in the order of
 //! the fp32 sums.
 
 use crate::conv_gemm::{Geom, KC, MR, NB, NR, depth_step, pack_b};

@@ -10,7 +10,7 @@
 //! block) tasks on the crate's persistent pool; nothing is allocated per call.
 //!
 //! The twin for tests is `Conv2d::forward_reference` (direct loops, f64 accumulation); on CPUs
-//! without AVX-512 `Conv2d` keeps its portable im2col + faer path.
+//! without AVX-512 `Conv2d` keeps its portable im2col + GEMM path.
 
 use crate::parallel::{self, SyncPtr};
 

@@ -3,15 +3,15 @@
 //! buffer per product). It compiles, and is tested, on every target.
 //!
 //! `dst (=|+=) lhs · rhs` with BLIS-style blocking: the depth `k` is cut into blocks of at most
-//! [`KC`] (split evenly, so there is no short last block), the columns into panels of at most
-//! [`NC`], the rows into blocks of at most [`MC`]. For each (column panel, depth block) the
-//! `KC × NC` block of `rhs` is packed into [`NR`]-wide slivers, then for each row block the
-//! `MC × KC` block of `lhs` into [`MR`]-tall slivers (edges padded with zeros), and an
-//! `MR × NR` register-blocked micro-kernel on fixed-size arrays (which LLVM vectorizes: NEON on
-//! aarch64) multiplies a pair of slivers. Every depth block is summed from zero in the
-//! accumulators and then added to `dst` (stored over it on the first block of a replacing
-//! product): the blocked summation the x86 convolution kernel uses, which keeps fp32 sums of long
-//! depths closer to the exact value than one running sum.
+//! `KC` = 256 (split evenly, so there is no short last block), the columns into panels of at
+//! most `NC` = 2048, the rows into blocks of at most `MC` = 128. For each (column panel, depth
+//! block) the `KC × NC` block of `rhs` is packed into 8-wide slivers, then for each row block
+//! the `MC × KC` block of `lhs` into 8-tall slivers (edges padded with zeros), and an 8 × 8
+//! register-blocked micro-kernel on fixed-size arrays (which LLVM vectorizes: 16 NEON
+//! accumulator registers and `fmla` on aarch64) multiplies a pair of slivers. Every depth block
+//! is summed from zero in the accumulators and then added to `dst` (stored over it on the first
+//! block of a replacing product): the blocked summation the x86 convolution kernel uses, which
+//! keeps fp32 sums of long depths closer to the exact value than one running sum.
 //!
 //! Operands are read through their row and column strides while packing (any faer
 //! `MatRef`: row-major, column-major, transposed, strided, reversed), and `dst` is written

@@ -1,5 +1,6 @@
-//! fp32 neural-network kernels for AlignDrive-RT (faer matmul; bf16 convolutions on request,
-//! [`precision`]) and the strict safetensors checkpoint loader with a seeded weight generator.
+//! fp32 neural-network kernels for AlignDrive-RT (faer matmul on x86_64, a portable packed GEMM
+//! elsewhere; bf16 convolutions on request, [`precision`]) and the strict safetensors checkpoint
+//! loader with a seeded weight generator.
 //!
 //! # Conventions
 //! - Data are plain row-major `&[f32]` slices with dims passed explicitly. Tokens are rows: an

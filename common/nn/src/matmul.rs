@@ -1,5 +1,5 @@
 //! Allocation-free fp32 matmul for row-major slices, split over the crate's persistent thread
-//! pool for large products. Every fp32 product of the crate goes through [`gemm_seq`]: faer's
+//! pool for large products. Every fp32 product of the crate goes through `gemm_seq`: faer's
 //! sequential kernel on x86_64, the crate's portable packed GEMM ([`crate::gemm_portable`])
 //! elsewhere (faer's fallback kernel there allocates a packing buffer per product).
 

@@ -17,8 +17,9 @@
 //!   where fp32 FMA does 16 (on the Sapphire Rapids class CPUs measured, one such instruction
 //!   per cycle against two FMAs: no faster than fp32, see docs/parity-and-benchmarks.md).
 //! - **Portable** (aarch64 and every other non-x86 target): im2col of the bf16-rounded
-//!   activations times the bf16-rounded weights on faer, accumulating in fp32. It is also the
-//!   twin the AVX512-BF16 kernel is tested against.
+//!   activations times the bf16-rounded weights on the fp32 GEMM ([`crate::matmul`]: the
+//!   portable one there), accumulating in fp32. It is also the twin the AVX512-BF16 kernel is
+//!   tested against (on faer, on x86).
 //! - x86-64 **without** AVX512-BF16: bf16 is refused with a warning and the convolutions stay
 //!   fp32 (emulating bf16 there would only lose accuracy, at no gain in speed).
 //!
@@ -42,7 +43,7 @@ pub enum Bf16Kernel {
     Amx,
     /// `vdpbf16ps` on AVX-512 (x86-64 with `avx512bf16` and `avx512bw`).
     Avx512Bf16,
-    /// bf16-rounded inputs on the fp32 im2col + faer path (non-x86 targets).
+    /// bf16-rounded inputs on the fp32 im2col + GEMM path (non-x86 targets).
     Portable,
 }
 
