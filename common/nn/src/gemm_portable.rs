@@ -44,6 +44,7 @@ struct Packing {
 }
 
 thread_local! {
+    /// This thread's packing buffers.
     static PACKING: RefCell<Packing> = const {
         RefCell::new(Packing {
             a: Vec::new(),
