@@ -11,7 +11,7 @@
 
 use crate::conv_bf16::{self, PackedBf16};
 use crate::conv_gemm::{self, Geom, Packed};
-use crate::matmul::matmul_nn;
+use crate::matmul::{matmul_atwt, matmul_nn};
 use crate::norm::NORM_EPS;
 use crate::parallel;
 use crate::precision::{Bf16Kernel, Precision, bf16_kernel, round_bf16};
@@ -404,6 +404,7 @@ impl Conv2d {
                         &mut out[i * out_len..(i + 1) * out_len],
                         scratch,
                         self.bf16.is_some(),
+                        false,
                     );
                 }
                 let out = &mut out[..len];
@@ -422,9 +423,12 @@ impl Conv2d {
     /// layout the deformable sampler reads, [`crate::FeatureMaps`]); returns `(H_out, W_out)`.
     ///
     /// On the Winograd path (3×3 stride-1 padding-1 with AVX-512F) the output transform stores
-    /// each value at its channels-last place directly: one write of `out`, no transpose. Other
-    /// convs, and every conv without AVX-512F, run [`Conv2d::forward`] into a channels-first
-    /// buffer of `scratch` and transpose it into `out`. Allocates only while `scratch` grows.
+    /// each value at its channels-last place directly, and so does the portable path (every
+    /// conv without AVX-512F, aarch64 included: its GEMM computes `out[P, C_out] = colᵀ · Wᵀ`
+    /// into `out`): one write of `out`, no transpose. The packed AVX-512 kernels (fp32 convs
+    /// Winograd does not take, and every bf16 conv on AVX512-BF16/AMX) store channels-first:
+    /// they run into a buffer of `scratch` that is transposed into `out`. Allocates only while
+    /// `scratch` grows.
     ///
     /// # Panics
     /// If `x` or `out` is too short, or the kernel exceeds the padded input.
@@ -446,6 +450,12 @@ impl Conv2d {
             };
             let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
             winograd::conv(wg, x, 1, h, w, out, None, false, true, buf, threads);
+            return (oh, ow);
+        }
+        let pays = Self::fast_pays(oh, ow);
+        if !(pays && (self.packed_bf16.is_some() || self.packed.is_some())) {
+            // The portable path: its GEMM writes each value at its channels-last place.
+            self.portable(x, h, w, out, scratch, self.bf16.is_some(), true);
             return (oh, ow);
         }
         let len = self.out_ch * oh * ow;
@@ -519,10 +529,12 @@ impl Conv2d {
         out: &mut [f32],
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
-        self.portable(x, h, w, out, scratch, self.bf16.is_some())
+        self.portable(x, h, w, out, scratch, self.bf16.is_some(), false)
     }
 
-    /// [`Conv2d::forward_portable`], rounding the input to bf16 when `round`.
+    /// [`Conv2d::forward_portable`], rounding the input to bf16 when `round`; `out` is
+    /// `[C_out, H_out·W_out]`, or `[H_out·W_out, C_out]` when `channels_last`.
+    #[allow(clippy::too_many_arguments)]
     fn portable(
         &self,
         x: &[f32],
@@ -531,33 +543,44 @@ impl Conv2d {
         out: &mut [f32],
         scratch: &mut ConvScratch,
         round: bool,
+        channels_last: bool,
     ) -> (usize, usize) {
         let (oh, ow) = self.check_dims(x, 1, h, w, out);
-        let p = oh * ow;
+        let (p, co) = (oh * ow, self.out_ch);
         let k = self.in_ch * self.kh * self.kw;
-        let out = &mut out[..self.out_ch * p];
-        match &self.bias {
-            Some(b) => {
+        let out = &mut out[..co * p];
+        match (&self.bias, channels_last) {
+            (Some(b), false) => {
                 for (row, &bv) in out.chunks_exact_mut(p).zip(b) {
                     row.fill(bv);
                 }
             }
-            None => out.fill(0.0),
+            (Some(b), true) => {
+                for px in out.chunks_exact_mut(co) {
+                    px.copy_from_slice(&b[..co]);
+                }
+            }
+            (None, _) => out.fill(0.0),
         }
-        if self.is_pointwise() && !round {
-            matmul_nn(out, &self.weight, &x[..k * p], self.out_ch, k, p, true);
-            return (oh, ow);
-        }
-        let col = ensure(&mut scratch.col, k * p);
-        if self.is_pointwise() {
-            col.copy_from_slice(&x[..k * p]);
+        let src: &[f32] = if self.is_pointwise() && !round {
+            &x[..k * p]
         } else {
-            self.im2col(x, h, w, oh, ow, col);
+            let col = ensure(&mut scratch.col, k * p);
+            if self.is_pointwise() {
+                col.copy_from_slice(&x[..k * p]);
+            } else {
+                self.im2col(x, h, w, oh, ow, col);
+            }
+            if round {
+                col.iter_mut().for_each(|v| *v = round_bf16(*v));
+            }
+            col
+        };
+        if channels_last {
+            matmul_atwt(out, src, &self.weight, p, k, co, true);
+        } else {
+            matmul_nn(out, &self.weight, src, co, k, p, true);
         }
-        if round {
-            col.iter_mut().for_each(|v| *v = round_bf16(*v));
-        }
-        matmul_nn(out, &self.weight, col, self.out_ch, k, p, true);
         (oh, ow)
     }
 
@@ -772,13 +795,29 @@ mod tests {
                 }
             }
             let mut sc = ConvScratch::default();
-            for conv in [conv.clone(), conv.with_winograd(false)] {
+            for conv in [conv.clone(), conv.clone().with_winograd(false)] {
                 let mut out = vec![f32::NAN; co * oh * ow];
                 assert_eq!(
                     conv.forward_channels_last(&x, h, w, &mut out, &mut sc),
                     (oh, ow)
                 );
                 assert_close(&out, &expected, 1e-4);
+            }
+            // The portable path's own channels-last GEMM (what aarch64 runs), fp32 and bf16.
+            let mut out = vec![f32::NAN; co * oh * ow];
+            conv.portable(&x, h, w, &mut out, &mut sc, false, true);
+            assert_close(&out, &expected, 1e-4);
+            let mut first = vec![f32::NAN; co * oh * ow];
+            conv.portable(&x, h, w, &mut first, &mut sc, true, false);
+            conv.portable(&x, h, w, &mut out, &mut sc, true, true);
+            for c in 0..co {
+                for px in 0..oh * ow {
+                    let (a, b) = (out[px * co + c], first[c * oh * ow + px]);
+                    assert!(
+                        (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                        "bf16 {c} {px}: {a} {b}"
+                    );
+                }
             }
         }
     }

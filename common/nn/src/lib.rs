@@ -50,7 +50,7 @@ pub use conv::{BatchNorm, Conv2d, ConvScratch};
 pub use distance_attention::{DistanceAttention, DistanceAttnScratch};
 pub use ffn::{AsymmetricFfn, FfnScratch};
 pub use linear::Linear;
-pub use matmul::{matmul_nn, matmul_xwt};
+pub use matmul::{matmul_atwt, matmul_nn, matmul_xwt};
 pub use norm::{LayerNorm, NORM_EPS};
 pub use pool::{max_pool2d, pool_out_size, upsample_nearest_add, upsample_nearest2x_add};
 pub use posenc::{

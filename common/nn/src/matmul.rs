@@ -180,6 +180,37 @@ pub fn matmul_nn(
     gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
 }
 
+/// `out[m,n] (=|+=) a[k,m]ᵀ · w[n,k]ᵀ`: `a` stored `k × m` (an im2col buffer, a channels-first
+/// image), `w` in the Linear layout; `out` row-major. A convolution computes its channels-last
+/// output `[positions, C_out]` this way from `col[K, positions]` and `W[C_out, K]`. Allocates
+/// nothing.
+///
+/// # Panics
+/// If a slice is shorter than its stated dims.
+pub fn matmul_atwt(
+    out: &mut [f32],
+    a: &[f32],
+    w: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    accumulate: bool,
+) {
+    check(out.len(), a.len(), w.len(), m, k, n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out[..m * n].fill(0.0);
+        }
+        return;
+    }
+    let lhs = MatRef::from_row_major_slice(&a[..k * m], k, m).transpose();
+    let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
+    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+}
+
 /// Naive reference for [`matmul_xwt`] (f64 accumulation), kept for tests and parity checks.
 pub fn matmul_xwt_reference(out: &mut [f32], x: &[f32], w: &[f32], m: usize, k: usize, n: usize) {
     for i in 0..m {
@@ -219,6 +250,25 @@ mod tests {
             matmul_xwt(&mut a, &x, &w, m, k, n, true);
             let b2: Vec<f32> = b.iter().map(|v| 2.0 * v).collect();
             assert_close(&a, &b2, 1e-4);
+        }
+    }
+
+    #[test]
+    fn atwt_matches_the_transposed_operands() {
+        // Above the parallel threshold too (split by rows, then by columns).
+        for &(m, k, n) in &[(1, 1, 1), (3, 5, 7), (130, 257, 129), (1001, 300, 37)] {
+            let a = randn(k * m, 3);
+            let w = randn(n * k, 4);
+            let mut at = vec![0.0; m * k];
+            for i in 0..m {
+                for t in 0..k {
+                    at[i * k + t] = a[t * m + i];
+                }
+            }
+            let (mut got, mut want) = (vec![0.0; m * n], vec![0.0; m * n]);
+            matmul_atwt(&mut got, &a, &w, m, k, n, false);
+            matmul_xwt_reference(&mut want, &at, &w, m, k, n);
+            assert_close(&got, &want, 1e-4);
         }
     }
 
