@@ -39,38 +39,64 @@ COMMANDS = (2, 4)  # per frame, cycled
 TP = (((1.5, 12.0), (-3.0, 45.0)), ((1.3, 11.2), (-3.2, 44.1)))
 
 
-def make_inputs(cfg, frames: int, seed: int) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(1000 + seed)
-    c, ncam = cfg.embed_dims, cfg.cameras
-    fl, fa, fm = cfg.layers - 1, cfg.fusion_agents, cfg.fusion_map
+def rig_projection(cfg) -> torch.Tensor:
+    """The synthetic rig's projections `[Ncam, 4, 4]` (lidar -> network-size image)."""
     proj = np.stack([camera_projection(yaw, fov, cfg.image_width, cfg.image_height)
-                     for _, yaw, fov in RIG[:ncam]])
+                     for _, yaw, fov in RIG[:cfg.cameras]])
+    return torch.tensor(proj, dtype=torch.float32)
+
+
+def frame_features(cfg, g: torch.Generator) -> dict[str, torch.Tensor]:
+    """One frame's FPN maps `features.l{lvl}` `[Ncam, C, H_l, W_l]`: smooth noise plus fine noise."""
+    c, ncam, out = cfg.embed_dims, cfg.cameras, {}
+    for lvl in range(FPN_LEVELS):
+        h, w = cfg.level_hw(lvl)
+        coarse = torch.randn(ncam, c, max(h // 2, 1), max(w // 2, 1), generator=g)
+        fine = torch.randn(ncam, c, h, w, generator=g) * 0.3
+        out[f"features.l{lvl}"] = (F.interpolate(coarse, size=(h, w), mode="bilinear",
+                                                 align_corners=False) + fine).contiguous()
+    return out
+
+
+def frame_tensors(cfg, g: torch.Generator, k: int, proj: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Frame k's other inputs: projection, `fusion.*` (no det memory at k = 0), navigation,
+    ego speed and timestamp (0.1 s apart)."""
+    c = cfg.embed_dims
+    fl, fa, fm = cfg.layers - 1, cfg.fusion_agents, cfg.fusion_map
+    near, far = TP[k % len(TP)]
+    return {
+        "projection": proj.clone(),
+        "fusion.agent_feat": torch.randn(fl, fa, c, generator=g),
+        "fusion.agent_embed": torch.randn(fl, fa, c, generator=g),
+        "fusion.agent_dist": torch.rand(fl, fa, generator=g) * 40,
+        "fusion.map_feat": torch.randn(fl, fm, c, generator=g),
+        "fusion.map_embed": torch.randn(fl, fm, c, generator=g),
+        "fusion.map_dist": torch.rand(fl, fm, generator=g) * 30,
+        "fusion.temp_feat": torch.randn(fa, c, generator=g),
+        "fusion.temp_embed": torch.randn(fa, c, generator=g),
+        "fusion.temp_dist": torch.rand(fa, generator=g) * 40,
+        "fusion.temp_valid": torch.tensor([0.0 if k == 0 else 1.0]),
+        "nav.command": torch.tensor([float(COMMANDS[k % len(COMMANDS)])]),
+        "nav.tp_near": torch.tensor(near, dtype=torch.float32),
+        "nav.tp_far": torch.tensor(far, dtype=torch.float32),
+        "ego.speed": torch.tensor([4.2 + 0.1 * k]),
+        "timestamp": torch.tensor([0.1 * k], dtype=torch.float64),
+    }
+
+
+def input_generator(seed: int) -> torch.Generator:
+    """The generator of `make_inputs` (and of `bench_planning.py`'s drive-path inputs)."""
+    return torch.Generator().manual_seed(1000 + seed)
+
+
+def make_inputs(cfg, frames: int, seed: int) -> dict[str, torch.Tensor]:
+    g = input_generator(seed)
+    proj = rig_projection(cfg)
     out = {"image_wh": torch.tensor([float(cfg.image_width), float(cfg.image_height)])}
     for k in range(frames):
         p = f"f{k}."
-        for lvl in range(FPN_LEVELS):
-            h, w = cfg.level_hw(lvl)
-            coarse = torch.randn(ncam, c, max(h // 2, 1), max(w // 2, 1), generator=g)
-            fine = torch.randn(ncam, c, h, w, generator=g) * 0.3
-            out[p + f"features.l{lvl}"] = (F.interpolate(coarse, size=(h, w), mode="bilinear",
-                                                         align_corners=False) + fine).contiguous()
-        out[p + "projection"] = torch.tensor(proj, dtype=torch.float32)
-        out[p + "fusion.agent_feat"] = torch.randn(fl, fa, c, generator=g)
-        out[p + "fusion.agent_embed"] = torch.randn(fl, fa, c, generator=g)
-        out[p + "fusion.agent_dist"] = torch.rand(fl, fa, generator=g) * 40
-        out[p + "fusion.map_feat"] = torch.randn(fl, fm, c, generator=g)
-        out[p + "fusion.map_embed"] = torch.randn(fl, fm, c, generator=g)
-        out[p + "fusion.map_dist"] = torch.rand(fl, fm, generator=g) * 30
-        out[p + "fusion.temp_feat"] = torch.randn(fa, c, generator=g)
-        out[p + "fusion.temp_embed"] = torch.randn(fa, c, generator=g)
-        out[p + "fusion.temp_dist"] = torch.rand(fa, generator=g) * 40
-        out[p + "fusion.temp_valid"] = torch.tensor([0.0 if k == 0 else 1.0])
-        out[p + "nav.command"] = torch.tensor([float(COMMANDS[k % len(COMMANDS)])])
-        near, far = TP[k % len(TP)]
-        out[p + "nav.tp_near"] = torch.tensor(near, dtype=torch.float32)
-        out[p + "nav.tp_far"] = torch.tensor(far, dtype=torch.float32)
-        out[p + "ego.speed"] = torch.tensor([4.2 + 0.1 * k])
-        out[p + "timestamp"] = torch.tensor([0.1 * k], dtype=torch.float64)
+        out.update({p + n: v for n, v in frame_features(cfg, g).items()})
+        out.update({p + n: v for n, v in frame_tensors(cfg, g, k, proj).items()})
     return out
 
 

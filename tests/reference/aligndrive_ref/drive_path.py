@@ -9,6 +9,7 @@ fusion between stage 0 and stage 1 of layers 1..L-1) and caches the final querie
 from __future__ import annotations
 
 import math
+import time
 import tomllib
 from dataclasses import dataclass
 
@@ -252,6 +253,8 @@ class DrivePathRef(nn.Module):
         self.head = nn.Module()
         self.head.motion_plan_head = MotionPlanHead(cfg)
         self.head.fusion_model = FusionPlanOps(cfg)
+        # wall time (s) of each decoder layer of the last frame, for bench_planning.py
+        self.layer_times: list[float] = []
 
     # --- the history (InstanceBankPlan.get / cache) ---------------------------------------
     def _history(self, t: float):
@@ -300,7 +303,9 @@ class DrivePathRef(nn.Module):
         nav = head.cmd_codebook.weight[command] + head.tp_encoder(line[None])[0]
         dbg.update({"tp_line": line, "nav_embed": nav, "history_value": value, "history_embed": hist_embed})
         fa, fm = cfg.fusion_agents, cfg.fusion_map
+        self.layer_times = []
         for i in range(cfg.layers):
+            t_layer = time.perf_counter()
             b, off = PlanLayerIdx.base(i), (0 if i == 0 else 1)
             L = head.layers
             p = f"l{i}."
@@ -335,6 +340,7 @@ class DrivePathRef(nn.Module):
             anchor, cls, status, fbar = L[b + 5 + off](f, e, anchor)
             e = head.encode_anchor(anchor)
             dbg.update({p + "prediction": anchor, p + "cls": cls, p + "status": status, p + "anchor_embed": e})
+            self.layer_times.append(time.perf_counter() - t_layer)
         m, s = cfg.modes, cfg.path_points
         step = anchor.reshape(m, GRANULARITIES, s, 2)[:, 0]
         out = {

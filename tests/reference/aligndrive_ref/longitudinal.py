@@ -10,6 +10,7 @@ with the same state-dict names under `head.longitudinal_head.` as the Rust loade
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import torch
@@ -21,6 +22,9 @@ from .layers import AsymmetricFFN, Scale, gen_sineembed_for_position, lrl
 
 PREFIX = "head.longitudinal_head."
 BOX_DIM = 11
+OPS = ("reference", "agents", "map", "temporal", "ffn", "refine")
+"""The op groups of one layer whose wall time `LongitudinalHead.times` sums over the layers
+(`bench_planning.py`; the Rust spans `longitudinal_{op}`)."""
 
 
 def sincos_table(dim: int, n: int) -> torch.Tensor:
@@ -267,6 +271,9 @@ class LongitudinalHead(nn.Module):
         self.layers = nn.ModuleList(ops)
         self.register_buffer("agent_position_embedding", sincos_table(e, k), persistent=False)
         self.register_buffer("temporal_position_embed", sincos_table(e, u), persistent=False)
+        # wall time (s) of the last forward: `layer{i}` per layer, `op.{name}` per op group
+        # summed over the layers (OPS), for bench_planning.py
+        self.times: dict[str, float] = {}
         means = [np.array(r).mean() for r in cfg["speed_range"]]
         # official: f64 means x f64 speed_scale, cast to f32
         self.steps = [float(np.float32(v * cfg["step_dt"])) for v in means]
@@ -336,24 +343,37 @@ class LongitudinalHead(nn.Module):
         mdist = x["map_anchor"][midx].reshape(fm, -1, 2).mean(-2).norm(dim=-1)
         dbg["map_index"], dbg["map_dist"] = midx, mdist
 
+        self.times = {}
+
+        def lap(key: str, since: float) -> float:
+            now = time.perf_counter()
+            self.times[key] = self.times.get(key, 0.0) + now - since
+            return now
+
         for li in range(cfg["layers"]):
+            t_layer = tick = time.perf_counter()
             ops = self.layers[10 * li: 10 * li + 10]
             kv = path_kv[:, None]
             f = ops[1](ops[0](f, kv, kv))
             dbg[f"layer{li}.feat_ref"] = f
+            tick = lap("op.reference", tick)
             qry = (f + embed[:, None]).transpose(0, 1)  # [U, Q, E]
             dist = ag["dist"][None].expand(u, k)
             f = ops[3](ops[2](qry, agent_kv, agent_kv, dist).transpose(0, 1))
             dbg[f"layer{li}.feat_cross"] = f
+            tick = lap("op.agents", tick)
             flat = f.reshape(1, q * u, e)
             pos = embed[:, None].expand(q, u, e).reshape(1, q * u, e)
             f = ops[4](flat, mfeat[None], mfeat[None], mdist[None], query_pos=pos, key_pos=membed[None])
             f = ops[5](f.reshape(q, u, e))
             dbg[f"layer{li}.feat_map"] = f
+            tick = lap("op.map", tick)
             f = ops[7](ops[6](f + self.temporal_position_embed[None] + embed[:, None]))
             dbg[f"layer{li}.feat_temporal"] = f
+            tick = lap("op.temporal", tick)
             f = ops[8](f)
             dbg[f"layer{li}.feat_ffn"] = f
+            tick = lap("op.ffn", tick)
             ref = ops[9]
             r = ref.regress_layers(f + embed[:, None])[..., 0]  # [Q, U]
             score = ref.score_layer(f)[..., 0].mean(-1)  # [Q]
@@ -363,6 +383,8 @@ class LongitudinalHead(nn.Module):
             dbg[f"layer{li}.prediction"] = anchor
             dbg[f"layer{li}.scores"] = score.reshape(m, s)
             dbg[f"layer{li}.distance"] = pd
+            lap("op.refine", tick)
+            lap(f"layer{li}", t_layer)
 
         cand = anchor.reshape(m, s, t, 2)
         out["candidates"] = cand
