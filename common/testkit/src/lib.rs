@@ -4,7 +4,8 @@
 //! `fixtures` — reading the torch reference's safetensors exports;
 //! `graph` — the whole graph from one weight source (the one checkpoint generator) with its
 //! load report; `perception` — the perception parity comparison of every exported key;
-//! `pipeline` — test configurations for multi-process runs; `precision` — the bf16-vs-fp32
+//! `pipeline` — test configurations for multi-process runs; `planning` — the planning stages'
+//! inputs for `bench_planning` (torch's file or synthetic); `precision` — the bf16-vs-fp32
 //! accuracy of the whole graph and seeded synthetic perception frames; `qos` — topic settings for the
 //! runtime's monitor tests; `rig` — a tiny pipeline configuration with a test's own prefixes.
 #![deny(missing_docs)]
@@ -15,6 +16,7 @@ pub mod graph;
 pub mod memory_writes;
 pub mod perception;
 pub mod pipeline;
+pub mod planning;
 pub mod precision;
 pub mod qos;
 pub mod rig;

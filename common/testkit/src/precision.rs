@@ -46,21 +46,9 @@ impl Frame {
 /// network input), the ego moving 2 m forward and 0.5 s per frame.
 pub fn synthetic_frames(cfg: &Config, n: usize) -> Result<Vec<Frame>, String> {
     let m = &cfg.model;
-    let mut s = 0x5eed_u64;
-    let mut next = move || {
-        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 4.0 - 2.0
-    };
-    let native = aligndrive_camera::CameraRig::from_config(cfg)
-        .map_err(|e| e.to_string())?
-        .projections();
-    let mut projection = vec![0.0f32; native.len()];
-    aligndrive_camera::ImageTransform::from_config(&cfg.input)
-        .apply(&native, &mut projection)
-        .map_err(|e| e.to_string())?;
+    let mut noise = SplitMix(0x5eed);
+    let mut next = move || noise.uniform(-2.0, 2.0);
+    let projection = network_projection(cfg)?;
     Ok((0..n)
         .map(|k| {
             let images = (0..m.cameras * 3 * m.image_height * m.image_width)
@@ -79,6 +67,37 @@ pub fn synthetic_frames(cfg: &Config, n: usize) -> Result<Vec<Frame>, String> {
             }
         })
         .collect())
+}
+
+/// A seeded splitmix64 stream of uniform f32 values (the synthetic inputs' noise).
+pub(crate) struct SplitMix(pub(crate) u64);
+
+impl SplitMix {
+    /// The next value in `[0, 1)` (24 random bits).
+    pub(crate) fn unit(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    /// The next value in `[lo, hi)`.
+    pub(crate) fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
+        self.unit() * (hi - lo) + lo
+    }
+}
+
+/// The official rig's projections `[Ncam, 4, 4]` (lidar → network-size image) at `cfg`.
+pub(crate) fn network_projection(cfg: &Config) -> Result<Vec<f32>, String> {
+    let native = aligndrive_camera::CameraRig::from_config(cfg)
+        .map_err(|e| e.to_string())?
+        .projections();
+    let mut projection = vec![0.0f32; native.len()];
+    aligndrive_camera::ImageTransform::from_config(&cfg.input)
+        .apply(&native, &mut projection)
+        .map_err(|e| e.to_string())?;
+    Ok(projection)
 }
 
 /// The frames `f0, f1, ..` of a reference export's `inputs.safetensors`.

@@ -12,6 +12,10 @@
 //!
 //! Everything is sized at load; [`LongitudinalHead::forward`] allocates nothing once its
 //! kernel scratch has grown (first frame).
+//!
+//! Tracing spans (timed per block by `examples/bench_planning`): `longitudinal` (the frame
+//! after validation), `longitudinal_layer{layer}` and, inside it, one span per op group:
+//! `longitudinal_reference`, `_agents`, `_map`, `_temporal`, `_ffn`, `_refine`.
 
 pub mod agents;
 pub mod block_ar;
@@ -672,6 +676,7 @@ impl LongitudinalHead {
     ) -> Result<(), LongitudinalError> {
         self.validate(x)?;
         self.check_outputs(out)?;
+        let _span = tracing::info_span!("longitudinal").entered();
         let (e, t, u, k, fm) = (self.e, self.points, self.steps(), self.top_k, self.map_k);
         let (m, s) = (self.modes, self.speeds.len());
         let q = m * s;
@@ -782,7 +787,9 @@ impl LongitudinalHead {
 
         let rows = q * u;
         for (li, layer) in self.layers.iter().enumerate() {
+            let _layer_span = tracing::info_span!("longitudinal_layer", layer = li).entered();
             // (1) reference_cross_gnn: each set's 16 queries attend to its path key.
+            let op = tracing::info_span!("longitudinal_reference").entered();
             layer.reference.forward_batched(
                 q,
                 u,
@@ -797,9 +804,11 @@ impl LongitudinalHead {
             add_into(&mut st.f, &st.out);
             layer.reference_norm.forward_inplace(&mut st.f, rows);
             trace_feat(&mut trace, li, 0, &st.f);
+            drop(op);
 
             // (2) cross_gnn per step t: the Q queries (f + e) attend to the K agents' step-t
             // embeddings; the residual is the query with e.
+            let op = tracing::info_span!("longitudinal_agents").entered();
             for qi in 0..q {
                 for ti in 0..u {
                     let src = &st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
@@ -833,8 +842,10 @@ impl LongitudinalHead {
             }
             layer.cross_norm.forward_inplace(&mut st.f, rows);
             trace_feat(&mut trace, li, 1, &st.f);
+            drop(op);
 
             // (3) map_cross_gnn: all Q·16 queries (query_pos = e) attend to the top-Fm map.
+            let op = tracing::info_span!("longitudinal_map").entered();
             add_embed(&st.f, &st.embed, u, e, &mut st.q);
             layer.map.forward_batched(
                 1,
@@ -850,8 +861,10 @@ impl LongitudinalHead {
             add_into(&mut st.f, &st.out);
             layer.map_norm.forward_inplace(&mut st.f, rows);
             trace_feat(&mut trace, li, 2, &st.f);
+            drop(op);
 
             // (4) mutil_step_fusion: x = f + PE_t + e, BlockAR over the 16 steps of each set.
+            let op = tracing::info_span!("longitudinal_temporal").entered();
             for qi in 0..q {
                 for ti in 0..u {
                     let row = &mut st.f[(qi * u + ti) * e..(qi * u + ti + 1) * e];
@@ -865,13 +878,17 @@ impl LongitudinalHead {
             layer.temporal.forward(&mut st.f, q, u, &mut st.ar);
             layer.temporal_norm.forward_inplace(&mut st.f, rows);
             trace_feat(&mut trace, li, 3, &st.f);
+            drop(op);
 
             // (5) ffn (AsymmetricFFN with identity_fc).
+            let op = tracing::info_span!("longitudinal_ffn").entered();
             layer.ffn.forward(&st.f, rows, &mut st.out, &mut st.ffn);
             std::mem::swap(&mut st.f, &mut st.out);
             trace_feat(&mut trace, li, 4, &st.f);
+            drop(op);
 
-            // (6) refine.
+            // (6) refine (and the re-encoded anchors).
+            let _op = tracing::info_span!("longitudinal_refine").entered();
             add_embed(&st.f, &st.embed, u, e, &mut st.q);
             layer
                 .refine
