@@ -21,20 +21,12 @@ use aligndrive_record::Recording;
 use aligndrive_runtime::drive::FrameLight;
 use aligndrive_runtime::traffic_light::LightState;
 use aligndrive_testkit::pipeline::Launched;
+use aligndrive_testkit::pipeline::describe_output;
 use aligndrive_testkit::rig::{TinyRig, tiny_rig};
 use serde_json::Value;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "status {}\n--- stdout\n{}\n--- stderr\n{}",
-        o.status,
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 fn aligndrive(args: &[&str]) -> Output {
@@ -100,7 +92,7 @@ fn contract(r: &TinyRig) -> (PathBuf, Value) {
         "--out",
         &file.display().to_string(),
     ]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let doc: Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
     (file, doc)
 }
@@ -174,7 +166,7 @@ fn python_reads_plans_and_commands_of_a_running_pipeline_as_the_launcher_prints_
     let (contract_file, doc) = contract(&r);
     // The text form names every data topic's service and the Rust header type.
     let o = aligndrive(&["contracts", "--config", &r.cfg_path.display().to_string()]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let listing = String::from_utf8_lossy(&o.stdout);
     for t in Topic::DATA {
         assert!(
@@ -218,14 +210,18 @@ fn python_reads_plans_and_commands_of_a_running_pipeline_as_the_launcher_prints_
         "aligndrive run: {status}\n{}\n{err}",
         stdout.join("\n")
     );
-    assert!(py.status.success(), "read_plan.py: {}", text(&py));
+    assert!(
+        py.status.success(),
+        "read_plan.py: {}",
+        describe_output(&py)
+    );
 
     let layout = TensorLayout::plan(&r.cfg).unwrap();
     let records: Vec<Value> = String::from_utf8_lossy(&py.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
         .collect();
-    assert_eq!(records.len(), 4, "{}", text(&py));
+    assert_eq!(records.len(), 4, "{}", describe_output(&py));
     let mut last = None;
     for p in &records {
         let frame = p["frame_id"].as_u64().unwrap();
@@ -296,11 +292,15 @@ fn python_reads_plans_and_commands_of_a_running_pipeline_as_the_launcher_prints_
         assert!(line.ends_with(&light.to_string()), "{line} / {light}");
     }
     let refused = |o: &Output, what: &str, want: &str| {
-        assert!(!o.status.success(), "{what} accepted: {}", text(o));
+        assert!(
+            !o.status.success(),
+            "{what} accepted: {}",
+            describe_output(o)
+        );
         assert!(
             String::from_utf8_lossy(&o.stderr).contains(want),
             "{what}: {}",
-            text(o)
+            describe_output(o)
         );
     };
     refused(&shape, "a changed tensor shape", "declared tensor");
@@ -326,7 +326,7 @@ fn python_decodes_a_recording_bit_for_bit_as_the_rust_reader() {
         "--record",
         &mcap.display().to_string(),
     ]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let py = python()
         .arg(root().join("tools/python/examples/dump_recording.py"))
         .arg(&mcap)
@@ -341,7 +341,11 @@ fn python_decodes_a_recording_bit_for_bit_as_the_rust_reader() {
         .args(["--topic", "control/command"])
         .output()
         .unwrap();
-    assert!(py.status.success(), "dump_recording.py: {}", text(&py));
+    assert!(
+        py.status.success(),
+        "dump_recording.py: {}",
+        describe_output(&py)
+    );
     let dumped: Vec<Value> = String::from_utf8_lossy(&py.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())

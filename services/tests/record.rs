@@ -8,6 +8,7 @@ use std::process::{Command, Output};
 
 use aligndrive_contracts::Topic;
 use aligndrive_record::Recording;
+use aligndrive_testkit::pipeline::describe_output;
 use aligndrive_testkit::rig::{TinyRig, tiny_rig};
 
 fn aligndrive(args: &[&str]) -> Output {
@@ -15,15 +16,6 @@ fn aligndrive(args: &[&str]) -> Output {
         .args(args)
         .output()
         .expect("aligndrive runs")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "status {}\n--- stdout\n{}\n--- stderr\n{}",
-        o.status,
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 fn rig(name: &str, overrides: &[(&str, &str)]) -> TinyRig {
@@ -71,7 +63,7 @@ fn perturbed_weights(r: &TinyRig, prefix: &str, name: &str) -> std::path::PathBu
         "--out",
         &file.display().to_string(),
     ]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let bytes = std::fs::read(&file).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
@@ -145,7 +137,7 @@ fn python_check(mcap: &Path) {
         .arg("--expect-features")
         .output()
         .unwrap();
-    assert!(o.status.success(), "check_mcap.py: {}", text(&o));
+    assert!(o.status.success(), "check_mcap.py: {}", describe_output(&o));
     println!("{}", String::from_utf8_lossy(&o.stdout));
 }
 
@@ -154,7 +146,7 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
     let r = rig("rec", &[]);
     let mcap = r.dir.join("run.mcap");
     let o = run_recorded(&r, 10, &mcap, &["--record-features"]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let rec = Recording::open(&mcap).unwrap();
     let (counts, part, complete) = rec.counts().unwrap();
     assert_eq!((part, complete), (0, true));
@@ -237,7 +229,7 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
         "--out",
         &svg.display().to_string(),
     ]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let doc = std::fs::read_to_string(&svg).unwrap();
     assert!(
         doc.starts_with("<svg") && doc.contains("selected") && doc.contains("command:"),
@@ -251,7 +243,7 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
         &png.display().to_string(),
         "--png",
     ]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     let o = aligndrive(&[
         "view",
@@ -266,15 +258,19 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("planned frames"),
         "{}",
-        text(&o)
+        describe_output(&o)
     );
     for stage in ["drive_path", "longitudinal", "control"] {
         let o = aligndrive(&["replay", "--input", &input, "--stage", stage]);
-        assert!(o.status.success(), "replay {stage}: {}", text(&o));
+        assert!(
+            o.status.success(),
+            "replay {stage}: {}",
+            describe_output(&o)
+        );
         assert!(
             String::from_utf8_lossy(&o.stdout).contains("identical within tolerance"),
             "{}",
-            text(&o)
+            describe_output(&o)
         );
     }
     // One changed weight of a head: its replay differs and fails.
@@ -295,12 +291,12 @@ fn a_recorded_run_replays_identically_and_a_changed_weight_is_caught() {
         assert!(
             !o.status.success(),
             "a changed {prefix} weight went unnoticed: {}",
-            text(&o)
+            describe_output(&o)
         );
         assert!(
             String::from_utf8_lossy(&o.stdout).contains("DIFFERS"),
             "{}",
-            text(&o)
+            describe_output(&o)
         );
     }
     r.cleanup();
@@ -319,7 +315,7 @@ fn a_slow_disk_drops_recorded_samples_and_the_pipeline_runs_every_frame() {
         &mcap,
         &["--write-rate", "200000", "--queue-bytes", "1100000"],
     );
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let rec = Recording::open(&mcap).unwrap();
     let (counts, _, complete) = rec.counts().unwrap();
     assert!(complete);
@@ -332,7 +328,7 @@ fn a_slow_disk_drops_recorded_samples_and_the_pipeline_runs_every_frame() {
     assert_eq!(frame["received"], frames, "{frame:?}");
     let stdout = String::from_utf8_lossy(&o.stdout);
     let planned = stdout.lines().filter(|l| l.starts_with("frame ")).count() as u64;
-    assert_eq!(planned, frames, "{}", text(&o));
+    assert_eq!(planned, frames, "{}", describe_output(&o));
     r.cleanup();
 }
 
@@ -342,7 +338,7 @@ fn the_size_limit_rotates_into_parts_below_the_limit() {
     let mcap = r.dir.join("rot.mcap");
     let limit = 2_000_000u64;
     let o = run_recorded(&r, 12, &mcap, &["--max-bytes", &limit.to_string()]);
-    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.status.success(), "{}", describe_output(&o));
     let mut parts = vec![mcap.clone()];
     for k in 1.. {
         let p = aligndrive_record::writer::part_path(&mcap, k);
@@ -351,7 +347,7 @@ fn the_size_limit_rotates_into_parts_below_the_limit() {
         }
         parts.push(p);
     }
-    assert!(parts.len() >= 2, "no rotation: {}", text(&o));
+    assert!(parts.len() >= 2, "no rotation: {}", describe_output(&o));
     let mut written = 0;
     for (k, p) in parts.iter().enumerate() {
         let size = std::fs::metadata(p).unwrap().len();
@@ -381,7 +377,7 @@ fn the_size_limit_rotates_into_parts_below_the_limit() {
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("rotated recording"),
         "{}",
-        text(&o)
+        describe_output(&o)
     );
     r.cleanup();
 }

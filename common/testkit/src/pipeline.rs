@@ -83,6 +83,16 @@ impl TestConfig {
     }
 }
 
+/// A finished command's status, stdout and stderr, for an assertion message.
+pub fn describe_output(o: &std::process::Output) -> String {
+    format!(
+        "status {}\n--- stdout\n{}\n--- stderr\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
 /// A launcher (or any pipeline process) a test started: stopped when dropped, so a test that
 /// fails half-way leaves no pipeline running behind it (SIGTERM, the launcher stops its
 /// children; SIGKILL after 10 s). Derefs to the [`std::process::Child`].
