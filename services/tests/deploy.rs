@@ -148,7 +148,8 @@ fn every_child_applies_its_process_table_entry_and_closes_its_segments_to_other_
     );
     let pids = ready_pids(&t, &mut l);
     // (stage, policy, kernel prio, cpus, pool threads, locked)
-    let expect: [(Stage, i64, i64, Vec<usize>, Option<usize>, bool); 6] = [
+    type Expected = (Stage, i64, i64, Vec<usize>, Option<usize>, bool);
+    let expect: [Expected; 6] = [
         (Stage::Sensor, 0, 123, cpus.clone(), None, false),
         (Stage::Perception, 0, 129, vec![a, b], Some(1), false),
         // No `nice`: the planners' default 5.

@@ -296,7 +296,7 @@ fn a_threatening_virtual_agent_reaches_the_selection() {
     assert!(conf(&out_base) < 0.3 && conf(&out_threat) > 0.99);
     assert!(v(&out_base, q::COLLIDES).iter().all(|&c| c == 0.0));
     assert!(
-        v(&out_threat, q::COLLIDES).iter().any(|&c| c == 1.0),
+        v(&out_threat, q::COLLIDES).contains(&1.0),
         "the threat must collide with some candidate"
     );
     assert!(travel(&out_threat) <= travel(&out_base) + 1e-3);

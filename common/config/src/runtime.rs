@@ -682,7 +682,7 @@ impl RuntimeConfig {
     /// period as a step it keeps (`memory`: each limit's key and its value in seconds), or
     /// the banks would never merge across frames.
     pub(crate) fn validate_clock(&self, memory: &[(&str, f64)], p: &mut Vec<(String, String)>) {
-        if self.clock != ClockMode::Lockstep || !(self.frame_hz > 0.0) {
+        if self.clock != ClockMode::Lockstep || self.frame_hz.is_nan() || self.frame_hz <= 0.0 {
             return;
         }
         let period_s = 1.0 / f64::from(self.frame_hz);

@@ -8,7 +8,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 
 /// Counters of one recorded topic (shared by the receiving loop and the writer).
 #[derive(Debug, Default)]
@@ -106,11 +106,8 @@ impl QueueTx {
         if self.in_flight.load(Ordering::Acquire) + n > self.budget {
             return false;
         }
-        loop {
-            match self.free.try_recv() {
-                Ok(b) => self.spare.push(b),
-                Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
-            }
+        while let Ok(b) = self.free.try_recv() {
+            self.spare.push(b);
         }
         // The largest spare buffer: it most likely holds `n` without growing.
         let pick = (0..self.spare.len()).max_by_key(|&i| self.spare[i].capacity());

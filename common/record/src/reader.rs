@@ -10,6 +10,9 @@ use aligndrive_contracts::{FrameHeader, Topic};
 use crate::schema::{MESSAGE_ENCODING, topic_of_channel};
 use crate::{RecordError, metadata};
 
+/// Counters per topic key: counter name (`received`, `written`, ...) to value.
+pub type TopicCounts = BTreeMap<String, BTreeMap<String, u64>>;
+
 /// An open recording (memory-mapped).
 pub struct Recording {
     path: PathBuf,
@@ -123,9 +126,7 @@ impl Recording {
 
     /// The recorder's counters per topic key (`received`, `written`, `dropped_queue`,
     /// `dropped_limit`, `frame_gaps`), the part number and whether the recording is complete.
-    pub fn counts(
-        &self,
-    ) -> Result<(BTreeMap<String, BTreeMap<String, u64>>, usize, bool), RecordError> {
+    pub fn counts(&self) -> Result<(TopicCounts, usize, bool), RecordError> {
         let m = self.metadata(metadata::COUNTS)?;
         let mut topics = BTreeMap::new();
         for (k, v) in &m {

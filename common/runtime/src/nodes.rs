@@ -936,9 +936,11 @@ mod tests {
 
     #[test]
     fn lockstep_grants_a_frame_per_answer_and_a_control_period_when_control_acts_alone() {
-        let mut rt = aligndrive_config::runtime::RuntimeConfig::default();
-        rt.frame_hz = 10.0;
-        rt.control_hz = 20.0;
+        let rt = aligndrive_config::runtime::RuntimeConfig {
+            frame_hz: 10.0,
+            control_hz: 20.0,
+            ..Default::default()
+        };
         let sim = SimPeriods::new(&rt);
         assert_eq!((sim.frame_ns, sim.control_ns), (100_000_000, 50_000_000));
         assert_eq!(sim.next_boundary(0), 100_000_000);

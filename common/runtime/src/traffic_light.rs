@@ -131,7 +131,7 @@ impl TrafficLights {
             f64::from(c.red_s),
         );
         let cycle = g + y + r;
-        if !c.enabled || !(cycle > 0.0) {
+        if !c.enabled || cycle.is_nan() || cycle <= 0.0 {
             return LightState::None;
         }
         let phase = (t_s - f64::from(c.offset_s)).rem_euclid(cycle);
@@ -255,7 +255,7 @@ fn project_rect(m: &[f32], a: [f32; 3], b: [f32; 3]) -> Option<[f32; 4]> {
         let q = [x, a[1], z, 1.0];
         let row = |i: usize| (0..4).map(|j| m[i * 4 + j] * q[j]).sum::<f32>();
         let depth = row(2);
-        if !(depth > MIN_DEPTH_M) {
+        if depth.is_nan() || depth <= MIN_DEPTH_M {
             return None;
         }
         let (u, v) = (row(0) / depth, row(1) / depth);
@@ -312,8 +312,11 @@ mod tests {
         assert_eq!(l.state_at(-1.0), LightState::Red);
         // Frame 100 at 10 Hz is 10 s.
         assert_eq!(l.state_at(l.sim_time_s(100)), LightState::Red);
-        let mut off = TrafficLightConfig::default();
-        off.offset_s = -10.0; // green from -10 s, yellow from -2 s, red from 0
+        // Green from -10 s, yellow from -2 s, red from 0.
+        let mut off = TrafficLightConfig {
+            offset_s: -10.0,
+            ..Default::default()
+        };
         let l = TrafficLights::new(&off, 10.0, 5000.0);
         assert_eq!(l.state_at(0.0), LightState::Red);
         off.enabled = false;
