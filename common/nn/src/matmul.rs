@@ -122,6 +122,22 @@ fn check(out: usize, a: usize, b: usize, m: usize, k: usize, n: usize) {
     assert!(out >= m * n, "matmul: out has {out} values, needs {m}x{n}");
 }
 
+/// The three public products' shared tail: the empty cases (`m` or `n` 0: nothing; `k` 0: a
+/// zero product), then the split GEMM into row-major `out`.
+fn product(out: &mut [f32], accumulate: bool, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out[..m * n].fill(0.0);
+        }
+        return;
+    }
+    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+}
+
 /// `out[m,n] (=|+=) x[m,k] · w[n,k]ᵀ` — the Linear layout (weight rows are output features).
 ///
 /// `accumulate` adds into `out` instead of overwriting it. Allocates nothing.
@@ -138,18 +154,9 @@ pub fn matmul_xwt(
     accumulate: bool,
 ) {
     check(out.len(), x.len(), w.len(), m, k, n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            out[..m * n].fill(0.0);
-        }
-        return;
-    }
     let lhs = MatRef::from_row_major_slice(&x[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
-    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+    product(out, accumulate, lhs, rhs);
 }
 
 /// `out[m,n] (=|+=) a[m,k] · b[k,n]` for row-major operands. Allocates nothing.
@@ -166,18 +173,9 @@ pub fn matmul_nn(
     accumulate: bool,
 ) {
     check(out.len(), a.len(), b.len(), m, k, n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            out[..m * n].fill(0.0);
-        }
-        return;
-    }
     let lhs = MatRef::from_row_major_slice(&a[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&b[..k * n], k, n);
-    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+    product(out, accumulate, lhs, rhs);
 }
 
 /// `out[m,n] (=|+=) a[k,m]ᵀ · w[n,k]ᵀ`: `a` stored `k × m` (an im2col buffer, a channels-first
@@ -197,18 +195,9 @@ pub fn matmul_atwt(
     accumulate: bool,
 ) {
     check(out.len(), a.len(), w.len(), m, k, n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            out[..m * n].fill(0.0);
-        }
-        return;
-    }
     let lhs = MatRef::from_row_major_slice(&a[..k * m], k, m).transpose();
     let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
-    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+    product(out, accumulate, lhs, rhs);
 }
 
 /// Naive reference for [`matmul_xwt`] (f64 accumulation), kept for tests and parity checks.
