@@ -866,23 +866,23 @@ fn no_process_of_the_tiny_pipeline_page_faults_after_warm_up() {
     // commands every plan, valid or not, so a loaded machine measures the same path) and
     // `FRAMES` frames later.
     //
-    // Every process locks its memory (`lock_memory`, as `config/vehicle.toml` deploys them):
-    // without it a rarely taken path (a first hold, a first warning) faults in text pages of
-    // its binary on first use, which says nothing about the hot path and made the check
-    // depend on the machine's load. With it, every page mapped later is populated at once
-    // (MCL_FUTURE), so a heap or mapping that grows per frame still shows as faults.
+    // The safety path and the frame source (control, vehicle, sensor) lock their memory
+    // (`lock_memory`, as `config/vehicle.toml` deploys them): unlocked, a path first taken
+    // after warm-up (a first hold for a late plan under load, a first warning) can fault in a
+    // text page of its binary, which says nothing about the hot path; control did so once at
+    // +1 on a loaded machine. Locked, everything mapped later is populated at once, so a heap
+    // or a mapping that grows per frame still shows. The model stages run unlocked: locked,
+    // their start-up took 30-50x longer in a CI-like run here (weights 11 s, warm-up 19 s;
+    // docs/deployment.md), too slow for this test's warm-up window.
     const FRAMES: u64 = 25;
-    // (An entry names its restart policy: the defaults, safety path never.)
-    let entries: Vec<(String, String)> = Stage::ALL
+    const LOCKED: [Stage; 3] = [Stage::Control, Stage::Vehicle, Stage::Sensor];
+    // (An entry names its restart policy: the defaults, never for these three.)
+    let entries: Vec<(String, String)> = LOCKED
         .iter()
         .flat_map(|s| {
-            let restart = match s {
-                Stage::Perception | Stage::DrivePath | Stage::Longitudinal => "\"on_failure\"",
-                _ => "\"never\"",
-            };
             let key = |k: &str| format!("runtime.processes.{}.{k}", s.name());
             [
-                (key("restart"), restart.to_string()),
+                (key("restart"), "\"never\"".to_string()),
                 (key("lock_memory"), "true".to_string()),
             ]
         })
@@ -890,8 +890,8 @@ fn no_process_of_the_tiny_pipeline_page_faults_after_warm_up() {
     let lock = aligndrive_runtime::os::Limits::current().memlock_problem("control");
     if let Some(p) = &lock {
         eprintln!(
-            "SKIPPED LOCK: {p}. The processes run unlocked: a rarely taken path may fault in a \
-             text page and fail this check"
+            "SKIPPED LOCK: {p}. Control, vehicle and sensor run unlocked: a rarely taken path \
+             may fault in a text page and fail this check"
         );
     }
     let overrides: Vec<(&str, &str)> = if lock.is_none() {
