@@ -25,6 +25,7 @@ use aligndrive_model::drive_path::{
     OUTPUT_NAMES,
 };
 use aligndrive_nn::{FeatureGeometry, WeightSource};
+use aligndrive_testkit::planning::DRIVE_PATH_INPUTS;
 use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
@@ -79,23 +80,7 @@ fn frame(cfg: &Config, inputs: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usiz
             geometry.write_chw(&mut maps, cam, l, &level[cam * n..(cam + 1) * n]);
         }
     }
-    let names = [
-        "projection",
-        "fusion.agent_feat",
-        "fusion.agent_embed",
-        "fusion.agent_dist",
-        "fusion.map_feat",
-        "fusion.map_embed",
-        "fusion.map_dist",
-        "fusion.temp_feat",
-        "fusion.temp_embed",
-        "fusion.temp_dist",
-        "fusion.temp_valid",
-        "nav.command",
-        "nav.tp_near",
-        "nav.tp_far",
-    ];
-    let t = names
+    let t = DRIVE_PATH_INPUTS
         .iter()
         .map(|n| (n.to_string(), f32v(&format!("f{k}.{n}"))))
         .chain(std::iter::once(("image_wh".to_string(), f32v("image_wh"))))

@@ -23,6 +23,7 @@ use aligndrive_model::longitudinal::{
     LongitudinalOutputs, LongitudinalTrace,
 };
 use aligndrive_nn::WeightSource;
+use aligndrive_testkit::planning::LONGITUDINAL_INPUTS;
 use aligndrive_testkit::{alloc_count, read_f64};
 
 #[global_allocator]
@@ -91,19 +92,8 @@ struct Frame {
 
 impl Frame {
     fn load(x: &HashMap<String, (Vec<usize>, Vec<f64>)>, k: usize) -> Self {
-        let names = [
-            "det.anchor",
-            "det.cls",
-            "det.traj",
-            "map.anchor",
-            "map.cls",
-            "map.final_feat",
-            "map.final_embed",
-            "path.step",
-            "path.mode_feat",
-        ];
         Self {
-            v: names.iter().map(|n| input(x, k, n)).collect(),
+            v: LONGITUDINAL_INPUTS.iter().map(|n| input(x, k, n)).collect(),
         }
     }
 

@@ -21,8 +21,9 @@ use aligndrive_nn::FeatureGeometry;
 use crate::fixtures::read_safetensors;
 use crate::precision::{SplitMix, network_projection};
 
-/// The drive path's per-call inputs (`f{k}.dp.<name>`), besides the timestamp.
-const DP_NAMES: [&str; 15] = [
+/// The drive path's inputs as `export_drive_path.py` names them (also read per call here as
+/// `f{k}.dp.<name>`, with `ego.speed` beside them), besides the timestamp.
+pub const DRIVE_PATH_INPUTS: [&str; 14] = [
     "projection",
     "fusion.agent_feat",
     "fusion.agent_embed",
@@ -37,11 +38,11 @@ const DP_NAMES: [&str; 15] = [
     "nav.command",
     "nav.tp_near",
     "nav.tp_far",
-    "ego.speed",
 ];
 
-/// The longitudinal head's inputs (`f{k}.long.<name>`).
-const LONG_NAMES: [&str; 9] = [
+/// The longitudinal head's inputs as `export_longitudinal.py` names them (`f{k}.long.<name>`
+/// here).
+pub const LONGITUDINAL_INPUTS: [&str; 9] = [
     "det.anchor",
     "det.cls",
     "det.traj",
@@ -148,8 +149,9 @@ impl PlanningInputs {
                 timestamp: ts.f64.first().copied().unwrap_or(f64::NAN),
             };
             let groups = [
-                ("dp", &DP_NAMES[..]),
-                ("long", &LONG_NAMES[..]),
+                ("dp", &DRIVE_PATH_INPUTS[..]),
+                ("dp", &["ego.speed"][..]),
+                ("long", &LONGITUDINAL_INPUTS[..]),
                 ("sel", &SEL_NAMES[..]),
             ];
             for (group, names) in groups {
