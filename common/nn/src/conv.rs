@@ -718,6 +718,10 @@ mod tests {
             (40, 13, 3, 1, 1, 20, 25),
             (300, 70, 1, 1, 0, 11, 20),
             (33, 72, 3, 2, 1, 17, 26),
+            // stride 2 with output rows of 16+ (the vectorised gather) and odd widths
+            (6, 16, 3, 2, 1, 9, 70),
+            (3, 9, 7, 2, 3, 11, 75),
+            (10, 8, 1, 2, 0, 5, 67),
         ];
         for (n, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
             let conv = Conv2d::load(&src.root().pp(n), ci, co, k, s, p, n % 2 == 0);

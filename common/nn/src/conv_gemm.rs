@@ -21,6 +21,9 @@ pub(crate) const NR: usize = 48;
 /// Depth of a packed block of the receptive field: one `KC × NR` micro-panel of the input
 /// (24 KiB) stays in L1 while every channel block's `MR × KC` weights stream from L2.
 pub(crate) const KC: usize = 128;
+/// Output bytes per image above which [`micro`] prefetches its tile (a core's L2 on the
+/// machine it was measured on).
+const PREFETCH_ABOVE_BYTES: usize = 2 << 20;
 /// Output positions of one task's packed block (4 micro-panels).
 pub(crate) const NB: usize = 4 * NR;
 
@@ -147,18 +150,70 @@ pub(crate) fn pack_b(
                     seg[lo..hi].copy_from_slice(&src[a..a + (hi - lo)]);
                     seg[hi..].fill(0.0);
                 } else {
-                    for (t, d) in seg.iter_mut().enumerate() {
-                        let ix = ix0 + (t * s) as isize;
-                        *d = if ix >= 0 && ix < w as isize {
-                            src[ix as usize]
-                        } else {
-                            0.0
-                        };
+                    // valid t: 0 <= ix0 + t·s < w
+                    let (si, wi, ri) = (s as isize, w as isize, run as isize);
+                    let lo = ((-ix0).max(0) + si - 1) / si;
+                    let hi = ((wi - ix0).max(0) + si - 1) / si;
+                    let (lo, hi) = (lo.min(ri) as usize, hi.clamp(lo.min(ri), ri) as usize);
+                    seg[..lo].fill(0.0);
+                    if hi > lo {
+                        let a = (ix0 + (lo * s) as isize) as usize;
+                        strided_copy(&src[a..], s, &mut seg[lo..hi]);
                     }
+                    seg[hi..].fill(0.0);
                 }
             }
         }
     }
+}
+
+/// `dst[t] = src[t·s]` for every `t` (`src` holds at least `(dst.len() − 1)·s + 1` values):
+/// the strided gather of a stride-`s` conv's im2col rows, vectorised for stride 2.
+///
+/// # Panics
+/// If `src` is too short.
+fn strided_copy(src: &[f32], s: usize, dst: &mut [f32]) {
+    let n = dst.len();
+    assert!(
+        n == 0 || src.len() > (n - 1) * s,
+        "strided_copy: source too short"
+    );
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if s == 2 && available() {
+        // SAFETY: AVX-512F is present; the kernel reads `src[..2·done]` only (it stops
+        // where a 32-float load would pass the end) and writes `dst[..done]`.
+        done = unsafe { stride2_avx512(src, dst) };
+    }
+    for (d, v) in dst[done..]
+        .iter_mut()
+        .zip(src[done * s..].iter().step_by(s))
+    {
+        *d = *v;
+    }
+}
+
+/// The stride-2 gather on AVX-512: two 16-float loads deinterleaved into 16 outputs by one
+/// permute. Returns how many outputs it wrote (a multiple of 16; the caller does the rest).
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn stride2_avx512(src: &[f32], dst: &mut [f32]) -> usize {
+    use std::arch::x86_64::*;
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let mut t = 0;
+    while t + 16 <= dst.len() && 2 * t + 32 <= src.len() {
+        // SAFETY: `src[2t..2t+32]` and `dst[t..t+16]` are in bounds (loop condition).
+        unsafe {
+            let a = _mm512_loadu_ps(src.as_ptr().add(2 * t));
+            let b = _mm512_loadu_ps(src.as_ptr().add(2 * t + 16));
+            _mm512_storeu_ps(dst.as_mut_ptr().add(t), _mm512_permutex2var_ps(a, even, b));
+        }
+        t += 16;
+    }
+    t
 }
 
 /// One call of the packed convolution; see the module docs. `x [n, cin, h, w]`,
@@ -200,6 +255,10 @@ pub(crate) fn conv(
         1
     };
     let tasks = units * mchunks;
+    // An image's output larger than a core's L2 (2 MiB here) is not in cache when a tile is
+    // stored: prefetch each tile's rows (measured: the 88x160 1x1 convs with a residual 1.46x
+    // faster, the small late-stage maps, whose outputs stay cached, 0.95x with it).
+    let prefetch = cout * p * 4 > PREFETCH_ABOVE_BYTES;
     let outp = SyncPtr(out.as_mut_ptr());
     let packp = SyncPtr(pack.as_mut_ptr());
     let per = Packed::scratch_per_thread();
@@ -249,6 +308,7 @@ pub(crate) fn conv(
                             bias.as_ptr(),
                             res.map_or(std::ptr::null(), |r| r.as_ptr()),
                             relu,
+                            prefetch,
                         );
                     }
                 }
@@ -301,6 +361,7 @@ pub(crate) fn gemm_panel(
                     zeros.as_ptr(),
                     std::ptr::null(),
                     false,
+                    false,
                 );
             }
         }
@@ -309,7 +370,8 @@ pub(crate) fn gemm_panel(
 }
 
 /// The 8×48 micro-kernel: `C (= | +=) A·B`, then on the last depth block `+ bias`,
-/// `+ residual`, ReLU; stores `rows × cols` of the tile.
+/// `+ residual`, ReLU; stores `rows × cols` of the tile. With `prefetch` it first asks for
+/// the tile's output and residual rows ([`prefetch_tile`]).
 ///
 /// # Safety
 /// AVX-512F must be available; `a` holds `kc·MR`, `b` `kc·NR` floats; `c` (and `res` unless
@@ -330,6 +392,7 @@ unsafe fn micro(
     bias: *const f32,
     res: *const f32,
     relu: bool,
+    prefetch: bool,
 ) {
     use std::arch::x86_64::*;
     let m = tail_masks(cols);
@@ -341,6 +404,9 @@ unsafe fn micro(
     // SAFETY (whole body): pointers and extents as documented by the caller; masked loads and
     // stores touch only the valid `cols` lanes, rows past `rows` are never addressed.
     unsafe {
+        if prefetch {
+            prefetch_tile(c, ldc, rows, if last { res } else { std::ptr::null() });
+        }
         for kk in 0..kc {
             let bp = b.add(kk * NR);
             let b0 = _mm512_loadu_ps(bp);
@@ -366,6 +432,36 @@ unsafe fn micro(
                 res_r,
                 relu,
             );
+        }
+    }
+}
+
+/// Starts loading a micro-tile's output rows (for writing) and its residual rows (unless
+/// null) while the depth loop runs: a tile's rows lie in `rows` different channel planes,
+/// so the hardware prefetcher does not see them coming, and the epilogue's loads and the
+/// stores' read-for-ownership would otherwise stall on memory (the 1×1 convs with a short
+/// depth and a residual wait on them most).
+///
+/// # Safety
+/// `c` (and `res` unless null) address `rows` rows of [`NR`] floats at stride `ldc`
+/// (prefetches never fault, but the addresses must stay inside one allocation).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn prefetch_tile(c: *const f32, ldc: usize, rows: usize, res: *const f32) {
+    use std::arch::x86_64::{_MM_HINT_ET0, _MM_HINT_T0, _mm_prefetch};
+    // SAFETY: addresses inside the tile's rows (caller); a prefetch has no other effect.
+    unsafe {
+        for r in 0..rows {
+            let row = c.add(r * ldc).cast::<i8>();
+            for line in [0, 64, 128, 191] {
+                _mm_prefetch::<_MM_HINT_ET0>(row.add(line));
+            }
+            if !res.is_null() {
+                let rrow = res.add(r * ldc).cast::<i8>();
+                for line in [0, 64, 128, 191] {
+                    _mm_prefetch::<_MM_HINT_T0>(rrow.add(line));
+                }
+            }
         }
     }
 }
@@ -443,6 +539,28 @@ unsafe fn micro(
     _bias: *const f32,
     _res: *const f32,
     _relu: bool,
+    _prefetch: bool,
 ) {
     unreachable!("conv_gemm::micro without AVX-512")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strided_copy_gathers_every_sth_value() {
+        let src: Vec<f32> = (0..200).map(|v| v as f32).collect();
+        for s in [2, 3] {
+            for n in [0, 1, 15, 16, 17, 33, 64] {
+                // the shortest source this length allows, and a longer one
+                for len in [(n.max(1) - 1) * s + 1, src.len()] {
+                    let mut dst = vec![-1.0; n];
+                    strided_copy(&src[..len], s, &mut dst);
+                    let want: Vec<f32> = (0..n).map(|t| (t * s) as f32).collect();
+                    assert_eq!(dst, want, "stride {s}, {n} values from {len}");
+                }
+            }
+        }
+    }
 }

@@ -1,12 +1,15 @@
 //! Max pooling and nearest-neighbour upsampling on CHW maps (torch semantics).
 
+use crate::parallel;
+
 /// Output size of a pooling window (floor mode, torch `ceil_mode=False`).
 pub fn pool_out_size(n: usize, k: usize, stride: usize, pad: usize) -> usize {
     (n + 2 * pad).saturating_sub(k) / stride + 1
 }
 
 /// `out[c, oh, ow] = max_pool2d(x[c, h, w], k, stride, pad)`; padding counts as `-inf` (torch).
-/// Returns `(oh, ow)`. The ResNet stem uses `k=3, stride=2, pad=1`. Allocates nothing.
+/// Returns `(oh, ow)`. The ResNet stem uses `k=3, stride=2, pad=1`. Channels are spread over
+/// the crate's pool ([`crate::parallel`]); allocates nothing.
 ///
 /// # Panics
 /// If buffers are too short, `stride == 0`, or `pad > k/2` (torch's rule).
@@ -33,29 +36,64 @@ pub fn max_pool2d(
         x.len() >= c * h * w && out.len() >= c * oh * ow,
         "max_pool2d: buffers too short"
     );
-    for ch in 0..c {
-        let img = &x[ch * h * w..(ch + 1) * h * w];
-        for oy in 0..oh {
-            let y0 = (oy * stride) as isize - pad as isize;
-            let ys = y0.max(0) as usize..((y0 + k as isize).min(h as isize)).max(0) as usize;
-            for ox in 0..ow {
-                let x0 = (ox * stride) as isize - pad as isize;
-                let xs = x0.max(0) as usize..((x0 + k as isize).min(w as isize)).max(0) as usize;
-                let mut m = f32::NEG_INFINITY;
-                for yy in ys.clone() {
-                    for xx in xs.clone() {
-                        let v = img[yy * w + xx];
-                        // torch propagates NaN
-                        if v > m || v.is_nan() {
-                            m = v;
-                        }
-                    }
-                }
-                out[(ch * oh + oy) * ow + ox] = m;
+    if c == 0 || oh == 0 || ow == 0 {
+        return (oh, ow);
+    }
+    let win = Window { k, stride, pad };
+    let threads = threads_for(c * oh * ow * k * k);
+    parallel::for_each_chunk_mut(&mut out[..c * oh * ow], oh * ow, threads, &|ch, o| {
+        pool_plane(&x[ch * h * w..(ch + 1) * h * w], w, &win, ow, o);
+    });
+    (oh, ow)
+}
+
+/// A pooling window: size, stride and padding (the same along both axes).
+struct Window {
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Window {
+    /// The input indices `lo..hi` output index `o` covers along an axis of `n` (clipped).
+    #[inline]
+    fn span(&self, o: usize, n: usize) -> (usize, usize) {
+        let start = (o * self.stride) as isize - self.pad as isize;
+        let lo = start.clamp(0, n as isize) as usize;
+        let hi = (start + self.k as isize).clamp(0, n as isize) as usize;
+        (lo, hi.max(lo))
+    }
+}
+
+/// torch's max, which propagates NaN: the running max `m` becomes `v` when `v` is larger or NaN.
+#[inline]
+fn nan_max(m: f32, v: f32) -> f32 {
+    if v > m || v.is_nan() { v } else { m }
+}
+
+/// One channel: `out [oh, ow]` from `img [h, w]` (rows outermost, as the direct loops visit
+/// the window: the same values in the same order, so the same result bit for bit).
+fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
+    let h = img.len() / w.max(1);
+    for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
+        orow.fill(f32::NEG_INFINITY);
+        let (y0, y1) = win.span(oy, h);
+        for row in img[y0 * w..y1 * w].chunks_exact(w) {
+            for (ox, o) in orow.iter_mut().enumerate() {
+                let (x0, x1) = win.span(ox, w);
+                *o = row[x0..x1].iter().fold(*o, |m, &v| nan_max(m, v));
             }
         }
     }
-    (oh, ow)
+}
+
+/// Pool threads for an elementwise pass of `work` operations (small maps stay on one thread).
+fn threads_for(work: usize) -> usize {
+    if work >= 1 << 18 {
+        parallel::num_threads()
+    } else {
+        1
+    }
 }
 
 /// torch's nearest source index: `min(floor(dst · (in/out)), in − 1)` with the scale in f32.
@@ -66,7 +104,9 @@ fn nearest_src(dst: usize, in_n: usize, out_n: usize) -> usize {
 }
 
 /// `dst[c, dh, dw] += F.interpolate(src[c, sh, sw], size=(dh, dw), mode='nearest')`
-/// (the FPN top-down add). Allocates nothing.
+/// (the FPN top-down add). Channels are spread over the crate's pool; an exact 2× size (every
+/// FPN level of a ResNet on a multiple-of-32 image) takes a fast path, where torch's index
+/// `floor(d · 0.5)` is exactly `d / 2`. Allocates nothing.
 ///
 /// # Panics
 /// If buffers are too short or a source dim is 0.
@@ -85,17 +125,28 @@ pub fn upsample_nearest_add(
         src.len() >= c * sh * sw && dst.len() >= c * dh * dw,
         "upsample: buffers too short"
     );
-    for ch in 0..c {
+    if c == 0 || dh == 0 || dw == 0 {
+        return;
+    }
+    let twice = dh == 2 * sh && dw == 2 * sw;
+    let threads = threads_for(c * dh * dw);
+    parallel::for_each_chunk_mut(&mut dst[..c * dh * dw], dh * dw, threads, &|ch, d| {
         let s = &src[ch * sh * sw..(ch + 1) * sh * sw];
-        let d = &mut dst[ch * dh * dw..(ch + 1) * dh * dw];
-        for y in 0..dh {
-            let sy = nearest_src(y, sh, dh);
+        for (y, drow) in d.chunks_exact_mut(dw).enumerate() {
+            let sy = if twice { y / 2 } else { nearest_src(y, sh, dh) };
             let srow = &s[sy * sw..(sy + 1) * sw];
-            for (x, v) in d[y * dw..(y + 1) * dw].iter_mut().enumerate() {
-                *v += srow[nearest_src(x, sw, dw)];
+            if twice {
+                for (pair, &v) in drow.chunks_exact_mut(2).zip(srow) {
+                    pair[0] += v;
+                    pair[1] += v;
+                }
+            } else {
+                for (x, v) in drow.iter_mut().enumerate() {
+                    *v += srow[nearest_src(x, sw, dw)];
+                }
             }
         }
-    }
+    });
 }
 
 /// `dst[c, 2sh, 2sw] += nearest_upsample_x2(src[c, sh, sw])` (`scale_factor=2`).
@@ -145,6 +196,61 @@ mod tests {
         let mut o = [0.0; 1];
         max_pool2d(&[-3.0], 1, 1, 1, 3, 2, 1, &mut o);
         assert_eq!(o, [-3.0]);
+    }
+
+    #[test]
+    fn max_pool_propagates_nan_and_takes_other_windows() {
+        // k=2, stride 2, no padding: each output sees one 2x2 block
+        let x = [1.0, f32::NAN, 5.0, 6.0, 3.0, 4.0, 7.0, 8.0];
+        let mut o = [0.0; 2];
+        max_pool2d(&x, 1, 2, 4, 2, 2, 0, &mut o);
+        assert!(o[0].is_nan());
+        assert_eq!(o[1], 8.0);
+        // pooled on the pool's threads (a map big enough to split) equals the reference
+        let (c, h, w) = (64, 40, 72);
+        let x = randn(c * h * w, 9);
+        let mut out = vec![0.0; c * pool_out_size(h, 3, 2, 1) * pool_out_size(w, 3, 2, 1)];
+        max_pool2d(&x, c, h, w, 3, 2, 1, &mut out);
+        assert_eq!(out, pool_reference(&x, c, h, w));
+    }
+
+    /// The general nearest index per element: the twin of the 2x fast path.
+    fn upsample_reference(
+        src: &[f32],
+        c: usize,
+        sh: usize,
+        sw: usize,
+        dh: usize,
+        dw: usize,
+    ) -> Vec<f32> {
+        let mut d = vec![0.0; c * dh * dw];
+        for ch in 0..c {
+            for y in 0..dh {
+                for x in 0..dw {
+                    let (sy, sx) = (nearest_src(y, sh, dh), nearest_src(x, sw, dw));
+                    d[(ch * dh + y) * dw + x] = src[(ch * sh + sy) * sw + sx];
+                }
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn upsample_fast_and_general_paths_match_torch_indices() {
+        for &(c, sh, sw, dh, dw) in &[
+            (3, 11, 20, 22, 40),
+            (256, 22, 40, 44, 80),
+            (2, 5, 7, 11, 15),
+            (2, 4, 6, 8, 13),
+        ] {
+            let src = randn(c * sh * sw, 5);
+            let base = randn(c * dh * dw, 6);
+            let mut dst = base.clone();
+            upsample_nearest_add(&src, c, sh, sw, &mut dst, dh, dw);
+            let up = upsample_reference(&src, c, sh, sw, dh, dw);
+            let want: Vec<f32> = base.iter().zip(&up).map(|(b, u)| b + u).collect();
+            assert_eq!(dst, want, "{c}x{sh}x{sw} -> {dh}x{dw}");
+        }
     }
 
     #[test]
