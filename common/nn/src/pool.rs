@@ -71,9 +71,52 @@ fn nan_max(m: f32, v: f32) -> f32 {
     if v > m || v.is_nan() { v } else { m }
 }
 
-/// One channel: `out [oh, ow]` from `img [h, w]` (rows outermost, as the direct loops visit
-/// the window: the same values in the same order, so the same result bit for bit).
+/// Input columns the vertical pass of [`pool_plane`] keeps on the stack.
+const STRIP: usize = 512;
+
+/// One channel: `out [oh, ow]` from `img [h, w]`, separably: for each output row the max over
+/// its window's rows, column by column (contiguous, vectorised), then over each window's
+/// columns of that. The max is exact and NaN wins wherever it occurs, so the result equals the
+/// direct window scan ([`pool_plane_direct`], which windows wider than [`STRIP`] use).
 fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
+    if win.k > STRIP {
+        return pool_plane_direct(img, w, win, ow, out);
+    }
+    let h = img.len() / w.max(1);
+    let mut strip = [f32::NEG_INFINITY; STRIP];
+    for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
+        let (y0, y1) = win.span(oy, h);
+        let rows = &img[y0 * w..y1 * w];
+        let mut ox0 = 0;
+        while ox0 < ow {
+            // output columns ox0..ox1 whose input columns lo..hi fit the strip
+            let lo = win.span(ox0, w).0;
+            let mut ox1 = ox0 + 1;
+            while ox1 < ow && win.span(ox1, w).1 - lo <= STRIP {
+                ox1 += 1;
+            }
+            let hi = win.span(ox1 - 1, w).1;
+            let col = &mut strip[..hi - lo];
+            col.fill(f32::NEG_INFINITY);
+            for row in rows.chunks_exact(w) {
+                for (m, &v) in col.iter_mut().zip(&row[lo..hi]) {
+                    *m = nan_max(*m, v);
+                }
+            }
+            for (ox, o) in orow.iter_mut().enumerate().take(ox1).skip(ox0) {
+                let (a, b) = win.span(ox, w);
+                *o = col[a - lo..b - lo]
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |m, &v| nan_max(m, v));
+            }
+            ox0 = ox1;
+        }
+    }
+}
+
+/// The direct window scan of one channel (rows outermost): the reference twin of
+/// [`pool_plane`], and its path for windows wider than [`STRIP`].
+fn pool_plane_direct(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
     let h = img.len() / w.max(1);
     for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
         orow.fill(f32::NEG_INFINITY);
@@ -212,6 +255,29 @@ mod tests {
         let mut out = vec![0.0; c * pool_out_size(h, 3, 2, 1) * pool_out_size(w, 3, 2, 1)];
         max_pool2d(&x, c, h, w, 3, 2, 1, &mut out);
         assert_eq!(out, pool_reference(&x, c, h, w));
+    }
+
+    #[test]
+    fn separable_pool_equals_the_direct_scan() {
+        let (h, w) = (13, 1100); // wider than one strip
+        let mut x = randn(h * w, 3);
+        x[5 * w + 700] = f32::NAN;
+        for &(k, stride, pad) in &[(3, 2, 1), (2, 2, 0), (3, 1, 1), (5, 3, 2), (1, 1, 0)] {
+            let win = Window { k, stride, pad };
+            let (oh, ow) = (
+                pool_out_size(h, k, stride, pad),
+                pool_out_size(w, k, stride, pad),
+            );
+            let (mut a, mut b) = (vec![0.0; oh * ow], vec![0.0; oh * ow]);
+            pool_plane(&x, w, &win, ow, &mut a);
+            pool_plane_direct(&x, w, &win, ow, &mut b);
+            let same = a
+                .iter()
+                .zip(&b)
+                .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()));
+            assert!(same, "k {k} stride {stride} pad {pad}");
+            assert!(a.iter().any(|v| v.is_nan()), "the NaN reaches its windows");
+        }
     }
 
     /// The general nearest index per element: the twin of the 2x fast path.

@@ -24,8 +24,17 @@ pub(crate) struct Backbone {
     out_ch: [usize; 4],
 }
 
-/// Work buffers of the backbone; after [`Backbone::forward`], `c[l]` holds stage `l`'s output
-/// `[out_ch[l], hw[l].0, hw[l].1]`.
+/// Stages from this one on (ResNet `layer3`, `layer4`) run on every camera at once; the
+/// stages before it run camera by camera. The late stages' maps are small (1024 x 22 x 40 at
+/// the default size) while their weights are large (`layer4` alone 60 MB, more in the Winograd
+/// domain): one pass over the weights for all cameras instead of one per camera, and six
+/// times the tasks for the pool on the 11 x 20 maps. The early stages' maps are large (14 MB
+/// per camera per tensor at `layer1`) and stay per camera, so that they remain in cache.
+pub(crate) const BATCHED_FROM: usize = 2;
+
+/// Work buffers of the backbone; after [`Backbone::forward_camera`] for every camera and
+/// [`Backbone::forward_batched`], `c[l]` holds stage `l`'s output of every camera
+/// `[ncam, ch[l], hw[l].0, hw[l].1]` ([`BackboneScratch::level`] gives one camera's).
 #[derive(Debug)]
 pub(crate) struct BackboneScratch {
     cur: Vec<f32>,
@@ -34,7 +43,7 @@ pub(crate) struct BackboneScratch {
     t2: Vec<f32>,
     ds: Vec<f32>,
     conv: ConvScratch,
-    pub c: [Vec<f32>; 4],
+    c: [Vec<f32>; 4],
     pub hw: [(usize, usize); 4],
     pub ch: [usize; 4],
 }
@@ -138,16 +147,26 @@ impl Backbone {
         self.out_ch
     }
 
-    /// One image `[3, h, w]` → `scratch.c[0..4]`. Allocates nothing after the first call.
-    pub(crate) fn forward(&self, img: &[f32], h: usize, w: usize, s: &mut BackboneScratch) {
+    /// Camera `cam`'s image `[3, h, w]` through the stem and the stages before
+    /// [`BATCHED_FROM`] → its place in `scratch.c[..BATCHED_FROM]`. Allocates nothing after the
+    /// first call.
+    pub(crate) fn forward_camera(
+        &self,
+        img: &[f32],
+        h: usize,
+        w: usize,
+        cam: usize,
+        s: &mut BackboneScratch,
+    ) {
         let (sh, sw) = self
             .stem
             .forward_fused(img, 1, h, w, &mut s.t1, None, true, &mut s.conv);
         let (mut ch, (mut ph, mut pw)) = (64, max_pool2d(&s.t1, 64, sh, sw, 3, 2, 1, &mut s.cur));
-        for (si, stage) in self.stages.iter().enumerate() {
+        for (si, stage) in self.stages.iter().enumerate().take(BATCHED_FROM) {
             for blk in stage {
                 let (oh, ow, oc) = blk.forward(
                     &s.cur,
+                    1,
                     ph,
                     pw,
                     &mut s.nxt,
@@ -160,6 +179,38 @@ impl Backbone {
                 (ch, ph, pw) = (oc, oh, ow);
             }
             let n = ch * ph * pw;
+            s.c[si][cam * n..(cam + 1) * n].copy_from_slice(&s.cur[..n]);
+            s.hw[si] = (ph, pw);
+            s.ch[si] = ch;
+        }
+    }
+
+    /// The stages from [`BATCHED_FROM`] on, for all `ncam` cameras at once, from the
+    /// cameras' outputs of the stage before (left by [`Backbone::forward_camera`]). Allocates
+    /// nothing after the first call.
+    pub(crate) fn forward_batched(&self, ncam: usize, s: &mut BackboneScratch) {
+        let prev = BATCHED_FROM - 1;
+        let (mut ch, (mut ph, mut pw)) = (s.ch[prev], s.hw[prev]);
+        let mut from_prev = true;
+        for (si, stage) in self.stages.iter().enumerate().skip(BATCHED_FROM) {
+            for blk in stage {
+                let x: &[f32] = if from_prev { &s.c[prev] } else { &s.cur };
+                let (oh, ow, oc) = blk.forward(
+                    x,
+                    ncam,
+                    ph,
+                    pw,
+                    &mut s.nxt,
+                    &mut s.t1,
+                    &mut s.t2,
+                    &mut s.ds,
+                    &mut s.conv,
+                );
+                from_prev = false;
+                std::mem::swap(&mut s.cur, &mut s.nxt);
+                (ch, ph, pw) = (oc, oh, ow);
+            }
+            let n = ncam * ch * ph * pw;
             s.c[si][..n].copy_from_slice(&s.cur[..n]);
             s.hw[si] = (ph, pw);
             s.ch[si] = ch;
@@ -168,12 +219,13 @@ impl Backbone {
 }
 
 impl ResBlock {
-    /// `out = relu(branch(x) + identity(x))` (the residual add and ReLU fused into the last
-    /// conv's store); returns `(h, w, channels)` of the output.
+    /// `out = relu(branch(x) + identity(x))` for `n` images back to back (the residual add and
+    /// ReLU fused into the last conv's store); returns `(h, w, channels)` of the output.
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
         x: &[f32],
+        n: usize,
         h: usize,
         w: usize,
         out: &mut [f32],
@@ -188,17 +240,17 @@ impl ResBlock {
         // its store → out.
         let identity: &[f32] = match &self.downsample {
             Some(d) => {
-                d.forward(x, h, w, ds, cs);
+                d.forward_fused(x, n, h, w, ds, None, false, cs);
                 ds
             }
             None => x,
         };
-        let (oh, ow) = self.convs[0].forward_fused(x, 1, h, w, t1, None, true, cs);
+        let (oh, ow) = self.convs[0].forward_fused(x, n, h, w, t1, None, true, cs);
         let (ch, cw) = if last == 2 {
-            let (h2, w2) = self.convs[1].forward_fused(t1, 1, oh, ow, t2, None, true, cs);
-            self.convs[2].forward_fused(t2, 1, h2, w2, out, Some(identity), true, cs)
+            let (h2, w2) = self.convs[1].forward_fused(t1, n, oh, ow, t2, None, true, cs);
+            self.convs[2].forward_fused(t2, n, h2, w2, out, Some(identity), true, cs)
         } else {
-            self.convs[1].forward_fused(t1, 1, oh, ow, out, Some(identity), true, cs)
+            self.convs[1].forward_fused(t1, n, oh, ow, out, Some(identity), true, cs)
         };
         let oc = self.convs[last].out_channels();
         (ch, cw, oc)
@@ -206,25 +258,28 @@ impl ResBlock {
 }
 
 impl BackboneScratch {
-    /// Buffers sized for `h × w` images (the largest activation of any block).
-    pub(crate) fn new(bb: &Backbone, h: usize, w: usize) -> Self {
+    /// Buffers for `ncam` images of `h × w`: every stage's output of every camera, and work
+    /// buffers for the largest activation of any block (per camera before [`BATCHED_FROM`],
+    /// all cameras from it on).
+    pub(crate) fn new(bb: &Backbone, ncam: usize, h: usize, w: usize) -> Self {
         let (sh, sw) = bb.stem.out_hw(h, w);
         let mut big = 64 * sh * sw;
         let (mut ph, mut pw) = (sh.div_ceil(2), sw.div_ceil(2));
         let mut c = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
         let mut hw = [(0, 0); 4];
         for (si, stage) in bb.stages.iter().enumerate() {
+            let images = if si < BATCHED_FROM { 1 } else { ncam };
             for blk in stage {
                 for conv in &blk.convs {
                     let (oh, ow) = conv.out_hw(ph, pw);
                     big = big
-                        .max(conv.out_channels() * oh * ow)
-                        .max(conv.in_channels() * ph * pw);
+                        .max(images * conv.out_channels() * oh * ow)
+                        .max(images * conv.in_channels() * ph * pw);
                     (ph, pw) = (oh, ow);
                 }
             }
             hw[si] = (ph, pw);
-            c[si] = vec![0.0; bb.out_ch[si] * ph * pw];
+            c[si] = vec![0.0; ncam * bb.out_ch[si] * ph * pw];
         }
         Self {
             cur: vec![0.0; big],
@@ -237,5 +292,11 @@ impl BackboneScratch {
             hw,
             ch: bb.out_ch,
         }
+    }
+
+    /// Camera `cam`'s output of stage `l`, `[ch[l], hw[l].0, hw[l].1]`.
+    pub(crate) fn level(&self, l: usize, cam: usize) -> &[f32] {
+        let n = self.ch[l] * self.hw[l].0 * self.hw[l].1;
+        &self.c[l][cam * n..(cam + 1) * n]
     }
 }

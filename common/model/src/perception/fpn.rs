@@ -68,7 +68,7 @@ impl Fpn {
         Self { lateral, output, c }
     }
 
-    /// C2..C5 of camera `cam` (`bb.c`) → its maps `[H_l, W_l, C]` in `features`, laid out by
+    /// C2..C5 of camera `cam` ([`BackboneScratch::level`]) → its maps `[H_l, W_l, C]` in `features`, laid out by
     /// `geometry` (the output convs store channels-last directly).
     pub(crate) fn forward(
         &self,
@@ -81,7 +81,7 @@ impl Fpn {
         let n = self.lateral.len();
         for l in 0..n {
             let (h, w) = bb.hw[l];
-            self.lateral[l].forward(&bb.c[l], h, w, &mut s.lat[l], &mut s.conv);
+            self.lateral[l].forward(bb.level(l, cam), h, w, &mut s.lat[l], &mut s.conv);
         }
         for l in (1..n).rev() {
             let (sh, sw) = bb.hw[l];

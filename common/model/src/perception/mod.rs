@@ -311,7 +311,7 @@ impl Perception {
             "perception loaded (img_backbone, img_neck, head.det_head, head.map_head, \
              head.fusion_model agent_cross_map)"
         );
-        let backbone_scratch = BackboneScratch::new(&backbone, dims.img_h, dims.img_w);
+        let backbone_scratch = BackboneScratch::new(&backbone, dims.ncam, dims.img_h, dims.img_w);
         let fpn_scratch = FpnScratch::new(&dims);
         let geometry = FeatureGeometry::new(dims.ncam, dims.c, &dims.level_hw);
         Ok(Self {
@@ -413,13 +413,20 @@ impl Perception {
         // The FPN writes the sample's `features` once, channels-last (the sampler's layout);
         // the heads then sample that memory in place.
         let features = std::mem::take(&mut out.features);
+        // The early trunk camera by camera, the late trunk on all cameras at once
+        // (`backbone::BATCHED_FROM`), then the FPN camera by camera.
         for cam in 0..d.ncam {
-            {
-                let _s = tracing::info_span!("backbone", cam).entered();
-                let img = &input.images[cam * per_img..(cam + 1) * per_img];
-                self.backbone
-                    .forward(img, d.img_h, d.img_w, &mut self.backbone_scratch);
-            }
+            let _s = tracing::info_span!("backbone", cam).entered();
+            let img = &input.images[cam * per_img..(cam + 1) * per_img];
+            self.backbone
+                .forward_camera(img, d.img_h, d.img_w, cam, &mut self.backbone_scratch);
+        }
+        {
+            let _s = tracing::info_span!("backbone", cam = "all").entered();
+            self.backbone
+                .forward_batched(d.ncam, &mut self.backbone_scratch);
+        }
+        for cam in 0..d.ncam {
             let _s = tracing::info_span!("fpn", cam).entered();
             self.fpn.forward(
                 &self.backbone_scratch,
