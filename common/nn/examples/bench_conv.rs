@@ -7,6 +7,9 @@
 //!   residual + ReLU fused into the store, Winograd F(2,3) for the 3x3 stride-1 convs; falls
 //!   back to the old path without AVX-512F);
 //! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`);
+//! - **F4** (3x3 stride-1 shapes only): the same with Winograd F(4x4, 3x3)
+//!   (`with_winograd_tile(WinogradTile::F4)`), and its largest difference from the direct
+//!   sum relative to the output's largest value (`F4 err`);
 //! - **bf16**: the same conv with `with_precision(Precision::Bf16)` (bf16 inputs, fp32 sums, on
 //!   AVX512-BF16; `-` where the CPU has no bf16 kernel), and `new/bf16`.
 //!
@@ -22,7 +25,9 @@
 
 use std::time::Instant;
 
-use aligndrive_nn::{Conv2d, ConvScratch, Precision, WeightSource, parallel, relu_inplace};
+use aligndrive_nn::{
+    Conv2d, ConvScratch, Precision, WeightSource, WinogradTile, parallel, relu_inplace,
+};
 use clap::Parser;
 
 /// Command line.
@@ -183,7 +188,7 @@ fn main() {
     );
     let mut table = aligndrive_table::TextTable::plain([
         "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom",
-        "bf16 ms", "new/bf16",
+        "bf16 ms", "new/bf16", "F4 ms", "F4 err",
     ])
     .right_from(1);
     let src = WeightSource::generator(1);
@@ -225,6 +230,9 @@ fn main() {
         let wino = s.k == 3 && s.stride == 1;
         let mut out_direct = vec![0.0f32; if wino { n * ol } else { 0 }];
         let mut cs_direct = ConvScratch::default();
+        let f4 = conv.clone().with_winograd_tile(WinogradTile::F4);
+        let mut out_f4 = vec![0.0f32; if wino { n * ol } else { 0 }];
+        let mut cs_f4 = ConvScratch::default();
         let bf16 = conv.clone().with_precision(Precision::Bf16);
         let bf16_on = bf16.precision() == Precision::Bf16;
         let mut out_bf16 = vec![0.0f32; n * ol];
@@ -270,19 +278,41 @@ fn main() {
                 &mut cs_bf16,
             );
         };
+        let mut f4_k = || {
+            f4.forward_fused(&x, n, s.h, s.w, &mut out_f4, residual, s.relu, &mut cs_f4);
+        };
         let mut kernels: Vec<&mut dyn FnMut()> = vec![&mut old_k, &mut new_k];
         if bf16_on {
             kernels.push(&mut bf16_k);
         }
         if wino {
             kernels.push(&mut direct_k);
+            kernels.push(&mut f4_k);
         }
         let t = time_all(args.reps, &mut kernels);
         let (old, new) = (t[0], t[1]);
         let bf16_t = bf16_on.then(|| t[2]);
         let direct_col = wino
+            .then(|| t[t.len() - 2])
+            .map_or(String::from("-"), |d| format!("{d:.1}"));
+        let f4_col = wino
             .then(|| t[t.len() - 1])
             .map_or(String::from("-"), |d| format!("{d:.1}"));
+        // F(4x4)'s error relative to the direct sum's largest value (the bound its docs quote)
+        let scale = out_old
+            .iter()
+            .fold(0.0f32, |m, v| m.max(v.abs()))
+            .max(1e-30);
+        let f4_err = out_f4
+            .iter()
+            .zip(&out_old)
+            .map(|(a, b)| (a - b).abs() / scale)
+            .fold(0.0f32, f32::max);
+        let f4_err_col = if wino {
+            format!("{f4_err:.1e}")
+        } else {
+            "-".into()
+        };
         let (bf16_col, bf16_ratio) = bf16_t.map_or(("-".into(), "-".into()), |b| {
             (format!("{b:.1}"), format!("{:.2}x", new / b))
         });
@@ -306,6 +336,8 @@ fn main() {
             format!("{:.0}%", 100.0 * gfs / args.nominal_peak),
             bf16_col,
             bf16_ratio,
+            f4_col,
+            f4_err_col,
         ]);
         let part = usize::from(s.fpn);
         tot_bf16[part] += bf16_t.unwrap_or(f64::NAN) * s.count as f64;

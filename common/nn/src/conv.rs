@@ -17,7 +17,7 @@ use crate::parallel;
 use crate::precision::{Bf16Kernel, Precision, bf16_kernel, round_bf16};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
-use crate::winograd::{self, WinogradWeights};
+use crate::winograd::{self, WinogradTile, WinogradWeights};
 
 /// A 2-D convolution with square stride/padding, optional bias (BN folded in when loaded with
 /// [`Conv2d::load_with_bn`]).
@@ -39,6 +39,8 @@ pub struct Conv2d {
     winograd: Option<WinogradWeights>,
     /// Whether [`Conv2d::with_winograd`] allows the Winograd path (default on).
     winograd_on: bool,
+    /// The Winograd tile ([`Conv2d::with_winograd_tile`], default F(2×2)).
+    winograd_tile: WinogradTile,
     /// The bf16 kernel when [`Conv2d::with_precision`] switched this conv to bf16 (then
     /// `weight` holds the bf16-rounded weights); None for fp32.
     bf16: Option<Bf16Kernel>,
@@ -149,6 +151,7 @@ impl Conv2d {
             packed: None,
             winograd: None,
             winograd_on: true,
+            winograd_tile: WinogradTile::F2,
             bf16: None,
             packed_bf16: None,
         }
@@ -177,7 +180,13 @@ impl Conv2d {
         });
         let wino_shape = self.kh == 3 && self.kw == 3 && self.stride == 1 && self.padding == 1;
         self.winograd = (self.winograd_on && wino_shape && self.packed.is_some()).then(|| {
-            WinogradWeights::new(&self.weight, self.bias.as_deref(), self.out_ch, self.in_ch)
+            WinogradWeights::new(
+                &self.weight,
+                self.bias.as_deref(),
+                self.out_ch,
+                self.in_ch,
+                self.winograd_tile,
+            )
         });
         self
     }
@@ -225,6 +234,16 @@ impl Conv2d {
     /// relative). Off gives the direct packed GEMM.
     pub fn with_winograd(mut self, on: bool) -> Self {
         self.winograd_on = on;
+        self.repacked()
+    }
+
+    /// Chooses the Winograd tile where [`Conv2d::with_winograd`] allows Winograd: F(2×2)
+    /// (the default) or F(4×4, 3×3), which cuts the multiplies 4× instead of 2.25× for about
+    /// ten times the rounding error (~1e-5 relative to the output's largest value; see
+    /// [`WinogradTile`]) and pays on large maps only (its tasks cover 48 tiles of 4×4 pixels).
+    /// Its weights take 36/9 of the conv's instead of 16/9.
+    pub fn with_winograd_tile(mut self, tile: WinogradTile) -> Self {
+        self.winograd_tile = tile;
         self.repacked()
     }
 
@@ -739,6 +758,9 @@ mod tests {
             let direct = conv.clone().with_winograd(false);
             direct.forward(&x, h, w, &mut c, &mut sc);
             assert_close(&c, &b, 1e-4);
+            let f4 = conv.clone().with_winograd_tile(WinogradTile::F4);
+            f4.forward(&x, h, w, &mut c, &mut sc);
+            assert_close(&c, &b, 1e-4);
         }
     }
 
@@ -754,23 +776,25 @@ mod tests {
             (3, 8, 7, 2, 3, 23, 30),
         ];
         for (t, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
-            let conv = Conv2d::load(&src.root().pp(t), ci, co, k, s, p, true);
-            let n = 3;
-            let (oh, ow) = conv.out_hw(h, w);
-            let x = randn(n * ci * h * w, 10 + t as u64);
-            let mut res = randn(n * co * oh * ow, 20 + t as u64);
-            res[5] = f32::NAN; // NaN must survive the fused ReLU, as in torch
-            let mut sc = ConvScratch::default();
-            for (residual, relu) in [(None, false), (None, true), (Some(&res[..]), true)] {
-                let mut out = vec![7.0; n * co * oh * ow];
-                conv.forward_fused(&x, n, h, w, &mut out, residual, relu, &mut sc);
-                let mut expected = fused_reference(&conv, &x, n, h, w, residual, relu);
-                if residual.is_some() {
-                    assert!(out[5].is_nan() && expected[5].is_nan());
-                    (out[5], expected[5]) = (0.0, 0.0);
+            let f2 = Conv2d::load(&src.root().pp(t), ci, co, k, s, p, true);
+            for conv in [f2.clone(), f2.with_winograd_tile(WinogradTile::F4)] {
+                let n = 3;
+                let (oh, ow) = conv.out_hw(h, w);
+                let x = randn(n * ci * h * w, 10 + t as u64);
+                let mut res = randn(n * co * oh * ow, 20 + t as u64);
+                res[5] = f32::NAN; // NaN must survive the fused ReLU, as in torch
+                let mut sc = ConvScratch::default();
+                for (residual, relu) in [(None, false), (None, true), (Some(&res[..]), true)] {
+                    let mut out = vec![7.0; n * co * oh * ow];
+                    conv.forward_fused(&x, n, h, w, &mut out, residual, relu, &mut sc);
+                    let mut expected = fused_reference(&conv, &x, n, h, w, residual, relu);
+                    if residual.is_some() {
+                        assert!(out[5].is_nan() && expected[5].is_nan());
+                        (out[5], expected[5]) = (0.0, 0.0);
+                    }
+                    let (o, e) = (&out, &expected);
+                    assert_close(o, e, 1e-4);
                 }
-                let (o, e) = (&out, &expected);
-                assert_close(o, e, 1e-4);
             }
         }
     }
@@ -799,7 +823,12 @@ mod tests {
                 }
             }
             let mut sc = ConvScratch::default();
-            for conv in [conv.clone(), conv.clone().with_winograd(false)] {
+            let variants = [
+                conv.clone(),
+                conv.clone().with_winograd(false),
+                conv.clone().with_winograd_tile(WinogradTile::F4),
+            ];
+            for conv in variants {
                 let mut out = vec![f32::NAN; co * oh * ow];
                 assert_eq!(
                     conv.forward_channels_last(&x, h, w, &mut out, &mut sc),

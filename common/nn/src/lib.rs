@@ -65,3 +65,4 @@ pub use seq::{Layer, Seq, SeqBuilder, SeqScratch};
 pub use weights::{
     Checkpoint, CheckpointError, Init, LoadProblem, LoadReport, Tensor, Vb, WeightSource,
 };
+pub use winograd::WinogradTile;

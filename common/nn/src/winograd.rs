@@ -1,18 +1,27 @@
-//! Winograd F(2×2, 3×3) for 3×3, stride-1, padding-1 convolutions on the packed AVX-512 GEMM.
+//! Winograd F(2×2, 3×3) and F(4×4, 3×3) for 3×3, stride-1, padding-1 convolutions on the
+//! packed AVX-512 GEMM.
 //!
-//! Each 2×2 output tile comes from a 4×4 input patch `d`: `Y = Aᵀ [Σ_ci U_ci ⊙ V_ci] A` with
-//! `V = Bᵀ d B` (input transform) and `U = G g Gᵀ` (weights, transformed once at load), so the
-//! 36 multiplies per tile and channel pair of the direct form become 16, done as 16 GEMMs
-//! `M[ξ] = U[ξ] · V[ξ]` (`[C_out × C_in] · [C_in × tiles]`) by [`crate::conv_gemm`]'s
-//! micro-kernel. Work goes in blocks of 48 tiles per task (one micro-panel): the task
-//! transforms its input block straight into the kernel's panel layout, runs the 16 products,
-//! and the output transform adds the bias and residual and applies the ReLU while scattering
-//! the tiles into `out`. The transforms are the standard Lavin & Gray (2016) matrices:
-//! `Bᵀ = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`,
-//! `Aᵀ = [1 1 1 0; 0 1 -1 -1]`.
+//! Each `m×m` output tile comes from an `α×α` input patch `d` (`α = m + 2`):
+//! `Y = Aᵀ [Σ_ci U_ci ⊙ V_ci] A` with `V = Bᵀ d B` (input transform) and `U = G g Gᵀ`
+//! (weights, transformed once at load), so the `9·m²` multiplies per tile and channel pair of
+//! the direct form become `α²`: F(2×2) 16 for 4 outputs (2.25× fewer), F(4×4) 36 for 16 (4×
+//! fewer). They are done as `α²` GEMMs `M[ξ] = U[ξ] · V[ξ]` (`[C_out × C_in] · [C_in ×
+//! tiles]`) by [`crate::conv_gemm`]'s micro-kernel. Work goes in blocks of 48 tiles per task
+//! (one micro-panel): the task transforms its input block straight into the kernel's panel
+//! layout, runs the products, and the output transform adds the bias and residual and applies
+//! the ReLU while scattering the tiles into `out`. The matrices are Lavin & Gray's (2016):
 //!
-//! Error: the transforms only add and halve, so results differ from the direct sum by a few
-//! fp32 rounding steps (the comparison test bounds it at 1e-4 relative, measured ~1e-6).
+//! - F(2×2): `Bᵀ = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`,
+//!   `Aᵀ = [1 1 1 0; 0 1 -1 -1]`;
+//! - F(4×4): `Bᵀ = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0;
+//!   0 4 0 -5 0 1]`, `G = [¼ 0 0; -⅙ -⅙ -⅙; -⅙ ⅙ -⅙; 1/24 1/12 ⅙; 1/24 -1/12 ⅙; 0 0 1]`,
+//!   `Aᵀ = [1 1 1 1 1 0; 0 1 -1 2 -2 0; 0 1 1 4 4 0; 0 1 -1 8 -8 1]`.
+//!
+//! Error: `U` is computed in f64 and rounded once. F(2×2)'s transforms only add and halve:
+//! results differ from the direct sum by a few fp32 roundings (measured ~1e-6 relative to the
+//! output's largest value). F(4×4)'s input transform scales by 4 and 5 and its output
+//! transform by up to 8, so it loses about three more bits: measured 4e-6 to 9e-6 at 64 to
+//! 512 input channels (the comparison tests bound both at 1e-4 relative).
 
 use crate::conv_gemm::{self, NR, Packed};
 use crate::parallel::{self, SyncPtr};
@@ -20,44 +29,91 @@ use crate::parallel::{self, SyncPtr};
 /// Tiles per task (one micro-panel).
 const TB: usize = NR;
 
-/// A 3×3 conv's weights in the Winograd domain: 16 packed `[C_out × C_in]` matrices.
+/// One lane-vector per tile of a block.
+type Lanes = [f32; TB];
+
+/// The output tile of a Winograd convolution ([`crate::Conv2d::with_winograd_tile`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WinogradTile {
+    /// F(2×2, 3×3): 16 products per 4 outputs, error ~1e-6 relative.
+    #[default]
+    F2,
+    /// F(4×4, 3×3): 36 products per 16 outputs, error ~1e-5 relative; pays on large maps
+    /// (a tile block covers 48 tiles of 4×4 pixels).
+    F4,
+}
+
+impl WinogradTile {
+    /// Output pixels per tile side (`m`).
+    fn m(self) -> usize {
+        match self {
+            Self::F2 => 2,
+            Self::F4 => 4,
+        }
+    }
+
+    /// Input pixels per patch side (`α = m + 2`).
+    fn alpha(self) -> usize {
+        self.m() + 2
+    }
+
+    /// `G` (`α × 3`).
+    fn g(self) -> &'static [[f64; 3]] {
+        const F2: [[f64; 3]; 4] = [
+            [1.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, -0.5, 0.5],
+            [0.0, 0.0, 1.0],
+        ];
+        const F4: [[f64; 3]; 6] = [
+            [0.25, 0.0, 0.0],
+            [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+            [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+            [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+            [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+            [0.0, 0.0, 1.0],
+        ];
+        match self {
+            Self::F2 => &F2,
+            Self::F4 => &F4,
+        }
+    }
+}
+
+/// A 3×3 conv's weights in the Winograd domain: `α²` packed `[C_out × C_in]` matrices.
 #[derive(Clone, Debug)]
 pub(crate) struct WinogradWeights {
     u: Vec<Packed>,
     bias: Vec<f32>,
     cin: usize,
     cout: usize,
+    tile: WinogradTile,
 }
 
 impl WinogradWeights {
-    /// Transforms `weight [cout, cin, 3, 3]` and keeps `bias [cout]` (none = 0).
-    pub(crate) fn new(weight: &[f32], bias: Option<&[f32]>, cout: usize, cin: usize) -> Self {
-        let mut planes = vec![vec![0.0f32; cout * cin]; 16];
+    /// Transforms `weight [cout, cin, 3, 3]` for `tile` and keeps `bias [cout]` (none = 0).
+    pub(crate) fn new(
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        cout: usize,
+        cin: usize,
+        tile: WinogradTile,
+    ) -> Self {
+        let (a, gm) = (tile.alpha(), tile.g());
+        let mut planes = vec![vec![0.0f32; cout * cin]; a * a];
         for o in 0..cout {
             for i in 0..cin {
                 let g = &weight[(o * cin + i) * 9..(o * cin + i + 1) * 9];
-                let g: [f64; 9] = std::array::from_fn(|j| f64::from(g[j]));
-                // In f64, rounded once: each `U` entry sums up to nine weights, and doing
-                // that in f32 would add up to three roundings to every product below.
-                // t = G g  (4×3)
-                let mut t = [[0.0f64; 3]; 4];
-                for c in 0..3 {
-                    let (g0, g1, g2) = (g[c], g[3 + c], g[6 + c]);
-                    t[0][c] = g0;
-                    t[1][c] = 0.5 * (g0 + g1 + g2);
-                    t[2][c] = 0.5 * (g0 - g1 + g2);
-                    t[3][c] = g2;
-                }
-                // U = t Gᵀ  (4×4)
-                for (r, tr) in t.iter().enumerate() {
-                    let u = [
-                        tr[0],
-                        0.5 * (tr[0] + tr[1] + tr[2]),
-                        0.5 * (tr[0] - tr[1] + tr[2]),
-                        tr[2],
-                    ];
-                    for (c, &v) in u.iter().enumerate() {
-                        planes[r * 4 + c][o * cin + i] = v as f32;
+                // U = G g Gᵀ in f64, rounded once: each entry sums up to nine weights, and
+                // doing that in f32 would add up to three roundings to every product below.
+                for (r, gr) in gm.iter().enumerate() {
+                    // t = (G g)[r] (1×3)
+                    let t: [f64; 3] = std::array::from_fn(|c| {
+                        (0..3).map(|k| gr[k] * f64::from(g[k * 3 + c])).sum()
+                    });
+                    for (c, gc) in gm.iter().enumerate() {
+                        let u: f64 = (0..3).map(|k| t[k] * gc[k]).sum();
+                        planes[r * a + c][o * cin + i] = u as f32;
                     }
                 }
             }
@@ -75,12 +131,14 @@ impl WinogradWeights {
             bias: b,
             cin,
             cout,
+            tile,
         }
     }
 
     /// Floats of per-thread scratch one call needs: `V` and `M` blocks and the patch buffer.
     pub(crate) fn scratch_per_thread(&self) -> usize {
-        16 * self.cin * TB + 16 * self.cout * TB + 16 * TB
+        let aa = self.tile.alpha() * self.tile.alpha();
+        aa * self.cin * TB + aa * self.cout * TB + aa * TB
     }
 }
 
@@ -105,15 +163,55 @@ pub(crate) fn conv(
     scratch: &mut [f32],
     threads: usize,
 ) {
+    match wts.tile {
+        WinogradTile::F2 => conv_tiles::<2, 4>(
+            wts,
+            x,
+            n,
+            [h, w],
+            out,
+            residual,
+            [relu, channels_last],
+            scratch,
+            threads,
+        ),
+        WinogradTile::F4 => conv_tiles::<4, 6>(
+            wts,
+            x,
+            n,
+            [h, w],
+            out,
+            residual,
+            [relu, channels_last],
+            scratch,
+            threads,
+        ),
+    }
+}
+
+/// [`conv`] for tiles of `M×M` outputs from `A×A` patches (`A = M + 2`).
+#[allow(clippy::too_many_arguments)]
+fn conv_tiles<const M: usize, const A: usize>(
+    wts: &WinogradWeights,
+    x: &[f32],
+    n: usize,
+    [h, w]: [usize; 2],
+    out: &mut [f32],
+    residual: Option<&[f32]>,
+    [relu, channels_last]: [bool; 2],
+    scratch: &mut [f32],
+    threads: usize,
+) {
     let (cin, cout) = (wts.cin, wts.cout);
     let (in_len, out_len) = (cin * h * w, cout * h * w);
     assert!(x.len() >= n * in_len && out.len() >= n * out_len);
     if let Some(r) = residual {
         assert!(r.len() >= n * out_len);
     }
+    assert_eq!(wts.u.len(), A * A, "winograd: weights of another tile size");
     let per = wts.scratch_per_thread();
     assert!(scratch.len() >= threads.max(1) * per);
-    let (ty, tx) = (h.div_ceil(2), w.div_ceil(2));
+    let (ty, tx) = (h.div_ceil(M), w.div_ceil(M));
     let tiles = ty * tx;
     if n == 0 || tiles == 0 || cout == 0 {
         return;
@@ -128,19 +226,10 @@ pub(crate) fn conv(
         let sp = scp;
         // SAFETY: each pool thread index owns its own `per`-float slice of `scratch`.
         let buf = unsafe { std::slice::from_raw_parts_mut(sp.0.add(thread * per), per) };
-        let (v, rest) = buf.split_at_mut(16 * cin * TB);
-        let (m, d) = rest.split_at_mut(16 * cout * TB);
-        input_transform(
-            &x[img * in_len..(img + 1) * in_len],
-            cin,
-            h,
-            w,
-            tx,
-            t0,
-            nt,
-            v,
-            d,
-        );
+        let (v, rest) = buf.split_at_mut(A * A * cin * TB);
+        let (m, d) = rest.split_at_mut(A * A * cout * TB);
+        let block = Block { h, w, tx, t0, nt };
+        input_transform::<M, A>(&x[img * in_len..(img + 1) * in_len], cin, &block, v, d);
         // M[ξ] = U[ξ] · V[ξ]
         for (xi, u) in wts.u.iter().enumerate() {
             let vb = &v[xi * cin * TB..(xi + 1) * cin * TB];
@@ -152,49 +241,110 @@ pub(crate) fn conv(
         // disjoint between tasks) inside `out` (length asserted above).
         let oimg = unsafe { std::slice::from_raw_parts_mut(o.0.add(img * out_len), out_len) };
         let rimg = residual.map(|r| &r[img * out_len..(img + 1) * out_len]);
-        output_transform(m, wts, h, w, tx, t0, nt, oimg, rimg, relu, channels_last);
+        output_transform::<M, A>(m, wts, &block, oimg, rimg, relu, channels_last);
     };
     parallel::parallel_for(n * blocks, threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 
-/// `v[(ξ·cin + ci)·TB + q] = (Bᵀ d B)[ξ]` for the patches of tiles `t0..t0+nt` (0 beyond `nt`).
-#[allow(clippy::too_many_arguments)]
-fn input_transform(
-    x: &[f32],
-    cin: usize,
+/// Where a task's block of tiles lies: the image size, tiles per row, the first tile and how
+/// many of the block's [`TB`] tiles are real.
+struct Block {
     h: usize,
     w: usize,
     tx: usize,
     t0: usize,
     nt: usize,
+}
+
+impl Block {
+    /// Tile `q` of the block as (tile row, tile column).
+    fn tile(&self, q: usize) -> (usize, usize) {
+        ((self.t0 + q) / self.tx, (self.t0 + q) % self.tx)
+    }
+}
+
+/// `o = Bᵀ d` on the block's lanes (`d`, `o`: `A` vectors of [`TB`] tiles).
+#[inline(always)]
+fn input_rows<const A: usize>(d: &[Lanes; A], o: &mut [Lanes; A]) {
+    if A == 4 {
+        for q in 0..TB {
+            let (d0, d1, d2, d3) = (d[0][q], d[1][q], d[2][q], d[3][q]);
+            o[0][q] = d0 - d2;
+            o[1][q] = d1 + d2;
+            o[2][q] = d2 - d1;
+            o[3][q] = d1 - d3;
+        }
+    } else {
+        for q in 0..TB {
+            let (d0, d1, d2, d3, d4, d5) = (d[0][q], d[1][q], d[2][q], d[3][q], d[4][q], d[5][q]);
+            o[0][q] = 4.0 * d0 - 5.0 * d2 + d4;
+            o[1][q] = -4.0 * (d1 + d2) + d3 + d4;
+            o[2][q] = 4.0 * (d1 - d2) - d3 + d4;
+            o[3][q] = 2.0 * (d3 - d1) - d2 + d4;
+            o[4][q] = 2.0 * (d1 - d3) - d2 + d4;
+            o[5][q] = 4.0 * d1 - 5.0 * d3 + d5;
+        }
+    }
+}
+
+/// `o = Aᵀ m` on the block's lanes (`m`: `A` vectors, `o`: `M`).
+#[inline(always)]
+fn output_rows<const M: usize, const A: usize>(m: &[Lanes; A], o: &mut [Lanes; M]) {
+    if M == 2 {
+        for q in 0..TB {
+            o[0][q] = m[0][q] + m[1][q] + m[2][q];
+            o[1][q] = m[1][q] - m[2][q] - m[3][q];
+        }
+    } else {
+        for q in 0..TB {
+            let (m0, m1, m2, m3, m4, m5) = (m[0][q], m[1][q], m[2][q], m[3][q], m[4][q], m[5][q]);
+            let (sp, sm) = (m1 + m2, m1 - m2);
+            let (tp, tm) = (m3 + m4, m3 - m4);
+            o[0][q] = m0 + sp + tp;
+            o[1][q] = sm + 2.0 * tm;
+            o[2][q] = sp + 4.0 * tp;
+            o[3][q] = sm + 8.0 * tm + m5;
+        }
+    }
+}
+
+/// `v[(ξ·cin + ci)·TB + q] = (Bᵀ d B)[ξ]` for the patches of the block's tiles (0 beyond
+/// `nt`); `d` is the patch buffer (`A²·TB` floats).
+// (the second pass gathers `t[c][r]` over `c` for each `r`: a range loop reads plainest)
+#[allow(clippy::needless_range_loop)]
+fn input_transform<const M: usize, const A: usize>(
+    x: &[f32],
+    cin: usize,
+    b: &Block,
     v: &mut [f32],
     d: &mut [f32],
 ) {
+    let (h, w) = (b.h, b.w);
     for ci in 0..cin {
         let plane = &x[ci * h * w..(ci + 1) * h * w];
-        // d[(r·4 + c)·TB + q] = patch value (0 outside the image)
+        // d[(r·A + c)·TB + q] = patch value (0 outside the image)
         for q in 0..TB {
-            let valid = q < nt;
-            let (ty_, tx_) = ((t0 + q) / tx, (t0 + q) % tx);
-            let (y0, x0) = (2 * ty_ as isize - 1, 2 * tx_ as isize - 1);
-            if valid && y0 >= 0 && x0 >= 0 && y0 + 4 <= h as isize && x0 + 4 <= w as isize {
+            let (ty_, tx_) = b.tile(q);
+            let (y0, x0) = ((M * ty_) as isize - 1, (M * tx_) as isize - 1);
+            let interior = y0 >= 0 && x0 >= 0 && y0 + A as isize <= h as isize;
+            if q < b.nt && interior && x0 + A as isize <= w as isize {
                 // interior patch: no bounds checks
                 let base = y0 as usize * w + x0 as usize;
-                for r in 0..4 {
-                    let src = &plane[base + r * w..base + r * w + 4];
+                for r in 0..A {
+                    let src = &plane[base + r * w..base + r * w + A];
                     for (c, &sv) in src.iter().enumerate() {
-                        d[(r * 4 + c) * TB + q] = sv;
+                        d[(r * A + c) * TB + q] = sv;
                     }
                 }
                 continue;
             }
-            for r in 0..4 {
+            for r in 0..A {
                 let iy = y0 + r as isize;
-                let row_ok = valid && iy >= 0 && iy < h as isize;
-                for c in 0..4 {
+                let row_ok = q < b.nt && iy >= 0 && iy < h as isize;
+                for c in 0..A {
                     let ix = x0 + c as isize;
-                    d[(r * 4 + c) * TB + q] = if row_ok && ix >= 0 && ix < w as isize {
+                    d[(r * A + c) * TB + q] = if row_ok && ix >= 0 && ix < w as isize {
                         plane[iy as usize * w + ix as usize]
                     } else {
                         0.0
@@ -202,80 +352,75 @@ fn input_transform(
                 }
             }
         }
-        // rows: t = Bᵀ d; then columns: V = t B (vectorised over the TB tiles)
-        let mut t = [[0.0f32; TB]; 16];
-        for c in 0..4 {
-            let row = |r: usize| &d[(r * 4 + c) * TB..(r * 4 + c + 1) * TB];
-            let (d0, d1, d2, d3) = (row(0), row(1), row(2), row(3));
-            for q in 0..TB {
-                t[c][q] = d0[q] - d2[q];
-                t[4 + c][q] = d1[q] + d2[q];
-                t[8 + c][q] = d2[q] - d1[q];
-                t[12 + c][q] = d1[q] - d3[q];
-            }
+        // columns: t[·][c] = Bᵀ d[·][c]; then rows: V[r][·] = t[r][·] B
+        let mut t = [[[0.0f32; TB]; A]; A]; // t[c][r]
+        for (c, tc) in t.iter_mut().enumerate() {
+            let col: [Lanes; A] = std::array::from_fn(|r| {
+                let mut l = [0.0; TB];
+                l.copy_from_slice(&d[(r * A + c) * TB..(r * A + c + 1) * TB]);
+                l
+            });
+            input_rows::<A>(&col, tc);
         }
-        for r in 0..4 {
-            let (a0, a1, a2, a3) = (&t[r * 4], &t[r * 4 + 1], &t[r * 4 + 2], &t[r * 4 + 3]);
-            let at = |c: usize| (r * 4 + c) * cin * TB + ci * TB;
-            let (o0, o1, o2, o3) = (at(0), at(1), at(2), at(3));
-            for q in 0..TB {
-                v[o0 + q] = a0[q] - a2[q];
-                v[o1 + q] = a1[q] + a2[q];
-                v[o2 + q] = a2[q] - a1[q];
-                v[o3 + q] = a1[q] - a3[q];
+        for r in 0..A {
+            let row: [Lanes; A] = std::array::from_fn(|c| t[c][r]);
+            let mut o = [[0.0f32; TB]; A];
+            input_rows::<A>(&row, &mut o);
+            for (c, oc) in o.iter().enumerate() {
+                let at = (r * A + c) * cin * TB + ci * TB;
+                v[at..at + TB].copy_from_slice(oc);
             }
         }
     }
 }
 
-/// `out[co, 2ty+i, 2tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual))` for the block's tiles
-/// (`out[2ty+i, 2tx+j, co]` with `channels_last`; `residual` in the same layout as `out`).
-#[allow(clippy::too_many_arguments)]
-fn output_transform(
+/// `out[co, M·ty+i, M·tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual))` for the block's
+/// tiles (`out[M·ty+i, M·tx+j, co]` with `channels_last`; `residual` in the layout of `out`).
+// (the second pass gathers `s[c][i]` over `c` for each `i`: a range loop reads plainest)
+#[allow(clippy::needless_range_loop)]
+fn output_transform<const M: usize, const A: usize>(
     m: &[f32],
     wts: &WinogradWeights,
-    h: usize,
-    w: usize,
-    tx: usize,
-    t0: usize,
-    nt: usize,
+    b: &Block,
     out: &mut [f32],
     residual: Option<&[f32]>,
     relu: bool,
     channels_last: bool,
 ) {
-    let cout = wts.cout;
+    let (h, w, cout) = (b.h, b.w, wts.cout);
     // (base, pixel stride) of channel `co`'s values in `out`.
     let (plane_stride, pixel_stride) = if channels_last { (1, cout) } else { (h * w, 1) };
     for co in 0..cout {
         let mrow = |xi: usize| &m[(xi * cout + co) * TB..(xi * cout + co + 1) * TB];
-        // s = Aᵀ M (2×4 per tile), then Y = s A (2×2)
-        let mut s = [[0.0f32; TB]; 8];
-        for c in 0..4 {
-            let (m0, m1, m2, m3) = (mrow(c), mrow(4 + c), mrow(8 + c), mrow(12 + c));
-            for q in 0..TB {
-                s[c][q] = m0[q] + m1[q] + m2[q];
-                s[4 + c][q] = m1[q] - m2[q] - m3[q];
-            }
+        // s[c][i] = (Aᵀ M)[i][c], then Y[i][·] = s[·][i] A
+        let mut s = [[[0.0f32; TB]; M]; A];
+        for (c, sc) in s.iter_mut().enumerate() {
+            let col: [Lanes; A] = std::array::from_fn(|r| {
+                let mut l = [0.0; TB];
+                l.copy_from_slice(mrow(r * A + c));
+                l
+            });
+            output_rows::<M, A>(&col, sc);
         }
         let bias = wts.bias[co];
         let base = co * plane_stride;
-        for i in 0..2 {
-            let (s0, s1, s2, s3) = (&s[i * 4], &s[i * 4 + 1], &s[i * 4 + 2], &s[i * 4 + 3]);
-            for q in 0..nt {
-                let (ty_, tx_) = ((t0 + q) / tx, (t0 + q) % tx);
-                let oy = 2 * ty_ + i;
+        for i in 0..M {
+            let row: [Lanes; A] = std::array::from_fn(|c| s[c][i]);
+            let mut y = [[0.0f32; TB]; M];
+            output_rows::<M, A>(&row, &mut y);
+            for q in 0..b.nt {
+                let (ty_, tx_) = b.tile(q);
+                let oy = M * ty_ + i;
                 if oy >= h {
                     continue;
                 }
-                let y = [s0[q] + s1[q] + s2[q], s1[q] - s2[q] - s3[q]];
-                for (j, &yv) in y.iter().enumerate() {
-                    let ox = 2 * tx_ + j;
+                for (j, yj) in y.iter().enumerate() {
+                    let ox = M * tx_ + j;
                     if ox >= w {
                         continue;
                     }
                     let idx = base + (oy * w + ox) * pixel_stride;
-                    let mut val = yv + bias;
+                    let mut val = yj[q] + bias;
                     if let Some(r) = residual {
                         val += r[idx];
                     }

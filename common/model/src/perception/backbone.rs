@@ -7,7 +7,14 @@
 //! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
 
 use aligndrive_nn::conv::BatchNorm;
-use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, max_pool2d};
+use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, WinogradTile, max_pool2d};
+
+/// The Winograd tile of the 3×3 stride-1 convs on the 1/4-resolution maps (ResNet `layer1`,
+/// the FPN's first output conv): F(4×4, 3×3) — at 88 x 160 it runs 1.26-1.28x faster than
+/// F(2×2) for ~5e-6 relative error instead of ~1e-6 (`bench_conv`, docs/parity-and-benchmarks.md);
+/// on the smaller maps F(2×2) is as fast or faster, so they keep it. A conv Winograd does not
+/// take (1×1, strided, bf16) ignores it.
+pub(crate) const LARGE_MAP_TILE: WinogradTile = WinogradTile::F4;
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
@@ -103,7 +110,7 @@ impl Backbone {
             for b in 0..nb {
                 let bvb = vb.pp(format!("layer{}", s + 1)).pp(b);
                 let stride = if b == 0 && s > 0 { 2 } else { 1 };
-                let convs = if bottleneck {
+                let mut convs = if bottleneck {
                     vec![
                         conv_bn(&bvb, 1, inplanes, planes, 1, 1, false, precision),
                         conv_bn(&bvb, 2, planes, planes, 3, stride, false, precision),
@@ -115,6 +122,13 @@ impl Backbone {
                         conv_bn(&bvb, 2, planes, planes, 3, 1, true, precision),
                     ]
                 };
+                if s == 0 {
+                    // layer1 runs at 1/4 of the image (88 x 160 at the default size)
+                    convs = convs
+                        .into_iter()
+                        .map(|c| c.with_winograd_tile(LARGE_MAP_TILE))
+                        .collect();
+                }
                 let downsample = (stride != 1 || inplanes != planes * expansion).then(|| {
                     let dvb = bvb.pp("downsample");
                     let conv = Conv2d::load(

@@ -9,7 +9,7 @@
 use aligndrive_nn::{Conv2d, ConvScratch, FeatureGeometry, Precision, Vb, upsample_nearest_add};
 
 use super::Dims;
-use super::backbone::BackboneScratch;
+use super::backbone::{BackboneScratch, LARGE_MAP_TILE};
 
 /// The feature pyramid.
 #[derive(Debug)]
@@ -61,8 +61,14 @@ impl Fpn {
             .collect();
         let output = (0..in_ch.len())
             .map(|i| {
-                Conv2d::load(&vb.pp("fpn_convs").pp(i).pp("conv"), c, c, 3, 1, 1, true)
-                    .with_precision(precision)
+                let conv = Conv2d::load(&vb.pp("fpn_convs").pp(i).pp("conv"), c, c, 3, 1, 1, true)
+                    .with_precision(precision);
+                // level 0 is the 1/4-resolution map
+                if i == 0 {
+                    conv.with_winograd_tile(LARGE_MAP_TILE)
+                } else {
+                    conv
+                }
             })
             .collect();
         Self { lateral, output, c }
