@@ -228,7 +228,7 @@ fn conv_tiles<const M: usize, const A: usize>(
         let buf = unsafe { std::slice::from_raw_parts_mut(sp.0.add(thread * per), per) };
         let (v, rest) = buf.split_at_mut(A * A * cin * TB);
         let (m, d) = rest.split_at_mut(A * A * cout * TB);
-        let block = Block { h, w, tx, t0, nt };
+        let block = Block::new(h, w, tx, t0, nt);
         input_transform::<M, A>(&x[img * in_len..(img + 1) * in_len], cin, &block, v, d);
         // M[ξ] = U[ξ] · V[ξ]
         for (xi, u) in wts.u.iter().enumerate() {
@@ -247,20 +247,20 @@ fn conv_tiles<const M: usize, const A: usize>(
     crate::matmul::clear_upper_simd_state();
 }
 
-/// Where a task's block of tiles lies: the image size, tiles per row, the first tile and how
-/// many of the block's [`TB`] tiles are real.
+/// Where a task's block of tiles lies: the image size, how many of the block's [`TB`] tiles
+/// are real, and each tile's (tile row, tile column), computed once per block.
 struct Block {
     h: usize,
     w: usize,
-    tx: usize,
-    t0: usize,
     nt: usize,
+    yx: [(usize, usize); TB],
 }
 
 impl Block {
-    /// Tile `q` of the block as (tile row, tile column).
-    fn tile(&self, q: usize) -> (usize, usize) {
-        ((self.t0 + q) / self.tx, (self.t0 + q) % self.tx)
+    /// The block of tiles `t0..t0 + nt` of an `h × w` image with `tx` tiles per row.
+    fn new(h: usize, w: usize, tx: usize, t0: usize, nt: usize) -> Self {
+        let yx = std::array::from_fn(|q| ((t0 + q) / tx, (t0 + q) % tx));
+        Self { h, w, nt, yx }
     }
 }
 
@@ -325,7 +325,7 @@ fn input_transform<const M: usize, const A: usize>(
         let plane = &x[ci * h * w..(ci + 1) * h * w];
         // d[(r·A + c)·TB + q] = patch value (0 outside the image)
         for q in 0..TB {
-            let (ty_, tx_) = b.tile(q);
+            let (ty_, tx_) = b.yx[q];
             let (y0, x0) = ((M * ty_) as isize - 1, (M * tx_) as isize - 1);
             let interior = y0 >= 0 && x0 >= 0 && y0 + A as isize <= h as isize;
             if q < b.nt && interior && x0 + A as isize <= w as isize {
@@ -408,8 +408,7 @@ fn output_transform<const M: usize, const A: usize>(
             let row: [Lanes; A] = std::array::from_fn(|c| s[c][i]);
             let mut y = [[0.0f32; TB]; M];
             output_rows::<M, A>(&row, &mut y);
-            for q in 0..b.nt {
-                let (ty_, tx_) = b.tile(q);
+            for (q, &(ty_, tx_)) in b.yx.iter().enumerate().take(b.nt) {
                 let oy = M * ty_ + i;
                 if oy >= h {
                     continue;

@@ -9,11 +9,12 @@
 use aligndrive_nn::conv::BatchNorm;
 use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, WinogradTile, max_pool2d};
 
-/// The Winograd tile of the 3×3 stride-1 convs on the 1/4-resolution maps (ResNet `layer1`,
-/// the FPN's first output conv): F(4×4, 3×3) — at 88 x 160 it runs 1.26-1.28x faster than
-/// F(2×2) for ~5e-6 relative error instead of ~1e-6 (`bench_conv`, docs/parity-and-benchmarks.md);
-/// on the smaller maps F(2×2) is as fast or faster, so they keep it. A conv Winograd does not
-/// take (1×1, strided, bf16) ignores it.
+/// The Winograd tile of the 3×3 stride-1 convs on the 1/4- and 1/8-resolution maps (ResNet
+/// `layer1` and `layer2`, the FPN's first two output convs): F(4×4, 3×3). Measured with
+/// `bench_conv` at the default size: 1.25-1.48x faster than F(2×2) at 88 x 160, 1.03-1.18x at
+/// 44 x 80, for 4e-6 to 9e-6 relative error instead of ~1e-6; at 22 x 40 and below F(2×2) is
+/// faster (a 4×4 tile leaves too few tiles per task), so those maps keep it. A conv Winograd
+/// does not take (1×1, strided, bf16) ignores it.
 pub(crate) const LARGE_MAP_TILE: WinogradTile = WinogradTile::F4;
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
@@ -122,8 +123,9 @@ impl Backbone {
                         conv_bn(&bvb, 2, planes, planes, 3, 1, true, precision),
                     ]
                 };
-                if s == 0 {
-                    // layer1 runs at 1/4 of the image (88 x 160 at the default size)
+                if s <= 1 {
+                    // layer1 and layer2 run at 1/4 and 1/8 of the image (88 x 160 and 44 x 80
+                    // at the default size)
                     convs = convs
                         .into_iter()
                         .map(|c| c.with_winograd_tile(LARGE_MAP_TILE))

@@ -63,8 +63,8 @@ impl Fpn {
             .map(|i| {
                 let conv = Conv2d::load(&vb.pp("fpn_convs").pp(i).pp("conv"), c, c, 3, 1, 1, true)
                     .with_precision(precision);
-                // level 0 is the 1/4-resolution map
-                if i == 0 {
+                // levels 0 and 1 are the 1/4- and 1/8-resolution maps
+                if i <= 1 {
                     conv.with_winograd_tile(LARGE_MAP_TILE)
                 } else {
                     conv
