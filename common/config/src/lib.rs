@@ -27,7 +27,7 @@ pub use error::ConfigError;
 pub use faults::FaultSpec;
 pub use input::InputConfig;
 pub use longitudinal::{AnchorSegments, LongitudinalConfig, PathProjection};
-pub use model::{ModelConfig, Precision, WeightsConfig};
+pub use model::{ModelConfig, Precision, WeightsConfig, Winograd};
 pub use runtime::RuntimeConfig;
 pub use selection::SelectionConfig;
 pub use telemetry::TelemetryConfig;
@@ -239,6 +239,21 @@ mod tests {
             .to_string();
         assert!(e.contains("cameras") || e.contains("line 1"), "{e}");
         assert!(e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn winograd_defaults_to_f4_and_an_unknown_value_names_key_and_choices() {
+        let cfg = Config::from_toml_str(TINY_TOML, "tiny").expect("tiny");
+        assert_eq!(cfg.model.winograd, Winograd::F4);
+        let text = TINY_TOML.replacen("winograd = \"f4\"", "winograd = \"f2\"", 1);
+        let cfg = Config::from_toml_str(&text, "t.toml").expect("f2");
+        assert_eq!(cfg.model.winograd, Winograd::F2);
+        let text = TINY_TOML.replacen("winograd = \"f4\"", "winograd = \"f6\"", 1);
+        let e = Config::from_toml_str(&text, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("winograd") && e.contains("f6"), "{e}");
+        assert!(e.contains("f4") && e.contains("f2"), "{e}");
     }
 
     #[test]

@@ -73,6 +73,23 @@ pub struct ModelConfig {
     /// refused naming the key and both allowed values.
     #[serde(default)]
     pub precision: Precision,
+    /// Winograd tile of the fp32 3×3 stride-1 convs: `"f4"` (default: F(4×4, 3×3) on the
+    /// 1/4- and 1/8-resolution maps, where it is 1.03-1.48x faster, F(2×2) on the smaller
+    /// ones; ~5e-6 relative error per conv) or `"f2"` (F(2×2) everywhere; ~1e-6). Not an
+    /// official key. Any other value is refused naming the key and both allowed values.
+    #[serde(default)]
+    pub winograd: Winograd,
+}
+
+/// `model.winograd`: the Winograd tile of the fp32 3×3 convolutions.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Winograd {
+    /// F(4×4, 3×3) on the large maps, F(2×2, 3×3) on the others.
+    #[default]
+    F4,
+    /// F(2×2, 3×3) everywhere: the smaller error.
+    F2,
 }
 
 /// `model.precision`: the arithmetic of the convolutions.

@@ -9,14 +9,6 @@
 use aligndrive_nn::conv::BatchNorm;
 use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, WinogradTile, max_pool2d};
 
-/// The Winograd tile of the 3×3 stride-1 convs on the 1/4- and 1/8-resolution maps (ResNet
-/// `layer1` and `layer2`, the FPN's first two output convs): F(4×4, 3×3). Measured with
-/// `bench_conv` at the default size: 1.25-1.48x faster than F(2×2) at 88 x 160, 1.03-1.18x at
-/// 44 x 80, for 4e-6 to 9e-6 relative error instead of ~1e-6; at 22 x 40 and below F(2×2) is
-/// faster (a 4×4 tile leaves too few tiles per task), so those maps keep it. A conv Winograd
-/// does not take (1×1, strided, bf16) ignores it.
-pub(crate) const LARGE_MAP_TILE: WinogradTile = WinogradTile::F4;
-
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
 struct ResBlock {
@@ -93,7 +85,18 @@ fn conv_bn(
 impl Backbone {
     /// Loads ResNet-`depth` (18, 34 or 50; other values are rejected by config validation and
     /// fall back to 50 here), every conv at `precision` (BN folded first, then rounded).
-    pub(crate) fn load(vb: &Vb, depth: usize, precision: Precision) -> Self {
+    /// `large_map_tile` is the Winograd tile of the 3×3 stride-1 convs of `layer1` and
+    /// `layer2`, which run at 1/4 and 1/8 of the image (`model.winograd`: F(4×4) there is
+    /// 1.25-1.48x faster than F(2×2) at 88 x 160 and 1.03-1.18x at 44 x 80 in `bench_conv`,
+    /// for 4e-6 to 9e-6 relative error instead of ~1e-6); `layer3` and `layer4` keep F(2×2),
+    /// which is faster on their maps. A conv Winograd does not take (1×1, strided, bf16)
+    /// ignores it.
+    pub(crate) fn load(
+        vb: &Vb,
+        depth: usize,
+        precision: Precision,
+        large_map_tile: WinogradTile,
+    ) -> Self {
         let (bottleneck, blocks) = match depth {
             18 => (false, [2, 2, 2, 2]),
             34 => (false, [3, 4, 6, 3]),
@@ -128,7 +131,7 @@ impl Backbone {
                     // at the default size)
                     convs = convs
                         .into_iter()
-                        .map(|c| c.with_winograd_tile(LARGE_MAP_TILE))
+                        .map(|c| c.with_winograd_tile(large_map_tile))
                         .collect();
                 }
                 let downsample = (stride != 1 || inplanes != planes * expansion).then(|| {

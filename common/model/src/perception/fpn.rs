@@ -6,10 +6,12 @@
 //! channels-last at each map's place in the [`FeatureGeometry`]: the layout the deformable
 //! sampler reads, so nobody copies or transposes the features afterwards.
 
-use aligndrive_nn::{Conv2d, ConvScratch, FeatureGeometry, Precision, Vb, upsample_nearest_add};
+use aligndrive_nn::{
+    Conv2d, ConvScratch, FeatureGeometry, Precision, Vb, WinogradTile, upsample_nearest_add,
+};
 
 use super::Dims;
-use super::backbone::{BackboneScratch, LARGE_MAP_TILE};
+use super::backbone::BackboneScratch;
 
 /// The feature pyramid.
 #[derive(Debug)]
@@ -41,8 +43,16 @@ impl FpnScratch {
 }
 
 impl Fpn {
-    /// Loads the lateral and output convs, each at `precision`.
-    pub(crate) fn load(vb: &Vb, in_ch: &[usize; 4], c: usize, precision: Precision) -> Self {
+    /// Loads the lateral and output convs, each at `precision`; the output convs of levels 0
+    /// and 1 (1/4 and 1/8 of the image) take Winograd tile `large_map_tile`, the others
+    /// F(2×2) (see `Backbone::load`).
+    pub(crate) fn load(
+        vb: &Vb,
+        in_ch: &[usize; 4],
+        c: usize,
+        precision: Precision,
+        large_map_tile: WinogradTile,
+    ) -> Self {
         let lateral = in_ch
             .iter()
             .enumerate()
@@ -65,7 +75,7 @@ impl Fpn {
                     .with_precision(precision);
                 // levels 0 and 1 are the 1/4- and 1/8-resolution maps
                 if i <= 1 {
-                    conv.with_winograd_tile(LARGE_MAP_TILE)
+                    conv.with_winograd_tile(large_map_tile)
                 } else {
                     conv
                 }

@@ -33,7 +33,7 @@ mod unified;
 
 use aligndrive_config::ModelConfig;
 use aligndrive_config::model::{DET_TRAJ_STEPS, FPN_LEVELS};
-use aligndrive_nn::{FeatureGeometry, FfnScratch, Precision, Vb};
+use aligndrive_nn::{FeatureGeometry, FfnScratch, Precision, Vb, WinogradTile};
 
 pub use anchors::{default_det_anchors, default_map_anchors};
 pub use outputs::{OUTPUT_NAMES, OutputEntry, OutputLayout, PerceptionOutputs};
@@ -296,12 +296,22 @@ impl Perception {
             aligndrive_config::Precision::Fp32 => Precision::Fp32,
             aligndrive_config::Precision::Bf16 => Precision::Bf16,
         });
-        let backbone = Backbone::load(&vb.pp("img_backbone"), cfg.backbone_depth, precision);
+        let large_map_tile = match cfg.winograd {
+            aligndrive_config::Winograd::F4 => WinogradTile::F4,
+            aligndrive_config::Winograd::F2 => WinogradTile::F2,
+        };
+        let backbone = Backbone::load(
+            &vb.pp("img_backbone"),
+            cfg.backbone_depth,
+            precision,
+            large_map_tile,
+        );
         let fpn = Fpn::load(
             &vb.pp("img_neck"),
             &backbone.out_channels(),
             dims.c,
             precision,
+            large_map_tile,
         );
         let heads = Heads::load(vb, &dims);
         let (tensors, parameters) = vb.source().resolved_count(is_perception_tensor);
