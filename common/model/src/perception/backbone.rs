@@ -167,8 +167,9 @@ impl Backbone {
     }
 
     /// Camera `cam`'s image `[3, h, w]` through the stem and the stages before
-    /// [`BATCHED_FROM`] → its place in `scratch.c[..BATCHED_FROM]`. Allocates nothing after the
-    /// first call.
+    /// [`BATCHED_FROM`] → its place in `scratch.c[..BATCHED_FROM]`: each stage's last block
+    /// stores there directly and the next stage reads it there (no copy). Allocates nothing
+    /// after the first call.
     pub(crate) fn forward_camera(
         &self,
         img: &[f32],
@@ -177,30 +178,49 @@ impl Backbone {
         cam: usize,
         s: &mut BackboneScratch,
     ) {
-        let (sh, sw) = self
-            .stem
-            .forward_fused(img, 1, h, w, &mut s.t1, None, true, &mut s.conv);
-        let (mut ch, (mut ph, mut pw)) = (64, max_pool2d(&s.t1, 64, sh, sw, 3, 2, 1, &mut s.cur));
+        let BackboneScratch {
+            cur,
+            nxt,
+            t1,
+            t2,
+            ds,
+            conv,
+            c,
+            hw,
+            ch: chans,
+        } = s;
+        let (sh, sw) = self.stem.forward_fused(img, 1, h, w, t1, None, true, conv);
+        let (mut ph, mut pw) = max_pool2d(t1, 64, sh, sw, 3, 2, 1, cur);
+        // Where the current activation is: `cur`, or camera `cam`'s part of level `l`.
+        let mut in_level: Option<usize> = None;
         for (si, stage) in self.stages.iter().enumerate().take(BATCHED_FROM) {
-            for blk in stage {
-                let (oh, ow, oc) = blk.forward(
-                    &s.cur,
-                    1,
-                    ph,
-                    pw,
-                    &mut s.nxt,
-                    &mut s.t1,
-                    &mut s.t2,
-                    &mut s.ds,
-                    &mut s.conv,
-                );
-                std::mem::swap(&mut s.cur, &mut s.nxt);
-                (ch, ph, pw) = (oc, oh, ow);
+            let n = chans[si] * hw[si].0 * hw[si].1;
+            let last = stage.len() - 1;
+            for (bi, blk) in stage.iter().enumerate() {
+                let (before, from_si) = c.split_at_mut(si);
+                let x: &[f32] = match in_level {
+                    Some(l) => {
+                        let nl = chans[l] * hw[l].0 * hw[l].1;
+                        &before[l][cam * nl..(cam + 1) * nl]
+                    }
+                    None => cur,
+                };
+                let out: &mut [f32] = if bi == last {
+                    &mut from_si[0][cam * n..(cam + 1) * n]
+                } else {
+                    nxt
+                };
+                let (oh, ow, _) = blk.forward(x, 1, ph, pw, out, t1, t2, ds, conv);
+                if bi == last {
+                    in_level = Some(si);
+                } else {
+                    // the output in `nxt` becomes current
+                    std::mem::swap(cur, nxt);
+                    in_level = None;
+                }
+                (ph, pw) = (oh, ow);
             }
-            let n = ch * ph * pw;
-            s.c[si][cam * n..(cam + 1) * n].copy_from_slice(&s.cur[..n]);
-            s.hw[si] = (ph, pw);
-            s.ch[si] = ch;
+            debug_assert_eq!((ph, pw), hw[si]);
         }
     }
 
