@@ -178,13 +178,16 @@ fn strided_copy(src: &[f32], s: usize, dst: &mut [f32]) {
         n == 0 || src.len() > (n - 1) * s,
         "strided_copy: source too short"
     );
-    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if s == 2 && available() {
+    let done = if s == 2 && available() {
         // SAFETY: AVX-512F is present; the kernel reads `src[..2·done]` only (it stops
         // where a 32-float load would pass the end) and writes `dst[..done]`.
-        done = unsafe { stride2_avx512(src, dst) };
-    }
+        unsafe { stride2_avx512(src, dst) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
     for (d, v) in dst[done..]
         .iter_mut()
         .zip(src[done * s..].iter().step_by(s))

@@ -163,31 +163,35 @@ pub(crate) fn conv(
     scratch: &mut [f32],
     threads: usize,
 ) {
-    match wts.tile {
-        WinogradTile::F2 => conv_tiles::<2, 4>(
-            wts,
-            x,
-            n,
-            [h, w],
-            out,
-            residual,
-            [relu, channels_last],
-            scratch,
-            threads,
-        ),
-        WinogradTile::F4 => conv_tiles::<4, 6>(
-            wts,
-            x,
-            n,
-            [h, w],
-            out,
-            residual,
-            [relu, channels_last],
-            scratch,
-            threads,
-        ),
-    }
+    let run: TilesFn = match wts.tile {
+        WinogradTile::F2 => conv_tiles::<2, 4>,
+        WinogradTile::F4 => conv_tiles::<4, 6>,
+    };
+    run(
+        wts,
+        x,
+        n,
+        [h, w],
+        out,
+        residual,
+        [relu, channels_last],
+        scratch,
+        threads,
+    );
 }
+
+/// [`conv_tiles`] at one tile size.
+type TilesFn = fn(
+    &WinogradWeights,
+    &[f32],
+    usize,
+    [usize; 2],
+    &mut [f32],
+    Option<&[f32]>,
+    [bool; 2],
+    &mut [f32],
+    usize,
+);
 
 /// [`conv`] for tiles of `M×M` outputs from `A×A` patches (`A = M + 2`).
 #[allow(clippy::too_many_arguments)]
