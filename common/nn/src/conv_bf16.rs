@@ -22,7 +22,7 @@
 //! im2col + the fp32 GEMM): both multiply the same bf16 values exactly and differ only in the order of
 //! the fp32 sums.
 
-use crate::conv_gemm::{Geom, KC, MR, NB, NR, depth_step, pack_b};
+use crate::conv_gemm::{ConvTask, Geom, KC, MR, NB, NR, TaskGrid, depth_step, pack_b};
 #[cfg(target_arch = "x86_64")]
 use crate::conv_gemm::{store_row, tail_masks};
 use crate::parallel::{self, SyncPtr};
@@ -157,30 +157,21 @@ pub(crate) fn conv(
     }
     let amx = wts.amx;
     let mr = if amx { MT } else { MR };
-    let mblocks = cout.div_ceil(mr);
-    let pblocks = p.div_ceil(NB);
-    let units = n * pblocks;
-    let want = 4 * threads;
-    let mchunks = if threads > 1 && units < want {
-        // (chunks of at least 64 channels)
-        want.div_ceil(units).min(mblocks * mr / 64).max(1)
-    } else {
-        1
-    };
-    let tasks = units * mchunks;
+    let grid = TaskGrid::new(n, p, cout.div_ceil(mr), mr, threads);
     let outp = SyncPtr(out.as_mut_ptr());
     let packp = SyncPtr(pack.as_mut_ptr());
     let k2 = wts.k2;
     let task = |t: usize, thread: usize| {
-        let (unit, mc) = (t / mchunks, t % mchunks);
-        let (img, pb) = (unit / pblocks, unit % pblocks);
-        let p0 = pb * NB;
-        let nb = NB.min(p - p0);
-        let mstep = mblocks.div_ceil(mchunks);
-        let (m_lo, m_hi) = ((mc * mstep).min(mblocks), ((mc + 1) * mstep).min(mblocks));
-        if m_lo == m_hi {
+        let Some(ConvTask {
+            img,
+            p0,
+            nb,
+            m_lo,
+            m_hi,
+        }) = grid.task(t)
+        else {
             return;
-        }
+        };
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`; its tail is
         // viewed as u32 words (same size and alignment, every bit pattern valid).
@@ -275,7 +266,7 @@ pub(crate) fn conv(
             unsafe { amx_end() };
         }
     };
-    parallel::parallel_for(tasks, threads, &task);
+    parallel::parallel_for(grid.tasks(), threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 

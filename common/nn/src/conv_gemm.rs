@@ -33,6 +33,74 @@ pub(crate) fn depth_step(k: usize) -> usize {
     k.div_ceil(k.div_ceil(KC).max(1)).max(1)
 }
 
+/// How one packed conv call splits into pool tasks: each task is one image's block of [`NB`]
+/// output positions and a chunk of its micro-panel rows (output channels). The channel split
+/// only happens when there are fewer (image, block) units than four per thread, and keeps at
+/// least 64 channels per chunk (each chunk packs its input block again).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct TaskGrid {
+    p: usize,
+    pblocks: usize,
+    mblocks: usize,
+    mchunks: usize,
+    tasks: usize,
+}
+
+/// One task of a [`TaskGrid`]: image `img`, positions `p0..p0 + nb`, micro-panel rows
+/// `m_lo..m_hi`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct ConvTask {
+    pub img: usize,
+    pub p0: usize,
+    pub nb: usize,
+    pub m_lo: usize,
+    pub m_hi: usize,
+}
+
+impl TaskGrid {
+    /// The grid of `n` images of `p` output positions and `mblocks` micro-panels of `mr`
+    /// channels, for `threads` threads.
+    pub(crate) fn new(n: usize, p: usize, mblocks: usize, mr: usize, threads: usize) -> Self {
+        let pblocks = p.div_ceil(NB);
+        let units = n * pblocks;
+        let want = 4 * threads;
+        let mchunks = if threads > 1 && units < want {
+            want.div_ceil(units).min(mblocks * mr / 64).max(1)
+        } else {
+            1
+        };
+        Self {
+            p,
+            pblocks,
+            mblocks,
+            mchunks,
+            tasks: units * mchunks,
+        }
+    }
+
+    /// Tasks of the call.
+    pub(crate) fn tasks(&self) -> usize {
+        self.tasks
+    }
+
+    /// Task `t`, or None where its channel chunk is empty (more chunks than micro-panels).
+    pub(crate) fn task(&self, t: usize) -> Option<ConvTask> {
+        let (unit, mc) = (t / self.mchunks, t % self.mchunks);
+        let (img, pb) = (unit / self.pblocks, unit % self.pblocks);
+        let p0 = pb * NB;
+        let mstep = self.mblocks.div_ceil(self.mchunks);
+        let m_lo = (mc * mstep).min(self.mblocks);
+        let m_hi = ((mc + 1) * mstep).min(self.mblocks);
+        (m_lo < m_hi).then_some(ConvTask {
+            img,
+            p0,
+            nb: NB.min(self.p - p0),
+            m_lo,
+            m_hi,
+        })
+    }
+}
+
 /// Geometry of one convolution (one image).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -248,16 +316,7 @@ pub(crate) fn conv(
     if n == 0 || p == 0 || cout == 0 {
         return;
     }
-    let mblocks = cout.div_ceil(MR);
-    let pblocks = p.div_ceil(NB);
-    let units = n * pblocks;
-    let want = 4 * threads;
-    let mchunks = if threads > 1 && units < want {
-        want.div_ceil(units).min(mblocks / 8).max(1)
-    } else {
-        1
-    };
-    let tasks = units * mchunks;
+    let grid = TaskGrid::new(n, p, cout.div_ceil(MR), MR, threads);
     // An image's output larger than a core's L2 (2 MiB here) is not in cache when a tile is
     // stored: prefetch each tile's rows (measured: the 88x160 1x1 convs with a residual 1.46x
     // faster, the small late-stage maps, whose outputs stay cached, 0.95x with it).
@@ -266,15 +325,16 @@ pub(crate) fn conv(
     let packp = SyncPtr(pack.as_mut_ptr());
     let per = Packed::scratch_per_thread();
     let task = |t: usize, thread: usize| {
-        let (unit, mc) = (t / mchunks, t % mchunks);
-        let (img, pb) = (unit / pblocks, unit % pblocks);
-        let p0 = pb * NB;
-        let nb = NB.min(p - p0);
-        let mstep = mblocks.div_ceil(mchunks);
-        let (m_lo, m_hi) = ((mc * mstep).min(mblocks), ((mc + 1) * mstep).min(mblocks));
-        if m_lo == m_hi {
+        let Some(ConvTask {
+            img,
+            p0,
+            nb,
+            m_lo,
+            m_hi,
+        }) = grid.task(t)
+        else {
             return;
-        }
+        };
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`.
         let buf = unsafe { std::slice::from_raw_parts_mut(pk.0.add(thread * per), per) };
@@ -319,7 +379,7 @@ pub(crate) fn conv(
             kb += kc;
         }
     };
-    parallel::parallel_for(tasks, threads, &task);
+    parallel::parallel_for(grid.tasks(), threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 
@@ -550,6 +610,36 @@ unsafe fn micro(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn task_grid_covers_every_position_and_channel_block_once() {
+        for &(n, p, mblocks, mr, threads) in &[
+            (1, 220, 64, 8, 2),
+            (6, 220, 64, 8, 2),
+            (1, 14080, 8, 8, 2),
+            (2, 50, 3, 16, 4),
+            (1, 1, 1, 8, 1),
+        ] {
+            let grid = TaskGrid::new(n, p, mblocks, mr, threads);
+            let mut hits = vec![0u8; n * p * mblocks];
+            for t in 0..grid.tasks() {
+                if let Some(c) = grid.task(t) {
+                    for q in c.p0..c.p0 + c.nb {
+                        for m in c.m_lo..c.m_hi {
+                            hits[(c.img * p + q) * mblocks + m] += 1;
+                        }
+                    }
+                }
+            }
+            assert!(
+                hits.iter().all(|&h| h == 1),
+                "{n} x {p} positions, {mblocks} blocks"
+            );
+        }
+        // a small late-stage map on two threads splits its channels, at least 64 per chunk
+        let g = TaskGrid::new(1, 220, 64, 8, 2);
+        assert_eq!(g.tasks(), 2 * 4);
+    }
 
     #[test]
     fn strided_copy_gathers_every_sth_value() {
