@@ -7,9 +7,10 @@
 //! the direct form become `α²`: F(2×2) 16 for 4 outputs (2.25× fewer), F(4×4) 36 for 16 (4×
 //! fewer). They are done as `α²` GEMMs `M[ξ] = U[ξ] · V[ξ]` (`[C_out × C_in] · [C_in ×
 //! tiles]`) by [`crate::conv_gemm`]'s micro-kernel. Work goes in blocks of 48 tiles per task
-//! (one micro-panel): the task transforms its input block straight into the kernel's panel
-//! layout, runs the products, and the output transform adds the bias and residual and applies
-//! the ReLU while scattering the tiles into `out`. The matrices are Lavin & Gray's (2016):
+//! (one micro-panel; tiles are numbered over the whole batch, so a block may span images):
+//! the task transforms its input block straight into the kernel's panel layout, runs the
+//! products, and the output transform adds the bias and residual and applies the ReLU while
+//! scattering the tiles into `out`. The matrices are Lavin & Gray's (2016):
 //!
 //! - F(2×2): `Bᵀ = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; ½ ½ ½; ½ -½ ½; 0 0 1]`,
 //!   `Aᵀ = [1 1 1 0; 0 1 -1 -1]`;
@@ -220,20 +221,22 @@ fn conv_tiles<const M: usize, const A: usize>(
     if n == 0 || tiles == 0 || cout == 0 {
         return;
     }
-    let blocks = tiles.div_ceil(TB);
+    // Tiles are numbered over the whole batch, so a block may span two images: the small late
+    // maps (60 tiles of 11 x 20 per image) fill whole 48-tile blocks instead of 1.25 per image.
+    let total = n * tiles;
+    let blocks = total.div_ceil(TB);
     let outp = SyncPtr(out.as_mut_ptr());
     let scp = SyncPtr(scratch.as_mut_ptr());
-    let task = |t: usize, thread: usize| {
-        let (img, blk) = (t / blocks, t % blocks);
+    let task = |blk: usize, thread: usize| {
         let t0 = blk * TB;
-        let nt = TB.min(tiles - t0);
+        let nt = TB.min(total - t0);
         let sp = scp;
         // SAFETY: each pool thread index owns its own `per`-float slice of `scratch`.
         let buf = unsafe { std::slice::from_raw_parts_mut(sp.0.add(thread * per), per) };
         let (v, rest) = buf.split_at_mut(A * A * cin * TB);
         let (m, d) = rest.split_at_mut(A * A * cout * TB);
-        let block = Block::new(h, w, tx, t0, nt);
-        input_transform::<M, A>(&x[img * in_len..(img + 1) * in_len], cin, &block, v, d);
+        let block = Block::new(h, w, tx, tiles, t0, nt);
+        input_transform::<M, A>(&x[..n * in_len], cin, &block, v, d);
         // M[ξ] = U[ξ] · V[ξ]
         for (xi, u) in wts.u.iter().enumerate() {
             let vb = &v[xi * cin * TB..(xi + 1) * cin * TB];
@@ -241,30 +244,34 @@ fn conv_tiles<const M: usize, const A: usize>(
             conv_gemm::gemm_panel(u, vb, cin, mb, TB, nt);
         }
         let o = outp;
-        // SAFETY: the task writes only the pixels of its own tiles of image `img` (tiles are
-        // disjoint between tasks) inside `out` (length asserted above).
-        let oimg = unsafe { std::slice::from_raw_parts_mut(o.0.add(img * out_len), out_len) };
-        let rimg = residual.map(|r| &r[img * out_len..(img + 1) * out_len]);
-        output_transform::<M, A>(m, wts, &block, oimg, rimg, relu, channels_last);
+        // SAFETY: the task writes only the pixels of its own tiles (tiles are disjoint between
+        // tasks) inside `out` (length asserted above).
+        let oall = unsafe { std::slice::from_raw_parts_mut(o.0, n * out_len) };
+        let rall = residual.map(|r| &r[..n * out_len]);
+        output_transform::<M, A>(m, wts, &block, oall, rall, relu, channels_last);
     };
-    parallel::parallel_for(n * blocks, threads, &task);
+    parallel::parallel_for(blocks, threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 
 /// Where a task's block of tiles lies: the image size, how many of the block's [`TB`] tiles
-/// are real, and each tile's (tile row, tile column), computed once per block.
+/// are real, and each tile's (image, tile row, tile column), computed once per block.
 struct Block {
     h: usize,
     w: usize,
     nt: usize,
-    yx: [(usize, usize); TB],
+    tiles: [(usize, usize, usize); TB],
 }
 
 impl Block {
-    /// The block of tiles `t0..t0 + nt` of an `h × w` image with `tx` tiles per row.
-    fn new(h: usize, w: usize, tx: usize, t0: usize, nt: usize) -> Self {
-        let yx = std::array::from_fn(|q| ((t0 + q) / tx, (t0 + q) % tx));
-        Self { h, w, nt, yx }
+    /// The block of tiles `t0..t0 + nt` of a batch of `h × w` images with `per_image` tiles
+    /// each, `tx` per row.
+    fn new(h: usize, w: usize, tx: usize, per_image: usize, t0: usize, nt: usize) -> Self {
+        let tiles = std::array::from_fn(|q| {
+            let (img, t) = ((t0 + q) / per_image, (t0 + q) % per_image);
+            (img, t / tx, t % tx)
+        });
+        Self { h, w, nt, tiles }
     }
 }
 
@@ -325,11 +332,12 @@ fn input_transform<const M: usize, const A: usize>(
     d: &mut [f32],
 ) {
     let (h, w) = (b.h, b.w);
+    let in_len = cin * h * w;
     for ci in 0..cin {
-        let plane = &x[ci * h * w..(ci + 1) * h * w];
         // d[(r·A + c)·TB + q] = patch value (0 outside the image)
         for q in 0..TB {
-            let (ty_, tx_) = b.yx[q];
+            let (img, ty_, tx_) = b.tiles[q];
+            let plane = &x[(img * in_len + ci * h * w).min(x.len())..];
             let (y0, x0) = ((M * ty_) as isize - 1, (M * tx_) as isize - 1);
             let interior = y0 >= 0 && x0 >= 0 && y0 + A as isize <= h as isize;
             if q < b.nt && interior && x0 + A as isize <= w as isize {
@@ -394,6 +402,7 @@ fn output_transform<const M: usize, const A: usize>(
     let (h, w, cout) = (b.h, b.w, wts.cout);
     // (base, pixel stride) of channel `co`'s values in `out`.
     let (plane_stride, pixel_stride) = if channels_last { (1, cout) } else { (h * w, 1) };
+    let out_len = cout * h * w;
     for co in 0..cout {
         let mrow = |xi: usize| &m[(xi * cout + co) * TB..(xi * cout + co + 1) * TB];
         // s[c][i] = (Aᵀ M)[i][c], then Y[i][·] = s[·][i] A
@@ -412,7 +421,7 @@ fn output_transform<const M: usize, const A: usize>(
             let row: [Lanes; A] = std::array::from_fn(|c| s[c][i]);
             let mut y = [[0.0f32; TB]; M];
             output_rows::<M, A>(&row, &mut y);
-            for (q, &(ty_, tx_)) in b.yx.iter().enumerate().take(b.nt) {
+            for (q, &(img, ty_, tx_)) in b.tiles.iter().enumerate().take(b.nt) {
                 let oy = M * ty_ + i;
                 if oy >= h {
                     continue;
@@ -422,7 +431,7 @@ fn output_transform<const M: usize, const A: usize>(
                     if ox >= w {
                         continue;
                     }
-                    let idx = base + (oy * w + ox) * pixel_stride;
+                    let idx = img * out_len + base + (oy * w + ox) * pixel_stride;
                     let mut val = yj[q] + bias;
                     if let Some(r) = residual {
                         val += r[idx];
