@@ -396,12 +396,7 @@ impl Conv2d {
             return (oh, ow);
         }
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
-            let macs = len.saturating_mul(self.in_ch * 9);
-            let threads = if macs >= 1 << 20 {
-                crate::parallel::num_threads()
-            } else {
-                1
-            };
+            let threads = Self::threads_for(len.saturating_mul(self.in_ch * 9));
             let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
             winograd::conv(wg, x, n, h, w, out, residual, relu, false, buf, threads);
             return (oh, ow);
@@ -461,12 +456,7 @@ impl Conv2d {
     ) -> (usize, usize) {
         let (oh, ow) = self.check_dims(x, 1, h, w, out);
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
-            let macs = (self.out_ch * oh * ow).saturating_mul(self.in_ch * 9);
-            let threads = if macs >= 1 << 20 {
-                crate::parallel::num_threads()
-            } else {
-                1
-            };
+            let threads = Self::threads_for((self.out_ch * oh * ow).saturating_mul(self.in_ch * 9));
             let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
             winograd::conv(wg, x, 1, h, w, out, None, false, true, buf, threads);
             return (oh, ow);
@@ -505,11 +495,7 @@ impl Conv2d {
 
     /// Pool threads for a packed call of `macs` multiply-adds (small convs stay on one).
     fn threads_for(macs: usize) -> usize {
-        if macs >= 1 << 20 {
-            crate::parallel::num_threads()
-        } else {
-            1
-        }
+        crate::parallel::threads_for(macs, 1 << 20)
     }
 
     /// Checks buffer sizes for `n` images of `h × w`; returns `(H_out, W_out)`.
@@ -630,11 +616,7 @@ impl Conv2d {
             }
         };
         let p = oh * ow;
-        let threads = if col.len() >= 1 << 16 {
-            parallel::num_threads()
-        } else {
-            1
-        };
+        let threads = parallel::threads_for(col.len(), 1 << 16);
         parallel::for_each_chunk_mut(col, p.max(1), threads, &|r, row| fill((r, row)));
     }
 

@@ -69,11 +69,7 @@ pub(crate) fn split_range(len: usize, parts: usize, i: usize) -> (usize, usize) 
 /// products on the crate's persistent pool ([`crate::parallel`]): no allocation per call.
 fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
-    let threads = if m.saturating_mul(n).saturating_mul(k) >= PAR_THRESHOLD {
-        parallel::num_threads()
-    } else {
-        1
-    };
+    let threads = parallel::threads_for(m.saturating_mul(n).saturating_mul(k), PAR_THRESHOLD);
     let by_cols = n >= m;
     let split = if by_cols { n } else { m };
     let tasks = (threads * TASKS_PER_THREAD).min(split / MIN_SPLIT).max(1);

@@ -228,6 +228,12 @@ pub fn num_threads() -> usize {
     want.min(1 + Pool::global().workers.load(Ordering::Acquire))
 }
 
+/// Threads for a call of `work` units: [`num_threads`] from `min_work` on, 1 below it (a
+/// small call costs less inline than the hand-off to a worker).
+pub fn threads_for(work: usize, min_work: usize) -> usize {
+    if work >= min_work { num_threads() } else { 1 }
+}
+
 /// Runs `f(task, thread)` for every `task in 0..n_tasks`, spread over up to `threads` threads
 /// (the caller is thread 0; `thread < threads` always), and returns when all tasks are done.
 ///

@@ -40,7 +40,7 @@ pub fn max_pool2d(
         return (oh, ow);
     }
     let win = Window { k, stride, pad };
-    let threads = threads_for(c * oh * ow * k * k);
+    let threads = parallel::threads_for(c * oh * ow * k * k, PAR_WORK);
     parallel::for_each_chunk_mut(&mut out[..c * oh * ow], oh * ow, threads, &|ch, o| {
         pool_plane(&x[ch * h * w..(ch + 1) * h * w], w, &win, ow, o);
     });
@@ -130,14 +130,8 @@ fn pool_plane_direct(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [
     }
 }
 
-/// Pool threads for an elementwise pass of `work` operations (small maps stay on one thread).
-fn threads_for(work: usize) -> usize {
-    if work >= 1 << 18 {
-        parallel::num_threads()
-    } else {
-        1
-    }
-}
+/// Elementwise operations from which a pooling pass is split over the pool.
+const PAR_WORK: usize = 1 << 18;
 
 /// torch's nearest source index: `min(floor(dst · (in/out)), in − 1)` with the scale in f32.
 #[inline]
@@ -172,7 +166,7 @@ pub fn upsample_nearest_add(
         return;
     }
     let twice = dh == 2 * sh && dw == 2 * sw;
-    let threads = threads_for(c * dh * dw);
+    let threads = parallel::threads_for(c * dh * dw, PAR_WORK);
     parallel::for_each_chunk_mut(&mut dst[..c * dh * dw], dh * dw, threads, &|ch, d| {
         let s = &src[ch * sh * sw..(ch + 1) * sh * sw];
         for (y, drow) in d.chunks_exact_mut(dw).enumerate() {

@@ -212,11 +212,7 @@ pub fn deformable_aggregation(
     );
     assert!(out.len() >= n * c, "DFA: out must be [N, C]");
     let cg = c / groups;
-    let threads = if n * nc * nl * num_pts * c >= 1 << 16 {
-        crate::parallel::num_threads()
-    } else {
-        1
-    };
+    let threads = crate::parallel::threads_for(n * nc * nl * num_pts * c, 1 << 16);
     crate::parallel::for_each_chunk_mut(&mut out[..n * c], c, threads, &|i, o| {
         o.fill(0.0);
         for cam in 0..nc {

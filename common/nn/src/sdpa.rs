@@ -124,11 +124,7 @@ pub(crate) fn attend<F>(
     let chunk = nq * nk.max(1);
     // Every (sequence, head) task writes its own chunks and computes the same thing on any
     // thread: the split changes no bit of the result.
-    let threads = if batch * nh * chunk * d >= PAR_WORK {
-        parallel::num_threads()
-    } else {
-        1
-    };
+    let threads = parallel::threads_for(batch * nh * chunk * d, PAR_WORK);
     parallel::for_each_chunk_pair_mut(scores, chunk, heads, nq * d, threads, &task);
     // heads [batch, H, nq, d] → context [batch·nq, E], over the spent q.
     let ctx = &mut q[..mq * e];

@@ -337,14 +337,15 @@ fn input_transform<const M: usize, const A: usize>(
         // d[(r·A + c)·TB + q] = patch value (0 outside the image)
         for q in 0..TB {
             let (img, ty_, tx_) = b.tiles[q];
-            let plane = &x[(img * in_len + ci * h * w).min(x.len())..];
+            // where its channel plane starts (a tile past `nt` belongs to no image and reads nothing)
+            let plane_at = img * in_len + ci * h * w;
             let (y0, x0) = ((M * ty_) as isize - 1, (M * tx_) as isize - 1);
             let interior = y0 >= 0 && x0 >= 0 && y0 + A as isize <= h as isize;
             if q < b.nt && interior && x0 + A as isize <= w as isize {
                 // interior patch: no bounds checks
                 let base = y0 as usize * w + x0 as usize;
                 for r in 0..A {
-                    let src = &plane[base + r * w..base + r * w + A];
+                    let src = &x[plane_at + base + r * w..plane_at + base + r * w + A];
                     for (c, &sv) in src.iter().enumerate() {
                         d[(r * A + c) * TB + q] = sv;
                     }
@@ -357,7 +358,7 @@ fn input_transform<const M: usize, const A: usize>(
                 for c in 0..A {
                     let ix = x0 + c as isize;
                     d[(r * A + c) * TB + q] = if row_ok && ix >= 0 && ix < w as isize {
-                        plane[iy as usize * w + ix as usize]
+                        x[plane_at + iy as usize * w + ix as usize]
                     } else {
                         0.0
                     };
