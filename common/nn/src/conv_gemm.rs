@@ -503,27 +503,24 @@ unsafe fn micro(
 /// null) while the depth loop runs: a tile's rows lie in `rows` different channel planes,
 /// so the hardware prefetcher does not see them coming, and the epilogue's loads and the
 /// stores' read-for-ownership would otherwise stall on memory (the 1×1 convs with a short
-/// depth and a residual wait on them most).
-///
-/// # Safety
-/// `c` (and `res` unless null) address `rows` rows of [`NR`] floats at stride `ldc`
-/// (prefetches never fault, but the addresses must stay inside one allocation).
+/// depth and a residual wait on them most). The addresses are computed with wrapping
+/// arithmetic and only prefetched, never dereferenced: a tail tile's line past the end of the
+/// buffer is harmless.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-pub(crate) unsafe fn prefetch_tile(c: *const f32, ldc: usize, rows: usize, res: *const f32) {
+fn prefetch_tile(c: *const f32, ldc: usize, rows: usize, res: *const f32) {
     use std::arch::x86_64::{_MM_HINT_ET0, _MM_HINT_T0, _mm_prefetch};
-    // SAFETY: addresses inside the tile's rows (caller); a prefetch has no other effect.
-    unsafe {
-        for r in 0..rows {
-            let row = c.add(r * ldc).cast::<i8>();
+    for r in 0..rows {
+        let row = c.wrapping_add(r * ldc).cast::<i8>();
+        for line in [0, 64, 128, 191] {
+            // SAFETY: a prefetch is a hint: it never faults and has no other effect.
+            unsafe { _mm_prefetch::<_MM_HINT_ET0>(row.wrapping_add(line)) };
+        }
+        if !res.is_null() {
+            let rrow = res.wrapping_add(r * ldc).cast::<i8>();
             for line in [0, 64, 128, 191] {
-                _mm_prefetch::<_MM_HINT_ET0>(row.add(line));
-            }
-            if !res.is_null() {
-                let rrow = res.add(r * ldc).cast::<i8>();
-                for line in [0, 64, 128, 191] {
-                    _mm_prefetch::<_MM_HINT_T0>(rrow.add(line));
-                }
+                // SAFETY: as above.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(rrow.wrapping_add(line)) };
             }
         }
     }
