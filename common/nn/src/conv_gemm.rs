@@ -24,8 +24,9 @@ pub(crate) const KC: usize = 128;
 /// Output bytes per image above which [`micro`] prefetches its tile (a core's L2 on the
 /// machine it was measured on).
 const PREFETCH_ABOVE_BYTES: usize = 2 << 20;
-/// Output positions of one task's packed block (4 micro-panels).
-pub(crate) const NB: usize = 4 * NR;
+/// Output positions of one task's packed block (16 micro-panels: a `KC × NB` block is 384 KiB,
+/// L2-resident; 4 panels made each output row's runs too short for the prefetcher).
+pub(crate) const NB: usize = 16 * NR;
 
 /// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
 /// last block, e.g. the stem's 147 = 74 + 73 rather than 128 + 19).
@@ -345,13 +346,18 @@ pub(crate) fn conv(
         while kb < k {
             let kc = kstep.min(k - kb);
             pack_b(g, ximg, kb, kc, p0, nb, buf);
-            for panel in 0..panels {
-                let cols = NR.min(nb - panel * NR);
-                let b = &buf[panel * kc * NR..(panel + 1) * kc * NR];
-                for mb in m_lo..m_hi {
-                    let rows = MR.min(cout - mb * MR);
-                    let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
-                    let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+            // Channel block outer, positions inner: each output (and residual) row is then
+            // written in one run of `nb` positions, a stream the hardware prefetcher follows,
+            // instead of 4 short pieces for every channel in turn (1x1 convs with a residual
+            // on the 88 x 160 maps 1.3-1.45x faster, measured in `bench_conv`); the `KC × NB`
+            // block is read from L2 once per channel block, the `MR × KC` weights stay in L1.
+            for mb in m_lo..m_hi {
+                let rows = MR.min(cout - mb * MR);
+                let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
+                let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+                for panel in 0..panels {
+                    let cols = NR.min(nb - panel * NR);
+                    let b = &buf[panel * kc * NR..(panel + 1) * kc * NR];
                     let c_off = (img * cout + mb * MR) * p + p0 + panel * NR;
                     let res = residual.map(|r| &r[c_off..]);
                     // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
