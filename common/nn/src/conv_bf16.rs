@@ -201,16 +201,18 @@ pub(crate) fn conv(
             // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
             // panels of `kc2p ≤ KC/2` rows; AVX512-BF16 is present (asserted above).
             unsafe { to_pairs(f, bh, panels, kc, kc2p) };
-            for panel in 0..panels {
-                let cols = NR.min(nb - panel * NR);
-                let b = &bh[panel * kc2p * NR..(panel + 1) * kc2p * NR];
-                if amx {
-                    for mb in m_lo..m_hi {
+            // Channel block outer, positions inner, as in the fp32 kernel (`conv_gemm`): each
+            // output row is written in one run of `nb` positions.
+            for mb in m_lo..m_hi {
+                for panel in 0..panels {
+                    let cols = NR.min(nb - panel * NR);
+                    let b = &bh[panel * kc2p * NR..(panel + 1) * kc2p * NR];
+                    let c_off = (img * cout + mb * mr) * p + p0 + panel * NR;
+                    let res = residual.map(|r| &r[c_off..]);
+                    if amx {
                         let rows = MT.min(cout - mb * MT);
                         let stride = k2 + KT;
                         let a = &wts.a[mb * MT * stride + kb / 2..];
-                        let c_off = (img * cout + mb * MT) * p + p0 + panel * NR;
-                        let res = residual.map(|r| &r[c_off..]);
                         // SAFETY: `a` has 16 rows of `stride ≥ kb/2 + kc2p` words from here
                         // (the packing pads by KT), `b` `kc2p` rows of NR words, `ctile`
                         // MT·NR floats; the out tile is this task's alone (as below).
@@ -229,15 +231,11 @@ pub(crate) fn conv(
                                 relu,
                             );
                         }
+                        continue;
                     }
-                    continue;
-                }
-                for mb in m_lo..m_hi {
                     let rows = MR.min(cout - mb * MR);
                     let a = &wts.a[(mb * k2 + kb / 2) * MR..(mb * k2 + kb / 2 + kc2) * MR];
                     let bias = &wts.bias[mb * MR..(mb + 1) * MR];
-                    let c_off = (img * cout + mb * MR) * p + p0 + panel * NR;
-                    let res = residual.map(|r| &r[c_off..]);
                     // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
                     // `out` (asserted lengths) and belongs to this task alone (tasks cover
                     // disjoint (image, positions, channel-block) ranges); AVX512-BF16 is present.
