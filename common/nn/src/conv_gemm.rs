@@ -289,7 +289,8 @@ unsafe fn stride2_avx512(src: &[f32], dst: &mut [f32]) -> usize {
 }
 
 /// One call of the packed convolution; see the module docs. `x [n, cin, h, w]`,
-/// `out [n, cout, oh, ow]`, `residual` like `out`. `pack` must hold
+/// `out [n, cout, oh, ow]`, `residual` like `out`; with `accumulate` the sums start from
+/// `out`'s values (the residual already in place). `pack` must hold
 /// `threads · Packed::scratch_per_thread()` floats for `threads = parallel::num_threads()`.
 ///
 /// # Panics
@@ -302,6 +303,7 @@ pub(crate) fn conv(
     n: usize,
     out: &mut [f32],
     residual: Option<&[f32]>,
+    accumulate: bool,
     relu: bool,
     pack: &mut [f32],
     threads: usize,
@@ -372,7 +374,7 @@ pub(crate) fn conv(
                             p,
                             rows,
                             cols,
-                            kb == 0,
+                            kb == 0 && !accumulate,
                             kb + kc == k,
                             bias.as_ptr(),
                             res.map_or(std::ptr::null(), |r| r.as_ptr()),

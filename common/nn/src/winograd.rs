@@ -144,9 +144,10 @@ impl WinogradWeights {
 }
 
 /// The Winograd convolution of `n` images `x [n, cin, h, w]` → `out [n, cout, h, w]` (3×3,
-/// stride 1, padding 1), `+ residual`, ReLU; `scratch` holds `threads ·
-/// scratch_per_thread()` floats. With `channels_last` each image of `out` (and of `residual`)
-/// is `[h, w, cout]` instead: the output transform scatters into that layout directly.
+/// stride 1, padding 1), `+ residual` (or `+ out` itself with `flags[0]`, accumulate), ReLU
+/// (`flags[1]`); `scratch` holds `threads · scratch_per_thread()` floats. With `flags[2]`
+/// (channels-last) each image of `out` (and of `residual`) is `[h, w, cout]` instead: the
+/// output transform scatters into that layout directly.
 ///
 /// # Panics
 /// If a buffer is too short or the packed kernel is unavailable (callers check first).
@@ -159,8 +160,7 @@ pub(crate) fn conv(
     w: usize,
     out: &mut [f32],
     residual: Option<&[f32]>,
-    relu: bool,
-    channels_last: bool,
+    flags: [bool; 3],
     scratch: &mut [f32],
     threads: usize,
 ) {
@@ -168,17 +168,7 @@ pub(crate) fn conv(
         WinogradTile::F2 => conv_tiles::<2, 4>,
         WinogradTile::F4 => conv_tiles::<4, 6>,
     };
-    run(
-        wts,
-        x,
-        n,
-        [h, w],
-        out,
-        residual,
-        [relu, channels_last],
-        scratch,
-        threads,
-    );
+    run(wts, x, n, [h, w], out, residual, flags, scratch, threads);
 }
 
 /// [`conv_tiles`] at one tile size.
@@ -189,7 +179,7 @@ type TilesFn = fn(
     [usize; 2],
     &mut [f32],
     Option<&[f32]>,
-    [bool; 2],
+    [bool; 3],
     &mut [f32],
     usize,
 );
@@ -203,7 +193,7 @@ fn conv_tiles<const M: usize, const A: usize>(
     [h, w]: [usize; 2],
     out: &mut [f32],
     residual: Option<&[f32]>,
-    [relu, channels_last]: [bool; 2],
+    [accumulate, relu, channels_last]: [bool; 3],
     scratch: &mut [f32],
     threads: usize,
 ) {
@@ -248,7 +238,14 @@ fn conv_tiles<const M: usize, const A: usize>(
         // tasks) inside `out` (length asserted above).
         let oall = unsafe { std::slice::from_raw_parts_mut(o.0, n * out_len) };
         let rall = residual.map(|r| &r[..n * out_len]);
-        output_transform::<M, A>(m, wts, &block, oall, rall, relu, channels_last);
+        output_transform::<M, A>(
+            m,
+            wts,
+            &block,
+            oall,
+            rall,
+            [accumulate, relu, channels_last],
+        );
     };
     parallel::parallel_for(blocks, threads, &task);
     crate::matmul::clear_upper_simd_state();
@@ -387,8 +384,9 @@ fn input_transform<const M: usize, const A: usize>(
     }
 }
 
-/// `out[co, M·ty+i, M·tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual))` for the block's
-/// tiles (`out[M·ty+i, M·tx+j, co]` with `channels_last`; `residual` in the layout of `out`).
+/// `out[co, M·ty+i, M·tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual) (+ out, accumulate))`
+/// for the block's tiles (`out[M·ty+i, M·tx+j, co]` with `channels_last`; `residual` in the
+/// layout of `out`).
 // (the second pass gathers `s[c][i]` over `c` for each `i`: a range loop reads plainest)
 #[allow(clippy::needless_range_loop)]
 fn output_transform<const M: usize, const A: usize>(
@@ -397,8 +395,7 @@ fn output_transform<const M: usize, const A: usize>(
     b: &Block,
     out: &mut [f32],
     residual: Option<&[f32]>,
-    relu: bool,
-    channels_last: bool,
+    [accumulate, relu, channels_last]: [bool; 3],
 ) {
     let (h, w, cout) = (b.h, b.w, wts.cout);
     // (base, pixel stride) of channel `co`'s values in `out`.
@@ -434,6 +431,9 @@ fn output_transform<const M: usize, const A: usize>(
                     }
                     let idx = img * out_len + base + (oy * w + ox) * pixel_stride;
                     let mut val = yj[q] + bias;
+                    if accumulate {
+                        val += out[idx];
+                    }
                     if let Some(r) = residual {
                         val += r[idx];
                     }

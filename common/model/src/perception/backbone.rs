@@ -7,7 +7,7 @@
 //! random ResNet-50 grow to ~3000 at C5; with 0.2 they stay ~5).
 
 use aligndrive_nn::conv::BatchNorm;
-use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, WinogradTile, max_pool2d};
+use aligndrive_nn::{Conv2d, ConvScratch, Precision, Vb, WinogradTile, max_pool2d, pool_out_size};
 
 /// One residual block (BasicBlock: 2 convs; Bottleneck: 3 convs), BN folded.
 #[derive(Debug)]
@@ -34,18 +34,28 @@ pub(crate) const BATCHED_FROM: usize = 2;
 
 /// Work buffers of the backbone; after [`Backbone::forward_camera`] for every camera and
 /// [`Backbone::forward_batched`], `c[l]` holds stage `l`'s output of every camera
-/// `[ncam, ch[l], hw[l].0, hw[l].1]` ([`BackboneScratch::level`] gives one camera's).
+/// `[ncam, ch[l], hw[l].0, hw[l].1]` ([`BackboneScratch::level`] gives one camera's). Each
+/// stage runs in its `c[l]` slot: the first block writes its identity (the downsample conv)
+/// there, and every block adds its branch onto the identity in place.
 #[derive(Debug)]
 pub(crate) struct BackboneScratch {
-    cur: Vec<f32>,
-    nxt: Vec<f32>,
+    pooled: Vec<f32>,
     t1: Vec<f32>,
     t2: Vec<f32>,
-    ds: Vec<f32>,
     conv: ConvScratch,
     c: [Vec<f32>; 4],
     pub hw: [(usize, usize); 4],
     pub ch: [usize; 4],
+}
+
+/// Where a residual block's input is.
+#[derive(Clone, Copy)]
+enum BlockInput<'a> {
+    /// A buffer of its own: the stage's input (the stem's pooled map or the stage before).
+    Separate(&'a [f32]),
+    /// The block's output buffer: the identity stays there and the branch is added onto it
+    /// (every block after a stage's first; none of them has a downsample conv).
+    InOut,
 }
 
 /// A BN whose γ is damped for the generator (the last BN of a residual block): N(0.2, 0.04).
@@ -167,9 +177,9 @@ impl Backbone {
     }
 
     /// Camera `cam`'s image `[3, h, w]` through the stem and the stages before
-    /// [`BATCHED_FROM`] → its place in `scratch.c[..BATCHED_FROM]`: each stage's last block
-    /// stores there directly and the next stage reads it there (no copy). Allocates nothing
-    /// after the first call.
+    /// [`BATCHED_FROM`] → its place in `scratch.c[..BATCHED_FROM]`: each stage runs in that
+    /// place and the next stage reads it there (no copy). Allocates nothing after the first
+    /// call.
     pub(crate) fn forward_camera(
         &self,
         img: &[f32],
@@ -179,120 +189,118 @@ impl Backbone {
         s: &mut BackboneScratch,
     ) {
         let BackboneScratch {
-            cur,
-            nxt,
+            pooled,
             t1,
             t2,
-            ds,
             conv,
             c,
             hw,
             ch: chans,
         } = s;
         let (sh, sw) = self.stem.forward_fused(img, 1, h, w, t1, None, true, conv);
-        let (mut ph, mut pw) = max_pool2d(t1, 64, sh, sw, 3, 2, 1, cur);
-        // Where the current activation is: `cur`, or camera `cam`'s part of level `l`.
-        let mut in_level: Option<usize> = None;
+        let (mut ph, mut pw) = max_pool2d(t1, 64, sh, sw, 3, 2, 1, pooled);
         for (si, stage) in self.stages.iter().enumerate().take(BATCHED_FROM) {
             let n = chans[si] * hw[si].0 * hw[si].1;
-            let last = stage.len() - 1;
-            for (bi, blk) in stage.iter().enumerate() {
-                let (before, from_si) = c.split_at_mut(si);
-                let x: &[f32] = match in_level {
-                    Some(l) => {
-                        let nl = chans[l] * hw[l].0 * hw[l].1;
-                        &before[l][cam * nl..(cam + 1) * nl]
-                    }
-                    None => cur,
-                };
-                let out: &mut [f32] = if bi == last {
-                    &mut from_si[0][cam * n..(cam + 1) * n]
-                } else {
-                    nxt
-                };
-                let (oh, ow, _) = blk.forward(x, 1, ph, pw, out, t1, t2, ds, conv);
-                if bi == last {
-                    in_level = Some(si);
-                } else {
-                    // the output in `nxt` becomes current
-                    std::mem::swap(cur, nxt);
-                    in_level = None;
+            let (before, from_si) = c.split_at_mut(si);
+            let x: &[f32] = match si.checked_sub(1) {
+                Some(l) => {
+                    let nl = chans[l] * hw[l].0 * hw[l].1;
+                    &before[l][cam * nl..(cam + 1) * nl]
                 }
-                (ph, pw) = (oh, ow);
+                None => pooled,
+            };
+            let out = &mut from_si[0][cam * n..(cam + 1) * n];
+            for (bi, blk) in stage.iter().enumerate() {
+                let input = if bi == 0 {
+                    BlockInput::Separate(x)
+                } else {
+                    BlockInput::InOut
+                };
+                (ph, pw, _) = blk.forward(input, 1, ph, pw, out, t1, t2, conv);
             }
             debug_assert_eq!((ph, pw), hw[si]);
         }
     }
 
     /// The stages from [`BATCHED_FROM`] on, for all `ncam` cameras at once, from the
-    /// cameras' outputs of the stage before (left by [`Backbone::forward_camera`]). Allocates
-    /// nothing after the first call.
+    /// cameras' outputs of the stage before (left by [`Backbone::forward_camera`]), each
+    /// stage in its slot of `s.c`. Allocates nothing after the first call.
     pub(crate) fn forward_batched(&self, ncam: usize, s: &mut BackboneScratch) {
-        let prev = BATCHED_FROM - 1;
-        let (mut ch, (mut ph, mut pw)) = (s.ch[prev], s.hw[prev]);
-        let mut from_prev = true;
         for (si, stage) in self.stages.iter().enumerate().skip(BATCHED_FROM) {
-            for blk in stage {
-                let x: &[f32] = if from_prev { &s.c[prev] } else { &s.cur };
-                let (oh, ow, oc) = blk.forward(
-                    x,
+            let (mut ph, mut pw) = s.hw[si - 1];
+            let (before, from_si) = s.c.split_at_mut(si);
+            let x: &[f32] = &before[si - 1];
+            for (bi, blk) in stage.iter().enumerate() {
+                let input = if bi == 0 {
+                    BlockInput::Separate(x)
+                } else {
+                    BlockInput::InOut
+                };
+                (ph, pw, _) = blk.forward(
+                    input,
                     ncam,
                     ph,
                     pw,
-                    &mut s.nxt,
+                    &mut from_si[0],
                     &mut s.t1,
                     &mut s.t2,
-                    &mut s.ds,
                     &mut s.conv,
                 );
-                from_prev = false;
-                std::mem::swap(&mut s.cur, &mut s.nxt);
-                (ch, ph, pw) = (oc, oh, ow);
             }
-            let n = ncam * ch * ph * pw;
-            s.c[si][..n].copy_from_slice(&s.cur[..n]);
-            s.hw[si] = (ph, pw);
-            s.ch[si] = ch;
+            debug_assert_eq!((ph, pw), s.hw[si]);
         }
     }
 }
 
 impl ResBlock {
-    /// `out = relu(branch(x) + identity(x))` for `n` images back to back (the residual add and
-    /// ReLU fused into the last conv's store); returns `(h, w, channels)` of the output.
+    /// `out = relu(branch(x) + identity(x))` for `n` images back to back; returns `(h, w,
+    /// channels)` of the output. The identity goes into `out` first (the downsample conv of
+    /// `x`, or `x` itself already there for [`BlockInput::InOut`]) and the last conv adds the
+    /// branch onto it in place with the ReLU fused: conv1 → t1 → [conv2 → t2] → `out`. A
+    /// block without a downsample reading a separate input (ResNet-18/34's first) adds that
+    /// input as the residual instead.
+    ///
+    /// # Panics
+    /// If a block with a downsample conv is given [`BlockInput::InOut`] (no block after a
+    /// stage's first has one: a construction invariant of [`Backbone::load`]).
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
-        x: &[f32],
+        input: BlockInput<'_>,
         n: usize,
         h: usize,
         w: usize,
         out: &mut [f32],
         t1: &mut [f32],
         t2: &mut [f32],
-        ds: &mut [f32],
         cs: &mut ConvScratch,
     ) -> (usize, usize, usize) {
         let last = self.convs.len() - 1;
-        // The identity first (x, or the downsample conv of x), then conv1 → t1 (ReLU fused) →
-        // [conv2 → t2 (ReLU fused)] → the last conv with the identity and the ReLU fused into
-        // its store → out.
-        let identity: &[f32] = match &self.downsample {
-            Some(d) => {
-                d.forward_fused(x, n, h, w, ds, None, false, cs);
-                ds
-            }
-            None => x,
+        if let (BlockInput::Separate(x), Some(d)) = (input, &self.downsample) {
+            d.forward_fused(x, n, h, w, out, None, false, cs);
+        }
+        assert!(
+            matches!(input, BlockInput::Separate(_)) || self.downsample.is_none(),
+            "ResBlock: a block with a downsample conv needs a separate input"
+        );
+        let x: &[f32] = match input {
+            BlockInput::Separate(x) => x,
+            BlockInput::InOut => out,
         };
         let (oh, ow) = self.convs[0].forward_fused(x, n, h, w, t1, None, true, cs);
-        let (ch, cw) = if last == 2 {
+        let (branch, bh, bw) = if last == 2 {
             let (h2, w2) = self.convs[1].forward_fused(t1, n, oh, ow, t2, None, true, cs);
-            self.convs[2].forward_fused(t2, n, h2, w2, out, Some(identity), true, cs)
+            (&*t2, h2, w2)
         } else {
-            self.convs[1].forward_fused(t1, n, oh, ow, out, Some(identity), true, cs)
+            (&*t1, oh, ow)
         };
-        let oc = self.convs[last].out_channels();
-        (ch, cw, oc)
+        let (ch, cw) = match (input, &self.downsample) {
+            (BlockInput::Separate(x), None) => {
+                self.convs[last].forward_fused(branch, n, bh, bw, out, Some(x), true, cs)
+            }
+            _ => self.convs[last].forward_fused_accumulate(branch, n, bh, bw, out, true, cs),
+        };
+        (ch, cw, self.convs[last].out_channels())
     }
 }
 
@@ -303,7 +311,8 @@ impl BackboneScratch {
     pub(crate) fn new(bb: &Backbone, ncam: usize, h: usize, w: usize) -> Self {
         let (sh, sw) = bb.stem.out_hw(h, w);
         let mut big = 64 * sh * sw;
-        let (mut ph, mut pw) = (sh.div_ceil(2), sw.div_ceil(2));
+        let (mut ph, mut pw) = (pool_out_size(sh, 3, 2, 1), pool_out_size(sw, 3, 2, 1));
+        let pooled = vec![0.0; 64 * ph * pw];
         let mut c = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
         let mut hw = [(0, 0); 4];
         for (si, stage) in bb.stages.iter().enumerate() {
@@ -321,11 +330,9 @@ impl BackboneScratch {
             c[si] = vec![0.0; ncam * bb.out_ch[si] * ph * pw];
         }
         Self {
-            cur: vec![0.0; big],
-            nxt: vec![0.0; big],
+            pooled,
             t1: vec![0.0; big],
             t2: vec![0.0; big],
-            ds: vec![0.0; big],
             conv: ConvScratch::default(),
             c,
             hw,
