@@ -28,6 +28,11 @@ const PREFETCH_ABOVE_BYTES: usize = 2 << 20;
 /// L2-resident; 4 panels made each output row's runs too short for the prefetcher).
 pub(crate) const NB: usize = 16 * NR;
 
+/// Receptive fields up to this deep run as one depth block in [`conv`] (the 7×7 stem's 147:
+/// its large output is then stored once instead of stored, reloaded and stored again; a
+/// `KC_ONE × NR` panel, 30 KiB, still fits L1 beside the weights).
+const KC_ONE: usize = 160;
+
 /// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
 /// last block, e.g. the stem's 147 = 74 + 73 rather than 128 + 19).
 pub(crate) fn depth_step(k: usize) -> usize {
@@ -166,7 +171,7 @@ impl Packed {
 
     /// Floats of per-thread packing scratch one call needs.
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB
+        KC.max(KC_ONE) * NB
     }
 }
 
@@ -343,7 +348,7 @@ pub(crate) fn conv(
         let buf = unsafe { std::slice::from_raw_parts_mut(pk.0.add(thread * per), per) };
         let ximg = &x[img * in_len..(img + 1) * in_len];
         let panels = nb.div_ceil(NR);
-        let kstep = depth_step(k);
+        let kstep = if k <= KC_ONE { k } else { depth_step(k) };
         let mut kb = 0;
         while kb < k {
             let kc = kstep.min(k - kb);
