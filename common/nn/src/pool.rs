@@ -84,6 +84,9 @@ fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
     }
     let h = img.len() / w.max(1);
     let mut strip = [f32::NEG_INFINITY; STRIP];
+    if (win.k, win.stride, win.pad) == (3, 2, 1) && w + 2 <= STRIP {
+        return pool_plane_k3s2p1(img, w, &mut strip[..w + 2], out);
+    }
     for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
         let (y0, y1) = win.span(oy, h);
         let rows = &img[y0 * w..y1 * w];
@@ -110,6 +113,34 @@ fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
                     .fold(f32::NEG_INFINITY, |m, &v| nan_max(m, v));
             }
             ox0 = ox1;
+        }
+    }
+}
+
+/// [`pool_plane`] for the ResNet stem's window (3×3, stride 2, padding 1) on rows that fit
+/// the strip: the vertical max of each output row's (up to) three input rows goes to
+/// `strip[1..=w]` between two `-inf` pads, so output column `ox` is the max of
+/// `strip[2·ox..2·ox + 3]` with no clipping: one fixed-stride loop the compiler vectorises
+/// (the general per-column window walk was most of the pool's time).
+fn pool_plane_k3s2p1(img: &[f32], w: usize, strip: &mut [f32], out: &mut [f32]) {
+    let h = img.len() / w.max(1);
+    let ow = pool_out_size(w, 3, 2, 1);
+    let (first, last) = (0, w + 1);
+    strip[first] = f32::NEG_INFINITY;
+    strip[last] = f32::NEG_INFINITY;
+    for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
+        let y0 = (2 * oy).saturating_sub(1);
+        let y1 = (2 * oy + 2).min(h);
+        let col = &mut strip[1..=w];
+        col.copy_from_slice(&img[y0 * w..(y0 + 1) * w]);
+        for row in img[(y0 + 1) * w..y1 * w].chunks_exact(w) {
+            for (m, &v) in col.iter_mut().zip(row) {
+                *m = nan_max(*m, v);
+            }
+        }
+        for (ox, o) in orow.iter_mut().enumerate() {
+            let t = &strip[2 * ox..2 * ox + 3];
+            *o = nan_max(nan_max(t[0], t[1]), t[2]);
         }
     }
 }
@@ -253,23 +284,32 @@ mod tests {
 
     #[test]
     fn separable_pool_equals_the_direct_scan() {
-        let (h, w) = (13, 1100); // wider than one strip
-        let mut x = randn(h * w, 3);
-        x[5 * w + 700] = f32::NAN;
+        // wider than one strip, and narrow odd/even maps (the stem window's fixed-stride path)
+        for &(h, w) in &[(13, 1100), (13, 301), (12, 300), (3, 2)] {
+            let mut x = randn(h * w, 3);
+            x[(h / 2) * w + w * 2 / 3] = f32::NAN;
+            separable_pool_equals_the_direct_scan_on(&x, h, w);
+        }
+    }
+
+    fn separable_pool_equals_the_direct_scan_on(x: &[f32], h: usize, w: usize) {
         for &(k, stride, pad) in &[(3, 2, 1), (2, 2, 0), (3, 1, 1), (5, 3, 2), (1, 1, 0)] {
+            if k > h || k > w {
+                continue;
+            }
             let win = Window { k, stride, pad };
             let (oh, ow) = (
                 pool_out_size(h, k, stride, pad),
                 pool_out_size(w, k, stride, pad),
             );
             let (mut a, mut b) = (vec![0.0; oh * ow], vec![0.0; oh * ow]);
-            pool_plane(&x, w, &win, ow, &mut a);
-            pool_plane_direct(&x, w, &win, ow, &mut b);
+            pool_plane(x, w, &win, ow, &mut a);
+            pool_plane_direct(x, w, &win, ow, &mut b);
             let same = a
                 .iter()
                 .zip(&b)
                 .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()));
-            assert!(same, "k {k} stride {stride} pad {pad}");
+            assert!(same, "{h}x{w}: k {k} stride {stride} pad {pad}");
             assert!(a.iter().any(|v| v.is_nan()), "the NaN reaches its windows");
         }
     }
