@@ -27,6 +27,8 @@ const PREFETCH_ABOVE_BYTES: usize = 2 << 20;
 /// Output positions of one task's packed block (16 micro-panels: a `KC × NB` block is 384 KiB,
 /// L2-resident; 4 panels made each output row's runs too short for the prefetcher).
 pub(crate) const NB: usize = 16 * NR;
+/// The smallest position block [`TaskGrid`] makes to give every thread work (4 panels).
+const MIN_NB: usize = 4 * NR;
 
 /// Receptive fields up to this deep run as one depth block in [`conv`] (the 7×7 stem's 147:
 /// its large output is then stored once instead of stored, reloaded and stored again; a
@@ -39,14 +41,18 @@ pub(crate) fn depth_step(k: usize) -> usize {
     k.div_ceil(k.div_ceil(KC).max(1)).max(1)
 }
 
-/// How one packed conv call splits into pool tasks: each task is one image's block of [`NB`]
-/// output positions and a chunk of its micro-panel rows (output channels). The channel split
-/// only happens when there are fewer (image, block) units than four per thread, and keeps at
-/// least 64 channels per chunk (each chunk packs its input block again).
+/// How one packed conv call splits into pool tasks: each task is one image's block of at most
+/// [`NB`] output positions and a chunk of its micro-panel rows (output channels). Where there
+/// are fewer (image, block) units than four per thread, the positions split into more, smaller
+/// blocks first (down to [`MIN_NB`]: a 44 x 80 map on its own takes 8 blocks of 480, and its
+/// 3x3/2 conv runs 1.17x faster than as 5 blocks in 2 channel chunks), then the channels, at
+/// least 64 per chunk (each chunk packs its input block again).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct TaskGrid {
     p: usize,
     pblocks: usize,
+    /// Positions per block (a multiple of [`NR`], at most [`NB`]).
+    pstep: usize,
     mblocks: usize,
     mchunks: usize,
     tasks: usize,
@@ -67,9 +73,16 @@ impl TaskGrid {
     /// The grid of `n` images of `p` output positions and `mblocks` micro-panels of `mr`
     /// channels, for `threads` threads.
     pub(crate) fn new(n: usize, p: usize, mblocks: usize, mr: usize, threads: usize) -> Self {
-        let pblocks = p.div_ceil(NB);
-        let units = n * pblocks;
         let want = 4 * threads;
+        let mut pblocks = p.div_ceil(NB);
+        if threads > 1 && n * pblocks < want {
+            // more, smaller position blocks rather than channel chunks (each chunk packs its
+            // block again), down to blocks of MIN_NB positions
+            pblocks = pblocks.max(want.div_ceil(n).min(p / MIN_NB));
+        }
+        let pstep = p.div_ceil(pblocks.max(1)).next_multiple_of(NR).min(NB);
+        let pblocks = p.div_ceil(pstep);
+        let units = n * pblocks;
         let mchunks = if threads > 1 && units < want {
             want.div_ceil(units).min(mblocks * mr / 64).max(1)
         } else {
@@ -78,6 +91,7 @@ impl TaskGrid {
         Self {
             p,
             pblocks,
+            pstep,
             mblocks,
             mchunks,
             tasks: units * mchunks,
@@ -93,14 +107,14 @@ impl TaskGrid {
     pub(crate) fn task(&self, t: usize) -> Option<ConvTask> {
         let (unit, mc) = (t / self.mchunks, t % self.mchunks);
         let (img, pb) = (unit / self.pblocks, unit % self.pblocks);
-        let p0 = pb * NB;
+        let p0 = pb * self.pstep;
         let mstep = self.mblocks.div_ceil(self.mchunks);
         let m_lo = (mc * mstep).min(self.mblocks);
         let m_hi = ((mc + 1) * mstep).min(self.mblocks);
         (m_lo < m_hi).then_some(ConvTask {
             img,
             p0,
-            nb: NB.min(self.p - p0),
+            nb: self.pstep.min(self.p - p0),
             m_lo,
             m_hi,
         })
@@ -627,6 +641,7 @@ mod tests {
             (1, 220, 64, 8, 2),
             (6, 220, 64, 8, 2),
             (1, 14080, 8, 8, 2),
+            (1, 3520, 16, 8, 2),
             (2, 50, 3, 16, 4),
             (1, 1, 1, 8, 1),
         ] {
@@ -649,6 +664,12 @@ mod tests {
         // a small late-stage map on two threads splits its channels, at least 64 per chunk
         let g = TaskGrid::new(1, 220, 64, 8, 2);
         assert_eq!(g.tasks(), 2 * 4);
+        // one 44 x 80 map: 8 position blocks of 480 (the last 160), no channel split
+        let g = TaskGrid::new(1, 3520, 16, 8, 2);
+        let tasks: Vec<ConvTask> = (0..g.tasks()).filter_map(|t| g.task(t)).collect();
+        assert_eq!(tasks.len(), 8);
+        assert!(tasks.iter().all(|c| (c.m_lo, c.m_hi) == (0, 16)));
+        assert_eq!(tasks[7].nb, 3520 - 7 * 480);
     }
 
     #[test]
