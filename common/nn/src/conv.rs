@@ -777,8 +777,11 @@ mod tests {
     fn matches_reference_for_all_used_shapes() {
         let src = WeightSource::generator(11);
         // (in, out, k, stride, pad, h, w): the ResNet/FPN kinds, odd channel counts, outputs
-        // wider than one task block (192) and a receptive field deeper than one block (256).
+        // wider than one task block (`conv_gemm::NB`, 768 positions) and receptive fields
+        // deeper than one depth block (128; the stem's 147 is one block of its own).
         let cases = [
+            (5, 9, 1, 1, 0, 30, 41),
+            (4, 8, 3, 2, 1, 61, 70),
             (3, 8, 7, 2, 3, 23, 30),
             (5, 6, 3, 1, 1, 9, 12),
             (5, 6, 3, 2, 1, 9, 12),
@@ -817,7 +820,9 @@ mod tests {
     #[test]
     fn fused_batch_residual_relu_matches_reference() {
         let src = WeightSource::generator(12);
+        // (in, out, k, stride, pad, h, w); the first has two position blocks per image
         let cases = [
+            (8, 16, 1, 1, 0, 29, 31),
             (16, 24, 1, 1, 0, 13, 17),
             (16, 20, 3, 1, 1, 13, 17),
             (70, 9, 3, 1, 1, 14, 30),
