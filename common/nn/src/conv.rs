@@ -932,8 +932,10 @@ mod tests {
     fn bf16_kernels_match_the_bf16_reference_and_stay_near_fp32() {
         let src = WeightSource::generator(14);
         // The ResNet/FPN kinds: the 7x7/2 stem (odd depth 147), 3x3 s1 and s2, 1x1 s1 and s2,
-        // a deep 1x1 (several depth blocks), odd channel counts, maps below one pixel tile.
+        // a deep 1x1 (several depth blocks), odd channel counts, maps below one pixel tile,
+        // an output of two position blocks.
         let cases = [
+            (8, 16, 1, 1, 0, 29, 31),
             (3, 16, 7, 2, 3, 23, 30),
             (40, 13, 3, 1, 1, 20, 25),
             (33, 72, 3, 2, 1, 17, 26),
