@@ -5,8 +5,9 @@
 //! The weights are packed once at load into 8-row micro-panels (`[co/8][K][8]`); the im2col
 //! matrix `X̂` is never materialised: each thread packs only a `KC × NB` block of it straight
 //! from the CHW input into 48-column micro-panels (L2-resident), and an 8×48 register-blocked
-//! micro-kernel (24 zmm accumulators) multiplies it. Bias, residual add and ReLU are applied to
-//! the accumulators before the single store. Work is split over (image, position block, channel
+//! micro-kernel (24 zmm accumulators) multiplies it. Bias, residual add (or, accumulating, the
+//! output's own values: the residual in place) and ReLU are applied to the accumulators before
+//! the single store. Work is split over (image, position block, channel
 //! block) tasks on the crate's persistent pool; nothing is allocated per call.
 //!
 //! The twin for tests is `Conv2d::forward_reference` (direct loops, f64 accumulation); on CPUs
@@ -18,8 +19,8 @@ use crate::parallel::{self, SyncPtr};
 pub(crate) const MR: usize = 8;
 /// Columns (output positions) of a micro-tile: three 16-lane vectors.
 pub(crate) const NR: usize = 48;
-/// Depth of a packed block of the receptive field: one `KC × NR` micro-panel of the input
-/// (24 KiB) stays in L1 while every channel block's `MR × KC` weights stream from L2.
+/// Depth of a packed block of the receptive field: a channel block's `MR × KC` weights (4 KiB)
+/// stay in L1 while the block's `KC × NR` input micro-panels (24 KiB each) stream from L2.
 pub(crate) const KC: usize = 128;
 /// Output bytes per image above which [`micro`] prefetches its tile (a core's L2 on the
 /// machine it was measured on).
@@ -31,8 +32,8 @@ pub(crate) const NB: usize = 16 * NR;
 const MIN_NB: usize = 4 * NR;
 
 /// Receptive fields up to this deep run as one depth block in [`conv`] (the 7×7 stem's 147:
-/// its large output is then stored once instead of stored, reloaded and stored again; a
-/// `KC_ONE × NR` panel, 30 KiB, still fits L1 beside the weights).
+/// its large output is then stored once instead of stored, reloaded and stored again; its
+/// `KC_ONE × NR` panels are 30 KiB).
 const KC_ONE: usize = 160;
 
 /// Depth of each packed block: `k` split evenly into blocks of at most [`KC`] (so no short
