@@ -10,7 +10,7 @@
 //! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
 
 use crate::conv_bf16::{self, PackedBf16};
-use crate::conv_gemm::{self, Geom, Packed};
+use crate::conv_gemm::{self, Geom, Packed, Residual};
 use crate::matmul::{matmul_atwt, matmul_nn};
 use crate::norm::NORM_EPS;
 use crate::parallel;
@@ -372,7 +372,8 @@ impl Conv2d {
         relu: bool,
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
-        self.fused(x, n, h, w, out, residual, false, relu, scratch)
+        let residual = residual.map_or(Residual::None, Residual::Add);
+        self.fused(x, n, h, w, out, residual, relu, scratch)
     }
 
     /// `out = act(conv(x) + out)` for a batch of `n` images: [`Conv2d::forward_fused`] with
@@ -395,11 +396,11 @@ impl Conv2d {
         relu: bool,
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
-        self.fused(x, n, h, w, out, None, true, relu, scratch)
+        self.fused(x, n, h, w, out, Residual::InPlace, relu, scratch)
     }
 
-    /// [`Conv2d::forward_fused`] (`accumulate` false) and
-    /// [`Conv2d::forward_fused_accumulate`] (`accumulate` true, `residual` None).
+    /// [`Conv2d::forward_fused`] (a residual buffer or none) and
+    /// [`Conv2d::forward_fused_accumulate`] ([`Residual::InPlace`]).
     #[allow(clippy::too_many_arguments)]
     fn fused(
         &self,
@@ -408,14 +409,13 @@ impl Conv2d {
         h: usize,
         w: usize,
         out: &mut [f32],
-        residual: Option<&[f32]>,
-        accumulate: bool,
+        res: Residual<'_>,
         relu: bool,
         scratch: &mut ConvScratch,
     ) -> (usize, usize) {
         let (oh, ow) = self.check_dims(x, n, h, w, out);
         let len = n * self.out_ch * oh * ow;
-        if let Some(r) = residual {
+        if let Some(r) = res.buffer() {
             assert!(
                 r.len() >= len,
                 "Conv2d: residual has {} values, needs {len}",
@@ -433,16 +433,13 @@ impl Conv2d {
                 &mut scratch.pack,
                 threads * PackedBf16::scratch_per_thread(),
             );
-            conv_bf16::conv(
-                &g, packed, x, n, out, residual, accumulate, relu, pack, threads,
-            );
+            conv_bf16::conv(&g, packed, x, n, out, res, relu, pack, threads);
             return (oh, ow);
         }
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let threads = Self::threads_for(len.saturating_mul(self.in_ch * 9));
             let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
-            let flags = [accumulate, relu, false];
-            winograd::conv(wg, x, n, h, w, out, residual, flags, buf, threads);
+            winograd::conv(wg, x, n, h, w, out, res, [relu, false], buf, threads);
             return (oh, ow);
         }
         match self.packed.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
@@ -450,9 +447,7 @@ impl Conv2d {
                 let g = self.geom(h, w, oh, ow);
                 let threads = Self::threads_for(len.saturating_mul(g.k()));
                 let pack = ensure(&mut scratch.pack, threads * Packed::scratch_per_thread());
-                conv_gemm::conv(
-                    &g, packed, x, n, out, residual, accumulate, relu, pack, threads,
-                );
+                conv_gemm::conv(&g, packed, x, n, out, res, relu, pack, threads);
             }
             None => {
                 let (in_len, out_len) = (self.in_ch * h * w, self.out_ch * oh * ow);
@@ -464,11 +459,11 @@ impl Conv2d {
                         &mut out[i * out_len..(i + 1) * out_len],
                         scratch,
                         self.bf16.is_some(),
-                        [false, accumulate],
+                        [false, res.in_place()],
                     );
                 }
                 let out = &mut out[..len];
-                if let Some(r) = residual {
+                if let Some(r) = res.buffer() {
                     out.iter_mut().zip(&r[..len]).for_each(|(o, r)| *o += r);
                 }
                 if relu {
@@ -511,8 +506,8 @@ impl Conv2d {
                 h,
                 w,
                 out,
-                None,
-                [false, false, true],
+                Residual::None,
+                [false, true],
                 buf,
                 threads,
             );

@@ -22,7 +22,7 @@
 //! im2col + the fp32 GEMM): both multiply the same bf16 values exactly and differ only in the order of
 //! the fp32 sums.
 
-use crate::conv_gemm::{ConvTask, Geom, KC, MR, NB, NR, TaskGrid, depth_step, pack_b};
+use crate::conv_gemm::{Geom, KC, MR, NB, NR, Residual, TaskGrid, depth_step, pack_b};
 #[cfg(target_arch = "x86_64")]
 use crate::conv_gemm::{store_row, tail_masks};
 use crate::parallel::{self, SyncPtr};
@@ -114,7 +114,7 @@ impl PackedBf16 {
 }
 
 /// One call of the bf16 convolution: `x [n, cin, h, w]` → `out [n, cout, oh, ow]`
-/// (`residual` like `out`), as [`crate::conv_gemm::conv`]. `pack` must hold
+/// (a [`Residual::Add`] buffer like `out`), as [`crate::conv_gemm::conv`]. `pack` must hold
 /// `threads · PackedBf16::scratch_per_thread()` floats.
 ///
 /// # Panics
@@ -126,12 +126,12 @@ pub(crate) fn conv(
     x: &[f32],
     n: usize,
     out: &mut [f32],
-    residual: Option<&[f32]>,
-    accumulate: bool,
+    residual: Residual<'_>,
     relu: bool,
     pack: &mut [f32],
     threads: usize,
 ) {
+    let (accumulate, residual) = (residual.in_place(), residual.buffer());
     if wts.amx {
         assert!(crate::precision::amx(), "conv_bf16: AMX not available");
     } else {
@@ -163,16 +163,10 @@ pub(crate) fn conv(
     let packp = SyncPtr(pack.as_mut_ptr());
     let k2 = wts.k2;
     let task = |t: usize, thread: usize| {
-        let Some(ConvTask {
-            img,
-            p0,
-            nb,
-            m_lo,
-            m_hi,
-        }) = grid.task(t)
-        else {
+        let Some(c) = grid.task(t) else {
             return;
         };
+        let (img, p0, nb) = (c.img, c.p0, c.nb);
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`; its tail is
         // viewed as u32 words (same size and alignment, every bit pattern valid).
@@ -204,7 +198,7 @@ pub(crate) fn conv(
             unsafe { to_pairs(f, bh, panels, kc, kc2p) };
             // Channel block outer, positions inner, as in the fp32 kernel (`conv_gemm`): each
             // output row is written in one run of `nb` positions.
-            for mb in m_lo..m_hi {
+            for mb in c.m_lo..c.m_hi {
                 for panel in 0..panels {
                     let cols = NR.min(nb - panel * NR);
                     let b = &bh[panel * kc2p * NR..(panel + 1) * kc2p * NR];

@@ -122,6 +122,32 @@ impl TaskGrid {
     }
 }
 
+/// What a packed conv adds to its sums besides the bias, before the ReLU.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Residual<'a> {
+    /// Nothing.
+    None,
+    /// A buffer laid out like the output (a ResNet block's separate identity).
+    Add(&'a [f32]),
+    /// The output's own values: the residual is already in place, the sums start from it.
+    InPlace,
+}
+
+impl<'a> Residual<'a> {
+    /// The separate buffer, if any.
+    pub(crate) fn buffer(self) -> Option<&'a [f32]> {
+        match self {
+            Residual::Add(r) => Some(r),
+            Residual::None | Residual::InPlace => None,
+        }
+    }
+
+    /// Whether the sums start from the output's values.
+    pub(crate) fn in_place(self) -> bool {
+        matches!(self, Residual::InPlace)
+    }
+}
+
 /// Geometry of one convolution (one image).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -309,8 +335,7 @@ unsafe fn stride2_avx512(src: &[f32], dst: &mut [f32]) -> usize {
 }
 
 /// One call of the packed convolution; see the module docs. `x [n, cin, h, w]`,
-/// `out [n, cout, oh, ow]`, `residual` like `out`; with `accumulate` the sums start from
-/// `out`'s values (the residual already in place). `pack` must hold
+/// `out [n, cout, oh, ow]`, a [`Residual::Add`] buffer like `out`. `pack` must hold
 /// `threads · Packed::scratch_per_thread()` floats for `threads = parallel::num_threads()`.
 ///
 /// # Panics
@@ -322,13 +347,13 @@ pub(crate) fn conv(
     x: &[f32],
     n: usize,
     out: &mut [f32],
-    residual: Option<&[f32]>,
-    accumulate: bool,
+    residual: Residual<'_>,
     relu: bool,
     pack: &mut [f32],
     threads: usize,
 ) {
     assert!(available(), "conv_gemm: AVX-512F not available");
+    let (accumulate, residual) = (residual.in_place(), residual.buffer());
     let (k, p, cout) = (g.k(), g.p(), wts.cout);
     let in_len = g.cin * g.h * g.w;
     assert!(x.len() >= n * in_len && out.len() >= n * cout * p);
@@ -348,16 +373,10 @@ pub(crate) fn conv(
     let packp = SyncPtr(pack.as_mut_ptr());
     let per = Packed::scratch_per_thread();
     let task = |t: usize, thread: usize| {
-        let Some(ConvTask {
-            img,
-            p0,
-            nb,
-            m_lo,
-            m_hi,
-        }) = grid.task(t)
-        else {
+        let Some(c) = grid.task(t) else {
             return;
         };
+        let (img, p0, nb) = (c.img, c.p0, c.nb);
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`.
         let buf = unsafe { std::slice::from_raw_parts_mut(pk.0.add(thread * per), per) };
@@ -373,7 +392,7 @@ pub(crate) fn conv(
             // instead of 4 short pieces for every channel in turn (1x1 convs with a residual
             // on the 88 x 160 maps 1.3-1.45x faster, measured in `bench_conv`); the `KC × NB`
             // block is read from L2 once per channel block, the `MR × KC` weights stay in L1.
-            for mb in m_lo..m_hi {
+            for mb in c.m_lo..c.m_hi {
                 let rows = MR.min(cout - mb * MR);
                 let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
                 let bias = &wts.bias[mb * MR..(mb + 1) * MR];

@@ -85,7 +85,7 @@ fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
     let h = img.len() / w.max(1);
     let mut strip = [f32::NEG_INFINITY; STRIP];
     if (win.k, win.stride, win.pad) == (3, 2, 1) && w + 2 <= STRIP {
-        return pool_plane_k3s2p1(img, w, &mut strip[..w + 2], out);
+        return pool_plane_k3s2p1(img, w, ow, &mut strip[..w + 2], out);
     }
     for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
         let (y0, y1) = win.span(oy, h);
@@ -122,12 +122,10 @@ fn pool_plane(img: &[f32], w: usize, win: &Window, ow: usize, out: &mut [f32]) {
 /// `strip[1..=w]` between two `-inf` pads, so output column `ox` is the max of
 /// `strip[2·ox..2·ox + 3]` with no clipping: one fixed-stride loop the compiler vectorises
 /// (the general per-column window walk was most of the pool's time).
-fn pool_plane_k3s2p1(img: &[f32], w: usize, strip: &mut [f32], out: &mut [f32]) {
+fn pool_plane_k3s2p1(img: &[f32], w: usize, ow: usize, strip: &mut [f32], out: &mut [f32]) {
     let h = img.len() / w.max(1);
-    let ow = pool_out_size(w, 3, 2, 1);
-    let (first, last) = (0, w + 1);
-    strip[first] = f32::NEG_INFINITY;
-    strip[last] = f32::NEG_INFINITY;
+    strip[0] = f32::NEG_INFINITY;
+    strip[w + 1] = f32::NEG_INFINITY;
     for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
         let y0 = (2 * oy).saturating_sub(1);
         let y1 = (2 * oy + 2).min(h);

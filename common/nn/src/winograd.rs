@@ -24,7 +24,7 @@
 //! transform by up to 8, so it loses about three more bits: measured 4e-6 to 9e-6 at 64 to
 //! 512 input channels (the comparison tests bound both at 1e-4 relative).
 
-use crate::conv_gemm::{self, NR, Packed};
+use crate::conv_gemm::{self, NR, Packed, Residual};
 use crate::parallel::{self, SyncPtr};
 
 /// Tiles per task (one micro-panel).
@@ -144,10 +144,10 @@ impl WinogradWeights {
 }
 
 /// The Winograd convolution of `n` images `x [n, cin, h, w]` → `out [n, cout, h, w]` (3×3,
-/// stride 1, padding 1), `+ residual` (or `+ out` itself with `flags[0]`, accumulate), ReLU
-/// (`flags[1]`); `scratch` holds `threads · scratch_per_thread()` floats. With `flags[2]`
-/// (channels-last) each image of `out` (and of `residual`) is `[h, w, cout]` instead: the
-/// output transform scatters into that layout directly.
+/// stride 1, padding 1), `+ residual` (a buffer, or `out`'s own values), ReLU (`flags[0]`);
+/// `scratch` holds `threads · scratch_per_thread()` floats. With `flags[1]` (channels-last)
+/// each image of `out` (and of a residual buffer) is `[h, w, cout]` instead: the output
+/// transform scatters into that layout directly.
 ///
 /// # Panics
 /// If a buffer is too short or the packed kernel is unavailable (callers check first).
@@ -159,8 +159,8 @@ pub(crate) fn conv(
     h: usize,
     w: usize,
     out: &mut [f32],
-    residual: Option<&[f32]>,
-    flags: [bool; 3],
+    residual: Residual<'_>,
+    flags: [bool; 2],
     scratch: &mut [f32],
     threads: usize,
 ) {
@@ -178,8 +178,8 @@ type TilesFn = fn(
     usize,
     [usize; 2],
     &mut [f32],
-    Option<&[f32]>,
-    [bool; 3],
+    Residual<'_>,
+    [bool; 2],
     &mut [f32],
     usize,
 );
@@ -192,11 +192,12 @@ fn conv_tiles<const M: usize, const A: usize>(
     n: usize,
     [h, w]: [usize; 2],
     out: &mut [f32],
-    residual: Option<&[f32]>,
-    [accumulate, relu, channels_last]: [bool; 3],
+    residual: Residual<'_>,
+    [relu, channels_last]: [bool; 2],
     scratch: &mut [f32],
     threads: usize,
 ) {
+    let (accumulate, residual) = (residual.in_place(), residual.buffer());
     let (cin, cout) = (wts.cin, wts.cout);
     let (in_len, out_len) = (cin * h * w, cout * h * w);
     assert!(x.len() >= n * in_len && out.len() >= n * out_len);
