@@ -15,7 +15,7 @@ use crate::matmul::{matmul_atwt, matmul_nn};
 use crate::norm::NORM_EPS;
 use crate::parallel;
 use crate::precision::{Bf16Kernel, Precision, bf16_kernel, round_bf16};
-use crate::seq::ensure;
+use crate::seq::{ensure, ensure_aligned};
 use crate::weights::{Init, Tensor, Vb};
 use crate::winograd::{self, WinogradTile, WinogradWeights};
 
@@ -429,7 +429,7 @@ impl Conv2d {
         {
             let g = self.geom(h, w, oh, ow);
             let threads = Self::threads_for(len.saturating_mul(g.k()));
-            let pack = ensure(
+            let pack = ensure_aligned(
                 &mut scratch.pack,
                 threads * PackedBf16::scratch_per_thread(),
             );
@@ -438,7 +438,7 @@ impl Conv2d {
         }
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let threads = Self::threads_for(len.saturating_mul(self.in_ch * 9));
-            let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
+            let buf = ensure_aligned(&mut scratch.pack, threads * wg.scratch_per_thread());
             winograd::conv(wg, x, n, h, w, out, res, [relu, false], buf, threads);
             return (oh, ow);
         }
@@ -446,7 +446,8 @@ impl Conv2d {
             Some(packed) => {
                 let g = self.geom(h, w, oh, ow);
                 let threads = Self::threads_for(len.saturating_mul(g.k()));
-                let pack = ensure(&mut scratch.pack, threads * Packed::scratch_per_thread());
+                let pack =
+                    ensure_aligned(&mut scratch.pack, threads * Packed::scratch_per_thread());
                 conv_gemm::conv(&g, packed, x, n, out, res, relu, pack, threads);
             }
             None => {
@@ -498,7 +499,7 @@ impl Conv2d {
         let (oh, ow) = self.check_dims(x, 1, h, w, out);
         if let Some(wg) = self.winograd.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
             let threads = Self::threads_for((self.out_ch * oh * ow).saturating_mul(self.in_ch * 9));
-            let buf = ensure(&mut scratch.pack, threads * wg.scratch_per_thread());
+            let buf = ensure_aligned(&mut scratch.pack, threads * wg.scratch_per_thread());
             winograd::conv(
                 wg,
                 x,
@@ -937,6 +938,10 @@ mod tests {
             (300, 70, 1, 1, 0, 11, 20),
             (9, 24, 1, 2, 0, 15, 22),
             (64, 32, 3, 1, 1, 4, 4),
+            // AMX: a deep field in more than one position block (four panels of 1152 pairs)
+            // and one deeper than a panel of its buffer (two depth blocks)
+            (256, 20, 3, 1, 1, 12, 20),
+            (1300, 18, 3, 1, 1, 5, 7),
         ];
         let native = bf16_kernel();
         if native.is_none() {

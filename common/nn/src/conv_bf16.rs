@@ -2,12 +2,14 @@
 //! fp32 accumulation, with the fp32 kernel's fused epilogue (bias, residual add, ReLU).
 //!
 //! **AMX**: the same pair panels, read as three 16-pair × 16-position B tiles side by side
-//! (row stride 192 bytes); the weights row-major as pairs (`[⌈cout/16⌉·16][⌈K/2⌉ + 16]`, zero
-//! padded) read as 16-channel × 16-pair A tiles; per 32 receptive-field rows one A load,
-//! three B loads and three `tdpbf16ps` into three 16×16 fp32 C tiles (16 channels × 48
-//! positions). The pair panels are zero padded to whole 16-pair groups. The C tiles go through
-//! a per-thread buffer into the AVX-512 epilogue. Each task loads the tile configuration and
-//! releases the tile state when done.
+//! (row stride 192 bytes), but holding the whole receptive field (up to [`AMX_BH`] words per
+//! thread; the position block shrinks to fit, see [`amx_blocks`]); the weights as contiguous
+//! 16-channel × 16-pair A tiles (`[⌈cout/16⌉][⌈K/32⌉][16][16]` pairs, zero padded). Per 32
+//! receptive-field rows one A load, three B loads and three `tdpbf16ps` into three 16×16 fp32
+//! C tiles (16 channels × 48 positions), which stay in the tile unit over the whole depth: the
+//! output is stored once, through a per-thread buffer into the AVX-512 epilogue (not once per
+//! 128-row block as in the fp32 kernel, whose C lives in registers). Each task loads the tile
+//! configuration and releases the tile state when done.
 //!
 //! **AVX512-BF16**:
 //! Same blocking as [`crate::conv_gemm`] (8 output channels × 48 positions per micro-tile,
@@ -32,12 +34,33 @@ use crate::precision::{Bf16Kernel, bf16_bits};
 const MT: usize = 16;
 /// Pairs of one AMX tile step (32 receptive-field rows).
 const KT: usize = 16;
+/// Words (bf16 pairs) of the AMX kernel's per-thread pair-panel buffer: 1 MiB, half this
+/// CPU's L2, so that one position block's panels over the whole receptive field stay there
+/// while every 16-channel block reads them.
+const AMX_BH: usize = 1 << 18;
+
+/// The AMX kernel's blocking for `k2` receptive-field pairs: (pairs per depth block, a
+/// multiple of [`KT`]; positions per block, a multiple of [`NR`] in `NR..=NB`). One depth
+/// block holds the whole (padded) field unless a single panel of it exceeds [`AMX_BH`].
+fn amx_blocks(k2: usize) -> (usize, usize) {
+    let cap = (AMX_BH / NR) / KT * KT;
+    let kd2 = k2.next_multiple_of(KT).min(cap);
+    let nb = (AMX_BH / (kd2 * NR) * NR).clamp(NR, NB);
+    (kd2, nb)
+}
+
+/// One cache line of bf16 pairs: the packed weights are a `Vec` of these, so every AMX A tile
+/// row (64 bytes) lies in one line.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Line([u32; 16]);
 
 /// A conv's weights as bf16 pairs for one kernel, and the bias padded to whole panels.
 #[derive(Clone, Debug)]
 pub(crate) struct PackedBf16 {
-    /// AVX512-BF16: `[cout/MR][k2][MR]`; AMX: `[cout/MT·MT][k2 + KT]` row-major.
-    a: Vec<u32>,
+    /// AVX512-BF16: `[cout/MR][k2][MR]`; AMX: `[cout/MT][⌈k2/KT⌉][MT][KT]` (one A tile
+    /// after the other); zero padded to whole lines.
+    a: Vec<Line>,
     bias: Vec<f32>,
     cout: usize,
     /// Pairs of the receptive field, `⌈K/2⌉`.
@@ -71,22 +94,25 @@ impl PackedBf16 {
         let amx = kernel == Bf16Kernel::Amx;
         let mr = if amx { MT } else { MR };
         let (mblocks, k2) = (cout.div_ceil(mr), k.div_ceil(2));
-        let stride = k2 + KT;
-        let mut a = vec![
-            0u32;
-            if amx {
-                mblocks * MT * stride
-            } else {
-                mblocks * k2 * MR
-            }
-        ];
+        let steps = k2.div_ceil(KT);
+        let words = if amx {
+            mblocks * steps * MT * KT
+        } else {
+            mblocks * k2 * MR
+        };
+        let mut lines = vec![Line([0; 16]); words.div_ceil(16)];
+        let a = lines.as_mut_slice();
+        // SAFETY: `Line` is `repr(C)` over 16 u32 with no padding (64 bytes): the lines are
+        // `16 · len` contiguous, initialised u32 words, borrowed mutably once here.
+        let a =
+            unsafe { std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u32>(), a.len() * 16) };
         for co in 0..cout {
-            let (mb, i) = (co / MR, co % MR);
+            let (mb, i) = (co / mr, co % mr);
             let row = &weight[co * k..(co + 1) * k];
             for r2 in 0..k2 {
                 let hi = row.get(2 * r2 + 1).copied().unwrap_or(0.0);
                 let at = if amx {
-                    co * stride + r2
+                    ((mb * steps + r2 / KT) * MT + i) * KT + r2 % KT
                 } else {
                     (mb * k2 + r2) * MR + i
                 };
@@ -98,7 +124,7 @@ impl PackedBf16 {
             b[..cout].copy_from_slice(&bias[..cout]);
         }
         Self {
-            a,
+            a: lines,
             bias: b,
             cout,
             k2,
@@ -106,10 +132,21 @@ impl PackedBf16 {
         }
     }
 
+    /// The packed weights as words.
+    fn a(&self) -> &[u32] {
+        // SAFETY: as in `new`: the lines are contiguous initialised u32 words.
+        unsafe { std::slice::from_raw_parts(self.a.as_ptr().cast::<u32>(), self.a.len() * 16) }
+    }
+
     /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block, its
-    /// bf16-pair panels and the AMX kernel's C tiles.
+    /// bf16-pair panels (the AMX kernel's over the whole depth) and the AMX kernel's C tiles.
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB + KC.div_ceil(2) * NB + MT * NR
+        KC * NB + Self::pair_words() + MT * NR
+    }
+
+    /// Words of the per-thread pair-panel buffer.
+    fn pair_words() -> usize {
+        AMX_BH.max(KC.div_ceil(2) * NB)
     }
 }
 
@@ -158,10 +195,11 @@ pub(crate) fn conv(
     }
     let amx = wts.amx;
     let mr = if amx { MT } else { MR };
-    let grid = TaskGrid::new(n, p, cout.div_ceil(mr), mr, threads);
+    let k2 = wts.k2;
+    let (kd2, nb_max) = if amx { amx_blocks(k2) } else { (0, NB) };
+    let grid = TaskGrid::with_block(n, p, cout.div_ceil(mr), mr, threads, nb_max);
     let outp = SyncPtr(out.as_mut_ptr());
     let packp = SyncPtr(pack.as_mut_ptr());
-    let k2 = wts.k2;
     let task = |t: usize, thread: usize| {
         let Some(c) = grid.task(t) else {
             return;
@@ -172,65 +210,94 @@ pub(crate) fn conv(
         // viewed as u32 words (same size and alignment, every bit pattern valid).
         let (f, bh, ctile) = unsafe {
             let base = pk.0.add(thread * per);
-            let half = KC.div_ceil(2) * NB;
+            let half = PackedBf16::pair_words();
             (
                 std::slice::from_raw_parts_mut(base, KC * NB),
                 std::slice::from_raw_parts_mut(base.add(KC * NB).cast::<u32>(), half),
                 std::slice::from_raw_parts_mut(base.add(KC * NB + half), MT * NR),
             )
         };
+        let ximg = &x[img * in_len..(img + 1) * in_len];
+        let panels = nb.div_ceil(NR);
         if amx {
             // SAFETY: AMX is available and permitted (asserted above).
             unsafe { amx_begin() };
-        }
-        let ximg = &x[img * in_len..(img + 1) * in_len];
-        let panels = nb.div_ceil(NR);
-        let kstep = depth_step_even(k);
-        let mut kb = 0;
-        while kb < k {
-            let kc = kstep.min(k - kb);
-            let kc2 = kc.div_ceil(2);
-            // AMX reads whole 16-pair tiles: the panels are zero padded to them.
-            let kc2p = if amx { kc2.next_multiple_of(KT) } else { kc2 };
-            pack_b(g, ximg, kb, kc, p0, nb, f);
-            // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
-            // panels of `kc2p ≤ KC/2` rows; AVX512-BF16 is present (asserted above).
-            unsafe { to_pairs(f, bh, panels, kc, kc2p) };
-            // Channel block outer, positions inner, as in the fp32 kernel (`conv_gemm`): each
-            // output row is written in one run of `nb` positions.
-            for mb in c.m_lo..c.m_hi {
-                for panel in 0..panels {
-                    let cols = NR.min(nb - panel * NR);
-                    let b = &bh[panel * kc2p * NR..(panel + 1) * kc2p * NR];
-                    let c_off = (img * cout + mb * mr) * p + p0 + panel * NR;
-                    let res = residual.map(|r| &r[c_off..]);
-                    if amx {
-                        let rows = MT.min(cout - mb * MT);
-                        let stride = k2 + KT;
-                        let a = &wts.a[mb * MT * stride + kb / 2..];
-                        // SAFETY: `a` has 16 rows of `stride ≥ kb/2 + kc2p` words from here
-                        // (the packing pads by KT), `b` `kc2p` rows of NR words, `ctile`
-                        // MT·NR floats; the out tile is this task's alone (as below).
+            let steps = k2.div_ceil(KT);
+            // Depth blocks of `kd2` pairs (one, unless a panel of the whole field exceeds the
+            // buffer); each is packed in fp32 chunks of at most KC rows into its pair panels.
+            let mut kd0 = 0;
+            while kd0 < k {
+                let kd = (2 * kd2).min(k - kd0);
+                let prow = kd.div_ceil(2).next_multiple_of(KT);
+                let kstep = depth_step_even(kd);
+                let mut kb = kd0;
+                while kb < kd0 + kd {
+                    let kc = kstep.min(kd0 + kd - kb);
+                    pack_b(g, ximg, kb, kc, p0, nb, f);
+                    // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`; `bh` holds
+                    // `panels · prow · NR ≤ AMX_BH` words (`amx_blocks`); `kb - kd0` is even
+                    // (even chunks) and `(kb - kd0)/2 + ⌈kc/2⌉ ≤ prow`; AVX512-BF16 present.
+                    unsafe {
+                        to_pairs(f, bh, panels, kc, (kb - kd0) / 2, prow, kb + kc == kd0 + kd)
+                    };
+                    kb += kc;
+                }
+                for mb in c.m_lo..c.m_hi {
+                    let rows = MT.min(cout - mb * MT);
+                    let a = &wts.a()[((mb * steps + kd0 / 2 / KT) * MT * KT)..];
+                    for panel in 0..panels {
+                        let cols = NR.min(nb - panel * NR);
+                        let b = &bh[panel * prow * NR..(panel + 1) * prow * NR];
+                        let c_off = (img * cout + mb * MT) * p + p0 + panel * NR;
+                        let res = residual.map(|r| &r[c_off..]);
+                        // SAFETY: `a` holds this channel block's `prow / KT` A tiles from
+                        // here (the packing pads to whole tiles), `b` `prow` rows of NR
+                        // words, `ctile` MT·NR floats; the out tile (rows × cols at row
+                        // stride p from c_off) lies inside `out` and is this task's alone
+                        // (tasks cover disjoint (image, positions, channel-block) ranges).
                         unsafe {
-                            amx_tiles(kc2p / KT, a.as_ptr(), stride, b.as_ptr(), ctile);
+                            amx_tiles(prow / KT, a.as_ptr(), b.as_ptr(), ctile);
                             store_tile(
                                 ctile.as_ptr(),
                                 o.0.add(c_off),
                                 p,
                                 rows,
                                 cols,
-                                kb == 0 && !accumulate,
-                                kb + kc == k,
+                                kd0 == 0 && !accumulate,
+                                kd0 + kd == k,
                                 wts.bias[mb * MT..].as_ptr(),
                                 res.map_or(std::ptr::null(), |r| r.as_ptr()),
                                 relu,
                             );
                         }
-                        continue;
                     }
-                    let rows = MR.min(cout - mb * MR);
-                    let a = &wts.a[(mb * k2 + kb / 2) * MR..(mb * k2 + kb / 2 + kc2) * MR];
-                    let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+                }
+                kd0 += kd;
+            }
+            // SAFETY: AMX is available (asserted above).
+            unsafe { amx_end() };
+            return;
+        }
+        let kstep = depth_step_even(k);
+        let mut kb = 0;
+        while kb < k {
+            let kc = kstep.min(k - kb);
+            let kc2 = kc.div_ceil(2);
+            pack_b(g, ximg, kb, kc, p0, nb, f);
+            // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
+            // panels of `kc2 ≤ KC/2` rows; AVX512-BF16 is present (asserted above).
+            unsafe { to_pairs(f, bh, panels, kc, 0, kc2, false) };
+            // Channel block outer, positions inner, as in the fp32 kernel (`conv_gemm`): each
+            // output row is written in one run of `nb` positions.
+            for mb in c.m_lo..c.m_hi {
+                let rows = MR.min(cout - mb * MR);
+                let a = &wts.a()[(mb * k2 + kb / 2) * MR..(mb * k2 + kb / 2 + kc2) * MR];
+                let bias = &wts.bias[mb * MR..(mb + 1) * MR];
+                for panel in 0..panels {
+                    let cols = NR.min(nb - panel * NR);
+                    let b = &bh[panel * kc2 * NR..(panel + 1) * kc2 * NR];
+                    let c_off = (img * cout + mb * MR) * p + p0 + panel * NR;
+                    let res = residual.map(|r| &r[c_off..]);
                     // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
                     // `out` (asserted lengths) and belongs to this task alone (tasks cover
                     // disjoint (image, positions, channel-block) ranges); AVX512-BF16 is present.
@@ -254,29 +321,32 @@ pub(crate) fn conv(
             }
             kb += kc;
         }
-        if amx {
-            // SAFETY: AMX is available (asserted above).
-            unsafe { amx_end() };
-        }
     };
     parallel::parallel_for(grid.tasks(), threads, &task);
     crate::matmul::clear_upper_simd_state();
 }
 
-/// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair panels
-/// `bh[(panel·kc2p + r₂)·NR + q]` (nearest-even; an odd `kc`'s last pair has a 0 high half;
-/// pairs `⌈kc/2⌉..kc2p` are 0).
+/// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair rows
+/// `bh[(panel·prow + r0 + r₂)·NR + q]`, `r₂ < ⌈kc/2⌉` (nearest-even; an odd `kc`'s last pair
+/// has a 0 high half); with `pad`, rows `r0 + ⌈kc/2⌉..prow` of each panel are zeroed.
 ///
 /// # Safety
 /// AVX512-BF16 (with AVX512-BW) must be available; `f` holds `panels·kc·NR` floats and `bh`
-/// `panels·kc2p·NR` words, `kc2p ≥ ⌈kc/2⌉`.
+/// `panels·prow·NR` words, `r0 + ⌈kc/2⌉ ≤ prow`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize, kc2p: usize) {
+unsafe fn to_pairs(
+    f: &[f32],
+    bh: &mut [u32],
+    panels: usize,
+    kc: usize,
+    r0: usize,
+    prow: usize,
+    pad: bool,
+) {
     use std::arch::x86_64::*;
     let kc2 = kc.div_ceil(2);
-    assert!(kc2p >= kc2 && f.len() >= panels * kc * NR && bh.len() >= panels * kc2p * NR);
-    // Lane 2q takes element q (the low row), lane 2q+1 element 16 + q (the high row).
+    assert!(r0 + kc2 <= prow && f.len() >= panels * kc * NR && bh.len() >= panels * prow * NR);
     let mut idx = [0i16; 32];
     for (i, v) in idx.iter_mut().enumerate() {
         *v = ((i / 2) + 16 * (i % 2)) as i16;
@@ -286,12 +356,13 @@ unsafe fn to_pairs(f: &[f32], bh: &mut [u32], panels: usize, kc: usize, kc2p: us
         let idx = _mm512_loadu_si512(idx.as_ptr().cast());
         let zero = _mm512_setzero_ps();
         for panel in 0..panels {
-            let pad = (panel * kc2p + kc2) * NR..(panel + 1) * kc2p * NR;
-            bh[pad].fill(0);
+            if pad {
+                bh[(panel * prow + r0 + kc2) * NR..(panel + 1) * prow * NR].fill(0);
+            }
             for r2 in 0..kc2 {
                 let lo = f.as_ptr().add((panel * kc + 2 * r2) * NR);
                 let has_hi = 2 * r2 + 1 < kc;
-                let dst = bh.as_mut_ptr().add((panel * kc2p + r2) * NR);
+                let dst = bh.as_mut_ptr().add((panel * prow + r0 + r2) * NR);
                 for v in 0..NR / 16 {
                     let l = _mm512_loadu_ps(lo.add(16 * v));
                     let h = if has_hi {
@@ -410,17 +481,17 @@ unsafe fn amx_end() {
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
 }
 
-/// `ctile[16][48] = A · B` on the tile unit: `steps` × (one A tile of 16 rows at `a` with row
-/// stride `lda` words, three B tiles of 16 rows at `b` + 0/16/32 words with row stride NR,
-/// three `tdpbf16ps`), the three C tiles stored side by side (row stride NR floats).
+/// `ctile[16][48] = A · B` on the tile unit: `steps` × (one contiguous A tile of 16 rows × 64
+/// bytes at `a` + 256 words per step, three B tiles of 16 rows at `b` + 0/16/32 words with row
+/// stride NR, three `tdpbf16ps`), the three C tiles stored side by side (row stride NR floats).
 ///
 /// # Safety
-/// [`amx_begin`] ran on this thread; `a` addresses 16 rows of `16·steps` words at stride
-/// `lda`, `b` `16·steps` rows of NR words, `ctile` MT·NR floats.
+/// [`amx_begin`] ran on this thread; `a` addresses `256·steps` words, `b` `16·steps` rows of NR
+/// words, `ctile` MT·NR floats.
 #[cfg(target_arch = "x86_64")]
-unsafe fn amx_tiles(steps: usize, a: *const u32, lda: usize, b: *const u32, ctile: &mut [f32]) {
+unsafe fn amx_tiles(steps: usize, a: *const u32, b: *const u32, ctile: &mut [f32]) {
     assert!(ctile.len() >= MT * NR);
-    let (sa, sb) = (lda * 4, NR * 4);
+    let (sa, sb) = (KT * 4, NR * 4);
     // SAFETY: extents as documented by the caller; tiles 0..6 are configured 16 × 64 bytes.
     unsafe {
         std::arch::asm!(
@@ -430,7 +501,7 @@ unsafe fn amx_tiles(steps: usize, a: *const u32, lda: usize, b: *const u32, ctil
             options(nostack, nomem)
         );
         for s in 0..steps {
-            let (ap, bp) = (a.add(s * KT), b.add(s * KT * NR));
+            let (ap, bp) = (a.add(s * MT * KT), b.add(s * KT * NR));
             std::arch::asm!(
                 "tileloadd tmm3, [{a} + {sa}*1]",
                 "tileloadd tmm4, [{b0} + {sb}*1]",
@@ -523,7 +594,7 @@ unsafe fn amx_end() {
 
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn amx_tiles(_steps: usize, _a: *const u32, _lda: usize, _b: *const u32, _c: &mut [f32]) {
+unsafe fn amx_tiles(_steps: usize, _a: *const u32, _b: *const u32, _c: &mut [f32]) {
     unreachable!("conv_bf16::amx_tiles without AMX")
 }
 
@@ -547,7 +618,15 @@ unsafe fn store_tile(
 
 /// Non-x86 builds never call the AVX512-BF16 kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn to_pairs(_f: &[f32], _bh: &mut [u32], _panels: usize, _kc: usize, _kc2p: usize) {
+unsafe fn to_pairs(
+    _f: &[f32],
+    _bh: &mut [u32],
+    _panels: usize,
+    _kc: usize,
+    _r0: usize,
+    _prow: usize,
+    _pad: bool,
+) {
     unreachable!("conv_bf16::to_pairs without AVX512-BF16")
 }
 
@@ -581,20 +660,43 @@ mod tests {
         let w = [1.0, 2.0, 3.0, -1.0, 0.5, 4.0];
         let p = PackedBf16::new(&w, None, 2, 3, Bf16Kernel::Avx512Bf16);
         assert_eq!(p.k2, 2);
-        assert_eq!(p.a[0], 0x4000_3F80); // (2, 1)
-        assert_eq!(p.a[1], 0x3F00_BF80); // (0.5, -1)
-        assert_eq!(p.a[MR], 0x0000_4040); // (0, 3)
-        assert_eq!(p.a[MR + 1], 0x0000_4080); // (0, 4)
-        assert!(p.a[2..MR].iter().all(|&v| v == 0));
+        assert_eq!(p.a()[0], 0x4000_3F80); // (2, 1)
+        assert_eq!(p.a()[1], 0x3F00_BF80); // (0.5, -1)
+        assert_eq!(p.a()[MR], 0x0000_4040); // (0, 3)
+        assert_eq!(p.a()[MR + 1], 0x0000_4080); // (0, 4)
+        assert!(p.a()[2..MR].iter().all(|&v| v == 0));
         assert_eq!(depth_step_even(147), 74);
         assert_eq!(depth_step_even(9), 10.min(KC));
         assert_eq!(depth_step_even(2304) % 2, 0);
-        // AMX: row-major pairs, rows padded by one tile step.
+        // AMX: one 16 x 16 A tile per channel block and 16 pairs, rows of 16 pairs.
         let p = PackedBf16::new(&w, Some(&[0.5, 1.5]), 2, 3, Bf16Kernel::Amx);
-        assert_eq!(p.a.len(), MT * (2 + KT));
-        assert_eq!(&p.a[..3], &[0x4000_3F80, 0x0000_4040, 0]);
-        assert_eq!(&p.a[2 + KT..2 + KT + 2], &[0x3F00_BF80, 0x0000_4080]);
+        assert_eq!(p.a().len(), MT * KT);
+        assert_eq!(&p.a()[..3], &[0x4000_3F80, 0x0000_4040, 0]);
+        assert_eq!(&p.a()[KT..KT + 3], &[0x3F00_BF80, 0x0000_4080, 0]);
         assert_eq!(p.bias.len(), MT);
         assert_eq!(&p.bias[..3], &[0.5, 1.5, 0.0]);
+        // 18 channels, 20 pairs: two channel blocks of two tiles each; channel 17's pair 19
+        // sits in block 1, tile 1, row 1, column 3.
+        let w: Vec<f32> = (0..18 * 40).map(|v| v as f32).collect();
+        let p = PackedBf16::new(&w, None, 18, 40, Bf16Kernel::Amx);
+        assert_eq!(p.a().len(), 2 * 2 * MT * KT);
+        let at = ((2 + 1) * MT + 1) * KT + 3;
+        assert_eq!(p.a()[at], pair(w[17 * 40 + 38], w[17 * 40 + 39]));
+        assert_eq!(p.a()[at + 1], 0);
+        assert_eq!(p.bias.len(), 2 * MT);
+    }
+
+    #[test]
+    fn amx_blocks_keep_one_panel_of_the_whole_field_in_the_buffer() {
+        // the stem (147 rows: 74 pairs) and a 1x1 on 64 channels: the largest block
+        assert_eq!(amx_blocks(74), (80, NB));
+        assert_eq!(amx_blocks(32), (32, NB));
+        // layer3's 3x3 (2304 rows): four panels; layer4's (4608 rows): two
+        assert_eq!(amx_blocks(1152), (1152, 4 * NR));
+        assert_eq!(amx_blocks(2304), (2304, 2 * NR));
+        // deeper than one panel of the buffer: depth blocks of whole tiles, one panel
+        let (kd2, nb) = amx_blocks(6000);
+        assert_eq!((kd2 % KT, nb), (0, NR));
+        assert!(kd2 * NR <= AMX_BH && (kd2 + KT) * NR > AMX_BH);
     }
 }

@@ -74,14 +74,27 @@ impl TaskGrid {
     /// The grid of `n` images of `p` output positions and `mblocks` micro-panels of `mr`
     /// channels, for `threads` threads.
     pub(crate) fn new(n: usize, p: usize, mblocks: usize, mr: usize, threads: usize) -> Self {
+        Self::with_block(n, p, mblocks, mr, threads, NB)
+    }
+
+    /// [`TaskGrid::new`] with position blocks of at most `nb_max` (a multiple of [`NR`],
+    /// at least [`NR`]) instead of [`NB`].
+    pub(crate) fn with_block(
+        n: usize,
+        p: usize,
+        mblocks: usize,
+        mr: usize,
+        threads: usize,
+        nb_max: usize,
+    ) -> Self {
         let want = 4 * threads;
-        let mut pblocks = p.div_ceil(NB);
+        let mut pblocks = p.div_ceil(nb_max);
         if threads > 1 && n * pblocks < want {
             // more, smaller position blocks rather than channel chunks (each chunk packs its
             // block again), down to blocks of MIN_NB positions
-            pblocks = pblocks.max(want.div_ceil(n).min(p / MIN_NB));
+            pblocks = pblocks.max(want.div_ceil(n).min(p / MIN_NB.min(nb_max)));
         }
-        let pstep = p.div_ceil(pblocks.max(1)).next_multiple_of(NR).min(NB);
+        let pstep = p.div_ceil(pblocks.max(1)).next_multiple_of(NR).min(nb_max);
         let pblocks = p.div_ceil(pstep);
         let units = n * pblocks;
         let mchunks = if threads > 1 && units < want {
@@ -690,6 +703,11 @@ mod tests {
         assert_eq!(tasks.len(), 8);
         assert!(tasks.iter().all(|c| (c.m_lo, c.m_hi) == (0, 16)));
         assert_eq!(tasks[7].nb, 3520 - 7 * 480);
+        // a smaller block cap (the AMX kernel's deep receptive fields): blocks of at most 2 panels
+        let g = TaskGrid::with_block(6, 220, 32, 16, 2, 2 * NR);
+        let tasks: Vec<ConvTask> = (0..g.tasks()).filter_map(|t| g.task(t)).collect();
+        assert_eq!(tasks.len(), 6 * 3);
+        assert!(tasks.iter().all(|c| c.nb <= 2 * NR && c.p0 % (2 * NR) == 0));
     }
 
     #[test]

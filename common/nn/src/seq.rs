@@ -48,6 +48,18 @@ pub(crate) fn ensure(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
     &mut v[..n]
 }
 
+/// [`ensure`], but the slice starts on a 64-byte (cache line) boundary: the packed kernels'
+/// 64-byte loads and AMX tile rows then never straddle two lines (the allocator only
+/// promises 16 bytes). Grows `v` by up to 15 floats for that.
+pub(crate) fn ensure_aligned(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    const LINE: usize = 64;
+    if v.len() < n + LINE / 4 {
+        v.resize(n + LINE / 4, 0.0);
+    }
+    let off = v.as_ptr().align_offset(LINE).min(LINE / 4 - 1);
+    &mut v[off..off + n]
+}
+
 /// Builds a [`Seq`] from a vb, numbering modules `0, 1, 2, …` as PyTorch does.
 #[derive(Debug)]
 pub struct SeqBuilder {
