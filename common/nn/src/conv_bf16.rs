@@ -1,15 +1,17 @@
 //! Convolution as a packed bf16 GEMM on AMX tiles (`tdpbf16ps`) or AVX512-BF16 (`vdpbf16ps`),
 //! fp32 accumulation, with the fp32 kernel's fused epilogue (bias, residual add, ReLU).
 //!
-//! **AMX**: the same pair panels, read as three 16-pair × 16-position B tiles side by side
-//! (row stride 192 bytes), but holding the whole receptive field (up to [`AMX_BH`] words per
-//! thread; the position block shrinks to fit, see [`amx_blocks`]); the weights as contiguous
-//! 16-channel × 16-pair A tiles (`[⌈cout/16⌉][⌈K/32⌉][16][16]` pairs, zero padded). Per 32
-//! receptive-field rows one A load, three B loads and three `tdpbf16ps` into three 16×16 fp32
-//! C tiles (16 channels × 48 positions), which stay in the tile unit over the whole depth: the
-//! output is stored once, through a per-thread buffer into the AVX-512 epilogue (not once per
-//! 128-row block as in the fp32 kernel, whose C lives in registers). Each task loads the tile
-//! configuration and releases the tile state when done.
+//! **AMX**: the pair panels re-laid as one 16-position column after the other (each a run of
+//! contiguous 16-pair × 16-position B tiles), holding the whole receptive field (up to
+//! [`AMX_BH`] words per thread; the position block shrinks to fit, see [`amx_blocks`]); the
+//! weights as contiguous 16-channel × 16-pair A tiles (`[⌈cout/16⌉][⌈K/32⌉][16][16]` pairs,
+//! zero padded, 64-byte aligned). Blocks of 2 × 2 tiles (32 channels × 32 positions; 1 × 3,
+//! 16 × 48, below [`DEEP_STEPS`]): per 32 receptive-field rows two A and two B loads and four
+//! `tdpbf16ps` into four 16×16 fp32 C
+//! tiles, which stay in the tile unit over the whole depth: the output is stored once,
+//! through a per-thread buffer into the AVX-512 epilogue (not once per 128-row block as in
+//! the fp32 kernel, whose C lives in registers). Each task loads the tile configuration and
+//! releases the tile state when done.
 //!
 //! **AVX512-BF16**:
 //! Same blocking as [`crate::conv_gemm`] (8 output channels × 48 positions per micro-tile,
@@ -34,6 +36,12 @@ use crate::precision::{Bf16Kernel, bf16_bits};
 const MT: usize = 16;
 /// Pairs of one AMX tile step (32 receptive-field rows).
 const KT: usize = 16;
+/// Tile steps (16 pairs each) from which the AMX kernel takes 2 × 2 tile blocks (32 channels ×
+/// 32 positions: four products per two A and two B loads). Shallower fields (the 1x1 convs on
+/// 64 and 128 channels), whose time is the output's store stream, take 1 × 3 blocks (16
+/// channels × 48 positions, half as many output rows at a time): measured in `bench_conv`,
+/// the 1x1 64->256 with a residual 19-25 ms as 1 × 3 against 30-31 ms as 2 × 2.
+const DEEP_STEPS: usize = 8;
 /// Words (bf16 pairs) of the AMX kernel's per-thread pair-panel buffer: 1 MiB, half this
 /// CPU's L2, so that one position block's panels over the whole receptive field stay there
 /// while every 16-channel block reads them.
@@ -141,7 +149,7 @@ impl PackedBf16 {
     /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block, its
     /// bf16-pair panels (the AMX kernel's over the whole depth) and the AMX kernel's C tiles.
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB + Self::pair_words() + MT * NR
+        KC * NB + Self::pair_words() + 2 * MT * NR
     }
 
     /// Words of the per-thread pair-panel buffer.
@@ -214,7 +222,7 @@ pub(crate) fn conv(
             (
                 std::slice::from_raw_parts_mut(base, KC * NB),
                 std::slice::from_raw_parts_mut(base.add(KC * NB).cast::<u32>(), half),
-                std::slice::from_raw_parts_mut(base.add(KC * NB + half), MT * NR),
+                std::slice::from_raw_parts_mut(base.add(KC * NB + half), 2 * MT * NR),
             )
         };
         let ximg = &x[img * in_len..(img + 1) * in_len];
@@ -238,37 +246,66 @@ pub(crate) fn conv(
                     // `panels · prow · NR ≤ AMX_BH` words (`amx_blocks`); `kb - kd0` is even
                     // (even chunks) and `(kb - kd0)/2 + ⌈kc/2⌉ ≤ prow`; AVX512-BF16 present.
                     unsafe {
-                        to_pairs(f, bh, panels, kc, (kb - kd0) / 2, prow, kb + kc == kd0 + kd)
+                        to_pairs(
+                            f,
+                            bh,
+                            panels,
+                            kc,
+                            (kb - kd0) / 2,
+                            prow,
+                            kb + kc == kd0 + kd,
+                            PairLayout::columns(prow),
+                        )
                     };
                     kb += kc;
                 }
-                for mb in c.m_lo..c.m_hi {
-                    let rows = MT.min(cout - mb * MT);
-                    let a = &wts.a()[((mb * steps + kd0 / 2 / KT) * MT * KT)..];
-                    for panel in 0..panels {
-                        let cols = NR.min(nb - panel * NR);
-                        let b = &bh[panel * prow * NR..(panel + 1) * prow * NR];
-                        let c_off = (img * cout + mb * MT) * p + p0 + panel * NR;
-                        let res = residual.map(|r| &r[c_off..]);
-                        // SAFETY: `a` holds this channel block's `prow / KT` A tiles from
-                        // here (the packing pads to whole tiles), `b` `prow` rows of NR
-                        // words, `ctile` MT·NR floats; the out tile (rows × cols at row
-                        // stride p from c_off) lies inside `out` and is this task's alone
-                        // (tasks cover disjoint (image, positions, channel-block) ranges).
-                        unsafe {
-                            amx_tiles(prow / KT, a.as_ptr(), b.as_ptr(), ctile);
-                            store_tile(
-                                ctile.as_ptr(),
-                                o.0.add(c_off),
-                                p,
-                                rows,
-                                cols,
-                                kd0 == 0 && !accumulate,
-                                kd0 + kd == k,
-                                wts.bias[mb * MT..].as_ptr(),
-                                res.map_or(std::ptr::null(), |r| r.as_ptr()),
-                                relu,
-                            );
+                // 2 × 2 tile blocks: 32 channels × 32 positions, two A and two B tiles per
+                // step for four products (edges 2 × 1, 1 × 2, 1 × 1).
+                let cols16 = nb.div_ceil(16);
+                let tiles = wts.a();
+                let a_at = |mb: usize| ((mb * steps + kd0 / 2 / KT) * MT * KT).min(tiles.len());
+                let (mstep, jstep) = if prow / KT >= DEEP_STEPS {
+                    (2, 2)
+                } else {
+                    (1, 3)
+                };
+                for mb in (c.m_lo..c.m_hi).step_by(mstep) {
+                    let mi = mstep.min(c.m_hi - mb);
+                    let a = [
+                        tiles[a_at(mb)..].as_ptr(),
+                        tiles[a_at(mb + mi - 1)..].as_ptr(),
+                    ];
+                    for j in (0..cols16).step_by(jstep) {
+                        let nj = jstep.min(cols16 - j);
+                        let col = |t: usize| bh[(j + t.min(nj - 1)) * prow * 16..].as_ptr();
+                        let b = [col(0), col(1), col(2)];
+                        // SAFETY: `a` point at channel blocks' `prow / KT` A tiles (the
+                        // packing pads to whole tiles), `b` at 16-position columns of `prow`
+                        // rows of 16 words (`PairLayout::columns`), `ctile` holds
+                        // 2·MT·NR floats.
+                        unsafe { amx_block(prow / KT, a, b, [mi, nj], ctile) };
+                        for i in 0..mi {
+                            let rows = MT.min(cout - (mb + i) * MT);
+                            let cols = (16 * nj).min(nb - 16 * j);
+                            let c_off = (img * cout + (mb + i) * MT) * p + p0 + 16 * j;
+                            let res = residual.map(|r| &r[c_off..]);
+                            // SAFETY: the out tile (rows × cols at row stride p from c_off)
+                            // lies inside `out` and is this task's alone (tasks cover
+                            // disjoint (image, positions, channel-block) ranges).
+                            unsafe {
+                                store_tile(
+                                    ctile[i * MT * NR..].as_ptr(),
+                                    o.0.add(c_off),
+                                    p,
+                                    rows,
+                                    cols,
+                                    kd0 == 0 && !accumulate,
+                                    kd0 + kd == k,
+                                    wts.bias[(mb + i) * MT..].as_ptr(),
+                                    res.map_or(std::ptr::null(), |r| r.as_ptr()),
+                                    relu,
+                                );
+                            }
                         }
                     }
                 }
@@ -286,7 +323,7 @@ pub(crate) fn conv(
             pack_b(g, ximg, kb, kc, p0, nb, f);
             // SAFETY: `f` holds `panels` fp32 panels of `kc × NR`, `bh` room for as many pair
             // panels of `kc2 ≤ KC/2` rows; AVX512-BF16 is present (asserted above).
-            unsafe { to_pairs(f, bh, panels, kc, 0, kc2, false) };
+            unsafe { to_pairs(f, bh, panels, kc, 0, kc2, false, PairLayout::rows(kc2)) };
             // Channel block outer, positions inner, as in the fp32 kernel (`conv_gemm`): each
             // output row is written in one run of `nb` positions.
             for mb in c.m_lo..c.m_hi {
@@ -326,15 +363,47 @@ pub(crate) fn conv(
     crate::matmul::clear_upper_simd_state();
 }
 
-/// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair rows
-/// `bh[(panel·prow + r0 + r₂)·NR + q]`, `r₂ < ⌈kc/2⌉` (nearest-even; an odd `kc`'s last pair
-/// has a 0 high half); with `pad`, rows `r0 + ⌈kc/2⌉..prow` of each panel are zeroed.
+/// Where [`to_pairs`] writes: the 16 words of pair row `r` of a panel's 16-position column
+/// `v` (0..3) start at `panel·panel + r·row + v·col` words.
+#[derive(Clone, Copy, Debug)]
+struct PairLayout {
+    panel: usize,
+    row: usize,
+    col: usize,
+}
+
+impl PairLayout {
+    /// The AVX512-BF16 kernel's: NR-word rows, `prow` rows per panel.
+    fn rows(prow: usize) -> Self {
+        Self {
+            panel: prow * NR,
+            row: NR,
+            col: 16,
+        }
+    }
+
+    /// The AMX kernel's: each 16-position column on its own (`prow` rows of 16 words, one B
+    /// tile after the other), column `3·panel + v`.
+    fn columns(prow: usize) -> Self {
+        Self {
+            panel: 3 * prow * 16,
+            row: 16,
+            col: prow * 16,
+        }
+    }
+}
+
+/// Converts `panels` fp32 panels `f[(panel·kc + kk)·NR + q]` into bf16 pair rows `r0 + r₂`,
+/// `r₂ < ⌈kc/2⌉`, of `bh` laid out as `at` (nearest-even; an odd `kc`'s last pair has a 0 high
+/// half); with `pad`, rows `r0 + ⌈kc/2⌉..prow` of each panel are zeroed.
 ///
 /// # Safety
 /// AVX512-BF16 (with AVX512-BW) must be available; `f` holds `panels·kc·NR` floats and `bh`
-/// `panels·prow·NR` words, `r0 + ⌈kc/2⌉ ≤ prow`.
+/// `panels·prow·NR` words, `r0 + ⌈kc/2⌉ ≤ prow`; `at` is [`PairLayout::rows`] or
+/// [`PairLayout::columns`] of `prow`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn to_pairs(
     f: &[f32],
     bh: &mut [u32],
@@ -343,6 +412,7 @@ unsafe fn to_pairs(
     r0: usize,
     prow: usize,
     pad: bool,
+    at: PairLayout,
 ) {
     use std::arch::x86_64::*;
     let kc2 = kc.div_ceil(2);
@@ -357,13 +427,19 @@ unsafe fn to_pairs(
         let zero = _mm512_setzero_ps();
         for panel in 0..panels {
             if pad {
-                bh[(panel * prow + r0 + kc2) * NR..(panel + 1) * prow * NR].fill(0);
+                for r in r0 + kc2..prow {
+                    for v in 0..NR / 16 {
+                        let w = panel * at.panel + r * at.row + v * at.col;
+                        bh[w..w + 16].fill(0);
+                    }
+                }
             }
             for r2 in 0..kc2 {
                 let lo = f.as_ptr().add((panel * kc + 2 * r2) * NR);
                 let has_hi = 2 * r2 + 1 < kc;
-                let dst = bh.as_mut_ptr().add((panel * prow + r0 + r2) * NR);
+                let row = bh.as_mut_ptr().add(panel * at.panel + (r0 + r2) * at.row);
                 for v in 0..NR / 16 {
+                    let dst = row.add(v * at.col);
                     let l = _mm512_loadu_ps(lo.add(16 * v));
                     let h = if has_hi {
                         _mm512_loadu_ps(lo.add(NR + 16 * v))
@@ -372,7 +448,7 @@ unsafe fn to_pairs(
                     };
                     let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(h, l));
                     let inter = _mm512_permutexvar_epi16(idx, both);
-                    _mm512_storeu_si512(dst.add(16 * v).cast(), inter);
+                    _mm512_storeu_si512(dst.cast(), inter);
                 }
             }
         }
@@ -440,8 +516,8 @@ unsafe fn micro(
     }
 }
 
-/// The 64-byte AMX tile configuration: palette 1, tiles 0..7 of 16 rows × 64 bytes (C: three
-/// 16×16 fp32 tiles, A: 16 channels × 16 pairs, B: three 16 pairs × 16 positions).
+/// The 64-byte AMX tile configuration: palette 1, tiles 0..8 of 16 rows × 64 bytes (C: four
+/// 16×16 fp32 tiles, A: two of 16 channels × 16 pairs, B: two of 16 pairs × 16 positions).
 #[cfg(target_arch = "x86_64")]
 #[repr(C, align(64))]
 struct TileConfig([u8; 64]);
@@ -451,7 +527,7 @@ const TILE_CONFIG: TileConfig = {
     let mut c = [0u8; 64];
     c[0] = 1;
     let mut t = 0;
-    while t < 7 {
+    while t < 8 {
         c[16 + 2 * t] = 64; // bytes per row (u16, little-endian)
         c[48 + t] = 16; // rows
         t += 1;
@@ -481,53 +557,127 @@ unsafe fn amx_end() {
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
 }
 
-/// `ctile[16][48] = A · B` on the tile unit: `steps` × (one contiguous A tile of 16 rows × 64
-/// bytes at `a` + 256 words per step, three B tiles of 16 rows at `b` + 0/16/32 words with row
-/// stride NR, three `tdpbf16ps`), the three C tiles stored side by side (row stride NR floats).
+/// One AMX block over `steps` tile steps: `C[i][j] = Σ A_i · B_j` for `i < shape[0]`,
+/// `j < shape[1]` (each 1 or 2), with A tiles (16 channels × 16 pairs, contiguous, 256 words
+/// per step) from `a[i]` and B tiles (16 pairs × 16 positions, contiguous, 256 words per
+/// step) from `b[j]`; `C[i][j]` is stored at `ctile + i·MT·NR + 16·j` (row stride NR floats).
+/// Tiles 0..3 hold C, 4..5 A, 6..7 B.
 ///
 /// # Safety
-/// [`amx_begin`] ran on this thread; `a` addresses `256·steps` words, `b` `16·steps` rows of NR
-/// words, `ctile` MT·NR floats.
+/// [`amx_begin`] ran on this thread; `a[i]` and `b[j]` address `256·steps` words each,
+/// `ctile` 2·MT·NR floats.
 #[cfg(target_arch = "x86_64")]
-unsafe fn amx_tiles(steps: usize, a: *const u32, b: *const u32, ctile: &mut [f32]) {
-    assert!(ctile.len() >= MT * NR);
-    let (sa, sb) = (KT * 4, NR * 4);
-    // SAFETY: extents as documented by the caller; tiles 0..6 are configured 16 × 64 bytes.
+unsafe fn amx_block(
+    steps: usize,
+    a: [*const u32; 2],
+    b: [*const u32; 3],
+    shape: [usize; 2],
+    ctile: &mut [f32],
+) {
+    assert!(ctile.len() >= 2 * MT * NR);
+    let (s64, sc) = (KT * 4, NR * 4);
+    let c = ctile.as_mut_ptr();
+    // SAFETY (whole body): extents as documented by the caller; tiles 0..7 are configured
+    // 16 × 64 bytes (`TILE_CONFIG`).
     unsafe {
         std::arch::asm!(
             "tilezero tmm0",
             "tilezero tmm1",
             "tilezero tmm2",
+            "tilezero tmm3",
             options(nostack, nomem)
         );
         for s in 0..steps {
-            let (ap, bp) = (a.add(s * MT * KT), b.add(s * KT * NR));
-            std::arch::asm!(
-                "tileloadd tmm3, [{a} + {sa}*1]",
-                "tileloadd tmm4, [{b0} + {sb}*1]",
-                "tileloadd tmm5, [{b1} + {sb}*1]",
-                "tileloadd tmm6, [{b2} + {sb}*1]",
-                "tdpbf16ps tmm0, tmm3, tmm4",
-                "tdpbf16ps tmm1, tmm3, tmm5",
-                "tdpbf16ps tmm2, tmm3, tmm6",
-                a = in(reg) ap,
-                sa = in(reg) sa,
-                b0 = in(reg) bp,
-                b1 = in(reg) bp.add(16),
-                b2 = in(reg) bp.add(32),
-                sb = in(reg) sb,
-                options(nostack, readonly)
+            let (a0, a1) = (a[0].add(s * MT * KT), a[1].add(s * MT * KT));
+            let (b0, b1, b2) = (
+                b[0].add(s * KT * 16),
+                b[1].add(s * KT * 16),
+                b[2].add(s * KT * 16),
             );
+            match shape {
+                [1, 3] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tileloadd tmm5, [{b2} + {s}*1]",
+                    "tdpbf16ps tmm2, tmm4, tmm5",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    b2 = in(reg) b2,
+                    s = in(reg) s64,
+                    options(nostack, readonly)
+                ),
+                [2, 2] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{a1} + {s}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    a0 = in(reg) a0,
+                    a1 = in(reg) a1,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    s = in(reg) s64,
+                    options(nostack, readonly)
+                ),
+                [2, _] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{a1} + {s}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    a0 = in(reg) a0,
+                    a1 = in(reg) a1,
+                    b0 = in(reg) b0,
+                    s = in(reg) s64,
+                    options(nostack, readonly)
+                ),
+                [_, 2] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    s = in(reg) s64,
+                    options(nostack, readonly)
+                ),
+                _ => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    s = in(reg) s64,
+                    options(nostack, readonly)
+                ),
+            }
         }
-        let c = ctile.as_mut_ptr();
+        // C(0, 2) of a 1 × 3 block sits in tmm2, where a 2 × 2 block keeps C(1, 0).
+        let c1 = c.add(16);
+        let c2 = if shape == [1, 3] {
+            c.add(32)
+        } else {
+            c.add(MT * NR)
+        };
         std::arch::asm!(
-            "tilestored [{c0} + {sb}*1], tmm0",
-            "tilestored [{c1} + {sb}*1], tmm1",
-            "tilestored [{c2} + {sb}*1], tmm2",
+            "tilestored [{c0} + {s}*1], tmm0",
+            "tilestored [{c1} + {s}*1], tmm1",
+            "tilestored [{c2} + {s}*1], tmm2",
+            "tilestored [{c3} + {s}*1], tmm3",
             c0 = in(reg) c,
-            c1 = in(reg) c.add(16),
-            c2 = in(reg) c.add(32),
-            sb = in(reg) sb,
+            c1 = in(reg) c1,
+            c2 = in(reg) c2,
+            c3 = in(reg) c.add(MT * NR + 16),
+            s = in(reg) sc,
             options(nostack)
         );
     }
@@ -594,8 +744,14 @@ unsafe fn amx_end() {
 
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn amx_tiles(_steps: usize, _a: *const u32, _b: *const u32, _c: &mut [f32]) {
-    unreachable!("conv_bf16::amx_tiles without AMX")
+unsafe fn amx_block(
+    _steps: usize,
+    _a: [*const u32; 2],
+    _b: [*const u32; 3],
+    _shape: [usize; 2],
+    _c: &mut [f32],
+) {
+    unreachable!("conv_bf16::amx_block without AMX")
 }
 
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
@@ -618,6 +774,7 @@ unsafe fn store_tile(
 
 /// Non-x86 builds never call the AVX512-BF16 kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
 unsafe fn to_pairs(
     _f: &[f32],
     _bh: &mut [u32],
@@ -626,6 +783,7 @@ unsafe fn to_pairs(
     _r0: usize,
     _prow: usize,
     _pad: bool,
+    _at: PairLayout,
 ) {
     unreachable!("conv_bf16::to_pairs without AVX512-BF16")
 }
