@@ -182,6 +182,22 @@ impl Observer {
         panic!("no pid for {stage} in the process table");
     }
 
+    /// Waits until the launcher's table reports every process ready (each holds its topics),
+    /// then returns `stage`'s pid.
+    fn pid_when_all_ready(&self, stage: Stage) -> u32 {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(60) {
+            if let Ok(Some((_, t))) = self.table.latest()
+                && t.all_ready == 1
+                && t.rows[stage.index()].pid != 0
+            {
+                return t.rows[stage.index()].pid;
+            }
+            std::thread::sleep(Duration::from_millis(50)); // polling the table, not data
+        }
+        panic!("the pipeline never reported all processes ready");
+    }
+
     fn pids(&self) -> Vec<u32> {
         let last = self.table.latest().ok().flatten().map(|(_, t)| t);
         last.map(|t| {
@@ -733,7 +749,10 @@ fn a_stage_started_by_hand_into_a_running_pipeline_is_refused() {
     let r = rig("hand", &[]);
     let obs = Observer::new(&r);
     let mut l = launcher(&r, None);
-    let pid = obs.pid_of(Stage::Perception); // the pipeline is up
+    // Every stage of the pipeline holds its topics before the hand-started ones try: with only
+    // the pid known, a hand-started perception could take the topics first (seen on a loaded
+    // 2-core machine: it then ran, and the launcher's own perception was refused).
+    let pid = obs.pid_when_all_ready(Stage::Perception);
     let perception = |cfg: &Path| {
         Command::new(env!("CARGO_BIN_EXE_aligndrive-perception"))
             .arg("--config")
