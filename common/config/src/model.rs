@@ -68,8 +68,9 @@ pub struct ModelConfig {
     /// (`default_time_interval`).
     #[serde(default = "default_bank_default_time_interval")]
     pub bank_default_time_interval: f32,
-    /// Arithmetic of the trunk and FPN convolutions: `"fp32"` (default, the reference) or
-    /// `"bf16"` (bf16 inputs, fp32 accumulation; not an official key). Any other value is
+    /// Arithmetic of the trunk and FPN convolutions and of the large linears (every FFN, the
+    /// longitudinal BlockAR MLPs): `"fp32"` (default, the reference) or `"bf16"` (bf16
+    /// inputs, fp32 accumulation; not an official key). Any other value is
     /// refused naming the key and both allowed values.
     #[serde(default)]
     pub precision: Precision,
@@ -92,7 +93,7 @@ pub enum Winograd {
     F2,
 }
 
-/// `model.precision`: the arithmetic of the convolutions.
+/// `model.precision`: the arithmetic of the convolutions and the large linears.
 #[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {

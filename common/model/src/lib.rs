@@ -18,3 +18,12 @@ pub mod layout;
 pub mod longitudinal;
 pub mod perception;
 pub mod selection;
+
+/// `[model].precision` as the kernels' [`aligndrive_nn::Precision`], resolved for this CPU
+/// (`bf16` falls back to fp32, with one warning, where no bf16 kernel exists).
+pub(crate) fn precision(model: &aligndrive_config::ModelConfig) -> aligndrive_nn::Precision {
+    aligndrive_nn::precision::resolve(match model.precision {
+        aligndrive_config::Precision::Fp32 => aligndrive_nn::Precision::Fp32,
+        aligndrive_config::Precision::Bf16 => aligndrive_nn::Precision::Bf16,
+    })
+}

@@ -21,10 +21,20 @@ use aligndrive_testkit::precision::{compare_precisions, fixture_frames, format_e
 #[global_allocator]
 static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
-/// Largest `max |bf16 − fp32| / max |fp32|` allowed for any real-valued output. bf16 rounds
-/// each input of every conv by ≤ 2⁻⁹ relative; measured at tiny: 2.5e-2 at most
-/// (`det.final_embed`), most outputs below 5e-3 (the printed table; the docs list it).
+/// Largest `max |bf16 − fp32| / max(max |fp32|, SCALE_FLOOR)` allowed for any real-valued
+/// output (over the rows both runs selected, for the longitudinal head's agents). bf16 rounds
+/// each input of every conv and large linear by ≤ 2⁻⁹ relative; measured at tiny: 2.3e-2 at
+/// most (`det.final_embed`), most outputs below 5e-3 (the printed table; the docs list it).
 const REL_BOUND: f32 = 5e-2;
+/// The smallest scale an output's error is taken relative to: the mode logits of generated
+/// weights hover near zero (`path.logits` peaks at 3e-2 at tiny, where its bf16 error is
+/// 1.6e-3), and an error relative to such a peak says nothing about the model.
+const SCALE_FLOOR: f32 = 0.1;
+/// Largest share of the longitudinal head's selected agents (over the frames) that bf16 may
+/// replace by others: its top-k over generated, near-equal confidences can break a tie the
+/// other way (at tiny none is replaced, two swap places; at default more, see the docs). The
+/// agents' rows are compared agent by agent (matched by index).
+const MAX_RESELECTED: f32 = 0.1;
 
 #[test]
 fn tiny_bf16_outputs_stay_close_to_fp32_and_steady_state_allocates_nothing() {
@@ -50,23 +60,35 @@ fn tiny_bf16_outputs_stay_close_to_fp32_and_steady_state_allocates_nothing() {
     );
     assert!(rows.len() > 40, "only {} outputs compared", rows.len());
     let bf16_on = bf16_kernel().is_some();
-    let mut moved = 0;
+    let agents = rows
+        .iter()
+        .find(|r| r.name == "long.agent_index")
+        .expect("long.agent_index");
+    assert!(
+        agents.max_ref > 0.0,
+        "the longitudinal head selected no agent"
+    );
+    let picks = cfg.longitudinal.agents_top_k * frames.len();
+    assert!(
+        agents.unmatched as f32 <= MAX_RESELECTED * picks as f32,
+        "bf16 replaced {} of the longitudinal head's {picks} selected agents",
+        agents.unmatched
+    );
     for r in &rows {
         assert!(r.max_abs.is_finite(), "{}: non-finite bf16 error", r.name);
+        let err = r.aligned_abs.unwrap_or(r.max_abs);
         if r.discrete {
-            // Indices, classes, the light state: a rounding could flip a near-tie of a top-k
-            // or an argmax; at tiny none does (checked below).
-            moved += usize::from(r.max_abs > 0.0);
+            // Indices and classes over the agents both runs selected, the light state: exact.
+            assert_eq!(err, 0.0, "{}: bf16 changed an integer output", r.name);
             continue;
         }
+        let rel = err / r.max_ref.max(SCALE_FLOOR);
         assert!(
-            r.rel() <= REL_BOUND,
-            "{}: bf16 relative error {:.3e}",
-            r.name,
-            r.rel()
+            rel <= REL_BOUND,
+            "{}: bf16 relative error {rel:.3e}",
+            r.name
         );
     }
-    assert_eq!(moved, 0, "bf16 changed an integer output (a selection)");
     if bf16_on {
         let features = rows
             .iter()

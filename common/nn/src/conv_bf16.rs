@@ -26,16 +26,15 @@
 //! im2col + the fp32 GEMM): both multiply the same bf16 values exactly and differ only in the order of
 //! the fp32 sums.
 
+use crate::amx::{ATiles, CTILE, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut};
 use crate::conv_gemm::{Geom, KC, MR, NB, NR, Residual, TaskGrid, depth_step, pack_b};
 #[cfg(target_arch = "x86_64")]
 use crate::conv_gemm::{store_row, tail_masks};
 use crate::parallel::{self, SyncPtr};
-use crate::precision::{Bf16Kernel, bf16_bits};
+use crate::precision::Bf16Kernel;
 
 /// Output channels of one AMX tile row block.
 const MT: usize = 16;
-/// Pairs of one AMX tile step (32 receptive-field rows).
-const KT: usize = 16;
 /// Tile steps (16 pairs each) from which the AMX kernel takes 2 × 2 tile blocks (32 channels ×
 /// 32 positions: four products per two A and two B loads). Shallower fields (the 1x1 convs on
 /// 64 and 128 channels), whose time is the output's store stream, take 1 × 3 blocks (16
@@ -56,12 +55,6 @@ fn amx_blocks(k2: usize) -> (usize, usize) {
     let nb = (AMX_BH / (kd2 * NR) * NR).clamp(NR, NB);
     (kd2, nb)
 }
-
-/// One cache line of bf16 pairs: the packed weights are a `Vec` of these, so every AMX A tile
-/// row (64 bytes) lies in one line.
-#[derive(Clone, Copy, Debug)]
-#[repr(C, align(64))]
-struct Line([u32; 16]);
 
 /// A conv's weights as bf16 pairs for one kernel, and the bias padded to whole panels.
 #[derive(Clone, Debug)]
@@ -84,11 +77,6 @@ fn depth_step_even(k: usize) -> usize {
     (s + (s & 1)).min(KC)
 }
 
-/// A pair of bf16 bit patterns in one lane: `lo` in the low half (the even `k`).
-fn pair(lo: f32, hi: f32) -> u32 {
-    u32::from(bf16_bits(lo)) | (u32::from(bf16_bits(hi)) << 16)
-}
-
 impl PackedBf16 {
     /// Rounds `weight [cout, k]` (row-major) to bf16 pairs for `kernel` (AMX or AVX512-BF16;
     /// the portable kernel has no packed form) and keeps `bias [cout]` (none = 0).
@@ -103,17 +91,13 @@ impl PackedBf16 {
         let mr = if amx { MT } else { MR };
         let (mblocks, k2) = (cout.div_ceil(mr), k.div_ceil(2));
         let steps = k2.div_ceil(KT);
-        let words = if amx {
+        let len = if amx {
             mblocks * steps * MT * KT
         } else {
             mblocks * k2 * MR
         };
-        let mut lines = vec![Line([0; 16]); words.div_ceil(16)];
-        let a = lines.as_mut_slice();
-        // SAFETY: `Line` is `repr(C)` over 16 u32 with no padding (64 bytes): the lines are
-        // `16 · len` contiguous, initialised u32 words, borrowed mutably once here.
-        let a =
-            unsafe { std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u32>(), a.len() * 16) };
+        let mut lines = vec![Line([0; 16]); len.div_ceil(16)];
+        let a = words_mut(&mut lines);
         for co in 0..cout {
             let (mb, i) = (co / mr, co % mr);
             let row = &weight[co * k..(co + 1) * k];
@@ -142,14 +126,13 @@ impl PackedBf16 {
 
     /// The packed weights as words.
     fn a(&self) -> &[u32] {
-        // SAFETY: as in `new`: the lines are contiguous initialised u32 words.
-        unsafe { std::slice::from_raw_parts(self.a.as_ptr().cast::<u32>(), self.a.len() * 16) }
+        words(&self.a)
     }
 
     /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block, its
     /// bf16-pair panels (the AMX kernel's over the whole depth) and the AMX kernel's C tiles.
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB + Self::pair_words() + 2 * MT * NR
+        KC * NB + Self::pair_words() + CTILE
     }
 
     /// Words of the per-thread pair-panel buffer.
@@ -222,7 +205,7 @@ pub(crate) fn conv(
             (
                 std::slice::from_raw_parts_mut(base, KC * NB),
                 std::slice::from_raw_parts_mut(base.add(KC * NB).cast::<u32>(), half),
-                std::slice::from_raw_parts_mut(base.add(KC * NB + half), 2 * MT * NR),
+                std::slice::from_raw_parts_mut(base.add(KC * NB + half), CTILE),
             )
         };
         let ximg = &x[img * in_len..(img + 1) * in_len];
@@ -271,18 +254,22 @@ pub(crate) fn conv(
                 };
                 for mb in (c.m_lo..c.m_hi).step_by(mstep) {
                     let mi = mstep.min(c.m_hi - mb);
-                    let a = [
-                        tiles[a_at(mb)..].as_ptr(),
-                        tiles[a_at(mb + mi - 1)..].as_ptr(),
-                    ];
+                    let a = ATiles {
+                        rows: [
+                            tiles[a_at(mb)..].as_ptr(),
+                            tiles[a_at(mb + mi - 1)..].as_ptr(),
+                        ],
+                        stride: KT * 4,
+                        step: MT * KT,
+                    };
                     for j in (0..cols16).step_by(jstep) {
                         let nj = jstep.min(cols16 - j);
                         let col = |t: usize| bh[(j + t.min(nj - 1)) * prow * 16..].as_ptr();
                         let b = [col(0), col(1), col(2)];
-                        // SAFETY: `a` point at channel blocks' `prow / KT` A tiles (the
-                        // packing pads to whole tiles), `b` at 16-position columns of `prow`
-                        // rows of 16 words (`PairLayout::columns`), `ctile` holds
-                        // 2·MT·NR floats.
+                        // SAFETY: `a` points at channel blocks' `prow / KT` contiguous A tiles
+                        // (the packing pads to whole tiles), `b` at 16-position columns of
+                        // `prow` rows of 16 words (`PairLayout::columns`), `ctile` holds
+                        // CTILE floats (row stride CT = NR).
                         unsafe { amx_block(prow / KT, a, b, [mi, nj], ctile) };
                         for i in 0..mi {
                             let rows = MT.min(cout - (mb + i) * MT);
@@ -516,173 +503,6 @@ unsafe fn micro(
     }
 }
 
-/// The 64-byte AMX tile configuration: palette 1, tiles 0..8 of 16 rows × 64 bytes (C: four
-/// 16×16 fp32 tiles, A: two of 16 channels × 16 pairs, B: two of 16 pairs × 16 positions).
-#[cfg(target_arch = "x86_64")]
-#[repr(C, align(64))]
-struct TileConfig([u8; 64]);
-
-#[cfg(target_arch = "x86_64")]
-const TILE_CONFIG: TileConfig = {
-    let mut c = [0u8; 64];
-    c[0] = 1;
-    let mut t = 0;
-    while t < 8 {
-        c[16 + 2 * t] = 64; // bytes per row (u16, little-endian)
-        c[48 + t] = 16; // rows
-        t += 1;
-    }
-    TileConfig(c)
-};
-
-/// Loads [`TILE_CONFIG`] on this thread.
-///
-/// # Safety
-/// AMX must be available and this process permitted the tile state.
-#[cfg(target_arch = "x86_64")]
-unsafe fn amx_begin() {
-    // SAFETY: a valid 64-byte-aligned palette-1 configuration (caller: AMX present).
-    unsafe {
-        std::arch::asm!("ldtilecfg [{0}]", in(reg) TILE_CONFIG.0.as_ptr(), options(nostack));
-    }
-}
-
-/// Releases this thread's tile state.
-///
-/// # Safety
-/// AMX must be available.
-#[cfg(target_arch = "x86_64")]
-unsafe fn amx_end() {
-    // SAFETY: TILERELEASE only returns the tiles to their init state.
-    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
-}
-
-/// One AMX block over `steps` tile steps: `C[i][j] = Σ A_i · B_j` for `i < shape[0]`,
-/// `j < shape[1]` (each 1 or 2), with A tiles (16 channels × 16 pairs, contiguous, 256 words
-/// per step) from `a[i]` and B tiles (16 pairs × 16 positions, contiguous, 256 words per
-/// step) from `b[j]`; `C[i][j]` is stored at `ctile + i·MT·NR + 16·j` (row stride NR floats).
-/// Tiles 0..3 hold C, 4..5 A, 6..7 B.
-///
-/// # Safety
-/// [`amx_begin`] ran on this thread; `a[i]` and `b[j]` address `256·steps` words each,
-/// `ctile` 2·MT·NR floats.
-#[cfg(target_arch = "x86_64")]
-unsafe fn amx_block(
-    steps: usize,
-    a: [*const u32; 2],
-    b: [*const u32; 3],
-    shape: [usize; 2],
-    ctile: &mut [f32],
-) {
-    assert!(ctile.len() >= 2 * MT * NR);
-    let (s64, sc) = (KT * 4, NR * 4);
-    let c = ctile.as_mut_ptr();
-    // SAFETY (whole body): extents as documented by the caller; tiles 0..7 are configured
-    // 16 × 64 bytes (`TILE_CONFIG`).
-    unsafe {
-        std::arch::asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
-        for s in 0..steps {
-            let (a0, a1) = (a[0].add(s * MT * KT), a[1].add(s * MT * KT));
-            let (b0, b1, b2) = (
-                b[0].add(s * KT * 16),
-                b[1].add(s * KT * 16),
-                b[2].add(s * KT * 16),
-            );
-            match shape {
-                [1, 3] => std::arch::asm!(
-                    "tileloadd tmm4, [{a0} + {s}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tileloadd tmm5, [{b2} + {s}*1]",
-                    "tdpbf16ps tmm2, tmm4, tmm5",
-                    a0 = in(reg) a0,
-                    b0 = in(reg) b0,
-                    b1 = in(reg) b1,
-                    b2 = in(reg) b2,
-                    s = in(reg) s64,
-                    options(nostack, readonly)
-                ),
-                [2, 2] => std::arch::asm!(
-                    "tileloadd tmm4, [{a0} + {s}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm5, [{a1} + {s}*1]",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tdpbf16ps tmm3, tmm5, tmm7",
-                    a0 = in(reg) a0,
-                    a1 = in(reg) a1,
-                    b0 = in(reg) b0,
-                    b1 = in(reg) b1,
-                    s = in(reg) s64,
-                    options(nostack, readonly)
-                ),
-                [2, _] => std::arch::asm!(
-                    "tileloadd tmm4, [{a0} + {s}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm5, [{a1} + {s}*1]",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    a0 = in(reg) a0,
-                    a1 = in(reg) a1,
-                    b0 = in(reg) b0,
-                    s = in(reg) s64,
-                    options(nostack, readonly)
-                ),
-                [_, 2] => std::arch::asm!(
-                    "tileloadd tmm4, [{a0} + {s}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    a0 = in(reg) a0,
-                    b0 = in(reg) b0,
-                    b1 = in(reg) b1,
-                    s = in(reg) s64,
-                    options(nostack, readonly)
-                ),
-                _ => std::arch::asm!(
-                    "tileloadd tmm4, [{a0} + {s}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    a0 = in(reg) a0,
-                    b0 = in(reg) b0,
-                    s = in(reg) s64,
-                    options(nostack, readonly)
-                ),
-            }
-        }
-        // C(0, 2) of a 1 × 3 block sits in tmm2, where a 2 × 2 block keeps C(1, 0).
-        let c1 = c.add(16);
-        let c2 = if shape == [1, 3] {
-            c.add(32)
-        } else {
-            c.add(MT * NR)
-        };
-        std::arch::asm!(
-            "tilestored [{c0} + {s}*1], tmm0",
-            "tilestored [{c1} + {s}*1], tmm1",
-            "tilestored [{c2} + {s}*1], tmm2",
-            "tilestored [{c3} + {s}*1], tmm3",
-            c0 = in(reg) c,
-            c1 = in(reg) c1,
-            c2 = in(reg) c2,
-            c3 = in(reg) c.add(MT * NR + 16),
-            s = in(reg) sc,
-            options(nostack)
-        );
-    }
-}
-
 /// The AMX kernel's epilogue: `out (= | +=) ctile`, then on the last depth block `+ bias`,
 /// `+ residual`, ReLU; stores `rows × cols`.
 ///
@@ -728,30 +548,6 @@ unsafe fn store_tile(
             );
         }
     }
-}
-
-/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn amx_begin() {
-    unreachable!("conv_bf16::amx_begin without AMX")
-}
-
-/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn amx_end() {
-    unreachable!("conv_bf16::amx_end without AMX")
-}
-
-/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn amx_block(
-    _steps: usize,
-    _a: [*const u32; 2],
-    _b: [*const u32; 3],
-    _shape: [usize; 2],
-    _c: &mut [f32],
-) {
-    unreachable!("conv_bf16::amx_block without AMX")
 }
 
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).

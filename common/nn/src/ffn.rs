@@ -14,6 +14,7 @@
 use crate::activation::relu_inplace;
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
+use crate::precision::Precision;
 use crate::seq::ensure;
 use crate::weights::Vb;
 
@@ -71,6 +72,15 @@ impl AsymmetricFfn {
         let fc2 = Linear::load(&vb.pp("layers").pp(1), ff_dim, out_dim, true);
         let identity_fc = Linear::load(&vb.pp("identity_fc"), in_dim, out_dim, true);
         Self::new(pre_norm, fc1, fc2, Some(identity_fc))
+    }
+
+    /// Runs the three linears at `precision` ([`Linear::with_precision`]: bf16 inputs and
+    /// weights, fp32 sums); the LayerNorm, the ReLU and the sums stay fp32.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.fc1 = self.fc1.with_precision(precision);
+        self.fc2 = self.fc2.with_precision(precision);
+        self.identity_fc = self.identity_fc.map(|l| l.with_precision(precision));
+        self
     }
 
     /// Input width.

@@ -18,6 +18,7 @@
 #![deny(missing_docs)]
 
 pub mod activation;
+mod amx;
 pub mod attention;
 pub mod conv;
 mod conv_bf16;
@@ -26,6 +27,7 @@ pub mod distance_attention;
 pub mod ffn;
 pub mod gemm_portable;
 pub mod linear;
+mod linear_bf16;
 pub mod matmul;
 pub mod norm;
 pub mod parallel;

@@ -136,7 +136,7 @@ pub fn resolve(requested: Precision) -> Precision {
         (Precision::Fp32, _) => Precision::Fp32,
         (Precision::Bf16, Some(kernel)) => {
             static NOTED: OnceLock<()> = OnceLock::new();
-            NOTED.get_or_init(|| tracing::info!(?kernel, "bf16 convolutions"));
+            NOTED.get_or_init(|| tracing::info!(?kernel, "bf16 convolutions and large linears"));
             Precision::Bf16
         }
         (Precision::Bf16, None) => {

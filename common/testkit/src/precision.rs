@@ -137,6 +137,10 @@ pub struct ErrorRow {
     /// the parity comparison does), where that reorders rows in some frame: a near-tie of
     /// the instance bank's or the fusion's top-k broken the other way moves whole rows.
     pub aligned_abs: Option<f32>,
+    /// For the longitudinal head's selected agents (`long.agent_*`): rows, over the frames,
+    /// whose agent the fp32 run did not select (a near-tie of the top-k broken the other way).
+    /// `aligned_abs` then holds the error over the agents both runs selected, matched by index.
+    pub unmatched: usize,
 }
 
 impl ErrorRow {
@@ -163,6 +167,24 @@ impl ErrorRow {
 
 /// The outputs that hold integers stored as f32.
 const DISCRETE: [&str; 3] = ["long.agent_index", "long.agent_class", "long.light_state"];
+
+/// The longitudinal head's selection (indices of the agents it attends to) and the prefix of
+/// the outputs that follow it row by row.
+const AGENT_INDEX: &str = "long.agent_index";
+const AGENT_ROWS: &str = "long.agent_";
+
+/// For each bf16-selected agent row `i`, the fp32 row `j` that selected the same agent (None:
+/// the fp32 run did not select it); None where every row matches its own.
+fn agent_match(want: &[f32], got: &[f32]) -> Option<Vec<Option<usize>>> {
+    let m: Vec<Option<usize>> = got
+        .iter()
+        .map(|g| want.iter().position(|w| w == g))
+        .collect();
+    m.iter()
+        .enumerate()
+        .any(|(i, j)| *j != Some(i))
+        .then_some(m)
+}
 
 /// One graph and its output buffers, run frame by frame.
 struct Run {
@@ -321,6 +343,11 @@ pub fn compare_precisions(cfg: &Config, frames: &[Frame]) -> Result<Vec<ErrorRow
                 .collect();
             perms.insert(group, p);
         }
+        let agents = want_all
+            .iter()
+            .zip(&got_all)
+            .find(|((e, _), _)| e.name == AGENT_INDEX)
+            .and_then(|((_, want), (_, got))| agent_match(want, got));
         for ((e, want), (_, got)) in want_all.iter().zip(&got_all) {
             let name = e.name;
             let i = *index.entry(name).or_insert_with(|| {
@@ -330,6 +357,7 @@ pub fn compare_precisions(cfg: &Config, frames: &[Frame]) -> Result<Vec<ErrorRow
                     max_ref: 0.0,
                     discrete: DISCRETE.contains(&name),
                     aligned_abs: None,
+                    unmatched: 0,
                 });
                 rows.len() - 1
             });
@@ -339,21 +367,33 @@ pub fn compare_precisions(cfg: &Config, frames: &[Frame]) -> Result<Vec<ErrorRow
             r.max_abs = nan_max(r.max_abs, plain);
             r.max_ref = want.iter().fold(r.max_ref, |m, w| m.max(w.abs()));
             let layer_perms = row_group(name).and_then(|(g, _)| perms.get(g));
-            let aligned = match layer_perms {
-                Some(lp) if lp.iter().any(Option::is_some) => {
-                    let per = e.len / lp.len().max(1);
-                    let mut aligned = want.to_vec();
-                    for (l, p) in lp.iter().enumerate() {
-                        let Some(p) = p else { continue };
-                        let w = per / p.len().max(1);
-                        for (i, &j) in p.iter().enumerate() {
-                            let (dst, src) = (l * per + i * w, l * per + j * w);
-                            aligned[dst..dst + w].copy_from_slice(&want[src..src + w]);
-                        }
-                    }
-                    Some(max_err(&aligned, got))
+            let selected = agents.as_ref().filter(|_| name.starts_with(AGENT_ROWS));
+            let aligned = match (layer_perms, selected) {
+                (_, Some(m)) => {
+                    let w = e.len / m.len().max(1);
+                    r.unmatched += m.iter().filter(|j| j.is_none()).count();
+                    let err = m.iter().enumerate().filter_map(|(i, j)| {
+                        let j = (*j)?;
+                        Some(max_err(&want[j * w..(j + 1) * w], &got[i * w..(i + 1) * w]))
+                    });
+                    Some(err.fold(0.0, nan_max))
                 }
-                _ => None,
+                (layer_perms, None) => match layer_perms {
+                    Some(lp) if lp.iter().any(Option::is_some) => {
+                        let per = e.len / lp.len().max(1);
+                        let mut aligned = want.to_vec();
+                        for (l, p) in lp.iter().enumerate() {
+                            let Some(p) = p else { continue };
+                            let w = per / p.len().max(1);
+                            for (i, &j) in p.iter().enumerate() {
+                                let (dst, src) = (l * per + i * w, l * per + j * w);
+                                aligned[dst..dst + w].copy_from_slice(&want[src..src + w]);
+                            }
+                        }
+                        Some(max_err(&aligned, got))
+                    }
+                    _ => None,
+                },
             };
             // The aligned error over frames: a frame without reordering counts as it is.
             r.aligned_abs = match (r.aligned_abs, aligned) {
@@ -386,8 +426,8 @@ fn nan_max(a: f32, b: f32) -> f32 {
 /// after row alignment where rows moved).
 pub fn format_error_rows(rows: &[ErrorRow]) -> String {
     let mut s = String::from(
-        "| output | max abs fp32 | max abs error | relative | relative, rows aligned |\n\
-         |---|---:|---:|---:|---:|\n",
+        "| output | max abs fp32 | max abs error | relative | relative, rows aligned | rows not selected by fp32 |\n\
+         |---|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let kind = if r.discrete { " (integer)" } else { "" };
@@ -395,11 +435,12 @@ pub fn format_error_rows(rows: &[ErrorRow]) -> String {
             .aligned_abs
             .map_or("—".into(), |_| format!("{:.2e}", r.rel_aligned()));
         s.push_str(&format!(
-            "| {}{kind} | {:.3e} | {:.3e} | {:.2e} | {aligned} |\n",
+            "| {}{kind} | {:.3e} | {:.3e} | {:.2e} | {aligned} | {} |\n",
             r.name,
             r.max_ref,
             r.max_abs,
-            r.rel()
+            r.rel(),
+            r.unmatched
         ));
     }
     s

@@ -84,6 +84,8 @@ pub struct DrivePathShape {
     pub fusion_map: usize,
     /// The `[drive_path]` section.
     pub dp: DrivePathConfig,
+    /// `[model].precision`, resolved: the FFNs run at it.
+    pub precision: aligndrive_nn::Precision,
 }
 
 impl DrivePathShape {
@@ -98,6 +100,7 @@ impl DrivePathShape {
             fusion_agents: model.plan_num_det,
             fusion_map: model.plan_num_map,
             dp: dp.clone(),
+            precision: crate::precision(model),
         }
     }
 
@@ -460,7 +463,8 @@ impl DrivePath {
                         .then(|| MultiheadAttention::load(&l(0).pp("attn"), c, shape.num_heads)),
                     norm0: LayerNorm::load(&l(1 + off), c),
                     dfa: Dfa::load(&dfa_vb, kps, c, shape.num_groups, Residual::Add),
-                    ffn: AsymmetricFfn::load(&l(3 + off), c, shape.ffn_dims(), c),
+                    ffn: AsymmetricFfn::load(&l(3 + off), c, shape.ffn_dims(), c)
+                        .with_precision(shape.precision),
                     norm1: LayerNorm::load(&l(4 + off), c),
                     refine: PlanRefine::load(&l(5 + off), c, a),
                 }

@@ -17,7 +17,8 @@
 //! for the released value). The official core runs in fp16 (`flash_attn_func`); this runs fp32.
 
 use aligndrive_nn::{
-    AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Tensor, Vb, gelu_inplace,
+    AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Precision, Tensor, Vb,
+    gelu_inplace,
 };
 
 /// Reusable buffers of [`BlockAr`].
@@ -47,8 +48,9 @@ fn grow(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
 }
 
 impl BlockAr {
-    /// Loads the keys of the module docs relative to `vb` (`…layers.{i}`).
-    pub fn load(vb: &Vb, e: usize, num_heads: usize) -> Self {
+    /// Loads the keys of the module docs relative to `vb` (`…layers.{i}`); the MLP's two
+    /// linears run at `precision`.
+    pub fn load(vb: &Vb, e: usize, num_heads: usize, precision: Precision) -> Self {
         let ln_temporal = LayerNorm::load(&vb.pp("ln_temporal"), e);
         let ln_mlp = LayerNorm::load(&vb.pp("ln_mlp_1"), e);
         let ta = vb.pp("temporal_attn");
@@ -77,8 +79,8 @@ impl BlockAr {
             ln_temporal,
             ln_mlp,
             attn,
-            fc: Linear::load(&mlp.pp("c_fc"), e, 4 * e, true),
-            proj: Linear::load(&mlp.pp("c_proj"), 4 * e, e, true),
+            fc: Linear::load(&mlp.pp("c_fc"), e, 4 * e, true).with_precision(precision),
+            proj: Linear::load(&mlp.pp("c_proj"), 4 * e, e, true).with_precision(precision),
         }
     }
 
@@ -160,7 +162,7 @@ mod tests {
     #[test]
     fn matches_reference_and_is_causal() {
         let src = WeightSource::generator(3);
-        let b = BlockAr::load(&src.root().pp("blk"), 32, 8);
+        let b = BlockAr::load(&src.root().pp("blk"), 32, 8, Precision::Fp32);
         let x0 = randn(5 * 16 * 32, 1);
         let (mut a, mut r) = (x0.clone(), x0.clone());
         b.forward(&mut a, 5, 16, &mut BlockArScratch::default());

@@ -25,8 +25,8 @@ pub mod refine;
 use aligndrive_config::{LongitudinalConfig, ModelConfig};
 use aligndrive_nn::{
     AsymmetricFfn, AttnMask, AttnScratch, DistanceAttention, DistanceAttnScratch, FfnScratch, Init,
-    LayerNorm, Linear, MultiheadAttention, Seq, SeqScratch, Tensor, Vb, gen_sineembed_for_position,
-    relu_inplace, sigmoid, sincos_1d_table_vec, topk_indices_into,
+    LayerNorm, Linear, MultiheadAttention, Precision, Seq, SeqScratch, Tensor, Vb,
+    gen_sineembed_for_position, relu_inplace, sigmoid, sincos_1d_table_vec, topk_indices_into,
 };
 
 pub use agents::{AgentDims, Agents, BOX_DIM, LightRule};
@@ -112,6 +112,8 @@ pub struct LongitudinalDims {
     pub map_classes: usize,
     /// Points per map polyline P.
     pub map_points: usize,
+    /// `[model].precision`, resolved: the FFNs and the BlockAR MLPs run at it.
+    pub precision: Precision,
 }
 
 impl LongitudinalDims {
@@ -127,6 +129,7 @@ impl LongitudinalDims {
             num_map: model.map_queries,
             map_classes: model.map_classes,
             map_points: model.map_points,
+            precision: crate::precision(model),
         }
     }
 }
@@ -499,9 +502,10 @@ impl LongitudinalHead {
                     cross_norm: LayerNorm::load(&at(3), e),
                     map: DistanceAttention::load(&at(4).pp("attn"), e, cfg.num_heads),
                     map_norm: LayerNorm::load(&at(5), e),
-                    temporal: BlockAr::load(&at(6), e, cfg.num_heads),
+                    temporal: BlockAr::load(&at(6), e, cfg.num_heads, dims.precision),
                     temporal_norm: LayerNorm::load(&at(7), e),
-                    ffn: AsymmetricFfn::load(&at(8), e, cfg.ffn_dims, e),
+                    ffn: AsymmetricFfn::load(&at(8), e, cfg.ffn_dims, e)
+                        .with_precision(dims.precision),
                     refine: SpeedAwareRefine::load(&at(9), e),
                 }
             })

@@ -129,7 +129,8 @@ impl DetHead {
                 DetLayer {
                     stage0,
                     dfa: Dfa::load(&dvb, kps, c, d.groups, Residual::Cat),
-                    ffn: AsymmetricFfn::load(&ops.pp(k + 1), 2 * c, d.ffn, c),
+                    ffn: AsymmetricFfn::load(&ops.pp(k + 1), 2 * c, d.ffn, c)
+                        .with_precision(d.precision),
                     norm: LayerNorm::load(&ops.pp(k + 2), c),
                     refine: BoxRefine::load(&ops.pp(k + 3), c, d.det_classes),
                 }

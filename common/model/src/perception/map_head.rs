@@ -87,7 +87,8 @@ impl MapHead {
                     gnn: MultiheadAttention::load(&ops.pp(k).pp("attn"), c, h),
                     norm0: LayerNorm::load(&ops.pp(k + 1), c),
                     dfa: Dfa::load(&dvb, kps, c, d.groups, Residual::Cat),
-                    ffn: AsymmetricFfn::load(&ops.pp(k + 3), 2 * c, d.ffn, c),
+                    ffn: AsymmetricFfn::load(&ops.pp(k + 3), 2 * c, d.ffn, c)
+                        .with_precision(d.precision),
                     norm1: LayerNorm::load(&ops.pp(k + 4), c),
                     refine: PolylineRefine::load(&ops.pp(k + 5), c, 2 * p, d.map_classes),
                 }

@@ -169,6 +169,8 @@ pub(crate) struct Dims {
     pub decay: f32,
     pub max_dt: f32,
     pub default_dt: f32,
+    /// `[model].precision`, resolved: the convs and the heads' FFNs run at it.
+    pub precision: Precision,
 }
 
 impl Dims {
@@ -254,6 +256,7 @@ impl Dims {
             decay: cfg.bank_decay,
             max_dt: cfg.bank_max_time_interval,
             default_dt: cfg.bank_default_time_interval,
+            precision: crate::precision(cfg),
         })
     }
 }
@@ -292,10 +295,7 @@ impl Perception {
     /// must check before running the graph; an `Err` here means sizes the graph cannot run with.
     pub fn load(vb: &Vb, cfg: &ModelConfig) -> Result<Self, PerceptionError> {
         let dims = Dims::new(cfg)?;
-        let precision = aligndrive_nn::precision::resolve(match cfg.precision {
-            aligndrive_config::Precision::Fp32 => Precision::Fp32,
-            aligndrive_config::Precision::Bf16 => Precision::Bf16,
-        });
+        let precision = dims.precision;
         let large_map_tile = match cfg.winograd {
             aligndrive_config::Winograd::F4 => WinogradTile::F4,
             aligndrive_config::Winograd::F2 => WinogradTile::F2,

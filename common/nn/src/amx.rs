@@ -1,0 +1,246 @@
+//! The AMX tile unit (`tdpbf16ps`: bf16 pairs in, fp32 sums): the tile configuration, the
+//! per-thread begin / release, and one blocked tile kernel shared by the bf16 convolution
+//! ([`crate::conv_bf16`]) and the bf16 linear ([`crate::linear_bf16`]). Stable `asm!`; callers
+//! check [`crate::precision::amx`] (CPUID and Linux's tile-state permission) first.
+
+/// Pairs (32 bf16 values) of one tile step.
+pub(crate) const KT: usize = 16;
+/// Row stride, in floats, of the C buffer [`amx_block`] stores into (three 16-column tiles).
+pub(crate) const CT: usize = 48;
+/// Floats of that C buffer: 32 rows of [`CT`].
+pub(crate) const CTILE: usize = 32 * CT;
+
+/// Where [`amx_block`] reads its (one or two) A tiles.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ATiles {
+    /// First row of each A tile at step 0.
+    pub rows: [*const u32; 2],
+    /// Bytes between a tile's rows.
+    pub stride: usize,
+    /// Words from one step's tile to the next.
+    pub step: usize,
+}
+
+/// One cache line of bf16 pairs: packed operands are a `Vec` of these, so every AMX tile row
+/// (64 bytes) lies in one line.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+pub(crate) struct Line(pub(crate) [u32; 16]);
+
+/// A pair of bf16 bit patterns in one word: `lo` (the even index) in the low half, as AMX and
+/// `vdpbf16ps` read them.
+pub(crate) fn pair(lo: f32, hi: f32) -> u32 {
+    let bits = crate::precision::bf16_bits;
+    u32::from(bits(lo)) | (u32::from(bits(hi)) << 16)
+}
+
+/// `lines` as words.
+pub(crate) fn words(lines: &[Line]) -> &[u32] {
+    // SAFETY: `Line` is `repr(C)` over 16 u32 with no padding (64 bytes): the lines are
+    // `16 · len` contiguous, initialised u32 words.
+    unsafe { std::slice::from_raw_parts(lines.as_ptr().cast::<u32>(), lines.len() * 16) }
+}
+
+/// `lines` as mutable words.
+pub(crate) fn words_mut(lines: &mut [Line]) -> &mut [u32] {
+    // SAFETY: as in `words`; the borrow is unique.
+    unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr().cast::<u32>(), lines.len() * 16) }
+}
+
+/// The 64-byte AMX tile configuration: palette 1, tiles 0..8 of 16 rows × 64 bytes (C: four
+/// 16×16 fp32 tiles, A: two of 16 rows × 16 pairs, B: two of 16 pairs × 16 columns).
+#[cfg(target_arch = "x86_64")]
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+#[cfg(target_arch = "x86_64")]
+const TILE_CONFIG: TileConfig = {
+    let mut c = [0u8; 64];
+    c[0] = 1;
+    let mut t = 0;
+    while t < 8 {
+        c[16 + 2 * t] = 64; // bytes per row (u16, little-endian)
+        c[48 + t] = 16; // rows
+        t += 1;
+    }
+    TileConfig(c)
+};
+
+/// Loads [`TILE_CONFIG`] on this thread.
+///
+/// # Safety
+/// AMX must be available and this process permitted the tile state.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_begin() {
+    // SAFETY: a valid 64-byte-aligned palette-1 configuration (caller: AMX present).
+    unsafe {
+        std::arch::asm!("ldtilecfg [{0}]", in(reg) TILE_CONFIG.0.as_ptr(), options(nostack));
+    }
+}
+
+/// Releases this thread's tile state.
+///
+/// # Safety
+/// AMX must be available.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_end() {
+    // SAFETY: TILERELEASE only returns the tiles to their init state.
+    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// One AMX block over `steps` tile steps: `C[i][j] = Σ A_i · B_j` for `i < shape[0]`,
+/// `j < shape[1]` (2 × 2, 2 × 1, 1 × 2, 1 × 1 or 1 × 3), in fp32 from bf16 pairs. A tile `i`
+/// (16 rows × 16 pairs) of step `s` starts at `a[i] + s·a.step` words, its rows `a.stride`
+/// bytes apart; B tile `j` (16 pairs × 16 columns, contiguous) of step `s` at `b[j] + 256·s`
+/// words. `C[i][j]` is stored at `ctile + 16·i·CT + 16·j` (row stride [`CT`] floats; in a
+/// 1 × 3 block `C[0][2]` at `ctile + 32`). Tiles 0..3 hold C, 4..5 A, 6..7 B.
+///
+/// # Safety
+/// [`amx_begin`] ran on this thread; the A and B tiles of every step lie in readable memory;
+/// `ctile` holds [`CTILE`] floats.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_block(
+    steps: usize,
+    a: ATiles,
+    b: [*const u32; 3],
+    shape: [usize; 2],
+    ctile: &mut [f32],
+) {
+    assert!(ctile.len() >= CTILE);
+    let (sa, s64, sc) = (a.stride, KT * 4, CT * 4);
+    let a = (a.rows, a.step);
+    let c = ctile.as_mut_ptr();
+    // SAFETY (whole body): extents as documented by the caller; tiles 0..7 are configured
+    // 16 × 64 bytes (`TILE_CONFIG`).
+    unsafe {
+        std::arch::asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+        for s in 0..steps {
+            let (a0, a1) = (a.0[0].add(s * a.1), a.0[1].add(s * a.1));
+            let (b0, b1, b2) = (
+                b[0].add(s * KT * 16),
+                b[1].add(s * KT * 16),
+                b[2].add(s * KT * 16),
+            );
+            match shape {
+                [1, 3] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tileloadd tmm5, [{b2} + {s}*1]",
+                    "tdpbf16ps tmm2, tmm4, tmm5",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    b2 = in(reg) b2,
+                    s = in(reg) s64,
+                    sa = in(reg) sa,
+                    options(nostack, readonly)
+                ),
+                [2, 2] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{a1} + {sa}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    a0 = in(reg) a0,
+                    a1 = in(reg) a1,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    s = in(reg) s64,
+                    sa = in(reg) sa,
+                    options(nostack, readonly)
+                ),
+                [2, _] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{a1} + {sa}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    a0 = in(reg) a0,
+                    a1 = in(reg) a1,
+                    b0 = in(reg) b0,
+                    s = in(reg) s64,
+                    sa = in(reg) sa,
+                    options(nostack, readonly)
+                ),
+                [_, 2] => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    b1 = in(reg) b1,
+                    s = in(reg) s64,
+                    sa = in(reg) sa,
+                    options(nostack, readonly)
+                ),
+                _ => std::arch::asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    a0 = in(reg) a0,
+                    b0 = in(reg) b0,
+                    s = in(reg) s64,
+                    sa = in(reg) sa,
+                    options(nostack, readonly)
+                ),
+            }
+        }
+        // C(0, 2) of a 1 × 3 block sits in tmm2, where a 2 × 2 block keeps C(1, 0).
+        let c1 = c.add(16);
+        let c2 = if shape == [1, 3] {
+            c.add(32)
+        } else {
+            c.add(16 * CT)
+        };
+        std::arch::asm!(
+            "tilestored [{c0} + {s}*1], tmm0",
+            "tilestored [{c1} + {s}*1], tmm1",
+            "tilestored [{c2} + {s}*1], tmm2",
+            "tilestored [{c3} + {s}*1], tmm3",
+            c0 = in(reg) c,
+            c1 = in(reg) c1,
+            c2 = in(reg) c2,
+            c3 = in(reg) c.add(16 * CT + 16),
+            s = in(reg) sc,
+            options(nostack)
+        );
+    }
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_begin() {
+    unreachable!("amx::amx_begin without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_end() {
+    unreachable!("amx::amx_end without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_block(
+    _steps: usize,
+    _a: ATiles,
+    _b: [*const u32; 3],
+    _shape: [usize; 2],
+    _c: &mut [f32],
+) {
+    unreachable!("amx::amx_block without AMX")
+}
