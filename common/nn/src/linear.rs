@@ -125,7 +125,8 @@ impl Linear {
         self.bias.as_ref()
     }
 
-    /// `out[n, out_dim] = x[n, in_dim] · Wᵀ + b`. Allocates nothing.
+    /// `out[n, out_dim] = x[n, in_dim] · Wᵀ + b`. Allocates nothing (in bf16 mode, after a
+    /// per-thread buffer has grown to the largest input on its first calls).
     ///
     /// # Panics
     /// If `x` or `out` is shorter than `n` rows.
@@ -133,7 +134,7 @@ impl Linear {
         self.forward_impl(x, n, out, false);
     }
 
-    /// `out[n, out_dim] += x · Wᵀ + b` (fused residual add). Allocates nothing.
+    /// `out[n, out_dim] += x · Wᵀ + b` (fused residual add). Allocates as [`Linear::forward`].
     ///
     /// # Panics
     /// If `x` or `out` is shorter than `n` rows.
