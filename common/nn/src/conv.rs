@@ -735,7 +735,7 @@ impl Conv2d {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{assert_close, randn};
+    use crate::testutil::{assert_close, randn, rel_l2};
     use crate::weights::WeightSource;
 
     /// Reference for [`Conv2d::forward_fused`]: per image `forward_reference`, + residual, ReLU.
@@ -912,16 +912,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    /// `‖a − b‖₂ / ‖b‖₂`.
-    fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-        let (mut d, mut n) = (0.0f64, 0.0f64);
-        for (x, y) in a.iter().zip(b) {
-            d += f64::from(x - y).powi(2);
-            n += f64::from(*y).powi(2);
-        }
-        (d / n.max(f64::MIN_POSITIVE)).sqrt()
     }
 
     #[test]

@@ -219,7 +219,7 @@ impl Linear {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{assert_close, randn};
+    use crate::testutil::{assert_close, randn, rel_l2};
     use crate::weights::WeightSource;
 
     #[test]
@@ -243,16 +243,6 @@ mod tests {
         let mut o = [0.0; 2];
         lin.forward(&[1., 1.], 1, &mut o);
         assert_eq!(o, [3.5, 6.0]);
-    }
-
-    /// `‖a − b‖₂ / ‖b‖₂`.
-    fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-        let (mut d, mut n) = (0.0f64, 0.0f64);
-        for (x, y) in a.iter().zip(b) {
-            d += f64::from(x - y).powi(2);
-            n += f64::from(*y).powi(2);
-        }
-        (d / n.max(f64::MIN_POSITIVE)).sqrt()
     }
 
     #[test]

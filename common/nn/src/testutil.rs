@@ -21,6 +21,16 @@ pub fn rand_uniform(n: usize, lo: f32, hi: f32, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+/// `‖a − b‖₂ / ‖b‖₂` (the relative L2 error of `a` against `b`).
+pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let (mut d, mut n) = (0.0f64, 0.0f64);
+    for (x, y) in a.iter().zip(b) {
+        d += f64::from(x - y).powi(2);
+        n += f64::from(*y).powi(2);
+    }
+    (d / n.max(f64::MIN_POSITIVE)).sqrt()
+}
+
 /// Asserts `|a-b| <= tol * max(1, |b|)` elementwise.
 #[track_caller]
 pub fn assert_close(a: &[f32], b: &[f32], tol: f32) {
