@@ -526,7 +526,7 @@ impl Conv2d {
             stage.resize(len, 0.0);
         }
         self.forward(x, h, w, &mut stage, scratch);
-        crate::sampling::chw_to_hwc(&stage[..len], self.out_ch, oh * ow, &mut out[..len]);
+        crate::transpose::chw_to_hwc(&stage[..len], self.out_ch, oh * ow, &mut out[..len]);
         scratch.stage = stage;
         (oh, ow)
     }

@@ -37,6 +37,7 @@ pub mod precision;
 pub mod sampling;
 mod sdpa;
 pub mod seq;
+mod transpose;
 pub mod weights;
 mod winograd;
 

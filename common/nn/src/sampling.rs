@@ -26,25 +26,6 @@ pub struct FeatureGeometry {
     len: usize,
 }
 
-/// Tile size of the CHW → HWC transpose.
-const TILE: usize = 32;
-
-/// `dst[p·C + c] = src[c·HW + p]` (tiled for cache friendliness).
-pub(crate) fn chw_to_hwc(src: &[f32], c: usize, hw: usize, dst: &mut [f32]) {
-    for c0 in (0..c).step_by(TILE) {
-        let c1 = (c0 + TILE).min(c);
-        for p0 in (0..hw).step_by(TILE) {
-            let p1 = (p0 + TILE).min(hw);
-            for ch in c0..c1 {
-                let s = &src[ch * hw..];
-                for p in p0..p1 {
-                    dst[p * c + ch] = s[p];
-                }
-            }
-        }
-    }
-}
-
 impl FeatureGeometry {
     /// The layout of `num_cams` cameras, `channels` channels and levels of `(H_l, W_l)`.
     pub fn new(num_cams: usize, channels: usize, level_hw: &[(usize, usize)]) -> Self {
@@ -118,7 +99,7 @@ impl FeatureGeometry {
             self.channels,
             self.len
         );
-        chw_to_hwc(chw, self.channels, h * w, &mut data[r]);
+        crate::transpose::chw_to_hwc(chw, self.channels, h * w, &mut data[r]);
     }
 
     /// Reads camera `cam`'s level-`level` map back out of `data` as channels-first
