@@ -10,11 +10,22 @@ pub(crate) const CT: usize = 48;
 /// Floats of that C buffer: 32 rows of [`CT`].
 pub(crate) const CTILE: usize = 32 * CT;
 
-/// Where [`amx_block`] reads its (one or two) A tiles.
+/// Where [`amx_accumulate`] reads its (one or two) A tiles.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct ATiles {
     /// First row of each A tile at step 0.
     pub rows: [*const u32; 2],
+    /// Bytes between a tile's rows.
+    pub stride: usize,
+    /// Words from one step's tile to the next.
+    pub step: usize,
+}
+
+/// Where [`amx_accumulate`] reads its (up to three) B tiles.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct BTiles {
+    /// First row of each B tile at step 0.
+    pub cols: [*const u32; 3],
     /// Bytes between a tile's rows.
     pub stride: usize,
     /// Words from one step's tile to the next.
@@ -88,16 +99,12 @@ pub(crate) unsafe fn amx_end() {
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
 }
 
-/// One AMX block over `steps` tile steps: `C[i][j] = Σ A_i · B_j` for `i < shape[0]`,
-/// `j < shape[1]` (2 × 2, 2 × 1, 1 × 2, 1 × 1 or 1 × 3), in fp32 from bf16 pairs. A tile `i`
-/// (16 rows × 16 pairs) of step `s` starts at `a[i] + s·a.step` words, its rows `a.stride`
-/// bytes apart; B tile `j` (16 pairs × 16 columns, contiguous) of step `s` at `b[j] + 256·s`
-/// words. `C[i][j]` is stored at `ctile + 16·i·CT + 16·j` (row stride [`CT`] floats; in a
-/// 1 × 3 block `C[0][2]` at `ctile + 32`). Tiles 0..3 hold C, 4..5 A, 6..7 B.
+/// One AMX block over `steps` tile steps with contiguous B tiles: [`amx_zero`], then
+/// [`amx_accumulate`] with B tile `j` of step `s` at `b[j] + 256·s` words (rows 64 bytes
+/// apart), then [`amx_store`] into `ctile`.
 ///
 /// # Safety
-/// [`amx_begin`] ran on this thread; the A and B tiles of every step lie in readable memory;
-/// `ctile` holds [`CTILE`] floats.
+/// As [`amx_accumulate`] and [`amx_store`].
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn amx_block(
     steps: usize,
@@ -106,12 +113,26 @@ pub(crate) unsafe fn amx_block(
     shape: [usize; 2],
     ctile: &mut [f32],
 ) {
-    assert!(ctile.len() >= CTILE);
-    let (sa, s64, sc) = (a.stride, KT * 4, CT * 4);
-    let a = (a.rows, a.step);
-    let c = ctile.as_mut_ptr();
-    // SAFETY (whole body): extents as documented by the caller; tiles 0..7 are configured
-    // 16 × 64 bytes (`TILE_CONFIG`).
+    let b = BTiles {
+        cols: b,
+        stride: KT * 4,
+        step: KT * 16,
+    };
+    // SAFETY: forwarded to the caller.
+    unsafe {
+        amx_zero();
+        amx_accumulate(steps, a, b, shape);
+        amx_store(shape, ctile);
+    }
+}
+
+/// Zeroes the C tiles (tmm0..3).
+///
+/// # Safety
+/// [`amx_begin`] ran on this thread.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_zero() {
+    // SAFETY: tiles 0..3 are configured (`TILE_CONFIG`).
     unsafe {
         std::arch::asm!(
             "tilezero tmm0",
@@ -120,85 +141,119 @@ pub(crate) unsafe fn amx_block(
             "tilezero tmm3",
             options(nostack, nomem)
         );
+    }
+}
+
+/// `C[i][j] += Σ_s A_i(s) · B_j(s)` over `steps` tile steps for `i < shape[0]`, `j <
+/// shape[1]` (2 × 2, 2 × 1, 1 × 2, 1 × 1 or 1 × 3), in fp32 from bf16 pairs. A tile `i` (16
+/// rows × 16 pairs) of step `s` starts at `a.rows[i] + s·a.step` words, its rows `a.stride`
+/// bytes apart; B tile `j` (16 pairs × 16 columns) at `b.cols[j] + s·b.step` words, its rows
+/// `b.stride` bytes apart. C stays in tmm0..3 (`C[0][0]`, `C[0][1]`, `C[1][0]` or, in a 1 × 3
+/// block, `C[0][2]`, `C[1][1]`); A tiles use tmm4..5, B tiles tmm5..7.
+///
+/// # Safety
+/// [`amx_begin`] ran on this thread; the A and B tiles of every step lie in readable memory.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_accumulate(steps: usize, a: ATiles, b: BTiles, shape: [usize; 2]) {
+    let (sa, sb) = (a.stride, b.stride);
+    let (a, bs) = ((a.rows, a.step), b);
+    // SAFETY (whole body): extents as documented by the caller; tiles 0..7 are configured
+    // 16 × 64 bytes (`TILE_CONFIG`).
+    unsafe {
         for s in 0..steps {
             let (a0, a1) = (a.0[0].add(s * a.1), a.0[1].add(s * a.1));
             let (b0, b1, b2) = (
-                b[0].add(s * KT * 16),
-                b[1].add(s * KT * 16),
-                b[2].add(s * KT * 16),
+                bs.cols[0].add(s * bs.step),
+                bs.cols[1].add(s * bs.step),
+                bs.cols[2].add(s * bs.step),
             );
             match shape {
                 [1, 3] => std::arch::asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tileloadd tmm7, [{b1} + {sb}*1]",
                     "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tileloadd tmm5, [{b2} + {s}*1]",
+                    "tileloadd tmm5, [{b2} + {sb}*1]",
                     "tdpbf16ps tmm2, tmm4, tmm5",
                     a0 = in(reg) a0,
                     b0 = in(reg) b0,
                     b1 = in(reg) b1,
                     b2 = in(reg) b2,
-                    s = in(reg) s64,
+                    sb = in(reg) sb,
                     sa = in(reg) sa,
                     options(nostack, readonly)
                 ),
                 [2, 2] => std::arch::asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
                     "tileloadd tmm5, [{a1} + {sa}*1]",
                     "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tileloadd tmm7, [{b1} + {sb}*1]",
                     "tdpbf16ps tmm1, tmm4, tmm7",
                     "tdpbf16ps tmm3, tmm5, tmm7",
                     a0 = in(reg) a0,
                     a1 = in(reg) a1,
                     b0 = in(reg) b0,
                     b1 = in(reg) b1,
-                    s = in(reg) s64,
+                    sb = in(reg) sb,
                     sa = in(reg) sa,
                     options(nostack, readonly)
                 ),
                 [2, _] => std::arch::asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
                     "tileloadd tmm5, [{a1} + {sa}*1]",
                     "tdpbf16ps tmm2, tmm5, tmm6",
                     a0 = in(reg) a0,
                     a1 = in(reg) a1,
                     b0 = in(reg) b0,
-                    s = in(reg) s64,
+                    sb = in(reg) sb,
                     sa = in(reg) sa,
                     options(nostack, readonly)
                 ),
                 [_, 2] => std::arch::asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tileloadd tmm7, [{b1} + {s}*1]",
+                    "tileloadd tmm7, [{b1} + {sb}*1]",
                     "tdpbf16ps tmm1, tmm4, tmm7",
                     a0 = in(reg) a0,
                     b0 = in(reg) b0,
                     b1 = in(reg) b1,
-                    s = in(reg) s64,
+                    sb = in(reg) sb,
                     sa = in(reg) sa,
                     options(nostack, readonly)
                 ),
                 _ => std::arch::asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
                     "tdpbf16ps tmm0, tmm4, tmm6",
                     a0 = in(reg) a0,
                     b0 = in(reg) b0,
-                    s = in(reg) s64,
+                    sb = in(reg) sb,
                     sa = in(reg) sa,
                     options(nostack, readonly)
                 ),
             }
         }
+    }
+}
+
+/// Stores the C tiles of a `shape` block: `C[i][j]` at `ctile + 16·i·CT + 16·j` (row stride
+/// [`CT`] floats; in a 1 × 3 block `C[0][2]` at `ctile + 32`).
+///
+/// # Safety
+/// [`amx_begin`] ran on this thread; `ctile` holds [`CTILE`] floats.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn amx_store(shape: [usize; 2], ctile: &mut [f32]) {
+    assert!(ctile.len() >= CTILE);
+    let sc = CT * 4;
+    let c = ctile.as_mut_ptr();
+    // SAFETY: the four 16 × 64-byte stores stay within `ctile` (asserted).
+    unsafe {
         // C(0, 2) of a 1 × 3 block sits in tmm2, where a 2 × 2 block keeps C(1, 0).
         let c1 = c.add(16);
         let c2 = if shape == [1, 3] {
@@ -225,6 +280,24 @@ pub(crate) unsafe fn amx_block(
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn amx_begin() {
     unreachable!("amx::amx_begin without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_zero() {
+    unreachable!("amx::amx_zero without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_accumulate(_steps: usize, _a: ATiles, _b: BTiles, _shape: [usize; 2]) {
+    unreachable!("amx::amx_accumulate without AMX")
+}
+
+/// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn amx_store(_shape: [usize; 2], _ctile: &mut [f32]) {
+    unreachable!("amx::amx_store without AMX")
 }
 
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).

@@ -9,6 +9,7 @@
 //! Layout: input `[C_in, H, W]`, output `[C_out, H_out, W_out]` (CHW, one image per call);
 //! weight `[C_out, C_in, kh, kw]` (torch). `H_out = (H + 2p - kh)/s + 1` (floor).
 
+use crate::conv_amx3x3::{self, Packed3x3};
 use crate::conv_bf16::{self, PackedBf16};
 use crate::conv_gemm::{self, Geom, Packed, Residual};
 use crate::matmul::{matmul_atwt, matmul_nn};
@@ -46,6 +47,9 @@ pub struct Conv2d {
     bf16: Option<Bf16Kernel>,
     /// bf16-pair weights for the AVX512-BF16 kernel (bf16 mode on such a CPU only).
     packed_bf16: Option<PackedBf16>,
+    /// A 3×3/s1/p1 conv's weights for the implicit-GEMM AMX kernel (bf16 mode on AMX, input
+    /// channels a multiple of 32).
+    packed_3x3: Option<Packed3x3>,
 }
 
 /// Reusable im2col / packing buffers for [`Conv2d::forward`] (grown on demand, never shrunk).
@@ -154,6 +158,7 @@ impl Conv2d {
             winograd_tile: WinogradTile::F2,
             bf16: None,
             packed_bf16: None,
+            packed_3x3: None,
         }
         .repacked()
     }
@@ -165,9 +170,17 @@ impl Conv2d {
             self.weight.iter_mut().for_each(|w| *w = round_bf16(*w));
             self.packed = None;
             self.winograd = None;
-            self.packed_bf16 = (kernel != Bf16Kernel::Portable).then(|| {
-                PackedBf16::new(&self.weight, self.bias.as_deref(), self.out_ch, k, kernel)
-            });
+            let shape_3x3 = self.kh == 3 && self.kw == 3 && self.stride == 1 && self.padding == 1;
+            self.packed_3x3 = (kernel == Bf16Kernel::Amx && shape_3x3)
+                .then(|| {
+                    Packed3x3::new(&self.weight, self.bias.as_deref(), self.out_ch, self.in_ch)
+                })
+                .flatten();
+            // the implicit-GEMM kernel takes every map the im2col one would
+            self.packed_bf16 =
+                (kernel != Bf16Kernel::Portable && self.packed_3x3.is_none()).then(|| {
+                    PackedBf16::new(&self.weight, self.bias.as_deref(), self.out_ch, k, kernel)
+                });
             return self;
         }
         self.packed = conv_gemm::available().then(|| {
@@ -422,6 +435,13 @@ impl Conv2d {
                 r.len()
             );
         }
+        if let Some(p3) = self.packed_3x3.as_ref().filter(|_| Self::fast_pays(oh, ow)) {
+            let threads = Self::threads_for(len.saturating_mul(self.in_ch * 9));
+            let words = conv_amx3x3::scratch_words(n, self.in_ch, h, w);
+            let buf = ensure_aligned(&mut scratch.pack, words);
+            conv_amx3x3::conv(p3, x, n, (h, w), out, res, relu, buf, threads);
+            return (oh, ow);
+        }
         if let Some(packed) = self
             .packed_bf16
             .as_ref()
@@ -515,7 +535,9 @@ impl Conv2d {
             return (oh, ow);
         }
         let pays = Self::fast_pays(oh, ow);
-        if !(pays && (self.packed_bf16.is_some() || self.packed.is_some())) {
+        let packed =
+            self.packed_bf16.is_some() || self.packed_3x3.is_some() || self.packed.is_some();
+        if !(pays && packed) {
             // The portable path: its GEMM writes each value at its channels-last place.
             self.portable(x, h, w, out, scratch, self.bf16.is_some(), [true, false]);
             return (oh, ow);
@@ -932,6 +954,11 @@ mod tests {
             // and one deeper than a panel of its buffer (two depth blocks)
             (256, 20, 3, 1, 1, 12, 20),
             (1300, 18, 3, 1, 1, 5, 7),
+            // the implicit-GEMM 3x3 on AMX (input channels a multiple of 32): three channel
+            // blocks of 16 (a 2-block pair and a single one), rows of 37 and 50 columns (a
+            // 32-column block plus a short one of 5 or 18)
+            (64, 40, 3, 1, 1, 9, 37),
+            (32, 16, 3, 1, 1, 7, 50),
         ];
         let native = bf16_kernel();
         if native.is_none() {

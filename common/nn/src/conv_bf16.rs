@@ -512,7 +512,7 @@ unsafe fn micro(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn store_tile(
+pub(crate) unsafe fn store_tile(
     ctile: *const f32,
     c: *mut f32,
     ldc: usize,
@@ -553,7 +553,7 @@ unsafe fn store_tile(
 /// Non-x86 builds never call the AMX kernel (`bf16_kernel` is `Portable` there).
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn store_tile(
+pub(crate) unsafe fn store_tile(
     _ctile: *const f32,
     _c: *mut f32,
     _ldc: usize,

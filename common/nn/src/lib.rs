@@ -21,6 +21,7 @@ pub mod activation;
 mod amx;
 pub mod attention;
 pub mod conv;
+mod conv_amx3x3;
 mod conv_bf16;
 mod conv_gemm;
 pub mod distance_attention;
