@@ -12,6 +12,7 @@ pub(crate) const CTILE: usize = 32 * CT;
 
 /// Where [`amx_accumulate`] reads its (one or two) A tiles.
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // read by the x86 kernels only
 pub(crate) struct ATiles {
     /// First row of each A tile at step 0.
     pub rows: [*const u32; 2],
@@ -23,6 +24,7 @@ pub(crate) struct ATiles {
 
 /// Where [`amx_accumulate`] reads its (up to three) B tiles.
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // read by the x86 kernels only
 pub(crate) struct BTiles {
     /// First row of each B tile at step 0.
     pub cols: [*const u32; 3],
@@ -37,6 +39,46 @@ pub(crate) struct BTiles {
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 pub(crate) struct Line(pub(crate) [u32; 16]);
+
+/// The C buffer one [`amx_store`] writes (on a task's stack), 64-byte aligned.
+#[repr(C, align(64))]
+pub(crate) struct CBuf(pub(crate) [f32; CTILE]);
+
+impl CBuf {
+    /// A zeroed buffer.
+    pub(crate) fn new() -> Self {
+        Self([0.0; CTILE])
+    }
+}
+
+/// `lo` and `hi` (16 floats each) rounded to bf16 (nearest-even) as 16 pair words: word `q`
+/// holds `lo[q]` in its low half and `hi[q]` in its high half, as [`pair`] packs them.
+///
+/// # Safety
+/// AVX512-BF16 (with AVX512-BW) must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+pub(crate) unsafe fn pairs16(
+    lo: std::arch::x86_64::__m512,
+    hi: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    /// Lane 2q takes element q (the low row), lane 2q + 1 element 16 + q (the high row).
+    const IDX: [i16; 32] = {
+        let mut idx = [0i16; 32];
+        let mut i = 0;
+        while i < 32 {
+            idx[i] = ((i / 2) + 16 * (i % 2)) as i16;
+            i += 1;
+        }
+        idx
+    };
+    // SAFETY: `IDX` is 64 bytes; the transmute reinterprets 32 bf16 as 16 words.
+    unsafe {
+        let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+        _mm512_permutexvar_epi16(_mm512_loadu_si512(IDX.as_ptr().cast()), both)
+    }
+}
 
 /// A pair of bf16 bit patterns in one word: `lo` (the even index) in the low half, as AMX and
 /// `vdpbf16ps` read them.

@@ -17,8 +17,10 @@
 //! Taken where AMX is available, `cin` is a multiple of 32 and the map is at least one tile
 //! wide (the ResNet 3x3 convs and the FPN's output convs).
 
+#[cfg(target_arch = "x86_64")]
+use crate::amx::pairs16;
 use crate::amx::{
-    ATiles, BTiles, CT, CTILE, KT, Line, amx_accumulate, amx_begin, amx_end, amx_store, amx_zero,
+    ATiles, BTiles, CBuf, CT, KT, Line, amx_accumulate, amx_begin, amx_end, amx_store, amx_zero,
     pair, words, words_mut,
 };
 use crate::conv_bf16::store_tile;
@@ -169,7 +171,7 @@ pub(crate) fn conv(
         }
         let o = outp;
         let copy = &xb[img * img_words..(img + 1) * img_words];
-        let mut ctile = CBuf([0.0; CTILE]);
+        let mut ctile = CBuf::new();
         // SAFETY: AMX is available and permitted (asserted above).
         unsafe { amx_begin() };
         for mb in (m_lo..m_hi).step_by(2) {
@@ -238,10 +240,6 @@ pub(crate) fn conv(
     crate::matmul::clear_upper_simd_state();
 }
 
-/// The C buffer of one block, on the task's stack, 64-byte aligned.
-#[repr(C, align(64))]
-struct CBuf([f32; CTILE]);
-
 /// One padded row of the converted copy: for every channel pair `(2q, 2q + 1)` of input row
 /// `y`, `dst[q·wp + 1 + x]` = the pair at column `x`; columns 0 and `w + 1..wp` zero.
 ///
@@ -261,14 +259,8 @@ unsafe fn convert_row(
 ) {
     use std::arch::x86_64::*;
     assert!(src.len() >= cin * h * w && dst.len() >= cin / 2 * wp && wp > w && y < h);
-    // Lane 2q takes element q of the even channel, lane 2q + 1 element q of the odd one.
-    let mut idx = [0i16; 32];
-    for (i, v) in idx.iter_mut().enumerate() {
-        *v = ((i / 2) + 16 * (i % 2)) as i16;
-    }
     // SAFETY: masked loads read only the row's `w` floats; stores stay inside the pair row.
     unsafe {
-        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
         for q in 0..cin / 2 {
             let lo = src.as_ptr().add((2 * q * h + y) * w);
             let hi = src.as_ptr().add(((2 * q + 1) * h + y) * w);
@@ -280,9 +272,7 @@ unsafe fn convert_row(
                 let m = ((1u32 << (w - x).min(16)) - 1) as __mmask16;
                 let l = _mm512_maskz_loadu_ps(m, lo.add(x));
                 let hh = _mm512_maskz_loadu_ps(m, hi.add(x));
-                let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hh, l));
-                let inter = _mm512_permutexvar_epi16(idx, both);
-                _mm512_mask_storeu_epi32(out.add(x).cast(), m, inter);
+                _mm512_mask_storeu_epi32(out.add(x).cast(), m, pairs16(l, hh));
             }
         }
     }

@@ -26,7 +26,9 @@
 //! im2col + the fp32 GEMM): both multiply the same bf16 values exactly and differ only in the order of
 //! the fp32 sums.
 
-use crate::amx::{ATiles, CTILE, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut};
+#[cfg(target_arch = "x86_64")]
+use crate::amx::pairs16;
+use crate::amx::{ATiles, CBuf, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut};
 use crate::conv_gemm::{Geom, KC, MR, NB, NR, Residual, TaskGrid, depth_step, pack_b};
 #[cfg(target_arch = "x86_64")]
 use crate::conv_gemm::{store_row, tail_masks};
@@ -129,10 +131,10 @@ impl PackedBf16 {
         words(&self.a)
     }
 
-    /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block, its
-    /// bf16-pair panels (the AMX kernel's over the whole depth) and the AMX kernel's C tiles.
+    /// Floats (4-byte words) of per-thread scratch one call needs: the fp32 block and its
+    /// bf16-pair panels (the AMX kernel's over the whole depth).
     pub(crate) fn scratch_per_thread() -> usize {
-        KC * NB + Self::pair_words() + CTILE
+        KC * NB + Self::pair_words()
     }
 
     /// Words of the per-thread pair-panel buffer.
@@ -199,18 +201,20 @@ pub(crate) fn conv(
         let (o, pk) = (outp, packp);
         // SAFETY: each pool thread index owns its own `per`-float slice of `pack`; its tail is
         // viewed as u32 words (same size and alignment, every bit pattern valid).
-        let (f, bh, ctile) = unsafe {
+        let (f, bh) = unsafe {
             let base = pk.0.add(thread * per);
-            let half = PackedBf16::pair_words();
             (
                 std::slice::from_raw_parts_mut(base, KC * NB),
-                std::slice::from_raw_parts_mut(base.add(KC * NB).cast::<u32>(), half),
-                std::slice::from_raw_parts_mut(base.add(KC * NB + half), CTILE),
+                std::slice::from_raw_parts_mut(
+                    base.add(KC * NB).cast::<u32>(),
+                    PackedBf16::pair_words(),
+                ),
             )
         };
         let ximg = &x[img * in_len..(img + 1) * in_len];
         let panels = nb.div_ceil(NR);
         if amx {
+            let mut ctile = CBuf::new();
             // SAFETY: AMX is available and permitted (asserted above).
             unsafe { amx_begin() };
             let steps = k2.div_ceil(KT);
@@ -270,7 +274,7 @@ pub(crate) fn conv(
                         // (the packing pads to whole tiles), `b` at 16-position columns of
                         // `prow` rows of 16 words (`PairLayout::columns`), `ctile` holds
                         // CTILE floats (row stride CT = NR).
-                        unsafe { amx_block(prow / KT, a, b, [mi, nj], ctile) };
+                        unsafe { amx_block(prow / KT, a, b, [mi, nj], &mut ctile.0) };
                         for i in 0..mi {
                             let rows = MT.min(cout - (mb + i) * MT);
                             let cols = (16 * nj).min(nb - 16 * j);
@@ -281,7 +285,7 @@ pub(crate) fn conv(
                             // disjoint (image, positions, channel-block) ranges).
                             unsafe {
                                 store_tile(
-                                    ctile[i * MT * NR..].as_ptr(),
+                                    ctile.0[i * MT * NR..].as_ptr(),
                                     o.0.add(c_off),
                                     p,
                                     rows,
@@ -353,6 +357,7 @@ pub(crate) fn conv(
 /// Where [`to_pairs`] writes: the 16 words of pair row `r` of a panel's 16-position column
 /// `v` (0..3) start at `panel·panel + r·row + v·col` words.
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // read by the x86 kernels only
 struct PairLayout {
     panel: usize,
     row: usize,
@@ -404,13 +409,8 @@ unsafe fn to_pairs(
     use std::arch::x86_64::*;
     let kc2 = kc.div_ceil(2);
     assert!(r0 + kc2 <= prow && f.len() >= panels * kc * NR && bh.len() >= panels * prow * NR);
-    let mut idx = [0i16; 32];
-    for (i, v) in idx.iter_mut().enumerate() {
-        *v = ((i / 2) + 16 * (i % 2)) as i16;
-    }
-    // SAFETY: `idx` is 64 bytes; loads and stores stay within the asserted extents.
+    // SAFETY: loads and stores stay within the asserted extents.
     unsafe {
-        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
         let zero = _mm512_setzero_ps();
         for panel in 0..panels {
             if pad {
@@ -433,9 +433,7 @@ unsafe fn to_pairs(
                     } else {
                         zero
                     };
-                    let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(h, l));
-                    let inter = _mm512_permutexvar_epi16(idx, both);
-                    _mm512_storeu_si512(dst.cast(), inter);
+                    _mm512_storeu_si512(dst.cast(), pairs16(l, h));
                 }
             }
         }

@@ -15,7 +15,7 @@
 use std::cell::RefCell;
 
 use crate::amx::{
-    ATiles, CT, CTILE, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut,
+    ATiles, CBuf, CT, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut,
 };
 use crate::matmul::split_range;
 use crate::parallel::{self, SyncPtr};
@@ -29,10 +29,6 @@ thread_local! {
     /// This thread's bf16 rows of `x` (grown on first use, then reused: no allocation per call).
     static ROWS: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
 }
-
-/// The C buffer of one [`amx_block`], on the task's stack, 64-byte aligned.
-#[repr(C, align(64))]
-struct CBuf([f32; CTILE]);
 
 /// A Linear's weight `[n, k]` as AMX B tiles.
 #[derive(Clone, Debug)]
@@ -119,7 +115,7 @@ pub(crate) fn forward(
             // SAFETY: `x` holds rows r0..r0+rows of k floats, `xb` MB rows of k2p words
             // (k2p ≥ ⌈k/2⌉); AMX implies AVX512-BF16.
             unsafe { to_bf16_rows(&x[r0 * k..(r0 + rows) * k], rows, k, k2p, xb) };
-            let mut ctile = CBuf([0.0; CTILE]);
+            let mut ctile = CBuf::new();
             // SAFETY: AMX is available and permitted (asserted above).
             unsafe { amx_begin() };
             let mi = if rows > 16 { 2 } else { 1 };
