@@ -1,20 +1,76 @@
 //! Elementwise activations, row softmax, and selection helpers (top-k, argmax).
 
-/// `x = max(x, 0)` in place (torch ReLU; NaN stays NaN).
+use crate::simd::avx512_twin;
+
+/// `x = max(x, 0)` in place (torch ReLU; NaN stays NaN, `-0.0` stays `-0.0`). A select, not
+/// a branch: LLVM vectorizes it (a conditional store compiled to a mispredicted branch per
+/// element and cost ~0.4 ms per 480 x 256 block).
 pub fn relu_inplace(x: &mut [f32]) {
     for v in x {
-        if *v < 0.0 {
-            *v = 0.0;
-        }
+        *v = if *v < 0.0 { 0.0 } else { *v };
     }
 }
 
-/// torch `nn.GELU()` (exact form, `approximate='none'`): `x·½·(1 + erf(x/√2))` in place,
-/// with `erf` from `libm` in f32.
-pub fn gelu_inplace(x: &mut [f32]) {
+/// `p` of Abramowitz & Stegun 7.1.26: `erfc(a) ≈ t·(a1 + t·(a2 + …)) · e^(−a²)`, `t = 1/(1 + p·a)`
+/// for `a ≥ 0`, absolute error at most 1.5e-7.
+const ERF_P: f32 = 0.327_591_1;
+/// `a1..a5` of Abramowitz & Stegun 7.1.26.
+const ERF_A: [f32; 5] = [
+    0.254_829_592,
+    -0.284_496_736,
+    1.421_413_741,
+    -1.453_152_027,
+    1.061_405_429,
+];
+
+/// `e^x` for `x ≤ 0`, branch-free so that loops around it vectorize: Cody–Waite reduction
+/// `x = k·ln 2 + r` (`|r| ≤ ln 2 / 2`), a degree-7 Taylor polynomial of `e^r` (truncation
+/// below 6e-9 relative) and `2^k` built in the exponent bits. Inputs below −87 are taken as
+/// −87 (`e^−87` ≈ 1.6e-38; the caller multiplies it by a factor ≤ 1 that makes it vanish).
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    /// 1.5 · 2^23: adding and subtracting it rounds an |f32| < 2^22 to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    /// ln 2 split so that `k · LN2_HI` is exact for |k| < 2^9.
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    /// The bits of [`ROUND`]: `ROUND + k` has the bits `ROUND_BITS + k` for |k| < 2^22.
+    const ROUND_BITS: u32 = 0x4B40_0000;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let k = shifted - ROUND;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+    // k ∈ [−126, 0]: the biased exponent k + 127 is that of a normal float. It is read from
+    // the bits of `shifted` (integer ops that vectorize; a float-to-int cast would not).
+    f32::from_bits(shifted.to_bits().wrapping_sub(ROUND_BITS - 127) << 23) * p
+}
+
+/// The loop of [`gelu_inplace`]: `1 + erf(z)` is `erfc(|z|)` for `z < 0` (no cancellation on
+/// the negative tail) and `2 − erfc(z)` otherwise.
+#[inline(always)]
+fn gelu_body(x: &mut [f32]) {
     for v in x {
-        *v = *v * 0.5 * (1.0 + libm::erff(*v * std::f32::consts::FRAC_1_SQRT_2));
+        let z = *v * std::f32::consts::FRAC_1_SQRT_2;
+        let a = z.abs();
+        let t = 1.0 / (1.0 + ERF_P * a);
+        let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
+        let erfc = poly * exp_nonpositive(-(a * a));
+        let one_plus_erf = if z < 0.0 { erfc } else { 2.0 - erfc };
+        *v = *v * 0.5 * one_plus_erf;
     }
+}
+
+avx512_twin! {
+    /// torch `nn.GELU()` (exact form, `approximate='none'`): `x·½·(1 + erf(x/√2))` in place,
+    /// with `erf` from Abramowitz & Stegun 7.1.26 (absolute error ≤ 1.5e-7, the formula of
+    /// ATen's vectorized CPU `erf`) and a branch-free `exp`: vectorized, sixteen lanes on
+    /// AVX-512. NaN stays NaN, `+∞` stays `+∞`.
+    pub fn gelu_inplace(x: &mut [f32]) = gelu_body;
 }
 
 /// Reference twin of [`gelu_inplace`]: the same formula in f64 (`libm::erf`).
@@ -133,13 +189,25 @@ mod tests {
 
     #[test]
     fn gelu_matches_f64_twin_and_known_values() {
-        let x = randn(1000, 9).iter().map(|v| v * 4.0).collect::<Vec<_>>();
+        // A dense sweep over [-12, 12] and random values: within 1e-6 of the f64 libm twin
+        // (relative above 1 in magnitude, absolute below).
+        let sweep = (0..48_001).map(|i| -12.0 + i as f32 * 5e-4);
+        let x: Vec<f32> = sweep
+            .chain(randn(1000, 9).iter().map(|v| v * 4.0))
+            .collect();
         let mut y = x.clone();
         gelu_inplace(&mut y);
         for (a, b) in y.iter().zip(&x) {
             let r = gelu_reference(*b);
-            assert!((a - r).abs() <= 1e-6 * r.abs().max(1.0), "{a} vs {r}");
+            assert!(
+                (a - r).abs() <= 1e-6 * r.abs().max(1.0),
+                "gelu({b}) = {a} vs {r}"
+            );
         }
+        // The dispatched (AVX-512 where present) and baseline builds agree bit for bit.
+        let mut base = x.clone();
+        gelu_body(&mut base);
+        assert!(y.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()));
         // torch.nn.GELU()(torch.tensor([-1., 0., 1., 3.]))
         let mut k = [-1.0f32, 0.0, 1.0, 3.0];
         gelu_inplace(&mut k);
@@ -149,6 +217,10 @@ mod tests {
         {
             assert!((a - b).abs() < 1e-6, "{a} vs {b}");
         }
+        let mut special = [f32::NAN, f32::INFINITY, 1e30, -1e30];
+        gelu_inplace(&mut special);
+        assert!(special[0].is_nan());
+        assert_eq!(&special[1..], &[f32::INFINITY, 1e30, -0.0]);
     }
 
     #[test]
@@ -165,9 +237,10 @@ mod tests {
     fn sigmoid_relu() {
         assert_eq!(sigmoid(0.0), 0.5);
         assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) <= 1.0);
-        let mut x = [-1.0, 0.0, 2.0];
+        let mut x = [-1.0, 0.0, 2.0, -0.0, f32::NAN, f32::NEG_INFINITY];
         relu_inplace(&mut x);
-        assert_eq!(x, [0.0, 0.0, 2.0]);
+        assert_eq!(&x[..3], &[0.0, 0.0, 2.0]);
+        assert!(x[3] == 0.0 && x[3].is_sign_negative() && x[4].is_nan() && x[5] == 0.0);
     }
 
     #[test]

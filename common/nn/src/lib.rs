@@ -38,6 +38,7 @@ pub mod precision;
 pub mod sampling;
 mod sdpa;
 pub mod seq;
+mod simd;
 mod transpose;
 pub mod weights;
 mod winograd;
