@@ -14,13 +14,13 @@ pub fn relu_inplace(x: &mut [f32]) {
 /// `p` of Abramowitz & Stegun 7.1.26: `erfc(a) ≈ t·(a1 + t·(a2 + …)) · e^(−a²)`, `t = 1/(1 + p·a)`
 /// for `a ≥ 0`, absolute error at most 1.5e-7.
 const ERF_P: f32 = 0.327_591_1;
-/// `a1..a5` of Abramowitz & Stegun 7.1.26.
+/// `a1..a5` of Abramowitz & Stegun 7.1.26, as published (nine digits), rounded to f32.
 const ERF_A: [f32; 5] = [
-    0.254_829_592,
-    -0.284_496_736,
-    1.421_413_741,
-    -1.453_152_027,
-    1.061_405_429,
+    0.254_829_592_f64 as f32,
+    -0.284_496_736_f64 as f32,
+    1.421_413_741_f64 as f32,
+    -1.453_152_027_f64 as f32,
+    1.061_405_429_f64 as f32,
 ];
 
 /// `e^x` for `x ≤ 0`, branch-free so that loops around it vectorize: Cody–Waite reduction
