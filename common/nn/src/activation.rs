@@ -11,6 +11,44 @@ pub fn relu_inplace(x: &mut [f32]) {
     }
 }
 
+/// An elementwise activation, applied by a product's epilogue ([`crate::Linear::forward_act`])
+/// to each task's block of the output while it is in cache.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// None: the product as it is.
+    Identity,
+    /// [`relu_inplace`].
+    Relu,
+    /// [`gelu_inplace`].
+    Gelu,
+}
+
+impl Activation {
+    /// Applies the activation to `x` in place.
+    pub fn apply(self, x: &mut [f32]) {
+        match self {
+            Self::Identity => {}
+            Self::Relu => relu_inplace(x),
+            Self::Gelu => gelu_inplace(x),
+        }
+    }
+
+    /// The f64 reference twin of one value (the tests' expectation).
+    pub fn reference(self, x: f32) -> f32 {
+        match self {
+            Self::Identity => x,
+            Self::Relu => {
+                if x < 0.0 {
+                    0.0
+                } else {
+                    x
+                }
+            }
+            Self::Gelu => gelu_reference(x),
+        }
+    }
+}
+
 /// `p` of Abramowitz & Stegun 7.1.26: `erfc(a) ≈ t·(a1 + t·(a2 + …)) · e^(−a²)`, `t = 1/(1 + p·a)`
 /// for `a ≥ 0`, absolute error at most 1.5e-7.
 const ERF_P: f32 = 0.327_591_1;

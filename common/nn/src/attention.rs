@@ -8,8 +8,9 @@
 //! positional-encoding adds (`query + query_pos`, `key + key_pos`) are the caller's job. Head `h`
 //! uses columns `h·d..(h+1)·d` of the projected q/k/v, as torch does.
 
+use crate::activation::Activation;
 use crate::linear::Linear;
-use crate::matmul::matmul_xwt;
+use crate::matmul::{Epilogue, matmul_xwt_epilogue};
 use crate::sdpa::{Heads, SdpaScratch, attend, attend_reference};
 use crate::seq::ensure;
 use crate::weights::{Init, Tensor, Vb};
@@ -257,10 +258,11 @@ impl MultiheadAttention {
 
 /// `out[r, e] = x[r, e] · Wᵀ + b` for one third of the packed in-projection.
 fn project(x: &[f32], w: &[f32], b: &[f32], r: usize, e: usize, out: &mut [f32]) {
-    for row in out.chunks_exact_mut(e) {
-        row.copy_from_slice(b);
-    }
-    matmul_xwt(out, x, w, r, e, e, true);
+    let ep = Epilogue {
+        bias: Some(b),
+        act: Activation::Identity,
+    };
+    matmul_xwt_epilogue(out, x, w, r, e, e, false, ep);
 }
 
 #[cfg(test)]

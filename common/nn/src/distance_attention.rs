@@ -36,7 +36,7 @@
 //! - The official `key_padding_mask` is accepted and ignored by `DistanceAttention`, and the
 //!   wrapper asserts `attn_mask is None`: there is no mask here.
 
-use crate::activation::relu_inplace;
+use crate::activation::Activation;
 use crate::linear::Linear;
 use crate::sdpa::{Heads, SdpaScratch, attend, attend_reference};
 use crate::seq::ensure;
@@ -218,8 +218,7 @@ impl DistanceAttention {
         match distances {
             Some(dist) if mk > 0 => {
                 let hidden = ensure(&mut scratch.hidden, mk * e);
-                self.dist_fc.forward(key, mk, hidden);
-                relu_inplace(hidden);
+                self.dist_fc.forward_act(key, mk, hidden, Activation::Relu);
                 self.dist_out.forward(hidden, mk, bias);
                 for (row, &dj) in bias.chunks_exact_mut(nh).zip(dist) {
                     row.iter_mut().for_each(|t| *t *= dj);

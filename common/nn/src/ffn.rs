@@ -11,7 +11,7 @@
 //! 256-wide FFNs of the planning heads). [`AsymmetricFfn::load`] therefore always loads it;
 //! [`AsymmetricFfn::new`] still accepts `None` (an identity skip) when the widths are equal.
 
-use crate::activation::relu_inplace;
+use crate::activation::Activation;
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
 use crate::precision::Precision;
@@ -106,8 +106,7 @@ impl AsymmetricFfn {
         let normed = ensure(&mut scratch.normed, n * i);
         self.pre_norm.forward(x, n, normed);
         let hidden = ensure(&mut scratch.hidden, n * f);
-        self.fc1.forward(normed, n, hidden);
-        relu_inplace(hidden);
+        self.fc1.forward_act(normed, n, hidden, Activation::Relu);
         self.fc2.forward(hidden, n, out);
         match &self.identity_fc {
             Some(id) => id.forward_add(normed, n, out),

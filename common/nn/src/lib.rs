@@ -47,8 +47,8 @@ mod winograd;
 mod testutil;
 
 pub use activation::{
-    argmax, gelu_inplace, gelu_reference, relu_inplace, sigmoid, sigmoid_inplace, softmax_inplace,
-    softmax_rows_inplace, topk_indices, topk_indices_into,
+    Activation, argmax, gelu_inplace, gelu_reference, relu_inplace, sigmoid, sigmoid_inplace,
+    softmax_inplace, softmax_rows_inplace, topk_indices, topk_indices_into,
 };
 pub use attention::{AttnMask, AttnScratch, MultiheadAttention};
 pub use conv::{BatchNorm, Conv2d, ConvScratch};

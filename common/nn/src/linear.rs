@@ -7,8 +7,9 @@
 
 use std::cell::RefCell;
 
+use crate::activation::Activation;
 use crate::linear_bf16::{self, PackedLinearBf16};
-use crate::matmul::matmul_xwt;
+use crate::matmul::{Epilogue, matmul_xwt_epilogue};
 use crate::parallel;
 use crate::precision::{Bf16Kernel, Precision, bf16_kernel, round_bf16};
 use crate::weights::{Init, Tensor, Vb};
@@ -131,7 +132,17 @@ impl Linear {
     /// # Panics
     /// If `x` or `out` is shorter than `n` rows.
     pub fn forward(&self, x: &[f32], n: usize, out: &mut [f32]) {
-        self.forward_impl(x, n, out, false);
+        self.forward_impl(x, n, out, false, Activation::Identity);
+    }
+
+    /// `out[n, out_dim] = act(x · Wᵀ + b)`: the activation fused into the product (each task
+    /// applies it to its block of `out` while it is in cache). Allocates as
+    /// [`Linear::forward`].
+    ///
+    /// # Panics
+    /// If `x` or `out` is shorter than `n` rows.
+    pub fn forward_act(&self, x: &[f32], n: usize, out: &mut [f32], act: Activation) {
+        self.forward_impl(x, n, out, false, act);
     }
 
     /// `out[n, out_dim] += x · Wᵀ + b` (fused residual add). Allocates as [`Linear::forward`].
@@ -139,10 +150,17 @@ impl Linear {
     /// # Panics
     /// If `x` or `out` is shorter than `n` rows.
     pub fn forward_add(&self, x: &[f32], n: usize, out: &mut [f32]) {
-        self.forward_impl(x, n, out, true);
+        self.forward_impl(x, n, out, true, Activation::Identity);
     }
 
-    fn forward_impl(&self, x: &[f32], n: usize, out: &mut [f32], accumulate: bool) {
+    fn forward_impl(
+        &self,
+        x: &[f32],
+        n: usize,
+        out: &mut [f32],
+        accumulate: bool,
+        act: Activation,
+    ) {
         let (k, m) = (self.in_dim, self.out_dim);
         assert!(
             x.len() >= n * k,
@@ -155,10 +173,13 @@ impl Linear {
             out.len()
         );
         let out = &mut out[..n * m];
+        let ep = Epilogue {
+            bias: self.bias.as_ref().map(|b| &b.data[..]),
+            act,
+        };
         if let Some(packed) = &self.packed_bf16 {
             let threads = parallel::threads_for(n * k * m, PAR_WORK);
-            let bias = self.bias.as_ref().map(|b| &b.data[..]);
-            linear_bf16::forward(packed, x, n, out, bias, accumulate, threads);
+            linear_bf16::forward(packed, x, n, out, ep, accumulate, threads);
             return;
         }
         if self.bf16 {
@@ -172,31 +193,11 @@ impl Linear {
                     .iter_mut()
                     .zip(&x[..n * k])
                     .for_each(|(r, v)| *r = round_bf16(*v));
-                self.fp32(rounded, n, out, accumulate);
+                matmul_xwt_epilogue(out, rounded, &self.weight.data, n, k, m, accumulate, ep);
             });
             return;
         }
-        self.fp32(x, n, out, accumulate);
-    }
-
-    /// The fp32 path of [`Linear::forward_impl`] on `out` of exactly `n` rows.
-    fn fp32(&self, x: &[f32], n: usize, out: &mut [f32], accumulate: bool) {
-        let (k, m) = (self.in_dim, self.out_dim);
-        match (&self.bias, accumulate) {
-            (Some(b), false) => {
-                for row in out.chunks_exact_mut(m) {
-                    row.copy_from_slice(&b.data);
-                }
-                matmul_xwt(out, x, &self.weight.data, n, k, m, true);
-            }
-            (Some(b), true) => {
-                for row in out.chunks_exact_mut(m) {
-                    row.iter_mut().zip(b.data.iter()).for_each(|(o, b)| *o += b);
-                }
-                matmul_xwt(out, x, &self.weight.data, n, k, m, true);
-            }
-            (None, acc) => matmul_xwt(out, x, &self.weight.data, n, k, m, acc),
-        }
+        matmul_xwt_epilogue(out, x, &self.weight.data, n, k, m, accumulate, ep);
     }
 
     /// Naive reference twin of [`Linear::forward`] (f64 sums). In bf16 mode the weight is the
@@ -236,6 +237,19 @@ mod tests {
         lin.forward_add(&x, 5, &mut c);
         let b2: Vec<f32> = b.iter().map(|v| 2.0 * v).collect();
         assert_close(&c, &b2, 1e-5);
+        // the fused activations, below and above the parallel threshold
+        for rows in [5, 700] {
+            let lin = Linear::load(&src.root().pp("big"), 40, 64, true);
+            let x = randn(rows * 40, 4);
+            let mut plain = vec![0.0; rows * 64];
+            lin.forward_reference(&x, rows, &mut plain);
+            for act in [Activation::Identity, Activation::Relu, Activation::Gelu] {
+                let mut got = vec![f32::NAN; rows * 64];
+                lin.forward_act(&x, rows, &mut got, act);
+                let want: Vec<f32> = plain.iter().map(|&v| act.reference(v)).collect();
+                assert_close(&got, &want, 1e-5);
+            }
+        }
 
         let w = Tensor::new(&[2, 2], vec![1., 2., 3., 4.]).unwrap();
         let bias = Tensor::new(&[2], vec![0.5, -1.]).unwrap();
@@ -287,6 +301,15 @@ mod tests {
             lin.forward_add(&x, rows, &mut acc);
             let doubled: Vec<f32> = twin.iter().map(|v| 2.0 * v).collect();
             assert_close(&acc, &doubled, 1e-4);
+            // the fused activations, on the AMX store and on the portable path
+            for act in [Activation::Relu, Activation::Gelu] {
+                let want: Vec<f32> = twin.iter().map(|&v| act.reference(v)).collect();
+                for layer in [&lin, &portable] {
+                    let mut got = vec![f32::NAN; rows * n];
+                    layer.forward_act(&x, rows, &mut got, act);
+                    assert_close(&got, &want, 1e-4);
+                }
+            }
             let mut exact = vec![0.0; rows * n];
             fp32.forward_reference(&x, rows, &mut exact);
             let err = rel_l2(&out, &exact);

@@ -17,7 +17,7 @@ use std::cell::RefCell;
 use crate::amx::{
     ATiles, CBuf, CT, KT, Line, amx_begin, amx_block, amx_end, pair, words, words_mut,
 };
-use crate::matmul::split_range;
+use crate::matmul::{Epilogue, split_range};
 use crate::parallel::{self, SyncPtr};
 
 /// Rows of `x` per task (two A tiles).
@@ -64,8 +64,9 @@ impl PackedLinearBf16 {
     }
 }
 
-/// `out[m, n] (= | +=) x[m, k] · Wᵀ + bias` on the tile unit (`accumulate` adds into `out`),
-/// on up to `threads` pool threads.
+/// `out[m, n] = act(out (0|+) x[m, k] · Wᵀ + bias)` on the tile unit (`accumulate` adds into
+/// `out`; the epilogue's bias is added in the store, its activation to each stored block), on
+/// up to `threads` pool threads.
 ///
 /// # Panics
 /// If AMX is not available or a slice is shorter than its dims (callers check first).
@@ -74,10 +75,11 @@ pub(crate) fn forward(
     x: &[f32],
     m: usize,
     out: &mut [f32],
-    bias: Option<&[f32]>,
+    ep: Epilogue<'_>,
     accumulate: bool,
     threads: usize,
 ) {
+    let bias = ep.bias;
     assert!(crate::precision::amx(), "linear_bf16: AMX not available");
     let (n, k) = (wts.n, wts.k);
     assert!(x.len() >= m * k && out.len() >= m * n);
@@ -154,6 +156,16 @@ pub(crate) fn forward(
                             bias.map_or(std::ptr::null(), |b| b[c0..].as_ptr()),
                             accumulate,
                         );
+                    }
+                    for r in 0..rr {
+                        // SAFETY: the row just stored, this task's alone (as above).
+                        let row = unsafe {
+                            std::slice::from_raw_parts_mut(
+                                o.0.add((r0 + 16 * i + r) * n + c0),
+                                cols,
+                            )
+                        };
+                        ep.act.apply(row);
                     }
                 }
             }

@@ -5,6 +5,7 @@
 
 use faer::{Accum, MatMut, MatRef};
 
+use crate::activation::Activation;
 use crate::parallel::{self, SyncPtr};
 
 /// Below this many multiply-adds a product runs single-threaded (thread fan-out costs more).
@@ -63,11 +64,60 @@ pub(crate) fn split_range(len: usize, parts: usize, i: usize) -> (usize, usize) 
     (a, ((i + 1) * step).min(len))
 }
 
-/// `dst[m, n] (=|+=) lhs[m, k] · rhs[k, n]`, `dst` row-major with row stride `ld`.
+/// What each task of a product does to its block of the output after the GEMM, while the
+/// block is in cache: add a bias (one value per output column), then an activation.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Epilogue<'a> {
+    /// `[n]` values added to every row.
+    pub bias: Option<&'a [f32]>,
+    /// Applied after the bias.
+    pub act: Activation,
+}
+
+impl Epilogue<'_> {
+    /// The plain product.
+    pub const NONE: Epilogue<'static> = Epilogue {
+        bias: None,
+        act: Activation::Identity,
+    };
+
+    /// Applies the epilogue to columns `c0..c0 + cols` of `rows` rows at `dst` (row stride
+    /// `ld`).
+    ///
+    /// # Safety
+    /// The block lies inside one buffer that no other thread touches meanwhile; `bias`, if any,
+    /// has at least `c0 + cols` values.
+    unsafe fn apply(&self, dst: *mut f32, ld: usize, rows: usize, c0: usize, cols: usize) {
+        if self.bias.is_none() && self.act == Activation::Identity {
+            return;
+        }
+        for r in 0..rows {
+            // SAFETY: row r's columns c0..c0+cols are inside the block (caller's contract).
+            let row = unsafe { std::slice::from_raw_parts_mut(dst.add(r * ld + c0), cols) };
+            if let Some(b) = self.bias {
+                row.iter_mut()
+                    .zip(&b[c0..c0 + cols])
+                    .for_each(|(v, b)| *v += b);
+            }
+            self.act.apply(row);
+        }
+    }
+}
+
+/// `dst[m, n] = epilogue(dst (0|+) lhs[m, k] · rhs[k, n])`, `dst` row-major with row stride
+/// `ld`.
 ///
 /// Large products are split along the longer of `m`/`n` into independent [`gemm_seq`]
-/// products on the crate's persistent pool ([`crate::parallel`]): no allocation per call.
-fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
+/// products on the crate's persistent pool ([`crate::parallel`]), each task applying the
+/// epilogue to its own block: no allocation per call.
+fn gemm(
+    dst: &mut [f32],
+    ld: usize,
+    beta: Accum,
+    lhs: MatRef<'_, f32>,
+    rhs: MatRef<'_, f32>,
+    ep: Epilogue<'_>,
+) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
     let threads = parallel::threads_for(m.saturating_mul(n).saturating_mul(k), PAR_THRESHOLD);
     let by_cols = n >= m;
@@ -77,12 +127,22 @@ fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatR
         n <= ld && dst.len() >= (m - 1) * ld + n,
         "matmul: dst too short"
     );
+    if let Some(b) = ep.bias {
+        assert!(
+            b.len() >= n,
+            "matmul: bias has {} values, needs {n}",
+            b.len()
+        );
+    }
     if threads <= 1 || tasks <= 1 {
         // (faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view, so
         // the strided view is made from raw parts here.)
         // SAFETY: `m` rows of `n` values at stride `ld` lie inside `dst` (asserted above).
         let d = unsafe { MatMut::from_raw_parts_mut(dst.as_mut_ptr(), m, n, ld as isize, 1) };
-        return gemm_seq(d, beta, lhs, rhs);
+        gemm_seq(d, beta, lhs, rhs);
+        // SAFETY: the whole product, on this thread; the bias has n values (asserted).
+        unsafe { ep.apply(dst.as_mut_ptr(), ld, m, 0, n) };
+        return;
     }
     let base = SyncPtr(dst.as_mut_ptr());
     parallel::parallel_for(tasks, threads, &|t, _| {
@@ -95,11 +155,15 @@ fn gemm(dst: &mut [f32], ld: usize, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatR
             // SAFETY: columns a..b of every row: disjoint between tasks, inside `dst` (checked).
             let d = unsafe { MatMut::from_raw_parts_mut(p.0.add(a), m, b - a, ld as isize, 1) };
             gemm_seq(d, beta, lhs, rhs.subcols(a, b - a));
+            // SAFETY: the same block, this task's alone; the bias has n ≥ b values.
+            unsafe { ep.apply(p.0, ld, m, a, b - a) };
         } else {
             // SAFETY: rows a..b: disjoint between tasks, inside `dst` (checked).
             let d =
                 unsafe { MatMut::from_raw_parts_mut(p.0.add(a * ld), b - a, n, ld as isize, 1) };
             gemm_seq(d, beta, lhs.subrows(a, b - a), rhs);
+            // SAFETY: as above, rows a..b.
+            unsafe { ep.apply(p.0.add(a * ld), ld, b - a, 0, n) };
         }
     });
 }
@@ -118,9 +182,15 @@ fn check(out: usize, a: usize, b: usize, m: usize, k: usize, n: usize) {
     assert!(out >= m * n, "matmul: out has {out} values, needs {m}x{n}");
 }
 
-/// The three public products' shared tail: the empty cases (`m` or `n` 0: nothing; `k` 0: a
-/// zero product), then the split GEMM into row-major `out`.
-fn product(out: &mut [f32], accumulate: bool, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
+/// The products' shared tail: the empty cases (`m` or `n` 0: nothing; `k` 0: a zero product,
+/// then the epilogue), then the split GEMM into row-major `out`.
+fn product(
+    out: &mut [f32],
+    accumulate: bool,
+    lhs: MatRef<'_, f32>,
+    rhs: MatRef<'_, f32>,
+    ep: Epilogue<'_>,
+) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
     if m == 0 || n == 0 {
         return;
@@ -129,9 +199,18 @@ fn product(out: &mut [f32], accumulate: bool, lhs: MatRef<'_, f32>, rhs: MatRef<
         if !accumulate {
             out[..m * n].fill(0.0);
         }
+        if let Some(b) = ep.bias {
+            assert!(
+                b.len() >= n,
+                "matmul: bias has {} values, needs {n}",
+                b.len()
+            );
+        }
+        // SAFETY: `out` holds the m x n product (checked by the callers); the bias n values.
+        unsafe { ep.apply(out.as_mut_ptr(), n, m, 0, n) };
         return;
     }
-    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs);
+    gemm(&mut out[..m * n], n, accum(accumulate), lhs, rhs, ep);
 }
 
 /// `out[m,n] (=|+=) x[m,k] · w[n,k]ᵀ` — the Linear layout (weight rows are output features).
@@ -149,10 +228,29 @@ pub fn matmul_xwt(
     n: usize,
     accumulate: bool,
 ) {
+    matmul_xwt_epilogue(out, x, w, m, k, n, accumulate, Epilogue::NONE);
+}
+
+/// [`matmul_xwt`] with an [`Epilogue`]: `out = act(out (0|+) x · wᵀ + bias)`, the bias and
+/// the activation applied by each task to its block right after its product.
+///
+/// # Panics
+/// If a slice is shorter than its stated dims.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_xwt_epilogue(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    accumulate: bool,
+    ep: Epilogue<'_>,
+) {
     check(out.len(), x.len(), w.len(), m, k, n);
     let lhs = MatRef::from_row_major_slice(&x[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
-    product(out, accumulate, lhs, rhs);
+    product(out, accumulate, lhs, rhs, ep);
 }
 
 /// `out[m,n] (=|+=) a[m,k] · b[k,n]` for row-major operands. Allocates nothing.
@@ -171,7 +269,7 @@ pub fn matmul_nn(
     check(out.len(), a.len(), b.len(), m, k, n);
     let lhs = MatRef::from_row_major_slice(&a[..m * k], m, k);
     let rhs = MatRef::from_row_major_slice(&b[..k * n], k, n);
-    product(out, accumulate, lhs, rhs);
+    product(out, accumulate, lhs, rhs, Epilogue::NONE);
 }
 
 /// `out[m,n] (=|+=) a[k,m]ᵀ · w[n,k]ᵀ`: `a` stored `k × m` (an im2col buffer, a channels-first
@@ -193,7 +291,7 @@ pub fn matmul_atwt(
     check(out.len(), a.len(), w.len(), m, k, n);
     let lhs = MatRef::from_row_major_slice(&a[..k * m], k, m).transpose();
     let rhs = MatRef::from_row_major_slice(&w[..n * k], n, k).transpose();
-    product(out, accumulate, lhs, rhs);
+    product(out, accumulate, lhs, rhs, Epilogue::NONE);
 }
 
 /// Naive reference for [`matmul_xwt`] (f64 accumulation), kept for tests and parity checks.
@@ -235,6 +333,41 @@ mod tests {
             matmul_xwt(&mut a, &x, &w, m, k, n, true);
             let b2: Vec<f32> = b.iter().map(|v| 2.0 * v).collect();
             assert_close(&a, &b2, 1e-4);
+        }
+    }
+
+    #[test]
+    fn epilogue_adds_the_bias_then_the_activation_in_every_task() {
+        // Below and above the parallel threshold, split by rows and by columns.
+        for &(m, k, n) in &[(3, 5, 7), (130, 257, 129), (37, 300, 1001), (600, 128, 64)] {
+            let x = randn(m * k, 5);
+            let w = randn(n * k, 6);
+            let bias = randn(n, 7);
+            let mut plain = vec![0.0; m * n];
+            matmul_xwt_reference(&mut plain, &x, &w, m, k, n);
+            for act in [Activation::Identity, Activation::Relu, Activation::Gelu] {
+                let ep = Epilogue {
+                    bias: Some(&bias),
+                    act,
+                };
+                let mut got = vec![0.0; m * n];
+                matmul_xwt_epilogue(&mut got, &x, &w, m, k, n, false, ep);
+                let want: Vec<f32> = plain
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| act.reference(p + bias[i % n]))
+                    .collect();
+                assert_close(&got, &want, 1e-4);
+                // accumulate: out + x·wᵀ + bias
+                let mut acc = vec![1.0; m * n];
+                let ep = Epilogue {
+                    bias: Some(&bias),
+                    act: Activation::Identity,
+                };
+                matmul_xwt_epilogue(&mut acc, &x, &w, m, k, n, true, ep);
+                let want: Vec<f32> = (0..m * n).map(|i| 1.0 + plain[i] + bias[i % n]).collect();
+                assert_close(&acc, &want, 1e-4);
+            }
         }
     }
 

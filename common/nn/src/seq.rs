@@ -5,7 +5,7 @@
 //! `lrl(256,2,2) + Linear(11) + Scale` gives Linear `0,2,5,7`, LN `4,9`, Linear `10`,
 //! `11.scale`.
 
-use crate::activation::relu_inplace;
+use crate::activation::{Activation, relu_inplace};
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
 use crate::weights::{Init, Tensor, Vb};
@@ -261,14 +261,37 @@ impl Seq {
         ensure(&mut scratch.a, cap);
         ensure(&mut scratch.b, cap);
         let (mut cur, mut nxt) = (&mut scratch.a[..cap], &mut scratch.b[..cap]);
-        cur[..n * self.in_dim].copy_from_slice(&x[..n * self.in_dim]);
+        // The values live in `x` until the first in-place layer or Linear has moved them to
+        // `cur`; a Linear followed by a ReLU runs as one product with the ReLU in its epilogue,
+        // and a final Linear writes straight into `out`.
+        let mut in_x = true;
         let mut dim = self.in_dim;
-        for l in &self.layers {
-            match l {
+        let mut i = 0;
+        while i < self.layers.len() {
+            match &self.layers[i] {
                 Layer::Linear(lin) => {
-                    lin.forward(&cur[..n * dim], n, &mut nxt[..n * lin.out_dim()]);
+                    let relu = matches!(self.layers.get(i + 1), Some(Layer::Relu));
+                    let act = if relu {
+                        Activation::Relu
+                    } else {
+                        Activation::Identity
+                    };
+                    i += 1 + usize::from(relu);
+                    let src = if in_x { &x[..n * dim] } else { &cur[..n * dim] };
                     dim = lin.out_dim();
+                    if i == self.layers.len() {
+                        lin.forward_act(src, n, &mut out[..n * dim], act);
+                        return;
+                    }
+                    lin.forward_act(src, n, &mut nxt[..n * dim], act);
                     std::mem::swap(&mut cur, &mut nxt);
+                    in_x = false;
+                    continue;
+                }
+                _ if in_x => {
+                    cur[..n * dim].copy_from_slice(&x[..n * dim]);
+                    in_x = false;
+                    continue;
                 }
                 Layer::Relu => relu_inplace(&mut cur[..n * dim]),
                 Layer::LayerNorm(ln) => ln.forward_inplace(&mut cur[..n * dim], n),
@@ -278,8 +301,10 @@ impl Seq {
                     }
                 }
             }
+            i += 1;
         }
-        out[..n * dim].copy_from_slice(&cur[..n * dim]);
+        let src = if in_x { &x[..n * dim] } else { &cur[..n * dim] };
+        out[..n * dim].copy_from_slice(src);
     }
 }
 
@@ -358,5 +383,34 @@ mod tests {
         let mut out = vec![0.0; 3 * 32];
         seq.forward(&x, 3, &mut out, &mut SeqScratch::default());
         assert_close(&out, &reference(&seq, &x, 3), 1e-4);
+    }
+
+    #[test]
+    fn fused_relu_and_direct_output_match_the_reference() {
+        // Large enough for the pool: the fused ReLU runs in every task's epilogue. Ends on a
+        // Linear (written straight into `out`), on a fused Linear + ReLU, and starts on a ReLU
+        // (the input copied first).
+        let src = WeightSource::generator(8);
+        let vb = src.root();
+        let seqs = [
+            Seq::builder(&vb.pp("a"), 256)
+                .linear_relu_ln(256, 2, 1)
+                .linear(64)
+                .build(),
+            Seq::builder(&vb.pp("b"), 256).linear(128).relu().build(),
+            Seq::builder(&vb.pp("c"), 256)
+                .relu()
+                .linear(32)
+                .scale()
+                .build(),
+        ];
+        let n = 600;
+        let x = randn(n * 256, 9);
+        let mut sc = SeqScratch::default();
+        for seq in &seqs {
+            let mut out = vec![f32::NAN; n * seq.out_dim()];
+            seq.forward(&x, n, &mut out, &mut sc);
+            assert_close(&out, &reference(seq, &x, n), 1e-4);
+        }
     }
 }

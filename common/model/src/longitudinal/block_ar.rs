@@ -17,8 +17,8 @@
 //! for the released value). The official core runs in fp16 (`flash_attn_func`); this runs fp32.
 
 use aligndrive_nn::{
-    AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Precision, Tensor, Vb,
-    gelu_inplace,
+    Activation, AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Precision,
+    Tensor, Vb,
 };
 
 /// Reusable buffers of [`BlockAr`].
@@ -109,8 +109,7 @@ impl BlockAr {
             .for_each(|(a, b)| *a += b);
         self.ln_mlp.forward(x, n, normed);
         let hidden = grow(&mut s.hidden, n * 4 * e);
-        self.fc.forward(normed, n, hidden);
-        gelu_inplace(hidden);
+        self.fc.forward_act(normed, n, hidden, Activation::Gelu);
         self.proj.forward_add(hidden, n, x);
     }
 
