@@ -35,6 +35,20 @@ fn main() {
     time("linear 1481x512 -> 256", 20, || {
         lin.forward(&x, 1481, &mut y)
     });
+    // The planning heads' products (480 longitudinal rows, 900 perception queries).
+    for &(m, k, n) in &[
+        (480, 256, 1024),
+        (480, 1024, 256),
+        (480, 256, 256),
+        (900, 256, 1024),
+    ] {
+        let lin = Linear::load(&vb.pp(format!("head_{k}_{n}")), k, n, true);
+        let x = fill(m * k);
+        let mut y = vec![0.0; m * n];
+        time(&format!("linear {m}x{k} -> {n}"), 50, || {
+            lin.forward(&x, m, &mut y)
+        });
+    }
 
     let stem = Conv2d::load_with_bn(&vb.pp("conv1"), &vb.pp("bn1"), 3, 64, 7, 2, 3, false);
     let img = fill(3 * 352 * 640);

@@ -14,6 +14,12 @@ const PAR_THRESHOLD: usize = 1 << 20;
 /// Tasks per thread of a split product (dynamic balancing when another process steals a core).
 const TASKS_PER_THREAD: usize = 3;
 
+/// Rows per thread from which a product is split into one block of rows per thread.
+const ROWS_PER_THREAD: usize = 192;
+
+/// Output columns from which a product with enough rows is split into row blocks.
+const MIN_COLS_FOR_ROW_BLOCKS: usize = 128;
+
 /// Narrowest slice of the split dimension one task gets.
 const MIN_SPLIT: usize = 32;
 
@@ -107,9 +113,10 @@ impl Epilogue<'_> {
 /// `dst[m, n] = epilogue(dst (0|+) lhs[m, k] · rhs[k, n])`, `dst` row-major with row stride
 /// `ld`.
 ///
-/// Large products are split along the longer of `m`/`n` into independent [`gemm_seq`]
-/// products on the crate's persistent pool ([`crate::parallel`]), each task applying the
-/// epilogue to its own block: no allocation per call.
+/// Large products are split into independent [`gemm_seq`] products on the crate's persistent
+/// pool ([`crate::parallel`]): one block of rows per thread when there are many rows, otherwise
+/// several slices of the longer side per thread; each task applies the epilogue to its own
+/// block. No allocation per call.
 fn gemm(
     dst: &mut [f32],
     ld: usize,
@@ -120,9 +127,15 @@ fn gemm(
 ) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
     let threads = parallel::threads_for(m.saturating_mul(n).saturating_mul(k), PAR_THRESHOLD);
-    let by_cols = n >= m;
+    // Many rows and enough columns: one block of rows per thread (faer's kernel runs best on
+    // whole rows of the output; measured on the heads' 480- and 900-row products at 2 threads,
+    // 5-30 % faster than column slices). Otherwise slices of the longer side, several per
+    // thread.
+    let row_blocks = m >= ROWS_PER_THREAD * threads && n >= MIN_COLS_FOR_ROW_BLOCKS;
+    let by_cols = !row_blocks && n >= m;
     let split = if by_cols { n } else { m };
-    let tasks = (threads * TASKS_PER_THREAD).min(split / MIN_SPLIT).max(1);
+    let per_thread = if row_blocks { 1 } else { TASKS_PER_THREAD };
+    let tasks = (threads * per_thread).min(split / MIN_SPLIT).max(1);
     assert!(
         n <= ld && dst.len() >= (m - 1) * ld + n,
         "matmul: dst too short"
@@ -314,13 +327,15 @@ mod tests {
 
     #[test]
     fn xwt_matches_reference() {
-        // The last two are above the parallel threshold: split by rows, then by columns.
+        // The last three are above the parallel threshold: split by rows, by columns, and
+        // (on two or more threads) into one block of rows per thread.
         for &(m, k, n) in &[
             (1, 1, 1),
             (3, 5, 7),
             (17, 64, 33),
             (130, 257, 129),
             (37, 300, 1001),
+            (481, 64, 256),
         ] {
             let x = randn(m * k, 1);
             let w = randn(n * k, 2);
@@ -339,7 +354,13 @@ mod tests {
     #[test]
     fn epilogue_adds_the_bias_then_the_activation_in_every_task() {
         // Below and above the parallel threshold, split by rows and by columns.
-        for &(m, k, n) in &[(3, 5, 7), (130, 257, 129), (37, 300, 1001), (600, 128, 64)] {
+        for &(m, k, n) in &[
+            (3, 5, 7),
+            (130, 257, 129),
+            (37, 300, 1001),
+            (600, 128, 64),
+            (481, 64, 256),
+        ] {
             let x = randn(m * k, 5);
             let w = randn(n * k, 6);
             let bias = randn(n, 7);

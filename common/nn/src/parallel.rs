@@ -7,8 +7,10 @@
 //! work through a mutex/condvar pair and atomic counters: no heap allocation per call.
 //!
 //! Built for a machine shared by several model processes (the runtime runs six on one CPU):
-//! - an idle worker spins for at most [`SPIN_ROUNDS`] pause instructions (a few microseconds)
-//!   and then parks on a condvar (a futex): a process with nothing to do costs no CPU;
+//! - an idle worker spins for at most [`SPIN_TIME`] (pause instructions, with a `sched_yield`
+//!   every few hundred nanoseconds so that any runnable thread on its core goes first) and then
+//!   parks on a condvar (a futex): a process with nothing to do costs no CPU, and the next
+//!   product of a forward pass (usually microseconds later) starts without a futex wake-up;
 //! - the caller never waits for a worker that has not started: a worker *joins* a call with one
 //!   compare-and-swap on a word holding the call's generation and a "closed" bit, and the caller
 //!   closes the call as soon as it has run out of tasks itself. It then waits only for the
@@ -26,10 +28,34 @@
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex, MutexGuard, OnceLock, TryLockError};
+use std::time::{Duration, Instant};
 
-/// Pause instructions an idle worker (or a caller waiting for a joined worker) spins before it
-/// parks on a condvar: bounded and short, a few microseconds.
-pub const SPIN_ROUNDS: u32 = 256;
+/// How long an idle worker (or a caller waiting for a joined worker) spins before it parks on
+/// a condvar. Longer than the gaps between the products of one forward pass (the LayerNorms,
+/// residual adds and small ops between them: 1-100 µs), so a worker is still awake for the next
+/// one; short enough that an idle process stops costing CPU within a fraction of a millisecond.
+/// The spin yields its core to any runnable thread every [`PAUSES_PER_YIELD`] pauses.
+pub const SPIN_TIME: Duration = Duration::from_micros(150);
+
+/// Pause instructions between two yields (and clock reads) of a spin: ~0.1 µs each here.
+const PAUSES_PER_YIELD: u32 = 64;
+
+/// Spins until `ready()` holds or [`SPIN_TIME`] has passed; returns `ready()`.
+fn spin_until(ready: impl Fn() -> bool) -> bool {
+    let start = Instant::now();
+    loop {
+        for _ in 0..PAUSES_PER_YIELD {
+            if ready() {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        if start.elapsed() >= SPIN_TIME {
+            return ready();
+        }
+        std::thread::yield_now();
+    }
+}
 
 /// The "closed" bit of [`Pool::join`]: set by the caller once it has no tasks left to claim.
 const CLOSED: u64 = 1 << 31;
@@ -126,14 +152,9 @@ impl Pool {
     fn worker(&'static self, w: usize) {
         let mut seen = 0u64;
         loop {
-            // A short, bounded spin: back-to-back kernels then start without a futex round
-            // trip, and an idle process parks within microseconds.
-            for _ in 0..SPIN_ROUNDS {
-                if self.hint.load(Ordering::Acquire) != seen {
-                    break;
-                }
-                std::hint::spin_loop();
-            }
+            // A bounded spin: back-to-back kernels then start without a futex round trip, and
+            // an idle process parks within a fraction of a millisecond.
+            spin_until(|| self.hint.load(Ordering::Acquire) != seen);
             let job = {
                 let mut st = lock(&self.state);
                 while st.generation == seen {
@@ -178,17 +199,14 @@ impl Pool {
     }
 
     /// Closes the current call (no worker may join it any more) and waits until every worker
-    /// that joined it has finished: a short spin, then the `done` condvar.
+    /// that joined it has finished: a bounded spin ([`SPIN_TIME`]), then the `done` condvar.
     fn close_and_wait(&self) {
         let prev = self.join.fetch_or(CLOSED, Ordering::AcqRel);
         if prev & COUNT == 0 {
             return;
         }
-        for _ in 0..SPIN_ROUNDS {
-            if self.join.load(Ordering::Acquire) & COUNT == 0 {
-                return;
-            }
-            std::hint::spin_loop();
+        if spin_until(|| self.join.load(Ordering::Acquire) & COUNT == 0) {
+            return;
         }
         let mut g = lock(&self.done_lock);
         while self.join.load(Ordering::Acquire) & COUNT != 0 {
