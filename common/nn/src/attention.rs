@@ -262,7 +262,7 @@ fn project(x: &[f32], w: &[f32], b: &[f32], r: usize, e: usize, out: &mut [f32])
         bias: Some(b),
         act: Activation::Identity,
     };
-    matmul_xwt_epilogue(out, x, w, r, e, e, false, ep);
+    matmul_xwt_epilogue(out, x, w, [r, e, e], false, ep);
 }
 
 #[cfg(test)]

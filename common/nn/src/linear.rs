@@ -193,11 +193,11 @@ impl Linear {
                     .iter_mut()
                     .zip(&x[..n * k])
                     .for_each(|(r, v)| *r = round_bf16(*v));
-                matmul_xwt_epilogue(out, rounded, &self.weight.data, n, k, m, accumulate, ep);
+                matmul_xwt_epilogue(out, rounded, &self.weight.data, [n, k, m], accumulate, ep);
             });
             return;
         }
-        matmul_xwt_epilogue(out, x, &self.weight.data, n, k, m, accumulate, ep);
+        matmul_xwt_epilogue(out, x, &self.weight.data, [n, k, m], accumulate, ep);
     }
 
     /// Naive reference twin of [`Linear::forward`] (f64 sums). In bf16 mode the weight is the

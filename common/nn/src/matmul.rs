@@ -241,22 +241,19 @@ pub fn matmul_xwt(
     n: usize,
     accumulate: bool,
 ) {
-    matmul_xwt_epilogue(out, x, w, m, k, n, accumulate, Epilogue::NONE);
+    matmul_xwt_epilogue(out, x, w, [m, k, n], accumulate, Epilogue::NONE);
 }
 
-/// [`matmul_xwt`] with an [`Epilogue`]: `out = act(out (0|+) x · wᵀ + bias)`, the bias and
-/// the activation applied by each task to its block right after its product.
+/// [`matmul_xwt`] with an [`Epilogue`] for `[m, k, n]`: `out = act(out (0|+) x · wᵀ + bias)`,
+/// the bias and the activation applied by each task to its block right after its product.
 ///
 /// # Panics
 /// If a slice is shorter than its stated dims.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul_xwt_epilogue(
     out: &mut [f32],
     x: &[f32],
     w: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
+    [m, k, n]: [usize; 3],
     accumulate: bool,
     ep: Epilogue<'_>,
 ) {
@@ -325,18 +322,22 @@ mod tests {
     use super::*;
     use crate::testutil::{assert_close, randn};
 
+    /// `(m, k, n)` of the product tests: the last four are above the parallel threshold, split
+    /// by rows, by columns, by rows with few columns, and (on two or more threads) into one
+    /// block of rows per thread.
+    const SHAPES: [(usize, usize, usize); 7] = [
+        (1, 1, 1),
+        (3, 5, 7),
+        (17, 64, 33),
+        (130, 257, 129),
+        (37, 300, 1001),
+        (600, 128, 64),
+        (481, 64, 256),
+    ];
+
     #[test]
     fn xwt_matches_reference() {
-        // The last three are above the parallel threshold: split by rows, by columns, and
-        // (on two or more threads) into one block of rows per thread.
-        for &(m, k, n) in &[
-            (1, 1, 1),
-            (3, 5, 7),
-            (17, 64, 33),
-            (130, 257, 129),
-            (37, 300, 1001),
-            (481, 64, 256),
-        ] {
+        for &(m, k, n) in &SHAPES {
             let x = randn(m * k, 1);
             let w = randn(n * k, 2);
             let mut a = vec![0.0; m * n];
@@ -353,14 +354,7 @@ mod tests {
 
     #[test]
     fn epilogue_adds_the_bias_then_the_activation_in_every_task() {
-        // Below and above the parallel threshold, split by rows and by columns.
-        for &(m, k, n) in &[
-            (3, 5, 7),
-            (130, 257, 129),
-            (37, 300, 1001),
-            (600, 128, 64),
-            (481, 64, 256),
-        ] {
+        for &(m, k, n) in &SHAPES {
             let x = randn(m * k, 5);
             let w = randn(n * k, 6);
             let bias = randn(n, 7);
@@ -372,7 +366,7 @@ mod tests {
                     act,
                 };
                 let mut got = vec![0.0; m * n];
-                matmul_xwt_epilogue(&mut got, &x, &w, m, k, n, false, ep);
+                matmul_xwt_epilogue(&mut got, &x, &w, [m, k, n], false, ep);
                 let want: Vec<f32> = plain
                     .iter()
                     .enumerate()
@@ -385,7 +379,7 @@ mod tests {
                     bias: Some(&bias),
                     act: Activation::Identity,
                 };
-                matmul_xwt_epilogue(&mut acc, &x, &w, m, k, n, true, ep);
+                matmul_xwt_epilogue(&mut acc, &x, &w, [m, k, n], true, ep);
                 let want: Vec<f32> = (0..m * n).map(|i| 1.0 + plain[i] + bias[i % n]).collect();
                 assert_close(&acc, &want, 1e-4);
             }
