@@ -14,6 +14,7 @@
 use crate::activation::Activation;
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
+use crate::parallel::{self, RowBlocks};
 use crate::precision::Precision;
 use crate::seq::ensure;
 use crate::weights::Vb;
@@ -95,6 +96,10 @@ impl AsymmetricFfn {
 
     /// `out[n, out] = FFN(x[n, in])`. Allocates only while `scratch` grows.
     ///
+    /// Rows are independent, so with enough of them each pool thread runs the whole FFN (norm,
+    /// both linears, the skip) on its own block of rows: one fork-join instead of one per
+    /// product, and a block's hidden rows stay in its core's cache.
+    ///
     /// # Panics
     /// If buffers are shorter than `n` rows.
     pub fn forward(&self, x: &[f32], n: usize, out: &mut [f32], scratch: &mut FfnScratch) {
@@ -103,9 +108,21 @@ impl AsymmetricFfn {
             x.len() >= n * i && out.len() >= n * o,
             "FFN: buffers shorter than {n} rows"
         );
-        let normed = ensure(&mut scratch.normed, n * i);
+        let normed = RowBlocks::new(ensure(&mut scratch.normed, n * i), n, i);
+        let hidden = RowBlocks::new(ensure(&mut scratch.hidden, n * f), n, f);
+        let out = RowBlocks::new(out, n, o);
+        parallel::for_each_row_block(n, parallel::MIN_BLOCK_ROWS, &|r0, r1| {
+            // SAFETY: each block takes only its own rows r0..r1 of the three buffers.
+            let (nb, hb, ob) =
+                unsafe { (normed.rows(r0, r1), hidden.rows(r0, r1), out.rows(r0, r1)) };
+            self.rows(&x[r0 * i..r1 * i], nb, hb, ob, r1 - r0);
+        });
+    }
+
+    /// The FFN on `n` rows, on this thread's share of the pool (all of it outside a task).
+    fn rows(&self, x: &[f32], normed: &mut [f32], hidden: &mut [f32], out: &mut [f32], n: usize) {
+        let o = self.out_dim();
         self.pre_norm.forward(x, n, normed);
-        let hidden = ensure(&mut scratch.hidden, n * f);
         self.fc1.forward_act(normed, n, hidden, Activation::Relu);
         self.fc2.forward(hidden, n, out);
         match &self.identity_fc {
@@ -137,22 +154,25 @@ mod tests {
         ] {
             assert!(names.contains(&format!("layers.7.{k}")), "missing {k}");
         }
-        let x = randn(3 * 24, 1);
-        let mut out = vec![0.0; 3 * 16];
-        ffn.forward(&x, 3, &mut out, &mut FfnScratch::default());
-        let mut nx = vec![0.0; 72];
-        ffn.pre_norm.forward_reference(&x, 3, &mut nx);
-        let mut h = vec![0.0; 120];
-        ffn.fc1.forward_reference(&nx, 3, &mut h);
-        h.iter_mut().for_each(|v| *v = v.max(0.0));
-        let mut y = vec![0.0; 48];
-        ffn.fc2.forward_reference(&h, 3, &mut y);
-        let mut id = vec![0.0; 48];
-        ffn.identity_fc
-            .as_ref()
-            .unwrap()
-            .forward_reference(&nx, 3, &mut id);
-        let want: Vec<f32> = y.iter().zip(&id).map(|(a, b)| a + b).collect();
-        assert_close(&out, &want, 1e-4);
+        // 3 rows: one block; 601 rows: a block of rows per pool thread (uneven last block).
+        for n in [3, 601] {
+            let x = randn(n * 24, 1);
+            let mut out = vec![f32::NAN; n * 16];
+            ffn.forward(&x, n, &mut out, &mut FfnScratch::default());
+            let mut nx = vec![0.0; n * 24];
+            ffn.pre_norm.forward_reference(&x, n, &mut nx);
+            let mut h = vec![0.0; n * 40];
+            ffn.fc1.forward_reference(&nx, n, &mut h);
+            h.iter_mut().for_each(|v| *v = v.max(0.0));
+            let mut y = vec![0.0; n * 16];
+            ffn.fc2.forward_reference(&h, n, &mut y);
+            let mut id = vec![0.0; n * 16];
+            ffn.identity_fc
+                .as_ref()
+                .unwrap()
+                .forward_reference(&nx, n, &mut id);
+            let want: Vec<f32> = y.iter().zip(&id).map(|(a, b)| a + b).collect();
+            assert_close(&out, &want, 1e-4);
+        }
     }
 }

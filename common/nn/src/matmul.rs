@@ -63,6 +63,27 @@ pub(crate) fn gemm_seq(
     crate::gemm_portable::gemm(dst, beta, lhs, rhs);
 }
 
+/// Runs one product of [`WARM_UP_SIZE`]³ on this thread so that the thread-local state of the
+/// sequential kernel (faer's packing memory, allocated on a thread's first product; the portable
+/// GEMM's buffers) exists before the thread's first real product: a pool worker calls it when it
+/// starts, so the first product it joins after a process's warm-up frames allocates nothing.
+pub(crate) fn warm_up_thread() {
+    let n = WARM_UP_SIZE;
+    let (a, b) = (vec![0.5f32; n * n], vec![0.25f32; n * n]);
+    let mut c = vec![0.0f32; n * n];
+    let d = MatMut::from_row_major_slice_mut(&mut c, n, n);
+    gemm_seq(
+        d,
+        Accum::Replace,
+        MatRef::from_row_major_slice(&a, n, n),
+        MatRef::from_row_major_slice(&b, n, n),
+    );
+}
+
+/// Side of [`warm_up_thread`]'s product: large enough for faer's blocked kernel (not its
+/// small-matrix path).
+const WARM_UP_SIZE: usize = 128;
+
 /// Splits `[0, len)` into `parts` near-equal ranges aligned to 16; returns range `i`.
 pub(crate) fn split_range(len: usize, parts: usize, i: usize) -> (usize, usize) {
     let step = len.div_ceil(parts).next_multiple_of(16).max(16);

@@ -25,6 +25,7 @@
 //! Nested or concurrent calls (a kernel called from inside another parallel region, or from two
 //! threads at once) never wait for the pool: whoever does not get it runs its tasks inline.
 
+use std::cell::Cell;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex, MutexGuard, OnceLock, TryLockError};
@@ -150,6 +151,7 @@ impl Pool {
     }
 
     fn worker(&'static self, w: usize) {
+        crate::matmul::warm_up_thread();
         let mut seen = 0u64;
         loop {
             // A bounded spin: back-to-back kernels then start without a futex round trip, and
@@ -219,6 +221,7 @@ impl Pool {
         // SAFETY: `job.f` stays valid until the caller has closed the call and every joined
         // worker has left it (`close_and_wait`); only the caller and joined workers get here.
         let f = unsafe { &*job.f };
+        let outer = IN_TASK.replace(true);
         let r = catch_unwind(AssertUnwindSafe(|| {
             loop {
                 let t = self.next_task.fetch_add(1, Ordering::Relaxed);
@@ -228,6 +231,7 @@ impl Pool {
                 f(t, thread);
             }
         }));
+        IN_TASK.set(outer);
         if r.is_err() {
             self.panicked.store(true, Ordering::Relaxed);
             // Let the other threads stop early.
@@ -236,9 +240,19 @@ impl Pool {
     }
 }
 
+thread_local! {
+    /// Set while this thread runs a task of a [`parallel_for`] call on the pool.
+    static IN_TASK: Cell<bool> = const { Cell::new(false) };
+}
+
 /// Threads a parallel call made now would use (1 = inline): `min(rayon::current_num_threads(),
-/// 1 + pool workers)`. Size per-thread scratch with this before calling [`parallel_for`].
+/// 1 + pool workers)`, and 1 inside a task of the pool (a nested call runs inline: the pool is
+/// taken, so a kernel called from a task, such as one row block's products, is not split).
+/// Size per-thread scratch with this before calling [`parallel_for`].
 pub fn num_threads() -> usize {
+    if IN_TASK.get() {
+        return 1;
+    }
     let want = rayon::current_num_threads().max(1);
     if want == 1 {
         return 1;
@@ -386,6 +400,87 @@ pub fn for_each_chunk_pair_mut<T: Send, U: Send>(
     });
 }
 
+/// Rows per block from which the row-independent layers ([`crate::AsymmetricFfn`],
+/// [`crate::Seq`], the planning heads' MLP blocks) run as one block of rows per pool thread
+/// ([`for_each_row_block`]); below it each product splits on its own.
+pub const MIN_BLOCK_ROWS: usize = 128;
+
+/// Runs `f(r0, r1)` for contiguous blocks of the rows `0..n`, one block per pool thread (the
+/// caller's share of the pool: inside a task, one block), when there are at least
+/// `min_rows` rows per block; otherwise `f(0, n)` on this thread. For layers whose rows are
+/// independent (an MLP, a LayerNorm + MLP block): one fork-join for the whole chain instead of
+/// one per product, and each block's intermediate rows stay in its core's cache. Allocates
+/// nothing.
+pub fn for_each_row_block(n: usize, min_rows: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let threads = threads_for(n / min_rows.max(1), 2);
+    if threads <= 1 || n == 0 {
+        return f(0, n);
+    }
+    let per = n.div_ceil(threads);
+    parallel_for(threads, threads, &|b, _| {
+        let (r0, r1) = (b * per, ((b + 1) * per).min(n));
+        if r0 < r1 {
+            f(r0, r1);
+        }
+    });
+}
+
+/// A buffer of rows handed out by row range to the blocks of [`for_each_row_block`], each
+/// block taking its own rows.
+#[derive(Clone, Copy, Debug)]
+pub struct RowBlocks {
+    ptr: *mut f32,
+    rows: usize,
+    width: usize,
+}
+
+// SAFETY: only used to hand disjoint row ranges of one buffer to the pool's threads (the
+// contract of `RowBlocks::rows`).
+unsafe impl Send for RowBlocks {}
+// SAFETY: as above.
+unsafe impl Sync for RowBlocks {}
+
+impl RowBlocks {
+    /// The first `rows` rows of `width` values of `buf`.
+    ///
+    /// # Panics
+    /// If `buf` is shorter than `rows · width`.
+    pub fn new(buf: &mut [f32], rows: usize, width: usize) -> Self {
+        assert!(
+            buf.len() >= rows * width,
+            "RowBlocks: buffer of {} values, {rows} rows of {width} need more",
+            buf.len()
+        );
+        Self {
+            ptr: buf.as_mut_ptr(),
+            rows,
+            width,
+        }
+    }
+
+    /// Rows `r0..r1`.
+    ///
+    /// # Safety
+    /// No two live slices from one `RowBlocks` overlap (each block of [`for_each_row_block`]
+    /// takes only its own range), and the buffer outlives them.
+    ///
+    /// # Panics
+    /// If `r0 > r1` or `r1` is past the last row.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn rows(&self, r0: usize, r1: usize) -> &mut [f32] {
+        assert!(
+            r0 <= r1 && r1 <= self.rows,
+            "RowBlocks: rows {r0}..{r1} of {}",
+            self.rows
+        );
+        // SAFETY: inside the buffer (checked at construction and above); disjointness is the
+        // caller's contract.
+        unsafe {
+            std::slice::from_raw_parts_mut(self.ptr.add(r0 * self.width), (r1 - r0) * self.width)
+        }
+    }
+}
+
 /// A raw pointer that may cross threads; users guarantee disjoint access (documented per use).
 #[derive(Clone, Copy)]
 pub(crate) struct SyncPtr(pub *mut f32);
@@ -432,12 +527,23 @@ mod tests {
     #[test]
     fn nested_calls_run_inline() {
         let total = AtomicUsize::new(0);
+        let wrong = AtomicBool::new(false);
         parallel_for(4, 2, &|_, _| {
+            // inside a task run by the pool a kernel sees one thread (when another test holds
+            // the pool, this call runs inline and that does not apply)
+            if IN_TASK.get() && num_threads() != 1 {
+                wrong.store(true, Ordering::Relaxed);
+            }
             parallel_for(5, 2, &|_, _| {
                 total.fetch_add(1, Ordering::Relaxed);
             });
         });
         assert_eq!(total.load(Ordering::Relaxed), 20);
+        assert!(!wrong.load(Ordering::Relaxed));
+        assert!(
+            !IN_TASK.get(),
+            "the flag is the caller's again after the call"
+        );
     }
 
     #[test]

@@ -16,6 +16,7 @@
 //! `scale` replaces `1/√(E/H)`: the q rows are multiplied by `scale·√(E/H)` at load (exactly 1
 //! for the released value). The official core runs in fp16 (`flash_attn_func`); this runs fp32.
 
+use aligndrive_nn::parallel::{self, RowBlocks};
 use aligndrive_nn::{
     Activation, AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Precision,
     Tensor, Vb,
@@ -103,14 +104,22 @@ impl BlockAr {
             attn,
             &mut s.mha,
         );
-        x[..n * e]
-            .iter_mut()
-            .zip(attn.iter())
-            .for_each(|(a, b)| *a += b);
-        self.ln_mlp.forward(x, n, normed);
-        let hidden = grow(&mut s.hidden, n * 4 * e);
-        self.fc.forward_act(normed, n, hidden, Activation::Gelu);
-        self.proj.forward_add(hidden, n, x);
+        // The residual add and the MLP are row-independent: one block of rows per pool thread.
+        let hidden = RowBlocks::new(grow(&mut s.hidden, n * 4 * e), n, 4 * e);
+        let (xs, normed) = (RowBlocks::new(x, n, e), RowBlocks::new(normed, n, e));
+        let attn = &*attn;
+        parallel::for_each_row_block(n, parallel::MIN_BLOCK_ROWS, &|r0, r1| {
+            // SAFETY: each block takes only its own rows r0..r1 of the three buffers.
+            let (x, normed, hidden) =
+                unsafe { (xs.rows(r0, r1), normed.rows(r0, r1), hidden.rows(r0, r1)) };
+            let rows = r1 - r0;
+            x.iter_mut()
+                .zip(&attn[r0 * e..r1 * e])
+                .for_each(|(a, b)| *a += b);
+            self.ln_mlp.forward(x, rows, normed);
+            self.fc.forward_act(normed, rows, hidden, Activation::Gelu);
+            self.proj.forward_add(hidden, rows, x);
+        });
     }
 
     /// Plain reference twin of [`BlockAr::forward`] (reference kernels, f64 GELU).
@@ -162,13 +171,19 @@ mod tests {
     fn matches_reference_and_is_causal() {
         let src = WeightSource::generator(3);
         let b = BlockAr::load(&src.root().pp("blk"), 32, 8, Precision::Fp32);
-        let x0 = randn(5 * 16 * 32, 1);
-        let (mut a, mut r) = (x0.clone(), x0.clone());
-        b.forward(&mut a, 5, 16, &mut BlockArScratch::default());
-        b.forward_reference(&mut r, 5, 16);
-        for (p, q) in a.iter().zip(&r) {
-            assert!((p - q).abs() <= 1e-4 * q.abs().max(1.0), "{p} vs {q}");
+        // 80 rows: one block; 320 rows: a block of rows per pool thread.
+        for batch in [20, 5] {
+            let x0 = randn(batch * 16 * 32, 1);
+            let (mut a, mut r) = (x0.clone(), x0.clone());
+            b.forward(&mut a, batch, 16, &mut BlockArScratch::default());
+            b.forward_reference(&mut r, batch, 16);
+            for (p, q) in a.iter().zip(&r) {
+                assert!((p - q).abs() <= 1e-4 * q.abs().max(1.0), "{p} vs {q}");
+            }
         }
+        let x0 = randn(5 * 16 * 32, 1);
+        let mut a = x0.clone();
+        b.forward(&mut a, 5, 16, &mut BlockArScratch::default());
         // changing the last step leaves every earlier step untouched
         let mut y = x0.clone();
         y[15 * 32..16 * 32].iter_mut().for_each(|v| *v += 1.0);
