@@ -15,8 +15,9 @@
 //!
 //! Operands are read through their row and column strides while packing (any faer
 //! `MatRef`: row-major, column-major, transposed, strided, reversed), and `dst` is written
-//! through its strides. The packing buffers live in per-thread storage that only grows: a
-//! thread allocates on its first product of a size, never after.
+//! through its strides. The packing buffers live in per-thread storage reserved for the
+//! largest blocks on a thread's first product: a thread allocates on its first product, never
+//! after.
 
 use std::cell::RefCell;
 
@@ -35,7 +36,7 @@ const MC: usize = 128;
 /// Largest column panel: the packed `KC × NC` panel of `rhs` (2 MiB).
 const NC: usize = 2048;
 
-/// The packing buffers of one thread (grown on demand, never shrunk).
+/// The packing buffers of one thread (reserved for the largest blocks on its first product).
 struct Packing {
     /// `lhs` block: `⌈mc/MR⌉` slivers of `kc × MR`.
     a: Vec<f32>,
@@ -72,7 +73,7 @@ impl Strided {
 
 /// `dst (=|+=) lhs · rhs` on the calling thread: [`Accum::Replace`] overwrites `dst` (whatever
 /// it held, NaN included), [`Accum::Add`] adds to it. Any strides; `k = 0` gives zeros (or
-/// leaves `dst` as it is when adding). Allocates only on a thread's first product of a size.
+/// leaves `dst` as it is when adding). Allocates only on a thread's first product.
 ///
 /// # Panics
 /// If the shapes do not chain (`lhs` is `m × k`, `rhs` `k × n`, `dst` `m × n`).
@@ -113,6 +114,13 @@ pub fn gemm(dst: MatMut<'_, f32>, beta: Accum, lhs: MatRef<'_, f32>, rhs: MatRef
     };
     let step = k.div_ceil(k.div_ceil(KC));
     PACKING.with_borrow_mut(|buf| {
+        if buf.b.capacity() == 0 {
+            // A thread's first product reserves the largest blocks (2.1 MiB), so no later
+            // product on it allocates, whatever its size (a pool worker makes its first one
+            // when it starts: `matmul::warm_up_thread`).
+            buf.a.reserve_exact(MC.div_ceil(MR) * KC * MR);
+            buf.b.reserve_exact(NC.div_ceil(NR) * KC * NR);
+        }
         for jc in (0..n).step_by(NC) {
             let nc = NC.min(n - jc);
             let nsl = nc.div_ceil(NR);

@@ -47,7 +47,7 @@ pub(crate) fn clear_upper_simd_state() {
 /// `dst (=|+=) lhs · rhs` on one thread, any strides: the one entry point of every fp32 product
 /// in the crate. On x86_64 faer `Par::Seq` (its x86 kernel reuses a per-thread packing buffer);
 /// elsewhere [`crate::gemm_portable::gemm`] (per-thread packing buffers that only grow). Either
-/// allocates nothing after a thread's first product of a size.
+/// allocates nothing after a thread's first product.
 pub(crate) fn gemm_seq(
     dst: MatMut<'_, f32>,
     beta: Accum,

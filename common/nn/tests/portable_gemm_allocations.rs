@@ -1,6 +1,6 @@
 //! Steady-state heap allocations of the portable GEMM (`aligndrive_nn::gemm_portable`, the
 //! sequential product on targets other than x86_64; tested on every target): a thread's first
-//! product of a size grows its packing buffers, later products of that size or smaller
+//! product reserves its packing buffers for the largest blocks, later products of any size
 //! allocate nothing, with the counting allocator of `aligndrive-testkit`.
 
 use aligndrive_nn::gemm_portable::gemm;
@@ -17,7 +17,7 @@ fn fill(n: usize, seed: usize) -> Vec<f32> {
 }
 
 #[test]
-fn portable_gemm_allocates_only_on_a_threads_first_product_of_a_size() {
+fn portable_gemm_allocates_only_on_a_threads_first_product() {
     // Crossing every block (depth 600 > KC, rows 300 > MC, columns 2100 > NC), the Linear
     // layout (rhs = wᵀ), a column-major lhs, a strided dst, and a small product after them.
     let (m, k, n) = (300, 600, 2100);
@@ -52,18 +52,25 @@ fn portable_gemm_allocates_only_on_a_threads_first_product_of_a_size() {
     std::thread::scope(|s| {
         s.spawn(|| {
             // A fresh thread: its first product packs into new buffers, which the counter sees.
+            // The small product first: it reserves the buffers of the largest blocks.
+            let mut tiny = [0.0f32; 4];
             let t0 = alloc_count::allocations();
-            frame(&mut c, &mut ct, &mut small);
+            gemm(
+                MatMut::from_row_major_slice_mut(&mut tiny, 2, 2),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&a[..6], 2, 3),
+                MatRef::from_row_major_slice(&b[..6], 3, 2),
+            );
             let warm = alloc_count::allocations() - t0;
-            assert!(warm > 0, "the first products allocated no packing buffer");
+            assert!(warm > 0, "the first product allocated no packing buffer");
             let before = alloc_count::allocations();
-            for _ in 0..5 {
+            for _ in 0..6 {
                 frame(&mut c, &mut ct, &mut small);
             }
             let made = alloc_count::allocations() - before;
             assert_eq!(
                 made, 0,
-                "5 steady-state rounds of portable products made {made} heap allocations"
+                "6 rounds of portable products of every size made {made} heap allocations"
             );
         });
     });
