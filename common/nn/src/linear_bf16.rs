@@ -26,8 +26,29 @@ const MB: usize = 32;
 const NB: usize = 32;
 
 thread_local! {
-    /// This thread's bf16 rows of `x` (grown on first use, then reused: no allocation per call).
+    /// This thread's bf16 rows of `x` (reserved for inputs up to [`RESERVED_DEPTH`] wide on a
+    /// thread's first use, grown past that, then reused: no allocation per call).
     static ROWS: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Input width that a thread's row buffer holds from its first use on (`MB` rows of it as bf16
+/// pairs: 256 KiB), wider than every linear of the model (at most 1024 inputs).
+const RESERVED_DEPTH: usize = 4096;
+
+/// Reserves this thread's row buffer ([`RESERVED_DEPTH`]); a pool worker calls it when it
+/// starts, so its first bf16 product after a process's warm-up frames allocates nothing.
+pub(crate) fn warm_up_thread() {
+    if !crate::precision::amx() {
+        return;
+    }
+    ROWS.with(|buf| {
+        let mut buf = buf.borrow_mut();
+        let lines = MB * RESERVED_DEPTH.div_ceil(2) / 16;
+        let len = buf.len();
+        if buf.capacity() < lines {
+            buf.reserve_exact(lines - len);
+        }
+    });
 }
 
 /// A Linear's weight `[n, k]` as AMX B tiles.
@@ -111,6 +132,9 @@ pub(crate) fn forward(
             let mut buf = buf.borrow_mut();
             let lines = MB * k2p / 16;
             if buf.len() < lines {
+                if buf.capacity() == 0 {
+                    buf.reserve_exact((MB * RESERVED_DEPTH.div_ceil(2) / 16).max(lines));
+                }
                 buf.resize(lines, Line([0; 16]));
             }
             let xb = words_mut(&mut buf[..lines]);

@@ -65,9 +65,11 @@ pub(crate) fn gemm_seq(
 
 /// Runs one product of [`WARM_UP_SIZE`]³ on this thread so that the thread-local state of the
 /// sequential kernel (faer's packing memory, allocated on a thread's first product; the portable
-/// GEMM's buffers) exists before the thread's first real product: a pool worker calls it when it
-/// starts, so the first product it joins after a process's warm-up frames allocates nothing.
+/// GEMM's buffers) exists before the thread's first real product, and reserves the AMX
+/// linear's row buffer: a pool worker calls it when it starts, so the first product it joins
+/// after a process's warm-up frames allocates nothing.
 pub(crate) fn warm_up_thread() {
+    crate::linear_bf16::warm_up_thread();
     let n = WARM_UP_SIZE;
     let (a, b) = (vec![0.5f32; n * n], vec![0.25f32; n * n]);
     let mut c = vec![0.0f32; n * n];
