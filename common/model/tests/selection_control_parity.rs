@@ -185,9 +185,9 @@ fn selection_and_control_match_the_reference_over_a_drive() {
             ego_speed: g("ego_speed")[0],
             is_stuck,
         };
-        let before = alloc_count::allocations();
+        let before = alloc_count::thread_allocations();
         let selected = selector.select(&si, &mut bufs.outputs());
-        hot_allocs += alloc_count::allocations() - before;
+        hot_allocs += alloc_count::thread_allocations() - before;
         let summary = selected.expect("select");
         // Every tensor of the layout is an exported key.
         for e in bufs.layout().entries() {
@@ -211,9 +211,9 @@ fn selection_and_control_match_the_reference_over_a_drive() {
             command: g("command")[0] as u8,
             light_state: light,
         };
-        let before = alloc_count::allocations();
+        let before = alloc_count::thread_allocations();
         let (o, f) = (official.step(&ci), fixed.step(&ci));
-        hot_allocs += alloc_count::allocations() - before;
+        hot_allocs += alloc_count::thread_allocations() - before;
         let o = o.expect("control");
         control_keys(&mut c, &format!("f{k}.control"), &o);
         let f = f.expect("control (fixed)");
@@ -222,9 +222,9 @@ fn selection_and_control_match_the_reference_over_a_drive() {
 
         let pos = g("nav.pos");
         let compass = f64::from(g("nav.compass")[0]);
-        let before = alloc_count::allocations();
+        let before = alloc_count::thread_allocations();
         let frame = nav.step([f64::from(pos[0]), f64::from(pos[1])], compass);
-        hot_allocs += alloc_count::allocations() - before;
+        hot_allocs += alloc_count::thread_allocations() - before;
         let frame = frame.expect("navigation");
         c.index(&format!("f{k}.nav.command"), usize::from(frame.command));
         let f32s = |v: [f64; 2]| [v[0] as f32, v[1] as f32];
