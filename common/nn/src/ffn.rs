@@ -14,7 +14,7 @@
 use crate::activation::Activation;
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
-use crate::parallel::{self, RowBlocks};
+use crate::parallel;
 use crate::precision::Precision;
 use crate::seq::ensure;
 use crate::weights::Vb;
@@ -108,15 +108,17 @@ impl AsymmetricFfn {
             x.len() >= n * i && out.len() >= n * o,
             "FFN: buffers shorter than {n} rows"
         );
-        let normed = RowBlocks::new(ensure(&mut scratch.normed, n * i), n, i);
-        let hidden = RowBlocks::new(ensure(&mut scratch.hidden, n * f), n, f);
-        let out = RowBlocks::new(out, n, o);
-        parallel::for_each_row_block(n, parallel::MIN_BLOCK_ROWS, &|r0, r1| {
-            // SAFETY: each block takes only its own rows r0..r1 of the three buffers.
-            let (nb, hb, ob) =
-                unsafe { (normed.rows(r0, r1), hidden.rows(r0, r1), out.rows(r0, r1)) };
-            self.rows(&x[r0 * i..r1 * i], nb, hb, ob, r1 - r0);
-        });
+        let bufs = [
+            (ensure(&mut scratch.normed, n * i), i),
+            (ensure(&mut scratch.hidden, n * f), f),
+            (out, o),
+        ];
+        parallel::for_each_row_block_mut(
+            n,
+            parallel::MIN_BLOCK_ROWS,
+            bufs,
+            &|r0, r1, [nb, hb, ob]| self.rows(&x[r0 * i..r1 * i], nb, hb, ob, r1 - r0),
+        );
     }
 
     /// The FFN on `n` rows, on this thread's share of the pool (all of it outside a task).

@@ -35,6 +35,9 @@ thread_local! {
 /// pairs: 256 KiB), wider than every linear of the model (at most 1024 inputs).
 const RESERVED_DEPTH: usize = 4096;
 
+/// [`RESERVED_DEPTH`] as lines of the row buffer (`MB` rows of its bf16 pairs).
+const RESERVED_LINES: usize = MB * RESERVED_DEPTH.div_ceil(2) / 16;
+
 /// Reserves this thread's row buffer ([`RESERVED_DEPTH`]); a pool worker calls it when it
 /// starts, so its first bf16 product after a process's warm-up frames allocates nothing.
 pub(crate) fn warm_up_thread() {
@@ -43,10 +46,9 @@ pub(crate) fn warm_up_thread() {
     }
     ROWS.with(|buf| {
         let mut buf = buf.borrow_mut();
-        let lines = MB * RESERVED_DEPTH.div_ceil(2) / 16;
         let len = buf.len();
-        if buf.capacity() < lines {
-            buf.reserve_exact(lines - len);
+        if buf.capacity() < RESERVED_LINES {
+            buf.reserve_exact(RESERVED_LINES - len);
         }
     });
 }
@@ -133,7 +135,7 @@ pub(crate) fn forward(
             let lines = MB * k2p / 16;
             if buf.len() < lines {
                 if buf.capacity() == 0 {
-                    buf.reserve_exact((MB * RESERVED_DEPTH.div_ceil(2) / 16).max(lines));
+                    buf.reserve_exact(RESERVED_LINES.max(lines));
                 }
                 buf.resize(lines, Line([0; 16]));
             }

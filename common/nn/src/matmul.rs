@@ -163,20 +163,13 @@ fn gemm(
         n <= ld && dst.len() >= (m - 1) * ld + n,
         "matmul: dst too short"
     );
-    if let Some(b) = ep.bias {
-        assert!(
-            b.len() >= n,
-            "matmul: bias has {} values, needs {n}",
-            b.len()
-        );
-    }
     if threads <= 1 || tasks <= 1 {
         // (faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view, so
         // the strided view is made from raw parts here.)
         // SAFETY: `m` rows of `n` values at stride `ld` lie inside `dst` (asserted above).
         let d = unsafe { MatMut::from_raw_parts_mut(dst.as_mut_ptr(), m, n, ld as isize, 1) };
         gemm_seq(d, beta, lhs, rhs);
-        // SAFETY: the whole product, on this thread; the bias has n values (asserted).
+        // SAFETY: the whole product, on this thread; the bias has n values (`product` checks).
         unsafe { ep.apply(dst.as_mut_ptr(), ld, m, 0, n) };
         return;
     }
@@ -191,7 +184,7 @@ fn gemm(
             // SAFETY: columns a..b of every row: disjoint between tasks, inside `dst` (checked).
             let d = unsafe { MatMut::from_raw_parts_mut(p.0.add(a), m, b - a, ld as isize, 1) };
             gemm_seq(d, beta, lhs, rhs.subcols(a, b - a));
-            // SAFETY: the same block, this task's alone; the bias has n ≥ b values.
+            // SAFETY: the same block, this task's alone; the bias has n ≥ b values (`product`).
             unsafe { ep.apply(p.0, ld, m, a, b - a) };
         } else {
             // SAFETY: rows a..b: disjoint between tasks, inside `dst` (checked).
@@ -231,16 +224,16 @@ fn product(
     if m == 0 || n == 0 {
         return;
     }
+    if let Some(b) = ep.bias {
+        assert!(
+            b.len() >= n,
+            "matmul: bias has {} values, needs {n}",
+            b.len()
+        );
+    }
     if k == 0 {
         if !accumulate {
             out[..m * n].fill(0.0);
-        }
-        if let Some(b) = ep.bias {
-            assert!(
-                b.len() >= n,
-                "matmul: bias has {} values, needs {n}",
-                b.len()
-            );
         }
         // SAFETY: `out` holds the m x n product (checked by the callers); the bias n values.
         unsafe { ep.apply(out.as_mut_ptr(), n, m, 0, n) };

@@ -425,30 +425,48 @@ pub fn for_each_row_block(n: usize, min_rows: usize, f: &(dyn Fn(usize, usize) +
     });
 }
 
-/// A buffer of rows handed out by row range to the blocks of [`for_each_row_block`], each
-/// block taking its own rows.
-#[derive(Clone, Copy, Debug)]
-pub struct RowBlocks {
+/// The task of [`for_each_row_block_mut`]: `(r0, r1, rows r0..r1 of each buffer)`.
+pub type RowBlockTask<'a, const N: usize> = dyn Fn(usize, usize, [&mut [f32]; N]) + Sync + 'a;
+
+/// [`for_each_row_block`] over `N` row-major buffers `(buffer, row width)` of at least `n`
+/// rows each: `f(r0, r1, rows)` gets rows `r0..r1` of every buffer, each block its own rows
+/// (so the blocks never alias).
+///
+/// # Panics
+/// If a buffer is shorter than `n` rows of its width, or if `f` panics.
+pub fn for_each_row_block_mut<const N: usize>(
+    n: usize,
+    min_rows: usize,
+    bufs: [(&mut [f32], usize); N],
+    f: &RowBlockTask<'_, N>,
+) {
+    let blocks = bufs.map(|(buf, width)| RowBlocks::new(buf, n, width));
+    for_each_row_block(n, min_rows, &|r0, r1| {
+        // SAFETY: the blocks of `for_each_row_block` are disjoint row ranges, so each call
+        // takes rows no other call holds; the buffers outlive the call (borrowed above).
+        f(r0, r1, blocks.map(|b| unsafe { b.rows(r0, r1) }));
+    });
+}
+
+/// One buffer of [`for_each_row_block_mut`], handed out by row range.
+#[derive(Clone, Copy)]
+struct RowBlocks {
     ptr: *mut f32,
     rows: usize,
     width: usize,
 }
 
-// SAFETY: only used to hand disjoint row ranges of one buffer to the pool's threads (the
-// contract of `RowBlocks::rows`).
+// SAFETY: only used by `for_each_row_block_mut` to hand disjoint row ranges of one buffer to
+// the pool's threads.
 unsafe impl Send for RowBlocks {}
 // SAFETY: as above.
 unsafe impl Sync for RowBlocks {}
 
 impl RowBlocks {
-    /// The first `rows` rows of `width` values of `buf`.
-    ///
-    /// # Panics
-    /// If `buf` is shorter than `rows · width`.
-    pub fn new(buf: &mut [f32], rows: usize, width: usize) -> Self {
+    fn new(buf: &mut [f32], rows: usize, width: usize) -> Self {
         assert!(
             buf.len() >= rows * width,
-            "RowBlocks: buffer of {} values, {rows} rows of {width} need more",
+            "row blocks: buffer of {} values, {rows} rows of {width} need more",
             buf.len()
         );
         Self {
@@ -458,19 +476,14 @@ impl RowBlocks {
         }
     }
 
-    /// Rows `r0..r1`.
+    /// Rows `r0..r1`, for a lifetime the caller picks.
     ///
     /// # Safety
-    /// No two live slices from one `RowBlocks` overlap (each block of [`for_each_row_block`]
-    /// takes only its own range), and the buffer outlives them.
-    ///
-    /// # Panics
-    /// If `r0 > r1` or `r1` is past the last row.
-    #[allow(clippy::mut_from_ref)]
-    pub unsafe fn rows(&self, r0: usize, r1: usize) -> &mut [f32] {
+    /// No two live slices from one `RowBlocks` overlap, and the buffer outlives `'a`.
+    unsafe fn rows<'a>(self, r0: usize, r1: usize) -> &'a mut [f32] {
         assert!(
             r0 <= r1 && r1 <= self.rows,
-            "RowBlocks: rows {r0}..{r1} of {}",
+            "row blocks: rows {r0}..{r1} of {}",
             self.rows
         );
         // SAFETY: inside the buffer (checked at construction and above); disjointness is the

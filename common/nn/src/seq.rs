@@ -8,7 +8,7 @@
 use crate::activation::{Activation, relu_inplace};
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
-use crate::parallel::{self, RowBlocks};
+use crate::parallel;
 use crate::weights::{Init, Tensor, Vb};
 
 /// One step of a [`Seq`].
@@ -261,16 +261,15 @@ impl Seq {
         let cap = n * self.max_dim;
         ensure(&mut scratch.a, cap);
         ensure(&mut scratch.b, cap);
-        let (w, o) = (self.max_dim, self.out_dim);
-        let a = RowBlocks::new(&mut scratch.a, n, w);
-        let b = RowBlocks::new(&mut scratch.b, n, w);
-        let out = RowBlocks::new(out, n, o);
+        let (w, o, i) = (self.max_dim, self.out_dim, self.in_dim);
+        let bufs = [(&mut scratch.a[..], w), (&mut scratch.b[..], w), (out, o)];
         // Rows are independent: each pool thread runs the whole stack on its own rows.
-        parallel::for_each_row_block(n, parallel::MIN_BLOCK_ROWS, &|r0, r1| {
-            // SAFETY: each block takes only its own rows r0..r1 of the three buffers.
-            let (a, b, out) = unsafe { (a.rows(r0, r1), b.rows(r0, r1), out.rows(r0, r1)) };
-            self.rows(&x[r0 * self.in_dim..r1 * self.in_dim], r1 - r0, out, a, b);
-        });
+        parallel::for_each_row_block_mut(
+            n,
+            parallel::MIN_BLOCK_ROWS,
+            bufs,
+            &|r0, r1, [a, b, out]| self.rows(&x[r0 * i..r1 * i], r1 - r0, out, a, b),
+        );
     }
 
     /// [`Seq::forward`] on `n` rows with scratch `a`, `b` of `n × max width` each, on this

@@ -16,7 +16,7 @@
 //! `scale` replaces `1/√(E/H)`: the q rows are multiplied by `scale·√(E/H)` at load (exactly 1
 //! for the released value). The official core runs in fp16 (`flash_attn_func`); this runs fp32.
 
-use aligndrive_nn::parallel::{self, RowBlocks};
+use aligndrive_nn::parallel;
 use aligndrive_nn::{
     Activation, AttnMask, AttnScratch, Init, LayerNorm, Linear, MultiheadAttention, Precision,
     Tensor, Vb,
@@ -105,13 +105,15 @@ impl BlockAr {
             &mut s.mha,
         );
         // The residual add and the MLP are row-independent: one block of rows per pool thread.
-        let hidden = RowBlocks::new(grow(&mut s.hidden, n * 4 * e), n, 4 * e);
-        let (xs, normed) = (RowBlocks::new(x, n, e), RowBlocks::new(normed, n, e));
         let attn = &*attn;
-        parallel::for_each_row_block(n, parallel::MIN_BLOCK_ROWS, &|r0, r1| {
-            // SAFETY: each block takes only its own rows r0..r1 of the three buffers.
-            let (x, normed, hidden) =
-                unsafe { (xs.rows(r0, r1), normed.rows(r0, r1), hidden.rows(r0, r1)) };
+        let bufs = [(x, e), (normed, e), (grow(&mut s.hidden, n * 4 * e), 4 * e)];
+        parallel::for_each_row_block_mut(n, parallel::MIN_BLOCK_ROWS, bufs, &|r0,
+                                                                              r1,
+                                                                              [
+            x,
+            normed,
+            hidden,
+        ]| {
             let rows = r1 - r0;
             x.iter_mut()
                 .zip(&attn[r0 * e..r1 * e])
