@@ -1,34 +1,29 @@
 //! No heap allocation per frame after warm-up, in every process, at tiny (issue 13 point 5),
 //! with the counting allocator every process installs (`aligndrive_telemetry::heap`, all
-//! threads, `alloc`/`alloc_zeroed`/`realloc` calls). Run by default (20 frames after 3 of
-//! warm-up, each frame's count attributed):
+//! threads, `alloc`/`alloc_zeroed`/`realloc` calls). The tests share the process-wide counter,
+//! so they run one at a time (`SERIAL`).
 //!
+//! * `every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up`: the six processes
+//!   of a running tiny pipeline, each as it really runs (event loop, IPC, health reports), each
+//!   reporting its count in its health (`StageHealth::heap_allocations`): 0 in each over 20
+//!   frames after 10 of warm-up. The camera's JPEG round trip is off there: its crates allocate
+//!   inside every call (the next test counts them).
 //! * `model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates`: the three model stages'
 //!   `Stage::process` (perception with the camera preprocessing, drive path, longitudinal with
-//!   the selection): drive path and longitudinal 0; perception exactly what the JPEG round
-//!   trip's crates allocate inside their calls (`jpeg_encoder::Encoder::encode` and
-//!   `zune_jpeg::JpegDecoder`, 26 per camera, 156 per tiny frame: their APIs keep no state
-//!   between calls), the rest of it (resize, normalisation, the model) 0.
-//! * `sensor_vehicle_and_control_allocate_nothing_per_frame_beyond_iceoryx2s_loan`: the
-//!   sensor's scene render, the vehicle's bicycle step, control's safe stop + re-framing +
-//!   controller + command, each 0; receiving a frame, a state or a command 0; publishing one
-//!   exactly 1 (iceoryx2 0.10 boxes an `Rc` per loaned sample in
-//!   `Publisher::loan_uninit` -> `ChunkMutSharedState::new`; no API avoids it).
+//!   the selection), each frame attributed: drive path and longitudinal 0; perception exactly
+//!   what the JPEG round trip's crates allocate inside their calls
+//!   (`jpeg_encoder::Encoder::encode` and `zune_jpeg::JpegDecoder`, 26 per camera, 156 per tiny
+//!   frame: their APIs keep no state between calls), the rest of it (resize, normalisation, the
+//!   model) 0.
+//! * `sensor_vehicle_control_and_their_ports_allocate_nothing_per_frame`: the sensor's scene
+//!   render, the vehicle's bicycle step, control's safe stop + re-framing + controller +
+//!   command, and loaning, publishing and receiving a frame, a state and a command: each 0.
+//!   (iceoryx2 0.10's own `ipc::Service` allocates an `Rc` per loan and its `WaitSet` two
+//!   `Vec`s per wake; `aligndrive_ipc` opens its ports with its own service variant and polls
+//!   the listeners itself, see `common/ipc/src/pooled.rs` and `wait.rs`.)
 //!
-//! Ignored (it fails; `--ignored` measures it): `every_process_of_the_tiny_pipeline_...`, the
-//! six processes of a running tiny pipeline, each as it really runs (loop, IPC, health), each
-//! reporting its count in its health (`StageHealth::heap_allocations`), over 20 frames after
-//! 10 of warm-up. Measured 2026-12-16 (tiny, JPEG off, load average 9 on 2 cores), allocations
-//! over the window / messages published: sensor 34 / 21, perception 77 / 20, drive path 75 /
-//! 20, longitudinal 119 / 20, control 555 / 81, vehicle 377 / 196. Heap-traced sources (a
-//! backtrace per allocation after frame 40, all processes): iceoryx2's `Rc` per loan (every
-//! publish, health reports included), iceoryx2's `WaitSet::wait_and_process_once_with_timeout`
-//! (a `Vec` per wake), iceoryx2's node listing (`Node::list` behind `Ipc::liveness`, called on
-//! a missed deadline: path formatting) and the log lines of fault episodes (tracing's fmt
-//! layer). None is in our per-frame code; the fmt layer's one allocation per span per frame
-//! (90 per tiny perception frame) was ours and is gone (the log layer sees events only).
-//!
-//! The tests share the process-wide counter, so they run one at a time (`SERIAL`).
+//! Outside these windows, fault episodes still allocate: a missed deadline asks iceoryx2 for
+//! the node list (`Ipc::liveness`), and a fault's log line formats its fields.
 
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
@@ -188,7 +183,7 @@ fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
 }
 
 #[test]
-fn sensor_vehicle_and_control_allocate_nothing_per_frame_beyond_iceoryx2s_loan() {
+fn sensor_vehicle_control_and_their_ports_allocate_nothing_per_frame() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let rig = tiny_rig("allocio", &[]).expect("test configuration");
     let cfg = &rig.cfg;
@@ -295,21 +290,15 @@ fn sensor_vehicle_and_control_allocate_nothing_per_frame_beyond_iceoryx2s_loan()
         ] {
             assert_eq!(r[i], 0, "frame {k}: {what} allocated {} times", r[i]);
         }
-        for (i, what) in [(2, "frame"), (5, "state"), (8, "command")] {
-            assert_eq!(
-                r[i], 0,
-                "frame {k}: receiving a {what} allocated {} times",
-                r[i]
-            );
-        }
-        // iceoryx2 0.10 boxes one `Rc` per loaned sample (`Publisher::loan_uninit` ->
-        // `ChunkMutSharedState::new`): exactly one per publish, nothing of ours.
-        for (i, what) in [(1, "frame"), (4, "state"), (7, "command")] {
-            assert_eq!(
-                r[i], 1,
-                "frame {k}: publishing a {what} allocated {} times",
-                r[i]
-            );
+        for (i, what) in [
+            (1, "loaning and sending a frame"),
+            (2, "receiving a frame"),
+            (4, "publishing a state"),
+            (5, "receiving a state"),
+            (7, "publishing a command"),
+            (8, "receiving a command"),
+        ] {
+            assert_eq!(r[i], 0, "frame {k}: {what} allocated {} times", r[i]);
         }
     }
 }
@@ -343,9 +332,6 @@ fn until_planned(cmds: &FixedSubscriber<ControlCommand>, frame: u64, within: Dur
 }
 
 #[test]
-#[ignore = "fails: iceoryx2 0.10 allocates per sample loaned (an Rc) and per WaitSet wake, and \
-            its node listing (liveness checks on a missed deadline) formats paths; see the \
-            module doc. Run with --ignored to measure"]
 fn every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     const WARM_UP_FRAMES: u64 = 10;
@@ -415,9 +401,11 @@ fn every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up() {
         assert_eq!(
             a.heap_allocations - b.heap_allocations,
             0,
-            "{s} allocated {} times over {} messages after warm-up",
+            "{s} allocated {} times over {} messages after warm-up ({} deadline misses in the \
+             window: a miss asks iceoryx2 for the node list, which allocates)",
             a.heap_allocations - b.heap_allocations,
-            a.published - b.published
+            a.published - b.published,
+            a.deadline_misses - b.deadline_misses
         );
     }
     assert!(ended.success(), "the launcher failed: {ended:?}");

@@ -151,8 +151,8 @@ pub enum ReceiveError {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum WaitError {
-    /// The WaitSet could not be created or an attachment failed.
-    #[error("cannot set up the wait set: {0}")]
+    /// The event loop was given nothing to wait on or a zero period.
+    #[error("cannot set up the event loop: {0}")]
     Setup(String),
     /// Waiting failed.
     #[error("wait failed: {0}")]

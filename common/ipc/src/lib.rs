@@ -17,8 +17,10 @@
 mod error;
 pub mod faults;
 mod node;
+pub mod pooled;
 mod ports;
 pub mod prefault;
+pub mod service;
 pub mod startup;
 pub mod types;
 mod wait;

@@ -10,6 +10,7 @@ use std::cell::RefCell;
 
 use crate::error::{OpenError, PortError};
 use crate::faults::FaultHooks;
+use crate::service::Service as Svc;
 
 /// Whether a producer process is there.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,7 +26,7 @@ pub enum Liveness {
 /// The iceoryx2 node of one process, with the application configuration that sizes every
 /// service.
 pub struct Ipc {
-    pub(crate) node: Node<ipc::Service>,
+    pub(crate) node: Node<Svc>,
     pub(crate) iox: IoxConfig,
     pub(crate) app: Config,
     /// The configuration and weights hashes stamped into every header sent.
@@ -58,7 +59,7 @@ impl Ipc {
             .name(&node_name)
             .config(iox)
             .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
+            .create::<Svc>()
             .map_err(|e| OpenError::Node {
                 name: name.into(),
                 detail: format!("{e:?}"),
@@ -121,7 +122,7 @@ impl Ipc {
     /// the dead-notifier event to its listeners).
     pub fn liveness(&self, name: &str) -> Liveness {
         let mut found = Liveness::Absent;
-        let res = Node::<ipc::Service>::list(&self.iox, |state| {
+        let res = Node::<Svc>::list(&self.iox, |state| {
             let named = |d: &Option<iceoryx2::node::NodeDetails>| {
                 d.as_ref().is_some_and(|d| d.name().as_str() == name)
             };
@@ -149,7 +150,7 @@ impl Ipc {
     /// Removes the resources of every dead node; returns how many were cleaned.
     pub fn cleanup_dead_nodes(iox: &IoxConfig) -> usize {
         let mut n = 0;
-        let _ = Node::<ipc::Service>::list(iox, |state| {
+        let _ = Node::<Svc>::list(iox, |state| {
             if let NodeState::Dead(v) = state {
                 let name = v
                     .details()

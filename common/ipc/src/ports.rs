@@ -20,7 +20,7 @@ use crate::event_ids;
 use crate::faults::{Applied, PublishAction, PublisherFaults, corrupt_fixed};
 use crate::node::Ipc;
 
-type Svc = ipc::Service;
+type Svc = crate::service::Service;
 
 /// A loaned tensor sample: write the outputs into `payload_mut()` in place.
 pub type TensorSampleMut = SampleMut<Svc, [f32], FrameHeader>;
