@@ -4,34 +4,29 @@
 //! so they run one at a time (`SERIAL`).
 //!
 //! * `every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up`: the six processes
-//!   of a running tiny pipeline, each as it really runs (event loop, IPC, health reports), each
-//!   reporting its count in its health (`StageHealth::heap_allocations`): 0 in each over 20
-//!   frames after 10 of warm-up. The camera's JPEG round trip is off there: its crates allocate
-//!   inside every call (the next test counts them).
-//! * `model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates`: the three model stages'
-//!   `Stage::process` (perception with the camera preprocessing, drive path, longitudinal with
-//!   the selection), each frame attributed: drive path and longitudinal 0; perception exactly
-//!   what the JPEG round trip's crates allocate inside their calls
-//!   (`jpeg_encoder::Encoder::encode` and `zune_jpeg::JpegDecoder`, 26 per camera, 156 per tiny
-//!   frame: their APIs keep no state between calls), the rest of it (resize, normalisation, the
-//!   model) 0.
+//!   of a running tiny pipeline as shipped (the camera's JPEG round trip on), each as it really
+//!   runs (event loop, IPC, health reports), each reporting its count in its health
+//!   (`StageHealth::heap_allocations`): 0 in each over 20 frames after 10 of warm-up.
+//! * `model_stages_allocate_nothing_per_frame`: the three model stages' `Stage::process`
+//!   (perception with the JPEG round trip, resize and normalisation; drive path; longitudinal
+//!   with the selection), each frame counted: 0.
 //! * `sensor_vehicle_control_and_their_ports_allocate_nothing_per_frame`: the sensor's scene
 //!   render, the vehicle's bicycle step, control's safe stop + re-framing + controller +
 //!   command, and loaning, publishing and receiving a frame, a state and a command: each 0.
-//!   (iceoryx2 0.10's own `ipc::Service` allocates an `Rc` per loan and its `WaitSet` two
-//!   `Vec`s per wake; `aligndrive_ipc` opens its ports with its own service variant and polls
-//!   the listeners itself, see `common/ipc/src/pooled.rs` and `wait.rs`.)
 //!
-//! Outside these windows, fault episodes still allocate: a missed deadline asks iceoryx2 for
-//! the node list (`Ipc::liveness`), and a fault's log line formats its fields.
+//! What allocated before (2026-12-16): iceoryx2 0.10's `ipc::Service` (an `Rc` per loan) and its
+//! `WaitSet` (two `Vec`s per wake), now replaced by `aligndrive_ipc`'s own service variant and
+//! event loop (`common/ipc/src/pooled.rs`, `wait.rs`), and the JPEG crates (26 per camera and
+//! frame), now replaced by libjpeg-turbo's lossy core reimplemented with buffers made once
+//! (`common/camera/src/jpeg`). Outside these windows, fault episodes still allocate: a missed
+//! deadline asks iceoryx2 for the node list (`Ipc::liveness`), and a fault's log line formats
+//! its fields.
 
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use aligndrive_camera::Preprocessor;
 use aligndrive_config::Config;
-use aligndrive_contracts::layout::frame;
 use aligndrive_contracts::messages::{ControlCommand, StageHealth, VehicleState};
 use aligndrive_contracts::{FrameHeader, Stage, TensorLayout, Topic, Validity};
 use aligndrive_ipc::{FixedPublisher, FixedSubscriber, Ipc, TensorPublisher, TensorSubscriber};
@@ -77,9 +72,13 @@ fn count(f: impl FnOnce()) -> usize {
 }
 
 #[test]
-fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
+fn model_stages_allocate_nothing_per_frame() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = Config::from_toml_str(aligndrive_config::TINY_TOML, "tiny").unwrap();
+    assert!(
+        cfg.input.jpeg_round_trip,
+        "the tiny config runs the camera's JPEG round trip, so this test counts it"
+    );
     let src = WeightSource::generator(cfg.weights.seed);
     let root = src.root();
     let mut per = PerceptionStage::new(&cfg, &root).unwrap();
@@ -95,24 +94,6 @@ fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
         mut fp,
         mut fq,
     } = Payloads::new(&cfg).unwrap();
-    // The same preprocessing on its own, step by step, to attribute the crates' allocations.
-    let mut pre = Preprocessor::from_config(&cfg).unwrap();
-    let i = &cfg.input;
-    let mut jpeg = i.jpeg_round_trip.then(|| {
-        aligndrive_camera::jpeg::JpegRoundTrip::new(i.jpeg_quality, i.native_width, i.native_height)
-            .unwrap()
-    });
-    let mut resize = aligndrive_camera::resize::PillowBicubic::new(
-        i.native_width,
-        i.native_height,
-        i.resize_width,
-        i.resize_height,
-    )
-    .unwrap();
-    let mut decoded = vec![0u8; i.native_width * i.native_height * 3];
-    let mut resized = vec![0u8; i.resize_width * i.resize_height * 3];
-    let mut images = vec![0.0f32; pre.input_len()];
-
     let mut scene = SyntheticScene::new(&cfg).unwrap();
     let mut rows = Vec::new();
     for k in 0..WARM_UP + FRAMES {
@@ -128,36 +109,20 @@ fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
             long.process(&c, &[&fp, &fx], &[&lp, &lx], &mut fq, &lq)
                 .unwrap();
         });
-        let native = lf.tensor_u8(&fr, frame::IMAGES).unwrap();
-        let a_pre = count(|| pre.images(native, &mut images).unwrap());
-        let per_cam = i.native_width * i.native_height * 3;
-        let (mut a_jpeg, mut a_resize) = (0, 0);
-        for cam in native.chunks_exact(per_cam) {
-            let src = match &mut jpeg {
-                Some(j) => {
-                    a_jpeg += count(|| j.run(cam, &mut decoded).unwrap());
-                    &decoded[..]
-                }
-                None => cam,
-            };
-            a_resize += count(|| resize.run(src, &mut resized).unwrap());
-        }
         if k >= WARM_UP {
-            rows.push((a_per, a_drive, a_long, a_pre, a_jpeg, a_resize));
+            rows.push((a_per, a_drive, a_long));
         }
     }
     eprintln!(
-        "allocations per frame after {WARM_UP} warm-up frames, {} cameras (perception | \
-         drive_path | longitudinal | preprocessing alone = JPEG round trip + resize):",
+        "allocations per frame after {WARM_UP} warm-up frames, {} cameras (perception with the \
+         JPEG round trip, resize and normalisation | drive_path | longitudinal):",
         cfg.model.cameras
     );
     for (k, r) in rows.iter().enumerate() {
-        eprintln!(
-            "  frame {k:>2}: {:>6} | {:>3} | {:>3} | {:>6} = {:>6} + {:>6}",
-            r.0, r.1, r.2, r.3, r.4, r.5
-        );
+        eprintln!("  frame {k:>2}: {:>6} | {:>3} | {:>3}", r.0, r.1, r.2);
     }
-    for (k, &(a_per, a_drive, a_long, a_pre, a_jpeg, a_resize)) in rows.iter().enumerate() {
+    for (k, &(a_per, a_drive, a_long)) in rows.iter().enumerate() {
+        assert_eq!(a_per, 0, "perception allocated {a_per} times in frame {k}");
         assert_eq!(
             a_drive, 0,
             "drive_path allocated {a_drive} times in frame {k}"
@@ -165,19 +130,6 @@ fn model_stages_allocate_nothing_per_frame_beyond_the_jpeg_crates() {
         assert_eq!(
             a_long, 0,
             "longitudinal allocated {a_long} times in frame {k}"
-        );
-        assert_eq!(
-            a_resize, 0,
-            "frame {k}: the resize allocated {a_resize} times"
-        );
-        assert_eq!(
-            a_pre, a_jpeg,
-            "frame {k}: the preprocessing allocates beyond the JPEG crates' calls"
-        );
-        assert_eq!(
-            a_per, a_jpeg,
-            "frame {k}: perception allocated {a_per} times, the JPEG crates {a_jpeg}: the rest \
-             (resize, normalisation, the model, the stage) must allocate nothing"
         );
     }
 }
@@ -338,8 +290,6 @@ fn every_process_of_the_tiny_pipeline_allocates_nothing_after_warm_up() {
     let rig = tiny_rig(
         "alloc",
         &[
-            // The JPEG crates allocate per call (the other test counts them).
-            ("input.jpeg_round_trip", "false"),
             // Generated weights see confident agents on the ego's own box: keep the collision
             // rules out of the loop so that the vehicle drives (as tests/pipeline.rs does).
             ("selection.agent_min_confidence", "1.0"),

@@ -1,10 +1,7 @@
 //! What the preprocessing allocates per frame after warm-up, at the official size (one camera
-//! of 1600x900 -> 640x352), with the counting allocator of `aligndrive-testkit`. The
-//! frame-sized buffers are the preprocessor's own, allocated at construction, and the resize's
-//! coefficient tables are made with it: without the JPEG round trip a frame allocates nothing.
-//! The JPEG crates allocate their working state on every call (`jpeg_encoder::Encoder::encode`,
-//! `zune_jpeg::JpegDecoder`; neither API lets a caller keep it, docs/camera-input.md §5): the
-//! test reports that count and requires it to be freed within the call (nothing grows).
+//! of 1600x900 -> 640x352), with the counting allocator of `aligndrive-testkit`: nothing, with
+//! and without the JPEG round trip. The frame-sized buffers, the JPEG planes and the resize's
+//! coefficient tables are the preprocessor's own, made at construction.
 
 use aligndrive_camera::Preprocessor;
 use aligndrive_camera::jpeg::JpegRoundTrip;
@@ -21,7 +18,7 @@ fn frame() -> Vec<u8> {
 }
 
 #[test]
-fn only_the_jpeg_crates_allocate_per_frame_and_free_it_within_the_call() {
+fn the_preprocessing_allocates_nothing_per_frame_with_or_without_the_jpeg_round_trip() {
     let f = frame();
     for jpeg in [false, true] {
         let input = InputConfig {
@@ -42,23 +39,17 @@ fn only_the_jpeg_crates_allocate_per_frame_and_free_it_within_the_call() {
              held after the call"
         );
         assert_eq!(live, 0, "a buffer grew or leaked per frame");
-        if !jpeg {
-            assert_eq!(
-                calls, 0,
-                "resize, crop and normalisation allocated {calls} times"
-            );
-        }
+        assert_eq!(
+            calls, 0,
+            "the preprocessing (JPEG round trip {jpeg}) allocated {calls} times per frame"
+        );
     }
-    // The JPEG round trip alone: all of the preprocessing's allocations are its crates'.
+    // The JPEG round trip alone, from its first frame on.
     let mut rt = JpegRoundTrip::new(20, 1600, 900).unwrap();
     let mut out = vec![0u8; f.len()];
-    rt.run(&f, &mut out).unwrap();
     let c0 = alloc_count::allocations();
     rt.run(&f, &mut out).unwrap();
     let calls = alloc_count::allocations() - c0;
     eprintln!("JPEG q20 round trip of one 1600x900 frame: {calls} allocations");
-    assert!(
-        calls > 0,
-        "the JPEG crates allocate per call: if not, tighten this test to 0"
-    );
+    assert_eq!(calls, 0, "the JPEG round trip allocated {calls} times");
 }

@@ -3,9 +3,8 @@
 //! 640x360; Pillow's resize; libjpeg-turbo's quality-20 round trip through Pillow, which uses
 //! the library and defaults OpenCV's `imencode`/`imdecode` use).
 //!
-//! Asserted: our resize is within 1 (u8) of Pillow's everywhere. Reported (and bounded
-//! loosely, so a broken codec fails): the JPEG round trip against libjpeg-turbo's, and the
-//! whole JPEG + resize chain against Pillow's.
+//! Asserted: our resize is within 1 (u8) of Pillow's everywhere, our JPEG round trip equals
+//! libjpeg-turbo's byte for byte, and the whole JPEG + resize chain is within 1 of Pillow's.
 
 use aligndrive_camera::jpeg::JpegRoundTrip;
 use aligndrive_camera::resize::PillowBicubic;
@@ -104,7 +103,7 @@ fn resize_is_within_one_of_pillow() {
 }
 
 #[test]
-fn jpeg_round_trip_is_close_to_libjpeg_turbo() {
+fn jpeg_round_trip_is_bit_exact_with_libjpeg_turbo() {
     let f = fixture();
     let mut rt = JpegRoundTrip::new(f.quality, f.w, f.h).unwrap();
     let mut ours = vec![0u8; f.image.len()];
@@ -114,19 +113,14 @@ fn jpeg_round_trip_is_close_to_libjpeg_turbo() {
     let (_, err_turbo, _) = diff(&f.jpeg, &f.image);
     eprintln!(
         "JPEG q{} round trip vs libjpeg-turbo: max |d| = {max}, mean |d| = {mean:.3}, {:.1}% \
-         differ; error to the original: ours {err_ours:.3}, libjpeg-turbo {err_turbo:.3}; \
-         stream {} bytes",
+         differ; error to the original: ours {err_ours:.3}, libjpeg-turbo {err_turbo:.3}",
         f.quality,
         share * 100.0,
-        rt.encoded_len()
     );
-    // Same tables, subsampling and upsampling: the two codecs degrade the image alike. The
-    // bounds are loose (the numbers are the report); they catch a wrong table, colour order
-    // or subsampling, which give mean differences of 5 and more.
-    assert!(mean < 2.0, "mean difference to libjpeg-turbo {mean}");
-    assert!(
-        (err_ours - err_turbo).abs() < 0.25 * err_turbo,
-        "{err_ours} vs {err_turbo}"
+    // libjpeg-turbo's lossy core with its settings: the same bytes.
+    assert_eq!(
+        max, 0,
+        "the round trip differs from libjpeg-turbo's (mean {mean})"
     );
     // The whole chain of the official agent up to the crop.
     let mut r = PillowBicubic::new(f.w, f.h, f.ow, f.oh).unwrap();
@@ -134,5 +128,8 @@ fn jpeg_round_trip_is_close_to_libjpeg_turbo() {
     r.run(&ours, &mut out).unwrap();
     let (max, mean, _) = diff(&out, &f.jpeg_resized);
     eprintln!("JPEG + resize vs libjpeg-turbo + Pillow: max |d| = {max}, mean |d| = {mean:.3}");
-    assert!(mean < 1.5, "mean difference of the chain {mean}");
+    assert!(
+        max <= 1,
+        "the chain differs from libjpeg-turbo + Pillow by {max}"
+    );
 }
