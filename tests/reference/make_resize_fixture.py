@@ -17,6 +17,14 @@ against libjpeg-turbo. Layout (little endian): b"ADRSZ001", u32 width, height, o
 out_height, quality, then the four u8 arrays in that order. A JSON sidecar records the
 versions. Run with Pillow 10.4.0:
 
+It also writes common/camera/tests/fixtures/libjpeg_turbo_round_trips.bin: libjpeg-turbo's
+round trip of small images on the format's other code paths (odd widths and heights: edge
+replication in the encoder, context rows in the decoder; a chroma plane two samples wide, which
+libjpeg-turbo replicates instead of filtering; partial blocks everywhere; the tiny config's
+160x180 frame; qualities on both branches of libjpeg's quality scaling and beyond the baseline
+limit). Layout: b"ADJPG001", u32 count, then per case u32 width, height, quality, the BGR image
+and its round trip. Each file gets a JSON sidecar with the versions. Run with Pillow 10.4.0:
+
     python -m venv /tmp/pillow104 && /tmp/pillow104/bin/pip install pillow==10.4.0 numpy
     /tmp/pillow104/bin/python tests/reference/make_resize_fixture.py
 """
@@ -37,7 +45,20 @@ WIDTH, HEIGHT = 400, 225
 OUT_W, OUT_H = 160, 90  # x 0.4, as 1600x900 -> 640x360
 QUALITY = 20
 PILLOW = "10.4.0"
-OUT = Path(__file__).resolve().parents[2] / "common/camera/tests/fixtures/pillow_resize.bin"
+FIXTURES = Path(__file__).resolve().parents[2] / "common/camera/tests/fixtures"
+OUT = FIXTURES / "pillow_resize.bin"
+JPEG_OUT = FIXTURES / "libjpeg_turbo_round_trips.bin"
+# (width, height, quality) of the JPEG edge cases
+JPEG_CASES = [
+    (123, 77, 20),  # odd sides: chroma 62 x 39, partial blocks on both edges
+    (17, 9, 20),  # chroma 9 x 5
+    (3, 5, 20),  # chroma 2 x 3: libjpeg-turbo replicates instead of the triangle filter
+    (1, 1, 20),
+    (160, 180, 20),  # the tiny config's native frame
+    (64, 48, 75),  # quality scaling's upper branch (200 - 2q)
+    (50, 30, 3),  # tables beyond 255 before the baseline limit
+    (40, 24, 100),  # all-ones tables
+]
 
 
 def test_image(seed: int = 2026) -> np.ndarray:
@@ -63,14 +84,31 @@ def test_image(seed: int = 2026) -> np.ndarray:
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+def small_image(w: int, h: int, seed: int) -> np.ndarray:
+    """A small BGR image: gradients, saturated boxes, a fine checker and noise."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.empty((h, w, 3))
+    img[..., 0] = 200 - 120 * y / max(h, 1)
+    img[..., 1] = 60 + 150 * x / max(w, 1)
+    img[..., 2] = 128 + 100 * np.sin(x / 5.0 + y / 7.0)
+    for _ in range(max(1, (w * h) // 600)):
+        x0, y0 = rng.integers(0, w), rng.integers(0, h)
+        img[y0 : y0 + rng.integers(1, 20), x0 : x0 + rng.integers(1, 30)] = rng.integers(0, 256, 3)
+    checker = (x.astype(int) + y.astype(int)) % 2 == 0
+    img[(y > h * 0.6) & (y < h * 0.7) & checker] = 255
+    img += rng.normal(0, 10, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
 def resize(bgr: np.ndarray) -> np.ndarray:
     # As the official ResizeCropFlipImage: the BGR array goes into Pillow as it is.
     return np.asarray(Image.fromarray(bgr).resize((OUT_W, OUT_H)))
 
 
-def jpeg_round_trip(bgr: np.ndarray) -> np.ndarray:
+def jpeg_round_trip(bgr: np.ndarray, quality: int = QUALITY) -> np.ndarray:
     buf = io.BytesIO()
-    Image.fromarray(bgr[..., ::-1]).save(buf, format="JPEG", quality=QUALITY)
+    Image.fromarray(np.ascontiguousarray(bgr[..., ::-1])).save(buf, format="JPEG", quality=quality)
     return np.ascontiguousarray(np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))[..., ::-1])
 
 
@@ -86,18 +124,29 @@ def main() -> int:
         f.write(b"ADRSZ001" + struct.pack("<5I", WIDTH, HEIGHT, OUT_W, OUT_H, QUALITY))
         for p in parts:
             f.write(np.ascontiguousarray(p, dtype=np.uint8).tobytes())
+    write_meta(OUT, {"size": [WIDTH, HEIGHT], "resized": [OUT_W, OUT_H], "jpeg_quality": QUALITY})
+    with open(JPEG_OUT, "wb") as f:
+        f.write(b"ADJPG001" + struct.pack("<I", len(JPEG_CASES)))
+        for k, (w, h, q) in enumerate(JPEG_CASES):
+            img = small_image(w, h, 2026 + k)
+            f.write(struct.pack("<3I", w, h, q))
+            f.write(img.tobytes())
+            f.write(jpeg_round_trip(img, q).tobytes())
+    write_meta(JPEG_OUT, {"cases": JPEG_CASES})
+    return 0
+
+
+def write_meta(out: Path, meta: dict) -> None:
+    """The JSON sidecar of `out`: the versions that made it, `meta` and its size."""
     meta = {
         "pillow": PIL.__version__,
         "libjpeg_turbo": features.version("libjpeg_turbo"),
         "numpy": np.__version__,
-        "size": [WIDTH, HEIGHT],
-        "resized": [OUT_W, OUT_H],
-        "jpeg_quality": QUALITY,
-        "bytes": OUT.stat().st_size,
+        **meta,
+        "bytes": out.stat().st_size,
     }
-    OUT.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
-    print(f"wrote {OUT} ({meta['bytes']} bytes): {meta}")
-    return 0
+    out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"wrote {out} ({meta['bytes']} bytes): {meta}")
 
 
 if __name__ == "__main__":

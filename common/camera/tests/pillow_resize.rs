@@ -5,6 +5,12 @@
 //!
 //! Asserted: our resize is within 1 (u8) of Pillow's everywhere, our JPEG round trip equals
 //! libjpeg-turbo's byte for byte, and the whole JPEG + resize chain is within 1 of Pillow's.
+//!
+//! A second fixture from the same script, `libjpeg_turbo_round_trips.bin`, holds libjpeg-turbo
+//! 3.0.3's round trips of small images on the format's other code paths (odd sides, partial
+//! blocks, a chroma plane two samples wide, a single pixel, the tiny config's frame, both
+//! branches of the quality scaling and the baseline limit): each must match byte for byte, in
+//! the AVX2 and the baseline build.
 
 use aligndrive_camera::jpeg::JpegRoundTrip;
 use aligndrive_camera::resize::PillowBicubic;
@@ -132,4 +138,56 @@ fn jpeg_round_trip_is_bit_exact_with_libjpeg_turbo() {
         max <= 1,
         "the chain differs from libjpeg-turbo + Pillow by {max}"
     );
+}
+
+/// Little-endian u32 at `at`.
+fn u32_at(b: &[u8], at: usize) -> usize {
+    u32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]]) as usize
+}
+
+#[test]
+fn every_jpeg_case_matches_libjpeg_turbo_byte_for_byte() {
+    let bytes = include_bytes!("fixtures/libjpeg_turbo_round_trips.bin");
+    assert_eq!(&bytes[..8], b"ADJPG001", "not a round-trip fixture");
+    let cases = u32_at(bytes, 8);
+    let mut at = 12;
+    for _ in 0..cases {
+        let (w, h, q) = (
+            u32_at(bytes, at),
+            u32_at(bytes, at + 4),
+            u32_at(bytes, at + 8),
+        );
+        at += 12;
+        let n = w * h * 3;
+        let (image, want) = (&bytes[at..at + n], &bytes[at + n..at + 2 * n]);
+        at += 2 * n;
+        let mut got = vec![0u8; n];
+        JpegRoundTrip::new(q as u8, w, h)
+            .expect("round trip")
+            .run(image, &mut got)
+            .expect("run");
+        let (max, _, share) = diff(&got, want);
+        eprintln!(
+            "{w}x{h} q{q}: {:.2}% of {n} bytes differ from libjpeg-turbo (max {max})",
+            share * 100.0
+        );
+        assert_eq!(
+            max, 0,
+            "{w}x{h} at quality {q}: the round trip differs from libjpeg-turbo's"
+        );
+        // The baseline build (the AVX2 one ran above where the CPU has it), then a second
+        // frame through the same buffers: the same bytes.
+        let mut baseline = JpegRoundTrip::new(q as u8, w, h)
+            .expect("round trip")
+            .with_avx2(false);
+        let mut again = vec![0u8; n];
+        for frame in 0..2 {
+            baseline.run(image, &mut again).expect("run");
+            assert_eq!(
+                again, got,
+                "{w}x{h}: the baseline build's frame {frame} differs"
+            );
+        }
+    }
+    assert_eq!(at, bytes.len(), "trailing bytes in the fixture");
 }

@@ -289,7 +289,7 @@ impl JpegRoundTrip {
 
     /// [`Self::frame`] compiled for AVX2 (eight 32-bit lanes with their multiplies, where the
     /// baseline x86-64 target has four and emulates them). Integer arithmetic only: the same
-    /// bytes as the baseline build (`libjpeg_turbo` test, both builds).
+    /// bytes as the baseline build (`tests/pillow_resize.rs` runs both on libjpeg-turbo's fixtures).
     ///
     /// # Safety
     /// The CPU must have AVX2.
