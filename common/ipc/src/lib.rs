@@ -12,6 +12,11 @@
 //!
 //! Every service is opened with the [`TopicQos`] the contracts derive from the configuration,
 //! so all processes agree on queue sizes, slice lengths and deadlines.
+//!
+//! Nothing here allocates per frame: the ports use this crate's iceoryx2 service variant
+//! ([`service::Service`], `ipc::Service` across processes, with the recycling thread-safety
+//! policy [`pooled::Pooled`] instead of an `Rc` per loan), and [`EventLoop`] polls the
+//! listeners itself instead of iceoryx2's `WaitSet` (`tests/event_loop.rs` counts 0).
 #![deny(missing_docs)]
 
 mod error;
