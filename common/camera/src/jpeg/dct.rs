@@ -41,7 +41,7 @@ pub(crate) type Lanes = [[i32; 8]; 8];
 
 /// The block with rows and lanes swapped.
 #[inline(always)]
-pub(crate) fn transpose(m: &Lanes) -> Lanes {
+fn transpose(m: &Lanes) -> Lanes {
     std::array::from_fn(|r| std::array::from_fn(|c| m[c][r]))
 }
 
@@ -71,10 +71,11 @@ fn odd_part(t4: i32, t5: i32, t6: i32, t7: i32) -> (i32, i32, i32, i32) {
 #[inline(always)]
 fn forward_pass<const FIRST: bool>(v: &Lanes) -> Lanes {
     let mut out = [[0i32; 8]; 8];
-    let (even, odd) = if FIRST {
-        (0, CONST_BITS - PASS1_BITS)
+    // The descale of outputs 1-3 and 5-7 (0 and 4 are exact sums).
+    let shift = if FIRST {
+        CONST_BITS - PASS1_BITS
     } else {
-        (PASS1_BITS, CONST_BITS + PASS1_BITS)
+        CONST_BITS + PASS1_BITS
     };
     for l in 0..8 {
         let t0 = v[0][l] + v[7][l];
@@ -93,17 +94,17 @@ fn forward_pass<const FIRST: bool>(v: &Lanes) -> Lanes {
             out[0][l] = (t10 + t11) << PASS1_BITS;
             out[4][l] = (t10 - t11) << PASS1_BITS;
         } else {
-            out[0][l] = descale(t10 + t11, even);
-            out[4][l] = descale(t10 - t11, even);
+            out[0][l] = descale(t10 + t11, PASS1_BITS);
+            out[4][l] = descale(t10 - t11, PASS1_BITS);
         }
         let z1 = (t12 + t13) * F0_541;
-        out[2][l] = descale(z1 + t13 * F0_765, odd);
-        out[6][l] = descale(z1 + t12 * -F1_847, odd);
+        out[2][l] = descale(z1 + t13 * F0_765, shift);
+        out[6][l] = descale(z1 + t12 * -F1_847, shift);
         let (o7, o5, o3, o1) = odd_part(t4, t5, t6, t7);
-        out[7][l] = descale(o7, odd);
-        out[5][l] = descale(o5, odd);
-        out[3][l] = descale(o3, odd);
-        out[1][l] = descale(o1, odd);
+        out[7][l] = descale(o7, shift);
+        out[5][l] = descale(o5, shift);
+        out[3][l] = descale(o3, shift);
+        out[1][l] = descale(o1, shift);
     }
     out
 }

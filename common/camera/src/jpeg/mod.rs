@@ -96,10 +96,10 @@ struct Plane {
     input: Vec<u8>,
     /// The decoded samples, `stride * rows`.
     output: Vec<u8>,
-    /// Dequantization table (natural order).
-    table: [u16; 64],
-    /// Quantizer per coefficient.
+    /// Quantizer per coefficient (natural order).
     quantizer: [Reciprocal; 64],
+    /// Dequantization multiplier per coefficient (the table, `[v][u]`).
+    dequantize: dct::Lanes,
 }
 
 impl Plane {
@@ -113,9 +113,11 @@ impl Plane {
             height,
             input: vec![0; stride * rows],
             output: vec![0; stride * rows],
-            table,
             // The accurate DCT's output is 8x the orthonormal one: divisors are 8x the table.
             quantizer: table.map(|q| Reciprocal::new(u32::from(q) * 8)),
+            dequantize: std::array::from_fn(|r| {
+                std::array::from_fn(|c| i32::from(table[r * 8 + c]))
+            }),
         }
     }
 
@@ -135,8 +137,6 @@ impl Plane {
     #[inline(always)]
     fn code_blocks(&mut self) {
         let s = self.stride;
-        let dequantize: [[i32; 8]; 8] =
-            std::array::from_fn(|r| std::array::from_fn(|c| i32::from(self.table[r * 8 + c])));
         for by in (0..self.rows).step_by(8) {
             for bx in (0..s).step_by(8) {
                 let at = by * s + bx;
@@ -149,7 +149,7 @@ impl Plane {
                 for ((row, q), d) in coefs
                     .iter_mut()
                     .zip(self.quantizer.chunks_exact(8))
-                    .zip(&dequantize)
+                    .zip(&self.dequantize)
                 {
                     for ((v, q), d) in row.iter_mut().zip(q).zip(d) {
                         *v = q.quantize(*v) * d;
@@ -192,8 +192,7 @@ fn avx2_detected() -> bool {
 #[derive(Debug)]
 pub struct JpegRoundTrip {
     quality: u8,
-    width: usize,
-    height: usize,
+    /// The frame's size is the luma plane's data size.
     luma: Plane,
     cb: Plane,
     cr: Plane,
@@ -222,8 +221,6 @@ impl JpegRoundTrip {
         let full = 2 * cb.stride;
         Ok(Self {
             quality,
-            width,
-            height,
             luma: Plane::new(width, height, luma_table),
             cr: Plane::new(cw, ch, chroma_table),
             cb,
@@ -231,7 +228,7 @@ impl JpegRoundTrip {
             cr_rows: [vec![0; full], vec![0; full]],
             cb_up: vec![0; 2 * cw],
             cr_up: vec![0; 2 * cw],
-            avx2: cfg!(target_arch = "x86_64") && avx2_detected(),
+            avx2: avx2_detected(),
         })
     }
 
@@ -247,22 +244,17 @@ impl JpegRoundTrip {
         self.quality
     }
 
-    /// The luminance and chrominance quantization tables in use (natural order).
-    pub fn tables(&self) -> (&[u16; 64], &[u16; 64]) {
-        (&self.luma.table, &self.cb.table)
-    }
-
     /// Runs `src` (BGR, row-major) through the round trip into `dst` (same layout).
     pub fn run(&mut self, src: &[u8], dst: &mut [u8]) -> Result<(), JpegError> {
-        let want = self.width * self.height * 3;
+        let want = self.luma.width * self.luma.height * 3;
         for (what, got) in [("source", src.len()), ("destination", dst.len())] {
             if got != want {
                 return Err(JpegError::Buffer {
                     what,
                     got,
                     want,
-                    width: self.width,
-                    height: self.height,
+                    width: self.luma.width,
+                    height: self.luma.height,
                 });
             }
         }
@@ -303,7 +295,7 @@ impl JpegRoundTrip {
     /// repeated for an odd height) downsampled into its planes.
     #[inline(always)]
     fn convert_and_downsample(&mut self, src: &[u8]) {
-        let (w, h) = (self.width, self.height);
+        let (w, h) = (self.luma.width, self.luma.height);
         let ls = self.luma.stride;
         for cy in 0..self.cb.height {
             for k in 0..2 {
@@ -342,7 +334,7 @@ impl JpegRoundTrip {
     /// lower one the row below), converted with the decoded luma into `dst`.
     #[inline(always)]
     fn upsample_and_convert(&mut self, dst: &mut [u8]) {
-        let (w, h) = (self.width, self.height);
+        let (w, h) = (self.luma.width, self.luma.height);
         let ls = self.luma.stride;
         for y in 0..h {
             let cy = (y / 2) as isize;
