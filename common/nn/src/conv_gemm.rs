@@ -1,4 +1,4 @@
-//! Convolution as a packed GEMM on AVX-512 with a fused epilogue.
+//! Convolution as a packed GEMM on AVX-512 (or AVX2 + FMA) with a fused epilogue.
 //!
 //! `out[img][co][p] = act(Σ_r W[co][r] · X̂[img][r][p] + bias[co] (+ residual[img][co][p]))`
 //! where `r = (ci, i, j)` runs over the receptive field and `p` over the output positions.
@@ -10,8 +10,11 @@
 //! the single store. Work is split over (image, position block, channel
 //! block) tasks on the crate's persistent pool; nothing is allocated per call.
 //!
-//! The twin for tests is `Conv2d::forward_reference` (direct loops, f64 accumulation); on CPUs
-//! without AVX-512 `Conv2d` keeps its portable im2col + GEMM path.
+//! The micro-kernel is picked once per process ([`kernel`]): the 8×48 AVX-512 one, or on
+//! x86-64 CPUs without AVX-512 its AVX2 + FMA twin ([`crate::conv_gemm_avx2`], the same
+//! packing and tile as four 4×24 sub-tiles, the same bits). The twin for tests is
+//! `Conv2d::forward_reference` (direct loops, f64 accumulation); on CPUs with neither (and
+//! off x86-64) `Conv2d` keeps its portable im2col + GEMM path.
 
 use crate::parallel::{self, SyncPtr};
 
@@ -193,16 +196,39 @@ pub(crate) struct Packed {
     cout: usize,
 }
 
-/// Whether this CPU runs the packed kernel (AVX-512F, detected once per call site by std).
-pub(crate) fn available() -> bool {
+/// The micro-kernel this CPU runs the packed convolution on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Kernel {
+    /// 8×48 on 24 zmm accumulators (AVX-512F).
+    Avx512,
+    /// Four 4×24 sub-tiles on 12 ymm accumulators (AVX2 + FMA, no AVX-512).
+    Avx2Fma,
+}
+
+/// This CPU's packed micro-kernel, or None (no AVX2 + FMA, or not x86-64: the portable path
+/// runs). std caches the feature bits: a call is a load and a test.
+pub(crate) fn kernel() -> Option<Kernel> {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            Some(Kernel::Avx512)
+        } else if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            Some(Kernel::Avx2Fma)
+        } else {
+            None
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        None
     }
+}
+
+/// Whether this CPU runs the packed kernel ([`kernel`]).
+pub(crate) fn available() -> bool {
+    kernel().is_some()
 }
 
 impl Packed {
@@ -307,12 +333,13 @@ fn strided_copy(src: &[f32], s: usize, dst: &mut [f32]) {
         "strided_copy: source too short"
     );
     #[cfg(target_arch = "x86_64")]
-    let done = if s == 2 && available() {
+    let done = match (s, kernel()) {
         // SAFETY: AVX-512F is present; the kernel reads `src[..2·done]` only (it stops
         // where a 32-float load would pass the end) and writes `dst[..done]`.
-        unsafe { stride2_avx512(src, dst) }
-    } else {
-        0
+        (2, Some(Kernel::Avx512)) => unsafe { stride2_avx512(src, dst) },
+        // SAFETY: AVX2 is present (AVX2 + FMA kernel); as above with 16-float loads.
+        (2, Some(Kernel::Avx2Fma)) => unsafe { crate::conv_gemm_avx2::stride2(src, dst) },
+        _ => 0,
     };
     #[cfg(not(target_arch = "x86_64"))]
     let done = 0;
@@ -365,7 +392,7 @@ pub(crate) fn conv(
     pack: &mut [f32],
     threads: usize,
 ) {
-    assert!(available(), "conv_gemm: AVX-512F not available");
+    let kernel = kernel().expect("conv_gemm: neither AVX-512F nor AVX2 + FMA available");
     let (accumulate, residual) = (residual.in_place(), residual.buffer());
     let (k, p, cout) = (g.k(), g.p(), wts.cout);
     let in_len = g.cin * g.h * g.w;
@@ -416,9 +443,10 @@ pub(crate) fn conv(
                     let res = residual.map(|r| &r[c_off..]);
                     // SAFETY: the tile (rows × cols at row stride p from c_off) lies inside
                     // `out` (asserted lengths) and belongs to this task alone (tasks cover
-                    // disjoint (image, positions, channel-block) ranges); AVX-512F is present.
+                    // disjoint (image, positions, channel-block) ranges); `kernel` was detected.
                     unsafe {
                         micro(
+                            kernel,
                             kc,
                             a.as_ptr(),
                             b.as_ptr(),
@@ -456,7 +484,7 @@ pub(crate) fn gemm_panel(
     ldc: usize,
     cols: usize,
 ) {
-    assert!(available(), "conv_gemm: AVX-512F not available");
+    let kernel = kernel().expect("conv_gemm: neither AVX-512F nor AVX2 + FMA available");
     let cout = wts.cout;
     assert!(b.len() >= k * NR && cols <= NR && cols <= ldc && c.len() >= cout * ldc);
     assert!(wts.a.len() >= cout.div_ceil(MR) * k * MR);
@@ -469,9 +497,10 @@ pub(crate) fn gemm_panel(
             let rows = MR.min(cout - mb * MR);
             let a = &wts.a[(mb * k + kb) * MR..(mb * k + kb + kc) * MR];
             // SAFETY: `rows` rows of `cols` floats at stride `ldc` from row `mb·MR` lie inside
-            // `c` (asserted); `a`/`b` hold `kc` steps; AVX-512F is present.
+            // `c` (asserted); `a`/`b` hold `kc` steps; `kernel` was detected.
             unsafe {
                 micro(
+                    kernel,
                     kc,
                     a.as_ptr(),
                     b[kb * NR..].as_ptr(),
@@ -492,6 +521,49 @@ pub(crate) fn gemm_panel(
     }
 }
 
+/// [`micro_avx512`] or its AVX2 + FMA twin, as `kernel` says.
+///
+/// # Safety
+/// `kernel` must have been detected on this CPU ([`kernel`]); the rest as [`micro_avx512`].
+#[allow(clippy::too_many_arguments)]
+#[inline]
+unsafe fn micro(
+    kernel: Kernel,
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    last: bool,
+    bias: *const f32,
+    res: *const f32,
+    relu: bool,
+    prefetch: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the kernel's features were detected (caller), extents as documented.
+    unsafe {
+        match kernel {
+            Kernel::Avx512 => micro_avx512(
+                kc, a, b, c, ldc, rows, cols, first, last, bias, res, relu, prefetch,
+            ),
+            Kernel::Avx2Fma => crate::conv_gemm_avx2::micro(
+                kc, a, b, c, ldc, rows, cols, first, last, bias, res, relu, prefetch,
+            ),
+        };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (
+            kernel, kc, a, b, c, ldc, rows, cols, first, last, bias, res, relu, prefetch,
+        );
+        unreachable!("conv_gemm::micro off x86-64 ([`kernel`] is None there)")
+    }
+}
+
 /// The 8×48 micro-kernel: `C (= | +=) A·B`, then on the last depth block `+ bias`,
 /// `+ residual`, ReLU; stores `rows × cols` of the tile. With `prefetch` it first asks for
 /// the tile's output and residual rows ([`prefetch_tile`]).
@@ -502,7 +574,7 @@ pub(crate) fn gemm_panel(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn micro(
+unsafe fn micro_avx512(
     kc: usize,
     a: *const f32,
     b: *const f32,
@@ -568,7 +640,7 @@ unsafe fn micro(
 /// buffer is harmless.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn prefetch_tile(c: *const f32, ldc: usize, rows: usize, res: *const f32) {
+pub(crate) fn prefetch_tile(c: *const f32, ldc: usize, rows: usize, res: *const f32) {
     use std::arch::x86_64::{_MM_HINT_ET0, _MM_HINT_T0, _mm_prefetch};
     for r in 0..rows {
         let row = c.wrapping_add(r * ldc).cast::<i8>();
@@ -641,27 +713,6 @@ pub(crate) unsafe fn store_row(
             _mm512_mask_storeu_ps(row.add(16 * v), m[v], y);
         }
     }
-}
-
-/// Non-x86 builds never call the packed kernel ([`available`] is false there).
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn micro(
-    _kc: usize,
-    _a: *const f32,
-    _b: *const f32,
-    _c: *mut f32,
-    _ldc: usize,
-    _rows: usize,
-    _cols: usize,
-    _first: bool,
-    _last: bool,
-    _bias: *const f32,
-    _res: *const f32,
-    _relu: bool,
-    _prefetch: bool,
-) {
-    unreachable!("conv_gemm::micro without AVX-512")
 }
 
 #[cfg(test)]

@@ -24,6 +24,8 @@ pub mod conv;
 mod conv_amx3x3;
 mod conv_bf16;
 mod conv_gemm;
+#[cfg(target_arch = "x86_64")]
+mod conv_gemm_avx2;
 pub mod distance_attention;
 pub mod ffn;
 pub mod gemm_portable;

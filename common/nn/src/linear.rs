@@ -301,10 +301,11 @@ mod tests {
             lin.forward_add(&x, rows, &mut acc);
             let doubled: Vec<f32> = twin.iter().map(|v| 2.0 * v).collect();
             assert_close(&acc, &doubled, 1e-4);
-            // the fused activations, on the AMX store and on the portable path
+            // the fused activations, on the AMX store and on the portable path, each against
+            // its own layer's reference (`lin` is fp32 where the CPU has no bf16 kernel)
             for act in [Activation::Relu, Activation::Gelu] {
-                let want: Vec<f32> = twin.iter().map(|&v| act.reference(v)).collect();
-                for layer in [&lin, &portable] {
+                for (layer, reference) in [(&lin, &twin), (&portable, &b)] {
+                    let want: Vec<f32> = reference.iter().map(|&v| act.reference(v)).collect();
                     let mut got = vec![f32::NAN; rows * n];
                     layer.forward_act(&x, rows, &mut got, act);
                     assert_close(&got, &want, 1e-4);
