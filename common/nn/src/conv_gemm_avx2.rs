@@ -316,8 +316,8 @@ mod tests {
             let done = unsafe { stride2(&src[..(2 * n).min(src.len())], &mut dst) };
             assert_eq!(done % 8, 0);
             assert!(done <= n);
-            for t in 0..done {
-                assert_eq!(dst[t], (2 * t) as f32, "{n}: [{t}]");
+            for (t, &v) in dst[..done].iter().enumerate() {
+                assert_eq!(v, (2 * t) as f32, "{n}: [{t}]");
             }
             assert!(dst[done..].iter().all(|&v| v == -1.0));
         }
