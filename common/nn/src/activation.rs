@@ -1,6 +1,6 @@
 //! Elementwise activations, row softmax, and selection helpers (top-k, argmax).
 
-use crate::simd::avx512_twin;
+use crate::simd::wide_twin;
 
 /// `x = max(x, 0)` in place (torch ReLU; NaN stays NaN, `-0.0` stays `-0.0`). A select, not
 /// a branch: LLVM vectorizes it (a conditional store compiled to a mispredicted branch per
@@ -103,11 +103,11 @@ fn gelu_body(x: &mut [f32]) {
     }
 }
 
-avx512_twin! {
+wide_twin! {
     /// torch `nn.GELU()` (exact form, `approximate='none'`): `x·½·(1 + erf(x/√2))` in place,
     /// with `erf` from Abramowitz & Stegun 7.1.26 (absolute error ≤ 1.5e-7, the formula of
     /// ATen's vectorized CPU `erf`) and a branch-free `exp`: vectorized, sixteen lanes on
-    /// AVX-512. NaN stays NaN, `+∞` stays `+∞`.
+    /// AVX-512, eight on AVX2. NaN stays NaN, `+∞` stays `+∞`.
     pub fn gelu_inplace(x: &mut [f32]) = gelu_body;
 }
 
@@ -242,7 +242,7 @@ mod tests {
                 "gelu({b}) = {a} vs {r}"
             );
         }
-        // The dispatched (AVX-512 where present) and baseline builds agree bit for bit.
+        // The dispatched (AVX-512 or AVX2 where present) and baseline builds agree bit for bit.
         let mut base = x.clone();
         gelu_body(&mut base);
         assert!(y.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()));

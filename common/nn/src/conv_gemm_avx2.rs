@@ -67,24 +67,11 @@ pub(crate) unsafe fn micro(
         let sub_cols = SUB_COLS.min(cols - c0);
         let m = masks(sub_cols);
         for r0 in (0..rows).step_by(SUB_ROWS) {
-            let mut acc = [[_mm256_setzero_ps(); 3]; SUB_ROWS];
             // SAFETY (whole block): `b` holds `kc` rows of NR floats and `c0 + 24 ≤ NR`; `a`
             // holds `kc` rows of MR floats and `r0 + 4 ≤ MR`; the stores touch rows
             // `r0..rows` and the valid lanes of `m` only (as documented by the caller).
             unsafe {
-                for kk in 0..kc {
-                    let bp = b.add(kk * NR + c0);
-                    let b0 = _mm256_loadu_ps(bp);
-                    let b1 = _mm256_loadu_ps(bp.add(8));
-                    let b2 = _mm256_loadu_ps(bp.add(16));
-                    let ap = a.add(kk * MR + r0);
-                    for (r, acc_r) in acc.iter_mut().enumerate() {
-                        let av = _mm256_broadcast_ss(&*ap.add(r));
-                        acc_r[0] = _mm256_fmadd_ps(av, b0, acc_r[0]);
-                        acc_r[1] = _mm256_fmadd_ps(av, b1, acc_r[1]);
-                        acc_r[2] = _mm256_fmadd_ps(av, b2, acc_r[2]);
-                    }
-                }
+                let acc = sub_tile(kc, a.add(r0), b.add(c0));
                 for (r, acc_r) in acc.iter().enumerate().take(rows - r0) {
                     let row = r0 + r;
                     let res_r = if res.is_null() {
@@ -106,6 +93,80 @@ pub(crate) unsafe fn micro(
             }
         }
     }
+}
+
+/// The depth loop of one `4 × 24` sub-tile: `acc[r][v] = Σ_kk a[kk·MR + r] · b[kk·NR + 8v..]`,
+/// one FMA per depth step from zero. Written in assembly so that the 12 accumulators, the 3
+/// input vectors and the broadcast weight are exactly the 16 ymm registers: from intrinsics
+/// LLVM kept a second broadcast register and spilled an accumulator to the stack on every
+/// depth step (a store-to-load round trip on that sum's dependency chain; the kernel ran at
+/// half the rate faer's reached on the same shapes).
+///
+/// # Safety
+/// AVX2 and FMA must be available; `a` addresses `kc` rows of [`MR`] floats (4 read from
+/// each), `b` `kc` rows of [`NR`] floats (24 read from each).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn sub_tile(kc: usize, a: *const f32, b: *const f32) -> [[__m256; 3]; SUB_ROWS] {
+    let z = _mm256_setzero_ps();
+    let mut acc = [[z; 3]; SUB_ROWS];
+    if kc == 0 {
+        return acc;
+    }
+    let [[c0, c1, c2], [c3, c4, c5], [c6, c7, c8], [c9, c10, c11]] = &mut acc;
+    // SAFETY: reads `kc` steps of `a` (stride MR floats) and `b` (stride NR floats) as the
+    // caller guarantees; writes only registers.
+    unsafe {
+        std::arch::asm!(
+            "2:",
+            "vmovups {b0}, ymmword ptr [{b}]",
+            "vmovups {b1}, ymmword ptr [{b} + 32]",
+            "vmovups {b2}, ymmword ptr [{b} + 64]",
+            "vbroadcastss {w}, dword ptr [{a}]",
+            "vfmadd231ps {c0}, {w}, {b0}",
+            "vfmadd231ps {c1}, {w}, {b1}",
+            "vfmadd231ps {c2}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 4]",
+            "vfmadd231ps {c3}, {w}, {b0}",
+            "vfmadd231ps {c4}, {w}, {b1}",
+            "vfmadd231ps {c5}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 8]",
+            "vfmadd231ps {c6}, {w}, {b0}",
+            "vfmadd231ps {c7}, {w}, {b1}",
+            "vfmadd231ps {c8}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 12]",
+            "vfmadd231ps {c9}, {w}, {b0}",
+            "vfmadd231ps {c10}, {w}, {b1}",
+            "vfmadd231ps {c11}, {w}, {b2}",
+            "add {a}, {astep}",
+            "add {b}, {bstep}",
+            "dec {k}",
+            "jnz 2b",
+            a = inout(reg) a => _,
+            b = inout(reg) b => _,
+            k = inout(reg) kc => _,
+            astep = const MR * 4,
+            bstep = const NR * 4,
+            b0 = out(ymm_reg) _,
+            b1 = out(ymm_reg) _,
+            b2 = out(ymm_reg) _,
+            w = out(ymm_reg) _,
+            c0 = inout(ymm_reg) *c0,
+            c1 = inout(ymm_reg) *c1,
+            c2 = inout(ymm_reg) *c2,
+            c3 = inout(ymm_reg) *c3,
+            c4 = inout(ymm_reg) *c4,
+            c5 = inout(ymm_reg) *c5,
+            c6 = inout(ymm_reg) *c6,
+            c7 = inout(ymm_reg) *c7,
+            c8 = inout(ymm_reg) *c8,
+            c9 = inout(ymm_reg) *c9,
+            c10 = inout(ymm_reg) *c10,
+            c11 = inout(ymm_reg) *c11,
+            options(nostack, readonly),
+        );
+    }
+    acc
 }
 
 /// One sub-tile row's epilogue: the depth-block sum `acc` plus the earlier blocks already in

@@ -1,7 +1,7 @@
 //! `LayerNorm` over the last dim (torch semantics: biased variance, eps inside the sqrt;
 //! statistics accumulated in f64).
 
-use crate::simd::avx512_twin;
+use crate::simd::wide_twin;
 use crate::weights::{Init, Tensor, Vb};
 
 /// Default LayerNorm/BatchNorm epsilon (torch / mmdet).
@@ -154,9 +154,9 @@ fn norm_rows_body(x: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
     }
 }
 
-avx512_twin! {
+wide_twin! {
     /// LayerNorm in place over the rows of `x` (`gamma.len()` values each; `gamma` non-empty):
-    /// [`norm_rows_body`], compiled for AVX-512 where the CPU has it.
+    /// [`norm_rows_body`], compiled for AVX-512 or AVX2 + FMA where the CPU has them.
     fn norm_rows(x: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) = norm_rows_body;
 }
 
