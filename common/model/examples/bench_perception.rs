@@ -283,13 +283,14 @@ fn print_variants(
 
 impl From<bench::BenchArgs> for Opts {
     fn from(a: bench::BenchArgs) -> Self {
+        let peak = a.peak();
         Self {
             configs: a.configs,
             frames: a.repeats.unwrap_or(3).max(1),
             warmup: a.warmup.unwrap_or(1),
             threads: a.threads.max(1),
             torch: !a.no_torch,
-            peak: a.peak_gflops,
+            peak,
         }
     }
 }

@@ -3,9 +3,9 @@
 //!
 //! - **old**: the portable path ([`Conv2d::forward_portable`]: bias fill, im2col, faer GEMM)
 //!   per camera, plus the separate ReLU / residual passes the backbone makes;
-//! - **new**: [`Conv2d::forward_fused`] on all 6 cameras at once (packed AVX-512 GEMM, bias +
+//! - **new**: [`Conv2d::forward_fused`] on all 6 cameras at once (packed AVX-512 or AVX2 GEMM, bias +
 //!   residual + ReLU fused into the store, Winograd F(2,3) for the 3x3 stride-1 convs; falls
-//!   back to the old path without AVX-512F);
+//!   back to the old path without either);
 //! - **direct** (3x3 stride-1 shapes only): the same with Winograd off (`with_winograd(false)`);
 //! - **F4** (3x3 stride-1 shapes only): the same with Winograd F(4x4, 3x3)
 //!   (`with_winograd_tile(WinogradTile::F4)`), and its largest difference from the direct
@@ -42,9 +42,10 @@ struct Args {
     /// Cameras per batch.
     #[arg(long, default_value_t = 6)]
     batch: usize,
-    /// The fp32 peak to quote besides the measured one (GFLOP/s, all threads).
-    #[arg(long, default_value_t = 358.0)]
-    nominal_peak: f64,
+    /// The fp32 peak to quote besides the measured one (GFLOP/s, all threads; the data
+    /// sheet's, e.g. 358 for 2 Sapphire Rapids cores at 2.8 GHz); `-` columns without it.
+    #[arg(long)]
+    nominal_peak: Option<f64>,
     /// Only shapes whose name contains this (totals then cover those only).
     #[arg(long)]
     only: Option<String>,
@@ -127,43 +128,6 @@ fn time_all(reps: usize, kernels: &mut [&mut dyn FnMut()]) -> Vec<f64> {
     ms.into_iter().map(median).collect()
 }
 
-/// fp32 FMA peak of one thread (GFLOP/s): 12 independent 16-lane FMA chains in registers.
-#[cfg(target_arch = "x86_64")]
-fn fma_peak_one_thread() -> f64 {
-    #[target_feature(enable = "avx512f")]
-    fn run(iters: usize) -> f32 {
-        use std::arch::x86_64::*;
-        let a = _mm512_set1_ps(0.999_999);
-        let b = _mm512_set1_ps(1e-7);
-        let mut acc = [_mm512_set1_ps(1.0); 12];
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm512_fmadd_ps(*x, a, b);
-            }
-        }
-        let mut s = _mm512_setzero_ps();
-        for x in acc {
-            s = _mm512_add_ps(s, x);
-        }
-        _mm512_reduce_add_ps(s)
-    }
-    if !std::arch::is_x86_feature_detected!("avx512f") {
-        return f64::NAN;
-    }
-    let iters = 20_000_000;
-    // SAFETY: AVX-512F was detected above.
-    let t = Instant::now();
-    let s = unsafe { run(iters) };
-    let dt = t.elapsed().as_secs_f64();
-    std::hint::black_box(s);
-    (iters * 12 * 16 * 2) as f64 / dt / 1e9
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn fma_peak_one_thread() -> f64 {
-    f64::NAN
-}
-
 fn main() {
     let args = Args::parse();
     if let Err(e) = rayon::ThreadPoolBuilder::new()
@@ -174,17 +138,20 @@ fn main() {
     }
     let load_start = loadavg();
     let threads = parallel::num_threads();
-    let peak: f64 = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..threads).map(|_| s.spawn(fma_peak_one_thread)).collect();
-        hs.into_iter().map(|h| h.join().unwrap_or(f64::NAN)).sum()
-    });
+    let probe = aligndrive_nn::peak::fma_peak_gflops(threads, 20_000_000);
+    let (peak, unit) = probe.map_or((f64::NAN, "no vector FMA"), |p| (p.gflops, p.unit));
+    let nominal = |gfs: f64| {
+        args.nominal_peak
+            .map_or("-".into(), |n| format!("{:.0}%", 100.0 * gfs / n))
+    };
     println!(
         "bench_conv: batch {} x 3 x 352 x 640, {threads} thread(s), {} reps (median), load average at start {load_start}",
         args.batch, args.reps
     );
     println!(
-        "fp32 peak: {peak:.0} GFLOP/s measured now (AVX-512 FMA, {threads} threads, under the current load), {:.0} GFLOP/s nominal",
+        "fp32 peak: {peak:.0} GFLOP/s measured now ({unit}, {threads} threads, under the current load), nominal {}",
         args.nominal_peak
+            .map_or("not given".into(), |n| format!("{n:.0} GFLOP/s"))
     );
     let mut table = aligndrive_table::TextTable::plain([
         "shape", "x", "old ms", "new ms", "direct", "old/new", "new GF/s", "%meas", "%nom",
@@ -333,7 +300,7 @@ fn main() {
             format!("{:.2}x", old / new),
             format!("{gfs:.1}"),
             format!("{:.0}%", 100.0 * gfs / peak),
-            format!("{:.0}%", 100.0 * gfs / args.nominal_peak),
+            nominal(gfs),
             bf16_col,
             bf16_ratio,
             f4_col,
@@ -353,12 +320,12 @@ fn main() {
     for (label, part, fl) in [("trunk convs", 0, fl_trunk), ("FPN convs", 1, fl_fpn)] {
         let gfs = fl / (tot_new[part] / 1e3);
         println!(
-            "{label:<30} total {fl:.0} GFLOP: old {:.0} ms, new {:.0} ms, old/new {:.2}x, new {gfs:.0} GFLOP/s = {:.0}% of measured peak, {:.0}% of nominal",
+            "{label:<30} total {fl:.0} GFLOP: old {:.0} ms, new {:.0} ms, old/new {:.2}x, new {gfs:.0} GFLOP/s = {:.0}% of measured peak, {} of nominal",
             tot_old[part],
             tot_new[part],
             tot_old[part] / tot_new[part],
             100.0 * gfs / peak,
-            100.0 * gfs / args.nominal_peak
+            nominal(gfs)
         );
     }
     for (label, part) in [("trunk convs", 0), ("FPN convs", 1)] {

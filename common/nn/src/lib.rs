@@ -34,6 +34,7 @@ mod linear_bf16;
 pub mod matmul;
 pub mod norm;
 pub mod parallel;
+pub mod peak;
 pub mod pool;
 pub mod posenc;
 pub mod precision;

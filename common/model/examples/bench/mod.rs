@@ -38,10 +38,11 @@ pub struct BenchArgs {
     /// Skip the torch reference even where it is installed.
     #[arg(long)]
     pub no_torch: bool,
-    /// fp32 FMA peak of all `--threads` threads, GFLOP/s, for the "% of peak" columns
-    /// (358 = 2 cores x 2 AVX-512 FMA units x 16 lanes x 2 FLOP x 2.8 GHz).
-    #[arg(long, default_value_t = 358.0)]
-    pub peak_gflops: f64,
+    /// fp32 FMA peak of all `--threads` threads, GFLOP/s, for the "% of peak" columns;
+    /// measured at start when not given (`aligndrive_nn::peak`: register-only FMA chains on
+    /// the packed kernels' vector unit, all threads at once).
+    #[arg(long)]
+    pub peak_gflops: Option<f64>,
 }
 
 /// The 1, 5 and 15 minute load averages (`/proc/loadavg`), or "?" where unreadable.
@@ -52,6 +53,31 @@ pub fn load_average() -> String {
 }
 
 impl BenchArgs {
+    /// The fp32 peak for the "% of peak" columns: `--peak-gflops`, or measured now on
+    /// `--threads` threads (NaN where no vector FMA kernel runs); printed with its source.
+    pub fn peak(&self) -> f64 {
+        if let Some(p) = self.peak_gflops {
+            println!("fp32 peak: {p:.0} GFLOP/s (--peak-gflops)");
+            return p;
+        }
+        match aligndrive_nn::peak::fma_peak_gflops(self.threads.max(1), 20_000_000) {
+            Some(p) => {
+                println!(
+                    "fp32 peak: {:.0} GFLOP/s measured now ({}, {} threads, load average {})",
+                    p.gflops,
+                    p.unit,
+                    self.threads.max(1),
+                    load_average()
+                );
+                p.gflops
+            }
+            None => {
+                println!("fp32 peak: not measured (no vector FMA kernel on this CPU)");
+                f64::NAN
+            }
+        }
+    }
+
     /// Parses the command line and sizes the global rayon pool.
     pub fn init() -> Self {
         let a = <Self as clap::Parser>::parse();
