@@ -96,11 +96,13 @@ pub(crate) unsafe fn micro(
 }
 
 /// The depth loop of one `4 × 24` sub-tile: `acc[r][v] = Σ_kk a[kk·MR + r] · b[kk·NR + 8v..]`,
-/// one FMA per depth step from zero. Written in assembly so that the 12 accumulators, the 3
-/// input vectors and the broadcast weight are exactly the 16 ymm registers: from intrinsics
-/// LLVM kept a second broadcast register and spilled an accumulator to the stack on every
-/// depth step (a store-to-load round trip on that sum's dependency chain; the kernel ran at
-/// half the rate faer's reached on the same shapes).
+/// one FMA per depth step from zero (an odd first step alone, then two steps per loop round).
+/// Written in assembly so that the 12 accumulators, the 3 input vectors and the broadcast
+/// weight are exactly the 16 ymm registers: from intrinsics LLVM kept a second broadcast
+/// register and spilled an accumulator to the stack on every depth step (a store-to-load
+/// round trip on that sum's dependency chain; the trunk's convs ran 1.3-2x slower, measured
+/// in `bench_conv`). Measured alone on L1-resident panels: about 75% of the FMA peak of
+/// [`crate::peak`] on this Zen 3 machine (two steps per round: about 5% more than one).
 ///
 /// # Safety
 /// AVX2 and FMA must be available; `a` addresses `kc` rows of [`MR`] floats (4 read from
@@ -118,7 +120,8 @@ unsafe fn sub_tile(kc: usize, a: *const f32, b: *const f32) -> [[__m256; 3]; SUB
     // caller guarantees; writes only registers.
     unsafe {
         std::arch::asm!(
-            "2:",
+            "test {k}, 1",
+            "jz 3f",
             "vmovups {b0}, ymmword ptr [{b}]",
             "vmovups {b1}, ymmword ptr [{b} + 32]",
             "vmovups {b2}, ymmword ptr [{b} + 64]",
@@ -141,12 +144,58 @@ unsafe fn sub_tile(kc: usize, a: *const f32, b: *const f32) -> [[__m256; 3]; SUB
             "add {a}, {astep}",
             "add {b}, {bstep}",
             "dec {k}",
-            "jnz 2b",
+            "jz 4f",
+            "3:",
+            "vmovups {b0}, ymmword ptr [{b}]",
+            "vmovups {b1}, ymmword ptr [{b} + 32]",
+            "vmovups {b2}, ymmword ptr [{b} + 64]",
+            "vbroadcastss {w}, dword ptr [{a}]",
+            "vfmadd231ps {c0}, {w}, {b0}",
+            "vfmadd231ps {c1}, {w}, {b1}",
+            "vfmadd231ps {c2}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 4]",
+            "vfmadd231ps {c3}, {w}, {b0}",
+            "vfmadd231ps {c4}, {w}, {b1}",
+            "vfmadd231ps {c5}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 8]",
+            "vfmadd231ps {c6}, {w}, {b0}",
+            "vfmadd231ps {c7}, {w}, {b1}",
+            "vfmadd231ps {c8}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 12]",
+            "vfmadd231ps {c9}, {w}, {b0}",
+            "vfmadd231ps {c10}, {w}, {b1}",
+            "vfmadd231ps {c11}, {w}, {b2}",
+            "vmovups {b0}, ymmword ptr [{b} + 192]",
+            "vmovups {b1}, ymmword ptr [{b} + 224]",
+            "vmovups {b2}, ymmword ptr [{b} + 256]",
+            "vbroadcastss {w}, dword ptr [{a} + 32]",
+            "vfmadd231ps {c0}, {w}, {b0}",
+            "vfmadd231ps {c1}, {w}, {b1}",
+            "vfmadd231ps {c2}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 36]",
+            "vfmadd231ps {c3}, {w}, {b0}",
+            "vfmadd231ps {c4}, {w}, {b1}",
+            "vfmadd231ps {c5}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 40]",
+            "vfmadd231ps {c6}, {w}, {b0}",
+            "vfmadd231ps {c7}, {w}, {b1}",
+            "vfmadd231ps {c8}, {w}, {b2}",
+            "vbroadcastss {w}, dword ptr [{a} + 44]",
+            "vfmadd231ps {c9}, {w}, {b0}",
+            "vfmadd231ps {c10}, {w}, {b1}",
+            "vfmadd231ps {c11}, {w}, {b2}",
+            "add {a}, {astep2}",
+            "add {b}, {bstep2}",
+            "sub {k}, 2",
+            "jnz 3b",
+            "4:",
             a = inout(reg) a => _,
             b = inout(reg) b => _,
             k = inout(reg) kc => _,
             astep = const MR * 4,
             bstep = const NR * 4,
+            astep2 = const 2 * MR * 4,
+            bstep2 = const 2 * NR * 4,
             b0 = out(ymm_reg) _,
             b1 = out(ymm_reg) _,
             b2 = out(ymm_reg) _,
