@@ -40,7 +40,7 @@ pub struct BenchArgs {
     pub no_torch: bool,
     /// fp32 FMA peak of all `--threads` threads, GFLOP/s, for the "% of peak" columns;
     /// measured at start when not given (`aligndrive_nn::peak`: register-only FMA chains on
-    /// the packed kernels' vector unit, all threads at once).
+    /// the packed kernels' vector unit, all threads at once, the best of three probes).
     #[arg(long)]
     pub peak_gflops: Option<f64>,
 }
@@ -60,10 +60,15 @@ impl BenchArgs {
             println!("fp32 peak: {p:.0} GFLOP/s (--peak-gflops)");
             return p;
         }
-        match aligndrive_nn::peak::fma_peak_gflops(self.threads.max(1), 20_000_000) {
+        // The best of three probes: this VM runs in speed phases, and one probe in a slow
+        // moment would set the ceiling too low.
+        let best = (0..3)
+            .filter_map(|_| aligndrive_nn::peak::fma_peak_gflops(self.threads.max(1), 20_000_000))
+            .max_by(|a, b| a.gflops.total_cmp(&b.gflops));
+        match best {
             Some(p) => {
                 println!(
-                    "fp32 peak: {:.0} GFLOP/s measured now ({}, {} threads, load average {})",
+                    "fp32 peak: {:.0} GFLOP/s measured now (best of 3 probes; {}, {} threads, load average {})",
                     p.gflops,
                     p.unit,
                     self.threads.max(1),
