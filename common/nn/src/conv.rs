@@ -1,7 +1,8 @@
 //! `Conv2d` (groups = 1) with BatchNorm folding at load time.
 //!
-//! On x86-64 CPUs with AVX-512F convolutions run as a packed GEMM with the bias, residual add
-//! and ReLU fused into the store ([`crate::conv_gemm`], see [`Conv2d::forward_fused`]); elsewhere
+//! On x86-64 CPUs with AVX-512F, or AVX2 + FMA ([`crate::conv_gemm_avx2`]), convolutions run as
+//! a packed GEMM with the bias, residual add and ReLU fused into the store
+//! ([`crate::conv_gemm`], see [`Conv2d::forward_fused`]); elsewhere
 //! (and in [`Conv2d::forward_portable`]) as im2col + the crate's GEMM ([`crate::matmul`]: faer
 //! on x86_64, [`crate::gemm_portable`] elsewhere). [`Conv2d::forward_reference`]
 //! is the direct-loop twin both are tested against.
@@ -366,10 +367,11 @@ impl Conv2d {
     /// `out`) is added after the bias and before the ReLU — a ResNet block's last conv with
     /// its identity is `forward_fused(.., Some(identity), true, ..)`. Returns `(H_out, W_out)`.
     ///
-    /// With AVX-512F this is one packed GEMM with the epilogue fused into the store (no im2col
-    /// buffer, one pass over `out`); batching the cameras gives the pool more, larger tasks.
-    /// Elsewhere it is [`Conv2d::forward_portable`] per image plus an add/ReLU pass. Allocates
-    /// only while `scratch` grows (first call per size and thread count).
+    /// With AVX-512F or AVX2 + FMA this is one packed GEMM with the epilogue fused into the
+    /// store (no im2col buffer, one pass over `out`); batching the cameras gives the pool
+    /// more, larger tasks. Elsewhere it is [`Conv2d::forward_portable`] per image plus an
+    /// add/ReLU pass. Allocates only while `scratch` grows (first call per size and thread
+    /// count).
     ///
     /// # Panics
     /// If `x`, `out` or `residual` is too short, or the kernel exceeds the padded input.
@@ -498,10 +500,11 @@ impl Conv2d {
     /// `out[H_out, W_out, C_out] = conv(x[C_in, h, w])`: one image, written channels-last (the
     /// layout the deformable sampler reads, [`crate::FeatureMaps`]); returns `(H_out, W_out)`.
     ///
-    /// On the Winograd path (3×3 stride-1 padding-1 with AVX-512F) the output transform stores
-    /// each value at its channels-last place directly, and so does the portable path (every
-    /// conv without AVX-512F, aarch64 included: its GEMM computes `out[P, C_out] = colᵀ · Wᵀ`
-    /// into `out`): one write of `out`, no transpose. The packed AVX-512 kernels (fp32 convs
+    /// On the Winograd path (3×3 stride-1 padding-1 with the packed kernel) the output
+    /// transform stores each value at its channels-last place directly, and so does the
+    /// portable path (every conv without the packed kernel, aarch64 included: its GEMM computes
+    /// `out[P, C_out] = colᵀ · Wᵀ` into `out`): one write of `out`, no transpose. The packed
+    /// kernels (fp32 convs
     /// Winograd does not take, and every bf16 conv on AVX512-BF16/AMX) store channels-first:
     /// they run into a buffer of `scratch` that is transposed into `out`. Allocates only while
     /// `scratch` grows.
@@ -595,8 +598,8 @@ impl Conv2d {
 
     /// The portable path of [`Conv2d::forward`] (one image): bias fill, then a 1×1 stride-1
     /// conv as a plain matmul and others through im2col in `scratch`, with the crate's GEMM
-    /// ([`crate::matmul`]) split over the pool. Used where AVX-512F is missing; public for
-    /// side-by-side benchmarks. In bf16 mode ([`Conv2d::with_precision`]) the input is rounded
+    /// ([`crate::matmul`]) split over the pool. Used where the packed kernel is missing; public
+    /// for side-by-side benchmarks. In bf16 mode ([`Conv2d::with_precision`]) the input is rounded
     /// to bf16 on its way into the im2col buffer: the portable bf16 path.
     ///
     /// # Panics

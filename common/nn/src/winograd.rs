@@ -1,5 +1,5 @@
 //! Winograd F(2×2, 3×3) and F(4×4, 3×3) for 3×3, stride-1, padding-1 convolutions on the
-//! packed AVX-512 GEMM.
+//! packed GEMM (AVX-512 or AVX2 + FMA).
 //!
 //! Each `m×m` output tile comes from an `α×α` input patch `d` (`α = m + 2`):
 //! `Y = Aᵀ [Σ_ci U_ci ⊙ V_ci] A` with `V = Bᵀ d B` (input transform) and `U = G g Gᵀ`
