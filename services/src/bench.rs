@@ -271,10 +271,19 @@ pub fn run_transport(
     ))
 }
 
+/// What `aligndrive bench stages` measured.
+#[derive(Debug, Clone)]
+pub struct StageBench {
+    /// Nearest-rank compute p50 of perception, drive_path and longitudinal (ns).
+    pub p50_ns: [u64; 3],
+    /// The printed table.
+    pub table: String,
+}
+
 /// `aligndrive bench stages`: the three model stages in one process on synthetic frames (no
-/// IPC), `iters` frames after one warm-up frame; returns the latency table. Use it to derive
-/// the `[runtime]` budgets of a configuration on a machine.
-pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
+/// IPC), `iters` frames after one warm-up frame; returns the latency table and the p50s. Use
+/// it to derive the `[runtime]` budgets of a configuration on a machine.
+pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<StageBench> {
     use aligndrive_contracts::TensorLayout;
     use aligndrive_contracts::messages::VehicleState;
     use aligndrive_runtime::Stage as _;
@@ -333,18 +342,25 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<String> {
         }
     }
     let mut t = TextTable::markdown(["stage", "p50 ms", "max ms"]).right_from(1);
-    for (name, s) in ["perception", "drive_path", "longitudinal"]
+    let mut p50_ns = [0u64; 3];
+    for ((name, s), p50) in ["perception", "drive_path", "longitudinal"]
         .iter()
         .zip(stats.iter_mut())
+        .zip(p50_ns.iter_mut())
     {
+        let p50_us = s.quantile_us(0.5);
+        *p50 = (p50_us * 1000.0).round() as u64;
         t.row([
             (*name).to_owned(),
-            format!("{:.1}", s.quantile_us(0.5) / 1000.0),
+            format!("{:.1}", p50_us / 1000.0),
             format!("{:.1}", s.max_us() / 1000.0),
         ]);
     }
-    Ok(format!(
-        "stage bench: {iters} frames after 1 warm-up, weights {} built in {load_s:.1} s\n{t}",
-        crate::weights::describe(cfg)
-    ))
+    Ok(StageBench {
+        p50_ns,
+        table: format!(
+            "stage bench: {iters} frames after 1 warm-up, weights {} built in {load_s:.1} s\n{t}",
+            crate::weights::describe(cfg)
+        ),
+    })
 }

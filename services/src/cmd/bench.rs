@@ -1,6 +1,9 @@
-//! `aligndrive bench`: the transport bench (logic in [`crate::bench`]).
+//! `aligndrive bench`: the transport, stage, pipeline and tracing benches (logic in
+//! [`crate::bench`], [`super::bench_pipeline`], [`super::bench_tracing`]).
 
 use std::path::PathBuf;
+
+use anyhow::Context as _;
 
 /// Arguments of `bench`.
 #[derive(Debug, clap::Args)]
@@ -29,7 +32,15 @@ enum What {
         /// Frames (after one warm-up frame).
         #[arg(long, default_value_t = 5)]
         iters: u64,
+        /// Also write the per-stage compute p50 (ns) as JSON to this file
+        /// (`{"perception": {"p50_ns": ..}, ..}`; `bench pipeline` reads it).
+        #[arg(long)]
+        stats_json: Option<PathBuf>,
     },
+    /// The pipeline against the stages alone (issue 13 point 6): alternated pairs of
+    /// `aligndrive run` and `bench stages`, each stage's compute p50 in both and their ratio
+    /// (logic in [`super::bench_pipeline`]).
+    Pipeline(super::bench_pipeline::Args),
     /// The whole pipeline with span recording off and on: per-stage compute p50, end-to-end
     /// p50/p99 and the per-frame overhead (logic in [`super::bench_tracing`]).
     Tracing(super::bench_tracing::Args),
@@ -58,10 +69,26 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
                 crate::bench::run_transport(&cfg, abs.as_deref(), iters)?
             );
         }
-        What::Stages { config, iters } => {
+        What::Stages {
+            config,
+            iters,
+            stats_json,
+        } => {
+            anyhow::ensure!(iters > 0, "--iters must be at least 1");
             let cfg = crate::load_config(config.as_deref())?;
-            println!("{}", crate::bench::run_stages(&cfg, iters)?);
+            let bench = crate::bench::run_stages(&cfg, iters)?;
+            println!("{}", bench.table);
+            if let Some(path) = stats_json {
+                let json = serde_json::json!({
+                    "perception": { "p50_ns": bench.p50_ns[0] },
+                    "drive_path": { "p50_ns": bench.p50_ns[1] },
+                    "longitudinal": { "p50_ns": bench.p50_ns[2] },
+                });
+                std::fs::write(&path, json.to_string())
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
         }
+        What::Pipeline(a) => println!("{}", super::bench_pipeline::run(&a)?),
         What::Tracing(a) => println!("{}", super::bench_tracing::run(&a)?),
         What::TransportSub {
             config,

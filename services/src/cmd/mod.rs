@@ -3,6 +3,7 @@
 
 pub mod augment;
 pub mod bench;
+pub mod bench_pipeline;
 pub mod bench_tracing;
 pub mod check_weights;
 pub mod contracts;
@@ -10,6 +11,7 @@ pub mod convert;
 pub mod faults;
 pub mod gen_weights;
 pub mod install;
+pub mod measured_run;
 pub mod record;
 pub mod replay;
 pub mod run;
