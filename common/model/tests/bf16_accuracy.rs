@@ -115,14 +115,14 @@ fn tiny_bf16_outputs_stay_close_to_fp32_and_steady_state_allocates_nothing() {
                 let mut input = frames[step.min(1)].input();
                 input.timestamp = 0.1 * step as f64;
                 let mut out = layout.split(&mut buf).expect("layout");
-                let before = alloc_count::allocations();
+                let before = alloc_count::thread_allocations();
                 model.forward(&input, &mut out).expect("forward");
-                alloc_count::allocations() - before
+                alloc_count::thread_allocations() - before
             })
             .collect()
     };
     // A 1-thread pool isolates the graph's own allocations (faer's parallel GEMM allocates
-    // packing buffers; see perception_parity.rs).
+    // packing buffers; see perception_parity.rs), counted on the thread that runs the forward.
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()

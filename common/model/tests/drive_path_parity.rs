@@ -251,7 +251,8 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
     // pool: faer's multi-threaded gemm (`Par::rayon`, chosen by `aligndrive_nn::matmul` for large
     // products such as the DFA's `weights_fc`) sets up its spindle workers with ~10 heap
     // allocations per call, independent of this module (reported to the lead: an nn fix). On one
-    // thread every product runs `Par::Seq`, so this checks the drive path's own buffers.
+    // thread every product runs `Par::Seq`, so this checks the drive path's own buffers,
+    // counted on the thread that runs them (see perception_parity.rs).
     let frs: Vec<Frame> = (0..frames).map(|k| frame(&cfg, &inputs, k)).collect();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -264,9 +265,9 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
             let mut inp = model_inputs(fr);
             inp.timestamp = 0.2 + 0.1 * step as f64;
             let mut out = layout.split(&mut buf).expect("layout");
-            let before = alloc_count::allocations();
+            let before = alloc_count::thread_allocations();
             model.forward(&inp, &mut out).expect("frame");
-            counts.push(alloc_count::allocations() - before);
+            counts.push(alloc_count::thread_allocations() - before);
         }
         counts
     });

@@ -275,6 +275,8 @@ fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
     // Steady state: a repeated frame on a warmed clone must not grow any buffer. Run on a
     // one-thread pool: with more threads rayon's cross-thread job injection inside the nn
     // kernels allocates (about 40 per frame with 2 threads), the head itself never does.
+    // Counted on the thread that runs the forward (see perception_parity.rs: the kernel
+    // pool's worker warms up on its own schedule).
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
@@ -287,9 +289,9 @@ fn run_parity(config: &Path, dir: &Path, scene: bool) -> usize {
         };
         h.forward(&frames[0].inputs(), &mut o).expect("forward");
         h.forward(&frames[1].inputs(), &mut o).expect("forward");
-        let before = alloc_count::allocations();
+        let before = alloc_count::thread_allocations();
         h.forward(&frames[1].inputs(), &mut o).expect("forward");
-        alloc_count::allocations() - before
+        alloc_count::thread_allocations() - before
     });
     println!("steady-state forward made {steady} heap allocations");
     assert_eq!(steady, 0, "steady-state forward allocated");

@@ -68,15 +68,19 @@ fn tiny_two_frames_match_torch_and_steady_state_allocates_nothing() {
                 ..base
             };
             let mut out = layout.split(&mut buf).expect("layout");
-            let before = alloc_count::allocations();
+            let before = alloc_count::thread_allocations();
             model.forward(&input, &mut out).expect("forward");
-            counts.push(alloc_count::allocations() - before);
+            counts.push(alloc_count::thread_allocations() - before);
         }
         counts
     };
     // With several threads faer's parallel GEMM allocates a few packing buffers per large
     // product (an aligndrive-nn/faer matter, not the graph's); a 1-thread pool runs every
-    // kernel sequentially, which isolates the graph's own allocations.
+    // kernel sequentially, which isolates the graph's own allocations. They are counted on
+    // the thread that runs the forward: the kernel pool's worker starts (and warms up, with a
+    // few allocations, `matmul::warm_up_thread`) on its own schedule, which under load (qemu
+    // on a busy host) fell into a steady-state step. (The default-pool line is the caller
+    // thread's count; every thread of a process is counted in services/tests/allocations.rs.)
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
