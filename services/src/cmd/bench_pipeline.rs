@@ -13,7 +13,7 @@ use std::process::Command;
 use aligndrive_contracts::Stage;
 use anyhow::Context as _;
 
-use super::measured_run::{Cleanup, RunSpec, median, ms, one_run};
+use super::measured_run::{RunSpec, median, ms, one_run};
 
 /// The model stages both sides time, by name in `bench stages`' JSON.
 const MODEL_STAGES: [Stage; 3] = [Stage::Perception, Stage::DrivePath, Stage::Longitudinal];
@@ -142,23 +142,7 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
         args.frames > 0 && args.iters > 0 && args.pairs > 0,
         "frames, iters and pairs must be positive"
     );
-    let cfg = crate::load_config(Some(&args.config))?;
-    let text = std::fs::read_to_string(&args.config)
-        .with_context(|| format!("reading {}", args.config.display()))?;
-    let base: toml::Table = text.parse()?;
-    let work =
-        std::env::temp_dir().join(format!("aligndrive-bench-pipeline-{}", std::process::id()));
-    std::fs::create_dir_all(&work)?;
-    let mut cleanup = Cleanup(vec![work.clone()]);
-    let exe = std::env::current_exe()?;
-    let spec = RunSpec {
-        exe: &exe,
-        base: &base,
-        cfg_path: &args.config,
-        work: &work,
-        prefix: &cfg.runtime.service_prefix,
-        frames: args.frames,
-    };
+    let (spec, mut cleanup) = RunSpec::prepare(&args.config, args.frames, "pipeline")?;
     let mut pairs = Vec::new();
     for i in 0..args.pairs {
         let mut pair: Pair = [[0; 3]; 2];
@@ -172,8 +156,8 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
                         .with_context(|| format!("the pipeline reported no {} frame", s.name()))?;
                 }
             } else {
-                let json = work.join(format!("stages-{i}.json"));
-                pair[1] = stage_bench(&exe, args, &json)?;
+                let json = spec.work.join(format!("stages-{i}.json"));
+                pair[1] = stage_bench(&spec.exe, args, &json)?;
             }
         }
         pairs.push(pair);

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use aligndrive_contracts::Stage;
 
-use super::measured_run::{Cleanup, RunSpec, RunStats, median, ms, one_run};
+use super::measured_run::{RunSpec, RunStats, median, ms, one_run};
 
 /// Arguments of `bench tracing`.
 #[derive(Debug, clap::Args)]
@@ -35,22 +35,7 @@ pub fn run(args: &Args) -> anyhow::Result<String> {
         args.frames > 0 && args.rounds > 0,
         "frames and rounds must be positive"
     );
-    let cfg = crate::load_config(Some(&args.config))?;
-    let text = std::fs::read_to_string(&args.config)?;
-    let base: toml::Table = text.parse()?;
-    let work =
-        std::env::temp_dir().join(format!("aligndrive-bench-tracing-{}", std::process::id()));
-    std::fs::create_dir_all(&work)?;
-    let mut cleanup = Cleanup(vec![work.clone()]);
-    let exe = std::env::current_exe()?;
-    let spec = RunSpec {
-        exe: &exe,
-        base: &base,
-        cfg_path: &args.config,
-        work: &work,
-        prefix: &cfg.runtime.service_prefix,
-        frames: args.frames,
-    };
+    let (spec, mut cleanup) = RunSpec::prepare(&args.config, args.frames, "tracing")?;
     let mut runs: [Vec<RunStats>; 2] = [Vec::new(), Vec::new()];
     for round in 0..args.rounds {
         let order = if round % 2 == 0 {

@@ -49,19 +49,44 @@ fn set(doc: &mut toml::Table, table: &str, key: &str, v: toml::Value) {
 }
 
 /// What every `aligndrive run` of a bench shares.
-pub struct RunSpec<'a> {
+pub struct RunSpec {
     /// The launcher binary (resolved once: a rebuild during the bench replaces the file).
-    pub exe: &'a Path,
+    pub exe: PathBuf,
     /// The configuration document each run's copy starts from.
-    pub base: &'a toml::Table,
+    pub base: toml::Table,
     /// Where that configuration lives (the copies go beside it, so relative paths resolve).
-    pub cfg_path: &'a Path,
+    pub cfg_path: PathBuf,
     /// A scratch folder for the statistics and traces.
-    pub work: &'a Path,
+    pub work: PathBuf,
     /// The configuration's service prefix (each run extends it with its tag).
-    pub prefix: &'a str,
+    pub prefix: String,
     /// Frames per run.
     pub frames: u64,
+}
+
+impl RunSpec {
+    /// Reads and validates `config`, makes the scratch folder `aligndrive-bench-{name}-PID`
+    /// under the temporary directory and resolves this binary; the returned [`Cleanup`]
+    /// removes that folder (and, as runs add them, their files).
+    pub fn prepare(config: &Path, frames: u64, name: &str) -> anyhow::Result<(Self, Cleanup)> {
+        let cfg = crate::load_config(Some(config))?;
+        let text = std::fs::read_to_string(config)
+            .with_context(|| format!("reading {}", config.display()))?;
+        let base: toml::Table = text.parse()?;
+        let work =
+            std::env::temp_dir().join(format!("aligndrive-bench-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&work)?;
+        let cleanup = Cleanup(vec![work.clone()]);
+        let spec = Self {
+            exe: std::env::current_exe()?,
+            base,
+            cfg_path: config.to_path_buf(),
+            work,
+            prefix: cfg.runtime.service_prefix,
+            frames,
+        };
+        Ok((spec, cleanup))
+    }
 }
 
 /// Runs `aligndrive run` once on a copy of the configuration with its own service prefix
@@ -80,7 +105,7 @@ pub fn one_run(
         work,
         prefix,
         frames,
-    } = *spec;
+    } = spec;
     let mut doc = base.clone();
     set(
         &mut doc,
@@ -110,7 +135,7 @@ pub fn one_run(
         &mut doc,
         "telemetry",
         "stats_window",
-        toml::Value::Integer(window.max(frames as i64)),
+        toml::Value::Integer(window.max(*frames as i64)),
     );
     // Beside the original, so that its relative paths still resolve.
     let dir = cfg_path.parent().unwrap_or(Path::new("."));
