@@ -27,6 +27,38 @@
 use crate::conv_gemm::{self, NR, Packed, Residual};
 use crate::parallel::{self, SyncPtr};
 
+/// Defines `fn $name::<M, A>(args)` that calls `$body::<M, A>(args)`, compiled for AVX-512F
+/// or for AVX2 + FMA as [`conv_gemm::kernel`] says (the generic twin of `simd::wide_twin!`;
+/// `$body` is `#[inline(always)]` so that its loops are compiled inside each copy).
+macro_rules! wide_transform {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) = $body:ident;) => {
+        $(#[$meta])*
+        fn $name<const M: usize, const A: usize>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide<const M: usize, const A: usize>($($arg: $ty),*) {
+                    $body::<M, A>($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn eight<const M: usize, const A: usize>($($arg: $ty),*) {
+                    $body::<M, A>($($arg),*)
+                }
+                match conv_gemm::kernel() {
+                    // SAFETY: AVX-512F was detected.
+                    Some(conv_gemm::Kernel::Avx512) => return unsafe { wide::<M, A>($($arg),*) },
+                    // SAFETY: AVX2 and FMA were detected.
+                    Some(conv_gemm::Kernel::Avx2Fma) => {
+                        return unsafe { eight::<M, A>($($arg),*) };
+                    }
+                    None => {}
+                }
+            }
+            $body::<M, A>($($arg),*)
+        }
+    };
+}
+
 /// Tiles per task (one micro-panel).
 const TB: usize = NR;
 
@@ -318,49 +350,15 @@ fn output_rows<const M: usize, const A: usize>(m: &[Lanes; A], o: &mut [Lanes; M
     }
 }
 
-/// `v[(ξ·cin + ci)·TB + q] = (Bᵀ d B)[ξ]` for the patches of the block's tiles (0 beyond
-/// `nt`); `d` is the patch buffer (`A²·TB` floats).
-/// Compiled for AVX-512F or AVX2 + FMA where the packed kernel runs on them (the lane loops of
-/// the transforms then run 16 or 8 wide instead of SSE2's 4; the same values: no reduction is
-/// reordered and nothing is contracted into an FMA).
-fn input_transform<const M: usize, const A: usize>(
-    x: &[f32],
-    cin: usize,
-    b: &Block,
-    v: &mut [f32],
-    d: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f")]
-        fn wide<const M: usize, const A: usize>(
-            x: &[f32],
-            cin: usize,
-            b: &Block,
-            v: &mut [f32],
-            d: &mut [f32],
-        ) {
-            input_transform_body::<M, A>(x, cin, b, v, d)
-        }
-        #[target_feature(enable = "avx2,fma")]
-        fn eight<const M: usize, const A: usize>(
-            x: &[f32],
-            cin: usize,
-            b: &Block,
-            v: &mut [f32],
-            d: &mut [f32],
-        ) {
-            input_transform_body::<M, A>(x, cin, b, v, d)
-        }
-        match conv_gemm::kernel() {
-            // SAFETY: AVX-512F was detected.
-            Some(conv_gemm::Kernel::Avx512) => return unsafe { wide::<M, A>(x, cin, b, v, d) },
-            // SAFETY: AVX2 and FMA were detected.
-            Some(conv_gemm::Kernel::Avx2Fma) => return unsafe { eight::<M, A>(x, cin, b, v, d) },
-            None => {}
-        }
-    }
-    input_transform_body::<M, A>(x, cin, b, v, d)
+wide_transform! {
+    /// `v[(ξ·cin + ci)·TB + q] = (Bᵀ d B)[ξ]` for the patches of the block's tiles (0 beyond
+    /// `nt`); `d` is the patch buffer (`A²·TB` floats).
+    ///
+    /// Compiled for AVX-512F or AVX2 + FMA where the packed kernel runs on them (the lane
+    /// loops of the transforms then run 16 or 8 wide instead of SSE2's 4; the same values: no
+    /// reduction is reordered and nothing is contracted into an FMA).
+    fn input_transform(x: &[f32], cin: usize, b: &Block, v: &mut [f32], d: &mut [f32])
+        = input_transform_body;
 }
 
 /// The body of [`input_transform`].
@@ -430,55 +428,20 @@ fn input_transform_body<const M: usize, const A: usize>(
     }
 }
 
-/// `out[co, M·ty+i, M·tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual) (+ out, accumulate))`
-/// for the block's tiles (`out[M·ty+i, M·tx+j, co]` with `channels_last`; `residual` in the
-/// layout of `out`).
-/// Compiled wide as [`input_transform`].
-fn output_transform<const M: usize, const A: usize>(
-    m: &[f32],
-    wts: &WinogradWeights,
-    b: &Block,
-    out: &mut [f32],
-    residual: Option<&[f32]>,
-    flags: [bool; 3],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f")]
-        fn wide<const M: usize, const A: usize>(
-            m: &[f32],
-            wts: &WinogradWeights,
-            b: &Block,
-            out: &mut [f32],
-            residual: Option<&[f32]>,
-            flags: [bool; 3],
-        ) {
-            output_transform_body::<M, A>(m, wts, b, out, residual, flags)
-        }
-        #[target_feature(enable = "avx2,fma")]
-        fn eight<const M: usize, const A: usize>(
-            m: &[f32],
-            wts: &WinogradWeights,
-            b: &Block,
-            out: &mut [f32],
-            residual: Option<&[f32]>,
-            flags: [bool; 3],
-        ) {
-            output_transform_body::<M, A>(m, wts, b, out, residual, flags)
-        }
-        match conv_gemm::kernel() {
-            // SAFETY: AVX-512F was detected.
-            Some(conv_gemm::Kernel::Avx512) => {
-                return unsafe { wide::<M, A>(m, wts, b, out, residual, flags) };
-            }
-            // SAFETY: AVX2 and FMA were detected.
-            Some(conv_gemm::Kernel::Avx2Fma) => {
-                return unsafe { eight::<M, A>(m, wts, b, out, residual, flags) };
-            }
-            None => {}
-        }
-    }
-    output_transform_body::<M, A>(m, wts, b, out, residual, flags)
+wide_transform! {
+    /// `out[co, M·ty+i, M·tx+j] = act((Aᵀ M A)[i][j] + bias[co] (+ residual) (+ out,
+    /// accumulate))` for the block's tiles (`out[M·ty+i, M·tx+j, co]` with `channels_last`;
+    /// `residual` in the layout of `out`).
+    ///
+    /// Compiled wide as [`input_transform`].
+    fn output_transform(
+        m: &[f32],
+        wts: &WinogradWeights,
+        b: &Block,
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        flags: [bool; 3]
+    ) = output_transform_body;
 }
 
 /// The body of [`output_transform`].
