@@ -1,5 +1,5 @@
-//! `aligndrive bench pipeline` end to end at `config/tiny.toml`: one pair of a real pipeline
-//! run and the stage bench (both subprocesses), every model stage timed on both sides. The
+//! `aligndrive bench pipeline` end to end at `config/tiny.toml`: one real pipeline run between
+//! two stage benches (all subprocesses), every model stage timed on both sides. The
 //! times themselves are not asserted (a benchmark, not a timed test); the table's shape is.
 
 use std::process::Command;
@@ -12,7 +12,7 @@ fn bench_pipeline_times_every_model_stage_in_the_pipeline_and_alone() {
     let out = Command::new(env!("CARGO_BIN_EXE_aligndrive"))
         .args(["bench", "pipeline", "--config"])
         .arg(&tc.path)
-        .args(["--frames", "4", "--iters", "2", "--pairs", "1"])
+        .args(["--frames", "4", "--iters", "2", "--runs", "1"])
         .output()
         .expect("start aligndrive");
     tc.cleanup();
@@ -24,17 +24,26 @@ fn bench_pipeline_times_every_model_stage_in_the_pipeline_and_alone() {
             .lines()
             .find(|l| l.starts_with(&format!("| {stage} ")))
             .unwrap_or_else(|| panic!("no row for {stage}:\n{text}"));
-        // "| stage | P / B = R | P / B | R |": the pair's pipeline and bench p50 in ms
+        // "| stage | P / (B0, B1) = R | **R** | lo-hi |": the run's pipeline p50 and the
+        // benches' around it, in ms
         let cell = row.split('|').nth(2).unwrap_or_default();
         let (times, ratio) = cell.split_once('=').unwrap_or_else(|| panic!("{row}"));
-        let (p, b) = times.split_once('/').unwrap_or_else(|| panic!("{row}"));
+        let (p, benches) = times.split_once('/').unwrap_or_else(|| panic!("{row}"));
+        let benches = benches.trim().trim_start_matches('(').trim_end_matches(')');
+        let (b0, b1) = benches.split_once(',').unwrap_or_else(|| panic!("{row}"));
         let ms = |s: &str| {
             s.trim()
                 .parse::<f64>()
                 .unwrap_or_else(|e| panic!("{row}: {e}"))
         };
-        assert!(ms(p) > 0.0 && ms(b) > 0.0, "{stage}: {row}");
+        assert!(
+            ms(p) > 0.0 && ms(b0) > 0.0 && ms(b1) > 0.0,
+            "{stage}: {row}"
+        );
         assert!(ms(ratio).is_finite(), "{stage}: {row}");
     }
-    assert!(stdout.contains("on the medians"), "{text}");
+    assert!(
+        stdout.contains("its own benchmark (median over the runs"),
+        "{text}"
+    );
 }

@@ -37,9 +37,9 @@ enum What {
         #[arg(long)]
         stats_json: Option<PathBuf>,
     },
-    /// The pipeline against the stages alone (issue 13 point 6): alternated pairs of
-    /// `aligndrive run` and `bench stages`, each stage's compute p50 in both and their ratio
-    /// (logic in [`super::bench_pipeline`]).
+    /// The pipeline against the stages alone (issue 13 point 6): `aligndrive run`s, each
+    /// between two `bench stages`, each stage's compute p50 in both and their ratio (logic in
+    /// [`super::bench_pipeline`]).
     Pipeline(super::bench_pipeline::Args),
     /// The whole pipeline with span recording off and on: per-stage compute p50, end-to-end
     /// p50/p99 and the per-frame overhead (logic in [`super::bench_tracing`]).

@@ -1,11 +1,12 @@
 //! `aligndrive bench pipeline`: what the pipeline costs each model stage (issue 13 point 6).
-//! Runs `pairs` pairs of the whole multi-process pipeline (`aligndrive run`, control's
-//! end-of-run compute p50 per stage) and the three stages alone in one process
-//! (`aligndrive bench stages`, a subprocess too, so that neither side keeps the other's
-//! weights or caches), alternating which goes first, and prints each stage's p50 in both per
-//! pair, the ratio per pair and the ratio of the medians over pairs. On a machine whose speed
-//! drifts (a shared VM) one pair cannot separate a pipeline cost from a speed change between
-//! its two halves; alternated pairs and medians can.
+//! Runs the three stages alone in one process (`aligndrive bench stages`, a subprocess, so
+//! that neither side keeps the other's weights or caches) and the whole multi-process
+//! pipeline (`aligndrive run`, control's end-of-run compute p50 per stage) in turns, a stage
+//! bench before and after every pipeline run: B P B P ... P B. Each pipeline run is compared
+//! with the geometric mean of the two benches around it, which cancels a speed change of the
+//! machine that is linear over the three runs (a shared VM drifts by tens of percent within
+//! minutes); the benches' own changes from one to the next are printed beside it as the
+//! noise floor, and the verdict reads the nearest-rank median of the runs' ratios.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -13,7 +14,7 @@ use std::process::Command;
 use aligndrive_contracts::Stage;
 use anyhow::Context as _;
 
-use super::measured_run::{RunSpec, median, ms, one_run};
+use super::measured_run::{RunSpec, ms, one_run};
 
 /// The model stages both sides time, by name in `bench stages`' JSON.
 const MODEL_STAGES: [Stage; 3] = [Stage::Perception, Stage::DrivePath, Stage::Longitudinal];
@@ -30,23 +31,55 @@ pub struct Args {
     /// Frames per stage bench (after one warm-up).
     #[arg(long, default_value_t = 8)]
     pub iters: u64,
-    /// Pairs (the pipeline first in even pairs, the stage bench first in odd ones).
+    /// Pipeline runs; each has a stage bench before and after it (runs + 1 benches in all).
     #[arg(long, default_value_t = 4)]
-    pub pairs: u32,
-    /// The largest pipeline / bench ratio (of the medians) the verdict line accepts.
+    pub runs: u32,
+    /// The largest pipeline / bench ratio (the median over runs) the verdict line accepts.
     #[arg(long, default_value_t = 1.10)]
     pub within: f64,
 }
 
-/// One pair's compute p50 per model stage (ns): `[pipeline, bench]`.
-type Pair = [[u64; 3]; 2];
+/// Compute p50 per model stage (ns) of one run of either side.
+type P50 = [u64; 3];
+
+/// What the bench measured: `benches[i]` ran before `pipelines[i]`, `benches[i + 1]` after it.
+struct Measured {
+    /// The stage benches, `runs + 1` of them.
+    benches: Vec<P50>,
+    /// The pipeline runs.
+    pipelines: Vec<P50>,
+}
+
+impl Measured {
+    /// The stage bench's p50 of stage `k` around pipeline run `i`: the geometric mean of the
+    /// benches before and after it.
+    fn bracket(&self, i: usize, k: usize) -> f64 {
+        (self.benches[i][k] as f64 * self.benches[i + 1][k] as f64).sqrt()
+    }
+
+    /// Pipeline run `i`'s p50 of stage `k` over its bracket (NaN where the bracket is 0).
+    fn ratio(&self, i: usize, k: usize) -> f64 {
+        let b = self.bracket(i, k);
+        if b > 0.0 {
+            self.pipelines[i][k] as f64 / b
+        } else {
+            f64::NAN
+        }
+    }
+}
+
+/// The nearest-rank median of ratios (computed by the project's percentile engine on parts
+/// per million; NaN where any ratio is not finite).
+fn median_ratio(ratios: &[f64]) -> f64 {
+    if ratios.iter().any(|r| !r.is_finite() || *r < 0.0) {
+        return f64::NAN;
+    }
+    let mut ppm: Vec<u64> = ratios.iter().map(|r| (r * 1e6).round() as u64).collect();
+    aligndrive_telemetry::nearest_rank(&mut ppm, 0.5) as f64 / 1e6
+}
 
 /// Runs `aligndrive bench stages` as a subprocess and reads its p50s back.
-fn stage_bench(
-    exe: &std::path::Path,
-    args: &Args,
-    json: &std::path::Path,
-) -> anyhow::Result<[u64; 3]> {
+fn stage_bench(exe: &std::path::Path, args: &Args, json: &std::path::Path) -> anyhow::Result<P50> {
     eprintln!("bench: aligndrive bench stages ({} frames)", args.iters);
     let out = Command::new(exe)
         .args(["bench", "stages", "--config"])
@@ -75,95 +108,99 @@ fn stage_bench(
     Ok(p50)
 }
 
-/// `a / b`, or NaN where `b` is 0.
-fn ratio(a: u64, b: u64) -> f64 {
-    if b == 0 {
-        f64::NAN
-    } else {
-        a as f64 / b as f64
-    }
-}
-
-/// The table of `pairs` and the verdict against `within`.
-fn report(args: &Args, pairs: &[Pair]) -> String {
+/// The table of the runs and the verdict against `within`.
+fn report(args: &Args, m: &Measured) -> String {
+    let runs = m.pipelines.len();
     let mut head = vec!["stage".to_owned()];
-    for i in 0..pairs.len() {
-        head.push(format!("pair {} pipeline / bench ms", i + 1));
+    for i in 0..runs {
+        head.push(format!("run {}: pipeline / benches around it, ms", i + 1));
     }
-    head.push("medians ms".to_owned());
-    head.push("pipeline / bench".to_owned());
+    head.push("pipeline / bench, median".to_owned());
+    head.push("bench to next bench".to_owned());
     let mut t = aligndrive_table::TextTable::markdown(head).right_from(1);
     let mut worst = 0.0f64;
+    let mut all_timed = true;
+    let mut noise = 0.0f64;
     for (k, s) in MODEL_STAGES.iter().enumerate() {
         let mut row = vec![s.name().to_owned()];
-        for p in pairs {
+        let mut ratios = Vec::with_capacity(runs);
+        for i in 0..runs {
+            let r = m.ratio(i, k);
+            ratios.push(r);
             row.push(format!(
-                "{} / {} = {:.2}",
-                ms(p[0][k]),
-                ms(p[1][k]),
-                ratio(p[0][k], p[1][k])
+                "{} / ({}, {}) = {r:.2}",
+                ms(m.pipelines[i][k]),
+                ms(m.benches[i][k]),
+                ms(m.benches[i + 1][k]),
             ));
         }
-        let (mp, mb) = (
-            median(pairs.iter().map(|p| p[0][k]).collect()),
-            median(pairs.iter().map(|p| p[1][k]).collect()),
-        );
-        let r = ratio(mp, mb);
+        let r = median_ratio(&ratios);
+        // A stage without a time (NaN) never passes the verdict.
+        all_timed &= r.is_finite();
         worst = worst.max(r);
-        row.push(format!("{} / {}", ms(mp), ms(mb)));
-        row.push(format!("{r:.2}"));
+        let steps: Vec<f64> = m
+            .benches
+            .windows(2)
+            .map(|w| w[1][k] as f64 / w[0][k].max(1) as f64)
+            .collect();
+        let (lo, hi) = steps.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), x| {
+            (lo.min(*x), hi.max(*x))
+        });
+        noise = noise.max((hi - 1.0).max(1.0 - lo));
+        row.push(format!("**{r:.2}**"));
+        row.push(format!("{lo:.2}-{hi:.2}"));
         t.row(row);
     }
-    let verdict = if worst <= args.within {
+    let verdict = if all_timed && worst <= args.within {
         format!(
-            "every stage within {:.0} % on the medians",
-            (args.within - 1.0) * 100.0
+            "every stage at or below {:.2}x its own benchmark (median over the runs)",
+            args.within
         )
     } else {
         format!(
-            "NOT within {:.0} % on the medians (worst {worst:.2})",
-            (args.within - 1.0) * 100.0
+            "NOT every stage at or below {:.2}x its own benchmark (median over the runs: worst \
+             {worst:.2})",
+            args.within
         )
     };
     format!(
-        "pipeline bench: {}, {} frames per run, {} frames per stage bench, {} pair(s), {} cores \
-         (compute p50, nearest-rank; medians over pairs)\n{t}{verdict}\n",
+        "pipeline bench: {}, {runs} pipeline run(s) of {} frames, each between two stage benches \
+         of {} frames, {} cores (compute p50, nearest-rank; a run against the geometric mean \
+         of the benches around it)\n{t}{verdict}; the stage bench alone moved by up to {:.0} % \
+         from one bench to the next\n",
         args.config.display(),
         args.frames,
         args.iters,
-        pairs.len(),
         std::thread::available_parallelism().map_or(0, usize::from),
+        noise * 100.0,
     )
 }
 
 /// Runs the bench and returns the table.
 pub fn run(args: &Args) -> anyhow::Result<String> {
     anyhow::ensure!(
-        args.frames > 0 && args.iters > 0 && args.pairs > 0,
-        "frames, iters and pairs must be positive"
+        args.frames > 0 && args.iters > 0 && args.runs > 0,
+        "--frames, --iters and --runs must be positive"
     );
     let (spec, mut cleanup) = RunSpec::prepare(&args.config, args.frames, "pipeline")?;
-    let mut pairs = Vec::new();
-    for i in 0..args.pairs {
-        let mut pair: Pair = [[0; 3]; 2];
-        let order = if i % 2 == 0 { [0, 1] } else { [1, 0] };
-        for side in order {
-            if side == 0 {
-                let tag = format!("bp{}-{i}", std::process::id());
-                let r = one_run(&spec, &tag, false, &mut cleanup)?;
-                for (k, s) in MODEL_STAGES.iter().enumerate() {
-                    pair[0][k] = r.compute_p50[s.index()]
-                        .with_context(|| format!("the pipeline reported no {} frame", s.name()))?;
-                }
-            } else {
-                let json = spec.work.join(format!("stages-{i}.json"));
-                pair[1] = stage_bench(&spec.exe, args, &json)?;
-            }
+    let bench = |i: u32| stage_bench(&spec.exe, args, &spec.work.join(format!("stages-{i}.json")));
+    let mut m = Measured {
+        benches: vec![bench(0)?],
+        pipelines: Vec::new(),
+    };
+    for i in 0..args.runs {
+        let tag = format!("bp{}-{i}", std::process::id());
+        let r = one_run(&spec, &tag, false, &mut cleanup)?;
+        let mut p = [0u64; 3];
+        for (slot, s) in p.iter_mut().zip(MODEL_STAGES) {
+            *slot = r.compute_p50[s.index()]
+                .with_context(|| format!("the pipeline reported no {} frame", s.name()))?;
         }
-        pairs.push(pair);
+        m.pipelines.push(p);
+        m.benches.push(bench(i + 1)?);
     }
     drop(cleanup);
-    Ok(report(args, &pairs))
+    Ok(report(args, &m))
 }
 
 #[cfg(test)]
@@ -175,27 +212,47 @@ mod tests {
             config: "config/tiny.toml".into(),
             frames: 1,
             iters: 1,
-            pairs: 3,
+            runs: 3,
             within,
         }
     }
 
     #[test]
-    fn the_verdict_reads_the_ratio_of_the_medians() {
-        // perception: pipeline 10, 12, 30 ms (median 12) against 11, 10, 12 (median 11)
+    fn each_run_is_compared_with_the_benches_around_it_and_the_verdict_reads_the_median() {
         let ms = |v: u64| v * 1_000_000;
-        let pairs: Vec<Pair> = [(10, 11), (12, 10), (30, 12)]
-            .iter()
-            .map(|&(p, b)| [[ms(p), ms(1), ms(1)], [ms(b), ms(1), ms(1)]])
-            .collect();
-        let out = report(&args(1.10), &pairs);
-        assert!(out.contains("12.000 / 11.000"), "{out}");
-        assert!(out.contains("30.000 / 12.000 = 2.50"), "{out}");
-        assert!(out.contains("every stage within 10 %"), "{out}");
-        let out = report(&args(1.05), &pairs);
+        // perception: benches 10, 10, 40, 40 ms; the pipeline 10, 30, 40 ms between them:
+        // ratios 10 / 10, 30 / sqrt(10 · 40) = 1.5 and 40 / 40, median 1.0.
+        let m = Measured {
+            benches: [10, 10, 40, 40].map(|b| [ms(b), ms(2), ms(3)]).to_vec(),
+            pipelines: [10, 30, 40].map(|p| [ms(p), ms(2), ms(3)]).to_vec(),
+        };
+        let out = report(&args(1.10), &m);
+        assert!(out.contains("30.000 / (10.000, 40.000) = 1.50"), "{out}");
+        let row = out.lines().find(|l| l.starts_with("| perception")).unwrap();
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        assert_eq!(cells[5..7], ["**1.00**", "1.00-4.00"], "{out}");
+        assert!(out.contains("every stage at or below 1.10x"), "{out}");
+        assert!(out.contains("moved by up to 300 %"), "{out}");
+        let out = report(&args(0.95), &m);
         assert!(
-            out.contains("NOT within 5 % on the medians (worst 1.09)"),
+            out.contains("NOT every stage at or below 0.95x") && out.contains("worst 1.00"),
             "{out}"
         );
+    }
+
+    #[test]
+    fn a_stage_without_time_fails_the_verdict() {
+        let m = Measured {
+            benches: vec![[0, 1, 1], [0, 1, 1]],
+            pipelines: vec![[5, 1, 1]],
+        };
+        let out = report(&args(1.10), &m);
+        assert!(out.contains("NOT every stage"), "{out}");
+    }
+
+    #[test]
+    fn the_median_of_ratios_is_nearest_rank() {
+        assert_eq!(median_ratio(&[1.2, 0.9, 1.0, 1.5]), 1.0);
+        assert!(median_ratio(&[1.0, f64::NAN]).is_nan());
     }
 }

@@ -26,7 +26,7 @@ def messages(path: str, contract: Contract, topics: Optional[Set[str]] = None, i
         raise ContractError(f"reading MCAP needs the PyPI `mcap` package ({e}): pip install mcap==1.6.0") from None
     checked: Set[str] = set()
     with open(path, "rb") as fh:
-        for schema, channel, message in make_reader(fh).iter_messages():
+        for schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
             if channel.message_encoding != RAW_ENCODING:
                 continue
             key = channel.topic.lstrip("/")
