@@ -8,7 +8,7 @@
 
 use faer::{Accum, MatMut, MatRef};
 
-use crate::activation::softmax_rows_inplace;
+use crate::activation::softmax_inplace;
 use crate::matmul::gemm_seq;
 use crate::parallel;
 use crate::seq::ensure;
@@ -111,8 +111,8 @@ pub(crate) fn attend<F>(
         );
         for (i, row) in sc.chunks_exact_mut(nk).enumerate() {
             adjust(bi, h, i, row);
+            softmax_inplace(row);
         }
-        softmax_rows_inplace(sc, nk);
         // heads[nq, d] = P · v_h
         gemm_seq(
             MatMut::from_row_major_slice_mut(hd, nq, d),
