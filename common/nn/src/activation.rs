@@ -134,44 +134,9 @@ pub fn sigmoid_inplace(x: &mut [f32]) {
     }
 }
 
-/// `e^d` for a max-subtracted logit `d ≤ 0` ([`exp_nonpositive`]), exactly 0 below −87 (where
-/// `e^d` < 1.7e-38: a blocked key's `−∞` weighs nothing, as with libm's `exp`).
-#[inline(always)]
-fn softmax_exp(d: f32) -> f32 {
-    let e = exp_nonpositive(d);
-    if d < -87.0 { 0.0 } else { e }
-}
-
-/// The loop of [`softmax_rows_inplace`]: per row the max, the exponentials in one
-/// branch-free pass (vectorized), the sum in index order, the scaling.
-#[inline(always)]
-fn softmax_rows_body(x: &mut [f32], cols: usize) {
-    for row in x.chunks_mut(cols) {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        if max == f32::NEG_INFINITY {
-            row.fill(0.0);
-            continue;
-        }
-        for v in row.iter_mut() {
-            *v = softmax_exp(*v - max);
-        }
-        let sum: f32 = row.iter().fold(0.0, |s, v| s + v);
-        let inv = 1.0 / sum;
-        for v in row.iter_mut() {
-            *v *= inv;
-        }
-    }
-}
-
-wide_twin! {
-    /// The softmax loop on `cols`-value rows (see [`softmax_rows_inplace`]), compiled wide.
-    fn softmax_rows_wide(x: &mut [f32], cols: usize) = softmax_rows_body;
-}
-
-/// Numerically stable softmax over each row of `x` (rows of `cols` values; a shorter last row
-/// is a row too), in place; a row of only `−∞` becomes zeros. The exponential is the
-/// crate's branch-free one (relative error a few ulp, vectorized: sixteen lanes on AVX-512,
-/// eight on AVX2), not libm's per-value call, which took 5-6 % of the planning heads' time.
+/// Numerically stable softmax over each row of `x` (rows of `cols` values), in place.
+///
+/// Rows that are entirely `-inf` become all zeros (torch would give NaN).
 ///
 /// # Panics
 /// If `cols == 0` while `x` is non-empty.
@@ -180,70 +145,26 @@ pub fn softmax_rows_inplace(x: &mut [f32], cols: usize) {
         return;
     }
     assert!(cols > 0, "softmax: cols must be > 0");
-    softmax_rows_wide(x, cols);
+    for row in x.chunks_mut(cols) {
+        softmax_inplace(row);
+    }
 }
 
-/// Numerically stable softmax of one slice, in place (all `-inf` → zeros); as
-/// [`softmax_rows_inplace`] with one row.
+/// Numerically stable softmax of one slice, in place (all `-inf` → zeros).
 pub fn softmax_inplace(row: &mut [f32]) {
-    if !row.is_empty() {
-        softmax_rows_wide(row, row.len());
-    }
-}
-
-/// Groups that [`softmax_interleaved_inplace`] handles in one pass (more are done in passes
-/// of this many).
-const GROUP_PASS: usize = 32;
-
-/// The loop of [`softmax_interleaved_inplace`] for groups `g0..g0 + w` (`w ≤ GROUP_PASS`).
-#[inline(always)]
-fn softmax_groups_body(x: &mut [f32], groups: usize, g0: usize, w: usize) {
-    let mut max = [f32::NEG_INFINITY; GROUP_PASS];
-    let mut sum = [0.0f32; GROUP_PASS];
-    for chunk in x.chunks_mut(groups) {
-        let part = &chunk[g0.min(chunk.len())..(g0 + w).min(chunk.len())];
-        for (m, v) in max.iter_mut().zip(part) {
-            *m = m.max(*v);
-        }
-    }
-    for chunk in x.chunks_mut(groups) {
-        let end = (g0 + w).min(chunk.len());
-        let part = &mut chunk[g0.min(end)..end];
-        for ((v, m), s) in part.iter_mut().zip(&max).zip(&mut sum) {
-            *v = softmax_exp(*v - m);
-            *s += *v;
-        }
-    }
-    let inv: [f32; GROUP_PASS] = std::array::from_fn(|i| 1.0 / sum[i]);
-    for chunk in x.chunks_mut(groups) {
-        let end = (g0 + w).min(chunk.len());
-        let part = &mut chunk[g0.min(end)..end];
-        for (v, i) in part.iter_mut().zip(&inv) {
-            *v *= i;
-        }
-    }
-}
-
-wide_twin! {
-    /// [`softmax_groups_body`] compiled wide.
-    fn softmax_groups_wide(x: &mut [f32], groups: usize, g0: usize, w: usize) = softmax_groups_body;
-}
-
-/// Softmax over each of `groups` interleaved sequences of `x` in place: value `j` belongs to
-/// group `j % groups` (a deformable sampler's weights `[points, groups]` normalised over the
-/// points of each group). Each group's max and sum run in index order; the exponential is
-/// [`softmax_rows_inplace`]'s. A group of only `−∞` (impossible for finite logits) gives NaN,
-/// as a plain `exp` loop does.
-///
-/// # Panics
-/// If `groups == 0` while `x` is non-empty.
-pub fn softmax_interleaved_inplace(x: &mut [f32], groups: usize) {
-    if x.is_empty() {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        row.fill(0.0);
         return;
     }
-    assert!(groups > 0, "softmax: groups must be > 0");
-    for g0 in (0..groups).step_by(GROUP_PASS) {
-        softmax_groups_wide(x, groups, g0, GROUP_PASS.min(groups - g0));
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in row.iter_mut() {
+        *v *= inv;
     }
 }
 
@@ -338,43 +259,6 @@ mod tests {
         gelu_inplace(&mut special);
         assert!(special[0].is_nan());
         assert_eq!(&special[1..], &[f32::INFINITY, 1e30, -0.0]);
-    }
-
-    /// The f64 softmax of one sequence.
-    fn softmax_f64(v: &[f32]) -> Vec<f32> {
-        let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let e: Vec<f64> = v.iter().map(|x| f64::from(x - m).exp()).collect();
-        let s: f64 = e.iter().sum();
-        e.iter().map(|x| (x / s) as f32).collect()
-    }
-
-    #[test]
-    fn softmax_matches_f64_and_the_interleaved_one_each_group() {
-        // rows shorter and longer than a vector, a ragged last row, wide logits
-        for (n, cols) in [(7, 3), (64, 16), (1000, 30), (901, 100)] {
-            let mut x: Vec<f32> = randn(n, 11).iter().map(|v| v * 20.0).collect();
-            let want: Vec<f32> = x.chunks(cols).flat_map(softmax_f64).collect();
-            softmax_rows_inplace(&mut x, cols);
-            for (a, b) in x.iter().zip(&want) {
-                assert!((a - b).abs() <= 2e-6 * b.max(1e-30) + 1e-37, "{a} vs {b}");
-            }
-        }
-        // 8 and 40 groups (a second pass past 32), 13 points each
-        for groups in [8, 40] {
-            let x0: Vec<f32> = randn(13 * groups, 12).iter().map(|v| v * 10.0).collect();
-            let mut x = x0.clone();
-            softmax_interleaved_inplace(&mut x, groups);
-            for g in 0..groups {
-                let col: Vec<f32> = x0.iter().skip(g).step_by(groups).copied().collect();
-                let got: Vec<f32> = x.iter().skip(g).step_by(groups).copied().collect();
-                for (a, b) in got.iter().zip(softmax_f64(&col)) {
-                    assert!((a - b).abs() <= 2e-6 * b.max(1e-30) + 1e-37, "{a} vs {b}");
-                }
-            }
-        }
-        let mut nan = [1.0, f32::NAN, 0.0];
-        softmax_inplace(&mut nan);
-        assert!(nan.iter().all(|v| v.is_nan()));
     }
 
     #[test]

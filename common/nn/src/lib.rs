@@ -51,8 +51,7 @@ mod testutil;
 
 pub use activation::{
     Activation, argmax, gelu_inplace, gelu_reference, relu_inplace, sigmoid, sigmoid_inplace,
-    softmax_inplace, softmax_interleaved_inplace, softmax_rows_inplace, topk_indices,
-    topk_indices_into,
+    softmax_inplace, softmax_rows_inplace, topk_indices, topk_indices_into,
 };
 pub use attention::{AttnMask, AttnScratch, MultiheadAttention};
 pub use conv::{BatchNorm, Conv2d, ConvScratch};

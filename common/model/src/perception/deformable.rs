@@ -9,9 +9,7 @@
 //! G fastest), `output_proj` (C → C).
 
 use aligndrive_config::model::FPN_LEVELS;
-use aligndrive_nn::{
-    FeatureMaps, Linear, Seq, SeqScratch, Vb, deformable_aggregation, softmax_interleaved_inplace,
-};
+use aligndrive_nn::{FeatureMaps, Linear, Seq, SeqScratch, Vb, deformable_aggregation};
 
 use super::anchor_encoder::grow;
 use super::keypoints::KeyPoints;
@@ -145,8 +143,23 @@ impl Dfa {
             n * nc,
             &mut s.weights[..n * nc * lpg],
         );
-        for w in s.weights[..n * nc * lpg].chunks_exact_mut((nc * lpg).max(1)) {
-            softmax_interleaved_inplace(w, g);
+        for i in 0..n {
+            let w = &mut s.weights[i * nc * lpg..(i + 1) * nc * lpg];
+            for gi in 0..g {
+                let mut m = f32::NEG_INFINITY;
+                for j in (gi..w.len()).step_by(g) {
+                    m = m.max(w[j]);
+                }
+                let mut sum = 0.0f32;
+                for j in (gi..w.len()).step_by(g) {
+                    w[j] = (w[j] - m).exp();
+                    sum += w[j];
+                }
+                let inv = 1.0 / sum;
+                for j in (gi..w.len()).step_by(g) {
+                    w[j] *= inv;
+                }
+            }
         }
         // Projection: uv[n, cam, p] = (M·[x,y,z,1])[:2] / max(w, 1e-5) / image_wh.
         grow(&mut s.uv, n * nc * p * 2);
