@@ -15,7 +15,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use aligndrive_config::Config;
-use aligndrive_contracts::Topic;
+use aligndrive_contracts::{Stage, Topic};
 use aligndrive_ipc::{EventLoop, Input, Ipc, TensorPublisher, TensorSubscriber, Wake};
 use aligndrive_runtime::clock::monotonic_ns;
 use aligndrive_runtime::process::{startup_checks, stop_flag};
@@ -271,10 +271,13 @@ pub fn run_transport(
     ))
 }
 
+/// The model stages `aligndrive bench stages` times, in its order (and its JSON's names).
+pub const MODEL_STAGES: [Stage; 3] = [Stage::Perception, Stage::DrivePath, Stage::Longitudinal];
+
 /// What `aligndrive bench stages` measured.
 #[derive(Debug, Clone)]
 pub struct StageBench {
-    /// Nearest-rank compute p50 of perception, drive_path and longitudinal (ns).
+    /// Nearest-rank compute p50 of each of [`MODEL_STAGES`] (ns).
     pub p50_ns: [u64; 3],
     /// The printed table.
     pub table: String,
@@ -343,16 +346,15 @@ pub fn run_stages(cfg: &Config, iters: u64) -> anyhow::Result<StageBench> {
     }
     let mut t = TextTable::markdown(["stage", "p50 ms", "max ms"]).right_from(1);
     let mut p50_ns = [0u64; 3];
-    for ((name, s), p50) in ["perception", "drive_path", "longitudinal"]
+    for ((stage, s), p50) in MODEL_STAGES
         .iter()
         .zip(stats.iter_mut())
         .zip(p50_ns.iter_mut())
     {
-        let p50_us = s.quantile_us(0.5);
-        *p50 = (p50_us * 1000.0).round() as u64;
+        *p50 = s.quantile_ns(0.5);
         t.row([
-            (*name).to_owned(),
-            format!("{:.1}", p50_us / 1000.0),
+            stage.name().to_owned(),
+            format!("{:.1}", *p50 as f64 / 1e6),
             format!("{:.1}", s.max_us() / 1000.0),
         ]);
     }

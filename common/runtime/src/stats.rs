@@ -56,11 +56,16 @@ impl LatencyStats {
         self.count
     }
 
-    /// The nearest-rank `q` quantile (0..=1) over the window, in µs (0 when empty).
-    pub fn quantile_us(&mut self, q: f64) -> f64 {
+    /// The nearest-rank `q` quantile (0..=1) over the window, in ns (0 when empty).
+    pub fn quantile_ns(&mut self, q: f64) -> u64 {
         let s = &mut self.scratch[..self.len];
         s.copy_from_slice(&self.ring[..self.len]);
-        aligndrive_telemetry::nearest_rank(s, q) as f64 / 1000.0
+        aligndrive_telemetry::nearest_rank(s, q)
+    }
+
+    /// [`LatencyStats::quantile_ns`] in µs.
+    pub fn quantile_us(&mut self, q: f64) -> f64 {
+        self.quantile_ns(q) as f64 / 1000.0
     }
 
     /// Mean over the run in µs.

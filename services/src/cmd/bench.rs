@@ -79,12 +79,12 @@ pub fn exec(args: Args) -> anyhow::Result<()> {
             let bench = crate::bench::run_stages(&cfg, iters)?;
             println!("{}", bench.table);
             if let Some(path) = stats_json {
-                let json = serde_json::json!({
-                    "perception": { "p50_ns": bench.p50_ns[0] },
-                    "drive_path": { "p50_ns": bench.p50_ns[1] },
-                    "longitudinal": { "p50_ns": bench.p50_ns[2] },
-                });
-                std::fs::write(&path, json.to_string())
+                let json: serde_json::Map<String, serde_json::Value> = crate::bench::MODEL_STAGES
+                    .iter()
+                    .zip(bench.p50_ns)
+                    .map(|(s, ns)| (s.name().to_owned(), serde_json::json!({ "p50_ns": ns })))
+                    .collect();
+                std::fs::write(&path, serde_json::Value::Object(json).to_string())
                     .with_context(|| format!("writing {}", path.display()))?;
             }
         }

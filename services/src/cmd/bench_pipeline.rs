@@ -11,13 +11,10 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use aligndrive_contracts::Stage;
 use anyhow::Context as _;
 
-use super::measured_run::{RunSpec, ms, one_run};
-
-/// The model stages both sides time, by name in `bench stages`' JSON.
-const MODEL_STAGES: [Stage; 3] = [Stage::Perception, Stage::DrivePath, Stage::Longitudinal];
+use super::measured_run::{RunSpec, median, ms, one_run};
+use crate::bench::MODEL_STAGES;
 
 /// Arguments of `bench pipeline`.
 #[derive(Debug, clap::Args)]
@@ -74,8 +71,7 @@ fn median_ratio(ratios: &[f64]) -> f64 {
     if ratios.iter().any(|r| !r.is_finite() || *r < 0.0) {
         return f64::NAN;
     }
-    let mut ppm: Vec<u64> = ratios.iter().map(|r| (r * 1e6).round() as u64).collect();
-    aligndrive_telemetry::nearest_rank(&mut ppm, 0.5) as f64 / 1e6
+    median(ratios.iter().map(|r| (r * 1e6).round() as u64).collect()) as f64 / 1e6
 }
 
 /// Runs `aligndrive bench stages` as a subprocess and reads its p50s back.
