@@ -155,7 +155,12 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Vec<(String, String)>) -> Resu
         None => (None, None),
     };
     let batch = m.cameras;
-    let col = Column { name, rust, torch };
+    let col = Column {
+        name,
+        rust,
+        torch,
+        ratio: None,
+    };
     if let Some(j) = &json {
         print_variants(&col, bf16.as_ref(), j, batch, o.peak);
     }
@@ -296,7 +301,15 @@ impl From<bench::BenchArgs> for Opts {
 }
 
 fn main() -> ExitCode {
-    let o = Opts::from(bench::BenchArgs::init());
+    let args = bench::BenchArgs::init();
+    if args.rounds != 1 {
+        eprintln!(
+            "error: --rounds is bench_planning's (a perception torch frame takes tens of seconds \
+             here); use --repeats for more frames"
+        );
+        return ExitCode::FAILURE;
+    }
+    let o = Opts::from(args);
     bench::install(SpanTimer {
         spans: SPANS,
         index_field: "block",

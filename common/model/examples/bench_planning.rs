@@ -15,7 +15,12 @@
 //! for Rust ([`aligndrive_testkit::planning`]), times the same blocks and reports JSON. Rust
 //! then runs the same calls (rayon pool of `--threads` threads). Both report the median over
 //! `iters` calls after `warmup`; the table puts them side by side, with the load average at
-//! start and end. Without torch (`--no-torch` or no venv) Rust runs alone on synthetic inputs
+//! start and end. With `--rounds N` the two sides run N times each, alternating which goes
+//! first (torch, Rust; Rust, torch; …; every torch run regenerates the same inputs), and each
+//! row's torch/Rust is the median over the rounds of that round's ratio (each round's ratios
+//! printed for the stage, layer and op-group rows): the VM's speed moves by 20-40 % between
+//! runs minutes apart, which one torch-then-Rust pass cannot tell from a real difference.
+//! Without torch (`--no-torch` or no venv) Rust runs alone on synthetic inputs
 //! and selects on its own longitudinal outputs.
 //!
 //! Rust block times come from the graph's own tracing spans (`drive_path_layer{layer}`,
@@ -35,7 +40,9 @@ use std::time::Instant;
 use aligndrive_config::Config;
 use aligndrive_model::drive_path::{DrivePath, DrivePathLayout, DrivePathShape};
 use aligndrive_model::longitudinal::{LongitudinalDims, LongitudinalHead, LongitudinalLayout};
-use aligndrive_model::selection::{SelectionBuffers, SelectionInputs, light_state_from_f32};
+use aligndrive_model::selection::{
+    SelectionBuffers, SelectionInputs, Selector, light_state_from_f32,
+};
 use aligndrive_nn::WeightSource;
 use aligndrive_testkit::planning::{PlanningInputs, selector};
 use bench::{Column, Samples, SpanTimer};
@@ -67,6 +74,7 @@ struct Opts {
     warmup: usize,
     threads: usize,
     torch: bool,
+    rounds: usize,
 }
 
 /// The sum of the spans of one call whose key starts with `prefix` followed by `.b`.
@@ -112,54 +120,95 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Keys) -> Result<Column, String
         report.parameters as f64 / 1e6
     );
     let py = bench::torch_python().filter(|_| o.torch);
-    let (torch, inputs) = match py {
-        Some(py) => {
-            let dir = bench::scratch_dir(&name)?;
-            let run = || -> Result<_, String> {
-                let (med, json, file) = bench::TorchRun {
-                    python: &py,
-                    script: "bench_planning.py",
-                    config: path,
-                    weights: &src,
-                    dir: &dir,
-                    repeats: ("--iters", o.iters),
-                    warmup: o.warmup,
-                    threads: o.threads,
-                    extra: &[],
-                }
-                .run()?;
-                eprintln!(
-                    "torch {} ({} threads) done",
-                    json["torch"].as_str().unwrap_or("?"),
-                    json["threads"]
-                );
-                let inputs = PlanningInputs::read(&file, &cfg)?;
-                if inputs.calls.len() < n {
-                    return Err(format!(
-                        "torch wrote {} calls, {n} needed",
-                        inputs.calls.len()
-                    ));
-                }
-                Ok((med, inputs))
-            };
-            let r = run();
-            let _ = std::fs::remove_dir_all(&dir);
-            match r {
-                Ok((med, inputs)) => (Some(med), inputs),
-                Err(e) => {
-                    eprintln!("torch: skipped ({e})");
-                    (None, PlanningInputs::synthetic(&cfg, n)?)
-                }
-            }
+    let dir = bench::scratch_dir(&name)?;
+    // One torch run: its medians and the inputs it generated (the same seed every round).
+    let torch_run = |py: &Path| -> Result<_, String> {
+        let (med, json, file) = bench::TorchRun {
+            python: py,
+            script: "bench_planning.py",
+            config: path,
+            weights: &src,
+            dir: &dir,
+            repeats: ("--iters", o.iters),
+            warmup: o.warmup,
+            threads: o.threads,
+            extra: &[],
         }
+        .run()?;
+        eprintln!(
+            "torch {} ({} threads) done",
+            json["torch"].as_str().unwrap_or("?"),
+            json["threads"]
+        );
+        let inputs = PlanningInputs::read(&file, &cfg)?;
+        if inputs.calls.len() < n {
+            return Err(format!(
+                "torch wrote {} calls, {n} needed",
+                inputs.calls.len()
+            ));
+        }
+        Ok((med, inputs))
+    };
+    let first = match &py {
+        Some(py) => match torch_run(py) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                eprintln!("torch: skipped ({e})");
+                None
+            }
+        },
         None => {
             eprintln!("torch: skipped (no tests/reference/.venv/bin/python or --no-torch)");
-            (None, PlanningInputs::synthetic(&cfg, n)?)
+            None
         }
     };
+    let (mut torch_rounds, inputs) = match first {
+        Some((med, inputs)) => (vec![med], inputs),
+        None => (Vec::new(), PlanningInputs::synthetic(&cfg, n)?),
+    };
+    let mut rust_rounds = Vec::new();
+    // Round r: torch first when r is even (round 0's torch ran above), Rust first when odd.
+    let rounds = if torch_rounds.is_empty() { 1 } else { o.rounds };
+    let mut run_rounds = || -> Result<(), String> {
+        for r in 0..rounds {
+            if r > 0 {
+                eprintln!("-- round {} of {rounds}", r + 1);
+            }
+            let torch_now = |torch_rounds: &mut Vec<_>| -> Result<(), String> {
+                if let Some(py) = &py {
+                    torch_rounds.push(torch_run(py)?.0);
+                }
+                Ok(())
+            };
+            if r > 0 && r % 2 == 0 {
+                torch_now(&mut torch_rounds)?;
+            }
+            rust_rounds.push(rust_calls(&mut dp, &mut head, &mut sel, &inputs, o)?);
+            if r % 2 == 1 {
+                torch_now(&mut torch_rounds)?;
+            }
+        }
+        Ok(())
+    };
+    let done = run_rounds();
+    let _ = std::fs::remove_dir_all(&dir);
+    done?;
+    keys.drive_path = keys.drive_path.max(cfg.model.decoder_layers);
+    keys.longitudinal = keys.longitudinal.max(cfg.longitudinal.layers);
+    Ok(combine(name, &rust_rounds, &torch_rounds))
+}
 
+/// Rust over the `warmup + iters` calls of `inputs`: each key's median over the timed calls.
+fn rust_calls(
+    dp: &mut DrivePath,
+    head: &mut LongitudinalHead,
+    sel: &mut Selector,
+    inputs: &PlanningInputs,
+    o: &Opts,
+) -> Result<BTreeMap<String, f64>, String> {
+    let n = o.warmup + o.iters;
     let dp_layout = DrivePathLayout::new(dp.shape());
-    let long_layout = LongitudinalLayout::new(&head);
+    let long_layout = LongitudinalLayout::new(head);
     let mut dp_buf = vec![0.0f32; dp_layout.len()];
     let mut long_buf = vec![0.0f32; long_layout.len()];
     let mut sel_buf = SelectionBuffers::new(sel.dims());
@@ -222,13 +271,49 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Keys) -> Result<Column, String
         samples.push("sel", sel_ms);
         samples.push("planning.total", dp_ms + long_ms + sel_ms);
     }
-    keys.drive_path = keys.drive_path.max(cfg.model.decoder_layers);
-    keys.longitudinal = keys.longitudinal.max(cfg.longitudinal.layers);
-    Ok(Column {
+    Ok(samples.medians())
+}
+
+/// The rounds' column: each side's median over the rounds and, with more than one round, each
+/// row's ratio as the median over the rounds of that round's torch/Rust (printed per round for
+/// the stage and layer rows).
+fn combine(
+    name: String,
+    rust: &[BTreeMap<String, f64>],
+    torch: &[BTreeMap<String, f64>],
+) -> Column {
+    let over = |rounds: &[BTreeMap<String, f64>]| -> BTreeMap<String, f64> {
+        let mut s = Samples::default();
+        for r in rounds {
+            for (k, v) in r {
+                s.push(k, *v);
+            }
+        }
+        s.medians()
+    };
+    let ratio = (rust.len() > 1 && torch.len() == rust.len()).then(|| {
+        let mut s = Samples::default();
+        for (r, t) in rust.iter().zip(torch) {
+            for (k, rv) in r {
+                if let Some(tv) = t.get(k).filter(|_| *rv > 0.0) {
+                    s.push(k, tv / rv);
+                }
+            }
+        }
+        for (k, v) in &s.0 {
+            if k.ends_with("total") || k.contains(".b") || k.starts_with("long.op") {
+                let each: Vec<String> = v.iter().map(|q| format!("{q:.2}")).collect();
+                eprintln!("{name} {k}: torch/Rust per round {}", each.join(" "));
+            }
+        }
+        s.medians()
+    });
+    Column {
         name,
-        rust: samples.medians(),
-        torch,
-    })
+        rust: over(rust),
+        torch: (!torch.is_empty()).then(|| over(torch)),
+        ratio,
+    }
 }
 
 /// The deepest drive path and longitudinal head of the configs (rows of the table).
@@ -277,6 +362,7 @@ impl From<bench::BenchArgs> for Opts {
             warmup: a.warmup.unwrap_or(2),
             threads: a.threads.max(1),
             torch: !a.no_torch,
+            rounds: a.rounds.max(1),
         }
     }
 }
@@ -306,8 +392,18 @@ fn main() -> ExitCode {
     );
     bench::print_table(
         &format!(
-            "Planning latency, median of {} calls after {} warm-up ({machine}):",
-            o.iters, o.warmup
+            "Planning latency, median of {} calls after {} warm-up{} ({machine}):",
+            o.iters,
+            o.warmup,
+            if o.rounds > 1 {
+                format!(
+                    "; {} rounds, each side's median over them, torch/Rust the median of the \
+                     rounds' ratios",
+                    o.rounds
+                )
+            } else {
+                String::new()
+            }
         ),
         &keys.rows(),
         &cols,

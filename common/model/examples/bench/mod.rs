@@ -43,6 +43,11 @@ pub struct BenchArgs {
     /// the packed kernels' vector unit, all threads at once, the best of three probes).
     #[arg(long)]
     pub peak_gflops: Option<f64>,
+    /// `bench_planning` only: rounds of torch and Rust, alternating which goes first (T R, R T,
+    /// T R, …); each row's ratio is the median over the rounds of that round's torch/Rust, so
+    /// that the machine's drift between the two sides' runs cancels.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
 }
 
 /// The 1, 5 and 15 minute load averages (`/proc/loadavg`), or "?" where unreadable.
@@ -309,6 +314,8 @@ pub struct Column {
     pub name: String,
     pub rust: BTreeMap<String, f64>,
     pub torch: Option<BTreeMap<String, f64>>,
+    /// torch/Rust per key when it is not `torch / rust` (the median of rounds' ratios).
+    pub ratio: Option<BTreeMap<String, f64>>,
 }
 
 /// Prints a markdown table, one row per `(key, label)`, per column group `Rust ms | torch ms |
@@ -339,8 +346,10 @@ pub fn print_table(title: &str, keys: &[(String, String)], cols: &[Column]) {
         for c in cols {
             let r = c.rust.get(key).copied();
             let tq = c.torch.as_ref().and_then(|t| t.get(key).copied());
-            let ratio = match (r, tq) {
-                (Some(r), Some(tq)) if r > 0.0 => format!("{:.2}x", tq / r),
+            let given = c.ratio.as_ref().and_then(|m| m.get(key).copied());
+            let ratio = match (given, r, tq) {
+                (Some(q), _, _) => format!("{q:.2}x"),
+                (None, Some(r), Some(tq)) if r > 0.0 => format!("{:.2}x", tq / r),
                 _ => "—".into(),
             };
             row.extend([f(r), f(tq), ratio]);
