@@ -20,10 +20,12 @@ fn tiny_toml() -> PathBuf {
     root().join("config/tiny.toml")
 }
 
-fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("aligndrive-convert-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh scratch directory for one test, removed when it drops.
+fn dir() -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix("aligndrive-convert-")
+        .tempdir()
+        .unwrap()
 }
 
 fn aligndrive(args: &[&str]) -> Output {
@@ -69,8 +71,8 @@ fn read_st(path: &Path) -> BTreeMap<String, (safetensors::Dtype, Vec<usize>, Vec
 
 /// The tiny graph's generated tensors, plus an int64 `num_batches_tracked` beside every
 /// BatchNorm (as in the official checkpoint); `half` stores the `.weight`s as float16.
-fn generated_state_dict(half: bool) -> (Vec<PthTensor>, PathBuf) {
-    let gen_path = dir().join(format!("gen-{half}.safetensors"));
+fn generated_state_dict(dir: &Path, half: bool) -> (Vec<PthTensor>, PathBuf) {
+    let gen_path = dir.join(format!("gen-{half}.safetensors"));
     let o = aligndrive(&[
         "gen-weights",
         "--config",
@@ -109,15 +111,16 @@ fn generated_state_dict(half: bool) -> (Vec<PthTensor>, PathBuf) {
 
 #[test]
 fn complete_checkpoint_converts_and_validates() {
-    let (tensors, gen_path) = generated_state_dict(false);
+    let d = dir();
+    let (tensors, gen_path) = generated_state_dict(d.path(), false);
     let n_bn = tensors
         .iter()
         .filter(|t| t.name.ends_with("num_batches_tracked"))
         .count();
     assert!(n_bn > 0, "the tiny graph has BatchNorms");
-    let pth = dir().join("complete.pth");
+    let pth = d.path().join("complete.pth");
     write_pth(&pth, &tensors, Wrap::StateDictKey).unwrap();
-    let out = dir().join("complete.safetensors");
+    let out = d.path().join("complete.safetensors");
     let o = convert(&pth, &out);
     let log = text(&o);
     assert!(o.status.success(), "{log}");
@@ -136,15 +139,16 @@ fn complete_checkpoint_converts_and_validates() {
         .find(|(n, _)| n.ends_with("num_batches_tracked"))
         .unwrap();
     assert_eq!(nbt.1.0, safetensors::Dtype::I64);
-    assert!(!dir().join("complete.safetensors.partial").exists());
+    assert!(!d.path().join("complete.safetensors.partial").exists());
 }
 
 #[test]
 fn half_precision_checkpoint_converts() {
-    let (tensors, _) = generated_state_dict(true);
-    let pth = dir().join("half.pth");
+    let d = dir();
+    let (tensors, _) = generated_state_dict(d.path(), true);
+    let pth = d.path().join("half.pth");
     write_pth(&pth, &tensors, Wrap::Bare).unwrap();
-    let out = dir().join("half.safetensors");
+    let out = d.path().join("half.safetensors");
     let o = convert(&pth, &out);
     let log = text(&o);
     assert!(o.status.success(), "{log}");
@@ -161,16 +165,17 @@ fn half_precision_checkpoint_converts() {
 
 #[test]
 fn incomplete_checkpoint_names_missing_and_unexpected_tensors() {
-    let (mut tensors, _) = generated_state_dict(false);
+    let d = dir();
+    let (mut tensors, _) = generated_state_dict(d.path(), false);
     let dropped = tensors.remove(0).name;
     tensors.push(PthTensor {
         name: "head.not_in_the_model.weight".into(),
         shape: vec![2, 2],
         values: PthValues::F32(vec![0.0; 4]),
     });
-    let pth = dir().join("incomplete.pth");
+    let pth = d.path().join("incomplete.pth");
     write_pth(&pth, &tensors, Wrap::StateDictKey).unwrap();
-    let out = dir().join("incomplete.safetensors");
+    let out = d.path().join("incomplete.safetensors");
     let o = convert(&pth, &out);
     let log = text(&o);
     assert!(!o.status.success(), "{log}");
@@ -185,18 +190,19 @@ fn incomplete_checkpoint_names_missing_and_unexpected_tensors() {
     assert!(log.contains("2 problem(s)"), "{log}");
     assert!(log.contains("nothing written"), "{log}");
     assert!(!out.exists());
-    assert!(!dir().join("incomplete.safetensors.partial").exists());
+    assert!(!d.path().join("incomplete.safetensors.partial").exists());
 }
 
 #[test]
 fn damaged_and_foreign_inputs_are_refused() {
-    let (tensors, _) = generated_state_dict(false);
-    let pth = dir().join("to_cut.pth");
+    let d = dir();
+    let (tensors, _) = generated_state_dict(d.path(), false);
+    let pth = d.path().join("to_cut.pth");
     write_pth(&pth, &tensors, Wrap::StateDictKey).unwrap();
     let bytes = std::fs::read(&pth).unwrap();
-    let cut = dir().join("cut.pth");
+    let cut = d.path().join("cut.pth");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let out = dir().join("cut.safetensors");
+    let out = d.path().join("cut.safetensors");
     let o = convert(&cut, &out);
     assert!(!o.status.success());
     assert!(text(&o).contains("truncated or corrupt"), "{}", text(&o));

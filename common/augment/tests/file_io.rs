@@ -1,19 +1,17 @@
 //! `run_augment` end to end through safetensors files, and the errors a bad file gets.
 
-use std::path::PathBuf;
-
 use aligndrive_augment::io::{decode_frames, encode_ground_truth};
 use aligndrive_augment::synth::{SynthConfig, synth_frames};
 use aligndrive_augment::{AugmentConfig, AugmentError, augment_frame, figure_name, run_augment};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 
-fn scratch(name: &str) -> PathBuf {
-    let dir =
-        std::env::temp_dir().join(format!("aligndrive-augment-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A fresh scratch directory for one test, removed when it drops.
+fn scratch(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("aligndrive-augment-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 fn always() -> AugmentConfig {
@@ -50,7 +48,8 @@ fn edit(bytes: &[u8], name: &str, replacement: Option<(Dtype, Vec<usize>, Vec<u8
 
 #[test]
 fn augments_a_file_and_records_what_was_inserted() {
-    let dir = scratch("roundtrip");
+    let scratch_dir = scratch("roundtrip");
+    let dir = scratch_dir.path();
     let frames = synth_frames(&SynthConfig::default(), 40);
     let gt = encode_ground_truth(&frames).unwrap();
     // An extra tensor the crate does not know passes through.
@@ -109,7 +108,8 @@ fn augments_a_file_and_records_what_was_inserted() {
 
 #[test]
 fn frame_ids_make_split_files_agree_with_the_whole() {
-    let dir = scratch("split");
+    let scratch_dir = scratch("split");
+    let dir = scratch_dir.path();
     let frames = synth_frames(&SynthConfig::default(), 30);
     let whole = dir.join("whole.safetensors");
     let tail = dir.join("tail.safetensors");
@@ -142,7 +142,8 @@ fn frame_ids_make_split_files_agree_with_the_whole() {
 
 #[test]
 fn bad_files_get_errors_that_name_the_tensor_and_leave_no_output() {
-    let dir = scratch("bad");
+    let scratch_dir = scratch("bad");
+    let dir = scratch_dir.path();
     let frames = synth_frames(&SynthConfig::default(), 4);
     let gt = encode_ground_truth(&frames).unwrap();
     let output = dir.join("out.safetensors");
@@ -257,7 +258,8 @@ fn bad_files_get_errors_that_name_the_tensor_and_leave_no_output() {
 
 #[test]
 fn official_run_writes_its_record() {
-    let dir = scratch("official");
+    let scratch_dir = scratch("official");
+    let dir = scratch_dir.path();
     let frames = synth_frames(&SynthConfig::default(), 60);
     let (input, output) = (dir.join("gt.safetensors"), dir.join("aug.safetensors"));
     std::fs::write(&input, encode_ground_truth(&frames).unwrap()).unwrap();

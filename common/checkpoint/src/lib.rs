@@ -182,10 +182,14 @@ mod tests {
             .join(name)
     }
 
-    fn tmp(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("aligndrive-ckpt-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        dir.join(name)
+    /// `name` in a fresh temporary directory, removed when the returned guard drops.
+    fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::Builder::new()
+            .prefix("aligndrive-ckpt-")
+            .tempdir()
+            .unwrap();
+        let path = dir.path().join(name);
+        (dir, path)
     }
 
     /// The companion safetensors file the fixture script wrote: name -> (shape, data).
@@ -383,7 +387,7 @@ mod tests {
             bytes.len() - 30,
             bytes.len() - 1,
         ] {
-            let p = tmp(&format!("cut{cut}.pth"));
+            let (_p_dir, p) = tmp(&format!("cut{cut}.pth"));
             std::fs::write(&p, &bytes[..cut]).unwrap();
             let err = read_pth(&p).unwrap_err();
             let msg = err.to_string();
@@ -412,14 +416,14 @@ mod tests {
 
     #[test]
     fn missing_records_are_named() {
-        let p = tmp("no_storage.pth");
+        let (_p_dir, p) = tmp("no_storage.pth");
         rezip(&fixture("tiny_mmcv.pth"), &p, |n| n == "tiny_mmcv/data/3");
         let err = read_pth(&p).unwrap_err();
         assert!(
             matches!(&err, PthError::MissingRecord { record, .. } if record == "tiny_mmcv/data/3"),
             "{err}"
         );
-        let p = tmp("no_pickle.pth");
+        let (_p_dir, p) = tmp("no_pickle.pth");
         rezip(&fixture("tiny_mmcv.pth"), &p, |n| n.ends_with("data.pkl"));
         let err = read_pth(&p).unwrap_err();
         assert!(err.to_string().contains("data.pkl"), "{err}");
@@ -428,7 +432,7 @@ mod tests {
     #[test]
     fn written_safetensors_round_trips() {
         let ck = read_pth(fixture("views.pth")).unwrap();
-        let out = tmp("views.safetensors");
+        let (_out_dir, out) = tmp("views.safetensors");
         ck.write_safetensors(&out).unwrap();
         let bytes = std::fs::read(&out).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -472,7 +476,7 @@ mod tests {
             },
         ];
         for wrap in [Wrap::StateDictKey, Wrap::Bare] {
-            let p = tmp(&format!("written-{wrap:?}.pth"));
+            let (_p_dir, p) = tmp(&format!("written-{wrap:?}.pth"));
             write_pth(&p, &ts, wrap).unwrap();
             let ck = read_pth(&p).unwrap();
             let want_layout = match wrap {
@@ -495,6 +499,7 @@ mod tests {
             shape: vec![3],
             values: PthValues::F32(vec![1.0]),
         }];
-        assert!(write_pth(&tmp("bad.pth"), &bad, Wrap::Bare).is_err());
+        let (_bad_dir, bad_path) = tmp("bad.pth");
+        assert!(write_pth(&bad_path, &bad, Wrap::Bare).is_err());
     }
 }

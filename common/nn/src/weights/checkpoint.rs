@@ -163,11 +163,11 @@ mod tests {
 
     #[test]
     fn truncated_and_absurd_files_error_cleanly() {
-        let good = tmp("good.safetensors");
+        let (_good_dir, good) = tmp("good.safetensors");
         write_raw(&good, &[("x", Dtype::F32, vec![64], f32_bytes(&[1.0; 64]))]);
         let bytes = std::fs::read(&good).unwrap();
         for cut in [0, 4, 8, 20, bytes.len() - 1] {
-            let p = tmp(&format!("cut{cut}.safetensors"));
+            let (_p_dir, p) = tmp(&format!("cut{cut}.safetensors"));
             std::fs::write(&p, &bytes[..cut]).unwrap();
             let err = Checkpoint::load(&p).unwrap_err();
             assert!(
@@ -177,7 +177,7 @@ mod tests {
             assert!(err.to_string().contains("not a valid safetensors"));
         }
         // header length claiming ~2^63 bytes
-        let p = tmp("absurd.safetensors");
+        let (_p_dir, p) = tmp("absurd.safetensors");
         let mut b = (u64::MAX / 2).to_le_bytes().to_vec();
         b.extend_from_slice(b"{}");
         std::fs::write(&p, &b).unwrap();
@@ -186,7 +186,7 @@ mod tests {
             Err(CheckpointError::Format { .. })
         ));
         // a header whose tensor claims absurd offsets
-        let p = tmp("offsets.safetensors");
+        let (_p_dir, p) = tmp("offsets.safetensors");
         let hdr = br#"{"x":{"dtype":"F32","shape":[4611686018427387904,4],"data_offsets":[0,16]}}"#;
         let mut b = (hdr.len() as u64).to_le_bytes().to_vec();
         b.extend_from_slice(hdr);
@@ -197,7 +197,8 @@ mod tests {
             Err(CheckpointError::Format { .. })
         ));
         // missing file
-        let err = Checkpoint::load(tmp("nope.safetensors")).unwrap_err();
+        let (_nope_dir, nope) = tmp("nope.safetensors");
+        let err = Checkpoint::load(nope).unwrap_err();
         assert!(matches!(err, CheckpointError::Io { .. }) && err.to_string().contains("nope"));
     }
 

@@ -86,7 +86,7 @@ mod tests {
         assert_eq!(vals.as_slice(), &[7.0, 8.0]);
         let rep = src.finish(false).unwrap();
         assert_eq!((rep.tensors, rep.generated), (2, true));
-        let path = tmp("gen.safetensors");
+        let (_path_dir, path) = tmp("gen.safetensors");
         src.save_safetensors(&path).unwrap();
 
         // Reload: only the canonical name is stored; the alias resolves to it.

@@ -290,7 +290,7 @@ mod tests {
 
     #[test]
     fn collects_every_problem_in_one_pass() {
-        let path = tmp("problems.safetensors");
+        let (_path_dir, path) = tmp("problems.safetensors");
         write_raw(
             &path,
             &[
@@ -338,7 +338,7 @@ mod tests {
 
     #[test]
     fn unexpected_refused_or_allowed_and_f16_converted() {
-        let path = tmp("f16.safetensors");
+        let (_path_dir, path) = tmp("f16.safetensors");
         let h: Vec<u8> = [1.5f32, -2.25]
             .iter()
             .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())

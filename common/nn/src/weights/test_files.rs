@@ -6,11 +6,15 @@ use safetensors::tensor::{Dtype, View};
 
 use super::{CheckpointError, LoadProblem};
 
-/// A fresh path in this process's temporary directory.
-pub(super) fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("aligndrive-nn-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+/// `name` in a fresh temporary directory, which is removed when the returned guard drops (keep
+/// it bound, e.g. `let (_dir, path) = tmp(..)`, for as long as the path is used).
+pub(super) fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::Builder::new()
+        .prefix("aligndrive-nn-")
+        .tempdir()
+        .unwrap();
+    let path = dir.path().join(name);
+    (dir, path)
 }
 
 /// A raw safetensors file from (name, dtype, shape, bytes).
