@@ -171,21 +171,16 @@ fn bench_config(path: &Path, o: &Opts, keys: &mut Keys) -> Result<Column, String
     let rounds = if torch_rounds.is_empty() { 1 } else { o.rounds };
     let mut run_rounds = || -> Result<(), String> {
         for r in 0..rounds {
+            let torch_first = r % 2 == 0;
             if r > 0 {
                 eprintln!("-- round {} of {rounds}", r + 1);
-            }
-            let torch_now = |torch_rounds: &mut Vec<_>| -> Result<(), String> {
-                if let Some(py) = &py {
+                if let (true, Some(py)) = (torch_first, &py) {
                     torch_rounds.push(torch_run(py)?.0);
                 }
-                Ok(())
-            };
-            if r > 0 && r % 2 == 0 {
-                torch_now(&mut torch_rounds)?;
             }
             rust_rounds.push(rust_calls(&mut dp, &mut head, &mut sel, &inputs, o)?);
-            if r % 2 == 1 {
-                torch_now(&mut torch_rounds)?;
+            if let (false, Some(py)) = (torch_first, &py) {
+                torch_rounds.push(torch_run(py)?.0);
             }
         }
         Ok(())
@@ -276,7 +271,7 @@ fn rust_calls(
 
 /// The rounds' column: each side's median over the rounds and, with more than one round, each
 /// row's ratio as the median over the rounds of that round's torch/Rust (printed per round for
-/// the stage and layer rows).
+/// the stage, layer and op-group rows).
 fn combine(
     name: String,
     rust: &[BTreeMap<String, f64>],
